@@ -1,0 +1,528 @@
+"""Device-resident replay for N lock-step environments, storing each frame once, per task.
+
+Pure functions over a :class:`ReplayBuffer` pytree (``flax.struct.dataclass``), in the style of
+PureJaxRL / dejax: ``add`` / ``sample`` / ``sample_reward_data`` / ``start_task`` contain no
+Python control flow on data, so they can be jitted, vmapped (e.g. over seeds) and put inside
+``lax.scan``. Shapes are all static, so a jitted ``add`` or ``sample`` is traced once.
+
+Feeding (one call per env step, all N envs at once)
+----------------------------------------------------
+The trainer holds obs_t (the 4-frame stack, see docs/DESIGN.md), picks a_t, steps the batched
+auto-resetting env and gets r_t, terminal_t, truncated_t, obs_{t+1}. It then calls::
+
+    buffer = add(buffer, frame_t, a_t, r_t, terminal_t, truncated_t, first_t)
+
+with ``frame_t = obs_t[..., -C:]`` (the newest frame only, [N, H, W, C]) and ``first_t`` true
+iff frame_t is the first frame of its episode (right after a reset; the very first add of a
+task slot is treated as an episode start even if the flag is missing). frame_{t+1} arrives
+with the next call. Because the env auto-resets, the frame observed after a done step is the
+first frame of the next episode; the frame the episode ended on is never stored.
+
+Storage layout
+--------------
+Time-major ring per env, with a fixed task axis of size K = ``num_tasks``::
+
+    frames       [K, capacity, N, H, W, C]  uint8 (grayscale / RGB) or float32 (depth)
+    actions      [K, capacity, N]           int32
+    rewards      [K, capacity, N]           float32  (r_t, the reward after a_t)
+    terminals    [K, capacity, N]           bool
+    truncations  [K, capacity, N]           bool
+    firsts       [K, capacity, N]           bool
+    counts       [K]                        int32    (add() calls into that task slot)
+    task         []                         int32    (the slot add() writes to)
+
+Absolute step t of task k lives at slot ``t % capacity``. Time-major makes ``add`` a single
+contiguous ``dynamic_update_slice`` of N frames; sampling is a gather by (slot, env). All N
+envs step in lock-step, so one counter per task serves all envs. Memory per transition is
+``H*W*C*itemsize + 4 + 4 + 3`` bytes (frame, action, reward, 3 flags): 4107 B for 64x64
+grayscale uint8, i.e. 262,848 B (256.7 KiB) per env step with N = 64 envs, versus
+2 x 16,384 B per transition for storing (s, s') stacks -- 8x less.
+
+Memory note: jit ``add`` with ``donate_argnums=0`` (or call it inside a scan / a jitted train
+step that carries the buffer) so XLA updates the ring in place instead of copying it.
+
+Sampling transitions D_T (Eq. 6 / Eq. 10)
+------------------------------------------
+``sample`` draws (s_t, a_t, r_t, discount_t, s_{t+1}) uniformly over the valid (t, env) pairs of
+one task. A stack s_t = [x_{t-3}, x_{t-2}, x_{t-1}, x_t] (oldest first, channels last, dtype of
+the storage) is rebuilt by index; positions before the episode start repeat the episode's first
+frame, exactly like the env's reset, which fills the stack with 4 copies of the first frame.
+s_{t+1} is the stack ending at t+1. An index t is valid iff
+
+* its next frame has been written: t <= count - 2;
+* nothing it reads has been overwritten: once the ring has wrapped (count > capacity) the oldest
+  retained step is count - capacity, and we require t - 3 >= count - capacity (conservative:
+  it also drops the <= 3 steps just after the wrap point whose episode began later; that is 3
+  of ``capacity`` slots per env);
+* it is not a truncated step: there the next stored frame is the first frame of the *next*
+  episode (auto-reset) and the true s_{t+1} was never stored, so the bootstrap target would be
+  wrong; we drop these transitions instead of bootstrapping wrongly. Costs one transition per
+  truncated episode. Treating the step as terminal instead would be wrong too: the step limit
+  is not part of the MDP (time is not in the state), so the value there is not 0.
+* Terminal steps are kept with ``discount = 0`` (s_{t+1} is then the next episode's first
+  stack: meaningless, but finite and multiplied by 0). A step flagged both terminal and
+  truncated (goal reached on the last allowed step) counts as terminal: the episode truly ended
+  and no bootstrap is needed.
+* As a consistency guard, a non-terminal t whose next frame starts a new episode (first_{t+1})
+  is dropped as well (this only happens if the trainer's flags disagree).
+
+``discount`` is 0/1 (1 - terminal); the loss multiplies by gamma.
+
+Reward data D_R (Eq. 7 / Eq. 11): which reward goes with which state
+---------------------------------------------------------------------
+``sample_reward_data`` returns pairs (s_t, r_t): the stack at t with the reward received *after
+acting in s_t*. Reasons:
+
+1. It is the paper's own formalism (Sec. 3.1): the agent in s_t "selects a_t and transits to
+   s_{t+1} ..., receiving reward R(s_t)"; Q(s_t, a_t) = R(s_t) + gamma E[Q(s_{t+1}, a_{t+1})].
+   Eq. 6 mirrors it: the target for psi(phi_s, a) is phi_s + gamma psi(phi_s', a*), i.e. the
+   features of the state being *left* play the role of the immediate reward. For
+   Q = psi^T omega to hold, phi_{s_t}^T omega must be the reward collected on leaving s_t: r_t.
+2. The alternative (r_{t-1} paired with s_t, "reward on arriving") cannot see the goal: the +1
+   is paid on arriving in the terminal state, whose frame is never stored (auto-reset replaces
+   it), so D_R would contain no goal reward at all, and the terminal SF target (discount 0)
+   would drop it as well. With (s_t, r_t) every reward -- goal, collision, truncated steps --
+   appears in D_R, and terminal transitions keep their +1 in the target via phi_{s_t}.
+   (sfjax.mazes.wrappers.AutoReset renders exactly one frame per step, the new episode's, so
+   the terminal frame does not exist anywhere.) Consequence for the losses: with this buffer use
+   the literal Eq. 6 cumulant phi(s_t) of the state being left (``cumulant="phi_tm1"`` in
+   sfjax.agent.losses); a cumulant phi(s_{t+1}) would read the next episode's first stack at
+   every terminal transition and credit the +1 to random start states.
+3. Caveat (inherent to the paper's action-free R(s) = phi_s^T omega, not to this buffer): r_t
+   also depends on a_t (reaching the goal, colliding), so Eq. 7 regresses E[r_t | s_t] under the
+   behaviour policy; the paper notes "the reward is defined on the pose of the agent" (Sec. 5).
+
+Every written step has its reward, so reward data may use any retained t <= count - 1,
+including truncated and terminal steps and the newest step; only the overwrite rule applies.
+
+Per-task data for sequential transfer (Eq. 10 / 11)
+----------------------------------------------------
+The task axis holds K_max = ``num_tasks`` slots. ``start_task(buffer, k)`` points ``add`` at slot
+k and empties it (count = 0); the other slots are frozen and stay sampleable. ``sample`` /
+``sample_reward_data`` take a (traced or Python) ``task`` index -- switching tasks does not
+retrace -- and ``sample_all_tasks`` / ``sample_reward_data_all_tasks`` vmap over all K slots,
+returning [K, B, ...] batches with a ``valid`` mask (False for slots holding no valid data), for
+the sums over i <= k (D^i_T) and i < k (D^i_R). Memory grows as K_max x capacity; size
+``capacity`` with :func:`memory_bytes` / ``budget_bytes``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Optional, Sequence, Union
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+STACK = 4  # frames per state (paper Sec. 5: "the 4 most recently obtained observations")
+_FRAME_DTYPES = (np.dtype(np.uint8), np.dtype(np.float32))
+# action int32 + reward float32 + terminal/truncated/first bool
+_AUX_BYTES_PER_TRANSITION = 4 + 4 + 3
+
+
+class ReplayMemoryError(ValueError):
+    """The requested replay configuration does not fit the given memory budget."""
+
+
+@struct.dataclass
+class ReplayBuffer:
+    frames: jax.Array  # [K, cap, N, H, W, C]
+    actions: jax.Array  # [K, cap, N] int32
+    rewards: jax.Array  # [K, cap, N] float32
+    terminals: jax.Array  # [K, cap, N] bool
+    truncations: jax.Array  # [K, cap, N] bool
+    firsts: jax.Array  # [K, cap, N] bool
+    counts: jax.Array  # [K] int32
+    task: jax.Array  # [] int32
+
+    @property
+    def num_tasks(self) -> int:
+        return self.frames.shape[0]
+
+    @property
+    def capacity(self) -> int:
+        return self.frames.shape[1]
+
+    @property
+    def num_envs(self) -> int:
+        return self.frames.shape[2]
+
+    @property
+    def frame_shape(self) -> tuple:
+        return tuple(self.frames.shape[3:])
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array  # [B, H, W, 4C] s_t, storage dtype
+    action: jax.Array  # [B] int32
+    reward: jax.Array  # [B] float32, r_t
+    discount: jax.Array  # [B] float32, 0 at terminal steps else 1 (gamma not applied)
+    next_obs: jax.Array  # [B, H, W, 4C] s_{t+1} (meaningless where terminal)
+    terminal: jax.Array  # [B] bool
+    valid: jax.Array  # [B] bool, False only when the task holds no valid transition
+    task: jax.Array  # [B] int32
+    time: jax.Array  # [B] int32, absolute step t within the task
+    env: jax.Array  # [B] int32
+
+
+@struct.dataclass
+class RewardBatch:
+    obs: jax.Array  # [B, H, W, 4C] s_t
+    reward: jax.Array  # [B] float32, R(s_t) := r_t (see module docstring)
+    valid: jax.Array  # [B] bool
+    task: jax.Array  # [B] int32
+    time: jax.Array  # [B] int32
+    env: jax.Array  # [B] int32
+
+
+# ----------------------------------------------------------------------------- memory helpers
+
+
+def bytes_per_transition(frame_shape: Sequence[int], frame_dtype=jnp.uint8) -> int:
+    """Bytes stored per (env, step): one frame plus action, reward and three flags."""
+    return int(math.prod(frame_shape)) * np.dtype(frame_dtype).itemsize + _AUX_BYTES_PER_TRANSITION
+
+
+def memory_bytes(
+    capacity: int,
+    num_envs: int,
+    frame_shape: Sequence[int],
+    frame_dtype=jnp.uint8,
+    num_tasks: int = 1,
+) -> int:
+    """Total device bytes of a buffer with this configuration (all task slots)."""
+    per = bytes_per_transition(frame_shape, frame_dtype)
+    return num_tasks * capacity * num_envs * per + 4 * num_tasks + 4
+
+
+def buffer_bytes(buffer: ReplayBuffer) -> int:
+    """Actual bytes held by an existing buffer's arrays."""
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(buffer)))
+
+
+def max_capacity(
+    budget_bytes: int,
+    num_envs: int,
+    frame_shape: Sequence[int],
+    frame_dtype=jnp.uint8,
+    num_tasks: int = 1,
+) -> int:
+    """Largest capacity per env (steps) that fits ``budget_bytes``."""
+    per_step = num_tasks * num_envs * bytes_per_transition(frame_shape, frame_dtype)
+    return max(0, (int(budget_bytes) - 4 * num_tasks - 4) // per_step)
+
+
+def device_free_bytes(device: Optional[jax.Device] = None) -> Optional[int]:
+    """Free memory of ``device`` (default: first local device), or None if unknown (e.g. CPU)."""
+    device = device or jax.local_devices()[0]
+    stats = device.memory_stats()
+    if not stats or "bytes_limit" not in stats:
+        return None
+    return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+
+
+def check_budget(
+    capacity: int,
+    num_envs: int,
+    frame_shape: Sequence[int],
+    frame_dtype=jnp.uint8,
+    num_tasks: int = 1,
+    budget_bytes: Union[int, str, None] = None,
+) -> int:
+    """Returns the buffer's bytes; raises :class:`ReplayMemoryError` if above ``budget_bytes``.
+
+    ``budget_bytes="device"`` uses the free memory of the first local device (skipped with a
+    warning where the backend reports none, e.g. CPU). Warns when above 90% of the budget.
+    """
+    need = memory_bytes(capacity, num_envs, frame_shape, frame_dtype, num_tasks)
+    if budget_bytes is None:
+        return need
+    if isinstance(budget_bytes, str):
+        if budget_bytes != "device":
+            raise ValueError(f"budget_bytes must be an int, None or 'device', got {budget_bytes!r}")
+        budget_bytes = device_free_bytes()
+        if budget_bytes is None:
+            warnings.warn("replay: device reports no memory stats; budget check skipped")
+            return need
+    cfg = (
+        f"capacity={capacity} x num_envs={num_envs} x num_tasks={num_tasks} x "
+        f"{bytes_per_transition(frame_shape, frame_dtype)} B/transition "
+        f"(frame {tuple(frame_shape)} {np.dtype(frame_dtype).name})"
+    )
+    if need > budget_bytes:
+        fit = max_capacity(budget_bytes, num_envs, frame_shape, frame_dtype, num_tasks)
+        raise ReplayMemoryError(
+            f"replay needs {need / 2**20:.1f} MiB ({cfg}) but the budget is "
+            f"{budget_bytes / 2**20:.1f} MiB; the largest capacity per env that fits is {fit}"
+        )
+    if need > 0.9 * budget_bytes:
+        warnings.warn(
+            f"replay uses {need / 2**20:.1f} MiB, over 90% of the {budget_bytes / 2**20:.1f} MiB "
+            f"budget ({cfg})"
+        )
+    return need
+
+
+# ----------------------------------------------------------------------------- construction
+
+
+def init(
+    capacity: int,
+    num_envs: int,
+    frame_shape: Sequence[int],
+    frame_dtype=jnp.uint8,
+    num_tasks: int = 1,
+    budget_bytes: Union[int, str, None] = None,
+) -> ReplayBuffer:
+    """An empty buffer writing to task slot 0.
+
+    capacity: steps kept per env and per task (the ring length); >= 5 so that a transition
+      (which reads 5 consecutive steps) survives the wrap.
+    frame_shape: (H, W, C) of ONE frame (not the 4-frame stack).
+    frame_dtype: uint8 (grayscale / RGB) or float32 (depth).
+    num_tasks: K_max task slots for sequential transfer.
+    budget_bytes: optional int / 'device'; raises ReplayMemoryError if the buffer won't fit.
+    """
+    frame_shape = tuple(int(s) for s in frame_shape)
+    dtype = np.dtype(frame_dtype)
+    if len(frame_shape) != 3:
+        raise ValueError(f"frame_shape must be (H, W, C) of one frame, got {frame_shape}")
+    if dtype not in _FRAME_DTYPES:
+        raise ValueError(f"frame_dtype must be uint8 or float32, got {dtype}")
+    if capacity < STACK + 1:
+        raise ValueError(f"capacity must be >= {STACK + 1} steps per env, got {capacity}")
+    if num_envs < 1 or num_tasks < 1:
+        raise ValueError(f"num_envs and num_tasks must be >= 1, got {num_envs}, {num_tasks}")
+    check_budget(capacity, num_envs, frame_shape, dtype, num_tasks, budget_bytes)
+    lead = (num_tasks, capacity, num_envs)
+    return ReplayBuffer(
+        frames=jnp.zeros(lead + frame_shape, dtype),
+        actions=jnp.zeros(lead, jnp.int32),
+        rewards=jnp.zeros(lead, jnp.float32),
+        terminals=jnp.zeros(lead, jnp.bool_),
+        truncations=jnp.zeros(lead, jnp.bool_),
+        firsts=jnp.zeros(lead, jnp.bool_),
+        counts=jnp.zeros((num_tasks,), jnp.int32),
+        task=jnp.zeros((), jnp.int32),
+    )
+
+
+def start_task(buffer: ReplayBuffer, task) -> ReplayBuffer:
+    """Points ``add`` at task slot ``task`` and empties that slot; other slots stay frozen."""
+    task = jnp.asarray(task, jnp.int32)
+    return buffer.replace(counts=buffer.counts.at[task].set(0), task=task)
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def add(
+    buffer: ReplayBuffer,
+    frame: jax.Array,
+    action: jax.Array,
+    reward: jax.Array,
+    terminal: jax.Array,
+    truncated: jax.Array,
+    first: jax.Array,
+) -> ReplayBuffer:
+    """Writes one lock-step env step of all N envs into the current task slot.
+
+    frame [N, H, W, C]: the newest frame of obs_t (obs_t[..., -C:]); action [N]: a_t;
+    reward [N]: r_t after a_t; terminal [N]: episode ended at the goal after a_t;
+    truncated [N]: episode hit its step limit after a_t; first [N]: frame is an episode's first.
+    """
+    n = buffer.num_envs
+    chex.assert_shape(frame, (n,) + buffer.frame_shape)
+    chex.assert_shape([action, reward, terminal, truncated, first], (n,))
+    k = buffer.task
+    p = jnp.mod(buffer.counts[k], buffer.capacity).astype(jnp.int32)
+
+    def put(arr, val):
+        val = jnp.asarray(val).astype(arr.dtype)[None, None]
+        return jax.lax.dynamic_update_slice(arr, val, (k, p) + (0,) * (arr.ndim - 2))
+
+    return buffer.replace(
+        frames=put(buffer.frames, frame),
+        actions=put(buffer.actions, action),
+        rewards=put(buffer.rewards, reward),
+        terminals=put(buffer.terminals, terminal),
+        truncations=put(buffer.truncations, truncated),
+        firsts=put(buffer.firsts, first),
+        counts=buffer.counts.at[k].add(1),
+    )
+
+
+# ----------------------------------------------------------------------------- indexing
+
+
+def _slot_times(count, capacity):
+    """Absolute step held by each slot (negative: never written since start_task)."""
+    p = jnp.arange(capacity, dtype=jnp.int32)
+    return count - 1 - jnp.mod(count - 1 - p, capacity)
+
+
+def _lowest_time(count, capacity):
+    """Smallest t whose 4-frame stack is guaranteed not to read an overwritten step."""
+    return jnp.where(count > capacity, count - capacity + (STACK - 1), 0)
+
+
+def _transition_mask(buffer: ReplayBuffer, task) -> jax.Array:
+    """[cap, N] bool: slots whose transition (s_t, a_t, r_t, s_{t+1}) may be sampled."""
+    cap = buffer.capacity
+    count = buffer.counts[task]
+    t = _slot_times(count, cap)
+    in_range = (t >= _lowest_time(count, cap)) & (t <= count - 2)
+    term = buffer.terminals[task]
+    trunc = buffer.truncations[task]
+    first_next = jnp.roll(buffer.firsts[task], -1, axis=0)  # first flag of step t + 1
+    ok = term | (~trunc & ~first_next)
+    return in_range[:, None] & ok
+
+
+def _stack_times(firsts_k, t, env, capacity):
+    """[B, 4] absolute steps (oldest first) of the stack ending at t, clamped at episode start."""
+    d = jnp.full(t.shape, STACK - 1, jnp.int32)  # steps back to the episode's first frame (<=3)
+    for back in range(STACK - 1, -1, -1):
+        u = t - back
+        is_start = (u <= 0) | firsts_k[jnp.mod(u, capacity), env]
+        d = jnp.where(is_start, back, d)
+    backs = jnp.arange(STACK - 1, -1, -1, dtype=jnp.int32)  # 3, 2, 1, 0
+    return t[:, None] - jnp.minimum(backs[None, :], d[:, None])
+
+
+def _gather_stacks(frames, task, times, env, capacity):
+    """frames[task, times % cap, env] -> [B, H, W, S*C] for times [B, S] (oldest first)."""
+    x = frames[task, jnp.mod(times, capacity), env[:, None]]  # [B, S, H, W, C]
+    b, s, h, w, c = x.shape
+    return jnp.moveaxis(x, 1, 3).reshape(b, h, w, s * c)
+
+
+def _task_index(buffer, task):
+    return buffer.task if task is None else jnp.asarray(task, jnp.int32)
+
+
+def num_transitions(buffer: ReplayBuffer, task=None) -> jax.Array:
+    """Number of valid (t, env) transitions in a task slot (default: current)."""
+    return _transition_mask(buffer, _task_index(buffer, task)).sum()
+
+
+def num_reward_states(buffer: ReplayBuffer, task=None) -> jax.Array:
+    """Number of valid (t, env) reward-data states in a task slot (default: current)."""
+    task = _task_index(buffer, task)
+    count = buffer.counts[task]
+    m = jnp.maximum(count - _lowest_time(count, buffer.capacity), 0)
+    return m * buffer.num_envs
+
+
+# ----------------------------------------------------------------------------- sampling
+
+
+def sample(buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None) -> Transition:
+    """Uniform batch of valid transitions of one task slot (default: the current one).
+
+    ``batch_size`` must be static under jit. ``task``: None (current slot) or an int32 index;
+    under jit pass it the same way every call (e.g. always ``jnp.int32(i)`` or ``buffer.task``):
+    None, a Python int (weakly typed) and an int32 array are three different traces. If the slot
+    has no valid transition, the batch is garbage with ``valid`` all False.
+    """
+    task = _task_index(buffer, task)
+    cap, n_envs = buffer.capacity, buffer.num_envs
+    count = buffer.counts[task]
+    mask = _transition_mask(buffer, task).reshape(-1)
+    csum = jnp.cumsum(mask.astype(jnp.int32))
+    total = csum[-1]
+    u = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(total, 1))
+    idx = jnp.minimum(jnp.searchsorted(csum, u, side="right"), mask.size - 1)
+    slot, env = idx // n_envs, idx % n_envs
+    t = _slot_times(count, cap)[slot]
+
+    firsts_k = buffer.firsts[task]
+    times = jnp.concatenate(
+        [_stack_times(firsts_k, t, env, cap), _stack_times(firsts_k, t + 1, env, cap)], axis=1
+    )
+    stacks = _gather_stacks(buffer.frames, task, times, env, cap)
+    obs, next_obs = jnp.split(stacks, 2, axis=-1)
+    terminal = buffer.terminals[task, slot, env]
+    return Transition(
+        obs=obs,
+        action=buffer.actions[task, slot, env],
+        reward=buffer.rewards[task, slot, env],
+        discount=1.0 - terminal.astype(jnp.float32),
+        next_obs=next_obs,
+        terminal=terminal,
+        valid=jnp.broadcast_to(total > 0, (batch_size,)),
+        task=jnp.broadcast_to(task, (batch_size,)),
+        time=t,
+        env=env,
+    )
+
+
+def sample_reward_data(
+    buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None
+) -> RewardBatch:
+    """Uniform batch of (s_t, R(s_t) := r_t) pairs of one task slot (default: current).
+
+    Any retained step with an intact stack qualifies (truncated / terminal / newest included).
+    """
+    task = _task_index(buffer, task)
+    cap = buffer.capacity
+    count = buffer.counts[task]
+    lo = _lowest_time(count, cap)
+    span = count - lo  # valid t in [lo, count - 1]
+    n_envs = buffer.num_envs
+    idx = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(span * n_envs, 1))
+    t, env = lo + idx // n_envs, idx % n_envs
+    times = _stack_times(buffer.firsts[task], t, env, cap)
+    return RewardBatch(
+        obs=_gather_stacks(buffer.frames, task, times, env, cap),
+        reward=buffer.rewards[task, jnp.mod(t, cap), env],
+        valid=jnp.broadcast_to(span > 0, (batch_size,)),
+        task=jnp.broadcast_to(task, (batch_size,)),
+        time=t,
+        env=env,
+    )
+
+
+def sample_all_tasks(buffer: ReplayBuffer, rng: jax.Array, batch_size: int) -> Transition:
+    """``sample`` from every task slot: fields [K, B, ...]; mask empty slots with ``valid``."""
+    keys = jax.random.split(rng, buffer.num_tasks)
+    ids = jnp.arange(buffer.num_tasks, dtype=jnp.int32)
+    return jax.vmap(lambda key, i: sample(buffer, key, batch_size, i))(keys, ids)
+
+
+def sample_reward_data_all_tasks(
+    buffer: ReplayBuffer, rng: jax.Array, batch_size: int
+) -> RewardBatch:
+    """``sample_reward_data`` from every task slot: fields [K, B, ...] with ``valid``."""
+    keys = jax.random.split(rng, buffer.num_tasks)
+    ids = jnp.arange(buffer.num_tasks, dtype=jnp.int32)
+    return jax.vmap(lambda key, i: sample_reward_data(buffer, key, batch_size, i))(keys, ids)
+
+
+__all__ = [
+    "STACK",
+    "ReplayBuffer",
+    "ReplayMemoryError",
+    "RewardBatch",
+    "Transition",
+    "add",
+    "buffer_bytes",
+    "bytes_per_transition",
+    "check_budget",
+    "device_free_bytes",
+    "init",
+    "max_capacity",
+    "memory_bytes",
+    "num_reward_states",
+    "num_transitions",
+    "sample",
+    "sample_all_tasks",
+    "sample_reward_data",
+    "sample_reward_data_all_tasks",
+    "start_task",
+]

@@ -1,0 +1,8 @@
+"""Maze worlds on MuJoCo MJX: layouts, robot physics, ray-cast camera, env, A* planner."""
+
+from sfjax.mazes.env import EnvConfig, MazeEnv, State, config_keys, make_config, make_env
+from sfjax.mazes.layout import Layout, LayoutError, load, parse, registered
+from sfjax.mazes.wrappers import AutoReset, VmapEnv, batched
+
+__all__ = ["EnvConfig", "MazeEnv", "State", "config_keys", "make_config", "make_env", "Layout",
+           "LayoutError", "load", "parse", "registered", "AutoReset", "VmapEnv", "batched"]

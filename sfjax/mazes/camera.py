@@ -1,0 +1,199 @@
+"""The first-person camera: ray-cast depth and geom ids, then shading to RGB / grayscale.
+
+Two casters return the same thing, per pixel, the z-depth along the camera axis (0 where nothing
+is hit: no return, like a Kinect) and the MuJoCo geom id hit (-1 for none):
+
+* ``"mjx_ray"``: ``jax.vmap(mjx.ray)`` over pixels. Correct for any MJX model; slow.
+* ``"fused"``: one slab test per (pixel, static box) with every box unrolled into a single fused
+  XLA kernel, plus the floor plane and spheres. It needs what our worlds are made of: world-fixed,
+  unrotated boxes, horizontal planes and spheres (``Scene.from_model`` refuses anything else, so
+  a custom model falls back to ``"mjx_ray"`` with a clear error rather than a wrong picture).
+
+Pixel rays go through pixel centres, row 0 at the top, with the model's ``cam_fovy``; each ray is
+``forward + u right + v up`` (forward component 1), so a hit's ray parameter *is* its z-depth, the
+depth MuJoCo's renderer reports.
+
+Shading is shared by both casters (it only needs depth and geom id), so they agree on colour
+whenever they agree on geometry: Lambert from one fixed light on flat colours, a 1 m checker on
+the floor, and mild fog so that distance reads in grayscale too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+SKY = np.array([0.55, 0.70, 0.90], np.float32)
+LIGHT = np.array([0.4, 0.25, 0.88], np.float32) / np.linalg.norm([0.4, 0.25, 0.88])
+FOG_DISTANCE = 12.0  # m, e-folding distance of the fog
+
+
+def pixel_rays(height: int, width: int, fovy_deg: float) -> np.ndarray:
+    """Ray directions in the camera frame (x right, y up, -z forward) through pixel centres: [H*W, 3]."""
+    t = np.tan(np.deg2rad(fovy_deg) / 2)
+    v = (1 - 2 * (np.arange(height) + 0.5) / height) * t
+    u = (2 * (np.arange(width) + 0.5) / width - 1) * t * width / height
+    uu, vv = np.meshgrid(u, v)  # [H, W]
+    return np.stack([uu, vv, -np.ones_like(uu)], -1).reshape(-1, 3).astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """Static geometry of a model as the fused caster and the shader need it (numpy constants)."""
+
+    box_lo: np.ndarray  # [B, 3]
+    box_hi: np.ndarray  # [B, 3]
+    box_id: np.ndarray  # [B]
+    plane_z: np.ndarray  # [Q]
+    plane_half: np.ndarray  # [Q, 2] rendered half-extent (0: infinite), as MuJoCo
+    plane_xy: np.ndarray  # [Q, 2]
+    plane_id: np.ndarray  # [Q]
+    sphere_c: np.ndarray  # [S, 3]
+    sphere_r: np.ndarray  # [S]
+    sphere_id: np.ndarray  # [S]
+    geom_type: np.ndarray  # [ngeom]
+    geom_pos: np.ndarray  # [ngeom, 3]
+    geom_size: np.ndarray  # [ngeom, 3]
+    geom_rgb: np.ndarray  # [ngeom, 3]
+    floor_ids: np.ndarray  # geoms that get the checker pattern
+
+    @staticmethod
+    def from_model(m: mujoco.MjModel, exclude_body: int) -> "Scene":
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        boxes, planes, spheres = [], [], []
+        for g in range(m.ngeom):
+            if m.geom_bodyid[g] == exclude_body or m.geom_rgba[g, 3] == 0:
+                continue
+            typ, name = m.geom_type[g], m.geom(g).name
+            dynamic = m.body_weldid[m.geom_bodyid[g]] != 0
+            if dynamic:
+                raise ValueError(f"fused caster: geom {g} ({name!r}) moves; only static geoms are supported. "
+                                 "Use renderer='mjx_ray' for this model.")
+            xmat = d.geom_xmat[g].reshape(3, 3)
+            if typ == mujoco.mjtGeom.mjGEOM_SPHERE:
+                spheres.append((d.geom_xpos[g], m.geom_size[g, 0], g))
+            elif typ == mujoco.mjtGeom.mjGEOM_BOX:
+                if not np.allclose(np.abs(xmat), np.eye(3), atol=1e-6) or not np.allclose(xmat, np.eye(3), atol=1e-6):
+                    raise ValueError(f"fused caster: box geom {g} ({name!r}) is rotated; only axis-aligned boxes "
+                                     "are supported. Use renderer='mjx_ray' for this model.")
+                c, s = d.geom_xpos[g], m.geom_size[g]
+                boxes.append((c - s, c + s, g))
+            elif typ == mujoco.mjtGeom.mjGEOM_PLANE:
+                if not np.allclose(xmat, np.eye(3), atol=1e-6):
+                    raise ValueError(f"fused caster: plane geom {g} ({name!r}) is not horizontal. "
+                                     "Use renderer='mjx_ray' for this model.")
+                planes.append((d.geom_xpos[g], m.geom_size[g, :2], g))
+            else:
+                raise ValueError(f"fused caster: geom {g} ({name!r}) has type {mujoco.mjtGeom(typ).name}; supported: "
+                                 "box, plane, sphere. Use renderer='mjx_ray' for this model.")
+        f32 = lambda x, n: np.asarray(x, np.float32).reshape(-1, n) if n else np.asarray(x, np.float32)
+        return Scene(
+            box_lo=f32([b[0] for b in boxes], 3), box_hi=f32([b[1] for b in boxes], 3),
+            box_id=np.array([b[2] for b in boxes], np.int32),
+            plane_z=f32([p[0][2] for p in planes], 0), plane_half=f32([p[1] for p in planes], 2),
+            plane_xy=f32([p[0][:2] for p in planes], 2), plane_id=np.array([p[2] for p in planes], np.int32),
+            sphere_c=f32([s[0] for s in spheres], 3), sphere_r=f32([s[1] for s in spheres], 0),
+            sphere_id=np.array([s[2] for s in spheres], np.int32),
+            geom_type=np.asarray(m.geom_type, np.int32), geom_pos=np.asarray(d.geom_xpos, np.float32),
+            geom_size=np.asarray(m.geom_size, np.float32), geom_rgb=np.asarray(m.geom_rgba[:, :3], np.float32),
+            floor_ids=np.array([p[2] for p in planes], np.int32),
+        )
+
+
+def cast_fused(scene: Scene, pos, mat, rays_cam):
+    """Fused caster for one camera: (depth [P], geom [P]). pos [3], mat [3,3] camera-to-world."""
+    dirs = rays_cam @ mat.T  # [P, 3] world directions, camera-forward component 1
+    tiny = 1e-12
+    inv = 1.0 / jnp.where(jnp.abs(dirs) < tiny, tiny, dirs)
+    best = jnp.full(dirs.shape[:1], jnp.inf, jnp.float32)
+    gid = jnp.full(dirs.shape[:1], -1, jnp.int32)
+
+    def keep(t, g, best, gid):
+        better = t < best
+        return jnp.where(better, t, best), jnp.where(better, g, gid)
+
+    # Every box is unrolled: XLA fuses the whole loop into one kernel that keeps (best, gid) in
+    # registers, instead of materialising a [P, B] array per box.
+    for lo, hi, g in zip(scene.box_lo, scene.box_hi, scene.box_id):
+        t1 = (lo - pos) * inv
+        t2 = (hi - pos) * inv
+        t_near = jnp.max(jnp.minimum(t1, t2), axis=-1)
+        t_far = jnp.min(jnp.maximum(t1, t2), axis=-1)
+        hit = (t_far >= t_near) & (t_near >= 0)
+        best, gid = keep(jnp.where(hit, t_near, jnp.inf), int(g), best, gid)
+    for z, half, xy, g in zip(scene.plane_z, scene.plane_half, scene.plane_xy, scene.plane_id):
+        t = (z - pos[2]) * inv[:, 2]
+        p = pos[:2] + t[:, None] * dirs[:, :2] - xy
+        ok = (dirs[:, 2] <= -mujoco.mjMINVAL) & (t >= 0)
+        ok &= jnp.all((half <= 0) | (jnp.abs(p) <= half), axis=-1)
+        best, gid = keep(jnp.where(ok, t, jnp.inf), int(g), best, gid)
+    for c, r, g in zip(scene.sphere_c, scene.sphere_r, scene.sphere_id):
+        oc = pos - c
+        a = jnp.sum(dirs * dirs, -1)
+        b = dirs @ oc
+        disc = b * b - a * (oc @ oc - r * r)
+        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+        t0, t1 = (-b - sq) / a, (-b + sq) / a
+        t = jnp.where(t0 >= 0, t0, t1)
+        best, gid = keep(jnp.where((disc >= 0) & (t >= 0), t, jnp.inf), int(g), best, gid)
+    return jnp.where(jnp.isinf(best), 0.0, best), gid
+
+
+def cast_mjx(model: mjx.Model, data: mjx.Data, pos, mat, rays_cam, exclude_body: int):
+    """Reference caster: ``mjx.ray`` per pixel. (depth [P], geom [P])."""
+    dirs = rays_cam @ mat.T
+    dist, gid = jax.vmap(lambda v: mjx.ray(model, data, pos, v, bodyexclude=exclude_body))(dirs)
+    return jnp.where(gid < 0, 0.0, dist), gid
+
+
+def _surface(scene: Scene, pos, mat, rays_cam, depth, gid):
+    """World ray directions, hit points and outward unit normals of every pixel's hit."""
+    dirs = rays_cam @ mat.T
+    q = pos + depth[:, None] * dirs
+    g = jnp.maximum(gid, 0)
+    typ = jnp.asarray(scene.geom_type)[g]
+    c = jnp.asarray(scene.geom_pos)[g]
+    local = (q - c) / jnp.maximum(jnp.asarray(scene.geom_size)[g], 1e-6)
+    axis = jnp.argmax(jnp.abs(local), -1)  # the box face hit is the one the point lies on
+    n_box = jax.nn.one_hot(axis, 3) * jnp.sign(jnp.take_along_axis(local, axis[:, None], -1))
+    n_sphere = (q - c) / jnp.maximum(jnp.linalg.norm(q - c, axis=-1, keepdims=True), 1e-6)
+    n_plane = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), q.shape)
+    normal = jnp.where((typ == int(mujoco.mjtGeom.mjGEOM_BOX))[:, None], n_box,
+                       jnp.where((typ == int(mujoco.mjtGeom.mjGEOM_SPHERE))[:, None], n_sphere, n_plane))
+    return dirs, q, normal
+
+
+def shade(scene: Scene, pos, mat, rays_cam, depth, gid):
+    """RGB in [0, 1], [P, 3], from depth and geom id (flat colour, one light, floor checker, fog)."""
+    _, q, normal = _surface(scene, pos, mat, rays_cam, depth, gid)
+    g = jnp.maximum(gid, 0)
+    light = 0.5 + 0.5 * normal @ LIGHT  # every face direction gets its own brightness
+    rgb = jnp.asarray(scene.geom_rgb)[g] * light[:, None]
+    floor = jnp.isin(gid, jnp.asarray(scene.floor_ids))
+    checker = (jnp.floor(q[:, 0]) + jnp.floor(q[:, 1])) % 2
+    rgb = rgb * jnp.where(floor & (checker > 0), 0.85, 1.0)[:, None]
+    fog = jnp.exp(-depth / FOG_DISTANCE)[:, None]
+    rgb = rgb * fog + SKY * (1 - fog)
+    return jnp.where((gid >= 0)[:, None], rgb, SKY)
+
+
+def incidence_cosine(scene: Scene, pos, mat, rays_cam, depth, gid):
+    """|cos| of the angle between ray and surface normal (for the Kinect grazing-angle dropout)."""
+    dirs, _, normal = _surface(scene, pos, mat, rays_cam, depth, gid)
+    unit = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
+    return jnp.abs(jnp.sum(normal * unit, -1))
+
+
+def to_gray(rgb):
+    """ITU-R 601 luma."""
+    return rgb @ jnp.array([0.299, 0.587, 0.114])
+
+
+def to_uint8(x):
+    return jnp.clip(jnp.round(x * 255.0), 0, 255).astype(jnp.uint8)

@@ -1,0 +1,283 @@
+"""MazeEnv: the paper's navigation task as a pure, jit/vmap-able environment (Brax style).
+
+    env = sfjax.make_env("map3", obs="depth")     # any EnvConfig / WorldConfig / RobotConfig key
+    state = env.reset(rng)                        # or env.reset(rng, pose=(x, y, yaw))
+    state = env.step(state, action)               # action in {0 stand, 1 left, 2 right, 3 forward}
+    rgb, depth = env.render(state)
+
+Reward (Section V-A): -0.04 per step; +1 on the step that ends within ``goal_radius`` of the goal
+cell's centre (replacing that step's -0.04); -0.96 more on a step whose physics had a contact.
+So an n-step episode without collision returns 1 - 0.04 (n - 1), the paper's A* rows.
+An episode ends at the goal (``info['success']``) or at the step limit (``info['truncated']``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from sfjax.mazes import camera, layout as layout_lib, robot as robot_lib, world as world_lib
+from sfjax.mazes import depth_noise as noise_lib
+
+OBS_KINDS = ("gray", "rgb", "depth")
+RENDERERS = ("fused", "mjx_ray")
+DEPTH_NOISE = ("none", "kinect")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Task settings. Layout header keys (step_limit, wall_height, ...) override these defaults;
+    keyword overrides to ``make_env`` override both."""
+
+    image_size: int = 64  # the paper's 64x64 frames
+    obs: str = "gray"  # gray (default: the paper's decoder outputs 4 channels) | rgb | depth
+    frame_stack: int = 4  # the paper's history: s_t = the 4 most recent frames
+    renderer: str = "fused"  # fused | mjx_ray (reference)
+    depth_noise: str = "none"  # none | kinect
+    step_limit: int = 200  # maps set their own (Map1/2: 200, Map3/4: 500)
+    goal_radius: float = 0.5  # m from the goal cell centre: the robot is inside the goal cell
+    step_reward: float = -0.04
+    goal_reward: float = 1.0
+    collision_reward: float = -0.96
+    start_noise_xy: float = 0.05  # m, start pose jitter around a cell centre
+    start_noise_yaw: float = 0.05  # rad
+    world: world_lib.WorldConfig = world_lib.WorldConfig()
+    robot: robot_lib.RobotConfig = robot_lib.RobotConfig()
+    kinect: noise_lib.KinectConfig = noise_lib.KinectConfig()
+
+    def validate(self):
+        for key, value, valid in (("obs", self.obs, OBS_KINDS), ("renderer", self.renderer, RENDERERS),
+                                  ("depth_noise", self.depth_noise, DEPTH_NOISE)):
+            if value not in valid:
+                raise ValueError(f"env config: {key}={value!r} is not one of {', '.join(valid)}")
+        if self.depth_noise != "none" and self.obs != "depth":
+            raise ValueError(f"env config: depth_noise={self.depth_noise!r} needs obs='depth', got obs={self.obs!r}")
+        for key in ("image_size", "frame_stack", "step_limit"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"env config: {key} must be >= 1, got {getattr(self, key)}")
+        if self.robot.substeps < 1:
+            raise ValueError("env config: substeps must be >= 1")
+        return self
+
+
+_SUB = {"world": world_lib.WorldConfig, "robot": robot_lib.RobotConfig, "kinect": noise_lib.KinectConfig}
+
+
+def config_keys() -> list[str]:
+    """Every key ``make_env`` accepts (flat names; ``world.x`` dotted forms work too)."""
+    top = [f.name for f in dataclasses.fields(EnvConfig) if f.name not in _SUB]
+    return top + [f.name for cls in _SUB.values() for f in dataclasses.fields(cls)]
+
+
+def make_config(lay: layout_lib.Layout | None = None, **overrides) -> EnvConfig:
+    """EnvConfig from defaults, then the layout's header, then ``overrides`` (flat or dotted keys)."""
+    top: dict[str, Any] = {}
+    sub: dict[str, dict[str, Any]] = {k: {} for k in _SUB}
+    owner = {f.name: k for k, cls in _SUB.items() for f in dataclasses.fields(cls)}
+    top_names = {f.name for f in dataclasses.fields(EnvConfig)} - set(_SUB)
+    layer = dict(lay.meta) if lay is not None else {}
+    for k in ("name", "description", "obs"):
+        layer.pop(k, None)  # descriptive, or a default the user chooses (see maps' obs header)
+    for source, items in (("layout header", layer), ("override", overrides)):
+        for key, value in items.items():
+            name = key.split(".")[-1]
+            if "." in key and key.split(".")[0] not in _SUB:
+                raise ValueError(f"env {source}: unknown key {key!r}; groups: {', '.join(_SUB)}")
+            if name in top_names:
+                top[name] = value
+            elif name in owner:
+                sub[owner[name]][name] = value
+            else:
+                raise ValueError(f"env {source}: unknown key {key!r}; valid keys: {', '.join(config_keys())}")
+    base = EnvConfig()
+    cfg = dataclasses.replace(base, **top, **{k: dataclasses.replace(getattr(base, k), **v) for k, v in sub.items()})
+    return cfg.validate()
+
+
+@struct.dataclass
+class State:
+    """One environment's state. ``info``: pose, collided, success, truncated, steps, rng.
+    ``metrics``: episode_return, episode_steps (of the episode that a done step ended)."""
+
+    data: mjx.Data
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    info: dict
+    metrics: dict
+
+
+class MazeEnv:
+    """A maze task; pure ``reset``/``step``. Static data (layout, model) lives on the instance."""
+
+    def __init__(self, lay: layout_lib.Layout, cfg: EnvConfig):
+        self.layout, self.config = lay, cfg
+        self.mjcf = world_lib.build_mjcf(lay, cfg.world)
+        mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
+        mj_model.opt.iterations = 4  # 3 DoF and a handful of contacts: a few Newton steps do
+        mj_model.opt.ls_iterations = 8
+        self.set_model(mj_model)
+        starts = np.argwhere(lay.starts)
+        self._start_xy = np.stack(lay.cell_center(starts[:, 0], starts[:, 1]), -1).astype(np.float32)
+        self._goal_xy = np.array(lay.cell_center(*lay.goal), np.float32)
+        self.channels = 3 if cfg.obs == "rgb" else 1
+
+    def set_model(self, mj_model: mujoco.MjModel):
+        """Use an edited MjModel (colours, sizes, contact flags, ...): the geoms it keeps and the
+        names ``robot`` / ``egocentric`` must stay. Re-jit functions that closed over the env."""
+        m = self.mj_model = mj_model
+        self.mjx_model = mjx.put_model(m)
+        self.robot_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, world_lib.ROBOT_BODY)
+        self.robot_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "robot")
+        self.camera_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, world_lib.CAMERA)
+        if min(self.robot_body, self.robot_geom, self.camera_id) < 0:
+            raise ValueError("model needs a body 'robot' with a geom 'robot' and a camera 'egocentric'")
+        self.scene = camera.Scene.from_model(m, self.robot_body)
+        n = self.config.image_size
+        self.rays = camera.pixel_rays(n, n, float(m.cam_fovy[self.camera_id]))
+        cam_local = np.zeros(9)
+        mujoco.mju_quat2Mat(cam_local, m.cam_quat[self.camera_id])
+        self._cam_local_mat = cam_local.reshape(3, 3).astype(np.float32)
+        self._cam_local_pos = m.cam_pos[self.camera_id].astype(np.float32)
+        self._body_z = float(m.body_pos[self.robot_body, 2])
+        self._data0 = jax.jit(mjx.forward)(self.mjx_model, mjx.make_data(self.mjx_model))
+
+    # ---- static descriptions -------------------------------------------------------------
+    num_actions = robot_lib.NUM_ACTIONS
+
+    @property
+    def frame_shape(self):
+        return (self.config.image_size, self.config.image_size, self.channels)
+
+    @property
+    def observation_shape(self):
+        return (self.config.image_size, self.config.image_size, self.channels * self.config.frame_stack)
+
+    @property
+    def obs_dtype(self):
+        return jnp.float32 if self.config.obs == "depth" else jnp.uint8
+
+    @property
+    def step_limit(self) -> int:
+        return self.config.step_limit
+
+    # ---- camera --------------------------------------------------------------------------
+    def camera_pose(self, data: mjx.Data):
+        """World position [3] and camera-to-world rotation [3,3] from the planar pose."""
+        x, y, yaw = data.qpos[0], data.qpos[1], data.qpos[2]
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        rz = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        pos = jnp.stack([x, y, self._body_z]) + rz @ self._cam_local_pos
+        return pos, rz @ self._cam_local_mat
+
+    def cast(self, data: mjx.Data):
+        """(depth [P], geom id [P]) with the configured caster."""
+        pos, mat = self.camera_pose(data)
+        if self.config.renderer == "fused":
+            return camera.cast_fused(self.scene, pos, mat, self.rays)
+        return camera.cast_mjx(self.mjx_model, data, pos, mat, self.rays, self.robot_body)
+
+    def render(self, state: State):
+        """(rgb uint8 [H, W, 3], depth float32 [H, W] metres, 0 = no return), noise-free."""
+        return self._render(state.data)
+
+    def _render(self, data):
+        n = self.config.image_size
+        depth, gid = self.cast(data)
+        pos, mat = self.camera_pose(data)
+        rgb = camera.shade(self.scene, pos, mat, self.rays, depth, gid)
+        return camera.to_uint8(rgb).reshape(n, n, 3), depth.reshape(n, n)
+
+    def frame(self, data: mjx.Data, rng):
+        """The observation frame [H, W, C] of the configured kind."""
+        n, kind = self.config.image_size, self.config.obs
+        depth, gid = self.cast(data)
+        if kind == "depth":
+            if self.config.depth_noise == "kinect":
+                pos, mat = self.camera_pose(data)
+                cos = camera.incidence_cosine(self.scene, pos, mat, self.rays, depth, gid)
+                depth = noise_lib.kinect(rng, depth.reshape(n, n), cos.reshape(n, n), self.config.kinect)
+            return depth.reshape(n, n, 1).astype(jnp.float32)
+        pos, mat = self.camera_pose(data)
+        rgb = camera.shade(self.scene, pos, mat, self.rays, depth, gid)
+        if kind == "gray":
+            return camera.to_uint8(camera.to_gray(rgb)).reshape(n, n, 1)
+        return camera.to_uint8(rgb).reshape(n, n, 3)
+
+    # ---- dynamics ------------------------------------------------------------------------
+    def sample_pose(self, rng):
+        """A uniformly random start: a start cell, one of 4 headings, small Gaussian jitter."""
+        k_cell, k_head, k_noise = jax.random.split(rng, 3)
+        i = jax.random.randint(k_cell, (), 0, self._start_xy.shape[0])
+        yaw = jax.random.randint(k_head, (), 0, 4).astype(jnp.float32) * robot_lib.HALF_PI
+        noise = jax.random.normal(k_noise, (3,)) * jnp.array(
+            [self.config.start_noise_xy, self.config.start_noise_xy, self.config.start_noise_yaw])
+        return jnp.concatenate([jnp.asarray(self._start_xy)[i], yaw[None]]) + noise
+
+    def _place(self, pose):
+        d = self._data0
+        qpos = d.qpos.at[:3].set(pose)
+        return d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel))
+
+    def reset(self, rng, pose=None) -> State:
+        """A new episode at a random start, or at an explicit (x, y, yaw)."""
+        rng, k_pose, k_frame = jax.random.split(rng, 3)
+        pose = self.sample_pose(k_pose) if pose is None else jnp.asarray(pose, jnp.float32)
+        data = self._place(pose)
+        frame = self.frame(data, k_frame)
+        obs = jnp.concatenate([frame] * self.config.frame_stack, axis=-1)
+        zero_i, false = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
+        info = dict(pose=pose, collided=false, success=false, truncated=false, steps=zero_i, rng=rng)
+        metrics = dict(episode_return=jnp.zeros(()), episode_steps=zero_i)
+        return State(data=data, obs=obs, reward=jnp.zeros(()), done=false, info=info, metrics=metrics)
+
+    def step(self, state: State, action) -> State:
+        """One action. Without auto-reset a done state keeps stepping (wrap it for training)."""
+        return self._step(state, action, auto_reset=False)
+
+    def _step(self, state: State, action, auto_reset: bool) -> State:
+        cfg = self.config
+        rng, k_act, k_frame, k_reset = jax.random.split(state.info["rng"], 4)
+        data, collided = robot_lib.execute(self.mjx_model, state.data, jnp.asarray(action, jnp.int32), k_act, cfg.robot,
+                                          self.robot_geom)
+        pose = robot_lib.pose_of(data)
+        success = jnp.linalg.norm(pose[:2] - self._goal_xy) < cfg.goal_radius
+        reward = jnp.where(success, cfg.goal_reward, cfg.step_reward) + jnp.where(collided, cfg.collision_reward, 0.0)
+        steps = state.info["steps"] + 1
+        truncated = (steps >= cfg.step_limit) & ~success
+        done = success | truncated
+        reward = reward.astype(jnp.float32)
+        ep_return = jnp.where(state.done, 0.0, state.metrics["episode_return"]) + reward
+        ep_steps = jnp.where(state.done, 0, state.metrics["episode_steps"]) + 1
+        if auto_reset:
+            # Reset before rendering so a step renders one frame, whichever episode it belongs to.
+            new_pose = self.sample_pose(k_reset)
+            data = jax.tree.map(lambda a, b: jnp.where(done, a, b), self._place(new_pose), data)
+            pose = jnp.where(done, new_pose, pose)
+            steps = jnp.where(done, 0, steps)
+        frame = self.frame(data, k_frame)
+        c = self.channels
+        stacked = jnp.concatenate([state.obs[..., c:], frame], axis=-1)
+        if auto_reset:
+            stacked = jnp.where(done, jnp.concatenate([frame] * cfg.frame_stack, axis=-1), stacked)
+        info = dict(pose=pose, collided=collided, success=success, truncated=truncated, steps=steps, rng=rng)
+        metrics = dict(episode_return=ep_return, episode_steps=ep_steps.astype(jnp.int32))
+        return State(data=data, obs=stacked, reward=reward.astype(jnp.float32), done=done, info=info,
+                     metrics=metrics)
+
+
+def make_env(name_or_path, **overrides) -> MazeEnv:
+    """``make_env("map3", obs="rgb", renderer="mjx_ray", substeps=5, ...)``.
+
+    ``name_or_path``: a registered layout (``sfjax.mazes.registered()``), a layout file, or a Layout.
+    Bad keys or values raise ValueError naming the key and the valid choices, before any compile.
+    """
+    lay = layout_lib.load(name_or_path)
+    return MazeEnv(lay, make_config(lay, **overrides))

@@ -1,0 +1,177 @@
+"""The env: reward and termination rules, contact-based collisions, auto-reset, determinism,
+shapes, and no retracing. A tiny maze and 16x16 frames keep CPU compiles short."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import sfjax
+from sfjax.mazes import env as env_lib, layout, rollout, wrappers
+
+TINY = """#######
+#..#.G#
+#.a...#
+#...#.#
+#######"""
+# cells: (r, c) -> world (c + .5, 5 - r - .5). Heading 0 east, 1 north.
+EAST, NORTH, WEST, SOUTH = 0.0, np.pi / 2, np.pi, -np.pi / 2
+
+
+@pytest.fixture(scope="module")
+def env():
+    lay = layout.parse(TINY, name="tiny")
+    return env_lib.MazeEnv(lay, env_lib.make_config(lay, image_size=16, step_limit=30))
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+    return jax.jit(env.reset), jax.jit(env.step)
+
+
+def run(fns, pose, actions, key=0):
+    reset, step = fns
+    s = reset(jax.random.PRNGKey(key), jnp.array(pose, jnp.float32))
+    out = []
+    for a in actions:
+        s = step(s, a)
+        out.append(s)
+    return out
+
+
+def test_goal_step_reward_and_terminal(fns):
+    # (2, 5) is just south of the goal (1, 5): face north, go.
+    (s,) = run(fns, (5.5, 2.5, NORTH), [3])
+    assert bool(s.info["success"]) and bool(s.done) and not bool(s.info["truncated"])
+    assert float(s.reward) == pytest.approx(1.0)
+
+
+def test_collision_with_wall_costs_minus_one(fns):
+    # (3, 3) facing east into the wall at (3, 4).
+    s1, s2 = run(fns, (3.5, 1.5, EAST), [3, 0])
+    assert bool(s1.info["collided"]) and float(s1.reward) == pytest.approx(-1.0)
+    assert not bool(s1.done)
+    # bumped, not through: the robot stays in its cell, and standing still afterwards is free
+    assert np.floor(float(s1.info["pose"][0])) == 3
+    assert not bool(s2.info["collided"]) and float(s2.reward) == pytest.approx(-0.04)
+
+
+def test_collision_with_object_and_turning_next_to_walls(fns):
+    # (2, 1) facing east into cube 'a' at (2, 2); then turning on the spot next to walls is free.
+    s = run(fns, (1.5, 2.5, EAST), [3, 1, 1, 1, 2])
+    assert bool(s[0].info["collided"])
+    assert not any(bool(x.info["collided"]) for x in s[1:])
+    assert all(float(x.reward) == pytest.approx(-0.04) for x in s[1:])
+
+
+def test_collision_is_read_from_contacts_not_the_grid():
+    """Disable the cube's contacts in the MJX model: the grid still calls the cell blocked, but
+    the robot now drives through it without a collision, so the flag comes from physics."""
+    lay = layout.parse(TINY, name="tiny")
+    env = env_lib.MazeEnv(lay, env_lib.make_config(lay, image_size=16))
+    cube = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "obj_a_0")
+    env.mj_model.geom_contype[cube] = env.mj_model.geom_conaffinity[cube] = 0
+    env.set_model(env.mj_model)
+    (s,) = run((jax.jit(env.reset), jax.jit(env.step)), (1.5, 2.5, EAST), [3])
+    assert not bool(s.info["collided"])
+    assert np.floor(float(s.info["pose"][0])) == 2  # inside the cube's cell
+
+
+def test_no_collision_episode_scores_paper_formula(env):
+    stats = jax.jit(lambda k: rollout.evaluate(env, rollout.astar_policy(env), k, 8))(jax.random.PRNGKey(3))
+    assert bool(jnp.all(stats.success)) and int(jnp.sum(stats.collisions)) == 0
+    np.testing.assert_allclose(stats.reward, 1 - 0.04 * (stats.steps - 1), atol=1e-5)
+
+
+def test_step_limit_truncates(fns):
+    s = run(fns, (1.5, 1.5, EAST), [0] * 30)
+    assert not any(bool(x.done) for x in s[:-1])
+    assert bool(s[-1].done) and bool(s[-1].info["truncated"]) and not bool(s[-1].info["success"])
+    assert float(s[-1].metrics["episode_return"]) == pytest.approx(-0.04 * 30, abs=1e-5)
+
+
+def test_auto_reset_starts_a_new_episode(env):
+    venv = wrappers.batched(env)
+    reset, step = jax.jit(venv.reset), jax.jit(venv.step)
+    s = reset(jax.random.split(jax.random.PRNGKey(0), 2), jnp.array([[5.5, 2.5, NORTH], [1.5, 1.5, EAST]]))
+    s = step(s, jnp.array([3, 0]))
+    assert bool(s.done[0]) and not bool(s.done[1])
+    assert float(s.reward[0]) == pytest.approx(1.0) and int(s.metrics["episode_steps"][0]) == 1
+    assert int(s.info["steps"][0]) == 0 and int(s.info["steps"][1]) == 1
+    # the new episode's stack is 4 copies of its first frame, at a start cell
+    c = env.channels
+    frames = [s.obs[0][..., i * c:(i + 1) * c] for i in range(4)]
+    assert all(bool(jnp.all(f == frames[0])) for f in frames)
+    r, col = env.layout.world_to_cell(*np.asarray(s.info["pose"][0][:2]))
+    assert env.layout.starts[int(np.floor(r)), int(np.floor(col))]
+    s = step(s, jnp.array([0, 0]))
+    assert int(s.metrics["episode_steps"][0]) == 1 and float(s.metrics["episode_return"][0]) == pytest.approx(-0.04)
+
+
+def test_frame_stack_rolls(fns):
+    s0 = fns[0](jax.random.PRNGKey(0), jnp.array([1.5, 1.5, EAST]))
+    s1 = fns[1](s0, 1)
+    assert bool(jnp.all(s1.obs[..., :3] == s0.obs[..., 1:]))
+    assert not bool(jnp.all(s1.obs[..., 3] == s0.obs[..., 3]))  # turned: a new view
+
+
+def test_determinism_per_seed(env):
+    def episode(seed):
+        venv = wrappers.batched(env)
+        s = venv.reset(jax.random.split(jax.random.PRNGKey(seed), 4))
+        for a in ([3, 1, 2, 3], [3, 3, 3, 3], [2, 2, 0, 3]):
+            s = venv.step(s, jnp.array(a))
+        return s
+    f = jax.jit(episode, static_argnums=0)
+    a, b, c = f(7), f(7), f(8)
+    chex.assert_trees_all_equal(a.obs, b.obs)
+    chex.assert_trees_all_equal(a.info["pose"], b.info["pose"])
+    assert not np.array_equal(np.asarray(a.info["pose"]), np.asarray(c.info["pose"]))
+
+
+def test_no_retracing(env):
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(s, a):
+        return env.step(s, a)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    for a in (3, 1, 0, 2, 3):
+        s = step(s, jnp.asarray(a))
+    assert int(s.info["steps"]) == 5
+
+
+@pytest.mark.parametrize("overrides, shape, dtype", [
+    (dict(obs="gray"), (16, 16, 4), jnp.uint8),
+    (dict(obs="rgb"), (16, 16, 12), jnp.uint8),
+    (dict(obs="depth"), (16, 16, 4), jnp.float32),
+    (dict(obs="depth", depth_noise="kinect"), (16, 16, 4), jnp.float32),
+    (dict(obs="gray", frame_stack=2), (16, 16, 2), jnp.uint8),
+])
+def test_observation_kinds(overrides, shape, dtype):
+    env = sfjax.make_env(layout.parse(TINY, name="tiny"), image_size=16, **overrides)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    assert s.obs.shape == shape == env.observation_shape and s.obs.dtype == dtype == env.obs_dtype
+    assert not bool(jnp.any(jnp.isnan(s.obs.astype(jnp.float32))))
+    rgb, depth = env.render(s)
+    assert rgb.shape == (16, 16, 3) and rgb.dtype == jnp.uint8 and depth.shape == (16, 16)
+
+
+def test_make_env_errors_name_the_key_and_choices():
+    with pytest.raises(ValueError, match="unknown key 'wall_heigth'.*wall_height"):
+        sfjax.make_env("map1", wall_heigth=2.0)
+    with pytest.raises(ValueError, match="obs='ir' is not one of gray, rgb, depth"):
+        sfjax.make_env("map1", obs="ir")
+    with pytest.raises(ValueError, match="depth_noise='kinect' needs obs='depth'"):
+        sfjax.make_env("map1", depth_noise="kinect")
+    with pytest.raises(layout.LayoutError, match="unknown layout"):
+        sfjax.make_env("map99")
+
+
+def test_layout_header_sets_step_limit_and_override_wins():
+    assert sfjax.make_env("map1").step_limit == 200
+    assert sfjax.make_env("map3").step_limit == 500
+    assert sfjax.make_env("map3", step_limit=7).step_limit == 7
+    env = sfjax.make_env("map1", wall_height=2.0, substeps=5)
+    assert env.config.world.wall_height == 2.0 and env.config.robot.substeps == 5
