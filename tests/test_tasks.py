@@ -111,6 +111,8 @@ def test_old_task_q_equals_old_network(eq):
   assert q_all.shape == (K, 5, A) and q_all.dtype == jnp.float32
   np.testing.assert_allclose(q_all[0], _q(p0, obs, 0), rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(q_all[1], _q(p1, obs, 1), rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(q_all[1], T.q_current_task(MODEL, p1, mem, obs), rtol=1e-5,
+                             atol=1e-6)
   np.testing.assert_array_equal(q_all[2], 0.0)
   # A later stage (different k, same shapes): no retrace (assert_max_traces above).
   mem2 = _push(mem, p1, 1)

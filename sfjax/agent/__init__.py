@@ -8,5 +8,5 @@ from sfjax.agent.networks import (Decoder, DQNNetwork, Encoder, FeatureMaps, Rew
                                   SFHead, SFNetwork, SupervisedNetwork, preprocess_obs)
 from sfjax.agent.tasks import (TaskMemory, active_tasks, all_omegas, feature_regression_inputs,
                                init_stage_from, masked_optimizer, new_memory, old_task_features,
-                               push_task, q_values_all_tasks, sf_head_mask, slot_update_mask,
-                               trainable_labels, trainable_mask)
+                               push_task, q_current_task, q_values_all_tasks, sf_head_mask,
+                               slot_update_mask, trainable_labels, trainable_mask)

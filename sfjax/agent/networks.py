@@ -228,7 +228,10 @@ class SFNetwork(nn.Module):
   phi(obs) -> [B, d]; decode(phi) -> [B, H, W, C]; reward(phi) -> [B] (φᵀω, fp32);
   psi(phi, head=0) -> [B, A, d]; psi_all(phi) -> [B, K, A, d]; map_features(phi) -> [B, K, d]
   (B^i φ); q(obs, head=0) -> [B, A] (ψᵀω, fp32); recon_target(obs) -> scaled obs (fp32);
-  __call__(obs) -> dict of all of them (use it for ``init``).
+  __call__(obs) -> dict of all of them, Q from head 0 (use it for ``init``). ``head`` may be a
+  traced int: in transfer stage k pass k (``tasks.q_current_task``); params['omega'] is ω^k.
+  d = ``feature_dim``, K = ``num_tasks``, A = ``num_actions``; the decoder needs H and W
+  divisible by 2^(len(decoder_widths) + 1).
 
   ``stop_phi_grad_in_psi`` (default True): ψ sees stop_gradient(φ), because Eq. 6 / 10 optimise
   θ_ψ only and φ is shaped by Eq. 7 / 11 alone. Letting the SF TD error into θ_φ would also offer

@@ -165,6 +165,11 @@ def feature_regression_inputs(model, params: PyTree, memory: TaskMemory,
   return jnp.swapaxes(phi_old, 0, 1), jnp.swapaxes(phi_k, 0, 1)
 
 
+def q_current_task(model, params: PyTree, memory: TaskMemory, obs: Array) -> Array:
+  """Q^k(s, ·) = ψ^k(φ^k_s)ᵀω^k of the current stage, [B, A] (fp32): the acting policy."""
+  return model.apply({"params": params}, obs, memory.k, method=model.q)
+
+
 def q_values_all_tasks(model, params: PyTree, memory: TaskMemory, obs: Array, *,
                        eq: int = 9) -> Array:
   """Q^i(s, ·) for every task slot with the current network, [K_max, B, A] (fp32).

@@ -1,0 +1,105 @@
+"""Training configuration: one flat dataclass per concern, shared by the trainer and the CLI.
+
+Paper values are marked (paper); where the paper is silent the choice and reason are given.
+Hydra's ``configs/`` mirror these dataclasses field for field (`sfjax/train.py` checks that), so
+``python -m sfjax.train agent.lr=1e-4`` and ``AgentConfig(lr=1e-4)`` mean the same thing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+AGENTS = ("sf_rl", "dqn", "supervised")
+# How stage k > 1 starts from stage k-1:
+#   none          - from scratch (SF-RL, DQN)
+#   sf_transfer   - SF-RL-Transfer: θφ, θψ from k-1, new ψ^k head and ω^k, B^i; Eq. 10/11
+#   omega         - first kind of transfer (new goal, same maze): learn only ω^k, ψ and φ fixed
+#   omega_psi     - as omega, and ψ too
+#   finetune      - DQN-Finetune: everything initialised from k-1 and trained
+#   fix_features  - DQN-FixFeature: conv layers of φ frozen from k-1, the rest trained
+TRANSFERS = ("none", "sf_transfer", "omega", "omega_psi", "finetune", "fix_features")
+VALID_TRANSFERS = {
+    "sf_rl": ("none", "sf_transfer", "omega", "omega_psi"),
+    "dqn": ("none", "finetune", "fix_features"),
+    "supervised": ("none", "finetune"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    conv_features: tuple = (32, 64, 64)  # (paper) Fig. 3
+    conv_kernels: tuple = (8, 4, 3)  # (paper)
+    conv_strides: tuple = (4, 2, 1)  # (paper)
+    feature_dim: int = 512  # (paper) |φ|
+    decoder_features: tuple = (512, 256, 128, 64)  # (paper) + the observation's channels last
+    decoder_upsample: str = "deconv"  # (paper) deconvolutions; "resize_conv" is ~10x faster on CPU
+    psi_hidden: int = 512  # ψ: two FC layers (paper); hidden width not given, = |φ|
+    dtype: str = "bfloat16"  # compute dtype on GPU (params and losses fp32); "float32" on CPU
+    depth_scale: float = 0.2  # depth metres -> network input (1/5 m: Kinect range ~ [0, 5] m)
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    kind: str = "sf_rl"  # sf_rl | dqn | supervised
+    transfer: str = "none"  # see TRANSFERS; used for stages k > 1
+    lr: float = 2.5e-5  # (paper) visual RL; 5e-5 depth; 2.5e-4 supervised
+    batch_size: int = 64  # (paper)
+    gamma: float = 0.99  # (silent) the usual DQN value; episodes are <= 500 steps
+    target_update_every: int = 5000  # (paper) training steps between ψ⁻ (or Q⁻) copies
+    update_every: int = 4  # (paper) one batch per 4 env steps, per learner
+    learning_starts: int = 30000  # (paper) 3e4 env steps; 1e4 on the "real" maps
+    replay_capacity: int = 100000  # (silent) transitions per task; frames are stored once
+    eps_start: float = 1.0  # (silent) DQN's linear schedule...
+    eps_end: float = 0.1  # ...to 0.1...
+    eps_decay_steps: int = 100000  # ...over 1e5 env steps after learning starts
+    eps_eval: float = 0.0  # greedy evaluation (the paper evaluates "the current policy")
+    grad_clip: float = 10.0  # (silent) global-norm clipping, a common DQN safeguard
+    recon_weight: float = 1.0  # weight of the reconstruction term of Eq. 7 (mean over pixels)
+    b_weight: float = 1.0  # weight of Σ_i ||φ^i - B^i φ^k||² in Eq. 11
+    train_old_heads: bool = True  # Eq. 10 over all ψ^i (True) or only ψ^k (paper's footnote)
+    huber_delta: float = 1.0  # DQN loss
+    double_dqn: bool = False  # (silent) plain DQN as in Mnih et al. 2015
+    supervised_samples: int = 160000  # (paper) 1.6e5 A*-labelled samples
+    max_tasks: int = 4  # K_max: fixed so that shapes never change between stages
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    num_envs: int = 16  # batched envs acting in lock-step
+    steps_per_stage: int = 300000  # env steps per stage (task)
+    eval_every: int = 10000  # (paper) env steps between tests
+    eval_steps: int = 5000  # (paper) test steps per evaluation
+    eval_envs: int = 16
+    final_test_episodes: int = 50  # (paper) 50 random starts
+    test_seed: int = 12345  # the final test's starts come from this seed, never seen in training
+    chunk_steps: int = 2000  # env steps per jitted chunk (a thin Python loop logs between chunks)
+    seed: int = 0
+    num_seeds: int = 1  # seeds vmapped into one program
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    name: str = "map1"
+    stages: tuple = ("map1",)  # a task is a sequence of stages, one map (or layout path) each
+    env_overrides: Optional[dict] = None  # make_env keyword overrides for every stage
+
+
+def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskConfig) -> None:
+    """Fail fast, before any compile, with the valid choices."""
+    if agent.kind not in AGENTS:
+        raise ValueError(f"agent.kind={agent.kind!r} is not one of {', '.join(AGENTS)}")
+    if agent.transfer not in VALID_TRANSFERS[agent.kind]:
+        raise ValueError(f"agent.transfer={agent.transfer!r} is not valid for agent {agent.kind!r}; "
+                         f"choose one of {', '.join(VALID_TRANSFERS[agent.kind])}")
+    if net.decoder_upsample not in ("deconv", "resize_conv"):
+        raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
+    if net.dtype not in ("float32", "bfloat16", "float16"):
+        raise ValueError(f"network.dtype={net.dtype!r} is not one of float32, bfloat16, float16")
+    if len(task.stages) > agent.max_tasks:
+        raise ValueError(f"task {task.name!r} has {len(task.stages)} stages > agent.max_tasks={agent.max_tasks}")
+    for key in ("num_envs", "steps_per_stage", "eval_every", "chunk_steps", "num_seeds"):
+        if getattr(run, key) < 1:
+            raise ValueError(f"run.{key} must be >= 1, got {getattr(run, key)}")
+    if agent.update_every < 1:
+        raise ValueError(f"agent.update_every must be >= 1, got {agent.update_every}")
