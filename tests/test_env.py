@@ -92,18 +92,23 @@ def test_step_limit_truncates(fns):
     assert float(s[-1].metrics["episode_return"]) == pytest.approx(-0.04 * 30, abs=1e-5)
 
 
-def test_auto_reset_starts_a_new_episode(env):
+def test_auto_reset_on_the_next_step(env):
     venv = wrappers.batched(env)
     reset, step = jax.jit(venv.reset), jax.jit(venv.step)
     s = reset(jax.random.split(jax.random.PRNGKey(0), 2), jnp.array([[5.5, 2.5, NORTH], [1.5, 1.5, EAST]]))
     s = step(s, jnp.array([3, 0]))
-    assert bool(s.done[0]) and not bool(s.done[1])
+    # the done step shows the terminal observation: the robot is in the goal cell
+    assert bool(s.done[0]) and not bool(s.done[1]) and not bool(s.info["reset"][0])
     assert float(s.reward[0]) == pytest.approx(1.0) and int(s.metrics["episode_steps"][0]) == 1
-    assert int(s.info["steps"][0]) == 0 and int(s.info["steps"][1]) == 1
-    # the new episode's stack is 4 copies of its first frame, at a start cell
+    r, col = env.layout.world_to_cell(*np.asarray(s.info["pose"][0][:2]))
+    assert (int(np.floor(r)), int(np.floor(col))) == env.layout.goal
+    s = step(s, jnp.array([3, 0]))
+    # the next step starts the new episode: reward 0, not done, reset flagged, steps 0
+    assert bool(s.info["reset"][0]) and not bool(s.done[0]) and float(s.reward[0]) == 0.0
+    assert int(s.info["steps"][0]) == 0 and int(s.info["steps"][1]) == 2 and not bool(s.info["reset"][1])
     c = env.channels
     frames = [s.obs[0][..., i * c:(i + 1) * c] for i in range(4)]
-    assert all(bool(jnp.all(f == frames[0])) for f in frames)
+    assert all(bool(jnp.all(f == frames[0])) for f in frames)  # 4 copies of the first frame
     r, col = env.layout.world_to_cell(*np.asarray(s.info["pose"][0][:2]))
     assert env.layout.starts[int(np.floor(r)), int(np.floor(col))]
     s = step(s, jnp.array([0, 0]))

@@ -103,7 +103,7 @@ def make_config(lay: layout_lib.Layout | None = None, **overrides) -> EnvConfig:
 
 @struct.dataclass
 class State:
-    """One environment's state. ``info``: pose, collided, success, truncated, steps, rng.
+    """One environment's state. ``info``: pose, collided, success, truncated, steps, reset, rng.
     ``metrics``: episode_return, episode_steps (of the episode that a done step ended)."""
 
     data: mjx.Data
@@ -234,7 +234,7 @@ class MazeEnv:
         frame = self.frame(data, k_frame)
         obs = jnp.concatenate([frame] * self.config.frame_stack, axis=-1)
         zero_i, false = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
-        info = dict(pose=pose, collided=false, success=false, truncated=false, steps=zero_i, rng=rng)
+        info = dict(pose=pose, collided=false, success=false, truncated=false, steps=zero_i, reset=false, rng=rng)
         metrics = dict(episode_return=jnp.zeros(()), episode_steps=zero_i)
         return State(data=data, obs=obs, reward=jnp.zeros(()), done=false, info=info, metrics=metrics)
 
@@ -246,31 +246,37 @@ class MazeEnv:
         cfg = self.config
         rng, k_act, k_frame, k_reset = jax.random.split(state.info["rng"], 4)
         data, collided = robot_lib.execute(self.mjx_model, state.data, jnp.asarray(action, jnp.int32), k_act, cfg.robot,
-                                          self.robot_geom)
+                                           self.robot_geom)
         pose = robot_lib.pose_of(data)
         success = jnp.linalg.norm(pose[:2] - self._goal_xy) < cfg.goal_radius
         reward = jnp.where(success, cfg.goal_reward, cfg.step_reward) + jnp.where(collided, cfg.collision_reward, 0.0)
         steps = state.info["steps"] + 1
         truncated = (steps >= cfg.step_limit) & ~success
+        if auto_reset:
+            # Next-step reset: the step after a done one starts the new episode (its action is
+            # ignored), so the terminal frame is rendered and observed like any other, and a
+            # step still renders exactly one frame.
+            resetting = state.done
+            new_pose = self.sample_pose(k_reset)
+            data = jax.tree.map(lambda a, b: jnp.where(resetting, a, b), self._place(new_pose), data)
+            pose = jnp.where(resetting, new_pose, pose)
+            keep = ~resetting
+            collided, success, truncated = collided & keep, success & keep, truncated & keep
+            reward = jnp.where(resetting, 0.0, reward)
+            steps = jnp.where(resetting, 0, steps)
+        else:
+            resetting = jnp.zeros((), bool)
         done = success | truncated
         reward = reward.astype(jnp.float32)
         ep_return = jnp.where(state.done, 0.0, state.metrics["episode_return"]) + reward
-        ep_steps = jnp.where(state.done, 0, state.metrics["episode_steps"]) + 1
-        if auto_reset:
-            # Reset before rendering so a step renders one frame, whichever episode it belongs to.
-            new_pose = self.sample_pose(k_reset)
-            data = jax.tree.map(lambda a, b: jnp.where(done, a, b), self._place(new_pose), data)
-            pose = jnp.where(done, new_pose, pose)
-            steps = jnp.where(done, 0, steps)
+        ep_steps = jnp.where(state.done, 0, state.metrics["episode_steps"]) + (~resetting).astype(jnp.int32)
         frame = self.frame(data, k_frame)
-        c = self.channels
-        stacked = jnp.concatenate([state.obs[..., c:], frame], axis=-1)
-        if auto_reset:
-            stacked = jnp.where(done, jnp.concatenate([frame] * cfg.frame_stack, axis=-1), stacked)
-        info = dict(pose=pose, collided=collided, success=success, truncated=truncated, steps=steps, rng=rng)
+        stacked = jnp.concatenate([state.obs[..., self.channels:], frame], axis=-1)
+        stacked = jnp.where(resetting, jnp.concatenate([frame] * cfg.frame_stack, axis=-1), stacked)
+        info = dict(pose=pose, collided=collided, success=success, truncated=truncated, steps=steps, reset=resetting,
+                    rng=rng)
         metrics = dict(episode_return=ep_return, episode_steps=ep_steps.astype(jnp.int32))
-        return State(data=data, obs=stacked, reward=reward.astype(jnp.float32), done=done, info=info,
-                     metrics=metrics)
+        return State(data=data, obs=stacked, reward=reward, done=done, info=info, metrics=metrics)
 
 
 def make_env(name_or_path, **overrides) -> MazeEnv:

@@ -6,6 +6,7 @@ true pose (``state.info['pose']``) and networks that read ``state.obs`` plug in 
 
 from __future__ import annotations
 
+import time
 from typing import Callable, NamedTuple
 
 import jax
@@ -81,8 +82,58 @@ def labelled_samples(env: MazeEnv, rng, num_samples: int, num_envs: int = 256):
 
     def body(s, key):
         a = jax.vmap(policy)(s, jax.random.split(key, num_envs))
-        return venv.step(s, a), (s.obs, a)
+        return venv.step(s, a), (s.obs, a, s.done)
 
-    _, (obs, act) = jax.lax.scan(body, states, jax.random.split(k_run, steps))
-    obs = obs.reshape(-1, *obs.shape[2:])[:num_samples]
-    return obs, act.reshape(-1)[:num_samples].astype(jnp.int32)
+    # One extra round per 16 covers the terminal states (no decision to imitate there) we drop.
+    rounds = steps + steps // 16 + 1
+    _, (obs, act, done) = jax.lax.scan(body, states, jax.random.split(k_run, rounds))
+    obs, act, keep = obs.reshape(-1, *obs.shape[2:]), act.reshape(-1), ~done.reshape(-1)
+    idx = jnp.nonzero(keep, size=num_samples, fill_value=0)[0]  # first num_samples decisions
+    return obs[idx], act[idx].astype(jnp.int32)
+
+
+def astar_rows(maps, test_seed: int = 12345, episodes: int = 50, **env_overrides) -> list[dict]:
+    """Table 1 rows of the A* planner on each map (the paper's protocol: 50 random starts)."""
+    from sfjax.mazes.env import make_env
+
+    rows = []
+    for name in maps:
+        env = make_env(name, **env_overrides)
+        t = time.perf_counter()
+        stats = jax.jit(lambda k: evaluate(env, astar_policy(env), k, episodes))(jax.random.PRNGKey(test_seed))
+        row = dict(test_map=env.layout.name, pretrain_map=None, transfer_map=None, method="astar", seed=test_seed)
+        row.update(stats.summary())
+        row["wall_s"] = round(time.perf_counter() - t, 2)
+        rows.append(row)
+    return rows
+
+
+def main(argv=None):
+    import argparse
+    import json
+    import os
+
+    from sfjax.mazes.layout import registered
+
+    p = argparse.ArgumentParser(prog="python -m sfjax.mazes.rollout",
+                                description="A* with the true model on every map, Table 1 protocol.")
+    p.add_argument("--maps", nargs="*", default=None, help="default: every registered map")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--test-seed", type=int, default=12345)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    rows = astar_rows(args.maps or registered(), args.test_seed, args.episodes)
+    print(f"{'map':6s} {'success':>8s} {'reward':>16s} {'steps':>16s}")
+    for r in rows:
+        print(f"{r['test_map']:6s} {r['successes']:>3d}/{r['episodes']:<4d} {r['reward_mean']:7.3f} +- {r['reward_std']:5.3f}"
+              f" {r['steps_mean']:7.3f} +- {r['steps_std']:5.3f}")
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out + ".tmp", "w") as f:
+            json.dump(dict(command="python -m sfjax.mazes.rollout " + " ".join(argv or __import__("sys").argv[1:]),
+                           device=str(jax.devices()[0]), jax=jax.__version__, rows=rows), f, indent=2)
+        os.replace(args.out + ".tmp", args.out)
+
+
+if __name__ == "__main__":
+    main()

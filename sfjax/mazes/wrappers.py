@@ -1,8 +1,11 @@
 """Wrappers for training: a batch of environments with auto-reset (Brax style).
 
-``AutoReset`` starts a new episode (random start) inside the step that ended the old one, before
-rendering, so each step renders exactly one frame. On that step ``reward``/``done``/``metrics``
-describe the finished episode while ``obs``/``info['pose']`` already belong to the new one.
+``AutoReset`` resets on the *next* step (Gymnasium's "next-step" autoreset): the step that ends an
+episode returns its terminal observation with ``done`` (so a replay can store the terminal frame
+and learn the goal's reward on arriving there); the following step ignores its action, starts a
+new episode at a random start, and returns its first observation with ``info['reset'] = True``,
+reward 0 and ``done`` False. That transition (terminal frame -> first frame) is not experience:
+learners must drop it. Each step renders exactly one frame either way.
 ``VmapEnv`` maps ``reset``/``step`` over a leading batch axis of envs.
 """
 

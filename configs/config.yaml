@@ -1,0 +1,93 @@
+# sfjax training config (Hydra). `python -m sfjax.train task=map3_to_map4 agent=sf_rl seed=3`
+#
+# The sections agent / network / run / task mirror the dataclasses of sfjax/agent/config.py field
+# for field (tests/test_cli.py checks keys and defaults); `env` holds make_env overrides (keys of
+# sfjax.mazes.env.config_keys(); null = not overridden, the layout header / EnvConfig default
+# applies). Precedence, lowest first: this file, agent/, task/, env/, preset/, the command line.
+defaults:
+  - _self_
+  - agent: sf_rl
+  - task: map1
+  - env: default
+  - preset: null          # preset=cpu: a tiny network and few steps, runs on a CPU in minutes
+
+seed: 0                   # training seed (run.seed); must differ from run.test_seed
+resume: false             # false | true (continue the run in the run dir) | auto (continue or start) | /path/to/run
+shard: null               # "i/n" in a -m sweep: run only the jobs with job.num % n == i (see docs/TRAINING.md)
+trainer: sfjax.agent.trainer:make_stage   # import path of make_stage (tests inject a fake one here)
+
+agent:                    # sfjax.agent.config.AgentConfig
+  kind: sf_rl             # sf_rl | dqn | supervised
+  transfer: none          # none | sf_transfer | omega | omega_psi | finetune | fix_features
+  lr: 2.5e-5
+  batch_size: 64
+  gamma: 0.99
+  target_update_every: 5000
+  update_every: 4
+  learning_starts: 30000
+  replay_capacity: 100000
+  eps_start: 1.0
+  eps_end: 0.1
+  eps_decay_steps: 100000
+  eps_eval: 0.0
+  grad_clip: 10.0
+  recon_weight: 1.0
+  b_weight: 1.0
+  train_old_heads: true
+  huber_delta: 1.0
+  double_dqn: false
+  supervised_samples: 160000
+  max_tasks: 4
+
+network:                  # sfjax.agent.config.NetworkConfig
+  conv_features: [32, 64, 64]
+  conv_kernels: [8, 4, 3]
+  conv_strides: [4, 2, 1]
+  feature_dim: 512
+  decoder_features: [512, 256, 128, 64]
+  decoder_upsample: deconv    # deconv | resize_conv
+  psi_hidden: 512
+  dtype: bfloat16             # float32 | bfloat16 | float16
+  depth_scale: 0.2
+
+run:                      # sfjax.agent.config.RunConfig
+  num_envs: 16
+  steps_per_stage: 300000
+  eval_every: 10000
+  eval_steps: 5000
+  eval_envs: 16
+  final_test_episodes: 50
+  test_seed: 12345
+  chunk_steps: 2000
+  seed: ${seed}           # set it with the top-level `seed=`
+  num_seeds: 1
+
+task:                     # sfjax.agent.config.TaskConfig (task/ files set it)
+  name: map1
+  stages: [map1]          # registered maps (sfjax.mazes.registered()) or layout file paths
+  env_overrides: null     # make_env overrides for every stage
+  stage_env_overrides: null   # list, one dict (or null) per stage, applied after env_overrides
+
+checkpoint:
+  every_chunks: 25        # orbax checkpoint every N chunks of run.chunk_steps, and at every stage end
+  keep: 2                 # keep the last N checkpoints
+
+log:
+  progress: true          # tqdm bar with steps/s and ETA (stderr)
+  tensorboard: true       # tensorboardX events under <run dir>/tb
+  plots: true             # learning-curve PNGs at the end of every stage
+
+hydra:
+  run:
+    dir: ${sfjax_run_dir:${resume},runs/${task.name}/${hydra:runtime.choices.agent}/seed${seed}${sfjax_suffix:${hydra:job.override_dirname}}}
+  sweep:
+    dir: sweeps/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${sfjax_job_subdir:${shard},${hydra:job.num},${task.name}/${hydra:runtime.choices.agent}/seed${seed}${sfjax_suffix:${hydra:job.override_dirname}}}
+  output_subdir: ${sfjax_output_subdir:${resume},${shard},${hydra:job.num},${hydra:mode}}
+  job:
+    name: train
+    config:
+      override_dirname:
+        kv_sep: "="
+        item_sep: ","
+        exclude_keys: [task, agent, seed, resume, shard, trainer, log.progress, log.tensorboard, log.plots, checkpoint.every_chunks, checkpoint.keep]

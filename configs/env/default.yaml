@@ -1,0 +1,53 @@
+# @package env
+# make_env overrides for every stage (sfjax.mazes.env.config_keys(); flat names). null = not
+# overridden: the map's layout header, then the EnvConfig default, applies. These win over the
+# task's env_overrides / stage_env_overrides. Defaults shown in comments.
+# -- EnvConfig
+image_size: null            # 64
+obs: null                   # gray
+frame_stack: null           # 4
+renderer: null              # fused
+depth_noise: null           # none
+step_limit: null            # 200
+goal_radius: null           # 0.5
+step_reward: null           # -0.04
+goal_reward: null           # 1.0
+collision_reward: null      # -0.96
+start_noise_xy: null        # 0.05
+start_noise_yaw: null       # 0.05
+# -- WorldConfig
+wall_height: null           # 1.5
+object_size: null           # 0.8
+object_height: null         # 0.8
+goal_radius_visual: null    # 0.25
+robot_radius: null          # 0.24
+robot_mass: null            # 9.0
+camera_height: null         # 0.3
+camera_forward: null        # 0.1
+camera_fovy: null           # 60.0
+timestep: null              # 0.1
+contact_margin: null        # 0.2
+actuator_kv: null           # 400.0
+wall_rgba: null             # (0.62, 0.62, 0.66, 1.0)
+floor_rgba: null            # (0.82, 0.78, 0.7, 1.0)
+goal_rgba: null             # (0.1, 0.85, 0.2, 1.0)
+# -- RobotConfig
+substeps: null              # 10
+v_max: null                 # 1.2
+w_max: null                 # 5.2
+target_noise_xy: null       # 0.05
+target_noise_yaw: null      # 0.05
+cmd_noise_v: null           # 0.02
+cmd_noise_w: null           # 0.02
+# -- KinectConfig
+min_range: null             # 0.5
+max_range: null             # 4.5
+sigma_a: null               # 0.0012
+sigma_b: null               # 0.0019
+sigma_z0: null              # 0.4
+grazing_deg: null           # 78.0
+edge_threshold: null        # 0.1
+edge_drop: null             # 0.5
+focal_px: null              # 580.0
+baseline: null              # 0.075
+disparity_step: null        # 0.125

@@ -1,0 +1,9 @@
+# @package _global_
+# Map5, the simulated depth maze (Sec. VI-A); depth lr 5e-5 (paper)
+task:
+  name: map5
+  stages: [map5]
+  env_overrides: {obs: depth}
+  stage_env_overrides: null
+agent:
+  lr: 5.0e-5

@@ -1,0 +1,10 @@
+# @package _global_
+# Sim -> real: noise-free simulated depth on Map5, then Map6 with kinect noise (Sec. VI-B, Fig. 6 'SF-RL-Transfer')
+task:
+  name: map5_to_map6
+  stages: [map5, map6]
+  env_overrides: {obs: depth}
+  stage_env_overrides: [null, {depth_noise: kinect}]
+agent:
+  lr: 5.0e-5
+  learning_starts: 10000

@@ -1,0 +1,10 @@
+# @package _global_
+# Sim -> real on the second real maze Map7; as map5_to_map6
+task:
+  name: map5_to_map7
+  stages: [map5, map7]
+  env_overrides: {obs: depth}
+  stage_env_overrides: [null, {depth_noise: kinect}]
+agent:
+  lr: 5.0e-5
+  learning_starts: 10000

@@ -1,0 +1,10 @@
+# @package _global_
+# Map6, the 'real' maze: depth with simulated kinect noise, learning from 1e4 steps (Sec. VI-B, Fig. 6 'SF-RL')
+task:
+  name: map6
+  stages: [map6]
+  env_overrides: {obs: depth, depth_noise: kinect}
+  stage_env_overrides: null
+agent:
+  lr: 5.0e-5
+  learning_starts: 10000

@@ -1,0 +1,148 @@
+"""Benchmarks: ``python -m sfjax.bench env`` (and ``train``), a table on stdout and JSON records.
+
+Each record is ``{"value", "unit", "device", "jax", "n", "maze", "command", "date"}`` under a
+benchmark name; ``--out FILE`` merges the records into FILE (e.g. docs/results/bench.json), so one
+file keeps the latest figure of every benchmark. Timings: compile and one warm-up call first, then
+the median of ``--reps`` timed calls, each ended by ``block_until_ready``.
+
+    python -m sfjax.bench env --maze map3 --n 4096 --out docs/results/bench.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', d.platform)}"
+
+
+def timeit(fn, *args, reps: int = 5) -> float:
+    """Median seconds of ``fn(*args)`` after a compile + warm-up call."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def record(name, value, unit, n, maze, command, **extra):
+    rec = dict(value=float(value), unit=unit, device=device_name(), jax=jax.__version__, n=int(n), maze=maze,
+               command=command, date=datetime.date.today().isoformat())
+    rec.update(extra)
+    return name, rec
+
+
+def bench_env(args, command):
+    import sfjax
+    from sfjax.mazes import wrappers
+
+    out = []
+    n, maze = args.n, args.maze
+    env_f = sfjax.make_env(maze, renderer="fused")
+    env_r = sfjax.make_env(maze, renderer="mjx_ray")
+    rng = jax.random.PRNGKey(0)
+    poses = jax.vmap(env_f.sample_pose)(jax.random.split(rng, n))
+    data = jax.vmap(env_f._place)(poses)
+
+    # The render: cast + shade to RGB, for every env's camera. Same states for both casters.
+    def render_fn(env):
+        return jax.jit(jax.vmap(env._render))
+
+    t_fused = timeit(render_fn(env_f), data, reps=args.reps)
+    out.append(record("env.render.fused", n / t_fused, "frames/s", n, maze, command,
+                      image=env_f.config.image_size, boxes=int(env_f.scene.box_lo.shape[0])))
+    n_ref = min(n, args.n_ref) if args.n_ref else n
+    t_ref = timeit(render_fn(env_r), jax.tree.map(lambda x: x[:n_ref], data), reps=max(1, args.reps // 2))
+    out.append(record("env.render.mjx_ray", n_ref / t_ref, "frames/s", n_ref, maze, command,
+                      image=env_r.config.image_size))
+    ratio = (n / t_fused) / (n_ref / t_ref)
+    out.append(record("env.render.fused_over_mjx_ray", ratio, "x", n, maze, command))
+
+    # The full env step: physics substeps + render + reward + frame stack + auto-reset.
+    venv = wrappers.batched(env_f)
+    states = jax.jit(venv.reset)(jax.random.split(rng, n))
+    t_steps = args.steps
+
+    @jax.jit
+    def rollout(s, key):
+        def body(s, k):
+            a = jax.random.randint(k, (n,), 0, env_f.num_actions)
+            return venv.step(s, a), s.reward
+        return jax.lax.scan(body, s, jax.random.split(key, t_steps))
+
+    t_step = timeit(rollout, states, rng, reps=args.reps)
+    out.append(record("env.step", n * t_steps / t_step, "env-steps/s", n, maze, command,
+                      substeps=env_f.config.robot.substeps, obs=env_f.config.obs))
+
+    # Physics alone (the substeps of one action), to show where the time goes.
+    from sfjax.mazes import robot
+
+    @jax.jit
+    def physics(d, key):
+        def body(d, k):
+            a = jax.random.randint(k, (n,), 0, env_f.num_actions)
+            d, _ = jax.vmap(lambda dd, aa, kk: robot.execute(env_f.mjx_model, dd, aa, kk, env_f.config.robot,
+                                                             env_f.robot_geom))(d, a, jax.random.split(k, n))
+            return d, None
+        return jax.lax.scan(body, d, jax.random.split(key, t_steps))[0]
+
+    t_phys = timeit(physics, data, rng, reps=args.reps)
+    out.append(record("env.physics", n * t_steps / t_phys, "env-steps/s", n, maze, command,
+                      substeps=env_f.config.robot.substeps))
+    return out
+
+
+def bench_train(args, command):
+    from sfjax.agent import train_bench  # the agent issue's benchmark lives beside the trainer
+
+    return train_bench.run(args, command, record, timeit)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m sfjax.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("what", choices=["env", "train"])
+    p.add_argument("--maze", default="map3")
+    p.add_argument("--n", type=int, default=None, help="batched envs (default 4096 on GPU, 64 on CPU)")
+    p.add_argument("--n-ref", type=int, default=0, help="envs for the slow mjx_ray reference (default: --n)")
+    p.add_argument("--steps", type=int, default=10, help="env steps per timed rollout")
+    p.add_argument("--reps", type=int, default=5)
+    p.add_argument("--seeds", type=int, default=8, help="train: vmapped seeds K")
+    p.add_argument("--out", default=None, help="merge the records into this JSON file")
+    args = p.parse_args(argv)
+    if args.n is None:
+        args.n = 4096 if jax.default_backend() == "gpu" else 64
+    command = "python -m sfjax.bench " + " ".join(sys.argv[1:] if argv is None else argv)
+    recs = bench_env(args, command) if args.what == "env" else bench_train(args, command)
+    print(f"{'benchmark':34s} {'value':>14s}  unit          n  device")
+    for name, r in recs:
+        print(f"{name:34s} {r['value']:14,.1f}  {r['unit']:11s} {r['n']:5d}  {r['device']}")
+    if args.out:
+        data = {}
+        if os.path.exists(args.out):
+            with open(args.out) as f:
+                data = json.load(f)
+        data.update(dict(recs))
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        tmp = args.out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True)
+        os.replace(tmp, args.out)  # never leave a half-written file
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
