@@ -58,40 +58,37 @@ class Scene:
     sphere_id: np.ndarray  # [S]
     geom_type: np.ndarray  # [ngeom]
     geom_pos: np.ndarray  # [ngeom, 3]
+    geom_mat: np.ndarray  # [ngeom, 3, 3] (static geoms' world orientation)
     geom_size: np.ndarray  # [ngeom, 3]
     geom_rgb: np.ndarray  # [ngeom, 3]
     floor_ids: np.ndarray  # geoms that get the checker pattern
 
     @staticmethod
-    def from_model(m: mujoco.MjModel, exclude_body: int) -> "Scene":
+    def from_model(m: mujoco.MjModel, exclude_body: int, strict: bool = True) -> "Scene":
+        """``strict``: refuse geoms the fused caster cannot trace (for ``mjx_ray`` pass False:
+        they are then only shaded, and the fused arrays hold what it could trace)."""
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
         boxes, planes, spheres = [], [], []
         for g in range(m.ngeom):
             if m.geom_bodyid[g] == exclude_body or m.geom_rgba[g, 3] == 0:
                 continue
-            typ, name = m.geom_type[g], m.geom(g).name
+            typ, name = int(m.geom_type[g]), m.geom(g).name
             dynamic = m.body_weldid[m.geom_bodyid[g]] != 0
-            if dynamic:
-                raise ValueError(f"fused caster: geom {g} ({name!r}) moves; only static geoms are supported. "
-                                 "Use renderer='mjx_ray' for this model.")
             xmat = d.geom_xmat[g].reshape(3, 3)
+            try:
+                _check_traceable(typ, name, g, xmat, dynamic)
+            except ValueError:
+                if strict:
+                    raise
+                continue
             if typ == mujoco.mjtGeom.mjGEOM_SPHERE:
                 spheres.append((d.geom_xpos[g], m.geom_size[g, 0], g))
             elif typ == mujoco.mjtGeom.mjGEOM_BOX:
-                if not np.allclose(np.abs(xmat), np.eye(3), atol=1e-6) or not np.allclose(xmat, np.eye(3), atol=1e-6):
-                    raise ValueError(f"fused caster: box geom {g} ({name!r}) is rotated; only axis-aligned boxes "
-                                     "are supported. Use renderer='mjx_ray' for this model.")
                 c, s = d.geom_xpos[g], m.geom_size[g]
                 boxes.append((c - s, c + s, g))
-            elif typ == mujoco.mjtGeom.mjGEOM_PLANE:
-                if not np.allclose(xmat, np.eye(3), atol=1e-6):
-                    raise ValueError(f"fused caster: plane geom {g} ({name!r}) is not horizontal. "
-                                     "Use renderer='mjx_ray' for this model.")
-                planes.append((d.geom_xpos[g], m.geom_size[g, :2], g))
             else:
-                raise ValueError(f"fused caster: geom {g} ({name!r}) has type {mujoco.mjtGeom(typ).name}; supported: "
-                                 "box, plane, sphere. Use renderer='mjx_ray' for this model.")
+                planes.append((d.geom_xpos[g], m.geom_size[g, :2], g))
         f32 = lambda x, n: np.asarray(x, np.float32).reshape(-1, n) if n else np.asarray(x, np.float32)
         return Scene(
             box_lo=f32([b[0] for b in boxes], 3), box_hi=f32([b[1] for b in boxes], 3),
@@ -101,9 +98,24 @@ class Scene:
             sphere_c=f32([s[0] for s in spheres], 3), sphere_r=f32([s[1] for s in spheres], 0),
             sphere_id=np.array([s[2] for s in spheres], np.int32),
             geom_type=np.asarray(m.geom_type, np.int32), geom_pos=np.asarray(d.geom_xpos, np.float32),
+            geom_mat=np.asarray(d.geom_xmat, np.float32).reshape(-1, 3, 3),
             geom_size=np.asarray(m.geom_size, np.float32), geom_rgb=np.asarray(m.geom_rgba[:, :3], np.float32),
             floor_ids=np.array([p[2] for p in planes], np.int32),
         )
+
+
+def _check_traceable(typ, name, g, xmat, dynamic):
+    """Raise if the fused caster cannot trace this geom exactly."""
+    hint = "Use renderer='mjx_ray' for this model."
+    if dynamic:
+        raise ValueError(f"fused caster: geom {g} ({name!r}) moves; only static geoms are supported. {hint}")
+    if typ == mujoco.mjtGeom.mjGEOM_BOX and not np.allclose(xmat, np.eye(3), atol=1e-6):
+        raise ValueError(f"fused caster: box geom {g} ({name!r}) is rotated; only axis-aligned boxes are supported. {hint}")
+    if typ == mujoco.mjtGeom.mjGEOM_PLANE and not np.allclose(xmat, np.eye(3), atol=1e-6):
+        raise ValueError(f"fused caster: plane geom {g} ({name!r}) is not horizontal. {hint}")
+    if typ not in (int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_SPHERE)):
+        raise ValueError(f"fused caster: geom {g} ({name!r}) has type {mujoco.mjtGeom(typ).name}; supported: "
+                         f"box, plane, sphere. {hint}")
 
 
 def cast_fused(scene: Scene, pos, mat, rays_cam):
@@ -111,37 +123,42 @@ def cast_fused(scene: Scene, pos, mat, rays_cam):
     dirs = rays_cam @ mat.T  # [P, 3] world directions, camera-forward component 1
     tiny = 1e-12
     inv = 1.0 / jnp.where(jnp.abs(dirs) < tiny, tiny, dirs)
-    best = jnp.full(dirs.shape[:1], jnp.inf, jnp.float32)
-    gid = jnp.full(dirs.shape[:1], -1, jnp.int32)
+    # Everything below is elementwise on per-axis [P] arrays, with every geom unrolled: XLA fuses
+    # it into one kernel that keeps (best, gid) in registers. (Reductions over a size-3 axis or a
+    # [P, B] layout would split it into a kernel and a round trip through memory per box.)
+    (dx, dy, dz), (ix, iy, iz) = dirs.T, inv.T
+    px, py, pz = pos[0], pos[1], pos[2]
+    best = jnp.full(dx.shape, jnp.inf, jnp.float32)
+    gid = jnp.full(dx.shape, -1, jnp.int32)
 
-    def keep(t, g, best, gid):
-        better = t < best
-        return jnp.where(better, t, best), jnp.where(better, g, gid)
+    def keep(ok, t, g, best, gid):
+        better = ok & (t < best)
+        return jnp.where(better, t, best), jnp.where(better, jnp.int32(g), gid)
 
-    # Every box is unrolled: XLA fuses the whole loop into one kernel that keeps (best, gid) in
-    # registers, instead of materialising a [P, B] array per box.
     for lo, hi, g in zip(scene.box_lo, scene.box_hi, scene.box_id):
-        t1 = (lo - pos) * inv
-        t2 = (hi - pos) * inv
-        t_near = jnp.max(jnp.minimum(t1, t2), axis=-1)
-        t_far = jnp.min(jnp.maximum(t1, t2), axis=-1)
-        hit = (t_far >= t_near) & (t_near >= 0)
-        best, gid = keep(jnp.where(hit, t_near, jnp.inf), int(g), best, gid)
+        ax, bx = (float(lo[0]) - px) * ix, (float(hi[0]) - px) * ix
+        ay, by = (float(lo[1]) - py) * iy, (float(hi[1]) - py) * iy
+        az, bz = (float(lo[2]) - pz) * iz, (float(hi[2]) - pz) * iz
+        t_near = jnp.maximum(jnp.maximum(jnp.minimum(ax, bx), jnp.minimum(ay, by)), jnp.minimum(az, bz))
+        t_far = jnp.minimum(jnp.minimum(jnp.maximum(ax, bx), jnp.maximum(ay, by)), jnp.maximum(az, bz))
+        best, gid = keep((t_far >= t_near) & (t_near >= 0), t_near, int(g), best, gid)
     for z, half, xy, g in zip(scene.plane_z, scene.plane_half, scene.plane_xy, scene.plane_id):
-        t = (z - pos[2]) * inv[:, 2]
-        p = pos[:2] + t[:, None] * dirs[:, :2] - xy
-        ok = (dirs[:, 2] <= -mujoco.mjMINVAL) & (t >= 0)
-        ok &= jnp.all((half <= 0) | (jnp.abs(p) <= half), axis=-1)
-        best, gid = keep(jnp.where(ok, t, jnp.inf), int(g), best, gid)
+        t = (float(z) - pz) * iz
+        ok = (dz <= -mujoco.mjMINVAL) & (t >= 0)
+        if half[0] > 0:  # MuJoCo renders (and ray-casts) a plane only within its size
+            ok &= jnp.abs(px + t * dx - float(xy[0])) <= float(half[0])
+        if half[1] > 0:
+            ok &= jnp.abs(py + t * dy - float(xy[1])) <= float(half[1])
+        best, gid = keep(ok, t, int(g), best, gid)
     for c, r, g in zip(scene.sphere_c, scene.sphere_r, scene.sphere_id):
-        oc = pos - c
-        a = jnp.sum(dirs * dirs, -1)
-        b = dirs @ oc
-        disc = b * b - a * (oc @ oc - r * r)
+        ox, oy, oz = px - float(c[0]), py - float(c[1]), pz - float(c[2])
+        a = dx * dx + dy * dy + dz * dz
+        b = dx * ox + dy * oy + dz * oz
+        disc = b * b - a * (ox * ox + oy * oy + oz * oz - float(r) * float(r))
         sq = jnp.sqrt(jnp.maximum(disc, 0.0))
         t0, t1 = (-b - sq) / a, (-b + sq) / a
         t = jnp.where(t0 >= 0, t0, t1)
-        best, gid = keep(jnp.where((disc >= 0) & (t >= 0), t, jnp.inf), int(g), best, gid)
+        best, gid = keep((disc >= 0) & (t >= 0), t, int(g), best, gid)
     return jnp.where(jnp.isinf(best), 0.0, best), gid
 
 
@@ -159,11 +176,13 @@ def _surface(scene: Scene, pos, mat, rays_cam, depth, gid):
     g = jnp.maximum(gid, 0)
     typ = jnp.asarray(scene.geom_type)[g]
     c = jnp.asarray(scene.geom_pos)[g]
-    local = (q - c) / jnp.maximum(jnp.asarray(scene.geom_size)[g], 1e-6)
+    rot = jnp.asarray(scene.geom_mat)[g]  # [P, 3, 3] geom-to-world
+    local = jnp.einsum("pji,pj->pi", rot, q - c) / jnp.maximum(jnp.asarray(scene.geom_size)[g], 1e-6)
     axis = jnp.argmax(jnp.abs(local), -1)  # the box face hit is the one the point lies on
-    n_box = jax.nn.one_hot(axis, 3) * jnp.sign(jnp.take_along_axis(local, axis[:, None], -1))
+    n_local = jax.nn.one_hot(axis, 3) * jnp.sign(jnp.take_along_axis(local, axis[:, None], -1))
+    n_box = jnp.einsum("pij,pj->pi", rot, n_local)
     n_sphere = (q - c) / jnp.maximum(jnp.linalg.norm(q - c, axis=-1, keepdims=True), 1e-6)
-    n_plane = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), q.shape)
+    n_plane = rot[:, :, 2]  # a plane's normal is its local z
     normal = jnp.where((typ == int(mujoco.mjtGeom.mjGEOM_BOX))[:, None], n_box,
                        jnp.where((typ == int(mujoco.mjtGeom.mjGEOM_SPHERE))[:, None], n_sphere, n_plane))
     return dirs, q, normal

@@ -139,7 +139,7 @@ class MazeEnv:
         self.camera_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, world_lib.CAMERA)
         if min(self.robot_body, self.robot_geom, self.camera_id) < 0:
             raise ValueError("model needs a body 'robot' with a geom 'robot' and a camera 'egocentric'")
-        self.scene = camera.Scene.from_model(m, self.robot_body)
+        self.scene = camera.Scene.from_model(m, self.robot_body, strict=self.config.renderer == "fused")
         n = self.config.image_size
         self.rays = camera.pixel_rays(n, n, float(m.cam_fovy[self.camera_id]))
         cam_local = np.zeros(9)

@@ -1,0 +1,443 @@
+"""The training program of one stage (one map of a task), PureJaxRL style.
+
+    stage = make_stage(agent, net, run, env, k, old_envs)   # k: 0-based stage index
+    ts = stage.init(rng, prev)          # prev: final TrainState of stage k-1, or None
+    ts, m = stage.run_chunk(ts)         # one jitted lax.scan over run.chunk_steps env steps
+    ev = stage.evaluate(ts, rng, task)  # the paper's periodic test on task i <= k
+    row = stage.final_test(ts, task)    # 50 starts from run.test_seed: Table 1 columns
+    stage.env_steps(ts) -> int
+
+See docs/DESIGN.md ("The trainer contract"). Choices where the paper is silent are listed here.
+
+The chunk. ``run_chunk`` is ``lax.scan`` over ``ceil(run.chunk_steps / run.num_envs)``
+iterations. An iteration: ε-greedy on Q (``acting``), one step of the ``run.num_envs``
+auto-resetting envs, ``replay.add`` of the newest frame of each env's obs_t with a_t, r_t, the
+terminal (goal) and truncated (step-limit) flags and ``first_t`` (obs_t is an episode's first
+stack: ``info['steps'] == 0``), then the updates that are due.
+
+Update schedule. The number of updates done after E env steps of a stage is exactly
+``max(0, E - learning_starts) // update_every`` (the paper's "update u corresponds to env step
+learning_starts + update_every * u"). After each iteration the trainer runs
+``due - ts.updates`` updates in a ``lax.fori_loop`` with a traced trip count (a while loop), so
+a fractional ratio num_envs / update_every (e.g. 6 envs, every 4 steps) alternates between
+floor and ceil updates per iteration with no drift and no separate accumulator: ``ts.updates``
+is the accumulator. Before ``learning_starts`` the trip count is 0, so no update runs at all
+(not even a masked one): this is the learning_starts gate. With several seeds the counters of
+seed 0 drive the loop (all seeds' counters are equal by construction), so the trip count is not
+batched and the loop is a real loop under ``vmap``, not a select over both branches.
+
+Seeds. With ``run.num_seeds > 1`` every TrainState leaf has a leading seed axis; the per-seed
+pieces (acting + env step + replay write, and one update) are ``jax.vmap``ped inside the one
+scan. Numeric hyperparameters live in ``ts.hp`` (float32 per seed): lr, gamma, eps_start,
+eps_end, eps_decay_steps, eps_eval, recon_weight, b_weight, huber_delta; ``stage.init(...,
+hparams={'lr': [1e-4, 3e-4]})`` sweeps them inside one program. Structural ones (batch size,
+learning_starts, update_every, target_update_every, replay capacity) are static.
+
+Stages. Stage k > 0 starts from ``prev`` according to ``agent.transfer``:
+  none          ``prev`` is ignored: the stage is a fresh stage 0 on this map (task slot 0).
+  sf_transfer   ``tasks.push_task`` (snapshot θ_φ^{k-1}, ψ^{k-1}, ω^{k-1} into the memory),
+                ``tasks.init_stage_from`` (θ_φ, θ_d, all heads and B^{i<k} kept, ψ^k = ψ^{k-1},
+                ω^k = ω^{k-1}, B^{>=k} = I), replay ``start_task(k)`` (old slots kept for Eq. 11).
+  omega         the same bookkeeping; only ω^k trains (first kind of transfer).
+  omega_psi     the same; ω^k and the ψ heads train.
+  finetune      DQN / supervised: all params from k-1; DQN replay slot emptied.
+  fix_features  DQN: as finetune with params['phi']['conv_*'] frozen.
+In every case the optimiser states are fresh, the target network is a copy of the initial
+online network, the envs are reset on the new map, the counters (env_steps, updates, episodes,
+and so the ε schedule and the learning_starts gate) restart at 0.
+
+Replay. ``agent.replay_capacity`` transitions per task, i.e. a ring of
+``ceil(replay_capacity / num_envs)`` steps per env (at least 5). SF-RL keeps
+``agent.max_tasks`` task slots (old tasks' reward data feed Eq. 11); DQN keeps one slot (its
+transfer never reads old data). The supervised learner has no replay and no envs in its state.
+
+Supervised learner. Its labelled set (``rollout.labelled_samples``, agent.supervised_samples
+samples, 256 envs under A*) is built on first use from ``run.seed`` and k and kept on the Stage
+(shared by all seeds: it is the best-case fixed dataset, and per-seed copies would multiply a
+2.6 GB array), never in the TrainState. Its ``run_chunk`` takes no env steps: it advances an
+env-step-equivalent counter by num_envs per iteration and runs exactly the updates an RL learner
+would run by then, so its curve is already on the matched-updates axis of the paper
+(env step learning_starts + update_every * u).
+
+Metrics of a chunk (per seed; scalars, arrays [S] with seeds): the loss terms averaged over the
+chunk's updates (NaN when none ran), ``episode_return`` / ``success_rate`` over the episodes
+that ended in the chunk (NaN when none) and their count ``episodes``, ``epsilon`` (last
+iteration), ``env_steps``, ``updates`` (stage totals), ``chunk_updates``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Optional, Sequence
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from sfjax.agent import acting
+from sfjax.agent import networks as nets
+from sfjax.agent import replay as replay_lib
+from sfjax.agent import tasks
+from sfjax.agent import update as update_lib
+from sfjax.agent.config import VALID_TRANSFERS, AgentConfig, NetworkConfig, RunConfig
+from sfjax.mazes import rollout
+from sfjax.mazes.wrappers import batched
+
+PyTree = Any
+f32, i32 = jnp.float32, jnp.int32
+
+HP_KEYS = ("lr", "gamma", "eps_start", "eps_end", "eps_decay_steps", "eps_eval", "recon_weight",
+           "b_weight", "huber_delta")
+
+
+@struct.dataclass
+class TrainState:
+  """Everything a stage's training carries; a pytree of arrays (orbax / flax.serialization).
+
+  params          variables['params'] of the agent's network
+  target_params   SF-RL: θ⁻_ψ (params['psi'] layout); DQN: the full Q⁻ params; supervised: None
+  opt_state       dict of optax states: SF-RL {'sf', 'feat'} ('sf' absent in 'omega' stages),
+                  DQN {'q'}, supervised {'ce'}
+  replay          ``replay.ReplayBuffer`` (None for supervised)
+  env_state       batched ``mazes.env.State`` of run.num_envs envs (None for supervised)
+  memory          ``tasks.TaskMemory`` (SF-RL only, else None)
+  hp              dict of float32 hyperparameters (see HP_KEYS)
+  rng             uint32 [2] raw PRNG key; all training randomness is split from it (and from the
+                  envs' own keys in env_state), so a restored state continues bit-identically
+  env_steps, updates, episodes   int32 stage counters (supervised: env-step equivalents)
+  """
+  params: PyTree
+  target_params: PyTree
+  opt_state: PyTree
+  replay: PyTree
+  env_state: PyTree
+  memory: PyTree
+  hp: dict
+  rng: jax.Array
+  env_steps: jax.Array
+  updates: jax.Array
+  episodes: jax.Array
+
+
+def default_hparams(agent: AgentConfig) -> dict:
+  return {key: float(getattr(agent, key)) for key in HP_KEYS}
+
+
+def build_model(agent: AgentConfig, net: NetworkConfig, env):
+  """The network of ``agent.kind`` for ``env``'s observations (NetworkConfig -> Flax module)."""
+  common = dict(num_actions=env.num_actions, conv_features=tuple(net.conv_features),
+                conv_kernels=tuple(net.conv_kernels), conv_strides=tuple(net.conv_strides),
+                feature_dim=net.feature_dim, depth_scale=net.depth_scale,
+                dtype=jnp.dtype(net.dtype))
+  if agent.kind == "sf_rl":
+    return nets.SFNetwork(obs_shape=tuple(env.observation_shape),
+                          decoder_widths=tuple(net.decoder_features),
+                          upsample=net.decoder_upsample, sf_hidden=net.psi_hidden,
+                          num_tasks=agent.max_tasks, **common)
+  if agent.kind == "dqn":
+    return nets.DQNNetwork(**common)
+  if agent.kind == "supervised":
+    return nets.SupervisedNetwork(**common)
+  raise ValueError(f"unknown agent.kind {agent.kind!r}")
+
+
+def _raw_key(rng) -> jax.Array:
+  rng = jnp.asarray(rng) if not isinstance(rng, jax.Array) else rng
+  if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
+    return jax.random.key_data(rng)
+  return rng
+
+
+def _nan_div(num, den):
+  return jnp.where(den > 0, num / jnp.maximum(den, 1), jnp.nan).astype(f32)
+
+
+class Stage:
+  """One stage's compiled programs; build with :func:`make_stage`."""
+
+  def __init__(self, agent: AgentConfig, net: NetworkConfig, run: RunConfig, env, k: int,
+               old_envs: Sequence = (), max_traces: Optional[int] = None):
+    if agent.transfer not in VALID_TRANSFERS.get(agent.kind, ()):
+      raise ValueError(f"agent.transfer={agent.transfer!r} is not valid for agent {agent.kind!r}; "
+                       f"choose one of {', '.join(VALID_TRANSFERS.get(agent.kind, ()))}")
+    if k >= agent.max_tasks and agent.kind == "sf_rl":
+      raise ValueError(f"stage k={k} needs more than agent.max_tasks={agent.max_tasks} slots")
+    old_envs = tuple(old_envs or ())
+    if len(old_envs) < k:
+      raise ValueError(f"stage k={k} needs old_envs for tasks 0..{k - 1}, got {len(old_envs)}")
+    self.agent, self.net, self.run, self.env, self.k = agent, net, run, env, k
+    self.old_envs = old_envs[:k]
+    self.kind = agent.kind
+    self.transfer = agent.transfer if k > 0 else "none"
+    self.from_prev = self.transfer != "none"
+    self.num_seeds = run.num_seeds
+    self.num_envs = run.num_envs
+    self.iterations = max(1, math.ceil(run.chunk_steps / run.num_envs))
+    self.capacity = max(replay_lib.STACK + 1, math.ceil(agent.replay_capacity / run.num_envs))
+    self.model = build_model(agent, net, env)
+    self.obs_shape = tuple(env.observation_shape)
+    self.obs_dtype = env.obs_dtype
+    self.channels = env.frame_shape[-1]
+    self._dummy_obs = jnp.zeros((1,) + self.obs_shape, self.obs_dtype)
+    if agent.kind == "sf_rl":
+      self.learner = update_lib.SFLearner(agent, self.model, k)
+    elif agent.kind == "dqn":
+      abstract = jax.eval_shape(self.model.init, jax.random.PRNGKey(0), self._dummy_obs)["params"]
+      self.learner = update_lib.DQNLearner(agent, self.model, k, abstract)
+    else:
+      self.learner = update_lib.SupervisedLearner(agent, self.model, k)
+    self.venv = batched(env)
+    self._dataset = None
+    smap = jax.vmap if self.num_seeds > 1 else (lambda f, **kw: f)
+    self._smap = smap
+    self._init_fn = jax.jit(self._init_all)
+    chunk = self._chunk_supervised if self.kind == "supervised" else self._chunk_rl
+    if max_traces is not None:
+      chunk = chex.assert_max_traces(chunk, n=max_traces)
+    self._chunk_fn = jax.jit(chunk, donate_argnums=0)
+    self._eval_fns, self._test_fns = {}, {}
+
+  # ---- helpers ----------------------------------------------------------------------------
+  def _scalar(self, x):
+    """Seed 0's copy of a counter (all seeds' counters are equal)."""
+    return x[0] if self.num_seeds > 1 else x
+
+  def _per_seed(self, x):
+    return jnp.broadcast_to(x, (self.num_seeds,)) if self.num_seeds > 1 else x
+
+  def task_env(self, task: int):
+    if not 0 <= task <= self.k:
+      raise ValueError(f"task must be in 0..{self.k} for stage {self.k}, got {task}")
+    return self.env if task == self.k else self.old_envs[task]
+
+  @property
+  def dataset(self):
+    """(obs [M, ...], A* actions [M]) for the supervised learner, built once from run.seed, k."""
+    if self.kind != "supervised":
+      return None
+    if self._dataset is None:
+      rng = jax.random.fold_in(jax.random.PRNGKey(self.run.seed), 7919 + self.k)
+      gen = jax.jit(lambda r: rollout.labelled_samples(self.env, r, self.agent.supervised_samples,
+                                                       min(256, self.agent.supervised_samples)))
+      self._dataset = gen(rng)
+    return self._dataset
+
+  # ---- init -------------------------------------------------------------------------------
+  def _init_one(self, rng, prev, hp):
+    agent = self.agent
+    k_net, k_env, k_state = jax.random.split(rng, 3)
+    memory, rep, env_state = None, None, None
+    if prev is None:
+      params = self.learner.init_params(k_net, self._dummy_obs)
+      if self.kind == "sf_rl":
+        memory = tasks.new_memory(params)
+      if self.kind != "supervised":
+        rep = replay_lib.init(self.capacity, self.num_envs, self.env.frame_shape, self.obs_dtype,
+                              num_tasks=agent.max_tasks if self.kind == "sf_rl" else 1)
+    elif self.kind == "sf_rl":
+      memory = tasks.push_task(prev.memory, prev.params, prev.memory.k)
+      params = tasks.init_stage_from(prev.params, memory.k)
+      rep = replay_lib.start_task(prev.replay, memory.k)
+    else:
+      params = prev.params
+      if self.kind == "dqn":
+        rep = replay_lib.start_task(prev.replay, 0)
+    if self.kind != "supervised":
+      env_state = self.venv.reset(jax.random.split(k_env, self.num_envs))
+    zero = jnp.zeros((), i32)
+    return TrainState(params=params, target_params=self.learner.init_target(params),
+                      opt_state=self.learner.init_opt(params), replay=rep, env_state=env_state,
+                      memory=memory, hp=hp, rng=k_state, env_steps=zero, updates=zero,
+                      episodes=zero)
+
+  def _init_all(self, rng, prev, hp):
+    if self.num_seeds == 1:
+      return self._init_one(rng, prev, hp)
+    rngs = jax.random.split(rng, self.num_seeds)
+    return jax.vmap(self._init_one, in_axes=(0, None if prev is None else 0, 0))(rngs, prev, hp)
+
+  def _hparams(self, hparams):
+    hp = default_hparams(self.agent)
+    for key, value in (hparams or {}).items():
+      if key not in hp:
+        raise ValueError(f"unknown hyperparameter {key!r}; valid: {', '.join(HP_KEYS)}")
+      hp[key] = value
+    shape = (self.num_seeds,) if self.num_seeds > 1 else ()
+    return {key: jnp.broadcast_to(jnp.asarray(v, f32), shape) for key, v in hp.items()}
+
+  def init(self, rng, prev: Optional[TrainState] = None, hparams: Optional[dict] = None
+           ) -> TrainState:
+    """A fresh TrainState for this stage (see the module doc for what comes from ``prev``).
+
+    hparams: optional overrides of HP_KEYS, each a scalar or one value per seed.
+    """
+    rng = _raw_key(rng)
+    if not self.from_prev:
+      prev = None
+    elif prev is None:
+      raise ValueError(f"stage {self.k} with transfer={self.transfer!r} needs prev, the final "
+                       "TrainState of the previous stage")
+    elif self.kind == "sf_rl":
+      ks = np.unique(np.asarray(prev.memory.k))
+      if ks.tolist() != [self.k - 1]:
+        raise ValueError(f"prev's task memory is at task {ks.tolist()}, stage k={self.k} needs "
+                         f"{self.k - 1}: every earlier stage must use a task-slot transfer")
+    return self._init_fn(rng, prev, self._hparams(hparams))
+
+  def abstract_state(self) -> PyTree:
+    """ShapeDtypeStruct tree of this stage's TrainState (e.g. the target of an orbax restore)."""
+    hp = self._hparams(None)
+    rng = jax.random.PRNGKey(0)
+    prev = None
+    if self.from_prev:
+      prev = jax.eval_shape(lambda r, h: self._init_all(r, None, h), rng, hp)
+    return jax.eval_shape(self._init_all, rng, prev, hp)
+
+  # ---- the chunk ----------------------------------------------------------------------------
+  def _act_one(self, ts: TrainState):
+    agent = self.agent
+    rng, k_act = jax.random.split(ts.rng)
+    eps = acting.epsilon(ts.env_steps, ts.hp, agent.learning_starts)
+    obs = ts.env_state.obs
+    q = self.learner.q_act(ts.params, ts.memory, obs)
+    action = acting.eps_greedy(k_act, q, eps)
+    first = ts.env_state.info["steps"] == 0
+    nxt = self.venv.step(ts.env_state, action)
+    rep = replay_lib.add(ts.replay, obs[..., -self.channels:], action, nxt.reward,
+                         nxt.info["success"], nxt.info["truncated"], first)
+    done = nxt.done
+    n_done = jnp.sum(done).astype(i32)
+    info = dict(ret_sum=jnp.sum(jnp.where(done, nxt.metrics["episode_return"], 0.0)).astype(f32),
+                n_done=n_done, n_succ=jnp.sum(done & nxt.info["success"]).astype(i32), eps=eps)
+    ts = ts.replace(env_state=nxt, replay=rep, rng=rng, env_steps=ts.env_steps + self.num_envs,
+                    episodes=ts.episodes + n_done)
+    return ts, info
+
+  def _updates_due(self, ts, data):
+    """Runs the updates due after this iteration; returns (ts, summed losses, count)."""
+    agent = self.agent
+    upd = self._smap(lambda t: self.learner.update(t, data))
+    due = jnp.maximum(self._scalar(ts.env_steps) - agent.learning_starts, 0) // agent.update_every
+    n = (due - self._scalar(ts.updates)).astype(i32)
+    shape = (self.num_seeds,) if self.num_seeds > 1 else ()
+    zeros = {key: jnp.zeros(shape, f32) for key in self.learner.loss_keys}
+
+    def body(_, carry):
+      t, sums = carry
+      t, losses = upd(t)
+      return t, jax.tree_util.tree_map(jnp.add, sums, losses)
+
+    ts, sums = jax.lax.fori_loop(0, n, body, (ts, zeros))
+    return ts, sums, n
+
+  def _chunk_rl(self, ts: TrainState):
+    act = self._smap(self._act_one)
+
+    def iteration(ts, _):
+      ts, info = act(ts)
+      ts, sums, n = self._updates_due(ts, None)
+      return ts, (info, sums, n)
+
+    ts, (info, sums, n) = jax.lax.scan(iteration, ts, None, length=self.iterations)
+    n_upd = jnp.sum(n)
+    n_done = jnp.sum(info["n_done"], 0)
+    metrics = {key: _nan_div(jnp.sum(v, 0), n_upd) for key, v in sums.items()}
+    metrics.update(episode_return=_nan_div(jnp.sum(info["ret_sum"], 0), n_done),
+                   success_rate=_nan_div(jnp.sum(info["n_succ"], 0), n_done), episodes=n_done,
+                   epsilon=info["eps"][-1], env_steps=ts.env_steps, updates=ts.updates,
+                   chunk_updates=self._per_seed(n_upd))
+    return ts, metrics
+
+  def _chunk_supervised(self, ts: TrainState, data):
+    def iteration(ts, _):
+      ts = ts.replace(env_steps=ts.env_steps + self.num_envs)
+      ts, sums, n = self._updates_due(ts, data)
+      return ts, (sums, n)
+
+    ts, (sums, n) = jax.lax.scan(iteration, ts, None, length=self.iterations)
+    n_upd = jnp.sum(n)
+    metrics = {key: _nan_div(jnp.sum(v, 0), n_upd) for key, v in sums.items()}
+    metrics.update(env_steps=ts.env_steps, updates=ts.updates,
+                   chunk_updates=self._per_seed(n_upd))
+    return ts, metrics
+
+  def run_chunk(self, ts: TrainState):
+    """One jitted chunk; ``ts`` is donated (its buffers are reused: do not use it afterwards)."""
+    if self.kind == "supervised":
+      return self._chunk_fn(ts, self.dataset)
+    return self._chunk_fn(ts)
+
+  def env_steps(self, ts: TrainState) -> int:
+    return int(np.asarray(ts.env_steps).reshape(-1)[0])
+
+  # ---- tests --------------------------------------------------------------------------------
+  def _eval_one(self, params, memory, hp, rng, task):
+    run = self.run
+    venv = batched(self.task_env(task))
+    n_env = run.eval_envs
+    steps = max(1, math.ceil(run.eval_steps / n_env))
+    k_reset, k_run = jax.random.split(rng)
+    s0 = venv.reset(jax.random.split(k_reset, n_env))
+
+    def body(s, key):
+      q = self.learner.q_task(params, memory, s.obs, task, self.k)
+      s2 = venv.step(s, acting.eps_greedy(key, q, hp["eps_eval"]))
+      return s2, (s2.done, s2.metrics["episode_return"], s2.info["success"],
+                  s2.metrics["episode_steps"])
+
+    _, (done, ret, succ, ep_steps) = jax.lax.scan(body, s0, jax.random.split(k_run, steps))
+    n = jnp.sum(done).astype(i32)
+    mean = _nan_div(jnp.sum(jnp.where(done, ret, 0.0)), n)
+    var = _nan_div(jnp.sum(jnp.where(done, jnp.square(ret - mean), 0.0)), n)
+    return dict(reward_mean=mean, reward_std=jnp.sqrt(var), episodes=n,
+                success_rate=_nan_div(jnp.sum(done & succ), n),
+                steps_mean=_nan_div(jnp.sum(jnp.where(done, ep_steps, 0)), n))
+
+  def evaluate(self, ts: TrainState, rng, task: int) -> dict:
+    """The periodic test: run.eval_steps env steps in run.eval_envs auto-resetting envs of task's
+    map, ε = hp['eps_eval'], the current network and task's head. Statistics over the episodes
+    that ended in that window. Floats (one seed) or numpy arrays [S]."""
+    self.task_env(task)
+    if task not in self._eval_fns:
+      fn = lambda p, m, h, r: self._eval_one(p, m, h, r, task)
+      if self.num_seeds > 1:
+        inner = jax.vmap(fn)
+        fn = lambda p, m, h, r: inner(p, m, h, jax.random.split(r, self.num_seeds))
+      self._eval_fns[task] = jax.jit(fn)
+    out = self._eval_fns[task](ts.params, ts.memory, ts.hp, _raw_key(rng))
+    out = jax.device_get(out)
+    if self.num_seeds == 1:
+      return {key: (int(v) if key == "episodes" else float(v)) for key, v in out.items()}
+    return {key: np.asarray(v) for key, v in out.items()}
+
+  def _test_one(self, params, memory, hp, task):
+    def policy(state, rng):
+      q = self.learner.q_task(params, memory, state.obs[None], task, self.k)
+      return acting.eps_greedy(rng, q, hp["eps_eval"])[0]
+
+    return rollout.evaluate(self.task_env(task), policy, jax.random.PRNGKey(self.run.test_seed),
+                            self.run.final_test_episodes)
+
+  def final_test(self, ts: TrainState, task: int):
+    """Table 1: run.final_test_episodes episodes from starts drawn with run.test_seed.
+
+    Returns ``EpisodeStats.summary()`` (one seed) or a list of them, one per seed."""
+    self.task_env(task)
+    if task not in self._test_fns:
+      fn = lambda p, m, h: self._test_one(p, m, h, task)
+      self._test_fns[task] = jax.jit(jax.vmap(fn) if self.num_seeds > 1 else fn)
+    stats = jax.device_get(self._test_fns[task](ts.params, ts.memory, ts.hp))
+    if self.num_seeds == 1:
+      return rollout.EpisodeStats(*stats).summary()
+    return [rollout.EpisodeStats(*(x[s] for x in stats)).summary() for s in range(self.num_seeds)]
+
+
+def make_stage(agent: AgentConfig, net: NetworkConfig, run: RunConfig, env, k: int,
+               old_envs: Sequence = (), *, max_traces: Optional[int] = None) -> Stage:
+  """The programs of stage ``k`` (0-based) on ``env``; ``old_envs[i]`` is task i's env (i < k).
+
+  max_traces: if set, ``run_chunk``'s function is wrapped in ``chex.assert_max_traces`` (tests).
+  """
+  return Stage(agent, net, run, env, k, old_envs, max_traces)

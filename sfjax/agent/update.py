@@ -1,0 +1,357 @@
+"""One learner update per agent kind, on ONE seed's TrainState (the trainer vmaps over seeds).
+
+Every learner exposes the same small interface, used by ``sfjax.agent.trainer``:
+
+    learner.init_params(rng, obs)          -> params (variables['params'] of its network)
+    learner.init_target(params)            -> target params (None for the supervised learner)
+    learner.init_opt(params)               -> dict of optax states
+    learner.q_act(params, memory, obs)     -> [N, A] values the behaviour policy is greedy on
+    learner.q_task(params, memory, obs, task, k) -> [N, A] for the periodic / final test of task
+    learner.update(ts, data=None)          -> (ts, losses: dict of float32 scalars)
+    learner.loss_keys                      -> the keys of ``losses``
+
+Optimiser. Adam with global-norm clipping, written as ``chain(clip_by_global_norm(grad_clip),
+scale_by_adam())`` followed by ``params += -lr * updates`` with ``lr = ts.hp['lr']``: the
+learning rate is a traced float32 leaf of the TrainState, so seeds vmapped into one program can
+use different rates. This is what ``optax.inject_hyperparams(optax.adam)`` would give, without
+burying the value inside nested ``multi_transform`` / ``chain`` states (where DQN-FixFeature's
+frozen-layer mask puts it). Defaults of ``scale_by_adam`` (b1 0.9, b2 0.999, eps 1e-8): the paper
+only names ADAM.
+
+SF-RL (Sec. III, IV). One "update" is two SGD steps on two objectives with their own Adam states,
+in this order:
+  1. Eq. 6 (stage 0, or from scratch) / Eq. 10 (transfer, over the heads ψ^i, i <= k) w.r.t. θ_ψ
+     only, on a batch of replay transitions D_T. Cumulant φ_s of the state being left
+     (``cumulant="phi_tm1"``, the literal Eq. 6): the replay pairs r_t with s_t (see replay.py).
+     φ_s and φ_s' come from the online θ_φ; only θ_ψ has a target copy (θ⁻_ψ), a* is greedy on
+     ψ(φ_s', ·; θ⁻_ψ)ᵀω (or on the online head with ``double_dqn``).
+  2. Eq. 7 / Eq. 11 w.r.t. θ_φ, θ_d, ω^k (and B^i, i < k, under sf_transfer) on a batch of reward
+     data D_R = (s_t, r_t) of the current task and, for the B^i term, one batch from each old
+     task's replay slot (D^i_R). The Eq. 6 step's new θ_ψ is used, which does not matter: Eq. 7
+     does not read θ_ψ.
+  Per-slot masks (``tasks.slot_update_mask``) multiply the updates after Adam: heads i > k (and
+  i < k with ``train_old_heads=False``) and B^k, B^{>k} never move.
+  transfer 'omega': step 1 is skipped (ψ fixed) and step 2 trains ω^k only (reward regression
+  only: the reconstruction term does not depend on ω, so the decoder is not run). 'omega_psi':
+  step 1 as Eq. 10, step 2 ω^k only.
+
+DQN (Mnih et al. 2015): Huber TD loss, full target network, the same CNN; DQN-FixFeature freezes
+params['phi']['conv_*'] with ``tasks.masked_optimizer``.
+
+Supervised: cross-entropy of softmax(logits) against A* labels, minibatches drawn uniformly with
+replacement from the fixed labelled set.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from sfjax.agent import losses as L
+from sfjax.agent import replay as replay_lib
+from sfjax.agent import tasks
+
+PyTree = Any
+f32 = jnp.float32
+
+SF_SLOT_TRANSFERS = ("sf_transfer", "omega", "omega_psi")  # stages that add a task slot
+
+
+def make_adam(grad_clip: float) -> optax.GradientTransformation:
+  """Adam's direction (no learning rate) after global-norm clipping (none if grad_clip <= 0)."""
+  parts = [optax.clip_by_global_norm(grad_clip)] if grad_clip and grad_clip > 0 else []
+  return optax.chain(*parts, optax.scale_by_adam())
+
+
+def apply_updates(params: PyTree, updates: PyTree, lr, mask: Optional[PyTree] = None) -> PyTree:
+  """params - lr * updates (* mask), leaf dtypes kept."""
+  if mask is None:
+    mask = jax.tree_util.tree_map(lambda _: jnp.ones((), f32), params)
+  return jax.tree_util.tree_map(
+      lambda p, u, m: (p - lr * u.astype(f32) * m).astype(p.dtype), params, updates, mask)
+
+
+def copy_every(updates, period: int, target: PyTree, online: PyTree) -> PyTree:
+  """target <- online when ``updates`` (the count after this update) is a multiple of period."""
+  copy = jnp.mod(updates, period) == 0
+  return jax.tree_util.tree_map(lambda t, o: jnp.where(copy, o, t), target, online)
+
+
+def _masked_mean(x, valid):
+  v = valid.astype(f32)
+  return jnp.sum(x * v) / jnp.maximum(jnp.sum(v), 1.0)
+
+
+class SFLearner:
+  """SF-RL / SF-RL-Transfer on an ``SFNetwork(num_tasks=K_max)``."""
+
+  def __init__(self, agent, model, k: int):
+    self.agent, self.model, self.k = agent, model, k
+    self.transfer = agent.transfer if k > 0 else "none"
+    self.uses_slots = self.transfer in SF_SLOT_TRANSFERS
+    self.train_psi = self.transfer != "omega"
+    self.multihead = self.transfer in ("sf_transfer", "omega_psi")
+    self.b_term = self.transfer == "sf_transfer"
+    if self.transfer in ("omega", "omega_psi"):
+      self.feat_keys = ("omega",)
+    else:
+      self.feat_keys = ("phi", "decoder", "omega") + (("B",) if self.b_term else ())
+    self.recon = "decoder" in self.feat_keys
+    self.tx = make_adam(agent.grad_clip)
+    eq = getattr(agent, "old_task_eq", 0)
+    self.eq = eq if eq in (8, 9) else (8 if agent.train_old_heads else 9)
+    self.old_head_data = getattr(agent, "old_head_data", "current")
+    keys = (["sf_td"] if self.train_psi else []) + ["reward_loss"]
+    keys += (["recon"] if self.recon else []) + (["b_reg"] if self.b_term else [])
+    self.loss_keys = tuple(keys)
+
+  # ---- construction ---------------------------------------------------------------------
+  def init_params(self, rng, obs):
+    return self.model.init(rng, obs)["params"]
+
+  def init_target(self, params):
+    return params["psi"]
+
+  def init_opt(self, params):
+    opt = {"feat": self.tx.init({key: params[key] for key in self.feat_keys})}
+    if self.train_psi:
+      opt["sf"] = self.tx.init(params["psi"])
+    return opt
+
+  # ---- values -----------------------------------------------------------------------------
+  def q_act(self, params, memory, obs):
+    """Q^k = ψ^k(φ_s)ᵀω^k of the current stage's head (memory.k)."""
+    return tasks.q_current_task(self.model, params, memory, obs)
+
+  def q_task(self, params, memory, obs, task: int, k: int):
+    """Test-time values for ``task``: Eq. 8 / 9 for an old task with a slot, else Q^k."""
+    if self.uses_slots and task < k:
+      return tasks.q_values_all_tasks(self.model, params, memory, obs, eq=self.eq)[task]
+    return self.q_act(params, memory, obs)
+
+  # ---- losses -------------------------------------------------------------------------------
+  def _phi(self, params, obs):
+    return self.model.apply({"params": params}, obs, method=self.model.phi)
+
+  def _psi(self, params, psi_params, phi, head):
+    v = {"params": {**params, "psi": psi_params}}
+    if head is None:
+      return self.model.apply(v, phi, method=self.model.psi_all)
+    return self.model.apply(v, phi, head, method=self.model.psi)
+
+  def _sf_loss(self, psi_p, params, target_psi, memory, batch, gamma):
+    agent, model = self.agent, self.model
+    td = dict(cumulant="phi_tm1")
+    if self.multihead and self.old_head_data == "own":
+      # Literal Eq. 10: head i on its own task's transitions D^i_T. batch fields [K, B, ...].
+      K, B = batch.action.shape
+      flat = lambda x: x.reshape((K * B,) + x.shape[2:])
+      phi = self._phi(params, jnp.concatenate([flat(batch.obs), flat(batch.next_obs)], 0))
+      phi = jax.lax.stop_gradient(phi).reshape(2, K, B, -1).swapaxes(1, 2)  # [2, B, K, d]
+      phi_s, phi_s2 = phi[0], phi[1]
+      psi_on = self._psi(params, psi_p, phi_s, None)  # [B, K, A, d], head i on its own input
+      psi_tg = self._psi(params, target_psi, phi_s2, None)
+      sel = (jax.lax.stop_gradient(self._psi(params, psi_p, phi_s2, None))
+             if agent.double_dqn else None)
+      omegas = tasks.all_omegas(params, memory)
+      mask = tasks.sf_head_mask(memory, only_current=not agent.train_old_heads)
+      disc = (gamma * batch.discount).T  # [B, K]
+
+      def one(p_s, a, d, p_s2, on, tg, w, s):
+        return L.sf_td_loss(p_s, a, d, p_s2, on, tg, w, s, **td)
+
+      per_head = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, 0 if sel is not None else None))
+      per = jax.vmap(per_head, in_axes=(0, 0, 0, 0, 0, 0, None, 0 if sel is not None else None))(
+          phi_s, batch.action.T, disc, phi_s2, psi_on, psi_tg, omegas, sel)  # [B, K]
+      w = mask[None, :] * batch.valid.T.astype(f32)
+      return jnp.sum(per * w) / B
+
+    phi = jax.lax.stop_gradient(self._phi(params, jnp.concatenate([batch.obs, batch.next_obs], 0)))
+    phi_s, phi_s2 = jnp.split(phi, 2)
+    disc = gamma * batch.discount
+    if self.multihead:  # Eq. 10 with every head on the current task's samples (footnote)
+      psi_on = self._psi(params, psi_p, phi_s, None)  # [B, K, A, d]
+      psi_tg = self._psi(params, target_psi, phi_s2, None)
+      sel = (jax.lax.stop_gradient(self._psi(params, psi_p, phi_s2, None))
+             if agent.double_dqn else None)
+      omegas = tasks.all_omegas(params, memory)
+      mask = tasks.sf_head_mask(memory, only_current=not agent.train_old_heads)
+
+      def one(p_s, a, d, p_s2, on, tg, s):
+        return L.sf_transfer_td_loss(p_s, a, d, p_s2, on, tg, omegas, mask, s, **td)
+    else:  # Eq. 6 on head k
+      head = memory.k
+      psi_on = self._psi(params, psi_p, phi_s, head)  # [B, A, d]
+      psi_tg = self._psi(params, target_psi, phi_s2, head)
+      sel = (jax.lax.stop_gradient(self._psi(params, psi_p, phi_s2, head))
+             if agent.double_dqn else None)
+      omega = params["omega"]["w"]
+
+      def one(p_s, a, d, p_s2, on, tg, s):
+        return L.sf_td_loss(p_s, a, d, p_s2, on, tg, omega, s, **td)
+
+    per = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0 if sel is not None else None))(
+        phi_s, batch.action, disc, phi_s2, psi_on, psi_tg, sel)
+    return _masked_mean(per, batch.valid)
+
+  def _feat_loss(self, train_p, params, memory, rb, ob, hp):
+    model = self.model
+    p = {**params, **train_p}
+    v = {"params": p}
+    phi = model.apply(v, rb.obs, method=model.phi)
+    omega = p["omega"]["w"]
+    terms = {"reward_loss": _masked_mean(
+        jax.vmap(L.reward_loss, in_axes=(0, 0, None))(rb.reward, phi, omega), rb.valid)}
+    total = terms["reward_loss"]
+    if self.recon:
+      s_hat = model.apply(v, phi, method=model.decode)
+      s = model.apply(v, rb.obs, method=model.recon_target)
+      terms["recon"] = _masked_mean(jax.vmap(L.reconstruction_loss)(s, s_hat), rb.valid)
+      total = total + hp["recon_weight"] * terms["recon"]
+    if self.b_term:
+      # Σ_{i<k} E_{D^i_R} ||φ^i_s − B^i φ^k_s||²: one batch per old slot (ob fields [K, B, ...]).
+      phi_old, phi_k = tasks.feature_regression_inputs(model, p, memory, ob.obs)  # [B, K, d]
+      old_mask = memory.mask & ob.valid[:, 0]
+      per = jax.vmap(L.feature_regression_loss, in_axes=(0, 0, None, None))(
+          phi_old, phi_k, p["B"]["w"], old_mask)
+      terms["b_reg"] = jnp.mean(per)
+      total = total + hp["b_weight"] * terms["b_reg"]
+    return total, terms
+
+  # ---- the update ---------------------------------------------------------------------------
+  def update(self, ts, data=None):
+    del data
+    agent = self.agent
+    rng, k_t, k_r, k_o = jax.random.split(ts.rng, 4)
+    params, memory, hp = ts.params, ts.memory, ts.hp
+    opt = dict(ts.opt_state)
+    slot_mask = tasks.slot_update_mask(params, memory, agent.train_old_heads)
+    losses = {}
+    if self.train_psi:
+      if self.multihead and self.old_head_data == "own":
+        batch = replay_lib.sample_all_tasks(ts.replay, k_t, agent.batch_size)
+      else:
+        batch = replay_lib.sample(ts.replay, k_t, agent.batch_size)
+      loss, g = jax.value_and_grad(self._sf_loss)(params["psi"], params, ts.target_params, memory,
+                                                  batch, hp["gamma"])
+      u, opt["sf"] = self.tx.update(g, opt["sf"], params["psi"])
+      params = {**params, "psi": apply_updates(params["psi"], u, hp["lr"], slot_mask["psi"])}
+      losses["sf_td"] = loss
+    rb = replay_lib.sample_reward_data(ts.replay, k_r, agent.batch_size)
+    ob = (replay_lib.sample_reward_data_all_tasks(ts.replay, k_o, agent.batch_size)
+          if self.b_term else None)
+    train_p = {key: params[key] for key in self.feat_keys}
+    (_, terms), g = jax.value_and_grad(self._feat_loss, has_aux=True)(train_p, params, memory, rb,
+                                                                     ob, hp)
+    u, opt["feat"] = self.tx.update(g, opt["feat"], train_p)
+    new_p = apply_updates(train_p, u, hp["lr"], {key: slot_mask[key] for key in self.feat_keys})
+    params = {**params, **new_p}
+    losses.update(terms)
+    updates = ts.updates + 1
+    target = copy_every(updates, agent.target_update_every, ts.target_params, params["psi"])
+    ts = ts.replace(params=params, target_params=target, opt_state=opt, rng=rng, updates=updates)
+    return ts, {key: losses[key].astype(f32) for key in self.loss_keys}
+
+
+class DQNLearner:
+  """DQN / DQN-Finetune / DQN-FixFeature on a ``DQNNetwork``."""
+
+  def __init__(self, agent, model, k: int, abstract_params):
+    self.agent, self.model, self.k = agent, model, k
+    self.transfer = agent.transfer if k > 0 else "none"
+    base = make_adam(agent.grad_clip)
+    self.tx = (tasks.masked_optimizer(base, abstract_params, "fix_features")
+               if self.transfer == "fix_features" else base)
+    self.loss_keys = ("dqn", "q_mean")
+
+  def init_params(self, rng, obs):
+    return self.model.init(rng, obs)["params"]
+
+  def init_target(self, params):
+    return params
+
+  def init_opt(self, params):
+    return {"q": self.tx.init(params)}
+
+  def q_act(self, params, memory, obs):
+    return self.model.apply({"params": params}, obs)
+
+  def q_task(self, params, memory, obs, task: int, k: int):
+    return self.q_act(params, memory, obs)  # DQN keeps no old-task heads
+
+  def _loss(self, params, target, batch, hp):
+    model, agent = self.model, self.agent
+    if agent.double_dqn:
+      q_both = model.apply({"params": params}, jnp.concatenate([batch.obs, batch.next_obs], 0))
+      q, q_sel = jnp.split(q_both, 2)
+      q_sel = jax.lax.stop_gradient(q_sel)
+    else:
+      q, q_sel = model.apply({"params": params}, batch.obs), None
+    q_t = model.apply({"params": target}, batch.next_obs)
+
+    def one(qq, a, r, d, qt, qs):
+      return L.dqn_loss(qq, a, r, d, qt, qs, huber_delta=hp["huber_delta"])
+
+    per = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0 if q_sel is not None else None))(
+        q, batch.action, batch.reward, hp["gamma"] * batch.discount, q_t, q_sel)
+    q_taken = jnp.take_along_axis(q, batch.action[:, None], axis=1)[:, 0]
+    return _masked_mean(per, batch.valid), _masked_mean(q_taken, batch.valid)
+
+  def update(self, ts, data=None):
+    del data
+    rng, k_b = jax.random.split(ts.rng)
+    batch = replay_lib.sample(ts.replay, k_b, self.agent.batch_size)
+    (loss, q_mean), g = jax.value_and_grad(self._loss, has_aux=True)(ts.params, ts.target_params,
+                                                                    batch, ts.hp)
+    u, opt_q = self.tx.update(g, ts.opt_state["q"], ts.params)
+    params = apply_updates(ts.params, u, ts.hp["lr"])
+    updates = ts.updates + 1
+    target = copy_every(updates, self.agent.target_update_every, ts.target_params, params)
+    ts = ts.replace(params=params, target_params=target, opt_state={"q": opt_q}, rng=rng,
+                    updates=updates)
+    return ts, {"dqn": loss.astype(f32), "q_mean": q_mean.astype(f32)}
+
+
+class SupervisedLearner:
+  """The A*-imitation baseline on a ``SupervisedNetwork``; ``data`` = (obs [M, ...], labels [M])."""
+
+  def __init__(self, agent, model, k: int):
+    self.agent, self.model, self.k = agent, model, k
+    self.transfer = agent.transfer if k > 0 else "none"
+    self.tx = make_adam(agent.grad_clip)
+    self.loss_keys = ("ce", "accuracy")
+
+  def init_params(self, rng, obs):
+    return self.model.init(rng, obs)["params"]
+
+  def init_target(self, params):
+    return None
+
+  def init_opt(self, params):
+    return {"ce": self.tx.init(params)}
+
+  def q_act(self, params, memory, obs):
+    return self.model.apply({"params": params}, obs)  # logits: greedy = the most likely action
+
+  def q_task(self, params, memory, obs, task: int, k: int):
+    return self.q_act(params, memory, obs)
+
+  def _loss(self, params, obs, labels):
+    logits = self.model.apply({"params": params}, obs)
+    ce = jnp.mean(jax.vmap(L.supervised_loss)(logits, labels))
+    acc = jnp.mean((jnp.argmax(logits, -1) == labels).astype(f32))
+    return ce, acc
+
+  def update(self, ts, data):
+    obs_all, labels_all = data
+    rng, k_b = jax.random.split(ts.rng)
+    idx = jax.random.randint(k_b, (self.agent.batch_size,), 0, labels_all.shape[0])
+    (ce, acc), g = jax.value_and_grad(self._loss, has_aux=True)(ts.params, obs_all[idx],
+                                                               labels_all[idx])
+    u, opt = self.tx.update(g, ts.opt_state["ce"], ts.params)
+    params = apply_updates(ts.params, u, ts.hp["lr"])
+    ts = ts.replace(params=params, opt_state={"ce": opt}, rng=rng, updates=ts.updates + 1)
+    return ts, {"ce": ce.astype(f32), "accuracy": acc.astype(f32)}

@@ -1,0 +1,79 @@
+"""Orbax checkpoints of a run: the TrainState plus where the training loop stood (``meta``).
+
+    ckpts = Checkpoints(run_dir / "checkpoints", keep=2)
+    ckpts.save(position, ts, meta)          # synchronous; keeps the last ``keep``
+    meta = ckpts.meta(ckpts.latest())       # read the loop position alone, cheaply
+    ts = ckpts.restore(position, template)  # template: a TrainState of the same structure
+
+``position`` numbers the loop's events (every chunk and every stage end), so it grows by one per
+save opportunity and is the same in a resumed and an uninterrupted run. ``meta`` is JSON: stage
+index, chunk, whether the stage is finished, the metrics.jsonl byte offset, the wall time, ...
+
+The restore target is built from ``template`` (a concrete TrainState from ``Stage.init``: its
+structure, dtypes and shardings); typed PRNG keys are stored as their raw key data.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+
+def _is_key(x) -> bool:
+    return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _to_raw(tree):
+    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+
+def _abstract(template):
+    def one(x):
+        if _is_key(x):
+            x = jax.random.key_data(x)
+        if isinstance(x, jax.Array):
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
+        return x
+    return jax.tree.map(one, template)
+
+
+def _from_raw(tree, template):
+    return jax.tree.map(lambda x, t: jax.random.wrap_key_data(x, impl=jax.random.key_impl(t)) if _is_key(t) else x,
+                        tree, template)
+
+
+class Checkpoints:
+    def __init__(self, directory: str | os.PathLike, keep: int = 2):
+        import orbax.checkpoint as ocp  # 2 s to import: only runs that checkpoint pay it
+
+        self._ocp = ocp
+        self.directory = os.path.abspath(directory)
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False, create=True)
+        self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
+
+    def latest(self) -> int | None:
+        return self._manager.latest_step()
+
+    def all(self) -> list[int]:
+        return list(self._manager.all_steps())
+
+    def save(self, position: int, state: Any, meta: dict) -> None:
+        ocp = self._ocp
+        self._manager.save(position, args=ocp.args.Composite(state=ocp.args.StandardSave(_to_raw(state)),
+                                                             meta=ocp.args.JsonSave(meta)), force=True)
+        self._manager.wait_until_finished()
+
+    def meta(self, position: int) -> dict:
+        ocp = self._ocp
+        return dict(self._manager.restore(position, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
+
+    def restore(self, position: int, template: Any) -> Any:
+        ocp = self._ocp
+        out = self._manager.restore(position, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(template))))
+        return _from_raw(out["state"], template)
+
+    def close(self) -> None:
+        self._manager.close()

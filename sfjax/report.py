@@ -1,0 +1,300 @@
+"""Results of runs and sweeps: Table 1 rows (``results.json``) and Fig. 4-style learning curves.
+
+Everything here is derived from a run's ``metrics.jsonl`` (see ``sfjax.runlog``), so it can be
+rebuilt at any time::
+
+    python -m sfjax.report runs/map3_to_map4/sf_rl_transfer/seed3     # results.json + curves_*.png
+    python -m sfjax.report sweeps/table1                              # every run below, plus
+                                                                      # table1.md and fig4_<task>.png
+
+``results.json`` is a list of Table 1 rows::
+
+    {"test_map": "map3", "pretrain_map": "map3", "transfer_map": "map4" | null, "method": "sf_rl_transfer",
+     "seed": 3, "successes": 50, "episodes": 50, "reward_mean": 0.44, "reward_std": 0.42,
+     "steps_mean": 13.8, "steps_std": 8.7}
+
+with ``method`` in ``METHODS`` (``astar`` rows: the A* planner with the true model, over the same
+test starts, ``rollout.evaluate(env, rollout.astar_policy(env), PRNGKey(run.test_seed))``).
+A row is written at the end of every stage k for every task i <= k the agent still holds:
+"Map1 / -" is the end of stage 0, "Map1 / Map2" a test on Map1 after the transfer to Map2.
+Agents without transfer (``agent.transfer=none``) start every stage from scratch, so their row
+for stage k is "Map_k / -" and tests only Map_k.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from collections import defaultdict
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from sfjax import runlog
+
+TABLE1_KEYS = ("test_map", "pretrain_map", "transfer_map", "method", "seed", "successes", "episodes",
+               "reward_mean", "reward_std", "steps_mean", "steps_std")
+METHODS = ("astar", "supervised", "dqn", "dqn_finetune", "dqn_fixfeature", "sf_rl", "sf_rl_transfer")
+_METHOD = {
+    ("sf_rl", "none"): "sf_rl",
+    ("sf_rl", "sf_transfer"): "sf_rl_transfer",
+    ("sf_rl", "omega"): "sf_rl_transfer_omega",  # not in the paper's Table 1: SF transfer variants
+    ("sf_rl", "omega_psi"): "sf_rl_transfer_omega_psi",
+    ("dqn", "none"): "dqn",
+    ("dqn", "finetune"): "dqn_finetune",
+    ("dqn", "fix_features"): "dqn_fixfeature",
+    ("supervised", "none"): "supervised",
+    ("supervised", "finetune"): "supervised_finetune",
+}
+RESULTS = "results.json"
+
+
+def method_name(kind: str, transfer: str) -> str:
+    """The Table 1 method of an agent (``AgentConfig.kind``, ``AgentConfig.transfer``)."""
+    return _METHOD.get((kind, transfer), f"{kind}_{transfer}")
+
+
+def table1(row: dict) -> dict:
+    """A final_test / astar metrics row reduced to exactly ``TABLE1_KEYS``."""
+    return {k: row.get(k) for k in TABLE1_KEYS}
+
+
+def results(rows: Iterable[dict]) -> list[dict]:
+    """The Table 1 rows of one run, in order: one A* row per tested map, then every final test."""
+    out, seen_astar = [], set()
+    for r in rows:
+        if r.get("event") == "astar":
+            if r["test_map"] in seen_astar:
+                continue
+            seen_astar.add(r["test_map"])
+            out.append(table1(r))
+        elif r.get("event") == "final_test":
+            out.append(table1(r))
+    return out
+
+
+def write_results(run_dir: str | os.PathLike, rows: Sequence[dict]) -> str:
+    path = os.path.join(run_dir, RESULTS)
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(results(rows), f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+    return path
+
+
+# ---- learning curves ------------------------------------------------------------------------
+
+def pooled(means, stds) -> tuple[float, float]:
+    """Mean and std over all episodes of several equal-size groups (vmapped seeds, runs)."""
+    m = np.atleast_1d(np.asarray(means, float))
+    s = np.atleast_1d(np.asarray(stds if stds is not None else np.zeros_like(m), float))
+    mu = float(m.mean())
+    return mu, float(math.sqrt(max(0.0, float(np.mean(s ** 2 + (m - mu) ** 2)))))
+
+
+def _num(v):
+    return v if v is not None else float("nan")
+
+
+def _curves(rows: Sequence[dict], stage: int) -> dict:
+    """{task_map: (steps, mean, std)} of the eval rows of one stage, in step order."""
+    by = defaultdict(list)
+    for r in rows:
+        if r.get("event") == "eval" and r.get("stage") == stage:
+            rm, rs = r.get("reward_mean"), r.get("reward_std")
+            if isinstance(rm, list):
+                mu, sd = pooled([_num(x) for x in rm], None if rs is None else [_num(x) for x in rs])
+            else:
+                mu, sd = _num(rm), _num(rs) if rs is not None else 0.0
+            by[r["task_map"]].append((r["env_steps"], mu, sd))
+    return {k: tuple(np.asarray(c) for c in zip(*sorted(v))) for k, v in by.items()}
+
+
+def astar_rewards(rows: Iterable[dict]) -> dict:
+    return {r["test_map"]: r["reward_mean"] for r in rows if r.get("event") == "astar"}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_run(run_dir: str | os.PathLike, rows: Sequence[dict], title: str = "") -> list[str]:
+    """``curves_stage<k>_<map>.png`` per stage: test reward ± std vs the stage's env steps, one
+    line per task tested, the A* reward of each map dashed (the paper's Fig. 4)."""
+    stages = sorted({r["stage"] for r in rows if r.get("event") == "eval"})
+    if not stages:
+        return []
+    plt = _pyplot()
+    astar = astar_rewards(rows)
+    maps = {r["stage"]: r["map"] for r in rows if "stage" in r and "map" in r}
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    order = []
+    paths = []
+    for k in stages:
+        curves = _curves(rows, k)
+        fig, ax = plt.subplots(figsize=(5.5, 3.6))
+        for m in curves:
+            if m not in order:
+                order.append(m)
+        for m, (x, y, s) in curves.items():
+            c = colors[order.index(m) % len(colors)]
+            ax.plot(x, y, color=c, label=f"test on {m}")
+            ax.fill_between(x, y - s, y + s, color=c, alpha=0.2, linewidth=0)
+            if m in astar:
+                ax.axhline(astar[m], color=c, linestyle="--", linewidth=1, label=f"A* on {m}")
+        ax.set_xlabel(f"env steps (stage {k}: {maps.get(k, '?')})")
+        ax.set_ylabel("average test reward")
+        ax.set_title(title or f"stage {k}", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = os.path.join(run_dir, f"curves_stage{k}_{maps.get(k, k)}.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+# ---- runs and sweeps ------------------------------------------------------------------------
+
+def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
+    """(the run's resolved config.yaml as a dict, its metrics rows)."""
+    import yaml
+
+    cfg = {}
+    p = os.path.join(run_dir, "config.yaml")
+    if os.path.exists(p):
+        with open(p, encoding="utf-8") as f:
+            cfg = yaml.safe_load(f) or {}
+    return cfg, runlog.read_rows(os.path.join(run_dir, runlog.METRICS))
+
+
+def find_runs(root: str | os.PathLike) -> list[str]:
+    """Run directories (those holding a metrics.jsonl) under ``root``, sorted."""
+    out = []
+    for d, dirs, files in os.walk(root):
+        dirs[:] = sorted(x for x in dirs if not x.startswith(".") and x not in ("checkpoints", "tb"))
+        if runlog.METRICS in files:
+            out.append(d)
+    return sorted(out)
+
+
+def table1_markdown(rows: Sequence[dict]) -> str:
+    """Table 1 from the rows of many runs: per test map, A* then each method and pretrain / transfer
+    pair; seeds pooled (success = total successes / total episodes)."""
+    groups = defaultdict(list)
+    for r in rows:
+        key = (r["test_map"], r["method"], r["pretrain_map"], r["transfer_map"])
+        if r["method"] == "astar" and groups[key]:
+            continue  # the same starts in every run: one A* row per map
+        groups[key].append(r)
+    rank = {m: i for i, m in enumerate(METHODS)}
+    keys = sorted(groups, key=lambda k: (k[0], rank.get(k[1], len(rank)), k[1], str(k[2]), str(k[3])))
+    lines = ["| test on | method | pre-train on / transfer to | success | reward | steps | runs |",
+             "|---|---|---|---|---|---|---|"]
+    for key in keys:
+        g = groups[key]
+        test_map, method, pre, tr = key
+        rm, rs = pooled([x["reward_mean"] for x in g], [x["reward_std"] for x in g])
+        sm, ss = pooled([x["steps_mean"] for x in g], [x["steps_std"] for x in g])
+        succ = f"{sum(x['successes'] for x in g)}/{sum(x['episodes'] for x in g)}"
+        where = "" if method == "astar" else f"{pre} / {tr or '-'}"
+        lines.append(f"| {test_map} | {method} | {where} | {succ} | {rm:.3f} ± {rs:.3f} | {sm:.2f} ± {ss:.2f} | {len(g)} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]]]) -> list[str]:
+    """``fig4_<task>.png`` per task: one panel per stage, the test reward on that stage's map of
+    every method (mean ± pooled std over the runs' seeds), A* dashed -- the paper's Fig. 4."""
+    by_task = defaultdict(list)
+    for cfg, rows in runs:
+        task = (cfg.get("task") or {}).get("name")
+        if task:
+            by_task[task].append((cfg, rows))
+    if not by_task:
+        return []
+    plt = _pyplot()
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    rank = {m: i for i, m in enumerate(METHODS)}
+    paths = []
+    for task, group in sorted(by_task.items()):
+        stages = list((group[0][0].get("task") or {}).get("stages") or [])
+        n = max(1, len(stages))
+        fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.6), squeeze=False)
+        astar = {}
+        for ax_i, ax in enumerate(axes[0]):
+            per_method = defaultdict(lambda: defaultdict(list))  # method -> step -> [(mean, std)]
+            map_k = None
+            for cfg, rows in group:
+                astar.update(astar_rewards(rows))
+                method = cfg.get("method") or "?"
+                for r in rows:
+                    if r.get("event") == "eval" and r.get("stage") == ax_i and r.get("task") == ax_i:
+                        map_k = r["task_map"]
+                        rm, rs = r.get("reward_mean"), r.get("reward_std")
+                        rm = rm if isinstance(rm, list) else [rm]
+                        rs = rs if isinstance(rs, list) else [rs if rs is not None else 0.0]
+                        per_method[method][r["env_steps"]].extend(zip(map(_num, rm), map(_num, rs)))
+            for method in sorted(per_method, key=lambda m: (rank.get(m, 99), m)):
+                pts = sorted(per_method[method].items())
+                x = np.array([p for p, _ in pts])
+                ms = [pooled([a for a, _ in v], [b for _, b in v]) for _, v in pts]
+                y, s = np.array([a for a, _ in ms]), np.array([b for _, b in ms])
+                c = colors[rank.get(method, len(rank)) % len(colors)]
+                ax.plot(x, y, color=c, label=method)
+                ax.fill_between(x, y - s, y + s, color=c, alpha=0.15, linewidth=0)
+            if map_k in astar:
+                ax.axhline(astar[map_k], color="k", linestyle="--", linewidth=1, label="A*")
+            ax.set_title(f"{task}: stage {ax_i} ({stages[ax_i] if ax_i < len(stages) else '?'})", fontsize=9)
+            ax.set_xlabel("env steps")
+            ax.set_ylabel("average test reward")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = os.path.join(out_dir, f"fig4_{task}.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return 0 if argv else 2
+    for root in argv:
+        runs = find_runs(root)
+        if not runs:
+            print(f"sfjax.report: error: no run (a directory with {runlog.METRICS}) under {root}", file=sys.stderr)
+            return 2
+        loaded, all_rows = [], []
+        for d in runs:
+            cfg, rows = load_run(d)
+            write_results(d, rows)
+            plot_run(d, rows, title=f"{(cfg.get('task') or {}).get('name', '')} {cfg.get('method', '')} "
+                                    f"seed {cfg.get('seed', '')}")
+            loaded.append((cfg, rows))
+            all_rows += results(rows)
+            print(f"{d}: {len(results(rows))} result rows")
+        if len(runs) > 1 or os.path.abspath(runs[0]) != os.path.abspath(root):
+            with open(os.path.join(root, "table1.md"), "w", encoding="utf-8") as f:
+                f.write(table1_markdown(all_rows))
+            with open(os.path.join(root, RESULTS), "w", encoding="utf-8") as f:
+                json.dump(all_rows, f, indent=1)
+            for p in plot_sweep(root, loaded):
+                print(p)
+            print(os.path.join(root, "table1.md"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
