@@ -47,12 +47,11 @@ def record(name, value, unit, n, maze, command, **extra):
 
 def bench_env(args, command):
     import sfjax
-    from sfjax.mazes import wrappers
 
     out = []
     n, maze = args.n, args.maze
-    env_f = sfjax.make_env(maze, renderer="fused")
-    env_r = sfjax.make_env(maze, renderer="mjx_ray")
+    env_f = sfjax.make_env(maze, renderer="fused", **args.env)
+    env_r = sfjax.make_env(maze, renderer="mjx_ray", **args.env)
     rng = jax.random.PRNGKey(0)
     poses = jax.vmap(env_f.sample_pose)(jax.random.split(rng, n))
     data = jax.vmap(env_f._place)(poses)
@@ -61,6 +60,16 @@ def bench_env(args, command):
     def render_fn(env):
         return jax.jit(jax.vmap(env._render))
 
+    want = lambda name: args.only is None or args.only in name
+    if want("env.render"):
+        out += _bench_render(args, command, env_f, env_r, data, render_fn)
+    if want("env.step"):
+        out += _bench_step(args, command, env_f, rng, data)
+    return out
+
+
+def _bench_render(args, command, env_f, env_r, data, render_fn):
+    out, n, maze = [], args.n, args.maze
     t_fused = timeit(render_fn(env_f), data, reps=args.reps)
     out.append(record("env.render.fused", n / t_fused, "frames/s", n, maze, command,
                       image=env_f.config.image_size, boxes=int(env_f.scene.box_lo.shape[0])))
@@ -70,7 +79,13 @@ def bench_env(args, command):
                       image=env_r.config.image_size))
     ratio = (n / t_fused) / (n_ref / t_ref)
     out.append(record("env.render.fused_over_mjx_ray", ratio, "x", n, maze, command))
+    return out
 
+
+def _bench_step(args, command, env_f, rng, data):
+    from sfjax.mazes import wrappers
+
+    out, n, maze = [], args.n, args.maze
     # The full env step: physics substeps + render + reward + frame stack + auto-reset.
     venv = wrappers.batched(env_f)
     states = jax.jit(venv.reset)(jax.random.split(rng, n))
@@ -111,6 +126,15 @@ def bench_train(args, command):
     return train_bench.run(args, command, record, timeit)
 
 
+def _literal(v: str):
+    for cast in (int, float):
+        try:
+            return cast(v)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(v.lower(), v)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m sfjax.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -122,11 +146,17 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--seeds", type=int, default=8, help="train: vmapped seeds K")
     p.add_argument("--out", default=None, help="merge the records into this JSON file")
+    p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="make_env overrides")
+    p.add_argument("--only", default=None, help="env: run only benchmarks whose name contains this")
     args = p.parse_args(argv)
+    args.env = {k: _literal(v) for k, v in (kv.split("=", 1) for kv in args.env)}
     if args.n is None:
         args.n = 4096 if jax.default_backend() == "gpu" else 64
     command = "python -m sfjax.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     recs = bench_env(args, command) if args.what == "env" else bench_train(args, command)
+    for _, r in recs:
+        if args.env:
+            r["env_overrides"] = args.env
     print(f"{'benchmark':34s} {'value':>14s}  unit          n  device")
     for name, r in recs:
         print(f"{name:34s} {r['value']:14,.1f}  {r['unit']:11s} {r['n']:5d}  {r['device']}")

@@ -48,6 +48,8 @@ class EnvConfig:
     collision_reward: float = -0.96
     start_noise_xy: float = 0.05  # m, start pose jitter around a cell centre
     start_noise_yaw: float = 0.05  # rad
+    solver_iterations: int = 4
+    solver_ls_iterations: int = 8
     world: world_lib.WorldConfig = world_lib.WorldConfig()
     robot: robot_lib.RobotConfig = robot_lib.RobotConfig()
     kinect: noise_lib.KinectConfig = noise_lib.KinectConfig()
@@ -121,8 +123,8 @@ class MazeEnv:
         self.layout, self.config = lay, cfg
         self.mjcf = world_lib.build_mjcf(lay, cfg.world)
         mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
-        mj_model.opt.iterations = 4  # 3 DoF and a handful of contacts: a few Newton steps do
-        mj_model.opt.ls_iterations = 8
+        mj_model.opt.iterations = cfg.solver_iterations  # 3 DoF, a few contacts: few Newton steps do
+        mj_model.opt.ls_iterations = cfg.solver_ls_iterations
         self.set_model(mj_model)
         starts = np.argwhere(lay.starts)
         self._start_xy = np.stack(lay.cell_center(starts[:, 0], starts[:, 1]), -1).astype(np.float32)

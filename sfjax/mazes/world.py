@@ -40,6 +40,7 @@ class WorldConfig:
     camera_forward: float = 0.10  # lens ahead of the base centre (stays outside walls after a bump)
     camera_fovy: float = 60.0  # degrees, vertical
     timestep: float = 0.1  # physics step (s); substeps per action come from robot config
+    contact_condim: int = 3  # 3: frictional contacts; 1: frictionless (cheaper solve)
     contact_margin: float = 0.2  # m: contacts are listed this early (no force before touching)
     actuator_kv: float = 400.0  # velocity servo gain; stable with implicitfast at this timestep
     wall_rgba: tuple = (0.62, 0.62, 0.66, 1.0)
@@ -160,7 +161,7 @@ def build_mjcf(layout: Layout, cfg: WorldConfig = WorldConfig()) -> str:
     <material name="default" rgba="1 1 1 1"/>
   </asset>
   <default>
-    <geom contype="1" conaffinity="1" friction="0.6 0.005 0.0001" solref="0.02 1"/>
+    <geom contype="1" conaffinity="1" condim="{cfg.contact_condim}" friction="0.6 0.005 0.0001" solref="0.02 1"/>
   </default>
   <worldbody>
     <light directional="true" pos="0 0 10" dir="0.3 0.5 -1"/>
