@@ -66,6 +66,15 @@ def make_adam(grad_clip: float) -> optax.GradientTransformation:
   return optax.chain(*parts, optax.scale_by_adam())
 
 
+def init_key(rng) -> jax.Array:
+  """A typed 'rbg' key for parameter init, drawn from a raw threefry key.
+
+  XLA:CPU compiles the many threefry calls of a Flax ``init`` slowly (18 s vs 4 s with 'rbg' for
+  the test-sized SF network on the 2-core CPU); the init is still a pure function of ``rng``.
+  """
+  return jax.random.wrap_key_data(jax.random.bits(rng, (4,), jnp.uint32), impl="rbg")
+
+
 def apply_updates(params: PyTree, updates: PyTree, lr, mask: Optional[PyTree] = None) -> PyTree:
   """params - lr * updates (* mask), leaf dtypes kept."""
   if mask is None:
@@ -110,7 +119,7 @@ class SFLearner:
 
   # ---- construction ---------------------------------------------------------------------
   def init_params(self, rng, obs):
-    return self.model.init(rng, obs)["params"]
+    return self.model.init(init_key(rng), obs)["params"]
 
   def init_target(self, params):
     return params["psi"]
@@ -268,7 +277,7 @@ class DQNLearner:
     self.loss_keys = ("dqn", "q_mean")
 
   def init_params(self, rng, obs):
-    return self.model.init(rng, obs)["params"]
+    return self.model.init(init_key(rng), obs)["params"]
 
   def init_target(self, params):
     return params
@@ -325,7 +334,7 @@ class SupervisedLearner:
     self.loss_keys = ("ce", "accuracy")
 
   def init_params(self, rng, obs):
-    return self.model.init(rng, obs)["params"]
+    return self.model.init(init_key(rng), obs)["params"]
 
   def init_target(self, params):
     return None
