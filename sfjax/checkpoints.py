@@ -9,8 +9,9 @@
 save opportunity and is the same in a resumed and an uninterrupted run. ``meta`` is JSON: stage
 index, chunk, whether the stage is finished, the metrics.jsonl byte offset, the wall time, ...
 
-The restore target is built from ``template`` (a concrete TrainState from ``Stage.init``: its
-structure, dtypes and shardings); typed PRNG keys are stored as their raw key data.
+The restore target is built from ``template``: ``Stage.abstract_state()`` (ShapeDtypeStructs) or a
+concrete TrainState from ``Stage.init`` (structure, dtypes, shardings). Typed PRNG keys are
+stored as their raw key data.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import jax.numpy as jnp
 
 
 def _is_key(x) -> bool:
-    return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+    return isinstance(x, (jax.Array, jax.ShapeDtypeStruct)) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
 def _to_raw(tree):
@@ -31,11 +32,15 @@ def _to_raw(tree):
 
 
 def _abstract(template):
+    """The restore target: ShapeDtypeStructs with shardings (a concrete or an abstract template)."""
+    default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+
     def one(x):
         if _is_key(x):
-            x = jax.random.key_data(x)
-        if isinstance(x, jax.Array):
-            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
+            x = jax.eval_shape(jax.random.key_data, x)
+        if isinstance(x, (jax.Array, jax.ShapeDtypeStruct)):
+            sharding = getattr(x, "sharding", None) or default
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
         return x
     return jax.tree.map(one, template)
 

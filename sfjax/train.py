@@ -565,9 +565,7 @@ class _Loop:
     # -- pieces
     def env(self, k: int):
         if k not in self._envs:
-            from sfjax.mazes import make_env
-
-            self._envs[k] = make_env(self.s.sources[k], **self.s.env_overrides[k])
+            self._envs[k] = make_env(self.s.sources[k], self.s.env_overrides[k])
         return self._envs[k]
 
     def stage(self, k: int):
@@ -606,10 +604,13 @@ class _Loop:
             return [{k: (v[0] if isinstance(v, list) and len(v) == 1 else v) for k, v in row.items()}]
         return [{k: (v[i] if isinstance(v, list) else v) for k, v in row.items()} for i in range(n)]
 
-    def template(self, stage, k: int, chain: bool):
-        """A TrainState of stage k's structure to restore into: ``init(key, None)``, or when that
-        is not the structure of a transfer stage, the states of stages 0..k built in turn."""
-        if not chain:
+    def template(self, stage, k: int, how: str):
+        """A TrainState of stage k's structure to restore into: the Stage's ``abstract_state()``
+        if it has one, else ``init(key, None)``, else (a transfer stage that needs ``prev``) the
+        states of stages 0..k built in turn."""
+        if how == "abstract":
+            return stage.abstract_state()
+        if how == "init":
             return stage.init(self.key(0, k), None)
         prev = None
         for j in range(k + 1):
@@ -713,9 +714,10 @@ class _Loop:
 
     def _restore(self, ckpts, pos, stage, k):
         errors = []
-        for chain in ((False, True) if k > 0 else (False,)):
+        ways = (["abstract"] if callable(getattr(stage, "abstract_state", None)) else []) + ["init"]
+        for how in ways + (["chain"] if k > 0 else []):
             try:
-                template = self.template(stage, k, chain)
+                template = self.template(stage, k, how)
                 return ckpts.restore(pos, template)
             except Exception as e:  # a template of another structure: try the next
                 errors.append(f"{type(e).__name__}: {e}")
@@ -763,23 +765,47 @@ class _Loop:
                              seed=seed), r)
 
     def _astar(self, k, meta):
-        import jax
-
-        from sfjax.mazes import rollout
-
-        env, run = self.env(k), self.s.run
-        policy = rollout.astar_policy(env)
-        fn = jax.jit(lambda key: rollout.evaluate(env, policy, key, run.final_test_episodes))
-        stats = fn(jax.random.PRNGKey(run.test_seed)).summary()
+        run = self.s.run
+        stats = astar_test(self.env(k), run.test_seed, run.final_test_episodes)
         self._write(dict(event="astar", stage=k, map=self.s.maps[k], **self._at(meta), test_map=self.s.maps[k],
                          pretrain_map=None, transfer_map=None, method="astar", seed=run.seed), stats)
 
 
+_ENVS: dict = {}
+_ASTAR: dict = {}
+
+
+def make_env(source: str, overrides: dict):
+    """``sfjax.make_env(source, **overrides)``, one per process for the same arguments (a sweep's
+    jobs in one process share envs and their compiled programs)."""
+    key = (source, tuple(sorted((k, repr(v)) for k, v in overrides.items())))
+    if key not in _ENVS:
+        from sfjax.mazes import make_env as make
+
+        _ENVS[key] = make(source, **overrides)
+    return _ENVS[key]
+
+
+def astar_test(env, test_seed: int, episodes: int) -> dict:
+    """The A* row: ``rollout.evaluate(env, astar_policy(env), PRNGKey(test_seed), episodes)``,
+    the same starts as ``Stage.final_test``."""
+    key = (id(env), test_seed, episodes)
+    if key not in _ASTAR:
+        import jax
+
+        from sfjax.mazes import rollout
+
+        policy = rollout.astar_policy(env)
+        fn = jax.jit(lambda r: rollout.evaluate(env, policy, r, episodes))
+        _ASTAR[key] = (env, fn(jax.random.PRNGKey(test_seed)).summary())
+    return dict(_ASTAR[key][1])
+
+
 def _postfix(m: dict, last_eval) -> dict:
     out = {}
-    for k in ("loss", "loss_total", "total_loss"):
+    for k in ("sf_td", "reward_loss", "dqn", "ce", "loss"):  # SF-RL Eq. 6 (Eq. 7 in omega stages), DQN, supervised
         if isinstance(m.get(k), (int, float)):
-            out["loss"] = m[k]
+            out[k] = m[k]
             break
     if isinstance(last_eval, list):
         last_eval = sum(x for x in last_eval if x is not None) / max(1, len(last_eval))

@@ -8,8 +8,9 @@
 * ``Scene.from_model`` refusing what the fused caster cannot draw.
 * RGB semantics (walls, floor, objects, goal, sky), gray = luma, and the camera's fovy.
 
-Costs: one ``make_env`` per map (~10 s on CPU: ``mjx.forward`` compiles per model) and one jitted
-batch per map; everything is cached at module level.
+Costs: one ``make_env`` per model (~10 s on CPU: ``set_model`` compiles ``mjx.forward`` per model;
+envs differing only in image size, renderer or fovy reuse it) and one jitted batch per map;
+everything is cached at module level.
 """
 
 import copy
@@ -92,8 +93,7 @@ def mj_reference(env, pose):
     mat = d.cam_xmat[cid].reshape(3, 3).copy()
     n = env.config.image_size
     vecs = pixel_dirs_cam(n, n, float(m.cam_fovy[cid])) @ mat.T
-    n = len(vecs)
-    x, r, gid, normal = np.zeros(n), np.zeros(n), np.zeros(n, np.int32), np.zeros((n, 3))
+    x, r, gid, normal = np.zeros(n * n), np.zeros(n * n), np.zeros(n * n, np.int32), np.zeros((n * n, 3))
     g1, nrm = np.zeros(1, np.int32), np.zeros(3)
     for k, vec in enumerate(vecs):
         x[k] = mujoco.mj_ray(m, d, pos, vec, None, 1, robot, g1)  # vec as the env builds it
@@ -143,8 +143,8 @@ def test_egocentric_camera_exists_with_configured_fovy():
     cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "egocentric")
     assert cid >= 0 and cid == env.camera_id
     assert m.cam_bodyid[cid] == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot")
-    assert m.cam_fovy[cid] == pytest.approx(env.config.world.camera_fovy) == pytest.approx(60.0)
-    np.testing.assert_allclose(env.rays, camera.pixel_rays(N, N, 60.0))
+    assert m.cam_fovy[cid] == pytest.approx(env.config.world.camera_fovy) == pytest.approx(world.WorldConfig.camera_fovy)
+    np.testing.assert_allclose(env.rays, camera.pixel_rays(N, N, world.WorldConfig.camera_fovy))
 
 
 @pytest.mark.parametrize("name", MAPS)
@@ -267,7 +267,7 @@ def test_fused_matches_cast_mjx_at_64():
 # ---- models the fused caster cannot draw ----------------------------------------------------
 
 def _model(body):
-    return mujoco.MjModel.from_xml_string(f"""<mujoco><worldbody>
+    return mujoco.MjModel.from_xml_string(f"""<mujoco><compiler angle="radian"/><worldbody>
       <geom name="floor" type="plane" size="5 5 0.1"/>
       <geom name="ok_box" type="box" pos="2 0 0.5" size="0.5 0.5 0.5"/>
       <geom name="ball" type="sphere" pos="0 2 0.3" size="0.3"/>
@@ -300,15 +300,48 @@ def test_scene_accepts_supported_models_and_skips_excluded_and_invisible():
     np.testing.assert_allclose(s.box_hi, [[2.5, 0.5, 1.0]])
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason="BUG: MazeEnv.set_model builds the fused Scene (and raises) even with "
-                   "renderer='mjx_ray', the renderer its own error message recommends")
+def test_scene_lenient_for_mjx_ray_keeps_unsupported_geoms_for_shading_only():
+    m = _model('<geom name="can" type="cylinder" pos="0 -2 0.5" size="0.3 0.5"/>'
+               '<geom name="tilted" type="box" pos="0 -3 0.5" size="0.5 0.2 0.5" euler="0 0 0.3"/>')
+    s = camera.Scene.from_model(m, exclude_body=-1, strict=False)
+    assert list(s.box_id) == [1] and list(s.sphere_id) == [2] and list(s.plane_id) == [0]
+    tilted = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "tilted")
+    c, sn = np.cos(0.3), np.sin(0.3)
+    np.testing.assert_allclose(s.geom_mat[tilted], [[c, -sn, 0], [sn, c, 0], [0, 0, 1]], atol=1e-6)
+
+
 def test_mjx_ray_renderer_takes_a_model_the_fused_caster_refuses():
-    env = get_env("map1", image_size=32, renderer="mjx_ray")
-    xml = env.mjcf.replace('name="wall_0" type="box"', 'name="wall_0" type="box" euler="0 0 0.3"')
-    assert xml != env.mjcf
-    with pytest.raises(ValueError, match="renderer='mjx_ray'"):
-        copy.copy(get_env("map1", image_size=32)).set_model(mujoco.MjModel.from_xml_string(xml))
-    copy.copy(env).set_model(mujoco.MjModel.from_xml_string(xml))  # a copy: the cached env stays intact
+    """A wall turned by 0.3 rad: the fused env refuses it; the mjx_ray env draws it as MuJoCo does,
+    and shades it (and computes the Kinect incidence angle) with the turned face's normal."""
+    fused = get_env("map1", image_size=32)
+    xml = fused.mjcf.replace('name="wall_0" type="box"', 'name="wall_0" type="box" euler="0 0 0.3"')
+    assert xml != fused.mjcf
+    with pytest.raises(ValueError, match="rotated.*renderer='mjx_ray'"):
+        copy.copy(fused).set_model(mujoco.MjModel.from_xml_string(xml))  # copies: cached envs stay intact
+    env = copy.copy(get_env("map1", image_size=32, renderer="mjx_ray"))
+    env.set_model(mujoco.MjModel.from_xml_string(xml))
+    wall0 = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "wall_0")
+    assert wall0 not in env.scene.box_id
+    poses = np.array([[4.5, 5.5, PI / 2], [6.5, 5.6, 1.9]], np.float32)  # looking north at wall_0 (y ~ 7)
+
+    def one(p):
+        data = env._place(p)
+        depth, gid = env.cast(data)
+        pos, mat = env.camera_pose(data)
+        return depth, gid, camera.incidence_cosine(env.scene, pos, mat, env.rays, depth, gid)
+
+    depth, gid, cos = map(np.asarray, jax.jit(jax.vmap(one))(jnp.asarray(poses)))
+    for k, pose in enumerate(poses):
+        ref = mj_reference(env, pose.astype(np.float64))
+        hit = ref["gid"] >= 0
+        np.testing.assert_array_equal(gid[k] >= 0, hit)
+        assert (np.abs(depth[k] - ref["depth"])[hit] <= 1e-3).mean() >= 0.995
+        assert (gid[k] == ref["gid"]).mean() >= 0.995
+        on = ref["gid"] == wall0
+        assert on.sum() > 50
+        unit = ref["vecs"] / np.linalg.norm(ref["vecs"], axis=1, keepdims=True)
+        want = np.abs(np.sum(ref["normal"] * unit, 1))
+        assert (np.abs(cos[k] - want)[on] < 1e-3).mean() >= 0.99
 
 
 # ---- colours --------------------------------------------------------------------------------
@@ -395,7 +428,7 @@ def test_every_surface_shows_its_own_colour_up_to_shading(name):
         assert (nearest == own[lit]).mean() >= 0.99, f"{labels[k]}: {(nearest == own[lit]).mean():.4f}"
         seen |= {kinds[i] for i in own}
     letters = {ch for _, _, ch in env.layout.objects}
-    assert {"wall", "floor", "goal", "obj_a"} <= seen
+    assert {"wall", "floor", "goal"} <= seen
     assert len(seen & {"obj_" + ch for ch in letters}) >= 2
 
 
@@ -422,7 +455,7 @@ def test_floor_shows_a_1m_checker(name):
     parity_all, ratio_all = [], []
     for k in range(len(labels)):
         mask = out["gid"][k] == floor
-        dirs = camera.pixel_rays(N, N, 60.0) @ out["mat"][k].T
+        dirs = camera.pixel_rays(N, N, env.config.world.camera_fovy) @ out["mat"][k].T
         q = out["pos"][k] + out["depth"][k][:, None] * dirs
         q, col = q[mask], _defog(out["rgb"][k].reshape(-1, 3)[mask], out["depth"][k][mask])
         np.testing.assert_allclose(q[:, 2], 0.0, atol=1e-5)
@@ -457,7 +490,8 @@ def test_camera_fovy_changes_the_image():
     m = env90.mj_model
     assert m.cam_fovy[env90.camera_id] == pytest.approx(90.0)
     np.testing.assert_allclose(env90.rays, camera.pixel_rays(N, N, 90.0))
-    env60, labels, poses, out60, _ = case("map1")
+    env0, labels, poses, out60, _ = case("map1")
+    fovy0 = env0.config.world.camera_fovy
     k = labels.index("goal")
     out90 = render_batch(env90, poses[k:k + 1])
     ref90 = mj_reference(env90, poses[k].astype(np.float64))
@@ -465,7 +499,7 @@ def test_camera_fovy_changes_the_image():
     np.testing.assert_array_equal(out90["gid"][0] >= 0, hit)
     assert (np.abs(out90["depth"][0] - ref90["depth"])[hit] <= 1e-3).mean() >= 0.995
     assert (out90["rgb"][0] != out60["rgb"][k]).any(-1).mean() > 0.5
-    # a wider view shows the goal smaller: pixel area scales as 1 / tan^2(fovy / 2)
+    # a wider view shows the goal smaller: pixel area scales as tan^2(fovy0 / 2) / tan^2(fovy / 2)
     goal = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, world.GOAL_GEOM)
     ratio = (out90["gid"][0] == goal).sum() / (out60["gid"][k] == goal).sum()
-    assert ratio == pytest.approx(np.tan(np.radians(30)) ** 2, rel=0.2)
+    assert ratio == pytest.approx(np.tan(np.radians(fovy0 / 2)) ** 2 / np.tan(np.radians(45)) ** 2, rel=0.2)

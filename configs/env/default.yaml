@@ -1,8 +1,9 @@
 # @package env
-# make_env overrides for every stage (sfjax.mazes.env.config_keys(); flat names). null = not
-# overridden: the map's layout header, then the EnvConfig default, applies. These win over the
-# task's env_overrides / stage_env_overrides. Defaults shown in comments.
-# -- EnvConfig
+# make_env overrides for every stage: the keys of sfjax.mazes.env.config_keys() (flat names).
+# null = not overridden (the map's layout header, then the EnvConfig default, applies). These win
+# over the task's env_overrides / stage_env_overrides. The defaults are in the comments.
+# tests/test_cli.py checks that this file lists exactly config_keys().
+# -- env.EnvConfig
 image_size: null            # 64
 obs: null                   # gray
 frame_stack: null           # 4
@@ -15,7 +16,9 @@ goal_reward: null           # 1.0
 collision_reward: null      # -0.96
 start_noise_xy: null        # 0.05
 start_noise_yaw: null       # 0.05
-# -- WorldConfig
+solver_iterations: null     # 4
+solver_ls_iterations: null  # 8
+# -- world.WorldConfig
 wall_height: null           # 1.5
 object_size: null           # 0.8
 object_height: null         # 0.8
@@ -26,12 +29,13 @@ camera_height: null         # 0.3
 camera_forward: null        # 0.1
 camera_fovy: null           # 60.0
 timestep: null              # 0.1
+contact_condim: null        # 3
 contact_margin: null        # 0.2
 actuator_kv: null           # 400.0
 wall_rgba: null             # (0.62, 0.62, 0.66, 1.0)
 floor_rgba: null            # (0.82, 0.78, 0.7, 1.0)
 goal_rgba: null             # (0.1, 0.85, 0.2, 1.0)
-# -- RobotConfig
+# -- robot.RobotConfig
 substeps: null              # 10
 v_max: null                 # 1.2
 w_max: null                 # 5.2
@@ -39,7 +43,7 @@ target_noise_xy: null       # 0.05
 target_noise_yaw: null      # 0.05
 cmd_noise_v: null           # 0.02
 cmd_noise_w: null           # 0.02
-# -- KinectConfig
+# -- depth_noise.KinectConfig
 min_range: null             # 0.5
 max_range: null             # 4.5
 sigma_a: null               # 0.0012

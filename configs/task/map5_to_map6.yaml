@@ -6,5 +6,5 @@ task:
   env_overrides: {obs: depth}
   stage_env_overrides: [null, {depth_noise: kinect}]
 agent:
-  lr: 5.0e-5
+  lr: ${sfjax_depth_lr:${agent.kind}}   # 5e-5 for the RL agents on depth (paper); supervised keeps 2.5e-4
   learning_starts: 10000

@@ -37,8 +37,9 @@ class WorldConfig:
     robot_radius: float = 0.24  # Pioneer 3-DX: 0.455 m x 0.381 m base
     robot_mass: float = 9.0  # Pioneer 3-DX: 9 kg
     camera_height: float = 0.30  # lens height above the floor
-    camera_forward: float = 0.10  # lens ahead of the base centre (stays outside walls after a bump)
-    camera_fovy: float = 60.0  # degrees, vertical
+    camera_forward: float = 0.0  # lens above the base centre: the view from a cell centre shows
+    # the floor and the neighbouring cells even when the robot faces a wall 0.5 m away
+    camera_fovy: float = 75.0  # degrees, vertical (square images: also horizontal)
     timestep: float = 0.1  # physics step (s); substeps per action come from robot config
     contact_condim: int = 3  # 3: frictional contacts; 1: frictionless (cheaper solve)
     contact_margin: float = 0.2  # m: contacts are listed this early (no force before touching)
