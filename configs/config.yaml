@@ -84,6 +84,12 @@ hydra:
     dir: sweeps/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${sfjax_job_subdir:${shard},${hydra:job.num},${task.name}/${hydra:runtime.choices.agent}/seed${seed}${sfjax_suffix:${hydra:job.override_dirname}}}
   output_subdir: ${sfjax_output_subdir:${resume},${shard},${hydra:job.num},${hydra:mode}}
+  job_logging:                    # the run's log lines; orbax / absl / JAX chatter only from WARNING
+    root:
+      level: WARNING
+    loggers:
+      sfjax:
+        level: INFO
   job:
     name: train
     config:

@@ -16,38 +16,62 @@ stored as their raw key data.
 
 from __future__ import annotations
 
+import math
 import os
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def _is_key(x) -> bool:
     return isinstance(x, (jax.Array, jax.ShapeDtypeStruct)) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def _to_raw(tree):
-    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+def _is_empty(x) -> bool:
+    return hasattr(x, "shape") and hasattr(x, "dtype") and math.prod(x.shape) == 0
+
+
+# Orbax refuses zero-size arrays (an mjx.Data of a model without actuators has some): they are
+# saved as this scalar and rebuilt from the template's shape and dtype.
+_EMPTY = np.zeros((), np.int8)
+
+
+def _encode(tree):
+    """What is saved: raw key data for typed keys, a marker for zero-size arrays."""
+    def one(x):
+        if _is_empty(x):
+            return _EMPTY
+        return jax.random.key_data(x) if _is_key(x) else x
+    return jax.tree.map(one, tree)
 
 
 def _abstract(template):
-    """The restore target: ShapeDtypeStructs with shardings (a concrete or an abstract template)."""
+    """The restore target of ``_encode(template)``: ShapeDtypeStructs with shardings (from a
+    concrete or an abstract template)."""
     default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
 
     def one(x):
+        if _is_empty(x):
+            return jax.ShapeDtypeStruct((), _EMPTY.dtype, sharding=default)
         if _is_key(x):
             x = jax.eval_shape(jax.random.key_data, x)
         if isinstance(x, (jax.Array, jax.ShapeDtypeStruct)):
-            sharding = getattr(x, "sharding", None) or default
-            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None) or default)
         return x
     return jax.tree.map(one, template)
 
 
-def _from_raw(tree, template):
-    return jax.tree.map(lambda x, t: jax.random.wrap_key_data(x, impl=jax.random.key_impl(t)) if _is_key(t) else x,
-                        tree, template)
+def _decode(tree, template):
+    def one(x, t):
+        if _is_empty(t):
+            return jnp.zeros(t.shape, t.dtype)
+        if _is_key(t):
+            impl = jax.random.key_impl(t) if isinstance(t, jax.Array) else t.dtype._impl
+            return jax.random.wrap_key_data(x, impl=impl)
+        return x
+    return jax.tree.map(one, tree, template)
 
 
 class Checkpoints:
@@ -67,7 +91,7 @@ class Checkpoints:
 
     def save(self, position: int, state: Any, meta: dict) -> None:
         ocp = self._ocp
-        self._manager.save(position, args=ocp.args.Composite(state=ocp.args.StandardSave(_to_raw(state)),
+        self._manager.save(position, args=ocp.args.Composite(state=ocp.args.StandardSave(_encode(state)),
                                                              meta=ocp.args.JsonSave(meta)), force=True)
         self._manager.wait_until_finished()
 
@@ -78,7 +102,7 @@ class Checkpoints:
     def restore(self, position: int, template: Any) -> Any:
         ocp = self._ocp
         out = self._manager.restore(position, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(template))))
-        return _from_raw(out["state"], template)
+        return _decode(out["state"], template)
 
     def close(self) -> None:
         self._manager.close()

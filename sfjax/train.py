@@ -856,4 +856,8 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    # Run the canonical module, not this __main__ copy: a trainer (or a test's fake one) that
+    # imports sfjax.train then sees the functions the loop really calls.
+    from sfjax.train import main as _main
+
+    _main()

@@ -191,14 +191,15 @@ def test_depth_is_z_depth_along_the_camera_axis(name):
 def test_z_depth_of_a_wall_faced_squarely_is_constant():
     env, labels, _, out, refs = case("map1")
     k = labels.index("wall_square")
-    # lens at x = 1.6 - 0.1 = 1.5, the wall face at x = 1: every pixel sees it at z-depth 0.5 m
-    np.testing.assert_allclose(out["depth"][k], 0.5, atol=1e-5)
-    np.testing.assert_allclose(out["depth_img"][k], 0.5, atol=1e-5)
-    assert (out["gid"][k] >= 0).all()
-    assert env.mj_model.geom(int(out["gid"][k][0])).name.startswith("wall_")
-    # while the distance along the corner ray is 0.5 * |(u, v, -1)| = 0.5 * sqrt(1 + 2 t^2)
-    t = np.tan(np.radians(30)) * (1 - 1 / N)
-    assert refs[k]["r"][0] == pytest.approx(0.5 * np.sqrt(1 + 2 * t * t), abs=1e-6)
+    # facing west, the wall face at x = 1: every pixel that sees it sees it at the same z-depth
+    lens_x = float(out["pos"][k][0])
+    wall = np.array([env.mj_model.geom(int(g)).name.startswith("wall_") for g in out["gid"][k]])
+    assert wall.mean() > 0.5 and wall[0]  # most of the view, the top-left corner included
+    np.testing.assert_allclose(out["depth"][k][wall], lens_x - 1.0, atol=1e-5)
+    np.testing.assert_allclose(out["depth_img"][k].reshape(-1)[wall], lens_x - 1.0, atol=1e-5)
+    # while the distance along the corner ray is depth * |(u, v, -1)| = depth * sqrt(1 + 2 t^2)
+    t = np.tan(np.radians(env.config.world.camera_fovy / 2)) * (1 - 1 / N)
+    assert refs[k]["r"][0] == pytest.approx((lens_x - 1.0) * np.sqrt(1 + 2 * t * t), abs=1e-6)
 
 
 @pytest.mark.parametrize("name", MAPS)

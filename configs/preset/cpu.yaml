@@ -19,8 +19,8 @@ run:
   num_envs: 4
   steps_per_stage: 4000
   eval_every: 1000
-  eval_steps: 400
-  eval_envs: 4
+  eval_steps: 1600
+  eval_envs: 8
   final_test_episodes: 50
   chunk_steps: 500
 agent:

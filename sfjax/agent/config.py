@@ -62,6 +62,22 @@ class AgentConfig:
     double_dqn: bool = False  # (silent) plain DQN as in Mnih et al. 2015
     supervised_samples: int = 160000  # (paper) 1.6e5 A*-labelled samples
     max_tasks: int = 4  # K_max: fixed so that shapes never change between stages
+    # --- added by the trainer (sfjax/agent/trainer.py, update.py); the paper is silent on these.
+    # Which state a reward belongs to in SF-RL (Eq. 6 cumulant and D_R of Eq. 7 / 11):
+    #   arrival  - r_t is R(s_{t+1}), the state it was received in, cumulant φ(s_{t+1})
+    #              (losses cumulant="phi_t"); the trainer keeps the true s_{t+1} frame, terminal
+    #              frames included (the auto-reset discards them), in TrainState.next_frames.
+    #   leaving  - r_t is R(s_t) (replay.sample_reward_data), cumulant φ(s_t) ("phi_tm1"). Because
+    #              the env's +1 / -0.96 depend on a_t, Q(s, a) = R(s) + γE[V(s')] then gives every
+    #              action in s the same immediate reward: facing the goal, "stand" (V > 0 forever)
+    #              beats "forward" (terminal). Measured: the greedy policy never reaches the goal.
+    sf_reward_pairing: str = "arrival"
+    # Eq. 10 data for the old heads ψ^i, i < k: "current" = the current task's D^k_T for every
+    # head (what the paper did, its footnote); "own" = head i on its own task's D^i_T (literal).
+    old_head_data: str = "current"
+    # Old-task Q at test time: 8 = (B^i ψ^i(φ^k))ᵀω^i with the live head (Eq. 8), 9 = the preserved
+    # head ψ^i(B^i φ^k)ᵀω^i (Eq. 9), 0 = Eq. 8 if train_old_heads else Eq. 9.
+    old_task_eq: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,5 +117,11 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
     for key in ("num_envs", "steps_per_stage", "eval_every", "chunk_steps", "num_seeds"):
         if getattr(run, key) < 1:
             raise ValueError(f"run.{key} must be >= 1, got {getattr(run, key)}")
+    if agent.sf_reward_pairing not in ("arrival", "leaving"):
+        raise ValueError(f"agent.sf_reward_pairing={agent.sf_reward_pairing!r} is not one of arrival, leaving")
+    if agent.old_head_data not in ("current", "own"):
+        raise ValueError(f"agent.old_head_data={agent.old_head_data!r} is not one of current, own")
+    if agent.old_task_eq not in (0, 8, 9):
+        raise ValueError(f"agent.old_task_eq={agent.old_task_eq!r} is not one of 0 (auto), 8, 9")
     if agent.update_every < 1:
         raise ValueError(f"agent.update_every must be >= 1, got {agent.update_every}")

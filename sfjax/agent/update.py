@@ -21,14 +21,21 @@ only names ADAM.
 SF-RL (Sec. III, IV). One "update" is two SGD steps on two objectives with their own Adam states,
 in this order:
   1. Eq. 6 (stage 0, or from scratch) / Eq. 10 (transfer, over the heads ψ^i, i <= k) w.r.t. θ_ψ
-     only, on a batch of replay transitions D_T. Cumulant φ_s of the state being left
-     (``cumulant="phi_tm1"``, the literal Eq. 6): the replay pairs r_t with s_t (see replay.py).
-     φ_s and φ_s' come from the online θ_φ; only θ_ψ has a target copy (θ⁻_ψ), a* is greedy on
-     ψ(φ_s', ·; θ⁻_ψ)ᵀω (or on the online head with ``double_dqn``).
+     only, on a batch of replay transitions D_T. φ_s and φ_s' come from the online θ_φ; only θ_ψ
+     has a target copy (θ⁻_ψ); a* is greedy on ψ(φ_s', ·; θ⁻_ψ)ᵀω (online head: ``double_dqn``).
   2. Eq. 7 / Eq. 11 w.r.t. θ_φ, θ_d, ω^k (and B^i, i < k, under sf_transfer) on a batch of reward
-     data D_R = (s_t, r_t) of the current task and, for the B^i term, one batch from each old
-     task's replay slot (D^i_R). The Eq. 6 step's new θ_ψ is used, which does not matter: Eq. 7
-     does not read θ_ψ.
+     data D_R of the current task and, for the B^i term, one batch from each old task's replay
+     slot (D^i_R). The Eq. 6 step's new θ_ψ is used, which does not matter: Eq. 7 does not read θ_ψ.
+  Reward pairing (``agent.sf_reward_pairing``, see config.py):
+    'arrival' (default): D_R = (s_{t+1}, r_t) and the cumulant is φ(s_{t+1}) (``cumulant=
+       "phi_t"``), so ψ(s, a)ᵀω = E[r_t + γ Q(s_{t+1}, a*)], the usual Q. s_{t+1} is rebuilt as
+       s_t's last three frames + the true next frame from ``ts.next_frames`` (the trainer writes
+       it there; at a terminal step it is the goal frame that the auto-reset never stores), so
+       D_R comes from ``replay.sample`` (transitions, truncated steps excluded), not from
+       ``replay.sample_reward_data``.
+    'leaving': D_R = (s_t, r_t) (``replay.sample_reward_data``) and the cumulant φ(s_t)
+       (``"phi_tm1"``, the literal Eq. 6). Kept for reference: with this env's action-dependent
+       rewards its greedy policy does not learn to enter the goal (config.py says why).
   Per-slot masks (``tasks.slot_update_mask``) multiply the updates after Adam: heads i > k (and
   i < k with ``train_old_heads=False``) and B^k, B^{>k} never move.
   transfer 'omega': step 1 is skipped (ψ fixed) and step 2 trains ω^k only (reward regression
@@ -94,6 +101,26 @@ def _masked_mean(x, valid):
   return jnp.sum(x * v) / jnp.maximum(jnp.sum(v), 1.0)
 
 
+def arrival_obs(tr: replay_lib.Transition, next_frames: jax.Array) -> jax.Array:
+  """s_{t+1} as the env rendered it: s_t's last three frames + next_frames[task, t % cap, env].
+
+  next_frames [K, cap, N, H, W, C] holds, at the ring slot of step t, the newest frame of the
+  env's true s_{t+1} (before any auto-reset). Equal to the replay's next_obs except where step t
+  ended an episode. Batches with a leading task axis ([K, B, ...]) are handled too.
+  """
+  if tr.action.ndim == 2:
+    return jax.vmap(lambda t: arrival_obs(t, next_frames))(tr)
+  c = next_frames.shape[-1]
+  x = next_frames[tr.task, jnp.mod(tr.time, next_frames.shape[1]), tr.env]  # [B, H, W, C]
+  return jnp.concatenate([tr.obs[..., c:], x.astype(tr.obs.dtype)], axis=-1)
+
+
+def arrival_reward_data(tr: replay_lib.Transition, next_frames) -> replay_lib.RewardBatch:
+  """(s_{t+1}, r_t) pairs from a transition batch: D_R under reward-on-arrival."""
+  return replay_lib.RewardBatch(obs=arrival_obs(tr, next_frames), reward=tr.reward, valid=tr.valid,
+                                task=tr.task, time=tr.time, env=tr.env)
+
+
 class SFLearner:
   """SF-RL / SF-RL-Transfer on an ``SFNetwork(num_tasks=K_max)``."""
 
@@ -113,6 +140,8 @@ class SFLearner:
     eq = getattr(agent, "old_task_eq", 0)
     self.eq = eq if eq in (8, 9) else (8 if agent.train_old_heads else 9)
     self.old_head_data = getattr(agent, "old_head_data", "current")
+    self.arrival = getattr(agent, "sf_reward_pairing", "arrival") == "arrival"
+    self.cumulant = "phi_t" if self.arrival else "phi_tm1"
     keys = (["sf_td"] if self.train_psi else []) + ["reward_loss"]
     keys += (["recon"] if self.recon else []) + (["b_reg"] if self.b_term else [])
     self.loss_keys = tuple(keys)
@@ -153,7 +182,7 @@ class SFLearner:
 
   def _sf_loss(self, psi_p, params, target_psi, memory, batch, gamma):
     agent, model = self.agent, self.model
-    td = dict(cumulant="phi_tm1")
+    td = dict(cumulant=self.cumulant)
     if self.multihead and self.old_head_data == "own":
       # Literal Eq. 10: head i on its own task's transitions D^i_T. batch fields [K, B, ...].
       K, B = batch.action.shape
@@ -244,14 +273,21 @@ class SFLearner:
         batch = replay_lib.sample_all_tasks(ts.replay, k_t, agent.batch_size)
       else:
         batch = replay_lib.sample(ts.replay, k_t, agent.batch_size)
+      if self.arrival:
+        batch = batch.replace(next_obs=arrival_obs(batch, ts.next_frames))
       loss, g = jax.value_and_grad(self._sf_loss)(params["psi"], params, ts.target_params, memory,
                                                   batch, hp["gamma"])
       u, opt["sf"] = self.tx.update(g, opt["sf"], params["psi"])
       params = {**params, "psi": apply_updates(params["psi"], u, hp["lr"], slot_mask["psi"])}
       losses["sf_td"] = loss
-    rb = replay_lib.sample_reward_data(ts.replay, k_r, agent.batch_size)
-    ob = (replay_lib.sample_reward_data_all_tasks(ts.replay, k_o, agent.batch_size)
-          if self.b_term else None)
+    B = agent.batch_size
+    if self.arrival:
+      rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames)
+      ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
+            if self.b_term else None)
+    else:
+      rb = replay_lib.sample_reward_data(ts.replay, k_r, B)
+      ob = replay_lib.sample_reward_data_all_tasks(ts.replay, k_o, B) if self.b_term else None
     train_p = {key: params[key] for key in self.feat_keys}
     (_, terms), g = jax.value_and_grad(self._feat_loss, has_aux=True)(train_p, params, memory, rb,
                                                                      ob, hp)

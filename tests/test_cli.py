@@ -1,0 +1,380 @@
+"""The Hydra CLI (sfjax.train), the run directory and resume, against a fake trainer.
+
+``FakeStage`` is a deterministic toy that keeps the trainer contract (docs/DESIGN.md): a pytree
+TrainState, a jitted chunk, evaluate / final_test / env_steps. Most tests also replace the env
+factory and the A* test by stubs (``stub_env``), so they compile nothing heavy; one test runs the
+real A* row, and one the real trainer end to end (with resume).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import subprocess
+import sys
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yaml
+
+from sfjax import report, runlog, train
+from sfjax.agent import config as C
+from sfjax.mazes import env as env_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["preset=cpu", "run.steps_per_stage=2000", "run.chunk_steps=250", "run.eval_every=500",
+        "checkpoint.every_chunks=2", "log.progress=false"]
+
+
+# ---- the fake trainer -----------------------------------------------------------------------
+
+class Crash(RuntimeError):
+    """Raised by FakeStage.run_chunk after CRASH['after'] chunks: a killed job."""
+
+
+CRASH = {"after": None, "calls": 0}
+
+
+def crash_check():
+    CRASH["calls"] += 1
+    if CRASH["after"] is not None and CRASH["calls"] > CRASH["after"]:
+        raise Crash(f"crash in chunk call {CRASH['calls']}")
+
+
+class FakeStage:
+    def __init__(self, agent, net, run, env, k, old_envs):
+        assert len(old_envs) == k
+        self.run, self.k = run, k
+        self.transfer = agent.transfer if k > 0 else "none"
+        self._chunk = jax.jit(self._chunk_impl)
+
+    def init(self, rng, prev):
+        if self.transfer != "none" and prev is None:  # as the real trainer: transfer needs prev
+            raise ValueError("transfer stage needs prev")
+        rng = jnp.asarray(rng)
+        w = jax.random.normal(rng, (4,)) if self.transfer == "none" else prev["w"] + 0.5
+        return {"w": w, "rng": rng, "steps": jnp.zeros((), jnp.int32), "empty": jnp.zeros((2, 0))}
+
+    def _chunk_impl(self, ts):
+        rng, k = jax.random.split(ts["rng"])
+        w = 0.8 * ts["w"] + 0.2 * jax.random.normal(k, (4,))
+        steps = ts["steps"] + self.run.chunk_steps
+        return {**ts, "w": w, "rng": rng, "steps": steps}, {"loss": jnp.sum(w ** 2), "updates": steps // 4,
+                                                             "q_mean": jnp.mean(w)}
+
+    def run_chunk(self, ts):
+        crash_check()
+        return self._chunk(ts)
+
+    def evaluate(self, ts, rng, task):
+        x = jax.random.normal(jnp.asarray(rng), (8,)) * 0.2 + jnp.tanh(ts["w"].sum()) - 0.1 * task
+        return {"reward_mean": float(x.mean()), "reward_std": float(x.std()), "episodes": 8,
+                "success_rate": float((x > 0).mean())}
+
+    def final_test(self, ts, task):
+        n = self.run.final_test_episodes
+        x = jax.random.normal(jax.random.PRNGKey(self.run.test_seed), (n,)) * 0.1 + jnp.tanh(ts["w"].sum()) - 0.1 * task
+        steps = np.round(10 + 5 * np.abs(np.asarray(x)))
+        return dict(successes=int((x > -0.5).sum()), episodes=n, reward_mean=float(x.mean()), reward_std=float(x.std()),
+                    steps_mean=float(steps.mean()), steps_std=float(steps.std()), collisions_mean=0.0)
+
+    def env_steps(self, ts):
+        return int(ts["steps"])
+
+
+def make_fake_stage(agent, net, run, env, k, old_envs):
+    return FakeStage(agent, net, run, env, k, old_envs)
+
+
+ASTAR = dict(successes=4, episodes=4, reward_mean=0.8, reward_std=0.1, steps_mean=6.0, steps_std=2.0, collisions_mean=0.0)
+
+
+def _stub_env(source, overrides):
+    return types.SimpleNamespace(source=source, overrides=overrides)
+
+
+def _stub_astar(env, test_seed, episodes):
+    return {**ASTAR, "episodes": episodes, "successes": episodes}
+
+
+if os.environ.get("SFJAX_TEST_STUB_ENV"):  # a subprocess (multirun test) that imports this as its trainer
+    train.make_env, train.astar_test = _stub_env, _stub_astar
+
+
+@pytest.fixture
+def stub_env(monkeypatch):
+    monkeypatch.setattr(train, "make_env", _stub_env)
+    monkeypatch.setattr(train, "astar_test", _stub_astar)
+    CRASH.update(after=None, calls=0)
+    yield
+    CRASH.update(after=None, calls=0)
+
+
+def fake_run(run_dir, overrides, crash_after=None, **kw):
+    CRASH.update(after=crash_after, calls=0)
+    cfg = train.compose(overrides)
+    return train.run(cfg, make_stage=kw.get("make_stage", make_fake_stage), run_dir=run_dir)
+
+
+# ---- configs ----------------------------------------------------------------------------------
+
+def test_yaml_mirrors_the_dataclasses():
+    cfg = train.compose([])
+    for section, cls in (("agent", C.AgentConfig), ("network", C.NetworkConfig), ("run", C.RunConfig),
+                         ("checkpoint", train.CheckpointConfig), ("log", train.LogConfig)):
+        node = train._plain(cfg[section])
+        fields = {f.name: f.default for f in dataclasses.fields(cls)}
+        assert list(node) == list(fields), section  # same keys, same order
+        for k, default in fields.items():
+            value = tuple(node[k]) if isinstance(node[k], list) else node[k]
+            assert value == default, f"configs/config.yaml {section}.{k}={node[k]!r}, {cls.__name__} says {default!r}"
+    task = train._plain(cfg.task)
+    assert list(task) == [f.name for f in dataclasses.fields(C.TaskConfig)] + list(train.TASK_EXTRA)
+    with open(os.path.join(train.CONFIG_DIR, "env", "default.yaml")) as f:
+        env = yaml.safe_load(f)
+    assert list(env) == env_lib.config_keys(), "regenerate configs/env/default.yaml from config_keys()"
+    assert all(v is None for v in env.values())
+
+
+def test_every_task_and_agent_composes_and_validates():
+    tasks, agents = train.group_options("task"), train.group_options("agent")
+    assert {"map1", "map2", "map3", "map4", "map5", "map6", "map7", "map1_to_map2", "map3_to_map4", "map5_to_map6",
+            "tiny"} <= set(tasks)
+    assert set(agents) == {"sf_rl", "sf_rl_transfer", "dqn", "dqn_finetune", "dqn_fixfeature", "supervised"}
+    for task in tasks:
+        for agent in agents:
+            s = train.build(train.compose([f"task={task}", f"agent={agent}"]))
+            assert s.method in report.METHODS
+            assert len(s.maps) == len(s.env_overrides) >= 1
+        train.build(train.compose([f"task={task}", "preset=cpu"]))
+    s = train.build(train.compose(["task=map5_to_map6", "agent=sf_rl_transfer", "seed=3"]))
+    assert s.maps == ("map5", "map6") and s.run.seed == 3 and s.agent.transfer == "sf_transfer"
+    assert s.env_overrides == ({"obs": "depth"}, {"obs": "depth", "depth_noise": "kinect"})
+    assert s.agent.lr == 5e-5 and s.agent.learning_starts == 10000
+    assert train.build(train.compose(["task=map5", "agent=supervised"])).agent.lr == 2.5e-4
+    assert train.build(train.compose(["agent=supervised"])).agent.lr == 2.5e-4
+    s = train.build(train.compose(["preset=cpu", "env.obs=rgb", "run.steps_per_stage=1e4"]))
+    assert s.env_overrides[0] == {"image_size": 32, "obs": "rgb"} and s.net.dtype == "float32"
+    assert s.run.steps_per_stage == 10000 and isinstance(s.run.steps_per_stage, int)
+
+
+@pytest.mark.parametrize("overrides, says", [
+    (["task=mapx"], ["unknown task 'mapx'", "valid tasks: map1, map1_to_map2"]),
+    (["agent=dqn_fancy"], ["unknown agent 'dqn_fancy'", "sf_rl_transfer"]),
+    (["agent.lrr=1e-4"], ["unknown key 'agent.lrr'", "valid keys of agent: kind, transfer, lr,"]),
+    (["+agent.lrr=1e-4"], ["unknown key 'agent.lrr'"]),
+    (["network.widths=[1]"], ["unknown key 'network.widths'", "conv_features"]),
+    (["sed=3"], ["unknown key 'sed'", "valid top-level keys: seed,"]),
+    (["agent.kind=foo"], ["agent.kind='foo' is not one of sf_rl, dqn, supervised"]),
+    (["agent=dqn", "agent.transfer=sf_transfer"], ["not valid for agent 'dqn'", "finetune, fix_features"]),
+    (["agent.lr=fast"], ["agent.lr='fast': expected a number"]),
+    (["run.num_envs=0"], ["run.num_envs must be >= 1"]),
+    (["env.obss=rgb"], ["unknown env key 'env.obss'", "image_size, obs,"]),
+    (["env.obs=sonar"], ["obs='sonar' is not one of gray, rgb, depth"]),
+    (["task.env_overrides={fov: 3}"], ["unknown env key task.env_overrides.fov"]),
+    (["task.stages=[map1,map9]"], ["unknown layout 'map9'", "map1, map2"]),
+    (["seed=12345"], ["run.test_seed=12345"]),
+    (["run.chunk_steps=3000"], ["multiple of run.chunk_steps"]),
+    (["seed=0,1"], ["is a sweep: add -m"]),
+    (["shard=3/2"], ["shard='3/2'"]),
+    (["preset=gpu"], ["unknown preset 'gpu'; valid presets: cpu"]),
+    (["env.image_size=48"], ["not divisible by 2^5"]),
+])
+def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):
+    with pytest.raises(train.ConfigError) as e:
+        train.check_overrides(overrides)
+    for s in says:
+        assert s in str(e.value)
+
+
+def test_a_bad_sweep_value_fails_before_the_first_job():
+    with pytest.raises(train.ConfigError, match="unknown layout 'map9'"):
+        train.check_overrides(["task.stages=[map1],[map9]", "seed=0,1"], multirun=True)
+    train.check_overrides(["agent=sf_rl,dqn", "seed=range(0,3)"], multirun=True)
+
+
+def test_cli_error_is_one_paragraph_and_exit_code_2():
+    p = subprocess.run([sys.executable, "-m", "sfjax.train", "task=mapx", "agent=sf_rl"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2
+    err = [line for line in p.stderr.splitlines() if "warp" not in line]  # mujoco's import notice
+    assert err == [e for e in err if e.startswith("sfjax.train: error: unknown task 'mapx'; valid tasks: map1,")]
+    assert len(err) == 1 and "Traceback" not in p.stderr
+
+
+# ---- the run directory ------------------------------------------------------------------------
+
+def test_run_directory_contents(tmp_path, stub_env):
+    rows = fake_run(tmp_path, ["task=map1_to_map2", "agent=sf_rl_transfer", "seed=3"] + TINY)
+    files = set(os.listdir(tmp_path))
+    assert {"config.yaml", "metrics.jsonl", "results.json", "checkpoints", "tb",
+            "curves_stage0_map1.png", "curves_stage1_map2.png"} <= files
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "tb"))
+    saved = yaml.safe_load(open(tmp_path / "config.yaml"))
+    assert saved["task"]["name"] == "map1_to_map2" and saved["seed"] == 3 and saved["method"] == "sf_rl_transfer"
+
+    metrics = runlog.read_rows(tmp_path / "metrics.jsonl")
+    train_rows = [r for r in metrics if r["event"] == "train"]
+    assert len(train_rows) == 2 * 8 and [r["env_steps"] for r in train_rows[:8]] == list(range(250, 2001, 250))
+    assert train_rows[-1]["total_env_steps"] == 4000 and train_rows[-1]["updates"] == 500
+    for r in train_rows:
+        assert {"stage", "map", "env_steps", "total_env_steps", "updates", "wall_time", "loss", "q_mean"} <= set(r)
+    evals = [r for r in metrics if r["event"] == "eval"]
+    # stage 0 tests map1 at 0, 500, ..., 2000; stage 1 tests map1 and map2
+    assert [(r["stage"], r["task_map"], r["env_steps"]) for r in evals][:5] == [(0, "map1", s) for s in range(0, 2001, 500)]
+    assert len(evals) == 5 + 2 * 5 and {r["task_map"] for r in evals if r["stage"] == 1} == {"map1", "map2"}
+
+    results = json.load(open(tmp_path / "results.json"))
+    assert results == rows
+    for r in results:
+        assert list(r) == list(report.TABLE1_KEYS)
+        assert r["method"] in report.METHODS and r["seed"] == 3
+    assert [(r["method"], r["test_map"], r["pretrain_map"], r["transfer_map"]) for r in results] == [
+        ("astar", "map1", None, None), ("sf_rl_transfer", "map1", "map1", None),
+        ("astar", "map2", None, None), ("sf_rl_transfer", "map1", "map1", "map2"),
+        ("sf_rl_transfer", "map2", "map1", "map2")]
+    assert all(r["episodes"] == 50 for r in results)  # preset=cpu keeps the paper's 50 test starts
+
+    ckpts = sorted(int(d) for d in os.listdir(tmp_path / "checkpoints") if d.isdigit())
+    assert len(ckpts) == 2  # checkpoint.keep
+    assert ckpts[-1] == 2 * (8 + 1)  # position: every chunk and every stage end
+
+
+def test_agents_without_transfer_restart_every_stage(tmp_path, stub_env):
+    results = fake_run(tmp_path, ["task=map1_to_map2", "agent=dqn"] + TINY)
+    assert [(r["method"], r["test_map"], r["pretrain_map"], r["transfer_map"]) for r in results] == [
+        ("astar", "map1", None, None), ("dqn", "map1", "map1", None),
+        ("astar", "map2", None, None), ("dqn", "map2", "map2", None)]
+    evals = [r for r in runlog.read_rows(tmp_path / "metrics.jsonl") if r["event"] == "eval"]
+    assert {(r["stage"], r["task_map"]) for r in evals} == {(0, "map1"), (1, "map2")}
+
+
+def test_astar_row_is_rollout_evaluate_of_the_planner(tmp_path, monkeypatch):
+    """The real env and A* (the one test here that compiles the env)."""
+    from sfjax.mazes import rollout
+
+    monkeypatch.setattr(train, "_ENVS", {})
+    monkeypatch.setattr(train, "_ASTAR", {})
+    results = fake_run(tmp_path, ["task=map1", "env.step_limit=25", "env.image_size=16", "run.final_test_episodes=4"] + TINY)
+    astar = [r for r in results if r["method"] == "astar"]
+    assert len(astar) == 1 and astar[0]["episodes"] == 4
+    env = train.make_env("map1", {"image_size": 16, "step_limit": 25})
+    want = rollout.evaluate(env, rollout.astar_policy(env), jax.random.PRNGKey(12345), 4).summary()
+    for k in ("successes", "reward_mean", "reward_std", "steps_mean", "steps_std"):
+        assert astar[0][k] == pytest.approx(want[k])
+    assert astar[0]["successes"] == 4
+
+
+# ---- resume ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("agent, crash_after", [
+    ("sf_rl_transfer", 5),  # mid stage 0, one orphaned chunk after the checkpoint at chunk 4
+    ("sf_rl_transfer", 8),  # stage 0 done (checkpoint at its end), crash in stage 1's first chunk
+    ("sf_rl_transfer", 11),  # mid stage 1: restore needs stage 1's TrainState structure
+    ("dqn", 13),
+])
+def test_resume_gives_the_rows_of_an_uninterrupted_run(tmp_path, stub_env, agent, crash_after):
+    overrides = ["task=map1_to_map2", f"agent={agent}", "seed=1"] + TINY
+    straight = fake_run(tmp_path / "a", overrides)
+    with pytest.raises(Crash):
+        fake_run(tmp_path / "b", overrides, crash_after=crash_after)
+    before = runlog.read_rows(tmp_path / "b" / "metrics.jsonl")
+    assert not os.path.exists(tmp_path / "b" / "results.json")
+    with pytest.raises(train.ConfigError, match="already holds a run: pass resume=true"):
+        fake_run(tmp_path / "b", overrides)
+    resumed = fake_run(tmp_path / "b", overrides + ["resume=true"])
+    a = runlog.read_rows(tmp_path / "a" / "metrics.jsonl")
+    b = runlog.read_rows(tmp_path / "b" / "metrics.jsonl")
+    assert runlog.strip_timing(a) == runlog.strip_timing(b)
+    assert resumed == straight
+    assert json.load(open(tmp_path / "a" / "results.json")) == json.load(open(tmp_path / "b" / "results.json"))
+    # nothing written is lost: rows cut from metrics.jsonl were moved aside, and equal the new ones
+    orphans = [f for f in os.listdir(tmp_path / "b") if f.startswith("metrics.orphaned-")]
+    assert len(orphans) == 1  # every crash point here leaves rows after its last checkpoint
+    cut = runlog.read_rows(tmp_path / "b" / orphans[0])
+    assert cut and runlog.strip_timing(cut) == runlog.strip_timing(b[len(before) - len(cut):len(before)])
+    # a finished run resumes to nothing new
+    again = fake_run(tmp_path / "b", overrides + ["resume=true"])
+    assert again == straight and len(runlog.read_rows(tmp_path / "b" / "metrics.jsonl")) == len(b)
+
+
+def test_resume_refusals(tmp_path, stub_env):
+    overrides = ["task=map1", "agent=sf_rl"] + TINY
+    with pytest.raises(train.ConfigError, match="holds no run to continue"):
+        fake_run(tmp_path / "none", overrides + ["resume=true"])
+    with pytest.raises(Crash):
+        fake_run(tmp_path / "r", overrides, crash_after=3)
+    with pytest.raises(train.ConfigError, match=r"differs from the run's .*agent.lr \(run: 2.5e-05, now: 0.001\)"):
+        fake_run(tmp_path / "r", overrides + ["resume=true", "agent.lr=1e-3"])
+    # resume=<path> continues that run; log / checkpoint settings may change
+    rows = fake_run(None, overrides + [f"resume={tmp_path / 'r'}", "log.plots=false"])
+    assert rows == fake_run(tmp_path / "s", overrides)
+    # resume=auto starts a run that is not there, and continues one that is
+    assert fake_run(tmp_path / "t", overrides + ["resume=auto"]) == rows
+
+
+# ---- Hydra app: runs and sweeps ---------------------------------------------------------------
+
+def _cli(args, cwd, **env):
+    e = {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
+         "SFJAX_TEST_STUB_ENV": "1", "JAX_PLATFORMS": "cpu", **env}
+    return subprocess.run([sys.executable, "-m", "sfjax.train", *args, "trainer=test_cli:make_fake_stage"],
+                          cwd=cwd, capture_output=True, text=True, timeout=600, env=e)
+
+
+def test_multirun_sweep_with_shards(tmp_path):
+    sweep = tmp_path / "sweep"
+    args = ["-m", "task=map1", "agent=sf_rl", "seed=0,1,2", "agent.lr=1e-4", *TINY, f"hydra.sweep.dir={sweep}"]
+    p = _cli(args + ["shard=1/2"], cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    runs = report.find_runs(sweep)
+    names = [os.path.relpath(r, sweep) for r in runs]
+    assert len(names) == 1 and names[0].startswith("map1/sf_rl/seed1,agent.lr=1e-4,"), names  # job 1 of seeds 0, 1, 2
+    assert not [f for f in os.listdir(sweep) if f.startswith("seed")]
+    assert os.path.exists(os.path.join(runs[0], ".hydra", "config.yaml"))
+    assert json.load(open(os.path.join(runs[0], "results.json")))[1]["seed"] == 1
+    p = _cli(args + ["shard=0/2", "resume=auto"], cwd=tmp_path)  # the other machine's half
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert [os.path.relpath(r, sweep) for r in report.find_runs(sweep)] == [
+        names[0].replace("seed1", f"seed{i}") for i in range(3)]
+    assert report.main([str(sweep)]) == 0
+    assert os.path.exists(sweep / "table1.md") and os.path.exists(sweep / "fig4_map1.png")
+    table = open(sweep / "table1.md").read()
+    assert "| map1 | astar |" in table
+    assert re.search(r"\| map1 \| sf_rl \| map1 / - \| \d+/150 \| .* \| 3 \|", table), table
+
+
+# ---- the real trainer ---------------------------------------------------------------------------
+
+def test_real_trainer_end_to_end_and_resume(tmp_path):
+    trainer = pytest.importorskip("sfjax.agent.trainer")
+    stages = {}
+
+    def cached_stage(agent, net, run, env, k, old_envs):  # one compile for the three runs
+        if k not in stages:
+            stages[k] = trainer.make_stage(agent, net, run, env, k, old_envs)
+        st = stages[k]
+        return types.SimpleNamespace(
+            init=st.init, evaluate=st.evaluate, final_test=st.final_test, env_steps=st.env_steps,
+            abstract_state=st.abstract_state, run_chunk=lambda ts: (crash_check(), st.run_chunk(ts))[1])
+
+    overrides = ["task=map1", "agent=sf_rl", "preset=cpu", "env.image_size=16", "env.step_limit=20",
+                 "run.num_envs=2", "run.chunk_steps=20", "run.steps_per_stage=60", "run.eval_every=60",
+                 "run.eval_steps=20", "run.eval_envs=2", "run.final_test_episodes=3", "agent.learning_starts=20",
+                 "agent.update_every=4", "agent.batch_size=8", "agent.replay_capacity=64",
+                 "checkpoint.every_chunks=1", "log.progress=false"]
+    straight = fake_run(tmp_path / "a", overrides, make_stage=cached_stage)
+    assert [r["method"] for r in straight] == ["astar", "sf_rl"]
+    with pytest.raises(Crash):
+        fake_run(tmp_path / "b", overrides, crash_after=2, make_stage=cached_stage)
+    assert fake_run(tmp_path / "b", overrides + ["resume=true"], make_stage=cached_stage) == straight
+    a = runlog.read_rows(tmp_path / "a" / "metrics.jsonl")
+    b = runlog.read_rows(tmp_path / "b" / "metrics.jsonl")
+    assert runlog.strip_timing(a) == runlog.strip_timing(b)
+    assert [r["updates"] for r in a if r["event"] == "train"] == [0, 5, 10]
+
