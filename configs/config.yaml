@@ -38,6 +38,9 @@ agent:                    # sfjax.agent.config.AgentConfig
   double_dqn: false
   supervised_samples: 160000
   max_tasks: 4
+  sf_reward_pairing: arrival  # arrival | leaving (which state a reward belongs to; see config.py)
+  old_head_data: current      # current | own (Eq. 10 data of the old heads)
+  old_task_eq: 0              # 0 (auto) | 8 | 9 (old-task Q at test time)
 
 network:                  # sfjax.agent.config.NetworkConfig
   conv_features: [32, 64, 64]
@@ -81,7 +84,7 @@ hydra:
   run:
     dir: ${sfjax_run_dir:${resume},runs/${task.name}/${hydra:runtime.choices.agent}/seed${seed}${sfjax_suffix:${hydra:job.override_dirname}}}
   sweep:
-    dir: sweeps/${now:%Y-%m-%d_%H-%M-%S}
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}   # git-ignored
     subdir: ${sfjax_job_subdir:${shard},${hydra:job.num},${task.name}/${hydra:runtime.choices.agent}/seed${seed}${sfjax_suffix:${hydra:job.override_dirname}}}
   output_subdir: ${sfjax_output_subdir:${resume},${shard},${hydra:job.num},${hydra:mode}}
   job_logging:                    # the run's log lines; orbax / absl / JAX chatter only from WARNING

@@ -4,7 +4,7 @@ Everything here is derived from a run's ``metrics.jsonl`` (see ``sfjax.runlog``)
 rebuilt at any time::
 
     python -m sfjax.report runs/map3_to_map4/sf_rl_transfer/seed3     # results.json + curves_*.png
-    python -m sfjax.report sweeps/table1                              # every run below, plus
+    python -m sfjax.report multirun/table1                              # every run below, plus
                                                                       # table1.md and fig4_<task>.png
 
 ``results.json`` is a list of Table 1 rows::

@@ -41,9 +41,9 @@ log = logging.getLogger("sfjax.train")
 CONFIG_DIR = os.environ.get("SFJAX_CONFIG_DIR", str(Path(__file__).resolve().parent.parent / "configs"))
 GROUPS = ("agent", "task", "env", "preset")
 TOP_KEYS = ("seed", "resume", "shard", "trainer", "agent", "network", "run", "task", "env", "checkpoint", "log")
-TRAIN_KEYS = ("seed", "agent", "network", "run", "task", "env")  # what defines a run (checked on resume)
+TRAIN_KEYS = ("seed", "agent", "network", "run", "task", "env", "trainer")  # a run's identity (checked on resume)
 # Overrides that may differ when resuming (they do not change what is computed).
-RESUME_FREE = ("resume", "shard", "trainer", "log", "checkpoint", "hydra")
+RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra")
 TASK_EXTRA = ("stage_env_overrides",)  # YAML task keys TaskConfig does not have: handled here
 CONFIG = "config.yaml"
 
@@ -402,7 +402,7 @@ def check_overrides(overrides: Sequence[str], multirun: bool = False) -> None:
     for o in parsed:
         key = o.key_or_group
         head, _, rest = key.partition(".")
-        if head == "hydra":
+        if head.split("/")[0] == "hydra":  # hydra.run.dir=..., hydra/launcher=...: Hydra's own
             continue
         if o.is_sweep_override() and not multirun:
             raise ConfigError(f"{o.input_line!r} is a sweep: add -m (multirun) to run one job per value")
@@ -440,7 +440,7 @@ def check_overrides(overrides: Sequence[str], multirun: bool = False) -> None:
         except Exception:  # glob() sweeps and other things Hydra expands itself: compose checks them
             jobs = []
     for job in jobs:
-        cfg = compose([j for j in job if not j.lstrip("+~").startswith("hydra.")])
+        cfg = compose([j for j in job if not j.lstrip("+~").startswith("hydra")])
         build(cfg)
 
 
@@ -508,6 +508,8 @@ def _resume_setup(cfg, run_dir: str) -> DictConfig:
     saved = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
     saved = {k: saved.get(k) for k in TRAIN_KEYS}
     now = train_config(cfg)
+    if saved.get("trainer") is None:
+        saved["trainer"] = now["trainer"]
     explicit = _explicit_train_overrides()
     if now != saved and explicit != []:
         diffs = _diff(saved, now)
@@ -631,6 +633,9 @@ class _Loop:
         if resume:
             if pos is not None:
                 meta.update(ckpts.meta(pos))
+                log.info("resuming %s from checkpoint %d: stage %d (%s), env step %d%s", self.dir, pos, meta["stage"],
+                         s.maps[meta["stage"]], meta["env_steps"],
+                         " (run finished)" if meta["finished"] else " (stage finished)" if meta["stage_done"] else "")
                 if meta["stage_done"]:
                     meta["steps_before"] += meta["env_steps"]
                     meta["env_steps"] = 0
@@ -638,12 +643,12 @@ class _Loop:
                 orphan = runlog.truncate(metrics, meta["metrics_bytes"])
                 if orphan:
                     log.info("resume: rows after the checkpoint moved to %s (they are written again)", orphan)
-            if pos is not None:
+            if pos is not None and meta["finished"]:
+                k = K  # nothing to train: rewrite the results and plots
+            elif pos is not None:
                 k = meta["stage"]
                 stage = self.stage(k)
                 ts = self._restore(ckpts, pos, stage, k)
-                log.info("resumed %s at stage %d (%s), env step %d%s", self.dir, k, s.maps[k], meta["env_steps"],
-                         " (stage finished)" if meta["stage_done"] else "")
                 if meta["stage_done"]:
                     prev, ts, stage, k = ts, None, None, k + 1
             else:
@@ -695,9 +700,8 @@ class _Loop:
                 self._save(ckpts, ts, meta)
                 summary = "; ".join(f"{r['test_map']} {r.get('successes')}/{r.get('episodes')} reward {r.get('reward_mean')}"
                                     for r in self._rows if r.get("event") == "final_test" and r.get("stage") == k)
-                bar.write(f"stage {k + 1}/{K} ({s.maps[k]}) done: {summary}")
                 log.info("stage %d/%d (%s) done: %s", k + 1, K, s.maps[k], summary)
-                if s.log.plots:
+                if s.log.plots and k < K - 1:  # the last stage's come with the results
                     report.plot_run(self.dir, self._rows, title=self._title())
                 meta["steps_before"] += steps
                 meta["env_steps"] = 0
@@ -752,10 +756,13 @@ class _Loop:
         ckpts.save(meta["position"], ts, dict(meta))
 
     def _evaluate(self, stage, ts, k, meta):
+        said = []
         for i in self.tasks(k):
             ev = stage.evaluate(ts, self.key(1, k, meta["env_steps"], i), i)
-            self._write(dict(event="eval", stage=k, map=self.s.maps[k], task=i, task_map=self.s.maps[i],
-                             **self._at(meta)), runlog.to_jsonable(dict(ev)))
+            row = self._write(dict(event="eval", stage=k, map=self.s.maps[k], task=i, task_map=self.s.maps[i],
+                                   **self._at(meta)), runlog.to_jsonable(dict(ev)))
+            said.append(f"{self.s.maps[i]} reward {_fmt(row.get('reward_mean'))} ± {_fmt(row.get('reward_std'))}")
+        log.info("stage %d (%s) env step %d: test %s", k, self.s.maps[k], meta["env_steps"], "; ".join(said))
 
     def _final_test(self, stage, ts, k, i, meta):
         pre, tr = self.where(k)
@@ -799,6 +806,13 @@ def astar_test(env, test_seed: int, episodes: int) -> dict:
         fn = jax.jit(lambda r: rollout.evaluate(env, policy, r, episodes))
         _ASTAR[key] = (env, fn(jax.random.PRNGKey(test_seed)).summary())
     return dict(_ASTAR[key][1])
+
+
+def _fmt(x) -> str:
+    if isinstance(x, list):
+        x = [v for v in x if v is not None]
+        x = sum(x) / len(x) if x else None
+    return "n/a" if x is None else f"{x:.3f}"
 
 
 def _postfix(m: dict, last_eval) -> dict:

@@ -2,8 +2,8 @@
 
 ``FakeStage`` is a deterministic toy that keeps the trainer contract (docs/DESIGN.md): a pytree
 TrainState, a jitted chunk, evaluate / final_test / env_steps. Most tests also replace the env
-factory and the A* test by stubs (``stub_env``), so they compile nothing heavy; one test runs the
-real A* row, and one the real trainer end to end (with resume).
+factory and the A* test by stubs (``stub_env``), so they compile nothing heavy. One test runs the
+real trainer, env and A* end to end, with a resume (minutes on a CPU; SFJAX_SKIP_SLOW=1 skips it).
 """
 
 from __future__ import annotations
@@ -73,15 +73,22 @@ class FakeStage:
 
     def evaluate(self, ts, rng, task):
         x = jax.random.normal(jnp.asarray(rng), (8,)) * 0.2 + jnp.tanh(ts["w"].sum()) - 0.1 * task
-        return {"reward_mean": float(x.mean()), "reward_std": float(x.std()), "episodes": 8,
-                "success_rate": float((x > 0).mean())}
+        out = {"reward_mean": float(x.mean()), "reward_std": float(x.std()), "episodes": 8,
+               "success_rate": float((x > 0).mean())}
+        if self.run.num_seeds > 1:  # the real trainer's form: numpy arrays [S]
+            out = {k: np.asarray([v + 0.01 * i for i in range(self.run.num_seeds)]) for k, v in out.items()}
+        return out
 
     def final_test(self, ts, task):
-        n = self.run.final_test_episodes
-        x = jax.random.normal(jax.random.PRNGKey(self.run.test_seed), (n,)) * 0.1 + jnp.tanh(ts["w"].sum()) - 0.1 * task
-        steps = np.round(10 + 5 * np.abs(np.asarray(x)))
-        return dict(successes=int((x > -0.5).sum()), episodes=n, reward_mean=float(x.mean()), reward_std=float(x.std()),
-                    steps_mean=float(steps.mean()), steps_std=float(steps.std()), collisions_mean=0.0)
+        rows = []
+        for s in range(self.run.num_seeds):  # with seeds: a list, one summary per seed
+            n = self.run.final_test_episodes
+            x = jax.random.normal(jax.random.PRNGKey(self.run.test_seed), (n,)) * 0.1 + jnp.tanh(ts["w"].sum()) - 0.1 * task
+            steps = np.round(10 + 5 * np.abs(np.asarray(x))) + s
+            rows.append(dict(successes=int((x > -0.5).sum()), episodes=n, reward_mean=float(x.mean()),
+                             reward_std=float(x.std()), steps_mean=float(steps.mean()), steps_std=float(steps.std()),
+                             collisions_mean=0.0))
+        return rows[0] if self.run.num_seeds == 1 else rows
 
     def env_steps(self, ts):
         return int(ts["steps"])
@@ -254,20 +261,16 @@ def test_agents_without_transfer_restart_every_stage(tmp_path, stub_env):
     assert {(r["stage"], r["task_map"]) for r in evals} == {(0, "map1"), (1, "map2")}
 
 
-def test_astar_row_is_rollout_evaluate_of_the_planner(tmp_path, monkeypatch):
-    """The real env and A* (the one test here that compiles the env)."""
-    from sfjax.mazes import rollout
-
-    monkeypatch.setattr(train, "_ENVS", {})
-    monkeypatch.setattr(train, "_ASTAR", {})
-    results = fake_run(tmp_path, ["task=map1", "env.step_limit=25", "env.image_size=16", "run.final_test_episodes=4"] + TINY)
-    astar = [r for r in results if r["method"] == "astar"]
-    assert len(astar) == 1 and astar[0]["episodes"] == 4
-    env = train.make_env("map1", {"image_size": 16, "step_limit": 25})
-    want = rollout.evaluate(env, rollout.astar_policy(env), jax.random.PRNGKey(12345), 4).summary()
-    for k in ("successes", "reward_mean", "reward_std", "steps_mean", "steps_std"):
-        assert astar[0][k] == pytest.approx(want[k])
-    assert astar[0]["successes"] == 4
+def test_vmapped_seeds_give_one_row_per_seed(tmp_path, stub_env):
+    results = fake_run(tmp_path, ["task=map1", "seed=4", "run.num_seeds=3"] + TINY)
+    tests = [r for r in results if r["method"] == "sf_rl"]
+    assert [r["seed"] for r in tests] == [4, 5, 6]
+    assert [r["steps_mean"] - tests[0]["steps_mean"] for r in tests] == [0, 1, 2]
+    ev = [r for r in runlog.read_rows(tmp_path / "metrics.jsonl") if r["event"] == "eval"]
+    assert all(isinstance(r["reward_mean"], list) and len(r["reward_mean"]) == 3 for r in ev)
+    assert os.path.exists(tmp_path / "curves_stage0_map1.png")
+    with pytest.raises(train.ConfigError, match="includes run.test_seed"):
+        train.build(train.compose(["seed=12343", "run.num_seeds=3"]))
 
 
 # ---- resume ---------------------------------------------------------------------------------
@@ -334,7 +337,7 @@ def test_multirun_sweep_with_shards(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     runs = report.find_runs(sweep)
     names = [os.path.relpath(r, sweep) for r in runs]
-    assert len(names) == 1 and names[0].startswith("map1/sf_rl/seed1,agent.lr=1e-4,"), names  # job 1 of seeds 0, 1, 2
+    assert len(names) == 1 and names[0].startswith("map1/sf_rl/seed1,agent.lr=0.0001,preset=cpu,"), names  # job 1 of seeds 0, 1, 2
     assert not [f for f in os.listdir(sweep) if f.startswith("seed")]
     assert os.path.exists(os.path.join(runs[0], ".hydra", "config.yaml"))
     assert json.load(open(os.path.join(runs[0], "results.json")))[1]["seed"] == 1
@@ -351,7 +354,9 @@ def test_multirun_sweep_with_shards(tmp_path):
 
 # ---- the real trainer ---------------------------------------------------------------------------
 
+@pytest.mark.skipif(bool(os.environ.get("SFJAX_SKIP_SLOW")), reason="SFJAX_SKIP_SLOW: compiles the real trainer (minutes)")
 def test_real_trainer_end_to_end_and_resume(tmp_path):
+    """A tiny real run, then the same run killed after 2 chunks and resumed: identical rows."""
     trainer = pytest.importorskip("sfjax.agent.trainer")
     stages = {}
 
@@ -377,4 +382,12 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
     b = runlog.read_rows(tmp_path / "b" / "metrics.jsonl")
     assert runlog.strip_timing(a) == runlog.strip_timing(b)
     assert [r["updates"] for r in a if r["event"] == "train"] == [0, 5, 10]
+    # the A* row is the planner over the final test's starts
+    from sfjax.mazes import rollout
+
+    env = train.make_env("map1", {"image_size": 16, "step_limit": 20})
+    want = rollout.evaluate(env, rollout.astar_policy(env), jax.random.PRNGKey(12345), 3).summary()
+    assert {k: straight[0][k] for k in want if k in straight[0]} == pytest.approx(
+        {k: v for k, v in want.items() if k in straight[0]})
+    assert straight[0]["successes"] == 3
 

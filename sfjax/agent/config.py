@@ -70,7 +70,8 @@ class AgentConfig:
     #   leaving  - r_t is R(s_t) (replay.sample_reward_data), cumulant φ(s_t) ("phi_tm1"). Because
     #              the env's +1 / -0.96 depend on a_t, Q(s, a) = R(s) + γE[V(s')] then gives every
     #              action in s the same immediate reward: facing the goal, "stand" (V > 0 forever)
-    #              beats "forward" (terminal). Measured: the greedy policy never reaches the goal.
+    #              beats "forward" (terminal). Measured on the 4x5 test maze after 4000 steps:
+    #              success ~0.4 at ε = 0.1 (near the random policy's), vs ~0.95 with arrival.
     sf_reward_pairing: str = "arrival"
     # Eq. 10 data for the old heads ψ^i, i < k: "current" = the current task's D^k_T for every
     # head (what the paper did, its footnote); "own" = head i on its own task's D^i_T (literal).

@@ -6,6 +6,7 @@
     ev = stage.evaluate(ts, rng, task)  # the paper's periodic test on task i <= k
     row = stage.final_test(ts, task)    # 50 starts from run.test_seed: Table 1 columns
     stage.env_steps(ts) -> int
+    tree = checkpoint_tree(ts); ts = stage.restore_checkpoint(tree)   # orbax-safe flat dict
 
 See docs/DESIGN.md ("The trainer contract"). Choices where the paper is silent are listed here.
 
@@ -14,6 +15,17 @@ iterations. An iteration: ε-greedy on Q (``acting``), one step of the ``run.num
 auto-resetting envs, ``replay.add`` of the newest frame of each env's obs_t with a_t, r_t, the
 terminal (goal) and truncated (step-limit) flags and ``first_t`` (obs_t is an episode's first
 stack: ``info['steps'] == 0``), then the updates that are due.
+
+SF-RL reward pairing (``agent.sf_reward_pairing``, default 'arrival'). The env pays r_t on the
+step into the goal (or the collision) and its auto-reset renders the next episode's first frame
+in place of the terminal one, so the replay never sees the goal frame. The brief's literal Eq. 6
+(cumulant φ(s_t), D_R = (s_t, r_t)) then cannot learn the goal: all actions in s share R(s), and
+facing the goal "stand" (V(s) > 0 forever) beats "forward" (terminal). Measured on the 4x5 test
+maze: training success stays at ~0.4 at ε = 0.1 while 'arrival' reaches ~0.95. So SF-RL steps the
+envs without auto-reset, resets the done ones itself (``_step_keeping_next_frame``, one extra
+render per env and step) and writes the true next frame to ``TrainState.next_frames`` at the
+replay's ring slot; the update rebuilds s_{t+1} from it, pairs r_t with s_{t+1} and uses the
+cumulant φ(s_{t+1}) (losses' default ``cumulant="phi_t"``). DQN and supervised are unaffected.
 
 Update schedule. The number of updates done after E env steps of a stage is exactly
 ``max(0, E - learning_starts) // update_every`` (the paper's "update u corresponds to env step
@@ -59,6 +71,19 @@ env-step-equivalent counter by num_envs per iteration and runs exactly the updat
 would run by then, so its curve is already on the matched-updates axis of the paper
 (env step learning_starts + update_every * u).
 
+Tests. ``evaluate``: run.eval_steps env steps in total over run.eval_envs auto-resetting envs on
+task's map (``old_envs[task]``, or ``env`` for task k), ε = hp['eps_eval'], the current network;
+SF-RL with task slots uses Eq. 8 (live heads, ``train_old_heads``) or Eq. 9 (preserved heads) for
+an old task (``agent.old_task_eq``), DQN and supervised the current network (no old heads).
+Statistics are over the episodes that ended in the window (episodes still running at its end are
+dropped, as in a fixed-length test phase). ``final_test``: ``rollout.evaluate`` with
+run.final_test_episodes starts drawn from ``PRNGKey(run.test_seed)``, the same starts for every
+seed and stage.
+
+Performance note (XLA:CPU only): convolution gradients inside a while loop / scan body run about
+5x slower than the same update jitted alone (0.4 vs 2 ms for a tiny conv net; 3 vs 16 ms for the
+test SF update); on GPU the one-program chunk is the fast path. CPU tests pay for it.
+
 Metrics of a chunk (per seed; scalars, arrays [S] with seeds): the loss terms averaged over the
 chunk's updates (NaN when none ran), ``episode_return`` / ``success_rate`` over the episodes
 that ended in the chunk (NaN when none) and their count ``episodes``, ``epsilon`` (last
@@ -101,6 +126,9 @@ class TrainState:
   opt_state       dict of optax states: SF-RL {'sf', 'feat'} ('sf' absent in 'omega' stages),
                   DQN {'q'}, supervised {'ce'}
   replay          ``replay.ReplayBuffer`` (None for supervised)
+  next_frames     SF-RL with reward-on-arrival: [K, cap, N, H, W, C], at the replay's ring slot of
+                  step t the newest frame of the true s_{t+1} (the terminal frame at a goal step,
+                  which the auto-reset never shows); else None. Doubles SF-RL's frame memory.
   env_state       batched ``mazes.env.State`` of run.num_envs envs (None for supervised)
   memory          ``tasks.TaskMemory`` (SF-RL only, else None)
   hp              dict of float32 hyperparameters (see HP_KEYS)
@@ -112,6 +140,7 @@ class TrainState:
   target_params: PyTree
   opt_state: PyTree
   replay: PyTree
+  next_frames: PyTree
   env_state: PyTree
   memory: PyTree
   hp: dict
@@ -162,8 +191,9 @@ class Stage:
     if agent.transfer not in VALID_TRANSFERS.get(agent.kind, ()):
       raise ValueError(f"agent.transfer={agent.transfer!r} is not valid for agent {agent.kind!r}; "
                        f"choose one of {', '.join(VALID_TRANSFERS.get(agent.kind, ()))}")
-    if k >= agent.max_tasks and agent.kind == "sf_rl":
-      raise ValueError(f"stage k={k} needs more than agent.max_tasks={agent.max_tasks} slots")
+    if (agent.kind == "sf_rl" and k > 0 and agent.transfer in update_lib.SF_SLOT_TRANSFERS
+        and k >= agent.max_tasks):
+      raise ValueError(f"stage k={k} needs task slot {k} but agent.max_tasks={agent.max_tasks}")
     old_envs = tuple(old_envs or ())
     if len(old_envs) < k:
       raise ValueError(f"stage k={k} needs old_envs for tasks 0..{k - 1}, got {len(old_envs)}")
@@ -189,6 +219,7 @@ class Stage:
     else:
       self.learner = update_lib.SupervisedLearner(agent, self.model, k)
     self.venv = batched(env)
+    self.keep_next_frames = agent.kind == "sf_rl" and self.learner.arrival
     self._dataset = None
     smap = jax.vmap if self.num_seeds > 1 else (lambda f, **kw: f)
     self._smap = smap
@@ -246,9 +277,16 @@ class Stage:
         rep = replay_lib.start_task(prev.replay, 0)
     if self.kind != "supervised":
       env_state = self.venv.reset(jax.random.split(k_env, self.num_envs))
+    next_frames = None
+    if self.keep_next_frames:
+      if prev is not None and getattr(prev, "next_frames", None) is not None:
+        next_frames = prev.next_frames
+      else:
+        next_frames = jnp.zeros(rep.frames.shape, rep.frames.dtype)
     zero = jnp.zeros((), i32)
     return TrainState(params=params, target_params=self.learner.init_target(params),
-                      opt_state=self.learner.init_opt(params), replay=rep, env_state=env_state,
+                      opt_state=self.learner.init_opt(params), replay=rep,
+                      next_frames=next_frames, env_state=env_state,
                       memory=memory, hp=hp, rng=k_state, env_steps=zero, updates=zero,
                       episodes=zero)
 
@@ -295,24 +333,83 @@ class Stage:
       prev = jax.eval_shape(lambda r, h: self._init_all(r, None, h), rng, hp)
     return jax.eval_shape(self._init_all, rng, prev, hp)
 
+  def abstract_checkpoint(self) -> dict:
+    """``checkpoint_tree`` of ``abstract_state()``: the orbax restore target."""
+    return checkpoint_tree(self.abstract_state())
+
+  def restore_checkpoint(self, tree: dict) -> TrainState:
+    """The TrainState from a ``checkpoint_tree`` dict (e.g. restored by orbax).
+
+    Leaves come back uncommitted, like jit outputs: orbax returns arrays committed to a device,
+    and jit keys its executables on committedness, so ``run_chunk`` would compile a second time.
+    """
+    flat, treedef = jax.tree_util.tree_flatten_with_path(self.abstract_state())
+    leaves = []
+    for p, a in flat:
+      if np.prod(a.shape) > 0:
+        x = tree[_path_name(p)]
+        if isinstance(x, jax.Array) and x.committed:
+          x = np.asarray(x)
+        x = jnp.asarray(x)
+        if x.shape != a.shape or x.dtype != a.dtype:
+          raise ValueError(f"checkpoint leaf {_path_name(p)}: {x.shape} {x.dtype}, this stage "
+                           f"needs {a.shape} {a.dtype}")
+        leaves.append(x)
+      else:
+        leaves.append(jnp.zeros(a.shape, a.dtype))
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
   # ---- the chunk ----------------------------------------------------------------------------
+  def _step_keeping_next_frame(self, states, actions, rng):
+    """``batched(env).step`` (auto-reset) that also returns the newest frame of the true s_{t+1}.
+
+    The env steps without auto-reset (so its obs ends with the real next frame, the goal frame at
+    a terminal step), then the envs that are done are replaced by ``env.reset`` exactly as
+    ``AutoReset`` does: data, obs and pose of the new episode, steps 0; reward, done, metrics and
+    the success / truncated / collided flags still describe the step that ended the episode.
+    Costs one extra frame render per env and step (the reset's, computed for every env under vmap).
+    """
+    env = self.env
+    nxt = jax.vmap(env.step)(states, actions)
+    final_frame = nxt.obs[..., -self.channels:]
+    fresh = jax.vmap(env.reset)(jax.random.split(rng, self.num_envs))
+    done = nxt.done
+
+    def sel(a, b):
+      return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
+
+    info = dict(nxt.info, pose=sel(fresh.info["pose"], nxt.info["pose"]),
+                steps=jnp.where(done, 0, nxt.info["steps"]).astype(nxt.info["steps"].dtype))
+    out = nxt.replace(data=jax.tree_util.tree_map(sel, fresh.data, nxt.data),
+                      obs=sel(fresh.obs, nxt.obs), info=info)
+    return out, final_frame
+
   def _act_one(self, ts: TrainState):
     agent = self.agent
-    rng, k_act = jax.random.split(ts.rng)
+    rng, k_act, k_reset = jax.random.split(ts.rng, 3)
     eps = acting.epsilon(ts.env_steps, ts.hp, agent.learning_starts)
     obs = ts.env_state.obs
     q = self.learner.q_act(ts.params, ts.memory, obs)
     action = acting.eps_greedy(k_act, q, eps)
     first = ts.env_state.info["steps"] == 0
-    nxt = self.venv.step(ts.env_state, action)
+    next_frames = ts.next_frames
+    if self.keep_next_frames:
+      nxt, final_frame = self._step_keeping_next_frame(ts.env_state, action, k_reset)
+      rp = ts.replay
+      slot = jnp.mod(rp.counts[rp.task], rp.capacity)  # where replay.add puts step t
+      next_frames = jax.lax.dynamic_update_slice(
+          next_frames, final_frame.astype(next_frames.dtype)[None, None],
+          (rp.task, slot) + (0,) * (next_frames.ndim - 2))
+    else:
+      nxt = self.venv.step(ts.env_state, action)
     rep = replay_lib.add(ts.replay, obs[..., -self.channels:], action, nxt.reward,
                          nxt.info["success"], nxt.info["truncated"], first)
     done = nxt.done
     n_done = jnp.sum(done).astype(i32)
     info = dict(ret_sum=jnp.sum(jnp.where(done, nxt.metrics["episode_return"], 0.0)).astype(f32),
                 n_done=n_done, n_succ=jnp.sum(done & nxt.info["success"]).astype(i32), eps=eps)
-    ts = ts.replace(env_state=nxt, replay=rep, rng=rng, env_steps=ts.env_steps + self.num_envs,
-                    episodes=ts.episodes + n_done)
+    ts = ts.replace(env_state=nxt, replay=rep, next_frames=next_frames, rng=rng,
+                    env_steps=ts.env_steps + self.num_envs, episodes=ts.episodes + n_done)
     return ts, info
 
   def _updates_due(self, ts, data):
@@ -432,6 +529,28 @@ class Stage:
     if self.num_seeds == 1:
       return rollout.EpisodeStats(*stats).summary()
     return [rollout.EpisodeStats(*(x[s] for x in stats)).summary() for s in range(self.num_seeds)]
+
+
+def _path_name(path) -> str:
+  parts = []
+  for k in path:
+    for attr in ("key", "name", "idx"):
+      if hasattr(k, attr):
+        parts.append(str(getattr(k, attr)))
+        break
+    else:
+      parts.append(str(k))
+  return ".".join(parts)
+
+
+def checkpoint_tree(ts: TrainState) -> dict:
+  """A flat {dotted path: array} dict of the state's non-empty leaves, for orbax.
+
+  orbax refuses zero-size arrays, and mjx.Data has some (e.g. ``act`` for a model without
+  actuator activations); they carry no data and are rebuilt by ``Stage.restore_checkpoint``.
+  """
+  flat = jax.tree_util.tree_flatten_with_path(ts)[0]
+  return {_path_name(p): x for p, x in flat if np.prod(np.shape(x)) > 0}
 
 
 def make_stage(agent: AgentConfig, net: NetworkConfig, run: RunConfig, env, k: int,

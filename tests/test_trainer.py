@@ -1,0 +1,325 @@
+"""The trainer (sfjax/agent/trainer.py): the update schedule and learning_starts gate, target
+copies, what each transfer mode must leave unchanged, no retracing, bit-identical resume from an
+orbax checkpoint, vmapped seeds, the supervised learner's matched-updates counters, and learning a
+tiny maze to (close to) the A* return.
+
+Compiles dominate the runtime (each stage program contains the MJX env step: tens of seconds on
+the shared 2-core CPU), so every stage is a module fixture whose chunks several tests read.
+``run_chunk`` donates its input, so fixtures keep host copies (``_host``) of the states they show.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sfjax
+from sfjax.agent import trainer
+from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
+from sfjax.mazes import astar, parse
+
+# 4 x 5 cells: a 2 x 3 room, goal in the bottom-right corner; 5 start cells x 4 headings.
+TINY = """#####
+#...#
+#..G#
+#####"""
+
+NET = NetworkConfig(conv_features=(8, 8, 8), conv_kernels=(4, 3, 3), conv_strides=(2, 2, 1),
+                    feature_dim=32, decoder_features=(16, 8, 8), decoder_upsample="resize_conv",
+                    psi_hidden=64, dtype="float32")
+# Unit stages: 4 envs and update_every 4 -> one update per iteration, one iteration per chunk.
+UNIT = AgentConfig(kind="sf_rl", lr=1e-3, batch_size=8, target_update_every=3, update_every=4,
+                   learning_starts=8, replay_capacity=64, eps_decay_steps=100, max_tasks=3)
+UNIT_RUN = RunConfig(num_envs=4, chunk_steps=4, eval_steps=96, eval_envs=4)
+
+
+def _host(tree):
+  return jax.device_get(tree)
+
+
+def _dev(tree):
+  return jax.tree_util.tree_map(jnp.asarray, tree)
+
+
+def _slot(tree, i):
+  return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def _equal(a, b):
+  la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+  return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb))
+
+
+def _assert_equal(a, b):
+  assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+  for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+    np.testing.assert_array_equal(x, y)
+
+
+@pytest.fixture(scope="module")
+def env():
+  return sfjax.make_env(parse(TINY, name="tiny4x5"), image_size=16, obs="rgb", step_limit=20)
+
+
+# ------------------------------------------------------------------------------ stage 0, SF-RL
+@pytest.fixture(scope="module")
+def sf0(env):
+  return trainer.make_stage(UNIT, NET, UNIT_RUN, env, 0, max_traces=1)
+
+
+@pytest.fixture(scope="module")
+def sf0_history(sf0):
+  """[(state, metrics)] after init and after each of 9 chunks (host copies)."""
+  ts = sf0.init(jax.random.PRNGKey(0))
+  hist = [(_host(ts), None)]
+  for _ in range(9):
+    ts, m = sf0.run_chunk(ts)
+    hist.append((_host(ts), _host(m)))
+  return hist
+
+
+def test_counters_and_learning_starts_gate(sf0_history):
+  init = sf0_history[0][0]
+  for i, (s, m) in enumerate(sf0_history[1:], start=1):
+    env_steps = i * UNIT_RUN.num_envs
+    assert int(m["env_steps"]) == env_steps == int(s.env_steps)
+    assert int(m["updates"]) == max(0, env_steps - UNIT.learning_starts) // UNIT.update_every
+    if env_steps <= UNIT.learning_starts:  # nothing may move before learning starts
+      assert int(m["chunk_updates"]) == 0 and np.isnan(m["sf_td"])
+      assert float(m["epsilon"]) == UNIT.eps_start
+      _assert_equal(s.params, init.params)
+      _assert_equal(s.target_params, init.target_params)
+      _assert_equal(s.opt_state, init.opt_state)
+  s, m = sf0_history[3]  # 12 env steps: the first update
+  assert int(m["chunk_updates"]) == 1 and np.isfinite(m["sf_td"]) and np.isfinite(m["recon"])
+  for key in ("phi", "decoder", "omega", "psi"):
+    assert not _equal(s.params[key], init.params[key]), key
+  _assert_equal(s.params["B"], init.params["B"])  # stage 0: B^0 = I is never trained
+  assert float(sf0_history[-1][1]["epsilon"]) < UNIT.eps_start
+
+
+def test_target_copied_exactly_every_n_updates(sf0_history):
+  n = UNIT.target_update_every
+  s0 = sf0_history[0][0]
+  _assert_equal(s0.target_params, s0.params["psi"])  # ψ⁻ starts as a copy of ψ
+  prev_target, copies = s0.target_params, []
+  for s, m in sf0_history[1:]:
+    u = int(m["updates"])
+    if u % n == 0 and int(m["chunk_updates"]) == 1:
+      _assert_equal(s.target_params, s.params["psi"])
+      copies.append(u)
+    else:
+      _assert_equal(s.target_params, prev_target)
+      if u > 0:
+        assert not _equal(s.target_params, s.params["psi"])
+    prev_target = s.target_params
+  assert copies == [3, 6]
+
+
+def test_run_chunk_is_traced_once(sf0, sf0_history):
+  # chex.assert_max_traces(n=1) (make_stage's max_traces) would have raised on a retrace.
+  assert sf0._chunk_fn._cache_size() == 1
+
+
+def test_resume_from_checkpoint_is_bit_identical(sf0, sf0_history, tmp_path):
+  import orbax.checkpoint as ocp
+
+  start = sf0_history[-1][0]
+  ts, _ = sf0.run_chunk(_dev(start))
+  ts, m_straight = sf0.run_chunk(ts)
+  straight = _host(ts)
+
+  ts, _ = sf0.run_chunk(_dev(start))
+  ckpt = ocp.StandardCheckpointer()
+  ckpt.save(tmp_path / "ts", trainer.checkpoint_tree(ts))
+  ckpt.wait_until_finished()
+  del ts
+  restored = sf0.restore_checkpoint(ckpt.restore(tmp_path / "ts", sf0.abstract_checkpoint()))
+  ts, m_resumed = sf0.run_chunk(restored)
+
+  assert set(m_straight) == set(m_resumed)
+  for key in m_straight:
+    np.testing.assert_array_equal(m_straight[key], m_resumed[key], err_msg=key)
+  _assert_equal(_host(ts), straight)
+  assert sf0._chunk_fn._cache_size() == 1  # a restored state has the same avals
+
+
+# ------------------------------------------------------------------------------ stage 1, SF-RL
+def _run_stage(stage, prev, rng, chunks, **init_kw):
+  ts = stage.init(jax.random.PRNGKey(rng), None if prev is None else _dev(prev), **init_kw)
+  states, metrics = [_host(ts)], []
+  for _ in range(chunks):
+    ts, m = stage.run_chunk(ts)
+    states.append(_host(ts))
+    metrics.append(_host(m))
+  return states, metrics
+
+
+@pytest.fixture(scope="module")
+def sf_transfer(env, sf0_history):
+  agent = dataclasses.replace(UNIT, transfer="sf_transfer")
+  stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
+  prev = sf0_history[-1][0]
+  states, metrics = _run_stage(stage, prev, 1, chunks=5)  # 20 env steps: 3 updates
+  return stage, prev, states, metrics
+
+
+def test_sf_transfer_init_and_preserved_old_task(sf_transfer):
+  stage, prev, states, metrics = sf_transfer
+  init, last = states[0], states[-1]
+  mem = init.memory
+  assert int(mem.k) == 1 and mem.mask.tolist() == [True, False, False]
+  # The memory holds stage 0's final network: θφ^0, ψ^0, ω^0.
+  _assert_equal(_slot(mem.phi, 0), prev.params["phi"])
+  _assert_equal(_slot(mem.psi, 0), _slot(prev.params["psi"], 0))
+  np.testing.assert_array_equal(mem.omega[0], prev.params["omega"]["w"])
+  # Stage 1 starts from stage 0 (θφ, θd, ω copied; ψ^1 = ψ^0; B = I); fresh counters.
+  for key in ("phi", "decoder", "omega"):
+    _assert_equal(init.params[key], prev.params[key])
+  _assert_equal(_slot(init.params["psi"], 1), _slot(prev.params["psi"], 0))
+  eye = np.broadcast_to(np.eye(NET.feature_dim, dtype=np.float32), (3, NET.feature_dim, NET.feature_dim))
+  np.testing.assert_array_equal(init.params["B"]["w"], eye)
+  assert int(init.env_steps) == int(init.updates) == 0
+  # Training stage 1 leaves the memory and task 0's replay slot alone ...
+  _assert_equal(last.memory, init.memory)
+  np.testing.assert_array_equal(last.replay.frames[0], prev.replay.frames[0])
+  np.testing.assert_array_equal(last.next_frames[0], prev.next_frames[0])
+  assert int(last.replay.counts[0]) == int(prev.replay.counts[0]) > 0
+  assert int(last.replay.task) == 1 and int(last.replay.counts[1]) == 5
+  # ... and trains heads ψ^0 (Eq. 10, train_old_heads) and ψ^1, and B^0 (Eq. 11), never the
+  # unused slot 2 nor B^1 = I.
+  assert int(metrics[-1]["updates"]) == 3
+  for i, trained in ((0, True), (1, True), (2, False)):
+    assert _equal(_slot(last.params["psi"], i), _slot(init.params["psi"], i)) != trained, i
+  assert not np.array_equal(last.params["B"]["w"][0], eye[0])
+  np.testing.assert_array_equal(last.params["B"]["w"][1:], eye[1:])
+  for key in ("sf_td", "reward_loss", "recon", "b_reg"):
+    assert np.isfinite(metrics[-1][key]), key
+
+
+def test_evaluate_old_task_with_its_head(sf_transfer):
+  stage, _, states, _ = sf_transfer
+  ev = stage.evaluate(_dev(states[-1]), jax.random.PRNGKey(3), 0)  # Eq. 8 on task 0's map
+  assert set(ev) == {"reward_mean", "reward_std", "episodes", "success_rate", "steps_mean"}
+  # 24 steps per env > the 20-step limit: every env finishes at least one episode.
+  assert ev["episodes"] >= UNIT_RUN.eval_envs
+  assert np.isfinite(ev["reward_mean"]) and 0.0 <= ev["success_rate"] <= 1.0
+  with pytest.raises(ValueError, match="task must be in"):
+    stage.evaluate(_dev(states[-1]), jax.random.PRNGKey(3), 2)
+
+
+def test_omega_transfer_trains_only_omega(env, sf0_history):
+  agent = dataclasses.replace(UNIT, transfer="omega")
+  stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
+  states, metrics = _run_stage(stage, sf0_history[-1][0], 2, chunks=4)  # 2 updates
+  init, last = states[0], states[-1]
+  assert int(metrics[-1]["updates"]) == 2
+  for key in ("phi", "decoder", "psi", "B"):
+    _assert_equal(last.params[key], init.params[key])
+  assert not np.array_equal(last.params["omega"]["w"], init.params["omega"]["w"])
+  _assert_equal(last.memory, init.memory)
+  assert set(stage.learner.loss_keys) == {"reward_loss"}  # no SF step, no decoder
+
+
+@pytest.mark.parametrize("overrides", [
+    dict(sf_reward_pairing="leaving"),
+    dict(old_head_data="own"),
+    dict(sf_reward_pairing="leaving", old_head_data="own", train_old_heads=False, double_dqn=True),
+    dict(transfer="omega_psi"),
+])
+def test_sf_update_variants_trace(env, overrides):
+  """Every option combination traces to an update that keeps the TrainState's avals."""
+  agent = dataclasses.replace(UNIT, **{"transfer": "sf_transfer", **overrides})
+  stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
+  abstract = stage.abstract_state()
+  out, losses = jax.eval_shape(stage.learner.update, abstract)
+  assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(abstract)
+  for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(abstract)):
+    assert (a.shape, a.dtype) == (b.shape, b.dtype)
+  assert set(losses) == set(stage.learner.loss_keys)
+  assert (abstract.next_frames is None) == (agent.sf_reward_pairing == "leaving")
+
+
+def test_stage_argument_errors(env):
+  stage = trainer.make_stage(dataclasses.replace(UNIT, transfer="sf_transfer"), NET, UNIT_RUN,
+                             env, 1, old_envs=(env,))
+  with pytest.raises(ValueError, match="needs prev"):
+    stage.init(jax.random.PRNGKey(0))
+  with pytest.raises(ValueError, match="old_envs"):
+    trainer.make_stage(UNIT, NET, UNIT_RUN, env, 1)
+  with pytest.raises(ValueError, match="not valid for agent"):
+    trainer.make_stage(dataclasses.replace(UNIT, transfer="finetune"), NET, UNIT_RUN, env, 1,
+                       old_envs=(env,))
+  with pytest.raises(ValueError, match="unknown hyperparameter"):
+    trainer.make_stage(UNIT, NET, UNIT_RUN, env, 0).init(jax.random.PRNGKey(0),
+                                                         hparams={"learning_rate": 1.0})
+
+
+# --------------------------------------------------------------------- DQN, seeds, fix_features
+def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
+  # 3 envs, an update every 2 env steps: 1.5 updates per iteration, alternating 1 and 2.
+  agent = AgentConfig(kind="dqn", lr=1e-3, batch_size=8, target_update_every=2, update_every=2,
+                      learning_starts=6, replay_capacity=60, eps_decay_steps=100)
+  run = RunConfig(num_envs=3, chunk_steps=3, num_seeds=2)
+  prev = trainer.make_stage(agent, NET, run, env, 0).init(jax.random.PRNGKey(4))
+  stage = trainer.make_stage(dataclasses.replace(agent, transfer="fix_features"), NET, run, env,
+                             1, old_envs=(env,))
+  states, metrics = _run_stage(stage, _host(prev), 5, chunks=5, hparams={"lr": [1e-3, 3e-3]})
+  init, last = states[0], states[-1]
+  assert all(x.shape[0] == 2 for x in jax.tree_util.tree_leaves(last))
+  np.testing.assert_allclose(last.hp["lr"], [1e-3, 3e-3])
+  for i, m in enumerate(metrics, start=1):
+    due = max(0, 3 * i - agent.learning_starts) // agent.update_every
+    np.testing.assert_array_equal(m["updates"], [due, due])
+    assert m["dqn"].shape == (2,)
+  assert [int(m["chunk_updates"][0]) for m in metrics] == [0, 0, 1, 2, 1]
+  _assert_equal(init.params, _host(prev.params))  # finetune / fix_features start from k-1
+  for name, p in last.params["phi"].items():
+    same = _equal(p, init.params["phi"][name])
+    assert same == name.startswith("conv_"), name  # conv frozen, the 512-unit layer trains
+  assert not _equal(last.params["q"], init.params["q"])
+  assert not _equal(_slot(last.params, 0), _slot(last.params, 1))  # seeds are independent
+  assert last.memory is None and last.next_frames is None
+
+
+# ---------------------------------------------------------------------------------- supervised
+def test_supervised_matched_updates(env):
+  agent = AgentConfig(kind="supervised", lr=3e-3, batch_size=16, learning_starts=8,
+                      update_every=4, supervised_samples=64)
+  run = RunConfig(num_envs=4, chunk_steps=16)
+  stage = trainer.make_stage(agent, NET, run, env, 0)
+  obs, labels = stage.dataset
+  assert obs.shape == (64,) + env.observation_shape and labels.shape == (64,)
+  assert set(np.unique(labels).tolist()) <= {0, 1, 2, 3}
+  ts = stage.init(jax.random.PRNGKey(6))
+  assert ts.replay is None and ts.env_state is None and ts.target_params is None
+  metrics = []
+  for i in range(1, 11):
+    ts, m = stage.run_chunk(ts)
+    metrics.append(_host(m))
+    # env-step equivalents: update u <-> env step learning_starts + update_every * u
+    assert int(m["env_steps"]) == 16 * i == stage.env_steps(ts)
+    assert int(m["updates"]) == (16 * i - agent.learning_starts) // agent.update_every
+  assert metrics[-1]["ce"] < metrics[0]["ce"]
+  assert 0.0 <= metrics[-1]["accuracy"] <= 1.0
+
+
+# ------------------------------------------------------------------------------------ learning
+LEARN = dict(lr=1e-3, batch_size=32, gamma=0.8, target_update_every=50, update_every=1,
+             learning_starts=500, replay_capacity=10000, eps_decay_steps=3000, eps_end=0.1,
+             double_dqn=True, max_tasks=1)
+LEARN_RUN = RunConfig(num_envs=16, chunk_steps=512)
+
+
+@pytest.mark.parametrize("kind", ["sf_rl", "dqn"])
+def test_learns_tiny_maze_close_to_astar(env, kind):
+  opt = astar.mean_optimal_steps(env.layout)  # exact A* expectation over starts (0.92 here)
+  stage = trainer.make_stage(AgentConfig(kind=kind, **LEARN), NET, LEARN_RUN, env, 0)
+  ts = stage.init(jax.random.PRNGKey(0))
+  while stage.env_steps(ts) < 4000:
+    ts, m = stage.run_chunk(ts)
+  row = stage.final_test(ts, 0)  # greedy, 50 starts from run.test_seed
+  assert row["successes"] >= 45, row
+  assert row["reward_mean"] >= opt.reward_mean - 0.15, (row, opt)
