@@ -26,8 +26,10 @@ TINY = """#####
 #..G#
 #####"""
 
-NET = NetworkConfig(conv_features=(8, 8, 8), conv_kernels=(4, 3, 3), conv_strides=(2, 2, 1),
-                    feature_dim=32, decoder_features=(16, 8, 8), decoder_upsample="resize_conv",
+# Tiny widths, but a 3x3x16 conv output: with strides (2, 2, 1) the encoder squeezes a frame stack
+# into 8 numbers, reconstruction cannot keep the goal in view and SF-RL fails on most seeds.
+NET = NetworkConfig(conv_features=(16, 16, 16), conv_kernels=(4, 3, 3), conv_strides=(2, 1, 1),
+                    feature_dim=32, decoder_features=(32, 16, 16), decoder_upsample="resize_conv",
                     psi_hidden=64, dtype="float32")
 # Unit stages: 4 envs and update_every 4 -> one update per iteration, one iteration per chunk.
 UNIT = AgentConfig(kind="sf_rl", lr=1e-3, batch_size=8, target_update_every=3, update_every=4,

@@ -318,6 +318,9 @@ class Stage:
       raise ValueError(f"stage {self.k} with transfer={self.transfer!r} needs prev, the final "
                        "TrainState of the previous stage")
     elif self.kind == "sf_rl":
+      if self.keep_next_frames and prev.next_frames is None:
+        raise ValueError("prev was trained with sf_reward_pairing='leaving' (no next_frames); all "
+                         "stages of a task must use the same sf_reward_pairing")
       ks = np.unique(np.asarray(prev.memory.k))
       if ks.tolist() != [self.k - 1]:
         raise ValueError(f"prev's task memory is at task {ks.tolist()}, stage k={self.k} needs "
