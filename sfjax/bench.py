@@ -135,6 +135,12 @@ def _literal(v: str):
     return {"true": True, "false": False}.get(v.lower(), v)
 
 
+def _net_value(v: str):
+    if "," in v:  # widths: 16,32,32
+        return tuple(_literal(x) for x in v.split(",") if x)
+    return _literal(v)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m sfjax.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -145,11 +151,15 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=10, help="env steps per timed rollout")
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--seeds", type=int, default=8, help="train: vmapped seeds K")
+    p.add_argument("--updates", type=int, default=50, help="train: updates per timed call")
+    p.add_argument("--net", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="train: NetworkConfig overrides (default: the paper's network)")
     p.add_argument("--out", default=None, help="merge the records into this JSON file")
     p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="make_env overrides")
     p.add_argument("--only", default=None, help="env: run only benchmarks whose name contains this")
     args = p.parse_args(argv)
     args.env = {k: _literal(v) for k, v in (kv.split("=", 1) for kv in args.env)}
+    args.net = {k: _net_value(v) for k, v in (kv.split("=", 1) for kv in args.net)}
     if args.n is None:
         args.n = 4096 if jax.default_backend() == "gpu" else 64
     command = "python -m sfjax.bench " + " ".join(sys.argv[1:] if argv is None else argv)
@@ -157,6 +167,8 @@ def main(argv=None):
     for _, r in recs:
         if args.env:
             r["env_overrides"] = args.env
+        if args.net:
+            r["net_overrides"] = {k: list(v) if isinstance(v, tuple) else v for k, v in args.net.items()}
     print(f"{'benchmark':34s} {'value':>14s}  unit          n  device")
     for name, r in recs:
         print(f"{name:34s} {r['value']:14,.1f}  {r['unit']:11s} {r['n']:5d}  {r['device']}")

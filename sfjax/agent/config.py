@@ -37,6 +37,10 @@ class NetworkConfig:
     psi_hidden: int = 512  # ψ: two FC layers (paper); hidden width not given, = |φ|
     dtype: str = "bfloat16"  # compute dtype on GPU (params and losses fp32); "float32" on CPU
     depth_scale: float = 0.2  # depth metres -> network input (1/5 m: Kinect range ~ [0, 5] m)
+    # How conv layers are computed: "xla" (lax convolutions) or "matmul" (the same layers as
+    # batched GEMMs, sfjax/agent/layers.py: vmapping seeds then stays fast). Same parameters and
+    # the same math; only speed differs (python -m sfjax.bench train).
+    conv_impl: str = "xla"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,8 +74,9 @@ class AgentConfig:
     #   leaving  - r_t is R(s_t) (replay.sample_reward_data), cumulant φ(s_t) ("phi_tm1"). Because
     #              the env's +1 / -0.96 depend on a_t, Q(s, a) = R(s) + γE[V(s')] then gives every
     #              action in s the same immediate reward: facing the goal, "stand" (V > 0 forever)
-    #              beats "forward" (terminal). Measured on the 4x5 test maze after 4000 steps:
-    #              success ~0.4 at ε = 0.1 (near the random policy's), vs ~0.95 with arrival.
+    #              beats "forward" (terminal). Measured (tests/test_trainer.py's learning settings,
+    #              seeds 0 and 3, greedy test after every chunk up to 5120 env steps): 0-19 of 50
+    #              starts reach the goal, vs 48-50 of 50 by 3584 steps with arrival.
     sf_reward_pairing: str = "arrival"
     # Eq. 10 data for the old heads ψ^i, i < k: "current" = the current task's D^k_T for every
     # head (what the paper did, its footnote); "own" = head i on its own task's D^i_T (literal).
@@ -111,6 +116,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
                          f"choose one of {', '.join(VALID_TRANSFERS[agent.kind])}")
     if net.decoder_upsample not in ("deconv", "resize_conv"):
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
+    if net.conv_impl not in ("xla", "matmul"):
+        raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of xla, matmul")
     if net.dtype not in ("float32", "bfloat16", "float16"):
         raise ValueError(f"network.dtype={net.dtype!r} is not one of float32, bfloat16, float16")
     if len(task.stages) > agent.max_tasks:

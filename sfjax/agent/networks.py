@@ -35,6 +35,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sfjax.agent import layers
+
 Dtype = Any
 IntOrPair = Union[int, Tuple[int, int]]
 
@@ -79,13 +81,15 @@ class Encoder(nn.Module):
   depth_scale: float = DEFAULT_DEPTH_SCALE
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  conv_impl: str = "xla"
 
   @nn.compact
   def __call__(self, obs: jax.Array) -> jax.Array:
     chex.assert_rank(obs, 4)
     x = preprocess_obs(obs, self.depth_scale, self.dtype)
+    conv = layers.conv_layer(self.conv_impl)
     for i, (f, k, s) in enumerate(zip(self.features, self.kernels, self.strides)):
-      x = nn.Conv(f, _pair(k), _pair(s), padding=self.padding, dtype=self.dtype,
+      x = conv(f, _pair(k), _pair(s), padding=self.padding, dtype=self.dtype,
                   param_dtype=self.param_dtype, name=f"conv_{i}")(x)
       x = nn.relu(x)
     x = x.reshape((x.shape[0], -1))
@@ -110,6 +114,7 @@ class Decoder(nn.Module):
   upsample: str = "deconv"
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  conv_impl: str = "xla"
 
   @nn.compact
   def __call__(self, phi: jax.Array) -> jax.Array:
@@ -126,12 +131,13 @@ class Decoder(nn.Module):
     x = nn.Dense((h // f) * (w // f) * self.widths[0], name="fc", **kw)(phi)
     x = nn.relu(x).reshape((phi.shape[0], h // f, w // f, self.widths[0]))
     out_widths = list(self.widths) + [c]
+    conv, deconv = layers.conv_layer(self.conv_impl), layers.conv_transpose_layer(self.conv_impl)
     for i, feat in enumerate(out_widths):
       if self.upsample == "deconv":
-        x = nn.ConvTranspose(feat, (4, 4), (2, 2), padding="SAME", name=f"up_{i}", **kw)(x)
+        x = deconv(feat, (4, 4), (2, 2), padding="SAME", name=f"up_{i}", **kw)(x)
       else:
         x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)  # nearest-neighbour x2
-        x = nn.Conv(feat, (3, 3), padding="SAME", name=f"up_{i}", **kw)(x)
+        x = conv(feat, (3, 3), padding="SAME", name=f"up_{i}", **kw)(x)
       if i < len(out_widths) - 1:
         x = nn.relu(x)
     return x
@@ -253,14 +259,15 @@ class SFNetwork(nn.Module):
   stop_phi_grad_in_psi: bool = True
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  conv_impl: str = "xla"
 
   def setup(self):
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
     self.encoder = Encoder(self.conv_features, self.conv_kernels, self.conv_strides,
                            self.conv_padding, self.feature_dim, self.phi_relu, self.depth_scale,
-                           name="phi", **kw)
+                           name="phi", conv_impl=self.conv_impl, **kw)
     self.decoder = Decoder(tuple(self.obs_shape), self.decoder_widths, self.upsample,
-                           name="decoder", **kw)
+                           name="decoder", conv_impl=self.conv_impl, **kw)
     self.reward_weights = RewardWeights(param_dtype=self.param_dtype, name="omega")
     self.sf_head = SFHead(self.num_actions, self.sf_hidden, self.num_tasks, name="psi", **kw)
     self.feature_maps = FeatureMaps(self.num_tasks, self.param_dtype, name="B")
@@ -319,12 +326,14 @@ class DQNNetwork(nn.Module):
   depth_scale: float = DEFAULT_DEPTH_SCALE
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  conv_impl: str = "xla"
 
   @nn.compact
   def __call__(self, obs):
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
     x = Encoder(self.conv_features, self.conv_kernels, self.conv_strides, self.conv_padding,
-                self.feature_dim, self.phi_relu, self.depth_scale, name="phi", **kw)(obs)
+                self.feature_dim, self.phi_relu, self.depth_scale, name="phi",
+                conv_impl=self.conv_impl, **kw)(obs)
     return nn.Dense(self.num_actions, name="q", **kw)(x).astype(jnp.float32)
 
 
@@ -344,10 +353,12 @@ class SupervisedNetwork(nn.Module):
   depth_scale: float = DEFAULT_DEPTH_SCALE
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  conv_impl: str = "xla"
 
   @nn.compact
   def __call__(self, obs):
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
     x = Encoder(self.conv_features, self.conv_kernels, self.conv_strides, self.conv_padding,
-                self.feature_dim, self.phi_relu, self.depth_scale, name="phi", **kw)(obs)
+                self.feature_dim, self.phi_relu, self.depth_scale, name="phi",
+                conv_impl=self.conv_impl, **kw)(obs)
     return nn.Dense(self.num_actions, name="logits", **kw)(x).astype(jnp.float32)

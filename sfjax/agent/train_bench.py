@@ -1,104 +1,106 @@
-"""``python -m sfjax.bench train``: SF-RL updates/s of the paper's network at batch 64.
+"""``python -m sfjax.bench train``: the trainer's own SF-RL update, timed.
 
-One *update* is what the trainer does per batch: one Adam step on Eq. 6 (θψ, from a transition
-batch) and one on Eq. 7 (θφ, θd, ω, from a reward batch). Timed as a ``lax.scan`` of updates on
-device-resident random batches (the replay's sampling is not part of it), for 1 seed and for K
-seeds vmapped into one program, in float32 (the reference) and in the configured compute dtype.
+What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementation:
+
+* ``train.sf.updates_per_s.1seed`` / ``train.sf.updates_per_s`` (total over K vmapped seeds):
+  ``SFLearner.update`` (replay sampling, the arrival-state rebuild, one Adam step on Eq. 6 for θ_ψ
+  and one on Eq. 7 for θ_φ, θ_d, ω, the ψ⁻ schedule) in a ``lax.fori_loop`` on a TrainState
+  whose replay was filled by real env steps on the maze. Paper network (Fig. 3) on 64x64x4
+  frames, batch 64. One record per network variant (``float32-xla`` is the plain reference,
+  then bf16 with XLA convolutions and bf16 with the GEMM layers of ``layers.py``); the untagged
+  names are the ``NetworkConfig()`` default, the trainer's.
+* ``train.sf.env_steps_per_s`` (1 seed) and ``...{K}seeds`` (total): whole training chunks at the
+  paper's ratio (16 envs, one update every 4 env steps): acting, env step with render, replay
+  writes and the updates due, with the default network.
+
+Each timing is the median of ``--reps`` calls after one compile + warm-up call.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import time
+
 import jax
 import jax.numpy as jnp
-import optax
+import numpy as np
 
-from sfjax.agent import losses
-from sfjax.agent.networks import SFNetwork
-
-
-def make_update(net: SFNetwork, lr: float, gamma: float = 0.99):
-    opt = optax.adam(lr)
-
-    def split(params):
-        psi = {"psi": params["psi"]}
-        rest = {k: v for k, v in params.items() if k != "psi"}
-        return psi, rest
-
-    def init(rng, obs):
-        params = net.init(rng, obs[:1])["params"]
-        psi, rest = split(params)
-        return params, psi["psi"], (opt.init(psi), opt.init(rest))
-
-    def update(carry, batch):
-        params, target_psi, (opt_psi, opt_rest) = carry
-        obs, act, rew, disc, next_obs = batch
-        # Eq. 6 on θψ: φ is not differentiated (SFNetwork feeds ψ a stop-gradient φ).
-        phi_t = net.apply({"params": params}, next_obs, method=net.phi)
-        psi_target = net.apply({"params": {**params, "psi": target_psi}}, phi_t, method=net.psi)
-        omega = params["omega"]["w"]
-
-        def loss_psi(psi_params):
-            p = {**params, **psi_params}
-            phi_tm1 = net.apply({"params": p}, obs, method=net.phi)
-            psi_tm1 = net.apply({"params": p}, phi_tm1, method=net.psi)
-            return jnp.mean(jax.vmap(losses.sf_td_loss, (0, 0, 0, 0, 0, 0, None))(
-                phi_tm1, act, disc * gamma, phi_t, psi_tm1, psi_target, omega))
-
-        psi_p, rest_p = split(params)
-        g = jax.grad(loss_psi)(psi_p)
-        up, opt_psi = opt.update(g, opt_psi, psi_p)
-        psi_p = optax.apply_updates(psi_p, up)
-
-        # Eq. 7 on θφ, θd, ω: reward regression on the arrival state plus reconstruction.
-        def loss_rest(rest):
-            p = {**rest, **psi_p}
-            phi = net.apply({"params": p}, next_obs, method=net.phi)
-            s_hat = net.apply({"params": p}, phi, method=net.decode)
-            s = net.apply({"params": p}, next_obs, method=net.recon_target)
-            return jnp.mean(jax.vmap(losses.reward_recon_loss, (0, 0, None, 0, 0))(
-                rew, phi, rest["omega"]["w"], s, s_hat))
-
-        g = jax.grad(loss_rest)(rest_p)
-        up, opt_rest = opt.update(g, opt_rest, rest_p)
-        rest_p = optax.apply_updates(rest_p, up)
-        return ({**rest_p, **psi_p}, target_psi, (opt_psi, opt_rest)), None
-
-    return init, update
+FILL = 2048  # env steps of random play that fill the replay before updates are timed
+VARIANTS = (("float32", "xla"), ("bfloat16", "xla"), ("bfloat16", "matmul"))
 
 
-def random_batch(rng, batch, obs_shape, num_actions=4):
-    k = jax.random.split(rng, 5)
-    obs = jax.random.randint(k[0], (batch, *obs_shape), 0, 256, jnp.int32).astype(jnp.uint8)
-    nxt = jax.random.randint(k[1], (batch, *obs_shape), 0, 256, jnp.int32).astype(jnp.uint8)
-    act = jax.random.randint(k[2], (batch,), 0, num_actions)
-    rew = jax.random.normal(k[3], (batch,)) * 0.1
-    disc = (jax.random.uniform(k[4], (batch,)) > 0.05).astype(jnp.float32)
-    return obs, act, rew, disc, nxt
+def _tree_broadcast(tree, k):
+  return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), tree)
+
+
+def _chunks_per_s(stage, ts, reps):
+  """Median seconds of one ``run_chunk`` (it donates its input, so the state is threaded)."""
+  ts, _ = stage.run_chunk(ts)  # warm-up (compiled already)
+  jax.block_until_ready(ts)
+  times = []
+  for _ in range(reps):
+    t = time.perf_counter()
+    ts, m = stage.run_chunk(ts)
+    jax.block_until_ready(ts)
+    times.append(time.perf_counter() - t)
+  return float(np.median(times)), ts
 
 
 def run(args, command, record, timeit):
-    obs_shape = (64, 64, 4)
-    batch, n_upd, K = 64, 20, args.seeds
-    out = []
-    for dtype_name in ("float32", "bfloat16"):
-        net = SFNetwork(obs_shape=obs_shape, dtype=getattr(jnp, dtype_name))
-        init, update = make_update(net, 2.5e-5)
-        b = random_batch(jax.random.PRNGKey(1), batch, obs_shape)
-        carry = init(jax.random.PRNGKey(0), b[0])
-        batches = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_upd, *x.shape)), b)
+  import sfjax
+  from sfjax.agent import trainer, update as U
+  from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 
-        @jax.jit
-        def many(carry, batches):
-            return jax.lax.scan(update, carry, batches)[0]
+  maze = args.maze
+  env = sfjax.make_env(maze, **args.env)
+  K, reps, n_upd = args.seeds, args.reps, args.updates
+  default = NetworkConfig(**args.net)
+  # Paper values otherwise; two task slots (a transfer run's ψ heads and replay).
+  agent = AgentConfig(kind="sf_rl", learning_starts=FILL, max_tasks=2)
+  run1 = RunConfig(num_envs=16, chunk_steps=FILL, num_seeds=1)
+  out = []
 
-        t1 = timeit(many, carry, batches, reps=args.reps)
-        tag = "" if dtype_name == "bfloat16" else ".float32"
-        out.append(record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, "-", command,
-                          batch=batch, dtype=dtype_name))
-        carries = jax.vmap(init, (0, None))(jax.random.split(jax.random.PRNGKey(0), K), b[0])
-        kb = jax.tree.map(lambda x: jnp.broadcast_to(x, (K, *x.shape)), batches)
-        manyk = jax.jit(jax.vmap(lambda c, bb: jax.lax.scan(update, c, bb)[0]))
-        tk = timeit(manyk, carries, kb, reps=args.reps)
-        out.append(record(f"train.sf.updates_per_s{tag}", K * n_upd / tk, "updates/s", K, "-", command,
-                          batch=batch, dtype=dtype_name, seeds=K))
-    return out
+  # A replay filled by the trainer itself: one chunk of FILL env steps, no update due yet.
+  stage = trainer.make_stage(agent, default, run1, env, 0)
+  t0 = time.perf_counter()
+  ts, _ = stage.run_chunk(stage.init(jax.random.PRNGKey(0)))
+  jax.block_until_ready(ts)
+  print(f"filled replay with {FILL} env steps (compile included) in {time.perf_counter() - t0:.1f} s",
+        flush=True)
+
+  def updates(learner, k):
+    upd = learner.update if k == 1 else jax.vmap(learner.update)
+
+    def many(t):
+      return jax.lax.fori_loop(0, n_upd, lambda i, t: upd(t)[0], t)
+    return jax.jit(many)
+
+  for dtype, impl in VARIANTS:
+    net = dataclasses.replace(default, dtype=dtype, conv_impl=impl)
+    learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
+    tags = [f".{dtype}-{impl}"] + ([""] if (dtype, impl) == (default.dtype, default.conv_impl) else [])
+    extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
+    t1 = timeit(updates(learner, 1), ts, reps=reps)
+    for tag in tags:
+      out.append(record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
+                        command, **extra))
+    print(f"  {dtype}/{impl}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
+    tk = timeit(updates(learner, K), _tree_broadcast(ts, K), reps=reps)
+    for tag in tags:
+      out.append(record(f"train.sf.updates_per_s{tag}", K * n_upd / tk, "updates/s", K, maze,
+                        command, seeds=K, **extra))
+    print(f"  {dtype}/{impl}: {K} seeds {K * n_upd / tk:,.0f} updates/s in total", flush=True)
+
+  # Whole chunks at the paper's ratio: the filled state continues with updates due from now on.
+  sec, ts = _chunks_per_s(stage, ts, reps)
+  extra = dict(num_envs=16, update_every=agent.update_every, dtype=default.dtype,
+               conv_impl=default.conv_impl)
+  out.append(record("train.sf.env_steps_per_s", FILL / sec, "env-steps/s", 1, maze, command, **extra))
+  del ts
+  runk = dataclasses.replace(run1, num_seeds=K)
+  stage_k = trainer.make_stage(agent, default, runk, env, 0)
+  tsk, _ = stage_k.run_chunk(stage_k.init(jax.random.PRNGKey(0)))
+  sec, tsk = _chunks_per_s(stage_k, tsk, reps)
+  out.append(record(f"train.sf.env_steps_per_s.{K}seeds", K * FILL / sec, "env-steps/s", K, maze,
+                    command, seeds=K, **extra))
+  return out

@@ -20,8 +20,9 @@ SF-RL reward pairing (``agent.sf_reward_pairing``, default 'arrival'). The env p
 step into the goal (or the collision) and its auto-reset renders the next episode's first frame
 in place of the terminal one, so the replay never sees the goal frame. The brief's literal Eq. 6
 (cumulant φ(s_t), D_R = (s_t, r_t)) then cannot learn the goal: all actions in s share R(s), and
-facing the goal "stand" (V(s) > 0 forever) beats "forward" (terminal). Measured on the 4x5 test
-maze: training success stays at ~0.4 at ε = 0.1 while 'arrival' reaches ~0.95. So SF-RL steps the
+facing the goal "stand" (V(s) > 0 forever) beats "forward" (terminal). Measured with the learning
+test's settings: its greedy policy reaches the goal from 0-19 of 50 starts at every chunk up to
+5120 env steps, 'arrival' from 48-50 by 3584 (seeds 0, 3). So SF-RL steps the
 envs without auto-reset, resets the done ones itself (``_step_keeping_next_frame``, one extra
 render per env and step) and writes the true next frame to ``TrainState.next_frames`` at the
 replay's ring slot; the update rebuilds s_{t+1} from it, pairs r_t with s_{t+1} and uses the
@@ -159,7 +160,7 @@ def build_model(agent: AgentConfig, net: NetworkConfig, env):
   common = dict(num_actions=env.num_actions, conv_features=tuple(net.conv_features),
                 conv_kernels=tuple(net.conv_kernels), conv_strides=tuple(net.conv_strides),
                 feature_dim=net.feature_dim, depth_scale=net.depth_scale,
-                dtype=jnp.dtype(net.dtype))
+                dtype=jnp.dtype(net.dtype), conv_impl=getattr(net, "conv_impl", "xla"))
   if agent.kind == "sf_rl":
     return nets.SFNetwork(obs_shape=tuple(env.observation_shape),
                           decoder_widths=tuple(net.decoder_features),

@@ -1,0 +1,93 @@
+"""The GEMM convolutions of sfjax/agent/layers.py are the Flax layers they replace."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfjax.agent import layers
+from sfjax.agent.networks import DQNNetwork, SFNetwork
+
+CONVS = [  # (size, cin, cout, kernel, stride, padding): the paper's encoder, then odd cases
+    (64, 4, 8, 8, 4, "VALID"), (15, 8, 16, 4, 2, "VALID"), (6, 16, 16, 3, 1, "VALID"),
+    (16, 4, 8, 3, 2, "SAME"), (16, 4, 8, 4, 2, "SAME"), (7, 3, 5, 3, 1, "SAME"), (9, 2, 3, 2, 3, "SAME"),
+]
+DECONVS = [  # the paper's decoder layer (4x4 / 2, SAME), and the other shapes the code allows
+    (2, 16, 8, 4, 2, "SAME"), (8, 8, 4, 4, 2, "SAME"), (5, 3, 2, 4, 2, "VALID"),
+    (3, 3, 2, 2, 2, "SAME"), (4, 3, 2, 6, 2, "SAME"), (4, 3, 2, 3, 1, "SAME"),
+]
+
+
+def _check(ref, new, x):
+  params = ref.init(jax.random.PRNGKey(1), x)
+  # Outputs.
+  a, b = ref.apply(params, x), new.apply(params, x)
+  assert a.shape == b.shape
+  np.testing.assert_allclose(b, a, atol=2e-5, rtol=1e-5)
+  # Gradients w.r.t. the parameters and the input, of a loss that weighs every output.
+  w = jax.random.normal(jax.random.PRNGKey(2), a.shape)
+  loss = lambda m: lambda p, x: jnp.sum(m.apply(p, x) * w)
+  ga = jax.grad(loss(ref), argnums=(0, 1))(params, x)
+  gb = jax.grad(loss(new), argnums=(0, 1))(params, x)
+  for u, v in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)):
+    np.testing.assert_allclose(v, u, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", CONVS)
+def test_matmul_conv_is_nn_conv(size, cin, cout, k, s, pad):
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
+  _check(nn.Conv(cout, (k, k), (s, s), padding=pad), layers.MatmulConv(cout, (k, k), (s, s), pad), x)
+
+
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS)
+def test_matmul_conv_transpose_is_nn_conv_transpose(size, cin, cout, k, s, pad):
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
+  _check(nn.ConvTranspose(cout, (k, k), (s, s), padding=pad),
+         layers.MatmulConvTranspose(cout, (k, k), (s, s), pad), x)
+
+
+def test_bad_shapes_are_refused():
+  x = jnp.zeros((1, 8, 8, 2))
+  with pytest.raises(ValueError, match="kernel % stride"):
+    layers.conv_transpose2d(x, jnp.zeros((3, 3, 2, 2)), (2, 2), "SAME")
+  with pytest.raises(ValueError, match="smaller than the kernel"):
+    layers.conv2d(jnp.zeros((1, 3, 3, 2)), jnp.zeros((4, 4, 2, 2)), (1, 1), "VALID")
+  with pytest.raises(ValueError, match="conv_impl"):
+    layers.conv_layer("cudnn")
+
+
+SMALL = dict(obs_shape=(16, 16, 4), conv_features=(8, 8, 8), conv_kernels=(4, 3, 3),
+             conv_strides=(2, 2, 1), conv_padding="SAME", feature_dim=16, decoder_widths=(16, 8),
+             sf_hidden=16, num_tasks=2)
+
+
+@pytest.mark.parametrize("upsample", ["deconv", "resize_conv"])
+def test_networks_same_params_same_values(upsample):
+  """Switching network.conv_impl keeps the parameter tree and every output."""
+  obs = jax.random.randint(jax.random.PRNGKey(0), (3, 16, 16, 4), 0, 256).astype(jnp.uint8)
+  xla = SFNetwork(upsample=upsample, conv_impl="xla", **SMALL)
+  mm = SFNetwork(upsample=upsample, conv_impl="matmul", **SMALL)
+  params = xla.init(jax.random.PRNGKey(1), obs)
+  assert (jax.tree_util.tree_structure(params)
+          == jax.tree_util.tree_structure(mm.init(jax.random.PRNGKey(1), obs)))
+  a, b = xla.apply(params, obs), mm.apply(params, obs)
+  for key in a:
+    np.testing.assert_allclose(b[key], a[key], atol=1e-4, rtol=1e-4, err_msg=key)
+  dqn = dict(conv_features=(8, 8, 8), conv_kernels=(4, 3, 3), conv_strides=(2, 2, 1),
+             conv_padding="SAME", feature_dim=16)
+  p = DQNNetwork(**dqn).init(jax.random.PRNGKey(1), obs)
+  np.testing.assert_allclose(DQNNetwork(conv_impl="matmul", **dqn).apply(p, obs),
+                             DQNNetwork(**dqn).apply(p, obs), atol=1e-4, rtol=1e-4)
+
+
+def test_vmapped_seeds_match_one_by_one():
+  """The reason for the GEMM form: per-seed weights under vmap. Same values as a loop."""
+  obs = jax.random.randint(jax.random.PRNGKey(0), (2, 16, 16, 4), 0, 256).astype(jnp.uint8)
+  net = SFNetwork(conv_impl="matmul", **SMALL)
+  params = jax.vmap(lambda r: net.init(r, obs))(jax.random.split(jax.random.PRNGKey(1), 3))
+  f = lambda p: net.apply(p, obs)["s_hat"]
+  batched = jax.jit(jax.vmap(f))(params)
+  for i in range(3):
+    one = f(jax.tree_util.tree_map(lambda x: x[i], params))
+    np.testing.assert_allclose(batched[i], one, atol=1e-5, rtol=1e-5)
