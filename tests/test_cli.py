@@ -161,7 +161,7 @@ def test_every_task_and_agent_composes_and_validates():
         train.build(train.compose([f"task={task}", "preset=cpu"]))
     s = train.build(train.compose(["task=map5_to_map6", "agent=sf_rl_transfer", "seed=3"]))
     assert s.maps == ("map5", "map6") and s.run.seed == 3 and s.agent.transfer == "sf_transfer"
-    assert s.env_overrides == ({"obs": "depth"}, {"obs": "depth", "depth_noise": "kinect"})
+    assert s.env_overrides == ({"obs": "depth"}, {"obs": "depth", "depth_noise": "kinect", "image_bank": 100})
     assert s.agent.lr == 5e-5 and s.agent.learning_starts == 10000
     assert train.build(train.compose(["task=map5", "agent=supervised"])).agent.lr == 2.5e-4
     assert train.build(train.compose(["agent=supervised"])).agent.lr == 2.5e-4

@@ -18,6 +18,11 @@ start_noise_xy: null        # 0.05
 start_noise_yaw: null       # 0.05
 solver_iterations: null     # 4
 solver_ls_iterations: null  # 8
+image_bank: null            # 0 (live rendering; > 0: frames per (cell, heading) of a recorded bank)
+bank_noise_xy: null         # 0.05
+bank_noise_yaw: null        # 0.05
+bank_seed: null             # 0
+bank_dtype: null            # float16
 # -- world.WorldConfig
 wall_height: null           # 1.5
 object_size: null           # 0.8

@@ -29,6 +29,7 @@ from sfjax.mazes import depth_noise as noise_lib
 OBS_KINDS = ("gray", "rgb", "depth")
 RENDERERS = ("fused", "mjx_ray")
 DEPTH_NOISE = ("none", "kinect")
+BANK_DTYPES = ("float16", "float32")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +51,16 @@ class EnvConfig:
     start_noise_yaw: float = 0.05  # rad
     solver_iterations: int = 4
     solver_ls_iterations: int = 8
+    # The real-robot protocol (Sec. VI-B; sfjax/mazes/image_bank.py): > 0 makes make_env return an
+    # ImageBankEnv on the (cell, heading) lattice that observes image_bank frames per reachable
+    # (cell, heading), recorded on construction from this live env at poses perturbed by
+    # N(0, bank_noise_xy m / bank_noise_yaw rad) (the robot's own per-action noise), with keys from
+    # PRNGKey(bank_seed); depth frames stored as bank_dtype. 0: live MJX physics and rendering.
+    image_bank: int = 0
+    bank_noise_xy: float = 0.05  # m
+    bank_noise_yaw: float = 0.05  # rad
+    bank_seed: int = 0
+    bank_dtype: str = "float16"  # float16 | float32 (depth banks; gray / RGB are uint8)
     world: world_lib.WorldConfig = world_lib.WorldConfig()
     robot: robot_lib.RobotConfig = robot_lib.RobotConfig()
     kinect: noise_lib.KinectConfig = noise_lib.KinectConfig()
@@ -66,6 +77,19 @@ class EnvConfig:
                 raise ValueError(f"env config: {key} must be >= 1, got {getattr(self, key)}")
         if self.robot.substeps < 1:
             raise ValueError("env config: substeps must be >= 1")
+        for key in ("image_bank", "bank_seed"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"env config: {key} must be an integer, got {value!r}")
+        if self.image_bank < 0:
+            raise ValueError(f"env config: image_bank must be >= 0 (images per cell and heading; 0 = live rendering), "
+                             f"got {self.image_bank}")
+        for key in ("bank_noise_xy", "bank_noise_yaw"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not value >= 0:
+                raise ValueError(f"env config: {key} must be a number >= 0, got {value!r}")
+        if self.bank_dtype not in BANK_DTYPES:
+            raise ValueError(f"env config: bank_dtype={self.bank_dtype!r} is not one of {', '.join(BANK_DTYPES)}")
         return self
 
 
@@ -116,7 +140,27 @@ class State:
     metrics: dict
 
 
-class MazeEnv:
+class ObservationSpec:
+    """Shapes and dtypes every env derives from ``self.config`` and ``self.channels``."""
+
+    @property
+    def frame_shape(self):
+        return (self.config.image_size, self.config.image_size, self.channels)
+
+    @property
+    def observation_shape(self):
+        return (self.config.image_size, self.config.image_size, self.channels * self.config.frame_stack)
+
+    @property
+    def obs_dtype(self):
+        return jnp.float32 if self.config.obs == "depth" else jnp.uint8
+
+    @property
+    def step_limit(self) -> int:
+        return self.config.step_limit
+
+
+class MazeEnv(ObservationSpec):
     """A maze task; pure ``reset``/``step``. Static data (layout, model) lives on the instance."""
 
     def __init__(self, lay: layout_lib.Layout, cfg: EnvConfig):
@@ -153,22 +197,6 @@ class MazeEnv:
 
     # ---- static descriptions -------------------------------------------------------------
     num_actions = robot_lib.NUM_ACTIONS
-
-    @property
-    def frame_shape(self):
-        return (self.config.image_size, self.config.image_size, self.channels)
-
-    @property
-    def observation_shape(self):
-        return (self.config.image_size, self.config.image_size, self.channels * self.config.frame_stack)
-
-    @property
-    def obs_dtype(self):
-        return jnp.float32 if self.config.obs == "depth" else jnp.uint8
-
-    @property
-    def step_limit(self) -> int:
-        return self.config.step_limit
 
     # ---- camera --------------------------------------------------------------------------
     def camera_pose(self, data: mjx.Data):
@@ -245,40 +273,51 @@ class MazeEnv:
         return self._step(state, action, auto_reset=False)
 
     def _step(self, state: State, action, auto_reset: bool) -> State:
-        cfg = self.config
         rng, k_act, k_frame, k_reset = jax.random.split(state.info["rng"], 4)
-        data, collided = robot_lib.execute(self.mjx_model, state.data, jnp.asarray(action, jnp.int32), k_act, cfg.robot,
-                                           self.robot_geom)
-        pose = robot_lib.pose_of(data)
-        success = jnp.linalg.norm(pose[:2] - self._goal_xy) < cfg.goal_radius
-        reward = jnp.where(success, cfg.goal_reward, cfg.step_reward) + jnp.where(collided, cfg.collision_reward, 0.0)
-        steps = state.info["steps"] + 1
-        truncated = (steps >= cfg.step_limit) & ~success
-        if auto_reset:
-            # Next-step reset: the step after a done one starts the new episode (its action is
-            # ignored), so the terminal frame is rendered and observed like any other, and a
-            # step still renders exactly one frame.
-            resetting = state.done
-            new_pose = self.sample_pose(k_reset)
-            data = jax.tree.map(lambda a, b: jnp.where(resetting, a, b), self._place(new_pose), data)
-            pose = jnp.where(resetting, new_pose, pose)
-            keep = ~resetting
-            collided, success, truncated = collided & keep, success & keep, truncated & keep
-            reward = jnp.where(resetting, 0.0, reward)
-            steps = jnp.where(resetting, 0, steps)
-        else:
-            resetting = jnp.zeros((), bool)
-        done = success | truncated
-        reward = reward.astype(jnp.float32)
-        ep_return = jnp.where(state.done, 0.0, state.metrics["episode_return"]) + reward
-        ep_steps = jnp.where(state.done, 0, state.metrics["episode_steps"]) + (~resetting).astype(jnp.int32)
-        frame = self.frame(data, k_frame)
-        stacked = jnp.concatenate([state.obs[..., self.channels:], frame], axis=-1)
-        stacked = jnp.where(resetting, jnp.concatenate([frame] * cfg.frame_stack, axis=-1), stacked)
-        info = dict(pose=pose, collided=collided, success=success, truncated=truncated, steps=steps, reset=resetting,
-                    rng=rng)
-        metrics = dict(episode_return=ep_return, episode_steps=ep_steps.astype(jnp.int32))
-        return State(data=data, obs=stacked, reward=reward, done=done, info=info, metrics=metrics)
+        data, collided = robot_lib.execute(self.mjx_model, state.data, jnp.asarray(action, jnp.int32), k_act,
+                                           self.config.robot, self.robot_geom)
+        return finish_step(self, state, data, robot_lib.pose_of(data), collided, rng, k_frame, k_reset, auto_reset)
+
+    def fresh_start(self, rng):
+        """(data, pose) of a new episode's random start."""
+        pose = self.sample_pose(rng)
+        return self._place(pose), pose
+
+
+def finish_step(env, state: State, data, pose, collided, rng, k_frame, k_reset, auto_reset: bool) -> State:
+    """Reward, termination, next-step auto-reset and the frame stack after the robot moved to
+    ``data`` / ``pose``; shared by every env with MazeEnv's rules (``env.config``, ``env.frame``,
+    ``env.fresh_start``, ``env.channels``, ``env._goal_xy``)."""
+    cfg = env.config
+    success = jnp.linalg.norm(pose[:2] - env._goal_xy) < cfg.goal_radius
+    reward = jnp.where(success, cfg.goal_reward, cfg.step_reward) + jnp.where(collided, cfg.collision_reward, 0.0)
+    steps = state.info["steps"] + 1
+    truncated = (steps >= cfg.step_limit) & ~success
+    if auto_reset:
+        # Next-step reset: the step after a done one starts the new episode (its action is
+        # ignored), so the terminal frame is rendered and observed like any other, and a
+        # step still renders exactly one frame.
+        resetting = state.done
+        new_data, new_pose = env.fresh_start(k_reset)
+        data = jax.tree.map(lambda a, b: jnp.where(resetting, a, b), new_data, data)
+        pose = jnp.where(resetting, new_pose, pose)
+        keep = ~resetting
+        collided, success, truncated = collided & keep, success & keep, truncated & keep
+        reward = jnp.where(resetting, 0.0, reward)
+        steps = jnp.where(resetting, 0, steps)
+    else:
+        resetting = jnp.zeros((), bool)
+    done = success | truncated
+    reward = reward.astype(jnp.float32)
+    ep_return = jnp.where(state.done, 0.0, state.metrics["episode_return"]) + reward
+    ep_steps = jnp.where(state.done, 0, state.metrics["episode_steps"]) + (~resetting).astype(jnp.int32)
+    frame = env.frame(data, k_frame)
+    stacked = jnp.concatenate([state.obs[..., env.channels:], frame], axis=-1)
+    stacked = jnp.where(resetting, jnp.concatenate([frame] * cfg.frame_stack, axis=-1), stacked)
+    info = dict(pose=pose, collided=collided, success=success, truncated=truncated, steps=steps, reset=resetting,
+                rng=rng)
+    metrics = dict(episode_return=ep_return, episode_steps=ep_steps.astype(jnp.int32))
+    return State(data=data, obs=stacked, reward=reward, done=done, info=info, metrics=metrics)
 
 
 def make_env(name_or_path, **overrides) -> MazeEnv:
@@ -286,6 +325,13 @@ def make_env(name_or_path, **overrides) -> MazeEnv:
 
     ``name_or_path``: a registered layout (``sfjax.mazes.registered()``), a layout file, or a Layout.
     Bad keys or values raise ValueError naming the key and the valid choices, before any compile.
+    With ``image_bank=M > 0`` the result is an ``image_bank.ImageBankEnv`` (same interface) whose
+    bank of M frames per (cell, heading) is recorded here, from this config's live env.
     """
     lay = layout_lib.load(name_or_path)
-    return MazeEnv(lay, make_config(lay, **overrides))
+    cfg = make_config(lay, **overrides)
+    if cfg.image_bank > 0:
+        from sfjax.mazes.image_bank import ImageBankEnv  # imports this module
+
+        return ImageBankEnv(lay, cfg)
+    return MazeEnv(lay, cfg)
