@@ -48,7 +48,6 @@ def record(name, value, unit, n, maze, command, **extra):
 def bench_env(args, command):
     import sfjax
 
-    out = []
     n, maze = args.n, args.maze
     env_f = sfjax.make_env(maze, renderer="fused", **args.env)
     env_r = sfjax.make_env(maze, renderer="mjx_ray", **args.env)
@@ -61,31 +60,29 @@ def bench_env(args, command):
         return jax.jit(jax.vmap(env._render))
 
     want = lambda name: args.only is None or args.only in name
+    if want("env.step"):  # the target first
+        yield from _bench_step(args, command, env_f, rng, data)
     if want("env.render"):
-        out += _bench_render(args, command, env_f, env_r, data, render_fn)
-    if want("env.step"):
-        out += _bench_step(args, command, env_f, rng, data)
-    return out
+        yield from _bench_render(args, command, env_f, env_r, data, render_fn)
 
 
 def _bench_render(args, command, env_f, env_r, data, render_fn):
-    out, n, maze = [], args.n, args.maze
+    n, maze = args.n, args.maze
     t_fused = timeit(render_fn(env_f), data, reps=args.reps)
-    out.append(record("env.render.fused", n / t_fused, "frames/s", n, maze, command,
+    yield (record("env.render.fused", n / t_fused, "frames/s", n, maze, command,
                       image=env_f.config.image_size, boxes=int(env_f.scene.box_lo.shape[0])))
     n_ref = min(n, args.n_ref) if args.n_ref else n
     t_ref = timeit(render_fn(env_r), jax.tree.map(lambda x: x[:n_ref], data), reps=max(1, args.reps // 2))
-    out.append(record("env.render.mjx_ray", n_ref / t_ref, "frames/s", n_ref, maze, command,
+    yield (record("env.render.mjx_ray", n_ref / t_ref, "frames/s", n_ref, maze, command,
                       image=env_r.config.image_size))
     ratio = (n / t_fused) / (n_ref / t_ref)
-    out.append(record("env.render.fused_over_mjx_ray", ratio, "x", n, maze, command))
-    return out
+    yield (record("env.render.fused_over_mjx_ray", ratio, "x", n, maze, command))
 
 
 def _bench_step(args, command, env_f, rng, data):
     from sfjax.mazes import wrappers
 
-    out, n, maze = [], args.n, args.maze
+    n, maze = args.n, args.maze
     # The full env step: physics substeps + render + reward + frame stack + auto-reset.
     venv = wrappers.batched(env_f)
     states = jax.jit(venv.reset)(jax.random.split(rng, n))
@@ -99,7 +96,7 @@ def _bench_step(args, command, env_f, rng, data):
         return jax.lax.scan(body, s, jax.random.split(key, t_steps))
 
     t_step = timeit(rollout, states, rng, reps=args.reps)
-    out.append(record("env.step", n * t_steps / t_step, "env-steps/s", n, maze, command,
+    yield (record("env.step", n * t_steps / t_step, "env-steps/s", n, maze, command,
                       substeps=env_f.config.robot.substeps, obs=env_f.config.obs))
 
     # Physics alone (the substeps of one action), to show where the time goes.
@@ -115,9 +112,8 @@ def _bench_step(args, command, env_f, rng, data):
         return jax.lax.scan(body, d, jax.random.split(key, t_steps))[0]
 
     t_phys = timeit(physics, data, rng, reps=args.reps)
-    out.append(record("env.physics", n * t_steps / t_phys, "env-steps/s", n, maze, command,
+    yield (record("env.physics", n * t_steps / t_phys, "env-steps/s", n, maze, command,
                       substeps=env_f.config.robot.substeps))
-    return out
 
 
 def bench_train(args, command):
@@ -163,28 +159,34 @@ def main(argv=None):
     if args.n is None:
         args.n = 4096 if jax.default_backend() == "gpu" else 64
     command = "python -m sfjax.bench " + " ".join(sys.argv[1:] if argv is None else argv)
-    recs = bench_env(args, command) if args.what == "env" else bench_train(args, command)
-    for _, r in recs:
+    recs = []
+    print(f"{'benchmark':34s} {'value':>14s}  unit          n  device", flush=True)
+    # Records arrive one by one and each is merged into --out at once: a run stopped half-way
+    # (a device time limit) keeps every figure it had measured.
+    for name, r in (bench_env(args, command) if args.what == "env" else bench_train(args, command)):
         if args.env:
             r["env_overrides"] = args.env
         if args.net:
             r["net_overrides"] = {k: list(v) if isinstance(v, tuple) else v for k, v in args.net.items()}
-    print(f"{'benchmark':34s} {'value':>14s}  unit          n  device")
-    for name, r in recs:
-        print(f"{name:34s} {r['value']:14,.1f}  {r['unit']:11s} {r['n']:5d}  {r['device']}")
+        recs.append((name, r))
+        print(f"{name:34s} {r['value']:14,.1f}  {r['unit']:11s} {r['n']:5d}  {r['device']}", flush=True)
+        if args.out:
+            _merge(args.out, {name: r})
     if args.out:
-        data = {}
-        if os.path.exists(args.out):
-            with open(args.out) as f:
-                data = json.load(f)
-        data.update(dict(recs))
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-        os.replace(tmp, args.out)  # never leave a half-written file
         print(f"wrote {args.out}")
 
+
+def _merge(path, recs: dict):
+    data = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            data = json.load(f)
+    data.update(recs)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2, sort_keys=True)
+    os.replace(tmp, path)  # never leave a half-written file
 
 if __name__ == "__main__":
     main()

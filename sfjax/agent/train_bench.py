@@ -58,7 +58,6 @@ def run(args, command, record, timeit):
   # Paper values otherwise; two task slots (a transfer run's ψ heads and replay).
   agent = AgentConfig(kind="sf_rl", learning_starts=FILL, max_tasks=2)
   run1 = RunConfig(num_envs=16, chunk_steps=FILL, num_seeds=1)
-  out = []
 
   # A replay filled by the trainer itself: one chunk of FILL env steps, no update due yet.
   stage = trainer.make_stage(agent, default, run1, env, 0)
@@ -82,12 +81,12 @@ def run(args, command, record, timeit):
     extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
     t1 = timeit(updates(learner, 1), ts, reps=reps)
     for tag in tags:
-      out.append(record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
+      yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
                         command, **extra))
     print(f"  {dtype}/{impl}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
     tk = timeit(updates(learner, K), _tree_broadcast(ts, K), reps=reps)
     for tag in tags:
-      out.append(record(f"train.sf.updates_per_s{tag}", K * n_upd / tk, "updates/s", K, maze,
+      yield (record(f"train.sf.updates_per_s{tag}", K * n_upd / tk, "updates/s", K, maze,
                         command, seeds=K, **extra))
     print(f"  {dtype}/{impl}: {K} seeds {K * n_upd / tk:,.0f} updates/s in total", flush=True)
 
@@ -95,12 +94,11 @@ def run(args, command, record, timeit):
   sec, ts = _chunks_per_s(stage, ts, reps)
   extra = dict(num_envs=16, update_every=agent.update_every, dtype=default.dtype,
                conv_impl=default.conv_impl)
-  out.append(record("train.sf.env_steps_per_s", FILL / sec, "env-steps/s", 1, maze, command, **extra))
+  yield (record("train.sf.env_steps_per_s", FILL / sec, "env-steps/s", 1, maze, command, **extra))
   del ts
   runk = dataclasses.replace(run1, num_seeds=K)
   stage_k = trainer.make_stage(agent, default, runk, env, 0)
   tsk, _ = stage_k.run_chunk(stage_k.init(jax.random.PRNGKey(0)))
   sec, tsk = _chunks_per_s(stage_k, tsk, reps)
-  out.append(record(f"train.sf.env_steps_per_s.{K}seeds", K * FILL / sec, "env-steps/s", K, maze,
+  yield (record(f"train.sf.env_steps_per_s.{K}seeds", K * FILL / sec, "env-steps/s", K, maze,
                     command, seeds=K, **extra))
-  return out
