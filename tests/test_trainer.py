@@ -319,8 +319,14 @@ LEARN = dict(lr=1e-3, batch_size=16, gamma=0.8, target_update_every=50, update_e
 LEARN_RUN = RunConfig(num_envs=16, chunk_steps=512)
 
 
-@pytest.mark.parametrize("kind", ["sf_rl", "dqn"])
-def test_learns_tiny_maze_close_to_astar(env, kind):
+# The GPU default's precision and layers (bf16 compute, GEMM convolutions, deconvolutions) must
+# learn as well as the fp32 reference: "no loss in learning" from the speed-ups.
+NET_FAST = dataclasses.replace(NET, dtype="bfloat16", conv_impl="matmul", decoder_upsample="deconv")
+
+
+@pytest.mark.parametrize("kind,net", [("sf_rl", NET), ("dqn", NET), ("sf_rl", NET_FAST)],
+                         ids=["sf_rl", "dqn", "sf_rl-bf16-matmul"])
+def test_learns_tiny_maze_close_to_astar(env, kind, net):
   """The greedy policy reaches the A* return within 0.1 (the paper's Table 1: SF-RL 0.765 and
   DQN 0.791 vs A* 0.814 on Map1) within 6000 env steps.
 
@@ -329,7 +335,7 @@ def test_learns_tiny_maze_close_to_astar(env, kind):
   seed above A* - 0.1 at some chunk by 3584), DQN's much less; the test stops at the first pass.
   """
   opt = astar.mean_optimal_steps(env.layout)  # exact A* expectation over the starts: 0.92
-  stage = trainer.make_stage(AgentConfig(kind=kind, **LEARN), NET, LEARN_RUN, env, 0)
+  stage = trainer.make_stage(AgentConfig(kind=kind, **LEARN), net, LEARN_RUN, env, 0)
   ts = stage.init(jax.random.PRNGKey(0))
   rows = []
   while stage.env_steps(ts) < 6000:

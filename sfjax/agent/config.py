@@ -37,10 +37,12 @@ class NetworkConfig:
     psi_hidden: int = 512  # ψ: two FC layers (paper); hidden width not given, = |φ|
     dtype: str = "bfloat16"  # compute dtype on GPU (params and losses fp32); "float32" on CPU
     depth_scale: float = 0.2  # depth metres -> network input (1/5 m: Kinect range ~ [0, 5] m)
-    # How conv layers are computed: "xla" (lax convolutions) or "matmul" (the same layers as
-    # batched GEMMs, sfjax/agent/layers.py: vmapping seeds then stays fast). Same parameters and
-    # the same math; only speed differs (python -m sfjax.bench train).
-    conv_impl: str = "xla"
+    # How conv layers are computed: "matmul" (the layers as batched GEMMs, sfjax/agent/layers.py)
+    # or "xla" (lax convolutions). Same parameters, same math (tests/test_layers.py); only speed
+    # differs. `python -m sfjax.bench train --seeds 8` on one H200, bf16, paper network:
+    # matmul 731 updates/s for 1 seed and 1432 in total for 8 vmapped seeds; xla 630 and 469
+    # (vmap turns per-seed conv weights into slow grouped convolutions). docs/results/bench.json.
+    conv_impl: str = "matmul"
 
 
 @dataclasses.dataclass(frozen=True)
