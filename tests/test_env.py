@@ -180,3 +180,28 @@ def test_layout_header_sets_step_limit_and_override_wins():
     assert sfjax.make_env("map3", step_limit=7).step_limit == 7
     env = sfjax.make_env("map1", wall_height=2.0, substeps=5)
     assert env.config.world.wall_height == 2.0 and env.config.robot.substeps == 5
+
+
+def test_max_contacts_keeps_the_dynamics():
+    """Solving only the nearest contacts (world.max_contacts, MJX's max_contact_points) changes
+    nothing: same poses, collisions and rewards as solving every robot-box pair."""
+    from sfjax.mazes import wrappers
+
+    out = {}
+    for mc in (0, 4):
+        env = sfjax.make_env("map1", max_contacts=mc, image_size=8)
+        venv = wrappers.batched(env)
+
+        @jax.jit
+        def roll(key):
+            s = venv.reset(jax.random.split(key, 8))
+
+            def body(s, k):
+                s = venv.step(s, jax.random.randint(k, (8,), 0, 4))
+                return s, (s.info["pose"], s.info["collided"], s.reward)
+            return jax.lax.scan(body, s, jax.random.split(key, 40))[1]
+        out[mc] = jax.device_get(roll(jax.random.PRNGKey(3)))
+    assert out[0][1].sum() > 5  # the random walk does bump into walls
+    np.testing.assert_allclose(out[4][0], out[0][0], atol=1e-4)
+    np.testing.assert_array_equal(out[4][1], out[0][1])
+    np.testing.assert_allclose(out[4][2], out[0][2], atol=1e-6)

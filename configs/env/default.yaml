@@ -31,11 +31,12 @@ goal_radius_visual: null    # 0.25
 robot_radius: null          # 0.24
 robot_mass: null            # 9.0
 camera_height: null         # 0.3
-camera_forward: null        # 0.1
-camera_fovy: null           # 60.0
+camera_forward: null        # 0.0
+camera_fovy: null           # 75.0
 timestep: null              # 0.1
 contact_condim: null        # 3
 contact_margin: null        # 0.2
+max_contacts: null          # 4 (nearest contacts MJX solves; 0 = every robot-box pair)
 actuator_kv: null           # 400.0
 wall_rgba: null             # (0.62, 0.62, 0.66, 1.0)
 floor_rgba: null            # (0.82, 0.78, 0.7, 1.0)

@@ -43,6 +43,10 @@ class WorldConfig:
     timestep: float = 0.1  # physics step (s); substeps per action come from robot config
     contact_condim: int = 3  # 3: frictional contacts; 1: frictionless (cheaper solve)
     contact_margin: float = 0.2  # m: contacts are listed this early (no force before touching)
+    # MJX solves every candidate contact (robot x every box) every substep, most of them far away;
+    # keep only the max_contacts nearest by distance (MJX's max_contact_points; 0 = all). A
+    # sphere of 0.24 m with a 0.2 m margin touches at most 3 boxes at once (a corner).
+    max_contacts: int = 4
     actuator_kv: float = 400.0  # velocity servo gain; stable with implicitfast at this timestep
     wall_rgba: tuple = (0.62, 0.62, 0.66, 1.0)
     floor_rgba: tuple = (0.82, 0.78, 0.70, 1.0)
@@ -152,6 +156,8 @@ def build_mjcf(layout: Layout, cfg: WorldConfig = WorldConfig()) -> str:
     )
     rr = cfg.robot_radius
     cam_z = cfg.camera_height - rr  # camera pos is relative to the body frame at height rr
+    custom = (f'<custom>\n    <numeric name="max_contact_points" data="{int(cfg.max_contacts)}"/>\n  </custom>\n  '
+              if cfg.max_contacts > 0 else "")
     return f"""<mujoco model="sfjax_{layout.name}">
   <compiler angle="radian"/>
   <option timestep="{_f(cfg.timestep)}" integrator="implicitfast" gravity="0 0 0">
@@ -161,7 +167,7 @@ def build_mjcf(layout: Layout, cfg: WorldConfig = WorldConfig()) -> str:
     <!-- one material: mjx.ray indexes mat_rgba and fails inside jit when a model has none -->
     <material name="default" rgba="1 1 1 1"/>
   </asset>
-  <default>
+  {custom}<default>
     <geom contype="1" conaffinity="1" condim="{cfg.contact_condim}" friction="0.6 0.005 0.0001" solref="0.02 1"/>
   </default>
   <worldbody>
