@@ -270,6 +270,10 @@ def build(cfg) -> Setup:
         C.validate(agent, net, run, task)
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    if agent.max_tasks > len(task.stages):
+        # Slots beyond the task's stages would stay empty but still cost a replay slot (GBs per
+        # seed at 64x64) and ψ heads in every update: use exactly one slot per stage.
+        agent = dataclasses.replace(agent, max_tasks=len(task.stages))
     for key in ("eval_every", "steps_per_stage"):
         if getattr(run, key) % run.chunk_steps:
             raise ConfigError(f"run.{key}={getattr(run, key)} must be a multiple of run.chunk_steps={run.chunk_steps} "

@@ -67,7 +67,8 @@ class AgentConfig:
     huber_delta: float = 1.0  # DQN loss
     double_dqn: bool = False  # (silent) plain DQN as in Mnih et al. 2015
     supervised_samples: int = 160000  # (paper) 1.6e5 A*-labelled samples
-    max_tasks: int = 4  # K_max: fixed so that shapes never change between stages
+    max_tasks: int = 4  # K_max: fixed so that shapes never change between stages (the CLI
+    #   lowers it to the task's number of stages: an unused slot costs a replay slot and a ψ head)
     # --- added by the trainer (sfjax/agent/trainer.py, update.py); the paper is silent on these.
     # Which state a reward belongs to in SF-RL (Eq. 6 cumulant and D_R of Eq. 7 / 11):
     #   arrival  - r_t is R(s_{t+1}), the state it was received in, cumulant φ(s_{t+1})
