@@ -148,6 +148,7 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--seeds", type=int, default=8, help="train: vmapped seeds K")
     p.add_argument("--updates", type=int, default=50, help="train: updates per timed call")
+    p.add_argument("--breakdown", action="store_true", help="train: also time the parts of an update")
     p.add_argument("--net", nargs="*", default=[], metavar="KEY=VALUE",
                    help="train: NetworkConfig overrides (default: the paper's network)")
     p.add_argument("--out", default=None, help="merge the records into this JSON file")

@@ -9,6 +9,7 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   frames, batch 64. One record per network variant (``float32-xla`` is the plain reference,
   then bf16 with XLA convolutions and bf16 with the GEMM layers of ``layers.py``); the untagged
   names are the ``NetworkConfig()`` default, the trainer's.
+* with ``--breakdown``, ``train.sf.part.*``: the update's parts timed alone (see ``_breakdown``).
 * ``train.sf.env_steps_per_s`` (1 seed) and ``...{K}seeds`` (total): whole training chunks at the
   paper's ratio (16 envs, one update every 4 env steps): acting, env step with render, replay
   writes and the updates due, with the default network.
@@ -90,6 +91,9 @@ def run(args, command, record, timeit):
                         command, seeds=K, **extra))
     print(f"  {dtype}/{impl}: {K} seeds {K * n_upd / tk:,.0f} updates/s in total", flush=True)
 
+  if args.breakdown:
+    yield from _breakdown(args, command, record, timeit, agent, default, env, ts, K)
+
   # Whole chunks at the paper's ratio: the filled state continues with updates due from now on.
   sec, ts = _chunks_per_s(stage, ts, reps)
   extra = dict(num_envs=16, update_every=agent.update_every, dtype=default.dtype,
@@ -102,3 +106,72 @@ def run(args, command, record, timeit):
   sec, tsk = _chunks_per_s(stage_k, tsk, reps)
   yield (record(f"train.sf.env_steps_per_s.{K}seeds", K * FILL / sec, "env-steps/s", K, maze,
                     command, seeds=K, **extra))
+
+
+def _breakdown(args, command, record, timeit, agent, net, env, ts, K):
+  """Where an update's time goes: its parts timed alone (same batches, same network), 1 seed and
+  K seeds. ``train.sf.part.<name>[.Kseeds]`` in calls/s (with K seeds, one call is the part of
+  all K seeds, vmapped). ``python -m sfjax.bench train --breakdown``:
+
+    sample    the three replay batches of an update (transitions, reward data, arrival frames)
+    eq6       value_and_grad of Eq. 6 w.r.t. θ_ψ (two encoder passes, ψ heads), no optimiser
+    eq7       value_and_grad of Eq. 7 w.r.t. θ_φ, θ_d, ω (encoder + decoder forward and backward)
+    decoder   forward + backward of the decoder alone on a batch of φ
+    adam      the two clipped Adam steps on gradients shaped like the parameters
+  """
+  import optax
+  from sfjax.agent import replay as replay_lib, trainer, update as U
+
+  learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
+  model, B, n = learner.model, agent.batch_size, args.updates
+
+  def batches(t, key):
+    k1, k2 = jax.random.split(key)
+    tr = replay_lib.sample(t.replay, k1, B)
+    tr = tr.replace(next_obs=U.arrival_obs(tr, t.next_frames))
+    rb = U.arrival_reward_data(replay_lib.sample(t.replay, k2, B), t.next_frames)
+    return tr, rb
+
+  def part_sample(t, key):
+    return batches(t, key)
+
+  def part_eq6(t, key):
+    tr, _ = batches(t, key)
+    return jax.grad(learner._sf_loss)(t.params["psi"], t.params, t.target_params, t.memory, tr,
+                                      t.hp["gamma"])
+
+  def part_eq7(t, key):
+    _, rb = batches(t, key)
+    train_p = {k: t.params[k] for k in learner.feat_keys}
+    return jax.grad(lambda p: learner._feat_loss(p, t.params, t.memory, rb, None, t.hp)[0])(train_p)
+
+  def part_decoder(t, key):
+    phi = jax.random.normal(key, (B, net.feature_dim))
+    f = lambda p: jnp.sum(model.apply({"params": {**t.params, "decoder": p}}, phi,
+                                      method=model.decode).astype(jnp.float32) ** 2)
+    return jax.grad(f)(t.params["decoder"])
+
+  def part_adam(t, key):
+    tx = U.make_adam(agent.grad_clip)
+    g = jax.tree_util.tree_map(lambda x: x * 1e-3, t.params)
+    state = tx.init(t.params)
+    u, state = tx.update(g, state, t.params)
+    return optax.apply_updates(t.params, u), state
+
+  parts = dict(sample=part_sample, eq6=part_eq6, eq7=part_eq7, decoder=part_decoder, adam=part_adam)
+  for name, fn in parts.items():
+    for k in (1, K):
+      one = fn if k == 1 else jax.vmap(fn)
+
+      def many(t, one=one, k=k):
+        keys = jax.random.split(jax.random.PRNGKey(0), n * k).reshape((n, k, 2) if k > 1 else (n, 2))
+
+        def body(i, acc):
+          out = one(t, keys[i])
+          return acc + sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(out)) * 0.0
+        return jax.lax.fori_loop(0, n, body, jnp.zeros(()))
+      tsk = ts if k == 1 else _tree_broadcast(ts, k)
+      sec = timeit(jax.jit(many), tsk, reps=args.reps)
+      tag = "" if k == 1 else f".{k}seeds"
+      yield record(f"train.sf.part.{name}{tag}", n / sec, "calls/s", k, args.maze, command,
+                   dtype=net.dtype, conv_impl=net.conv_impl, batch=B)
