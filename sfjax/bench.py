@@ -63,10 +63,11 @@ def bench_env(args, command):
     if want("env.step"):  # the target first
         yield from _bench_step(args, command, env_f, rng, data)
     if want("env.render"):
-        yield from _bench_render(args, command, env_f, env_r, data, render_fn)
+        env_c = sfjax.make_env(maze, renderer="columns", **args.env)
+        yield from _bench_render(args, command, env_f, env_r, env_c, data, render_fn)
 
 
-def _bench_render(args, command, env_f, env_r, data, render_fn):
+def _bench_render(args, command, env_f, env_r, env_c, data, render_fn):
     n, maze = args.n, args.maze
     t_fused = timeit(render_fn(env_f), data, reps=args.reps)
     yield (record("env.render.fused", n / t_fused, "frames/s", n, maze, command,
@@ -77,6 +78,12 @@ def _bench_render(args, command, env_f, env_r, data, render_fn):
                       image=env_r.config.image_size))
     ratio = (n / t_fused) / (n_ref / t_ref)
     yield (record("env.render.fused_over_mjx_ray", ratio, "x", n, maze, command))
+    # The column caster: the fused caster's images with the box work done once per image column.
+    t_col = timeit(render_fn(env_c), data, reps=args.reps)
+    yield (record("env.render.columns", n / t_col, "frames/s", n, maze, command,
+                      image=env_c.config.image_size, boxes=int(env_c.scene.box_lo.shape[0])))
+    yield (record("env.render.columns_over_mjx_ray", (n / t_col) / (n_ref / t_ref), "x", n, maze, command))
+    yield (record("env.render.columns_over_fused", t_fused / t_col, "x", n, maze, command))
 
 
 def _bench_step(args, command, env_f, rng, data):

@@ -1,6 +1,6 @@
 """The first-person camera: ray-cast depth and geom ids, then shading to RGB / grayscale.
 
-Two casters return the same thing, per pixel, the z-depth along the camera axis (0 where nothing
+Three casters return the same thing, per pixel, the z-depth along the camera axis (0 where nothing
 is hit: no return, like a Kinect) and the MuJoCo geom id hit (-1 for none):
 
 * ``"mjx_ray"``: ``jax.vmap(mjx.ray)`` over pixels. Correct for any MJX model; slow.
@@ -8,14 +8,17 @@ is hit: no return, like a Kinect) and the MuJoCo geom id hit (-1 for none):
   XLA kernel, plus the floor plane and spheres. It needs what our worlds are made of: world-fixed,
   unrotated boxes, horizontal planes and spheres (``Scene.from_model`` refuses anything else, so
   a custom model falls back to ``"mjx_ray"`` with a clear error rather than a wrong picture).
+* ``"columns"`` (``camera_columns.py``): the fused caster's answer with the box work done once per
+  image column, for a level camera (our worlds are 2.5-D).
 
 Pixel rays go through pixel centres, row 0 at the top, with the model's ``cam_fovy``; each ray is
 ``forward + u right + v up`` (forward component 1), so a hit's ray parameter *is* its z-depth, the
 depth MuJoCo's renderer reports.
 
-Shading is shared by both casters (it only needs depth and geom id), so they agree on colour
-whenever they agree on geometry: Lambert from one fixed light on flat colours, a 1 m checker on
-the floor, and mild fog so that distance reads in grayscale too.
+Shading is shared by the casters (it only needs depth and geom id; the column caster hands over
+each pixel's face instead of having normals recovered, then ``shade_lit`` is common), so they
+agree on colour whenever they agree on geometry: Lambert from one fixed light on flat colours, a
+1 m checker on the floor, and mild fog so that distance reads in grayscale too.
 """
 
 from __future__ import annotations
@@ -169,10 +172,13 @@ def cast_mjx(model: mjx.Model, data: mjx.Data, pos, mat, rays_cam, exclude_body:
     return jnp.where(gid < 0, 0.0, dist), gid
 
 
-def _surface(scene: Scene, pos, mat, rays_cam, depth, gid):
-    """World ray directions, hit points and outward unit normals of every pixel's hit."""
+def _surface(scene: Scene, pos, mat, rays_cam, depth, gid, normal=None):
+    """World ray directions, hit points and outward unit normals of every pixel's hit (``normal``
+    given: a caster's own, e.g. the column caster's slab faces, instead of the hit point's)."""
     dirs = rays_cam @ mat.T
     q = pos + depth[:, None] * dirs
+    if normal is not None:
+        return dirs, q, normal
     g = jnp.maximum(gid, 0)
     typ = jnp.asarray(scene.geom_type)[g]
     c = jnp.asarray(scene.geom_pos)[g]
@@ -193,18 +199,24 @@ def shade(scene: Scene, pos, mat, rays_cam, depth, gid):
     _, q, normal = _surface(scene, pos, mat, rays_cam, depth, gid)
     g = jnp.maximum(gid, 0)
     light = 0.5 + 0.5 * normal @ LIGHT  # every face direction gets its own brightness
-    rgb = jnp.asarray(scene.geom_rgb)[g] * light[:, None]
+    return shade_lit(scene, jnp.asarray(scene.geom_rgb)[g] * light[:, None], q[:, 0], q[:, 1], depth, gid)
+
+
+def shade_lit(scene: Scene, lit, qx, qy, depth, gid):
+    """The rest of ``shade`` from the lit flat colour [P, 3] (geom colour x light) and the hit
+    points' x, y [P]: floor checker, fog, sky."""
     floor = jnp.isin(gid, jnp.asarray(scene.floor_ids))
-    checker = (jnp.floor(q[:, 0]) + jnp.floor(q[:, 1])) % 2
-    rgb = rgb * jnp.where(floor & (checker > 0), 0.85, 1.0)[:, None]
+    checker = (jnp.floor(qx) + jnp.floor(qy)) % 2
+    rgb = lit * jnp.where(floor & (checker > 0), 0.85, 1.0)[:, None]
     fog = jnp.exp(-depth / FOG_DISTANCE)[:, None]
     rgb = rgb * fog + SKY * (1 - fog)
     return jnp.where((gid >= 0)[:, None], rgb, SKY)
 
 
-def incidence_cosine(scene: Scene, pos, mat, rays_cam, depth, gid):
-    """|cos| of the angle between ray and surface normal (for the Kinect grazing-angle dropout)."""
-    dirs, _, normal = _surface(scene, pos, mat, rays_cam, depth, gid)
+def incidence_cosine(scene: Scene, pos, mat, rays_cam, depth, gid, normal=None):
+    """|cos| of the angle between ray and surface normal (for the Kinect grazing-angle dropout);
+    ``normal`` [P, 3]: the caster's own outward normals (default: from the hit point and geom)."""
+    dirs, _, normal = _surface(scene, pos, mat, rays_cam, depth, gid, normal)
     unit = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
     return jnp.abs(jnp.sum(normal * unit, -1))
 

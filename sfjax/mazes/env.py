@@ -23,11 +23,11 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from sfjax.mazes import camera, layout as layout_lib, robot as robot_lib, world as world_lib
+from sfjax.mazes import camera, camera_columns, layout as layout_lib, robot as robot_lib, world as world_lib
 from sfjax.mazes import depth_noise as noise_lib
 
 OBS_KINDS = ("gray", "rgb", "depth")
-RENDERERS = ("fused", "mjx_ray")
+RENDERERS = ("fused", "columns", "mjx_ray")
 DEPTH_NOISE = ("none", "kinect")
 BANK_DTYPES = ("float16", "float32")
 
@@ -40,7 +40,7 @@ class EnvConfig:
     image_size: int = 64  # the paper's 64x64 frames
     obs: str = "gray"  # gray (default: the paper's decoder outputs 4 channels) | rgb | depth
     frame_stack: int = 4  # the paper's history: s_t = the 4 most recent frames
-    renderer: str = "fused"  # fused | mjx_ray (reference)
+    renderer: str = "fused"  # fused | columns (same images, box work per image column) | mjx_ray (reference)
     depth_noise: str = "none"  # none | kinect
     step_limit: int = 200  # maps set their own (Map1/2: 200, Map3/4: 500)
     goal_radius: float = 0.5  # m from the goal cell centre: the robot is inside the goal cell
@@ -185,7 +185,7 @@ class MazeEnv(ObservationSpec):
         self.camera_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, world_lib.CAMERA)
         if min(self.robot_body, self.robot_geom, self.camera_id) < 0:
             raise ValueError("model needs a body 'robot' with a geom 'robot' and a camera 'egocentric'")
-        self.scene = camera.Scene.from_model(m, self.robot_body, strict=self.config.renderer == "fused")
+        self.scene = camera.Scene.from_model(m, self.robot_body, strict=self.config.renderer != "mjx_ray")
         n = self.config.image_size
         self.rays = camera.pixel_rays(n, n, float(m.cam_fovy[self.camera_id]))
         cam_local = np.zeros(9)
@@ -193,6 +193,10 @@ class MazeEnv(ObservationSpec):
         self._cam_local_mat = cam_local.reshape(3, 3).astype(np.float32)
         self._cam_local_pos = m.cam_pos[self.camera_id].astype(np.float32)
         self._body_z = float(m.body_pos[self.robot_body, 2])
+        if self.config.renderer == "columns":  # camera_pose: yaw only, lens height fixed
+            cam_z = np.float32(self._body_z) + self._cam_local_pos[2]
+            self.column_scene = camera_columns.ColumnScene.from_scene(
+                self.scene, self.rays, n, n, float(cam_z), self._cam_local_mat[:, 1])
         self._data0 = jax.jit(mjx.forward)(self.mjx_model, mjx.make_data(self.mjx_model))
 
     # ---- static descriptions -------------------------------------------------------------
@@ -209,10 +213,30 @@ class MazeEnv(ObservationSpec):
 
     def cast(self, data: mjx.Data):
         """(depth [P], geom id [P]) with the configured caster."""
+        return self._cast(data)[:2]
+
+    def _cast(self, data: mjx.Data):
+        """(depth, geom id, the caster's extra: the columns caster's face codes, else None)."""
         pos, mat = self.camera_pose(data)
         if self.config.renderer == "fused":
-            return camera.cast_fused(self.scene, pos, mat, self.rays)
-        return camera.cast_mjx(self.mjx_model, data, pos, mat, self.rays, self.robot_body)
+            return (*camera.cast_fused(self.scene, pos, mat, self.rays), None)
+        if self.config.renderer == "columns":
+            return camera_columns.cast_columns(self.column_scene, pos, mat)
+        return (*camera.cast_mjx(self.mjx_model, data, pos, mat, self.rays, self.robot_body), None)
+
+    def _shade(self, data, depth, gid, extra):
+        """RGB [P, 3] in [0, 1] of a cast."""
+        pos, mat = self.camera_pose(data)
+        if self.config.renderer == "columns":
+            return camera_columns.shade(self.column_scene, pos, mat, depth, gid, extra)
+        return camera.shade(self.scene, pos, mat, self.rays, depth, gid)
+
+    def _incidence_cosine(self, data, depth, gid, extra):
+        pos, mat = self.camera_pose(data)
+        normal = None
+        if self.config.renderer == "columns":
+            normal = camera_columns.normals(self.column_scene, pos, mat, depth, gid, extra)
+        return camera.incidence_cosine(self.scene, pos, mat, self.rays, depth, gid, normal)
 
     def render(self, state: State):
         """(rgb uint8 [H, W, 3], depth float32 [H, W] metres, 0 = no return), noise-free."""
@@ -220,23 +244,20 @@ class MazeEnv(ObservationSpec):
 
     def _render(self, data):
         n = self.config.image_size
-        depth, gid = self.cast(data)
-        pos, mat = self.camera_pose(data)
-        rgb = camera.shade(self.scene, pos, mat, self.rays, depth, gid)
+        depth, gid, extra = self._cast(data)
+        rgb = self._shade(data, depth, gid, extra)
         return camera.to_uint8(rgb).reshape(n, n, 3), depth.reshape(n, n)
 
     def frame(self, data: mjx.Data, rng):
         """The observation frame [H, W, C] of the configured kind."""
         n, kind = self.config.image_size, self.config.obs
-        depth, gid = self.cast(data)
+        depth, gid, extra = self._cast(data)
         if kind == "depth":
             if self.config.depth_noise == "kinect":
-                pos, mat = self.camera_pose(data)
-                cos = camera.incidence_cosine(self.scene, pos, mat, self.rays, depth, gid)
+                cos = self._incidence_cosine(data, depth, gid, extra)
                 depth = noise_lib.kinect(rng, depth.reshape(n, n), cos.reshape(n, n), self.config.kinect)
             return depth.reshape(n, n, 1).astype(jnp.float32)
-        pos, mat = self.camera_pose(data)
-        rgb = camera.shade(self.scene, pos, mat, self.rays, depth, gid)
+        rgb = self._shade(data, depth, gid, extra)
         if kind == "gray":
             return camera.to_uint8(camera.to_gray(rgb)).reshape(n, n, 1)
         return camera.to_uint8(rgb).reshape(n, n, 3)
