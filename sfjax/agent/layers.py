@@ -118,7 +118,7 @@ class _MatmulLayer(nn.Module):
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
-  op = staticmethod(conv2d)
+  op = None  # conv2d or conv_transpose2d: set by the subclasses below
 
   @nn.compact
   def __call__(self, x):

@@ -132,9 +132,6 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K):
     rb = U.arrival_reward_data(replay_lib.sample(t.replay, k2, B), t.next_frames)
     return tr, rb
 
-  def part_sample(t, key):
-    return batches(t, key)
-
   def part_eq6(t, key):
     tr, _ = batches(t, key)
     return jax.grad(learner._sf_loss)(t.params["psi"], t.params, t.target_params, t.memory, tr,
@@ -158,7 +155,7 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K):
     u, state = tx.update(g, state, t.params)
     return optax.apply_updates(t.params, u), state
 
-  parts = dict(sample=part_sample, eq6=part_eq6, eq7=part_eq7, decoder=part_decoder, adam=part_adam)
+  parts = dict(sample=batches, eq6=part_eq6, eq7=part_eq7, decoder=part_decoder, adam=part_adam)
   for name, fn in parts.items():
     for k in (1, K):
       one = fn if k == 1 else jax.vmap(fn)

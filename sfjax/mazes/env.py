@@ -282,12 +282,7 @@ class MazeEnv(ObservationSpec):
         rng, k_pose, k_frame = jax.random.split(rng, 3)
         pose = self.sample_pose(k_pose) if pose is None else jnp.asarray(pose, jnp.float32)
         data = self._place(pose)
-        frame = self.frame(data, k_frame)
-        obs = jnp.concatenate([frame] * self.config.frame_stack, axis=-1)
-        zero_i, false = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
-        info = dict(pose=pose, collided=false, success=false, truncated=false, steps=zero_i, reset=false, rng=rng)
-        metrics = dict(episode_return=jnp.zeros(()), episode_steps=zero_i)
-        return State(data=data, obs=obs, reward=jnp.zeros(()), done=false, info=info, metrics=metrics)
+        return first_state(self, data, pose, rng, k_frame)
 
     def step(self, state: State, action) -> State:
         """One action. Without auto-reset a done state keeps stepping (wrap it for training)."""
@@ -303,6 +298,17 @@ class MazeEnv(ObservationSpec):
         """(data, pose) of a new episode's random start."""
         pose = self.sample_pose(rng)
         return self._place(pose), pose
+
+
+def first_state(env, data, pose, rng, k_frame) -> State:
+    """The State of an episode's start at ``data`` / ``pose``: the first frame stacked
+    ``frame_stack`` times, counters and flags zero; shared by every env (see finish_step)."""
+    frame = env.frame(data, k_frame)
+    obs = jnp.concatenate([frame] * env.config.frame_stack, axis=-1)
+    zero_i, false = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
+    info = dict(pose=pose, collided=false, success=false, truncated=false, steps=zero_i, reset=false, rng=rng)
+    metrics = dict(episode_return=jnp.zeros(()), episode_steps=zero_i)
+    return State(data=data, obs=obs, reward=jnp.zeros(()), done=false, info=info, metrics=metrics)
 
 
 def finish_step(env, state: State, data, pose, collided, rng, k_frame, k_reset, auto_reset: bool) -> State:

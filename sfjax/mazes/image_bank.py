@@ -55,7 +55,7 @@ import numpy as np
 from flax import struct
 
 from sfjax.mazes import astar, robot as robot_lib
-from sfjax.mazes.env import BANK_DTYPES, EnvConfig, MazeEnv, ObservationSpec, State, finish_step  # BANK_DTYPES: storage of depth banks
+from sfjax.mazes.env import BANK_DTYPES, EnvConfig, MazeEnv, ObservationSpec, State, finish_step, first_state  # BANK_DTYPES: storage of depth banks
 from sfjax.mazes.layout import Layout
 
 RECORD_BATCH = 256  # frames rendered per vmapped chunk while recording
@@ -259,12 +259,7 @@ class ImageBankEnv(ObservationSpec):
             self._check_pose(pose)
             data = self.snap(jnp.asarray(pose, jnp.float32))
         pose = self.lattice_pose(data)
-        frame = self.frame(data, k_frame)
-        obs = jnp.concatenate([frame] * self.config.frame_stack, axis=-1)
-        zero_i, false = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
-        info = dict(pose=pose, collided=false, success=false, truncated=false, steps=zero_i, reset=false, rng=rng)
-        metrics = dict(episode_return=jnp.zeros(()), episode_steps=zero_i)
-        return State(data=data, obs=obs, reward=jnp.zeros(()), done=false, info=info, metrics=metrics)
+        return first_state(self, data, pose, rng, k_frame)
 
     def _check_pose(self, pose):
         try:
