@@ -49,8 +49,10 @@ def bench_env(args, command):
     import sfjax
 
     n, maze = args.n, args.maze
-    env_f = sfjax.make_env(maze, renderer="fused", **args.env)
-    env_r = sfjax.make_env(maze, renderer="mjx_ray", **args.env)
+    over = {k: v for k, v in args.env.items() if k != "renderer"}
+    env_f = sfjax.make_env(maze, renderer="fused", **over)
+    env_r = sfjax.make_env(maze, renderer="mjx_ray", **over)
+    env_c = sfjax.make_env(maze, renderer="columns", **over)
     rng = jax.random.PRNGKey(0)
     poses = jax.vmap(env_f.sample_pose)(jax.random.split(rng, n))
     data = jax.vmap(env_f._place)(poses)
@@ -60,10 +62,12 @@ def bench_env(args, command):
         return jax.jit(jax.vmap(env._render))
 
     want = lambda name: args.only is None or args.only in name
-    if want("env.step"):  # the target first
-        yield from _bench_step(args, command, env_f, rng, data)
+    if want("env.step"):  # the target first: the step with the default renderer (or --env renderer=)
+        default = sfjax.make_env(maze, **args.env)
+        yield from _bench_step(args, command, default, rng, data)
+        if default.config.renderer != "columns" and want("env.step.columns"):
+            yield from _bench_step(args, command, env_c, rng, data, name="env.step.columns", physics=False)
     if want("env.render"):
-        env_c = sfjax.make_env(maze, renderer="columns", **args.env)
         yield from _bench_render(args, command, env_f, env_r, env_c, data, render_fn)
 
 
@@ -86,7 +90,7 @@ def _bench_render(args, command, env_f, env_r, env_c, data, render_fn):
     yield (record("env.render.columns_over_fused", t_fused / t_col, "x", n, maze, command))
 
 
-def _bench_step(args, command, env_f, rng, data):
+def _bench_step(args, command, env_f, rng, data, name="env.step", physics=True):
     from sfjax.mazes import wrappers
 
     n, maze = args.n, args.maze
@@ -103,8 +107,10 @@ def _bench_step(args, command, env_f, rng, data):
         return jax.lax.scan(body, s, jax.random.split(key, t_steps))
 
     t_step = timeit(rollout, states, rng, reps=args.reps)
-    yield (record("env.step", n * t_steps / t_step, "env-steps/s", n, maze, command,
-                      substeps=env_f.config.robot.substeps, obs=env_f.config.obs))
+    yield (record(name, n * t_steps / t_step, "env-steps/s", n, maze, command,
+                  substeps=env_f.config.robot.substeps, obs=env_f.config.obs, renderer=env_f.config.renderer))
+    if not physics:
+        return
 
     # Physics alone (the substeps of one action), to show where the time goes.
     from sfjax.mazes import robot
@@ -156,6 +162,9 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, default=8, help="train: vmapped seeds K")
     p.add_argument("--updates", type=int, default=50, help="train: updates per timed call")
     p.add_argument("--breakdown", action="store_true", help="train: also time the parts of an update")
+    p.add_argument("--num-envs", type=int, default=16, help="train: envs per seed of the trainer-chunk records")
+    p.add_argument("--variants", default="all", help="train: comma list of DTYPE-IMPL update variants "
+                   "(float32-xla, bfloat16-xla, bfloat16-matmul) or 'all'")
     p.add_argument("--net", nargs="*", default=[], metavar="KEY=VALUE",
                    help="train: NetworkConfig overrides (default: the paper's network)")
     p.add_argument("--out", default=None, help="merge the records into this JSON file")

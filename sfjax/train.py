@@ -26,7 +26,9 @@ import dataclasses
 import importlib
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -46,6 +48,43 @@ TRAIN_KEYS = ("seed", "agent", "network", "run", "task", "env", "trainer")  # a 
 RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra")
 TASK_EXTRA = ("stage_env_overrides",)  # YAML task keys TaskConfig does not have: handled here
 CONFIG = "config.yaml"
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+STOPPED_RC = 3  # exit status of a run stopped by a signal after writing its checkpoint (resumable)
+
+
+class Stopped(SystemExit):
+    """SIGTERM / SIGINT arrived: the run saved a checkpoint at the end of its current chunk and
+    stops (a SystemExit, so a -m sweep stops too instead of starting its next job)."""
+
+    def __init__(self, msg: str):
+        super().__init__(STOPPED_RC)
+        self.msg = msg
+
+
+class _StopRequest:
+    """The first SIGTERM / SIGINT sets the flag (the loop checks it between chunks); a second
+    one of the same kind acts as usual (kills the process)."""
+
+    def __init__(self):
+        self.signum = None
+        self._old = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.signum = signum
+        signal.signal(signum, self._old.get(signum, signal.SIG_DFL))
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
 
 
 class ConfigError(ValueError):
@@ -664,8 +703,11 @@ class _Loop:
                              purge_step=total_done + 1 if pos is not None else None)
         bar = runlog.Progress(K * run.steps_per_stage, initial=total_done, enabled=s.log.progress)
         self._rows, self._rlog, self._clock = rows, rlog, clock
+        stop = _StopRequest()
         try:
+            stop.__enter__()
             while k < K:
+                self._check_stop(stop, k, None)
                 if stage is None:
                     stage = self.stage(k)
                 if ts is None:  # a new stage
@@ -694,8 +736,10 @@ class _Loop:
                     if steps >= meta["next_eval"]:
                         self._evaluate(stage, ts, k, meta)
                         meta["next_eval"] = (steps // run.eval_every + 1) * run.eval_every
-                    if meta["chunk"] % s.checkpoint.every_chunks == 0 and steps < run.steps_per_stage:
-                        self._save(ckpts, ts, meta)
+                    if steps < run.steps_per_stage:  # (the stage's end has its own checkpoint)
+                        if meta["chunk"] % s.checkpoint.every_chunks == 0 or stop.signum is not None:
+                            self._save(ckpts, ts, meta)
+                        self._check_stop(stop, k, steps)
                 for i in self.tasks(k):
                     self._final_test(stage, ts, k, i, meta)
                 meta["position"] += 1
@@ -711,6 +755,7 @@ class _Loop:
                 meta["env_steps"] = 0
                 prev, ts, stage, k = ts, None, None, k + 1
         finally:
+            stop.__exit__()
             bar.close()
             rlog.close()
             ckpts.close()
@@ -719,6 +764,15 @@ class _Loop:
             report.plot_run(self.dir, self._rows, title=self._title())
         log.info("results: %s", path)
         return report.results(self._rows)
+
+    def _check_stop(self, stop, k: int, steps):
+        """Raise Stopped if a stop signal came (the caller has saved what there was to save)."""
+        if stop.signum is None:
+            return
+        where = (f"stage {k + 1}/{self.K} ({self.s.maps[k]}) at env step {steps}" if steps is not None
+                 else f"before stage {k + 1}/{self.K} ({self.s.maps[k]})")
+        raise Stopped(f"{signal.Signals(stop.signum).name}: {self.dir} stopped {where} with its checkpoint "
+                      "written; continue it with resume=true (resume=auto in a -m sweep)")
 
     def _restore(self, ckpts, pos, stage, k):
         errors = []
@@ -857,6 +911,10 @@ def _task_function(cfg: DictConfig):
         return run(cfg)
     except ConfigError as e:
         _fail(str(e))
+    except Stopped as e:
+        log.warning("%s", e.msg)
+        print(f"sfjax.train: {e.msg}", file=sys.stderr)
+        raise
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import signal
 import re
 import subprocess
 import sys
@@ -37,13 +38,15 @@ class Crash(RuntimeError):
     """Raised by FakeStage.run_chunk after CRASH['after'] chunks: a killed job."""
 
 
-CRASH = {"after": None, "calls": 0}
+CRASH = {"after": None, "calls": 0, "signal_at": None}
 
 
 def crash_check():
     CRASH["calls"] += 1
     if CRASH["after"] is not None and CRASH["calls"] > CRASH["after"]:
         raise Crash(f"crash in chunk call {CRASH['calls']}")
+    if CRASH["signal_at"] is not None and CRASH["calls"] == CRASH["signal_at"]:
+        os.kill(os.getpid(), signal.SIGTERM)  # as `timeout -s TERM` would, while a chunk runs
 
 
 class FakeStage:
@@ -117,13 +120,13 @@ if os.environ.get("SFJAX_TEST_STUB_ENV"):  # a subprocess (multirun test) that i
 def stub_env(monkeypatch):
     monkeypatch.setattr(train, "make_env", _stub_env)
     monkeypatch.setattr(train, "astar_test", _stub_astar)
-    CRASH.update(after=None, calls=0)
+    CRASH.update(after=None, calls=0, signal_at=None)
     yield
-    CRASH.update(after=None, calls=0)
+    CRASH.update(after=None, calls=0, signal_at=None)
 
 
-def fake_run(run_dir, overrides, crash_after=None, **kw):
-    CRASH.update(after=crash_after, calls=0)
+def fake_run(run_dir, overrides, crash_after=None, signal_at=None, **kw):
+    CRASH.update(after=crash_after, calls=0, signal_at=signal_at)
     cfg = train.compose(overrides)
     return train.run(cfg, make_stage=kw.get("make_stage", make_fake_stage), run_dir=run_dir)
 
@@ -304,6 +307,23 @@ def test_resume_gives_the_rows_of_an_uninterrupted_run(tmp_path, stub_env, agent
     # a finished run resumes to nothing new
     again = fake_run(tmp_path / "b", overrides + ["resume=true"])
     assert again == straight and len(runlog.read_rows(tmp_path / "b" / "metrics.jsonl")) == len(b)
+
+
+@pytest.mark.parametrize("signal_at", [3, 8, 9])  # mid stage 0, its last chunk, stage 1's first
+def test_sigterm_stops_with_a_checkpoint_and_resumes(tmp_path, stub_env, signal_at):
+    overrides = ["task=map1_to_map2", "agent=sf_rl_transfer", "seed=1"] + TINY
+    straight = fake_run(tmp_path / "a", overrides)
+    with pytest.raises(train.Stopped) as stopped:
+        fake_run(tmp_path / "b", overrides, signal_at=signal_at)
+    assert stopped.value.code == train.STOPPED_RC and "resume=true" in stopped.value.msg
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone with the run
+    rows = runlog.read_rows(tmp_path / "b" / "metrics.jsonl")
+    assert [r["chunk"] for r in rows if r["event"] == "train"][-1] == (signal_at - 1) % 8 + 1
+    resumed = fake_run(tmp_path / "b", overrides + ["resume=true"])
+    assert resumed == straight
+    assert not [f for f in os.listdir(tmp_path / "b") if f.startswith("metrics.orphaned-")]  # nothing redone
+    a, b = (runlog.read_rows(tmp_path / d / "metrics.jsonl") for d in "ab")
+    assert runlog.strip_timing(a) == runlog.strip_timing(b)
 
 
 def test_resume_refusals(tmp_path, stub_env):

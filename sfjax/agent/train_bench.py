@@ -11,7 +11,7 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   names are the ``NetworkConfig()`` default, the trainer's.
 * with ``--breakdown``, ``train.sf.part.*``: the update's parts timed alone (see ``_breakdown``).
 * ``train.sf.env_steps_per_s`` (1 seed) and ``...{K}seeds`` (total): whole training chunks at the
-  paper's ratio (16 envs, one update every 4 env steps): acting, env step with render, replay
+  paper's ratio (``--num-envs`` per seed, default 16; one update every 4 env steps): acting, env step with render, replay
   writes and the updates due, with the default network.
 
 Each timing is the median of ``--reps`` calls after one compile + warm-up call.
@@ -58,7 +58,12 @@ def run(args, command, record, timeit):
   default = NetworkConfig(**args.net)
   # Paper values otherwise; two task slots (a transfer run's ψ heads and replay).
   agent = AgentConfig(kind="sf_rl", learning_starts=FILL, max_tasks=2)
-  run1 = RunConfig(num_envs=16, chunk_steps=FILL, num_seeds=1)
+  run1 = RunConfig(num_envs=args.num_envs, chunk_steps=FILL, num_seeds=1)
+  names = [f"{d}-{i}" for d, i in VARIANTS]
+  chosen = names if args.variants == "all" else args.variants.split(",")
+  bad = [v for v in chosen if v not in names]
+  if bad:
+    raise SystemExit(f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all")
 
   # A replay filled by the trainer itself: one chunk of FILL env steps, no update due yet.
   stage = trainer.make_stage(agent, default, run1, env, 0)
@@ -76,6 +81,8 @@ def run(args, command, record, timeit):
     return jax.jit(many)
 
   for dtype, impl in VARIANTS:
+    if f"{dtype}-{impl}" not in chosen:
+      continue
     net = dataclasses.replace(default, dtype=dtype, conv_impl=impl)
     learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
     tags = [f".{dtype}-{impl}"] + ([""] if (dtype, impl) == (default.dtype, default.conv_impl) else [])
@@ -96,15 +103,16 @@ def run(args, command, record, timeit):
 
   # Whole chunks at the paper's ratio: the filled state continues with updates due from now on.
   sec, ts = _chunks_per_s(stage, ts, reps)
-  extra = dict(num_envs=16, update_every=agent.update_every, dtype=default.dtype,
+  extra = dict(num_envs=args.num_envs, update_every=agent.update_every, dtype=default.dtype,
                conv_impl=default.conv_impl)
-  yield (record("train.sf.env_steps_per_s", FILL / sec, "env-steps/s", 1, maze, command, **extra))
+  chunk = stage.iterations * args.num_envs  # env steps per seed of one chunk
+  yield (record("train.sf.env_steps_per_s", chunk / sec, "env-steps/s", 1, maze, command, **extra))
   del ts
   runk = dataclasses.replace(run1, num_seeds=K)
   stage_k = trainer.make_stage(agent, default, runk, env, 0)
   tsk, _ = stage_k.run_chunk(stage_k.init(jax.random.PRNGKey(0)))
   sec, tsk = _chunks_per_s(stage_k, tsk, reps)
-  yield (record(f"train.sf.env_steps_per_s.{K}seeds", K * FILL / sec, "env-steps/s", K, maze,
+  yield (record(f"train.sf.env_steps_per_s.{K}seeds", K * chunk / sec, "env-steps/s", K, maze,
                     command, seeds=K, **extra))
 
 
