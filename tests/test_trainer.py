@@ -212,6 +212,17 @@ def test_evaluate_old_task_with_its_head(sf_transfer):
     stage.evaluate(_dev(states[-1]), jax.random.PRNGKey(3), 2)
 
 
+def test_evaluate_runs_the_window_s_episodes_to_their_end(env, sf0_history):
+  """A window of one step per env counts exactly each env's first episode, however long."""
+  run = dataclasses.replace(UNIT_RUN, eval_steps=UNIT_RUN.eval_envs)
+  stage = trainer.make_stage(UNIT, NET, run, env, 0)
+  ev = stage.evaluate(_dev(sf0_history[-1][0]), jax.random.PRNGKey(5), 0)
+  assert ev["episodes"] == run.eval_envs
+  assert 1 <= ev["steps_mean"] <= env.step_limit
+  # an untrained policy on the unit maze mostly runs to the step limit: those episodes count
+  assert ev["steps_mean"] > 1.5
+
+
 def test_omega_transfer_trains_only_omega(env, sf0_history):
   agent = dataclasses.replace(UNIT, transfer="omega")
   stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))

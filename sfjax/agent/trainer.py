@@ -76,8 +76,8 @@ Tests. ``evaluate``: run.eval_steps env steps in total over run.eval_envs auto-r
 task's map (``old_envs[task]``, or ``env`` for task k), ε = hp['eps_eval'], the current network;
 SF-RL with task slots uses Eq. 8 (live heads, ``train_old_heads``) or Eq. 9 (preserved heads) for
 an old task (``agent.old_task_eq``), DQN and supervised the current network (no old heads).
-Statistics are over the episodes that ended in the window (episodes still running at its end are
-dropped, as in a fixed-length test phase). ``final_test``: ``rollout.evaluate`` with
+Statistics are over the episodes that start within the window, each run to its end (see
+``evaluate``: counting the episodes that end in it would drop every long one). ``final_test``: ``rollout.evaluate`` with
 run.final_test_episodes starts drawn from ``PRNGKey(run.test_seed)``, the same starts for every
 seed and stage.
 
@@ -476,30 +476,49 @@ class Stage:
   # ---- tests --------------------------------------------------------------------------------
   def _eval_one(self, params, memory, hp, rng, task):
     run = self.run
-    venv = batched(self.task_env(task))
+    env = self.task_env(task)
+    venv = batched(env)
     n_env = run.eval_envs
-    steps = max(1, math.ceil(run.eval_steps / n_env))
+    window = max(1, math.ceil(run.eval_steps / n_env))  # iterations in which counted episodes start
     k_reset, k_run = jax.random.split(rng)
     s0 = venv.reset(jax.random.split(k_reset, n_env))
+    zero = jnp.zeros((), f32)
+    sums0 = dict(n=zero, ret=zero, ret2=zero, succ=zero, steps=zero)
 
-    def body(s, key):
+    def cond(carry):
+      s, t, _, _ = carry
+      # an episode in progress took its first step at iteration t - info['steps'] and counts if
+      # that is < window (a done env resets at t: its next episode starts at t + 1)
+      pending = jnp.any(~s.done & (t - s.info["steps"] < window))
+      return (t < window) | (pending & (t < window + env.step_limit + 1))
+
+    def body(carry):
+      s, t, key, sums = carry
+      key, k = jax.random.split(key)
       q = self.learner.q_task(params, memory, s.obs, task, self.k)
-      s2 = venv.step(s, acting.eps_greedy(key, q, hp["eps_eval"]))
-      return s2, (s2.done, s2.metrics["episode_return"], s2.info["success"],
-                  s2.metrics["episode_steps"])
+      s2 = venv.step(s, acting.eps_greedy(k, q, hp["eps_eval"]))
+      length = s2.metrics["episode_steps"]
+      counted = (s2.done & (t + 1 - length < window)).astype(f32)  # began inside the window
+      ret = s2.metrics["episode_return"].astype(f32)
+      add = dict(n=counted, ret=counted * ret, ret2=counted * ret * ret,
+                 succ=counted * s2.info["success"].astype(f32), steps=counted * length.astype(f32))
+      sums = {key_: sums[key_] + jnp.sum(v) for key_, v in add.items()}
+      return s2, t + 1, key, sums
 
-    _, (done, ret, succ, ep_steps) = jax.lax.scan(body, s0, jax.random.split(k_run, steps))
-    n = jnp.sum(done).astype(i32)
-    mean = _nan_div(jnp.sum(jnp.where(done, ret, 0.0)), n)
-    var = _nan_div(jnp.sum(jnp.where(done, jnp.square(ret - mean), 0.0)), n)
-    return dict(reward_mean=mean, reward_std=jnp.sqrt(var), episodes=n,
-                success_rate=_nan_div(jnp.sum(done & succ), n),
-                steps_mean=_nan_div(jnp.sum(jnp.where(done, ep_steps, 0)), n))
+    _, _, _, sums = jax.lax.while_loop(cond, body, (s0, jnp.zeros((), i32), k_run, sums0))
+    n = sums["n"]
+    mean = _nan_div(sums["ret"], n)
+    var = jnp.maximum(_nan_div(sums["ret2"], n) - jnp.square(mean), 0.0)
+    return dict(reward_mean=mean, reward_std=jnp.sqrt(var), episodes=n.astype(i32),
+                success_rate=_nan_div(sums["succ"], n), steps_mean=_nan_div(sums["steps"], n))
 
   def evaluate(self, ts: TrainState, rng, task: int) -> dict:
-    """The periodic test: run.eval_steps env steps in run.eval_envs auto-resetting envs of task's
-    map, ε = hp['eps_eval'], the current network and task's head. Statistics over the episodes
-    that ended in that window. Floats (one seed) or numpy arrays [S]."""
+    """The periodic test on task's map: the episodes that start within run.eval_steps env steps
+    of run.eval_envs auto-resetting envs (eval_steps / eval_envs steps each), every one run to its
+    end (at most the map's step limit more), ε = hp['eps_eval'], the current network and task's
+    head. Counting episodes that *end* in the window instead drops every one longer than the
+    window (312 steps per env on 500-step maps), which made failing policies look good.
+    Floats (one seed) or numpy arrays [S]."""
     self.task_env(task)
     if task not in self._eval_fns:
       fn = lambda p, m, h, r: self._eval_one(p, m, h, r, task)
