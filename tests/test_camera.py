@@ -53,6 +53,7 @@ N_RANDOM = 3
 
 @functools.lru_cache(maxsize=None)
 def get_env(name, **kw):
+    kw.setdefault("renderer", "fused")  # this file tests the fused caster (columns: test_camera_columns.py)
     return sfjax.make_env(name, image_size=kw.pop("image_size", N), **kw)
 
 

@@ -40,7 +40,7 @@ class EnvConfig:
     image_size: int = 64  # the paper's 64x64 frames
     obs: str = "gray"  # gray (default: the paper's decoder outputs 4 channels) | rgb | depth
     frame_stack: int = 4  # the paper's history: s_t = the 4 most recent frames
-    renderer: str = "fused"  # fused | columns (same images, box work per image column) | mjx_ray (reference)
+    renderer: str = "columns"  # columns (default: 3.6x fused on an H200) | fused (same images, per-pixel box tests) | mjx_ray (reference)
     depth_noise: str = "none"  # none | kinect
     step_limit: int = 200  # maps set their own (Map1/2: 200, Map3/4: 500)
     goal_radius: float = 0.5  # m from the goal cell centre: the robot is inside the goal cell
