@@ -5,7 +5,8 @@ rebuilt at any time::
 
     python -m sfjax.report runs/map3_to_map4/sf_rl_transfer/seed3     # results.json + curves_*.png
     python -m sfjax.report multirun/table1                              # every run below, plus
-                                                                      # table1.md and fig4_<task>.png
+                                                                      # table1.md, fig4_<task>.png and
+                                                                      # steps_to_astar.{md,json}
 
 ``results.json`` is a list of Table 1 rows::
 
@@ -189,7 +190,9 @@ def find_runs(root: str | os.PathLike) -> list[str]:
 
 def table1_markdown(rows: Sequence[dict]) -> str:
     """Table 1 from the rows of many runs: per test map, A* then each method and pretrain / transfer
-    pair; seeds pooled (success = total successes / total episodes)."""
+    pair; seeds pooled (success = total successes / total episodes; reward and steps mean ± std
+    over all episodes), then the spread across seeds (each seed's successes; the mean ± std of
+    the seeds' reward means)."""
     groups = defaultdict(list)
     for r in rows:
         key = (r["test_map"], r["method"], r["pretrain_map"], r["transfer_map"])
@@ -198,8 +201,8 @@ def table1_markdown(rows: Sequence[dict]) -> str:
         groups[key].append(r)
     rank = {m: i for i, m in enumerate(METHODS)}
     keys = sorted(groups, key=lambda k: (k[0], rank.get(k[1], len(rank)), k[1], str(k[2]), str(k[3])))
-    lines = ["| test on | method | pre-train on / transfer to | success | reward | steps | runs |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| test on | method | pre-train on / transfer to | success | per seed | reward | reward over seeds "
+             "| steps | seeds |", "|---|---|---|---|---|---|---|---|---|"]
     for key in keys:
         g = groups[key]
         test_map, method, pre, tr = key
@@ -207,7 +210,11 @@ def table1_markdown(rows: Sequence[dict]) -> str:
         sm, ss = pooled([x["steps_mean"] for x in g], [x["steps_std"] for x in g])
         succ = f"{sum(x['successes'] for x in g)}/{sum(x['episodes'] for x in g)}"
         where = "" if method == "astar" else f"{pre} / {tr or '-'}"
-        lines.append(f"| {test_map} | {method} | {where} | {succ} | {rm:.3f} ± {rs:.3f} | {sm:.2f} ± {ss:.2f} | {len(g)} |")
+        per_seed = ", ".join(str(x["successes"]) for x in sorted(g, key=lambda x: x["seed"]))
+        seed_means = np.array([x["reward_mean"] for x in g], float)
+        spread = f"{seed_means.mean():.3f} ± {seed_means.std():.3f}" if len(g) > 1 else ""
+        lines.append(f"| {test_map} | {method} | {where} | {succ} | {per_seed} | {rm:.3f} ± {rs:.3f} | {spread} "
+                     f"| {sm:.2f} ± {ss:.2f} | {len(g)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -266,6 +273,74 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
     return paths
 
 
+def _seed_curves(rows: Sequence[dict], stage: int) -> dict:
+    """{env_steps: [reward_mean of each vmapped seed]} of a run's tests of stage k on its own map."""
+    out = {}
+    for r in rows:
+        if r.get("event") == "eval" and r.get("stage") == stage and r.get("task") == stage:
+            rm = r.get("reward_mean")
+            out[r["env_steps"]] = [_num(x) for x in (rm if isinstance(rm, list) else [rm])]
+    return dict(sorted(out.items()))
+
+
+def _first_at_least(curve: dict, threshold: float):
+    for step, value in curve.items():
+        if value >= threshold:
+            return step
+    return None
+
+
+def steps_to_astar(runs: Sequence[tuple[dict, list[dict]]], frac: float = 0.9) -> list[dict]:
+    """Fig. 4's "how fast": per task, stage and method, the first env step of the stage at which
+    the periodic test reward reaches ``frac`` of the A* return on that map (for a negative A*
+    return, A* - (1 - frac) |A*|), for the mean over all seeds of the method's runs and for each
+    seed (None: never within the stage). Env steps are the stage's own; the supervised learner's
+    are already matched updates (trainer docstring)."""
+    groups = defaultdict(list)  # (task, stage, map, method) -> [(seed, curve)]
+    astar = {}
+    for cfg, rows in runs:
+        task = (cfg.get("task") or {}).get("name")
+        stages = list((cfg.get("task") or {}).get("stages") or [])
+        astar.update(astar_rewards(rows))
+        seed0 = int(cfg.get("seed", 0) or 0)
+        for k in range(len(stages)):
+            curves = _seed_curves(rows, k)
+            if not curves:
+                continue
+            map_k = next(r["task_map"] for r in rows if r.get("event") == "eval" and r.get("stage") == k
+                         and r.get("task") == k)
+            n = len(next(iter(curves.values())))
+            for i in range(n):
+                groups[(task, k, map_k, cfg.get("method") or "?")].append(
+                    (seed0 + i, {step: v[i] for step, v in curves.items()}))
+    rank = {m: i for i, m in enumerate(METHODS)}
+    out = []
+    for (task, k, map_k, method) in sorted(groups, key=lambda g: (str(g[0]), g[1], rank.get(g[3], 99), g[3])):
+        if map_k not in astar:
+            continue
+        a = astar[map_k]
+        threshold = frac * a if a >= 0 else a - (1 - frac) * abs(a)
+        seeds = groups[(task, k, map_k, method)]
+        steps = sorted(set().union(*(c.keys() for _, c in seeds)))
+        mean = {st: float(np.nanmean([c.get(st, np.nan) for _, c in seeds])) for st in steps}
+        out.append(dict(task=task, stage=k, map=map_k, method=method, astar_reward=a, fraction=frac,
+                        threshold=threshold, steps_mean_curve=_first_at_least(mean, threshold),
+                        per_seed={str(sd): _first_at_least(c, threshold) for sd, c in seeds},
+                        last_test_step=steps[-1] if steps else None))
+    return out
+
+
+def steps_to_astar_markdown(rows: Sequence[dict]) -> str:
+    lines = ["| task | stage (map) | method | threshold | mean curve reaches it at | per seed |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        never = f"not by {r['last_test_step']}"
+        per = ", ".join(f"{sd}: {st if st is not None else '-'}" for sd, st in r["per_seed"].items())
+        lines.append(f"| {r['task']} | {r['stage']} ({r['map']}) | {r['method']} | {r['threshold']:.3f} "
+                     f"| {r['steps_mean_curve'] if r['steps_mean_curve'] is not None else never} | {per} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -283,7 +358,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             plot_run(d, rows, title=f"{(cfg.get('task') or {}).get('name', '')} {cfg.get('method', '')} "
                                     f"seed {cfg.get('seed', '')}")
             loaded.append((cfg, rows))
-            all_rows += results(rows)
+            all_rows += [r for r in results(rows)  # one A* row per map: every run tests the same starts
+                         if r["method"] != "astar" or not any(a["method"] == "astar" and a["test_map"] == r["test_map"]
+                                                              for a in all_rows)]
             print(f"{d}: {len(results(rows))} result rows")
         if len(runs) > 1 or os.path.abspath(runs[0]) != os.path.abspath(root):
             with open(os.path.join(root, "table1.md"), "w", encoding="utf-8") as f:
@@ -292,6 +369,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 json.dump(all_rows, f, indent=1)
             for p in plot_sweep(root, loaded):
                 print(p)
+            reach = steps_to_astar(loaded)
+            with open(os.path.join(root, "steps_to_astar.json"), "w", encoding="utf-8") as f:
+                json.dump(reach, f, indent=1)
+            with open(os.path.join(root, "steps_to_astar.md"), "w", encoding="utf-8") as f:
+                f.write(steps_to_astar_markdown(reach))
             print(os.path.join(root, "table1.md"))
     return 0
 

@@ -411,3 +411,20 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
         {k: v for k, v in want.items() if k in straight[0]})
     assert straight[0]["successes"] == 3
 
+
+
+def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
+    cfg = {"task": {"name": "map1", "stages": ["map1"]}, "method": "dqn", "seed": 4}
+    rows = [dict(event="astar", stage=0, test_map="map1", reward_mean=0.8)]
+    for step, rm in ((0, [-1.0, -1.0]), (10, [0.75, 0.5]), (20, [0.9, 0.8]), (30, [0.1, 0.9])):
+        rows.append(dict(event="eval", stage=0, task=0, task_map="map1", env_steps=step, reward_mean=rm))
+    late = {**cfg, "seed": 6}
+    late_rows = rows[:1] + [dict(r, reward_mean=[-2.0]) for r in rows[1:]]
+    (out,) = report.steps_to_astar([(cfg, rows), (late, late_rows)])
+    assert out["threshold"] == pytest.approx(0.72)
+    assert out["per_seed"] == {"4": 10, "5": 20, "6": None}  # seed 6 never gets there
+    # mean of the three seeds: 0.75+0.5-2 < 0, (0.9+0.8-2)/3 < 0.72 ... never
+    assert out["steps_mean_curve"] is None and out["last_test_step"] == 30
+    (two,) = report.steps_to_astar([(cfg, rows)])
+    assert two["steps_mean_curve"] == 20  # (0.75+0.5)/2 = 0.625 < 0.72 <= (0.9+0.8)/2
+    assert "| map1 | 0 (map1) | dqn | 0.720 | 20 | 4: 10, 5: 20 |" in report.steps_to_astar_markdown([two])
