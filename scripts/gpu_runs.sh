@@ -17,7 +17,7 @@ shift 3
 root=multirun/gpu/$task
 mkdir -p "$root"
 n=$(echo "$agents" | tr ',' '\n' | wc -l)
-export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 2))")
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(python3 -c "print(round(0.9 / $n, 2))")}
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jaxcache
 pids=()
 for agent in ${agents//,/ }; do
