@@ -129,6 +129,17 @@ def _bench_step(args, command, env_f, rng, data, name="env.step", physics=True):
                       substeps=env_f.config.robot.substeps))
 
 
+def _env_all(args, command, ns):
+    """bench_env at ns[0] (the plain names), then the env step alone at every other N."""
+    yield from bench_env(args, command)
+    for n in ns[1:]:
+        more = argparse.Namespace(**{**vars(args), "n": n, "only": "env.step"})
+        for name, r in bench_env(more, command):
+            if name.startswith("env.step.columns"):
+                continue  # the default renderer's step is enough at the other sizes
+            yield f"{name}.n{n}", r
+
+
 def bench_train(args, command):
     from sfjax.agent import train_bench  # the agent issue's benchmark lives beside the trainer
 
@@ -155,11 +166,13 @@ def main(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=["env", "train"])
     p.add_argument("--maze", default="map3")
-    p.add_argument("--n", type=int, default=None, help="batched envs (default 4096 on GPU, 64 on CPU)")
+    p.add_argument("--n", default=None, help="batched envs (default 4096 on GPU, 64 on CPU); a comma list "
+                   "(4096,16384) also times env.step and env.physics at the others, named env.step.n16384 ...")
     p.add_argument("--n-ref", type=int, default=0, help="envs for the slow mjx_ray reference (default: --n)")
     p.add_argument("--steps", type=int, default=10, help="env steps per timed rollout")
     p.add_argument("--reps", type=int, default=5)
-    p.add_argument("--seeds", type=int, default=8, help="train: vmapped seeds K")
+    p.add_argument("--seeds", default="8", help="train: vmapped seeds K; a comma list (8,32) also times the "
+                   "update at the other K, named train.sf.updates_per_s.k32 ...")
     p.add_argument("--updates", type=int, default=50, help="train: updates per timed call")
     p.add_argument("--breakdown", action="store_true", help="train: also time the parts of an update")
     p.add_argument("--num-envs", type=int, default=16, help="train: envs per seed of the trainer-chunk records")
@@ -173,14 +186,15 @@ def main(argv=None):
     args = p.parse_args(argv)
     args.env = {k: _literal(v) for k, v in (kv.split("=", 1) for kv in args.env)}
     args.net = {k: _net_value(v) for k, v in (kv.split("=", 1) for kv in args.net)}
-    if args.n is None:
-        args.n = 4096 if jax.default_backend() == "gpu" else 64
+    ns = [int(x) for x in str(args.n).split(",")] if args.n is not None else [
+        4096 if jax.default_backend() == "gpu" else 64]
+    args.n = ns[0]
     command = "python -m sfjax.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     recs = []
     print(f"{'benchmark':34s} {'value':>14s}  unit          n  device", flush=True)
     # Records arrive one by one and each is merged into --out at once: a run stopped half-way
     # (a device time limit) keeps every figure it had measured.
-    for name, r in (bench_env(args, command) if args.what == "env" else bench_train(args, command)):
+    for name, r in (_env_all(args, command, ns) if args.what == "env" else bench_train(args, command)):
         if args.env:
             r["env_overrides"] = args.env
         if args.net:

@@ -54,7 +54,8 @@ def run(args, command, record, timeit):
 
   maze = args.maze
   env = sfjax.make_env(maze, **args.env)
-  K, reps, n_upd = args.seeds, args.reps, args.updates
+  seeds = [int(x) for x in str(args.seeds).split(",")]  # K, and more K timed as ...updates_per_s.k<K>
+  K, reps, n_upd = seeds[0], args.reps, args.updates
   default = NetworkConfig(**args.net)
   # Paper values otherwise; two task slots (a transfer run's ψ heads and replay).
   agent = AgentConfig(kind="sf_rl", learning_starts=FILL, max_tasks=2)
@@ -92,11 +93,12 @@ def run(args, command, record, timeit):
       yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
                         command, **extra))
     print(f"  {dtype}/{impl}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
-    tk = timeit(updates(learner, K), _tree_broadcast(ts, K), reps=reps)
-    for tag in tags:
-      yield (record(f"train.sf.updates_per_s{tag}", K * n_upd / tk, "updates/s", K, maze,
-                        command, seeds=K, **extra))
-    print(f"  {dtype}/{impl}: {K} seeds {K * n_upd / tk:,.0f} updates/s in total", flush=True)
+    for i, k in enumerate(seeds):
+      tk = timeit(updates(learner, k), _tree_broadcast(ts, k), reps=reps)
+      for tag in tags:
+        yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
+                      k, maze, command, seeds=k, **extra))
+      print(f"  {dtype}/{impl}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
 
   if args.breakdown:
     yield from _breakdown(args, command, record, timeit, agent, default, env, ts, K)

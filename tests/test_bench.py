@@ -1,0 +1,43 @@
+"""``python -m sfjax.bench``: the record format of docs/results/bench.json, on tiny CPU sizes."""
+
+import json
+
+from sfjax import bench
+
+FIELDS = {"value", "unit", "device", "jax", "n", "maze", "command", "date"}
+
+
+def _load(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def test_bench_env_writes_the_contract_records(tmp_path):
+    out = tmp_path / "bench.json"
+    bench.main(["env", "--maze", "map1", "--n", "4,8", "--n-ref", "2", "--steps", "1", "--reps", "1",
+                "--env", "image_size=8", "--out", str(out)])
+    recs = _load(out)
+    for name in ("env.render.fused", "env.render.mjx_ray", "env.render.columns", "env.step", "env.physics",
+                 "env.step.n8", "env.physics.n8", "env.render.columns_over_mjx_ray"):
+        assert name in recs, name
+        assert FIELDS <= set(recs[name]) and recs[name]["value"] > 0, name
+    assert recs["env.step"]["n"] == 4 and recs["env.step.n8"]["n"] == 8
+    assert recs["env.render.mjx_ray"]["n"] == 2 and recs["env.render.fused"]["unit"] == "frames/s"
+    assert recs["env.step"]["renderer"] == "columns"  # the default renderer's step
+    assert "env.step.columns" not in recs  # only timed separately when columns is not the default
+    assert recs["env.step"]["env_overrides"] == {"image_size": 8}
+
+
+def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
+    out = tmp_path / "bench.json"
+    bench.main(["train", "--maze", "map1", "--seeds", "2,3", "--reps", "1", "--updates", "2", "--num-envs", "8",
+                "--variants", "bfloat16-matmul", "--env", "image_size=16", "--net", "conv_features=8,8,8",
+                "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16", "decoder_features=8,8",
+                "psi_hidden=16", "--out", str(out)])
+    recs = _load(out)
+    for name in ("train.sf.updates_per_s.1seed", "train.sf.updates_per_s", "train.sf.updates_per_s.k3",
+                 "train.sf.env_steps_per_s", "train.sf.env_steps_per_s.2seeds"):
+        assert name in recs and FIELDS <= set(recs[name]) and recs[name]["value"] > 0, name
+    assert recs["train.sf.updates_per_s"]["seeds"] == 2 and recs["train.sf.updates_per_s.k3"]["seeds"] == 3
+    assert recs["train.sf.env_steps_per_s"]["num_envs"] == 8
+    assert "train.sf.updates_per_s.float32-xla" not in recs  # --variants
