@@ -154,12 +154,13 @@ def test_yaml_mirrors_the_dataclasses():
 def test_every_task_and_agent_composes_and_validates():
     tasks, agents = train.group_options("task"), train.group_options("agent")
     assert {"map1", "map2", "map3", "map4", "map5", "map6", "map7", "map1_to_map2", "map3_to_map4", "map5_to_map6",
-            "tiny"} <= set(tasks)
-    assert set(agents) == {"sf_rl", "sf_rl_transfer", "dqn", "dqn_finetune", "dqn_fixfeature", "supervised"}
+            "map1_new_goal", "tiny"} <= set(tasks)
+    assert set(agents) == {"sf_rl", "sf_rl_transfer", "sf_rl_omega", "sf_rl_omega_psi", "dqn", "dqn_finetune",
+                           "dqn_fixfeature", "supervised"}
     for task in tasks:
         for agent in agents:
             s = train.build(train.compose([f"task={task}", f"agent={agent}"]))
-            assert s.method in report.METHODS
+            assert s.method in report.METHODS or agent in ("sf_rl_omega", "sf_rl_omega_psi"), (task, agent)
             assert len(s.maps) == len(s.env_overrides) >= 1
         train.build(train.compose([f"task={task}", "preset=cpu"]))
     s = train.build(train.compose(["task=map5_to_map6", "agent=sf_rl_transfer", "seed=3"]))
@@ -174,7 +175,7 @@ def test_every_task_and_agent_composes_and_validates():
 
 
 @pytest.mark.parametrize("overrides, says", [
-    (["task=mapx"], ["unknown task 'mapx'", "valid tasks: map1, map1_to_map2"]),
+    (["task=mapx"], ["unknown task 'mapx'", "valid tasks: map1, map1_new_goal, map1_to_map2"]),
     (["agent=dqn_fancy"], ["unknown agent 'dqn_fancy'", "sf_rl_transfer"]),
     (["agent.lrr=1e-4"], ["unknown key 'agent.lrr'", "valid keys of agent: kind, transfer, lr,"]),
     (["+agent.lrr=1e-4"], ["unknown key 'agent.lrr'"]),
@@ -187,7 +188,7 @@ def test_every_task_and_agent_composes_and_validates():
     (["env.obss=rgb"], ["unknown env key 'env.obss'", "image_size, obs,"]),
     (["env.obs=sonar"], ["obs='sonar' is not one of gray, rgb, depth"]),
     (["task.env_overrides={fov: 3}"], ["unknown env key task.env_overrides.fov"]),
-    (["task.stages=[map1,map9]"], ["unknown layout 'map9'", "map1, map2"]),
+    (["task.stages=[map1,map9]"], ["unknown layout 'map9'", "map1, map1_goal2, map2"]),
     (["seed=12345"], ["run.test_seed=12345"]),
     (["run.chunk_steps=3000"], ["multiple of run.chunk_steps"]),
     (["seed=0,1"], ["is a sweep: add -m"]),

@@ -51,6 +51,13 @@ def test_map_sizes():
     assert all(10 <= s <= 12 for s in load("map3").shape)
 
 
+def test_map1_goal2_is_map1_with_the_goal_moved():
+    m1, g2 = load("map1"), load("map1_goal2")
+    assert m1.shape == g2.shape and np.array_equal(m1.free, g2.free)  # same walls
+    assert sorted(m1.objects) == sorted(g2.objects)  # same cubes
+    assert g2.goal != m1.goal and g2.goal == (1, 6)
+
+
 def test_map2_is_map1_plus_walls():
     m1, m2 = load("map1"), load("map2")
     g1, g2 = _grid(m1), _grid(m2)
