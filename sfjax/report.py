@@ -76,6 +76,13 @@ def results(rows: Iterable[dict]) -> list[dict]:
     return out
 
 
+def other_eq_results(rows: Iterable[dict]) -> list[dict]:
+    """SF-RL old-task tests with the other test-time equation (event 'final_test_other_eq'):
+    Table 1 rows with the method named ``<method> (Eq. 8)`` / ``(Eq. 9)``."""
+    return [{**table1(r), "method": f"{r['method']} (Eq. {r['old_task_eq']})"} for r in rows
+            if r.get("event") == "final_test_other_eq"]
+
+
 def write_results(run_dir: str | os.PathLike, rows: Sequence[dict]) -> str:
     path = os.path.join(run_dir, RESULTS)
     tmp = path + ".tmp"
@@ -351,13 +358,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not runs:
             print(f"sfjax.report: error: no run (a directory with {runlog.METRICS}) under {root}", file=sys.stderr)
             return 2
-        loaded, all_rows = [], []
+        loaded, all_rows, other_eq = [], [], []
         for d in runs:
             cfg, rows = load_run(d)
             write_results(d, rows)
             plot_run(d, rows, title=f"{(cfg.get('task') or {}).get('name', '')} {cfg.get('method', '')} "
                                     f"seed {cfg.get('seed', '')}")
             loaded.append((cfg, rows))
+            other_eq += other_eq_results(rows)
             all_rows += [r for r in results(rows)  # one A* row per map: every run tests the same starts
                          if r["method"] != "astar" or not any(a["method"] == "astar" and a["test_map"] == r["test_map"]
                                                               for a in all_rows)]
@@ -365,6 +373,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if len(runs) > 1 or os.path.abspath(runs[0]) != os.path.abspath(root):
             with open(os.path.join(root, "table1.md"), "w", encoding="utf-8") as f:
                 f.write(table1_markdown(all_rows))
+                if other_eq:
+                    f.write("\nSF-RL old tasks with the other test-time equation (the table above uses "
+                            "agent.old_task_eq; Eq. 8: live heads, Eq. 9: preserved heads):\n\n")
+                    f.write(table1_markdown(other_eq))
             with open(os.path.join(root, RESULTS), "w", encoding="utf-8") as f:
                 json.dump(all_rows, f, indent=1)
             for p in plot_sweep(root, loaded):

@@ -823,11 +823,21 @@ class _Loop:
         log.info("stage %d (%s) env step %d: test %s", k, self.s.maps[k], meta["env_steps"], "; ".join(said))
 
     def _final_test(self, stage, ts, k, i, meta):
+        """The Table 1 test of task i after stage k. An SF-RL old task (i < k with task slots) is
+        also tested with the other test-time equation (Eq. 8 live heads / Eq. 9 preserved heads),
+        as event 'final_test_other_eq' rows: the table uses agent.old_task_eq, the other shows
+        whether the old task's solution survives in the preserved head."""
         pre, tr = self.where(k)
-        for seed, r in zip(self.seeds(), self.per_seed(stage.final_test(ts, i))):
-            self._write(dict(event="final_test", stage=k, map=self.s.maps[k], task=i, **self._at(meta),
-                             test_map=self.s.maps[i], pretrain_map=pre, transfer_map=tr, method=self.s.method,
-                             seed=seed), r)
+        eqs = tuple(getattr(stage, "old_task_eqs", lambda task: ())(i))
+        main_eq = getattr(getattr(stage, "learner", None), "eq", None) if eqs else None
+        runs = [("final_test", None, main_eq)] + [("final_test_other_eq", e, e) for e in eqs if e != main_eq]
+        for event, eq, label in runs:
+            out = stage.final_test(ts, i) if eq is None else stage.final_test(ts, i, eq=eq)
+            extra = {} if label is None else {"old_task_eq": label}
+            for seed, r in zip(self.seeds(), self.per_seed(out)):
+                self._write(dict(event=event, stage=k, map=self.s.maps[k], task=i, **self._at(meta),
+                                 test_map=self.s.maps[i], pretrain_map=pre, transfer_map=tr, method=self.s.method,
+                                 seed=seed, **extra), r)
 
     def _astar(self, k, meta):
         run = self.s.run

@@ -256,6 +256,34 @@ def test_run_directory_contents(tmp_path, stub_env):
     assert ckpts[-1] == 2 * (8 + 1)  # position: every chunk and every stage end
 
 
+class FakeSFStage(FakeStage):
+    """As FakeStage, with the SF-RL old-task equations: Eq. 9 solves one episode less."""
+    learner = types.SimpleNamespace(eq=8)
+
+    def old_task_eqs(self, task):
+        return (8, 9) if self.transfer == "sf_transfer" and task < self.k else ()
+
+    def final_test(self, ts, task, eq=None):
+        row = super().final_test(ts, task)
+        return {**row, "successes": row["successes"] - 1} if eq == 9 else row
+
+
+def test_old_tasks_are_also_tested_with_the_other_equation(tmp_path, stub_env):
+    run_dir = tmp_path / "sweep" / "run"
+    results = fake_run(run_dir, ["task=map1_to_map2", "agent=sf_rl_transfer"] + TINY,
+                       make_stage=lambda *a: FakeSFStage(*a))
+    assert len(results) == 5  # Table 1 rows as without it
+    rows = runlog.read_rows(run_dir / "metrics.jsonl")
+    main = [r for r in rows if r["event"] == "final_test" and r["stage"] == 1]
+    other = [r for r in rows if r["event"] == "final_test_other_eq"]
+    assert [(r["task"], r.get("old_task_eq")) for r in main] == [(0, 8), (1, None)]
+    assert [(r["stage"], r["task"], r["old_task_eq"]) for r in other] == [(1, 0, 9)]
+    assert other[0]["successes"] == main[0]["successes"] - 1
+    assert report.main([str(tmp_path / "sweep")]) == 0
+    table = open(tmp_path / "sweep" / "table1.md").read()
+    assert "| map1 | sf_rl_transfer (Eq. 9) | map1 / map2 |" in table
+
+
 def test_agents_without_transfer_restart_every_stage(tmp_path, stub_env):
     results = fake_run(tmp_path, ["task=map1_to_map2", "agent=dqn"] + TINY)
     assert [(r["method"], r["test_map"], r["pretrain_map"], r["transfer_map"]) for r in results] == [

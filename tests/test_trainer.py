@@ -223,6 +223,20 @@ def test_evaluate_runs_the_window_s_episodes_to_their_end(env, sf0_history):
   assert ev["steps_mean"] > 1.5
 
 
+def test_old_task_final_test_with_either_equation(sf_transfer):
+  """An old task can be tested with Eq. 8 (live heads) and Eq. 9 (preserved heads); with the
+  stage's initial state (B = I, live head 0 = preserved head 0) both give the same episodes."""
+  stage, _, states, _ = sf_transfer
+  assert stage.old_task_eqs(0) == (8, 9) and stage.old_task_eqs(1) == ()
+  init = _dev(states[0])
+  r8, r9 = stage.final_test(init, 0, eq=8), stage.final_test(init, 0, eq=9)
+  assert r8 == r9 and r8["episodes"] == UNIT_RUN.final_test_episodes
+  last = _dev(states[-1])
+  assert stage.final_test(last, 0) == stage.final_test(last, 0, eq=stage.learner.eq)
+  with pytest.raises(ValueError, match="eq=9 is not one of"):
+    stage.final_test(last, 1, eq=9)
+
+
 def test_omega_transfer_trains_only_omega(env, sf0_history):
   agent = dataclasses.replace(UNIT, transfer="omega")
   stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))

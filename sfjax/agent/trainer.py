@@ -532,23 +532,34 @@ class Stage:
       return {key: (int(v) if key == "episodes" else float(v)) for key, v in out.items()}
     return {key: np.asarray(v) for key, v in out.items()}
 
-  def _test_one(self, params, memory, hp, task):
+  def _test_one(self, params, memory, hp, task, eq=None):
     def policy(state, rng):
-      q = self.learner.q_task(params, memory, state.obs[None], task, self.k)
+      q = (self.learner.q_task(params, memory, state.obs[None], task, self.k) if eq is None else
+           self.learner.q_task(params, memory, state.obs[None], task, self.k, eq=eq))
       return acting.eps_greedy(rng, q, hp["eps_eval"])[0]
 
     return rollout.evaluate(self.task_env(task), policy, jax.random.PRNGKey(self.run.test_seed),
                             self.run.final_test_episodes)
 
-  def final_test(self, ts: TrainState, task: int):
-    """Table 1: run.final_test_episodes episodes from starts drawn with run.test_seed.
+  def old_task_eqs(self, task: int) -> tuple:
+    """The test-time equations an old task can be tested with: (8, 9) for an SF-RL stage with
+    task slots and task < k (the configured one is ``learner.eq``), else ()."""
+    if self.kind == "sf_rl" and self.learner.uses_slots and task < self.k:
+      return (8, 9)
+    return ()
+
+  def final_test(self, ts: TrainState, task: int, eq: Optional[int] = None):
+    """Table 1: run.final_test_episodes episodes from starts drawn with run.test_seed; ``eq``
+    (8 or 9, one of ``old_task_eqs(task)``) overrides agent.old_task_eq for an old task.
 
     Returns ``EpisodeStats.summary()`` (one seed) or a list of them, one per seed."""
     self.task_env(task)
-    if task not in self._test_fns:
-      fn = lambda p, m, h: self._test_one(p, m, h, task)
-      self._test_fns[task] = jax.jit(jax.vmap(fn) if self.num_seeds > 1 else fn)
-    stats = jax.device_get(self._test_fns[task](ts.params, ts.memory, ts.hp))
+    if eq is not None and eq not in self.old_task_eqs(task):
+      raise ValueError(f"final_test: eq={eq} is not one of {self.old_task_eqs(task)} for task {task}")
+    if (task, eq) not in self._test_fns:
+      fn = lambda p, m, h: self._test_one(p, m, h, task, eq)
+      self._test_fns[(task, eq)] = jax.jit(jax.vmap(fn) if self.num_seeds > 1 else fn)
+    stats = jax.device_get(self._test_fns[(task, eq)](ts.params, ts.memory, ts.hp))
     if self.num_seeds == 1:
       return rollout.EpisodeStats(*stats).summary()
     return [rollout.EpisodeStats(*(x[s] for x in stats)).summary() for s in range(self.num_seeds)]

@@ -164,10 +164,11 @@ class SFLearner:
     """Q^k = ψ^k(φ_s)ᵀω^k of the current stage's head (memory.k)."""
     return tasks.q_current_task(self.model, params, memory, obs)
 
-  def q_task(self, params, memory, obs, task: int, k: int):
-    """Test-time values for ``task``: Eq. 8 / 9 for an old task with a slot, else Q^k."""
+  def q_task(self, params, memory, obs, task: int, k: int, eq: Optional[int] = None):
+    """Test-time values for ``task``: Eq. 8 / 9 (``eq``, default agent.old_task_eq) for an old
+    task with a slot, else Q^k."""
     if self.uses_slots and task < k:
-      return tasks.q_values_all_tasks(self.model, params, memory, obs, eq=self.eq)[task]
+      return tasks.q_values_all_tasks(self.model, params, memory, obs, eq=eq or self.eq)[task]
     return self.q_act(params, memory, obs)
 
   # ---- losses -------------------------------------------------------------------------------
