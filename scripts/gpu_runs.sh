@@ -11,6 +11,8 @@
 # from there (resume=auto), as long as the machine kept the files (a warm machine keeps git-ignored
 # paths). Compiled programs go to .jaxcache/ (JAX's persistent cache), so a continued run does
 # not compile again. What comes back: $OUT/TASK.tgz, the run dirs without checkpoints/ and tb/.
+# With SFJAX_POSE=1 every finished run also gets `python -m sfjax.pose RUN_DIR $SFJAX_POSE_ARGS`
+# (Fig. 7: pose.json and pose.png in the run dir, so they come back in the tgz).
 set -u
 task=$1 budget=$2 agents=$3
 shift 3
@@ -30,6 +32,14 @@ for i in "${!pids[@]}"; do
   wait "${pids[$i]}"
   echo "$task ${agents//,/ } [$i]: exit status $?" | tee -a "$root/status.txt"
 done
+if [ -n "${SFJAX_POSE:-}" ]; then  # Fig. 7 on every finished run, here where its checkpoints are
+  for agent in ${agents//,/ }; do
+    if [ -f "$root/$agent/results.json" ]; then
+      python -m sfjax.pose "$root/$agent" $SFJAX_POSE_ARGS >> "$root/$agent.pose.log" 2>&1
+      echo "$task $agent: pose analysis exit status $?" | tee -a "$root/status.txt"
+    fi
+  done
+fi
 if [ -n "${OUT:-}" ]; then
   tar czf "$OUT/$task.tgz" --exclude=checkpoints --exclude=tb -C multirun/gpu "$task"
 fi
