@@ -50,12 +50,11 @@ def bench_env(args, command):
 
     n, maze = args.n, args.maze
     over = {k: v for k, v in args.env.items() if k != "renderer"}
-    env_f = sfjax.make_env(maze, renderer="fused", **over)
-    env_r = sfjax.make_env(maze, renderer="mjx_ray", **over)
-    env_c = sfjax.make_env(maze, renderer="columns", **over)
+    make = lambda renderer: sfjax.make_env(maze, renderer=renderer, **over)
+    default = sfjax.make_env(maze, **args.env)  # the renderers differ only in the caster: one mjx model
     rng = jax.random.PRNGKey(0)
-    poses = jax.vmap(env_f.sample_pose)(jax.random.split(rng, n))
-    data = jax.vmap(env_f._place)(poses)
+    poses = jax.vmap(default.sample_pose)(jax.random.split(rng, n))
+    data = jax.vmap(default._place)(poses)
 
     # The render: cast + shade to RGB, for every env's camera. Same states for both casters.
     def render_fn(env):
@@ -63,12 +62,11 @@ def bench_env(args, command):
 
     want = lambda name: args.only is None or args.only in name
     if want("env.step"):  # the target first: the step with the default renderer (or --env renderer=)
-        default = sfjax.make_env(maze, **args.env)
         yield from _bench_step(args, command, default, rng, data)
         if default.config.renderer != "columns" and want("env.step.columns"):
-            yield from _bench_step(args, command, env_c, rng, data, name="env.step.columns", physics=False)
+            yield from _bench_step(args, command, make("columns"), rng, data, name="env.step.columns", physics=False)
     if want("env.render"):
-        yield from _bench_render(args, command, env_f, env_r, env_c, data, render_fn)
+        yield from _bench_render(args, command, make("fused"), make("mjx_ray"), make("columns"), data, render_fn)
 
 
 def _bench_render(args, command, env_f, env_r, env_c, data, render_fn):
@@ -135,8 +133,6 @@ def _env_all(args, command, ns):
     for n in ns[1:]:
         more = argparse.Namespace(**{**vars(args), "n": n, "only": "env.step"})
         for name, r in bench_env(more, command):
-            if name.startswith("env.step.columns"):
-                continue  # the default renderer's step is enough at the other sizes
             yield f"{name}.n{n}", r
 
 
@@ -218,6 +214,7 @@ def _merge(path, recs: dict):
     with open(tmp, "w") as f:
         json.dump(data, f, indent=2, sort_keys=True)
     os.replace(tmp, path)  # never leave a half-written file
+
 
 if __name__ == "__main__":
     main()

@@ -358,7 +358,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not runs:
             print(f"sfjax.report: error: no run (a directory with {runlog.METRICS}) under {root}", file=sys.stderr)
             return 2
-        loaded, all_rows, other_eq = [], [], []
+        loaded, all_rows, other_eq, astar_maps = [], [], [], set()
         for d in runs:
             cfg, rows = load_run(d)
             write_results(d, rows)
@@ -366,10 +366,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                                     f"seed {cfg.get('seed', '')}")
             loaded.append((cfg, rows))
             other_eq += other_eq_results(rows)
-            all_rows += [r for r in results(rows)  # one A* row per map: every run tests the same starts
-                         if r["method"] != "astar" or not any(a["method"] == "astar" and a["test_map"] == r["test_map"]
-                                                              for a in all_rows)]
-            print(f"{d}: {len(results(rows))} result rows")
+            rows_d = results(rows)
+            for r in rows_d:  # one A* row per map: every run tests the same starts
+                if r["method"] == "astar":
+                    if r["test_map"] in astar_maps:
+                        continue
+                    astar_maps.add(r["test_map"])
+                all_rows.append(r)
+            print(f"{d}: {len(rows_d)} result rows")
         if len(runs) > 1 or os.path.abspath(runs[0]) != os.path.abspath(root):
             with open(os.path.join(root, "table1.md"), "w", encoding="utf-8") as f:
                 f.write(table1_markdown(all_rows))

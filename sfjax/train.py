@@ -64,27 +64,25 @@ class Stopped(SystemExit):
 
 
 class _StopRequest:
-    """The first SIGTERM / SIGINT sets the flag (the loop checks it between chunks); a second
-    one of the same kind acts as usual (kills the process)."""
+    """While installed, the first SIGTERM / SIGINT sets ``signum`` (the loop checks it between
+    chunks); a second one of the same kind acts as usual (kills the process)."""
 
     def __init__(self):
         self.signum = None
         self._old = {}
 
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
+    def install(self):
+        if threading.current_thread() is threading.main_thread():  # signal.signal's rule
             for sig in STOP_SIGNALS:
                 self._old[sig] = signal.signal(sig, self._handle)
-        return self
 
     def _handle(self, signum, frame):
         self.signum = signum
         signal.signal(signum, self._old.get(signum, signal.SIG_DFL))
 
-    def __exit__(self, *exc):
+    def restore(self):
         for sig, old in self._old.items():
             signal.signal(sig, old)
-        return False
 
 
 class ConfigError(ValueError):
@@ -705,7 +703,7 @@ class _Loop:
         self._rows, self._rlog, self._clock = rows, rlog, clock
         stop = _StopRequest()
         try:
-            stop.__enter__()
+            stop.install()
             while k < K:
                 self._check_stop(stop, k, None)
                 if stage is None:
@@ -755,7 +753,7 @@ class _Loop:
                 meta["env_steps"] = 0
                 prev, ts, stage, k = ts, None, None, k + 1
         finally:
-            stop.__exit__()
+            stop.restore()
             bar.close()
             rlog.close()
             ckpts.close()
@@ -828,12 +826,11 @@ class _Loop:
         as event 'final_test_other_eq' rows: the table uses agent.old_task_eq, the other shows
         whether the old task's solution survives in the preserved head."""
         pre, tr = self.where(k)
-        eqs = tuple(getattr(stage, "old_task_eqs", lambda task: ())(i))
-        main_eq = getattr(getattr(stage, "learner", None), "eq", None) if eqs else None
-        runs = [("final_test", None, main_eq)] + [("final_test_other_eq", e, e) for e in eqs if e != main_eq]
-        for event, eq, label in runs:
-            out = stage.final_test(ts, i) if eq is None else stage.final_test(ts, i, eq=eq)
-            extra = {} if label is None else {"old_task_eq": label}
+        eqs = tuple(getattr(stage, "old_task_eqs", lambda task: ())(i))  # the configured one first
+        for n, eq in enumerate(eqs or (None,)):
+            out = stage.final_test(ts, i) if n == 0 else stage.final_test(ts, i, eq=eq)
+            event = "final_test" if n == 0 else "final_test_other_eq"
+            extra = {} if eq is None else {"old_task_eq": eq}
             for seed, r in zip(self.seeds(), self.per_seed(out)):
                 self._write(dict(event=event, stage=k, map=self.s.maps[k], task=i, **self._at(meta),
                                  test_map=self.s.maps[i], pretrain_map=pre, transfer_map=tr, method=self.s.method,

@@ -534,18 +534,18 @@ class Stage:
 
   def _test_one(self, params, memory, hp, task, eq=None):
     def policy(state, rng):
-      q = (self.learner.q_task(params, memory, state.obs[None], task, self.k) if eq is None else
-           self.learner.q_task(params, memory, state.obs[None], task, self.k, eq=eq))
+      q = self.learner.q_task(params, memory, state.obs[None], task, self.k, eq=eq)
       return acting.eps_greedy(rng, q, hp["eps_eval"])[0]
 
     return rollout.evaluate(self.task_env(task), policy, jax.random.PRNGKey(self.run.test_seed),
                             self.run.final_test_episodes)
 
   def old_task_eqs(self, task: int) -> tuple:
-    """The test-time equations an old task can be tested with: (8, 9) for an SF-RL stage with
-    task slots and task < k (the configured one is ``learner.eq``), else ()."""
+    """The test-time equations an old task can be tested with, the configured one
+    (agent.old_task_eq) first: (8, 9) or (9, 8) for an SF-RL stage with task slots and task < k,
+    else ()."""
     if self.kind == "sf_rl" and self.learner.uses_slots and task < self.k:
-      return (8, 9)
+      return (self.learner.eq, 9 if self.learner.eq == 8 else 8)
     return ()
 
   def final_test(self, ts: TrainState, task: int, eq: Optional[int] = None):
@@ -554,8 +554,11 @@ class Stage:
 
     Returns ``EpisodeStats.summary()`` (one seed) or a list of them, one per seed."""
     self.task_env(task)
-    if eq is not None and eq not in self.old_task_eqs(task):
-      raise ValueError(f"final_test: eq={eq} is not one of {self.old_task_eqs(task)} for task {task}")
+    eqs = self.old_task_eqs(task)
+    if eq is not None and eq not in eqs:
+      raise ValueError(f"final_test: eq={eq} is not one of {eqs} for task {task}")
+    if eqs and eq == eqs[0]:
+      eq = None  # the configured equation: the same program as no eq
     if (task, eq) not in self._test_fns:
       fn = lambda p, m, h: self._test_one(p, m, h, task, eq)
       self._test_fns[(task, eq)] = jax.jit(jax.vmap(fn) if self.num_seeds > 1 else fn)

@@ -6,7 +6,8 @@ Every learner exposes the same small interface, used by ``sfjax.agent.trainer``:
     learner.init_target(params)            -> target params (None for the supervised learner)
     learner.init_opt(params)               -> dict of optax states
     learner.q_act(params, memory, obs)     -> [N, A] values the behaviour policy is greedy on
-    learner.q_task(params, memory, obs, task, k) -> [N, A] for the periodic / final test of task
+    learner.q_task(params, memory, obs, task, k, eq=None) -> [N, A] for the periodic / final test of
+                                           task (eq: Eq. 8 / 9 for an SF-RL old task)
     learner.update(ts, data=None)          -> (ts, losses: dict of float32 scalars)
     learner.loss_keys                      -> the keys of ``losses``
 
@@ -325,8 +326,8 @@ class DQNLearner:
   def q_act(self, params, memory, obs):
     return self.model.apply({"params": params}, obs)
 
-  def q_task(self, params, memory, obs, task: int, k: int):
-    return self.q_act(params, memory, obs)  # DQN keeps no old-task heads
+  def q_task(self, params, memory, obs, task: int, k: int, eq: Optional[int] = None):
+    return self.q_act(params, memory, obs)  # DQN keeps no old-task heads (no Eq. 8 / 9)
 
   def _loss(self, params, target, batch, hp):
     model, agent = self.model, self.agent
@@ -382,7 +383,7 @@ class SupervisedLearner:
   def q_act(self, params, memory, obs):
     return self.model.apply({"params": params}, obs)  # logits: greedy = the most likely action
 
-  def q_task(self, params, memory, obs, task: int, k: int):
+  def q_task(self, params, memory, obs, task: int, k: int, eq: Optional[int] = None):
     return self.q_act(params, memory, obs)
 
   def _loss(self, params, obs, labels):
