@@ -40,11 +40,12 @@ def test_matmul_conv_is_nn_conv(size, cin, cout, k, s, pad):
   _check(nn.Conv(cout, (k, k), (s, s), padding=pad), layers.MatmulConv(cout, (k, k), (s, s), pad), x)
 
 
-@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS)
-def test_matmul_conv_transpose_is_nn_conv_transpose(size, cin, cout, k, s, pad):
+@pytest.mark.parametrize("impl", ["matmul", "phase", "subpixel"])
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
+def test_gemm_conv_transposes_are_nn_conv_transpose(size, cin, cout, k, s, pad, impl):
   x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
   _check(nn.ConvTranspose(cout, (k, k), (s, s), padding=pad),
-         layers.MatmulConvTranspose(cout, (k, k), (s, s), pad), x)
+         layers.conv_transpose_layer(impl)(cout, (k, k), (s, s), pad), x)
 
 
 def test_bad_shapes_are_refused():
@@ -62,12 +63,13 @@ SMALL = dict(obs_shape=(16, 16, 4), conv_features=(8, 8, 8), conv_kernels=(4, 3,
              sf_hidden=16, num_tasks=2)
 
 
+@pytest.mark.parametrize("impl", ["matmul", "phase"])
 @pytest.mark.parametrize("upsample", ["deconv", "resize_conv"])
-def test_networks_same_params_same_values(upsample):
+def test_networks_same_params_same_values(upsample, impl):
   """Switching network.conv_impl keeps the parameter tree and every output."""
   obs = jax.random.randint(jax.random.PRNGKey(0), (3, 16, 16, 4), 0, 256).astype(jnp.uint8)
   xla = SFNetwork(upsample=upsample, conv_impl="xla", **SMALL)
-  mm = SFNetwork(upsample=upsample, conv_impl="matmul", **SMALL)
+  mm = SFNetwork(upsample=upsample, conv_impl=impl, **SMALL)
   params = xla.init(jax.random.PRNGKey(1), obs)
   assert (jax.tree_util.tree_structure(params)
           == jax.tree_util.tree_structure(mm.init(jax.random.PRNGKey(1), obs)))

@@ -119,8 +119,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
                          f"choose one of {', '.join(VALID_TRANSFERS[agent.kind])}")
     if net.decoder_upsample not in ("deconv", "resize_conv"):
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
-    if net.conv_impl not in ("xla", "matmul"):
-        raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of xla, matmul")
+    if net.conv_impl not in ("xla", "matmul", "phase", "subpixel"):
+        raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of xla, matmul, phase, subpixel")
     if net.dtype not in ("float32", "bfloat16", "float16"):
         raise ValueError(f"network.dtype={net.dtype!r} is not one of float32, bfloat16, float16")
     if len(task.stages) > agent.max_tasks:

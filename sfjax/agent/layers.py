@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 Dtype = Any
 
-CONV_IMPLS = ("xla", "matmul")
+CONV_IMPLS = ("xla", "matmul", "phase", "subpixel")
 
 
 def _same_pads(size: int, k: int, s: int) -> Tuple[int, int]:
@@ -96,6 +96,76 @@ def conv_transpose2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
   return full[:, y0:y0 + ho, x0:x0 + wo]
 
 
+def _phase_taps(size: int, k: int, s: int, padding: str):
+  """One axis of a transposed conv split by output phase (sub-pixel form).
+
+  With the convention of ``conv_transpose2d``, out[o] = sum over (i, t') with s*i + t' =
+  o + k - 1 - pa of x[i] * flipped[t']. Writing o = s*m + r and c = r + k - 1 - pa, the pairs are
+  t' = s*j + c % s and i = m + c // s - j for j < k / s: each phase r is a plain k/s-tap
+  correlation of x at offsets c // s - j. Returns (M, out, [(offset, tap) lists per phase]).
+  """
+  pa, pb = _transpose_pads(k, s, padding)
+  out = (size - 1) * s + 1 + pa + pb - k + 1
+  m = -(-out // s)
+  taps = []
+  for r in range(s):
+    c = r + k - 1 - pa
+    taps.append([(c // s - j, s * j + c % s) for j in range(k // s)])
+  return m, out, taps
+
+
+def conv_transpose2d_phase(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
+                           padding: str, shared_window: bool = False) -> jax.Array:
+  """The same transposed conv as ``conv_transpose2d``, computed per output phase.
+
+  ``shared_window=False`` ("phase"): for each of the s x s output phases, a (k/s)^2-tap
+  correlation of the input as one GEMM, then the phases are interleaved (a transpose, no adds):
+  exactly the direct form's FLOPs and no k/s x k/s over-sized intermediate to overlap-add.
+  ``shared_window=True`` ("subpixel"): one window covering every phase's taps (3x3 for 4x4 / 2)
+  and one GEMM to s*s*cout channels, then depth-to-space; (3/2)^2 = 2.25x the FLOPs (zero taps)
+  for one larger GEMM.
+  """
+  kh, kw, cin, cout = kernel.shape
+  sh, sw = strides
+  if kh % sh or kw % sw:
+    raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
+  b, h, w, _ = x.shape
+  flipped = kernel[::-1, ::-1]
+  mh, oh, th = _phase_taps(h, kh, sh, padding)
+  mw, ow, tw = _phase_taps(w, kw, sw, padding)
+  offs_h = sorted({o for t in th for o, _ in t})
+  offs_w = sorted({o for t in tw for o, _ in t})
+  # Pad so that x_p[lo + m + off] exists for every m < M and every offset (zeros outside x).
+  lo_h, lo_w = max(0, -offs_h[0]), max(0, -offs_w[0])
+  hi_h, hi_w = max(0, mh + offs_h[-1] - h), max(0, mw + offs_w[-1] - w)
+  xp = jnp.pad(x, ((0, 0), (lo_h, hi_h), (lo_w, hi_w), (0, 0)))
+
+  def window(dy, dx):  # [b, M, N, cin]: x[m + dy, n + dx]
+    return xp[:, lo_h + dy:lo_h + dy + mh, lo_w + dx:lo_w + dx + mw]
+
+  if shared_window:
+    patches = jnp.stack([jnp.stack([window(dy, dx) for dx in offs_w], 3) for dy in offs_h], 3)
+    wk = jnp.zeros((len(offs_h), len(offs_w), cin, sh, sw, cout), kernel.dtype)
+    for ry, tap_y in enumerate(th):
+      for rx, tap_x in enumerate(tw):
+        for dy, ty in tap_y:
+          for dx, tx in tap_x:
+            wk = wk.at[offs_h.index(dy), offs_w.index(dx), :, ry, rx].set(flipped[ty, tx])
+    y = jnp.einsum("bhwyxc,yxcpqo->bhpwqo", patches, wk)
+  else:
+    rows = []
+    for tap_y in th:
+      cols = []
+      for tap_x in tw:
+        patches = jnp.stack([jnp.stack([window(dy, dx) for dx, _ in tap_x], 3) for dy, _ in tap_y], 3)
+        sub = jnp.stack([jnp.stack([flipped[ty, tx] for _, tx in tap_x]) for _, ty in tap_y])
+        cols.append(jnp.einsum("bhwyxc,yxco->bhwo", patches, sub))
+      rows.append(jnp.stack(cols, 3))  # [b, M, N, sw, cout]
+    y = jnp.stack(rows, 2)  # [b, M, sh, N, sw, cout]
+  y = y.reshape(b, mh * sh, mw * sw, cout)
+  return y[:, :oh, :ow]
+
+
 def _transpose_pads(k: int, s: int, padding: str) -> Tuple[int, int]:
   """lax.conv_transpose's padding of the dilated input for 'SAME' / 'VALID'."""
   if padding == "SAME":
@@ -140,14 +210,25 @@ class MatmulConvTranspose(_MatmulLayer):
   op = staticmethod(conv_transpose2d)
 
 
+class PhaseConvTranspose(_MatmulLayer):
+  """``nn.ConvTranspose`` as s x s phase GEMMs (``conv_transpose2d_phase``)."""
+  op = staticmethod(conv_transpose2d_phase)
+
+
+class SubpixelConvTranspose(_MatmulLayer):
+  """``nn.ConvTranspose`` as one shared-window GEMM + depth-to-space."""
+  op = staticmethod(lambda x, k, s, p: conv_transpose2d_phase(x, k, s, p, shared_window=True))
+
+
 def conv_layer(impl: str):
   """The conv module class of ``network.conv_impl``."""
   if impl not in CONV_IMPLS:
     raise ValueError(f"conv_impl must be one of {', '.join(CONV_IMPLS)}, got {impl!r}")
-  return nn.Conv if impl == "xla" else MatmulConv
+  return nn.Conv if impl == "xla" else MatmulConv  # the encoder's convs are GEMMs in every other impl
 
 
 def conv_transpose_layer(impl: str):
   if impl not in CONV_IMPLS:
     raise ValueError(f"conv_impl must be one of {', '.join(CONV_IMPLS)}, got {impl!r}")
-  return nn.ConvTranspose if impl == "xla" else MatmulConvTranspose
+  return dict(xla=nn.ConvTranspose, matmul=MatmulConvTranspose, phase=PhaseConvTranspose,
+              subpixel=SubpixelConvTranspose)[impl]

@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 FILL = 2048  # env steps of random play that fill the replay before updates are timed
-VARIANTS = (("float32", "xla"), ("bfloat16", "xla"), ("bfloat16", "matmul"))
+VARIANTS = (("float32", "xla"), ("bfloat16", "xla"), ("bfloat16", "matmul"), ("bfloat16", "phase"),
+            ("bfloat16", "subpixel"))
 
 
 def _tree_broadcast(tree, k):
