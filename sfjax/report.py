@@ -5,7 +5,7 @@ rebuilt at any time::
 
     python -m sfjax.report runs/map3_to_map4/sf_rl_transfer/seed3     # results.json + curves_*.png
     python -m sfjax.report multirun/table1                              # every run below, plus
-                                                                      # table1.md, fig4_<task>.png and
+                                                                      # table1.md, fig4_<map>.png and
                                                                       # steps_to_astar.{md,json}
 
 ``results.json`` is a list of Table 1 rows::
@@ -225,69 +225,88 @@ def table1_markdown(rows: Sequence[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]]]) -> list[str]:
-    """``fig4_<task>.png`` per task: one panel per stage, the test reward on that stage's map of
-    every method (mean ± pooled std over the runs' seeds), A* dashed -- the paper's Fig. 4."""
-    by_task = defaultdict(list)
+def stage_method(cfg: dict, k: int) -> str:
+    """The method a run's stage k is an instance of: a transfer agent's stage 0 learns from scratch
+    (DQN-Finetune's and DQN-FixFeature's stage 0 is DQN, SF-RL-Transfer's is SF-RL), so it is
+    labelled with the from-scratch method; later stages keep the run's method."""
+    agent = cfg.get("agent") or {}
+    if k == 0 and agent.get("transfer", "none") != "none" and agent.get("kind"):
+        return method_name(agent["kind"], "none")
+    return cfg.get("method") or "?"
+
+
+def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
+    """{(map, method): [(task, seed, {env_steps: (reward_mean, reward_std)})]}: every stage's
+    periodic test on its own map, from every run, the method as ``stage_method`` (so DQN on
+    task=map2 and DQN-Finetune's stage 1 of map1_to_map2 meet on one Map2 panel, the paper's
+    Fig. 4a). Env steps are the stage's own; the supervised learner's are matched updates."""
+    out = defaultdict(list)
     for cfg, rows in runs:
         task = (cfg.get("task") or {}).get("name")
-        if task:
-            by_task[task].append((cfg, rows))
-    if not by_task:
+        seed0 = int(cfg.get("seed", 0) or 0)
+        per_stage = defaultdict(dict)  # k -> step -> (means, stds)
+        map_of = {}
+        for r in rows:
+            if r.get("event") == "eval" and r.get("stage") == r.get("task") and r.get("stage") is not None:
+                k = r["stage"]
+                rm, rs = r.get("reward_mean"), r.get("reward_std")
+                rm = rm if isinstance(rm, list) else [rm]
+                rs = rs if isinstance(rs, list) else [rs if rs is not None else 0.0] * len(rm)
+                per_stage[k][r["env_steps"]] = ([_num(x) for x in rm], [_num(x) for x in rs])
+                map_of[k] = r["task_map"]
+        for k, curve in sorted(per_stage.items()):
+            curve = dict(sorted(curve.items()))
+            n = len(next(iter(curve.values()))[0])
+            for i in range(n):
+                out[(map_of[k], stage_method(cfg, k))].append(
+                    (task, seed0 + i, {st: (m[i], sd[i]) for st, (m, sd) in curve.items()}))
+    return dict(out)
+
+
+def _astar_all(runs) -> dict:
+    astar = {}
+    for _, rows in runs:
+        astar.update(astar_rewards(rows))
+    return astar
+
+
+def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]]]) -> list[str]:
+    """``fig4_<map>.png`` per map: the periodic test reward on that map of every method (mean over
+    seeds ± pooled std), A* dashed -- the paper's Fig. 4, a panel per map; transfer stages and
+    from-scratch runs of other tasks on the same map are drawn together (``curves_by_map``)."""
+    groups = curves_by_map(runs)
+    if not groups:
         return []
     plt = _pyplot()
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     rank = {m: i for i, m in enumerate(METHODS)}
+    astar = _astar_all(runs)
     paths = []
-    for task, group in sorted(by_task.items()):
-        stages = list((group[0][0].get("task") or {}).get("stages") or [])
-        n = max(1, len(stages))
-        fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.6), squeeze=False)
-        astar = {}
-        for ax_i, ax in enumerate(axes[0]):
-            per_method = defaultdict(lambda: defaultdict(list))  # method -> step -> [(mean, std)]
-            map_k = None
-            for cfg, rows in group:
-                astar.update(astar_rewards(rows))
-                method = cfg.get("method") or "?"
-                for r in rows:
-                    if r.get("event") == "eval" and r.get("stage") == ax_i and r.get("task") == ax_i:
-                        map_k = r["task_map"]
-                        rm, rs = r.get("reward_mean"), r.get("reward_std")
-                        rm = rm if isinstance(rm, list) else [rm]
-                        rs = rs if isinstance(rs, list) else [rs if rs is not None else 0.0]
-                        per_method[method][r["env_steps"]].extend(zip(map(_num, rm), map(_num, rs)))
-            for method in sorted(per_method, key=lambda m: (rank.get(m, 99), m)):
-                pts = sorted(per_method[method].items())
-                x = np.array([p for p, _ in pts])
-                ms = [pooled([a for a, _ in v], [b for _, b in v]) for _, v in pts]
-                y, s = np.array([a for a, _ in ms]), np.array([b for _, b in ms])
-                c = colors[rank.get(method, len(rank)) % len(colors)]
-                ax.plot(x, y, color=c, label=method)
-                ax.fill_between(x, y - s, y + s, color=c, alpha=0.15, linewidth=0)
-            if map_k in astar:
-                ax.axhline(astar[map_k], color="k", linestyle="--", linewidth=1, label="A*")
-            ax.set_title(f"{task}: stage {ax_i} ({stages[ax_i] if ax_i < len(stages) else '?'})", fontsize=9)
-            ax.set_xlabel("env steps")
-            ax.set_ylabel("average test reward")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+    for map_k in sorted({m for m, _ in groups}):
+        fig, ax = plt.subplots(figsize=(5.5, 3.8))
+        for method in sorted((m for mk, m in groups if mk == map_k), key=lambda m: (rank.get(m, 99), m)):
+            seeds = groups[(map_k, method)]
+            steps = sorted(set().union(*(c.keys() for _, _, c in seeds)))
+            ms = [pooled([c[st][0] for _, _, c in seeds if st in c], [c[st][1] for _, _, c in seeds if st in c])
+                  for st in steps]
+            x = np.array(steps)
+            y, sd = np.array([a for a, _ in ms]), np.array([b for _, b in ms])
+            c = colors[rank.get(method, len(rank)) % len(colors)]
+            ax.plot(x, y, color=c, label=f"{method} ({len(seeds)} seeds)")
+            ax.fill_between(x, y - sd, y + sd, color=c, alpha=0.15, linewidth=0)
+        if map_k in astar:
+            ax.axhline(astar[map_k], color="k", linestyle="--", linewidth=1, label="A*")
+        ax.set_title(f"test reward on {map_k}", fontsize=9)
+        ax.set_xlabel("env steps of the stage (supervised: matched updates)")
+        ax.set_ylabel("average test reward")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
         fig.tight_layout()
-        path = os.path.join(out_dir, f"fig4_{task}.png")
+        path = os.path.join(out_dir, f"fig4_{map_k}.png")
         fig.savefig(path, dpi=110)
         plt.close(fig)
         paths.append(path)
     return paths
-
-
-def _seed_curves(rows: Sequence[dict], stage: int) -> dict:
-    """{env_steps: [reward_mean of each vmapped seed]} of a run's tests of stage k on its own map."""
-    out = {}
-    for r in rows:
-        if r.get("event") == "eval" and r.get("stage") == stage and r.get("task") == stage:
-            rm = r.get("reward_mean")
-            out[r["env_steps"]] = [_num(x) for x in (rm if isinstance(rm, list) else [rm])]
-    return dict(sorted(out.items()))
 
 
 def _first_at_least(curve: dict, threshold: float):
@@ -298,52 +317,40 @@ def _first_at_least(curve: dict, threshold: float):
 
 
 def steps_to_astar(runs: Sequence[tuple[dict, list[dict]]], frac: float = 0.9) -> list[dict]:
-    """Fig. 4's "how fast": per task, stage and method, the first env step of the stage at which
-    the periodic test reward reaches ``frac`` of the A* return on that map (for a negative A*
-    return, A* - (1 - frac) |A*|), for the mean over all seeds of the method's runs and for each
-    seed (None: never within the stage). Env steps are the stage's own; the supervised learner's
-    are already matched updates (trainer docstring)."""
-    groups = defaultdict(list)  # (task, stage, map, method) -> [(seed, curve)]
-    astar = {}
-    for cfg, rows in runs:
-        task = (cfg.get("task") or {}).get("name")
-        stages = list((cfg.get("task") or {}).get("stages") or [])
-        astar.update(astar_rewards(rows))
-        seed0 = int(cfg.get("seed", 0) or 0)
-        for k in range(len(stages)):
-            curves = _seed_curves(rows, k)
-            if not curves:
-                continue
-            map_k = next(r["task_map"] for r in rows if r.get("event") == "eval" and r.get("stage") == k
-                         and r.get("task") == k)
-            n = len(next(iter(curves.values())))
-            for i in range(n):
-                groups[(task, k, map_k, cfg.get("method") or "?")].append(
-                    (seed0 + i, {step: v[i] for step, v in curves.items()}))
+    """Fig. 4's "how fast": per map and method (``curves_by_map``), the first env step of the stage
+    at which the periodic test reward reaches ``frac`` of the A* return on that map (for a negative
+    A* return, A* - (1 - frac) |A*|), for the mean over all seeds and for each seed (None: never
+    within the stage)."""
+    groups = curves_by_map(runs)
+    astar = _astar_all(runs)
     rank = {m: i for i, m in enumerate(METHODS)}
     out = []
-    for (task, k, map_k, method) in sorted(groups, key=lambda g: (str(g[0]), g[1], rank.get(g[3], 99), g[3])):
+    for (map_k, method) in sorted(groups, key=lambda g: (g[0], rank.get(g[1], 99), g[1])):
         if map_k not in astar:
             continue
         a = astar[map_k]
         threshold = frac * a if a >= 0 else a - (1 - frac) * abs(a)
-        seeds = groups[(task, k, map_k, method)]
-        steps = sorted(set().union(*(c.keys() for _, c in seeds)))
-        mean = {st: float(np.nanmean([c.get(st, np.nan) for _, c in seeds])) for st in steps}
-        out.append(dict(task=task, stage=k, map=map_k, method=method, astar_reward=a, fraction=frac,
-                        threshold=threshold, steps_mean_curve=_first_at_least(mean, threshold),
-                        per_seed={str(sd): _first_at_least(c, threshold) for sd, c in seeds},
+        seeds = groups[(map_k, method)]
+        steps = sorted(set().union(*(c.keys() for _, _, c in seeds)))
+        mean = {}
+        for st in steps:
+            vals = [c[st][0] for _, _, c in seeds if st in c and np.isfinite(c[st][0])]
+            mean[st] = float(np.mean(vals)) if vals else float("nan")
+        out.append(dict(map=map_k, method=method, tasks=sorted({str(t) for t, _, _ in seeds}), astar_reward=a,
+                        fraction=frac, threshold=threshold, steps_mean_curve=_first_at_least(mean, threshold),
+                        per_seed={f"{t}/{sd}": _first_at_least({st: v[0] for st, v in c.items()}, threshold)
+                                  for t, sd, c in seeds},
                         last_test_step=steps[-1] if steps else None))
     return out
 
 
 def steps_to_astar_markdown(rows: Sequence[dict]) -> str:
-    lines = ["| task | stage (map) | method | threshold | mean curve reaches it at | per seed |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| map | method | threshold | mean curve reaches it at | per task/seed |",
+             "|---|---|---|---|---|"]
     for r in rows:
         never = f"not by {r['last_test_step']}"
         per = ", ".join(f"{sd}: {st if st is not None else '-'}" for sd, st in r["per_seed"].items())
-        lines.append(f"| {r['task']} | {r['stage']} ({r['map']}) | {r['method']} | {r['threshold']:.3f} "
+        lines.append(f"| {r['map']} | {r['method']} | {r['threshold']:.3f} "
                      f"| {r['steps_mean_curve'] if r['steps_mean_curve'] is not None else never} | {per} |")
     return "\n".join(lines) + "\n"
 

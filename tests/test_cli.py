@@ -451,9 +451,21 @@ def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
     late_rows = rows[:1] + [dict(r, reward_mean=[-2.0]) for r in rows[1:]]
     (out,) = report.steps_to_astar([(cfg, rows), (late, late_rows)])
     assert out["threshold"] == pytest.approx(0.72)
-    assert out["per_seed"] == {"4": 10, "5": 20, "6": None}  # seed 6 never gets there
+    assert out["per_seed"] == {"map1/4": 10, "map1/5": 20, "map1/6": None}  # seed 6 never gets there
     # mean of the three seeds: 0.75+0.5-2 < 0, (0.9+0.8-2)/3 < 0.72 ... never
     assert out["steps_mean_curve"] is None and out["last_test_step"] == 30
     (two,) = report.steps_to_astar([(cfg, rows)])
     assert two["steps_mean_curve"] == 20  # (0.75+0.5)/2 = 0.625 < 0.72 <= (0.9+0.8)/2
-    assert "| map1 | 0 (map1) | dqn | 0.720 | 20 | 4: 10, 5: 20 |" in report.steps_to_astar_markdown([two])
+    assert "| map1 | dqn | 0.720 | 20 | map1/4: 10, map1/5: 20 |" in report.steps_to_astar_markdown([two])
+    # a transfer agent's stage 0 is the from-scratch method; its stage 1 meets runs of task=map2
+    ft = {"task": {"name": "map1_to_map2", "stages": ["map1", "map2"]}, "method": "dqn_finetune", "seed": 0,
+          "agent": {"kind": "dqn", "transfer": "finetune"}}
+    ft_rows = [dict(event="astar", stage=0, test_map="map1", reward_mean=0.8),
+               dict(event="astar", stage=1, test_map="map2", reward_mean=0.6),
+               dict(event="eval", stage=0, task=0, task_map="map1", env_steps=10, reward_mean=0.9),
+               dict(event="eval", stage=1, task=0, task_map="map1", env_steps=10, reward_mean=0.1),
+               dict(event="eval", stage=1, task=1, task_map="map2", env_steps=10, reward_mean=0.7)]
+    got = {(r["map"], r["method"]): r for r in report.steps_to_astar([(cfg, rows), (ft, ft_rows)])}
+    assert set(got) == {("map1", "dqn"), ("map2", "dqn_finetune")}
+    assert got[("map1", "dqn")]["per_seed"] == {"map1/4": 10, "map1/5": 20, "map1_to_map2/0": 10}
+    assert got[("map2", "dqn_finetune")]["steps_mean_curve"] == 10
