@@ -56,6 +56,15 @@ def conv2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: s
   return jnp.einsum("bhwyxc,yxco->bhwo", patches, kernel)
 
 
+def _transpose_args(x, kernel, strides):
+  """Shapes of a transposed conv and its flipped kernel; k % s == 0 is required."""
+  kh, kw, _, _ = kernel.shape
+  sh, sw = strides
+  if kh % sh or kw % sw:
+    raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
+  return kernel.shape, (sh, sw), x.shape, kernel[::-1, ::-1]
+
+
 def conv_transpose2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
                      padding: str) -> jax.Array:
   """NHWC transposed conv, as ``lax.conv_transpose(..., transpose_kernel=False)``, via one GEMM.
@@ -66,12 +75,7 @@ def conv_transpose2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
   (the paper's 4x4 / stride 2): then t' = s*q + r, u = s*(i + q) + r, and the overlap-add is
   k/s x k/s shifted adds of [H, s] blocks.
   """
-  kh, kw, cin, cout = kernel.shape
-  sh, sw = strides
-  if kh % sh or kw % sw:
-    raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
-  b, h, w, _ = x.shape
-  flipped = kernel[::-1, ::-1]
+  (kh, kw, cin, cout), (sh, sw), (b, h, w, _), flipped = _transpose_args(x, kernel, strides)
   qh, qw = kh // sh, kw // sw
   y = jnp.einsum("bhwc,yxco->bhwyxo", x, flipped)  # [b, h, w, kh, kw, cout]
   y = y.reshape(b, h, w, qh, sh, qw, sw, cout)
@@ -125,12 +129,7 @@ def conv_transpose2d_phase(x: jax.Array, kernel: jax.Array, strides: Tuple[int, 
   and one GEMM to s*s*cout channels, then depth-to-space; (3/2)^2 = 2.25x the FLOPs (zero taps)
   for one larger GEMM.
   """
-  kh, kw, cin, cout = kernel.shape
-  sh, sw = strides
-  if kh % sh or kw % sw:
-    raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
-  b, h, w, _ = x.shape
-  flipped = kernel[::-1, ::-1]
+  (kh, kw, cin, cout), (sh, sw), (b, h, w, _), flipped = _transpose_args(x, kernel, strides)
   mh, oh, th = _phase_taps(h, kh, sh, padding)
   mw, ow, tw = _phase_taps(w, kw, sw, padding)
   offs_h = sorted({o for t in th for o, _ in t})
