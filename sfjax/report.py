@@ -236,7 +236,7 @@ def stage_method(cfg: dict, k: int) -> str:
 
 
 def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
-    """{(map, method): [(task, seed, {env_steps: (reward_mean, reward_std)})]}: every stage's
+    """{(map, method): [(task, seed, {env_steps: (reward_mean, reward_std, success_rate)})]}: every stage's
     periodic test on its own map, from every run, the method as ``stage_method`` (so DQN on
     task=map2 and DQN-Finetune's stage 1 of map1_to_map2 meet on one Map2 panel, the paper's
     Fig. 4a). Env steps are the stage's own; the supervised learner's are matched updates."""
@@ -249,17 +249,18 @@ def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
         for r in rows:
             if r.get("event") == "eval" and r.get("stage") == r.get("task") and r.get("stage") is not None:
                 k = r["stage"]
-                rm, rs = r.get("reward_mean"), r.get("reward_std")
+                rm, rs, sr = r.get("reward_mean"), r.get("reward_std"), r.get("success_rate")
                 rm = rm if isinstance(rm, list) else [rm]
                 rs = rs if isinstance(rs, list) else [rs if rs is not None else 0.0] * len(rm)
-                per_stage[k][r["env_steps"]] = ([_num(x) for x in rm], [_num(x) for x in rs])
+                sr = sr if isinstance(sr, list) else [sr] * len(rm)
+                per_stage[k][r["env_steps"]] = [tuple(map(_num, v)) for v in zip(rm, rs, sr)]
                 map_of[k] = r["task_map"]
         for k, curve in sorted(per_stage.items()):
             curve = dict(sorted(curve.items()))
-            n = len(next(iter(curve.values()))[0])
+            n = len(next(iter(curve.values())))
             for i in range(n):
                 out[(map_of[k], stage_method(cfg, k))].append(
-                    (task, seed0 + i, {st: (m[i], sd[i]) for st, (m, sd) in curve.items()}))
+                    (task, seed0 + i, {st: v[i] for st, v in curve.items()}))
     return dict(out)
 
 
@@ -320,7 +321,8 @@ def steps_to_astar(runs: Sequence[tuple[dict, list[dict]]], frac: float = 0.9) -
     """Fig. 4's "how fast": per map and method (``curves_by_map``), the first env step of the stage
     at which the periodic test reward reaches ``frac`` of the A* return on that map (for a negative
     A* return, A* - (1 - frac) |A*|), for the mean over all seeds and for each seed (None: never
-    within the stage)."""
+    within the stage); and the first at which the mean test success rate reaches ``frac`` (the
+    "satisfactory performance" of the paper's Sec. VI-B, which it does not define)."""
     groups = curves_by_map(runs)
     astar = _astar_all(runs)
     rank = {m: i for i, m in enumerate(METHODS)}
@@ -332,26 +334,33 @@ def steps_to_astar(runs: Sequence[tuple[dict, list[dict]]], frac: float = 0.9) -
         threshold = frac * a if a >= 0 else a - (1 - frac) * abs(a)
         seeds = groups[(map_k, method)]
         steps = sorted(set().union(*(c.keys() for _, _, c in seeds)))
-        mean = {}
-        for st in steps:
-            vals = [c[st][0] for _, _, c in seeds if st in c and np.isfinite(c[st][0])]
-            mean[st] = float(np.mean(vals)) if vals else float("nan")
+        def mean_curve(j):
+            out_j = {}
+            for st in steps:
+                vals = [c[st][j] for _, _, c in seeds if st in c and np.isfinite(c[st][j])]
+                out_j[st] = float(np.mean(vals)) if vals else float("nan")
+            return out_j
         out.append(dict(map=map_k, method=method, tasks=sorted({str(t) for t, _, _ in seeds}), astar_reward=a,
-                        fraction=frac, threshold=threshold, steps_mean_curve=_first_at_least(mean, threshold),
+                        fraction=frac, threshold=threshold, steps_mean_curve=_first_at_least(mean_curve(0), threshold),
                         per_seed={f"{t}/{sd}": _first_at_least({st: v[0] for st, v in c.items()}, threshold)
                                   for t, sd, c in seeds},
+                        success_threshold=frac,
+                        steps_success_mean_curve=_first_at_least(mean_curve(2), frac),
                         last_test_step=steps[-1] if steps else None))
     return out
 
 
 def steps_to_astar_markdown(rows: Sequence[dict]) -> str:
-    lines = ["| map | method | threshold | mean curve reaches it at | per task/seed |",
-             "|---|---|---|---|---|"]
+    lines = ["| map | method | reward threshold | mean curve reaches it at | per task/seed "
+             "| mean success rate >= 0.9 at |",
+             "|---|---|---|---|---|---|"]
     for r in rows:
         never = f"not by {r['last_test_step']}"
         per = ", ".join(f"{sd}: {st if st is not None else '-'}" for sd, st in r["per_seed"].items())
+        succ = r.get("steps_success_mean_curve")
         lines.append(f"| {r['map']} | {r['method']} | {r['threshold']:.3f} "
-                     f"| {r['steps_mean_curve'] if r['steps_mean_curve'] is not None else never} | {per} |")
+                     f"| {r['steps_mean_curve'] if r['steps_mean_curve'] is not None else never} | {per} "
+                     f"| {succ if succ is not None else never} |")
     return "\n".join(lines) + "\n"
 
 

@@ -446,7 +446,8 @@ def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
     cfg = {"task": {"name": "map1", "stages": ["map1"]}, "method": "dqn", "seed": 4}
     rows = [dict(event="astar", stage=0, test_map="map1", reward_mean=0.8)]
     for step, rm in ((0, [-1.0, -1.0]), (10, [0.75, 0.5]), (20, [0.9, 0.8]), (30, [0.1, 0.9])):
-        rows.append(dict(event="eval", stage=0, task=0, task_map="map1", env_steps=step, reward_mean=rm))
+        rows.append(dict(event="eval", stage=0, task=0, task_map="map1", env_steps=step, reward_mean=rm,
+                         success_rate=[0.5, 0.5]))
     late = {**cfg, "seed": 6}
     late_rows = rows[:1] + [dict(r, reward_mean=[-2.0]) for r in rows[1:]]
     (out,) = report.steps_to_astar([(cfg, rows), (late, late_rows)])
@@ -456,7 +457,7 @@ def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
     assert out["steps_mean_curve"] is None and out["last_test_step"] == 30
     (two,) = report.steps_to_astar([(cfg, rows)])
     assert two["steps_mean_curve"] == 20  # (0.75+0.5)/2 = 0.625 < 0.72 <= (0.9+0.8)/2
-    assert "| map1 | dqn | 0.720 | 20 | map1/4: 10, map1/5: 20 |" in report.steps_to_astar_markdown([two])
+    assert "| map1 | dqn | 0.720 | 20 | map1/4: 10, map1/5: 20 | not by 30 |" in report.steps_to_astar_markdown([two])
     # a transfer agent's stage 0 is the from-scratch method; its stage 1 meets runs of task=map2
     ft = {"task": {"name": "map1_to_map2", "stages": ["map1", "map2"]}, "method": "dqn_finetune", "seed": 0,
           "agent": {"kind": "dqn", "transfer": "finetune"}}
@@ -469,3 +470,6 @@ def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
     assert set(got) == {("map1", "dqn"), ("map2", "dqn_finetune")}
     assert got[("map1", "dqn")]["per_seed"] == {"map1/4": 10, "map1/5": 20, "map1_to_map2/0": 10}
     assert got[("map2", "dqn_finetune")]["steps_mean_curve"] == 10
+    ft_rows[-1]["success_rate"] = 0.95
+    got = {(r["map"], r["method"]): r for r in report.steps_to_astar([(ft, ft_rows)])}
+    assert got[("map2", "dqn_finetune")]["steps_success_mean_curve"] == 10
