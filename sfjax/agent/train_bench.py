@@ -103,6 +103,11 @@ def run(args, command, record, timeit):
 
   if args.breakdown:
     yield from _breakdown(args, command, record, timeit, agent, default, env, ts, K)
+    for dtype, impl in VARIANTS:  # the decoder alone under every other variant asked for
+      if f"{dtype}-{impl}" in chosen and (dtype, impl) != (default.dtype, default.conv_impl):
+        net = dataclasses.replace(default, dtype=dtype, conv_impl=impl)
+        yield from _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=("decoder",),
+                              tag=f".{dtype}-{impl}")
 
   # Whole chunks at the paper's ratio: the filled state continues with updates due from now on.
   sec, ts = _chunks_per_s(stage, ts, reps)
@@ -119,7 +124,7 @@ def run(args, command, record, timeit):
                     command, seeds=K, **extra))
 
 
-def _breakdown(args, command, record, timeit, agent, net, env, ts, K):
+def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None, tag=""):
   """Where an update's time goes: its parts timed alone (same batches, same network), 1 seed and
   K seeds. ``train.sf.part.<name>[.Kseeds]`` in calls/s (with K seeds, one call is the part of
   all K seeds, vmapped). ``python -m sfjax.bench train --breakdown``:
@@ -168,6 +173,8 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K):
 
   parts = dict(sample=batches, eq6=part_eq6, eq7=part_eq7, decoder=part_decoder, adam=part_adam)
   for name, fn in parts.items():
+    if only is not None and name not in only:
+      continue
     for k in (1, K):
       one = fn if k == 1 else jax.vmap(fn)
 
@@ -180,6 +187,6 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K):
         return jax.lax.fori_loop(0, n, body, jnp.zeros(()))
       tsk = ts if k == 1 else _tree_broadcast(ts, k)
       sec = timeit(jax.jit(many), tsk, reps=args.reps)
-      tag = "" if k == 1 else f".{k}seeds"
-      yield record(f"train.sf.part.{name}{tag}", n / sec, "calls/s", k, args.maze, command,
+      ktag = "" if k == 1 else f".{k}seeds"
+      yield record(f"train.sf.part.{name}{ktag}{tag}", n / sec, "calls/s", k, args.maze, command,
                    dtype=net.dtype, conv_impl=net.conv_impl, batch=B)
