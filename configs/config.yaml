@@ -59,7 +59,7 @@ run:                      # sfjax.agent.config.RunConfig
   steps_per_stage: 300000
   eval_every: 10000
   eval_steps: 5000
-  eval_envs: 16
+  eval_envs: 64           # lock-step test envs; same statistic, fewer latency-bound iterations (config.py)
   final_test_episodes: 50
   test_seed: 12345
   chunk_steps: 2000

@@ -30,7 +30,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 METRICS = "metrics.jsonl"
-TIMING_KEYS = ("time", "wall_time", "steps_per_sec")
+TIMING_KEYS = ("time", "wall_time", "steps_per_sec", "seconds")
 # Keys that describe a row rather than measure something (not sent to TensorBoard).
 ROW_KEYS = ("event", "stage", "map", "chunk", "env_steps", "total_env_steps", "updates", "task",
             "task_map", "test_map", "pretrain_map", "transfer_map", "method", "seed") + TIMING_KEYS

@@ -814,9 +814,11 @@ class _Loop:
     def _evaluate(self, stage, ts, k, meta):
         said = []
         for i in self.tasks(k):
+            t0 = time.monotonic()
             ev = stage.evaluate(ts, self.key(1, k, meta["env_steps"], i), i)
+            seconds = time.monotonic() - t0  # (evaluate returns host values: the test has run)
             row = self._write(dict(event="eval", stage=k, map=self.s.maps[k], task=i, task_map=self.s.maps[i],
-                                   **self._at(meta)), runlog.to_jsonable(dict(ev)))
+                                   **self._at(meta), seconds=seconds), runlog.to_jsonable(dict(ev)))
             said.append(f"{self.s.maps[i]} reward {_fmt(row.get('reward_mean'))} ± {_fmt(row.get('reward_std'))}")
         log.info("stage %d (%s) env step %d: test %s", k, self.s.maps[k], meta["env_steps"], "; ".join(said))
 

@@ -95,7 +95,11 @@ class RunConfig:
     steps_per_stage: int = 300000  # env steps per stage (task)
     eval_every: int = 10000  # (paper) env steps between tests
     eval_steps: int = 5000  # (paper) test steps per evaluation
-    eval_envs: int = 16
+    # Envs the periodic test runs in lock-step. The paper gives only the 5,000 test steps; the
+    # statistic is the same for any count (episodes that start within eval_steps env steps in
+    # total), but each test iteration is one latency-bound env step of the whole batch, so 64 envs
+    # take ~79 iterations for the window where 16 took 313 (plus each counted episode's tail).
+    eval_envs: int = 64
     final_test_episodes: int = 50  # (paper) 50 random starts
     test_seed: int = 12345  # the final test's starts come from this seed, never seen in training
     chunk_steps: int = 2000  # env steps per jitted chunk (a thin Python loop logs between chunks)
