@@ -284,7 +284,7 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
     astar = _astar_all(runs)
     paths = []
     for map_k in sorted({m for m, _ in groups}):
-        fig, ax = plt.subplots(figsize=(5.5, 3.8))
+        fig, (ax, ax_s) = plt.subplots(1, 2, figsize=(10, 3.8))
         for method in sorted((m for mk, m in groups if mk == map_k), key=lambda m: (rank.get(m, 99), m)):
             seeds = groups[(map_k, method)]
             steps = sorted(set().union(*(c.keys() for _, _, c in seeds)))
@@ -295,12 +295,17 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
             c = colors[rank.get(method, len(rank)) % len(colors)]
             ax.plot(x, y, color=c, label=f"{method} ({len(seeds)} seeds)")
             ax.fill_between(x, y - sd, y + sd, color=c, alpha=0.15, linewidth=0)
+            succ = np.array([np.nanmean([c[st][2] for _, _, c in seeds if st in c]) for st in steps])
+            ax_s.plot(x, succ, color=c, label=method)
         if map_k in astar:
             ax.axhline(astar[map_k], color="k", linestyle="--", linewidth=1, label="A*")
-        ax.set_title(f"test reward on {map_k}", fontsize=9)
-        ax.set_xlabel("env steps of the stage (supervised: matched updates)")
+        ax.set_title(f"test reward on {map_k} (mean ± std)", fontsize=9)
+        ax_s.set_title(f"test success rate on {map_k} (mean over seeds)", fontsize=9)
+        ax_s.set_ylim(-0.02, 1.02)
+        for a in (ax, ax_s):
+            a.set_xlabel("env steps of the stage (supervised: matched updates)")
+            a.grid(alpha=0.3)
         ax.set_ylabel("average test reward")
-        ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
         fig.tight_layout()
         path = os.path.join(out_dir, f"fig4_{map_k}.png")

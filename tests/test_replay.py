@@ -272,6 +272,16 @@ def test_float32_frames_and_vmap_over_buffers():
     assert b.obs.dtype == jnp.float32
     check_transitions(b, s, 26)
 
+    # float16 storage (the trainer's default for depth): the same transitions, depth rounded
+    chex.clear_trace_counter()  # float16 storage: its own traces
+    fns16 = jitted()
+    buf16 = feed(fns16, replay.init(CAP, N, (H, W, C), jnp.float16), s, 0, 26)
+    b16 = fns16["sample"](buf16, jax.random.PRNGKey(5), B)
+    assert b16.obs.dtype == jnp.float16
+    np.testing.assert_array_equal(np.asarray(b16.time), np.asarray(b.time))
+    np.testing.assert_allclose(np.asarray(b16.obs, np.float32), np.asarray(b.obs), rtol=1e-3)
+    assert replay.buffer_bytes(buf16) < replay.buffer_bytes(buf)
+
     # Two independent buffers (e.g. seeds) under vmap.
     bufs = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), replay.init(CAP, N, (H, W, C)))
     s_u8 = make_stream(8)

@@ -67,6 +67,11 @@ class AgentConfig:
     huber_delta: float = 1.0  # DQN loss
     double_dqn: bool = False  # (silent) plain DQN as in Mnih et al. 2015
     supervised_samples: int = 160000  # (paper) 1.6e5 A*-labelled samples
+    # Storage of float (depth) frames in the replay and next-frame rings: float16 halves the
+    # biggest arrays of a depth run (2 rings x slots x capacity x 64x64 x 4 B = 6.6 GB per seed
+    # in float32 for map5_to_map6) at a spacing of <= 4 mm below 8 m, finer than the bf16
+    # network input (depth x 0.2) resolves; "float32" stores them as the env returns them.
+    replay_float_dtype: str = "float16"
     max_tasks: int = 4  # K_max: fixed so that shapes never change between stages (the CLI
     #   lowers it to the task's number of stages: an unused slot costs a replay slot and a ψ head)
     # --- added by the trainer (sfjax/agent/trainer.py, update.py); the paper is silent on these.
@@ -136,6 +141,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"agent.sf_reward_pairing={agent.sf_reward_pairing!r} is not one of arrival, leaving")
     if agent.old_head_data not in ("current", "own"):
         raise ValueError(f"agent.old_head_data={agent.old_head_data!r} is not one of current, own")
+    if agent.replay_float_dtype not in ("float16", "float32"):
+        raise ValueError(f"agent.replay_float_dtype={agent.replay_float_dtype!r} is not one of float16, float32")
     if agent.old_task_eq not in (0, 8, 9):
         raise ValueError(f"agent.old_task_eq={agent.old_task_eq!r} is not one of 0 (auto), 8, 9")
     if agent.update_every < 1:

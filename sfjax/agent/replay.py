@@ -22,7 +22,7 @@ Storage layout
 --------------
 Time-major ring per env, with a fixed task axis of size K = ``num_tasks``::
 
-    frames       [K, capacity, N, H, W, C]  uint8 (grayscale / RGB) or float32 (depth)
+    frames       [K, capacity, N, H, W, C]  uint8 (grayscale / RGB) or float16 / float32 (depth)
     actions      [K, capacity, N]           int32
     rewards      [K, capacity, N]           float32  (r_t, the reward after a_t)
     terminals    [K, capacity, N]           bool
@@ -119,7 +119,7 @@ import numpy as np
 from flax import struct
 
 STACK = 4  # frames per state (paper Sec. 5: "the 4 most recently obtained observations")
-_FRAME_DTYPES = (np.dtype(np.uint8), np.dtype(np.float32))
+_FRAME_DTYPES = (np.dtype(np.uint8), np.dtype(np.float16), np.dtype(np.float32))
 # action int32 + reward float32 + terminal/truncated/first bool
 _AUX_BYTES_PER_TRANSITION = 4 + 4 + 3
 
@@ -284,7 +284,7 @@ def init(
     capacity: steps kept per env and per task (the ring length); >= 5 so that a transition
       (which reads 5 consecutive steps) survives the wrap.
     frame_shape: (H, W, C) of ONE frame (not the 4-frame stack).
-    frame_dtype: uint8 (grayscale / RGB) or float32 (depth).
+    frame_dtype: uint8 (grayscale / RGB) or float16 / float32 (depth); frames are cast to it.
     num_tasks: K_max task slots for sequential transfer.
     budget_bytes: optional int / 'device'; raises ReplayMemoryError if the buffer won't fit.
     """
@@ -293,7 +293,7 @@ def init(
     if len(frame_shape) != 3:
         raise ValueError(f"frame_shape must be (H, W, C) of one frame, got {frame_shape}")
     if dtype not in _FRAME_DTYPES:
-        raise ValueError(f"frame_dtype must be uint8 or float32, got {dtype}")
+        raise ValueError(f"frame_dtype must be uint8, float16 or float32, got {dtype}")
     if capacity < STACK + 1:
         raise ValueError(f"capacity must be >= {STACK + 1} steps per env, got {capacity}")
     if num_envs < 1 or num_tasks < 1:

@@ -210,6 +210,9 @@ class Stage:
     self.model = build_model(agent, net, env)
     self.obs_shape = tuple(env.observation_shape)
     self.obs_dtype = env.obs_dtype
+    # what the replay stores: uint8 images as they are, float (depth) frames as replay_float_dtype
+    self.store_dtype = (self.obs_dtype if np.dtype(self.obs_dtype) == np.uint8
+                        else np.dtype(getattr(agent, "replay_float_dtype", "float32")))
     self.channels = env.frame_shape[-1]
     self._dummy_obs = jnp.zeros((1,) + self.obs_shape, self.obs_dtype)
     if agent.kind == "sf_rl":
@@ -266,7 +269,7 @@ class Stage:
       if self.kind == "sf_rl":
         memory = tasks.new_memory(params)
       if self.kind != "supervised":
-        rep = replay_lib.init(self.capacity, self.num_envs, self.env.frame_shape, self.obs_dtype,
+        rep = replay_lib.init(self.capacity, self.num_envs, self.env.frame_shape, self.store_dtype,
                               num_tasks=agent.max_tasks if self.kind == "sf_rl" else 1)
     elif self.kind == "sf_rl":
       memory = tasks.push_task(prev.memory, prev.params, prev.memory.k)
