@@ -58,8 +58,12 @@ def run(args, command, record, timeit):
   seeds = [int(x) for x in str(args.seeds).split(",")]  # K, and more K timed as ...updates_per_s.k<K>
   K, reps, n_upd = seeds[0], args.reps, args.updates
   default = NetworkConfig(**args.net)
-  # Paper values otherwise; two task slots (a transfer run's ψ heads and replay).
-  agent = AgentConfig(kind="sf_rl", learning_starts=FILL, max_tasks=2)
+  # Paper values otherwise; two task slots (a transfer run's ψ heads and replay). The replay holds
+  # the FILL steps with room to spare: an update samples by index, so its cost does not depend on
+  # the capacity, and the K-seed copies of the state must fit (100k transitions x 2 slots x 2
+  # rings per seed ran out of memory at K=32 on an H100); 8 x FILL transitions of 64x64 frames
+  # are still 67 MB per slot, more than the GPU's L2 cache, so sampling is not flattered.
+  agent = AgentConfig(kind="sf_rl", learning_starts=FILL, max_tasks=2, replay_capacity=8 * FILL)
   run1 = RunConfig(num_envs=args.num_envs, chunk_steps=FILL, num_seeds=1)
   names = [f"{d}-{i}" for d, i in VARIANTS]
   chosen = names if args.variants == "all" else args.variants.split(",")
