@@ -6,6 +6,12 @@ file keeps the latest figure of every benchmark. Timings: compile and one warm-u
 the median of ``--reps`` timed calls, each ended by ``block_until_ready``.
 
     python -m sfjax.bench env --maze map3 --n 4096 --out docs/results/bench.json
+
+env: ``env.step`` (physics substeps + render + reward + frame stack + auto-reset, the default
+renderer; ``env.step.n<N>`` for the other ``--n``), ``env.physics`` (the substeps alone),
+``env.render.fused`` (the default fused caster, ``renderer="columns"``), ``env.render.fused_pixels``
+(the per-pixel slab caster, ``renderer="fused"``), ``env.render.mjx_ray`` (the reference) and their
+ratios. train: see ``sfjax/agent/train_bench.py``.
 """
 
 from __future__ import annotations
@@ -70,22 +76,27 @@ def bench_env(args, command):
 
 
 def _bench_render(args, command, env_f, env_r, env_c, data, render_fn):
+    """The issue's ``env.render.fused`` is the fused batched caster the env uses by default, the
+    column caster (``renderer="columns"``: the per-pixel caster's images with the box work done
+    once per image column); the per-pixel slab caster (``renderer="fused"``) is
+    ``env.render.fused_pixels``; ``env.render.mjx_ray`` the reference. Each record names its
+    ``renderer``; the ratios compare timings of this run on the same states."""
     n, maze = args.n, args.maze
-    t_fused = timeit(render_fn(env_f), data, reps=args.reps)
-    yield (record("env.render.fused", n / t_fused, "frames/s", n, maze, command,
-                      image=env_f.config.image_size, boxes=int(env_f.scene.box_lo.shape[0])))
     n_ref = min(n, args.n_ref) if args.n_ref else n
-    t_ref = timeit(render_fn(env_r), jax.tree.map(lambda x: x[:n_ref], data), reps=max(1, args.reps // 2))
-    yield (record("env.render.mjx_ray", n_ref / t_ref, "frames/s", n_ref, maze, command,
-                      image=env_r.config.image_size))
-    ratio = (n / t_fused) / (n_ref / t_ref)
-    yield (record("env.render.fused_over_mjx_ray", ratio, "x", n, maze, command))
-    # The column caster: the fused caster's images with the box work done once per image column.
     t_col = timeit(render_fn(env_c), data, reps=args.reps)
-    yield (record("env.render.columns", n / t_col, "frames/s", n, maze, command,
-                      image=env_c.config.image_size, boxes=int(env_c.scene.box_lo.shape[0])))
-    yield (record("env.render.columns_over_mjx_ray", (n / t_col) / (n_ref / t_ref), "x", n, maze, command))
-    yield (record("env.render.columns_over_fused", t_fused / t_col, "x", n, maze, command))
+    yield (record("env.render.fused", n / t_col, "frames/s", n, maze, command, renderer="columns",
+                  image=env_c.config.image_size, boxes=int(env_c.scene.box_lo.shape[0])))
+    t_pix = timeit(render_fn(env_f), data, reps=args.reps)
+    yield (record("env.render.fused_pixels", n / t_pix, "frames/s", n, maze, command, renderer="fused",
+                  image=env_f.config.image_size, boxes=int(env_f.scene.box_lo.shape[0])))
+    t_ref = timeit(render_fn(env_r), jax.tree.map(lambda x: x[:n_ref], data), reps=max(1, args.reps // 2))
+    yield (record("env.render.mjx_ray", n_ref / t_ref, "frames/s", n_ref, maze, command, renderer="mjx_ray",
+                  image=env_r.config.image_size))
+    ref = n_ref / t_ref
+    yield (record("env.render.fused_over_mjx_ray", (n / t_col) / ref, "x", n, maze, command, renderer="columns"))
+    yield (record("env.render.fused_pixels_over_mjx_ray", (n / t_pix) / ref, "x", n, maze, command,
+                  renderer="fused"))
+    yield (record("env.render.fused_over_fused_pixels", t_pix / t_col, "x", n, maze, command))
 
 
 def _bench_step(args, command, env_f, rng, data, name="env.step", physics=True):

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from sfjax import bench
 
 FIELDS = {"value", "unit", "device", "jax", "n", "maze", "command", "date"}
@@ -17,12 +19,17 @@ def test_bench_env_writes_the_contract_records(tmp_path):
     bench.main(["env", "--maze", "map1", "--n", "4,8", "--n-ref", "2", "--steps", "1", "--reps", "1",
                 "--env", "image_size=8", "--out", str(out)])
     recs = _load(out)
-    for name in ("env.render.fused", "env.render.mjx_ray", "env.render.columns", "env.step", "env.physics",
-                 "env.step.n8", "env.physics.n8", "env.render.columns_over_mjx_ray"):
+    for name in ("env.render.fused", "env.render.mjx_ray", "env.render.fused_pixels", "env.step", "env.physics",
+                 "env.step.n8", "env.physics.n8", "env.render.fused_over_mjx_ray",
+                 "env.render.fused_pixels_over_mjx_ray", "env.render.fused_over_fused_pixels"):
         assert name in recs, name
         assert FIELDS <= set(recs[name]) and recs[name]["value"] > 0, name
     assert recs["env.step"]["n"] == 4 and recs["env.step.n8"]["n"] == 8
     assert recs["env.render.mjx_ray"]["n"] == 2 and recs["env.render.fused"]["unit"] == "frames/s"
+    # the contract's fused caster is the default one (columns); the per-pixel one is fused_pixels
+    assert recs["env.render.fused"]["renderer"] == "columns" and recs["env.render.fused_pixels"]["renderer"] == "fused"
+    assert recs["env.render.fused_over_mjx_ray"]["value"] == pytest.approx(
+        recs["env.render.fused"]["value"] / recs["env.render.mjx_ray"]["value"])
     assert recs["env.step"]["renderer"] == "columns"  # the default renderer's step
     assert "env.step.columns" not in recs  # only timed separately when columns is not the default
     assert recs["env.step"]["env_overrides"] == {"image_size": 8}
