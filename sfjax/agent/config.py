@@ -37,11 +37,13 @@ class NetworkConfig:
     psi_hidden: int = 512  # ψ: two FC layers (paper); hidden width not given, = |φ|
     dtype: str = "bfloat16"  # compute dtype on GPU (params and losses fp32); "float32" on CPU
     depth_scale: float = 0.2  # depth metres -> network input (1/5 m: Kinect range ~ [0, 5] m)
-    # How conv layers are computed: "matmul" (the layers as batched GEMMs, sfjax/agent/layers.py)
-    # or "xla" (lax convolutions). Same parameters, same math (tests/test_layers.py); only speed
-    # differs. `python -m sfjax.bench train --seeds 8` on one H200, bf16, paper network:
+    # How conv layers are computed: "matmul" (the layers as batched GEMMs, sfjax/agent/layers.py),
+    # "phase" / "subpixel" (the same, transposed convs split by output phase) or "xla" (lax
+    # convs). Same parameters, same math (tests/test_layers.py); only speed differs. `python -m sfjax.bench train --seeds 8` on one H200, bf16, paper network:
     # matmul 731 updates/s for 1 seed and 1432 in total for 8 vmapped seeds; xla 630 and 469
-    # (vmap turns per-seed conv weights into slow grouped convolutions). docs/results/bench.json.
+    # (vmap turns per-seed conv weights into slow grouped convolutions). "phase" / "subpixel"
+    # compute the transposed convs per output phase (same params): slower on an H100 (439 / 531
+    # for 1 seed, 731 / 977 for 16, matmul 735 / 1392). docs/results/bench.json.
     conv_impl: str = "matmul"
 
 
