@@ -5,7 +5,7 @@ benchmark name; ``--out FILE`` merges the records into FILE (e.g. docs/results/b
 file keeps the latest figure of every benchmark. Timings: compile and one warm-up call first, then
 the median of ``--reps`` timed calls, each ended by ``block_until_ready``.
 
-    python -m sfjax.bench env --maze map3 --n 4096 --out docs/results/bench.json
+    python -m sfjax.bench env --maze map3 --n 16384,4096 --n-ref 1024 --out docs/results/bench.json
 
 env: ``env.step`` (physics substeps + render + reward + frame stack + auto-reset, the default
 renderer; ``env.step.n<N>`` for the other ``--n``), ``env.physics`` (the substeps alone),
@@ -173,8 +173,9 @@ def main(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=["env", "train"])
     p.add_argument("--maze", default="map3")
-    p.add_argument("--n", default=None, help="batched envs (default 4096 on GPU, 64 on CPU); a comma list "
-                   "(4096,16384) also times env.step and env.physics at the others, named env.step.n16384 ...")
+    p.add_argument("--n", default=None, help="batched envs (default 16384,4096 on GPU, 64 on CPU); a comma "
+                   "list (16384,4096) times everything at the first and env.step and env.physics at the others, "
+                   "named env.step.n4096 ...")
     p.add_argument("--n-ref", type=int, default=0, help="envs for the slow mjx_ray reference (default: --n)")
     p.add_argument("--steps", type=int, default=10, help="env steps per timed rollout")
     p.add_argument("--reps", type=int, default=5)
@@ -193,8 +194,9 @@ def main(argv=None):
     args = p.parse_args(argv)
     args.env = {k: _literal(v) for k, v in (kv.split("=", 1) for kv in args.env)}
     args.net = {k: _net_value(v) for k, v in (kv.split("=", 1) for kv in args.net)}
-    ns = [int(x) for x in str(args.n).split(",")] if args.n is not None else [
-        4096 if jax.default_backend() == "gpu" else 64]
+    # GPU default: the env step at 16,384 envs (the target is for N >= 4096) and at 4,096
+    ns = [int(x) for x in str(args.n).split(",")] if args.n is not None else (
+        [16384, 4096] if jax.default_backend() == "gpu" else [64])
     args.n = ns[0]
     command = "python -m sfjax.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     recs = []
