@@ -38,7 +38,8 @@ def test_bench_env_writes_the_contract_records(tmp_path):
 def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
     out = tmp_path / "bench.json"
     bench.main(["train", "--maze", "map1", "--seeds", "2,3", "--reps", "1", "--updates", "2", "--num-envs", "8",
-                "--variants", "bfloat16-matmul,bfloat16-phase", "--breakdown", "--env", "image_size=16", "--net", "conv_features=8,8,8",
+                "--variants", "bfloat16-matmul,bfloat16-phase", "--breakdown", "--profile", str(tmp_path / "prof"),
+                "--env", "image_size=16", "--net", "conv_features=8,8,8",
                 "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16", "decoder_features=8,8",
                 "psi_hidden=16", "--out", str(out)])
     recs = _load(out)
@@ -53,3 +54,6 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
         assert recs[f"train.sf.part.{part}"]["value"] > 0 and recs[f"train.sf.part.{part}.2seeds"]["n"] == 2
     assert recs["train.sf.part.decoder.2seeds.bfloat16-phase"]["conv_impl"] == "phase"  # the other variant's decoder
     assert "train.sf.part.eq6.bfloat16-phase" not in recs
+    prof = _load(tmp_path / "prof" / "kernels.json")  # --profile: the trace's per-event summary
+    assert prof["seeds"] == 2 and prof["kernels"] and prof["kernels"][0]["total_ms"] > 0
+    assert abs(sum(k["share"] for k in prof["kernels"]) - 1.0) < 1e-6

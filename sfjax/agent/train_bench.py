@@ -10,6 +10,8 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   then bf16 with XLA convolutions and bf16 with the GEMM layers of ``layers.py``); the untagged
   names are the ``NetworkConfig()`` default, the trainer's.
 * with ``--breakdown``, ``train.sf.part.*``: the update's parts timed alone (see ``_breakdown``).
+* with ``--profile DIR``: a JAX profiler trace of ``--updates`` K-seed updates in DIR and its
+  per-kernel summary (``DIR/kernels.json``, the top 30 printed; ``sfjax.profiling``).
 * ``train.sf.env_steps_per_s`` (1 seed) and ``...{K}seeds`` (total): whole training chunks at the
   paper's ratio (``--num-envs`` per seed, default 16; one update every 4 env steps): acting, env step with render, replay
   writes and the updates due, with the default network.
@@ -20,6 +22,8 @@ Each timing is the median of ``--reps`` calls after one compile + warm-up call.
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import time
 
 import jax
@@ -104,6 +108,22 @@ def run(args, command, record, timeit):
         yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
                       k, maze, command, seeds=k, **extra))
       print(f"  {dtype}/{impl}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
+
+  if getattr(args, "profile", None):  # a trace of the default variant's K-seed updates
+    from sfjax import profiling
+
+    learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
+    fn, tk_state = updates(learner, K), _tree_broadcast(ts, K)
+    jax.block_until_ready(fn(tk_state))  # compiled and warm outside the trace
+    with profiling.trace(args.profile):
+      jax.block_until_ready(fn(tk_state))
+    rows = profiling.summarise(args.profile)
+    with open(os.path.join(args.profile, "kernels.json"), "w", encoding="utf-8") as f:
+      json.dump(dict(command=command, seeds=K, updates=n_upd, dtype=default.dtype, conv_impl=default.conv_impl,
+                     kernels=rows), f, indent=1)
+    print(f"profile of {n_upd} updates x {K} seeds ({args.profile}/kernels.json):")
+    print(profiling.table(rows[:30]), flush=True)
+    del tk_state
 
   if args.breakdown:
     yield from _breakdown(args, command, record, timeit, agent, default, env, ts, K)
