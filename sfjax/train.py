@@ -597,6 +597,51 @@ def run(cfg, make_stage: Callable | None = None, run_dir: str | os.PathLike | No
     return _Loop(setup, make_stage, run_dir).run(resume=existing)
 
 
+def device_memory_limit() -> int | None:
+    """Bytes the first device's allocator may use (XLA_PYTHON_CLIENT_MEM_FRACTION applied), or None
+    where the backend does not say (CPU)."""
+    import jax
+
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+    except Exception:  # backends without memory stats
+        return None
+    limit = stats.get("bytes_limit")
+    return int(limit) if limit else None
+
+
+def check_state_memory(stage, k: int, setup) -> None:
+    """Log the size of stage k's TrainState (all seeds) and refuse, before any compile, one that
+    cannot fit the device: the replay and next-frame rings are most of it (num_seeds x task slots
+    x replay_capacity frames each)."""
+    abstract = getattr(stage, "abstract_state", None)
+    if not callable(abstract):
+        return
+    import jax
+    import numpy as np
+
+    try:
+        tree = abstract()
+    except Exception as e:  # a stage that cannot describe its state: nothing to check
+        log.debug("stage %d: no abstract state (%s)", k, e)
+        return
+    size = lambda t: sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
+                         for x in jax.tree_util.tree_leaves(t) if hasattr(x, "shape") and hasattr(x, "dtype"))
+    total = size(tree)
+    frames = size([getattr(tree, "replay", None), getattr(tree, "next_frames", None)])
+    limit = device_memory_limit()
+    gb = lambda b: f"{b / 1e9:.3g} GB"
+    log.info("stage %d: TrainState %s for %d seed(s), of which replay and next frames %s%s", k, gb(total),
+             setup.run.num_seeds, gb(frames), f"; the device allows {gb(limit)}" if limit else "")
+    if limit and total > limit:
+        raise ConfigError(
+            f"stage {k} ({setup.maps[k]}): the TrainState needs {gb(total)} "
+            f"({gb(frames)} of replay and next frames) but the device allows {gb(limit)}; "
+            f"lower run.num_seeds={setup.run.num_seeds} or agent.replay_capacity={setup.agent.replay_capacity}, "
+            f"store depth as agent.replay_float_dtype=float16 (now {setup.agent.replay_float_dtype}), "
+            "or raise XLA_PYTHON_CLIENT_MEM_FRACTION")
+
+
 class _Loop:
     """The stage / chunk loop of one run, with its log, checkpoints and results."""
 
@@ -613,7 +658,9 @@ class _Loop:
 
     def stage(self, k: int):
         s = self.s
-        return self.make_stage(s.agent, s.net, s.run, self.env(k), k, [self.env(i) for i in range(k)])
+        stage = self.make_stage(s.agent, s.net, s.run, self.env(k), k, [self.env(i) for i in range(k)])
+        check_state_memory(stage, k, s)
+        return stage
 
     def key(self, *path: int):
         import jax

@@ -473,3 +473,30 @@ def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
     ft_rows[-1]["success_rate"] = 0.95
     got = {(r["map"], r["method"]): r for r in report.steps_to_astar([(ft, ft_rows)])}
     assert got[("map2", "dqn_finetune")]["steps_success_mean_curve"] == 10
+
+
+def test_a_state_too_big_for_the_device_is_refused_before_training(tmp_path, stub_env, monkeypatch):
+    """The TrainState's size is checked against the device's allocator limit when a stage is built
+    (the check reads abstract_state(): no compile, no step), and the error names what to lower."""
+    import flax
+    import jax
+    import jax.numpy as jnp
+
+    @flax.struct.dataclass
+    class State:
+        replay: object
+        next_frames: object
+
+    def big_stage(agent, net, run, env, k, old_envs):
+        st = FakeStage(agent, net, run, env, k, old_envs)
+        frames = jax.ShapeDtypeStruct((run.num_seeds, 1000, 1000), jnp.float32)  # 4 MB per seed
+        st.abstract_state = lambda: State(replay=frames, next_frames=None)
+        return st
+
+    monkeypatch.setattr(train, "device_memory_limit", lambda: 10_000_000)  # 10 MB
+    overrides = ["task=map1", "agent=sf_rl", "run.num_seeds=3", "log.progress=false", "log.tensorboard=false"]
+    with pytest.raises(train.ConfigError, match=r"needs 0\.012 GB \(0\.012 GB of replay.* allows 0\.01 GB; lower run\.num_seeds=3"):
+        fake_run(tmp_path / "big", overrides, make_stage=big_stage)
+    # two seeds fit: the run goes on (and trains)
+    rows = fake_run(tmp_path / "fits", overrides[:2] + ["run.num_seeds=2"] + overrides[3:], make_stage=big_stage)
+    assert any(r["method"] == "sf_rl" for r in rows)
