@@ -38,6 +38,7 @@ agent:                    # sfjax.agent.config.AgentConfig
   double_dqn: false
   supervised_samples: 160000
   replay_float_dtype: float16  # float16 | float32: how depth frames are stored in the replay (config.py)
+  goal_ring_fraction: 0.25    # goal-arrival frames kept per env, as a fraction of the replay's steps (config.py)
   max_tasks: 4
   sf_reward_pairing: arrival  # arrival | leaving (which state a reward belongs to; see config.py)
   old_head_data: current      # current | own (Eq. 10 data of the old heads)

@@ -315,7 +315,7 @@ def test_trainer_runs_on_the_bank_env(env):
     ts, m = stage.run_chunk(ts)
     assert stage.env_steps(ts) == 16 and int(np.asarray(m["chunk_updates"])) == 2
     # depth frames are kept as float16 (agent.replay_float_dtype), the env's float32 frames cast
-    assert ts.replay.frames.dtype == jnp.float16 and ts.next_frames.dtype == jnp.float16
+    assert ts.replay.frames.dtype == jnp.float16 and ts.next_frames.frames.dtype == jnp.float16
     newest = np.asarray(ts.replay.frames[0, 3]).astype(np.float32)  # written by the 4th add
     assert newest.max() > 0.1  # real depth, not the zero init
     assert np.isfinite(float(m["sf_td"])) and np.isfinite(float(m["recon"]))

@@ -337,3 +337,40 @@ def test_each_exclusion_rule_alone(fns):
     got = set(zip(np.asarray(b.time).tolist(), np.asarray(b.env).tolist()))
     assert (4, 0) not in got and (6, 1) not in got and (9, 2) in got
     assert got == {(t, n) for t in range(11) for n in range(N)} - {(4, 0), (6, 1)}
+
+
+@pytest.mark.parametrize("ring,loses", [(CAP, False), (1, True)])
+def test_goal_frames_give_the_true_arrival_stack(ring, loses):
+    """replay.GoalFrames + update.with_arrival: s_{t+1} of a goal step ends with the frame the env
+    arrived at (kept only for terminal steps), every other next stack is the replay's own; with a
+    ring too short for an env's goal steps the overwritten ones are dropped, never mislabelled."""
+    from sfjax.agent import update as U
+
+    steps = 40
+    s = make_stream(steps)
+    arrival = (200 + s["frame"] % 50).astype(np.uint8)  # a distinct arrival frame per (t, env)
+    buf = replay.init(CAP, N, (H, W, C))
+    goal = replay.goal_init(buf, ring)
+    for t in range(steps):
+        goal = replay.goal_add(goal, buf, jnp.asarray(arrival[t]), jnp.asarray(s["terminal"][t]))
+        buf = replay.add(buf, *(jnp.asarray(s[k][t]) for k in
+                                ("frame", "action", "reward", "terminal", "truncated", "first")))
+    assert goal.frames.shape == (1, ring, N, H, W, C)
+    out = jax.tree_util.tree_map(np.asarray, U.with_arrival(replay.sample(buf, jax.random.PRNGKey(3), 512),
+                                                            goal, CAP))
+    lost = terminal = 0
+    for i in range(512):
+        t, n = int(out.time[i]), int(out.env[i])
+        if s["terminal"][t, n]:
+            terminal += 1
+            if not out.valid[i]:
+                lost += 1
+                continue
+            want = np.concatenate([ref_stack(s, t, n)[..., C:], arrival[t, n]], axis=-1)
+        else:
+            assert out.valid[i]
+            want = ref_stack(s, t + 1, n)
+        np.testing.assert_array_equal(out.next_obs[i], want)
+    assert terminal > 0 and (lost > 0) == loses
+    # a new task slot starts empty
+    assert (np.asarray(replay.goal_start_task(goal, 0).time[0]) == -1).all()

@@ -187,7 +187,8 @@ def test_sf_transfer_init_and_preserved_old_task(sf_transfer):
   # Training stage 1 leaves the memory and task 0's replay slot alone ...
   _assert_equal(last.memory, init.memory)
   np.testing.assert_array_equal(last.replay.frames[0], prev.replay.frames[0])
-  np.testing.assert_array_equal(last.next_frames[0], prev.next_frames[0])
+  for field in ("frames", "time", "ptr", "counts"):  # ... and task 0's goal frames
+    np.testing.assert_array_equal(getattr(last.next_frames, field)[0], getattr(prev.next_frames, field)[0])
   assert int(last.replay.counts[0]) == int(prev.replay.counts[0]) > 0
   assert int(last.replay.task) == 1 and int(last.replay.counts[1]) == 5
   # ... and trains heads ψ^0 (Eq. 10, train_old_heads) and ψ^1, and B^0 (Eq. 11), never the

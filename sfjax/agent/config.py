@@ -74,6 +74,11 @@ class AgentConfig:
     # in float32 for map5_to_map6) at a spacing of <= 4 mm below 8 m, finer than the bf16
     # network input (depth x 0.2) resolves; "float32" stores them as the env returns them.
     replay_float_dtype: str = "float16"
+    # SF-RL reward-on-arrival keeps the frame each goal step arrived at (the auto-reset never
+    # stores it) in a per-env ring of ceil(capacity x this) frames, instead of a second full ring:
+    # no frame is lost unless an env reaches the goal more often than every 1 / this steps over
+    # the replay's window (a lost one drops its transition, never mislabels it).
+    goal_ring_fraction: float = 0.25
     max_tasks: int = 4  # K_max: fixed so that shapes never change between stages (the CLI
     #   lowers it to the task's number of stages: an unused slot costs a replay slot and a ψ head)
     # --- added by the trainer (sfjax/agent/trainer.py, update.py); the paper is silent on these.
@@ -143,6 +148,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"agent.sf_reward_pairing={agent.sf_reward_pairing!r} is not one of arrival, leaving")
     if agent.old_head_data not in ("current", "own"):
         raise ValueError(f"agent.old_head_data={agent.old_head_data!r} is not one of current, own")
+    if not 0.0 < agent.goal_ring_fraction <= 1.0:
+        raise ValueError(f"agent.goal_ring_fraction={agent.goal_ring_fraction} must be in (0, 1]")
     if agent.replay_float_dtype not in ("float16", "float32"):
         raise ValueError(f"agent.replay_float_dtype={agent.replay_float_dtype!r} is not one of float16, float32")
     if agent.old_task_eq not in (0, 8, 9):

@@ -31,6 +31,9 @@ Time-major ring per env, with a fixed task axis of size K = ``num_tasks``::
     counts       [K]                        int32    (add() calls into that task slot)
     task         []                         int32    (the slot add() writes to)
 
+(``GoalFrames`` beside it keeps, for reward-on-arrival SF-RL, the frame each goal step arrived
+at, which the auto-reset never writes here; every other next frame is the replay's own.)
+
 Absolute step t of task k lives at slot ``t % capacity``. Time-major makes ``add`` a single
 contiguous ``dynamic_update_slice`` of N frames; sampling is a gather by (slot, env). All N
 envs step in lock-step, so one counter per task serves all envs. Memory per transition is
@@ -316,6 +319,73 @@ def start_task(buffer: ReplayBuffer, task) -> ReplayBuffer:
     """Points ``add`` at task slot ``task`` and empties that slot; other slots stay frozen."""
     task = jnp.asarray(task, jnp.int32)
     return buffer.replace(counts=buffer.counts.at[task].set(0), task=task)
+
+
+# ----------------------------------------------------------------------------- goal frames
+
+
+@struct.dataclass
+class GoalFrames:
+    """The frame a terminal step arrived at, which the auto-reset never stores in the replay.
+
+    After step t of env n the replay's frame at t+1 is s_{t+1}'s newest frame, except where step t
+    ended its episode at the goal: there the env reset and slot t+1 holds the next episode's first
+    frame. Reward-on-arrival SF-RL needs the true arrival frame, so terminal steps write theirs
+    here: a per-env ring of G frames (a fraction of the replay's capacity: episodes are longer than
+    one step), found through ``ptr`` at the replay slot of step t and checked by ``time`` (a frame
+    overwritten by G later terminal steps of the same env no longer matches, and its transition
+    is dropped from the batch instead of getting a wrong frame). So every frame is stored once.
+
+    frames [K, G, N, H, W, C]; time [K, G, N] int32 (absolute step t written there, -1 empty);
+    ptr [K, cap, N] int32 (ring index of the step at that replay slot); counts [K, N] int32.
+    """
+    frames: jax.Array
+    time: jax.Array
+    ptr: jax.Array
+    counts: jax.Array
+
+    @property
+    def ring(self) -> int:
+        return self.frames.shape[1]
+
+
+def goal_init(buffer: ReplayBuffer, ring: int) -> GoalFrames:
+    """An empty goal-frame store beside ``buffer`` with ``ring`` frames per task and env."""
+    k, cap, n = buffer.num_tasks, buffer.capacity, buffer.num_envs
+    ring = max(1, int(ring))
+    return GoalFrames(frames=jnp.zeros((k, ring, n) + buffer.frame_shape, buffer.frames.dtype),
+                      time=jnp.full((k, ring, n), -1, jnp.int32), ptr=jnp.zeros((k, cap, n), jnp.int32),
+                      counts=jnp.zeros((k, n), jnp.int32))
+
+
+def goal_add(goal: GoalFrames, buffer: ReplayBuffer, frame: jax.Array, terminal: jax.Array) -> GoalFrames:
+    """Record the arrival frames [N, H, W, C] of the envs whose step t ended at the goal.
+
+    Call with the buffer *before* ``add`` of step t (its count is t)."""
+    k = buffer.task
+    t = buffer.counts[k]
+    slot = jnp.mod(t, buffer.capacity)
+    envs = jnp.arange(buffer.num_envs)
+    g = jnp.mod(goal.counts[k], goal.ring)  # [N] the ring index each env would write
+    old = goal.frames[k, g, envs]
+    frames = goal.frames.at[k, g, envs].set(
+        jnp.where(terminal.reshape((-1,) + (1,) * (frame.ndim - 1)), frame.astype(old.dtype), old))
+    time = goal.time.at[k, g, envs].set(jnp.where(terminal, t, goal.time[k, g, envs]))
+    ptr = goal.ptr.at[k, slot].set(g)
+    counts = goal.counts.at[k].add(terminal.astype(jnp.int32))
+    return GoalFrames(frames=frames, time=time, ptr=ptr, counts=counts)
+
+
+def goal_start_task(goal: GoalFrames, task) -> GoalFrames:
+    """Empty task slot ``task`` (as ``start_task`` does for the replay)."""
+    task = jnp.asarray(task, jnp.int32)
+    return goal.replace(time=goal.time.at[task].set(-1), counts=goal.counts.at[task].set(0))
+
+
+def goal_lookup(goal: GoalFrames, task, time, env, capacity: int):
+    """(arrival frames [B, H, W, C], found [B]) for terminal steps (task, time, env)."""
+    g = goal.ptr[task, jnp.mod(time, capacity), env]
+    return goal.frames[task, g, env], goal.time[task, g, env] == time
 
 
 # ----------------------------------------------------------------------------- writing

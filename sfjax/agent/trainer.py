@@ -24,8 +24,8 @@ facing the goal "stand" (V(s) > 0 forever) beats "forward" (terminal). Measured 
 test's settings: its greedy policy reaches the goal from 0-19 of 50 starts at every chunk up to
 5120 env steps, 'arrival' from 48-50 by 3584 (seeds 0, 3). So SF-RL steps the
 envs without auto-reset, resets the done ones itself (``_step_keeping_next_frame``, one extra
-render per env and step) and writes the true next frame to ``TrainState.next_frames`` at the
-replay's ring slot; the update rebuilds s_{t+1} from it, pairs r_t with s_{t+1} and uses the
+render per env and step) and keeps the goal frame of every terminal step in ``TrainState.next_frames``
+(``replay.GoalFrames``); the update rebuilds s_{t+1} from it, pairs r_t with s_{t+1} and uses the
 cumulant φ(s_{t+1}) (losses' default ``cumulant="phi_t"``). DQN and supervised are unaffected.
 
 Update schedule. The number of updates done after E env steps of a stage is exactly
@@ -127,9 +127,10 @@ class TrainState:
   opt_state       dict of optax states: SF-RL {'sf', 'feat'} ('sf' absent in 'omega' stages),
                   DQN {'q'}, supervised {'ce'}
   replay          ``replay.ReplayBuffer`` (None for supervised)
-  next_frames     SF-RL with reward-on-arrival: [K, cap, N, H, W, C], at the replay's ring slot of
-                  step t the newest frame of the true s_{t+1} (the terminal frame at a goal step,
-                  which the auto-reset never shows); else None. Doubles SF-RL's frame memory.
+  next_frames     SF-RL with reward-on-arrival: ``replay.GoalFrames``, the arrival frame of every
+                  goal step (which the auto-reset never shows; elsewhere the replay's next frame
+                  is the true one), a ring of ceil(cap * agent.goal_ring_fraction) per env and
+                  task; else None.
   env_state       batched ``mazes.env.State`` of run.num_envs envs (None for supervised)
   memory          ``tasks.TaskMemory`` (SF-RL only, else None)
   hp              dict of float32 hyperparameters (see HP_KEYS)
@@ -207,6 +208,9 @@ class Stage:
     self.num_envs = run.num_envs
     self.iterations = max(1, math.ceil(run.chunk_steps / run.num_envs))
     self.capacity = max(replay_lib.STACK + 1, math.ceil(agent.replay_capacity / run.num_envs))
+    # goal frames kept per env (replay.GoalFrames): a terminal step every 1 / goal_ring_fraction
+    # steps or rarer loses none (episodes here take 5-500 steps)
+    self.goal_ring = max(1, math.ceil(self.capacity * getattr(agent, "goal_ring_fraction", 1.0)))
     self.model = build_model(agent, net, env)
     self.obs_shape = tuple(env.observation_shape)
     self.obs_dtype = env.obs_dtype
@@ -284,9 +288,9 @@ class Stage:
     next_frames = None
     if self.keep_next_frames:
       if prev is not None and getattr(prev, "next_frames", None) is not None:
-        next_frames = prev.next_frames
+        next_frames = replay_lib.goal_start_task(prev.next_frames, memory.k)
       else:
-        next_frames = jnp.zeros(rep.frames.shape, rep.frames.dtype)
+        next_frames = replay_lib.goal_init(rep, self.goal_ring)
     zero = jnp.zeros((), i32)
     return TrainState(params=params, target_params=self.learner.init_target(params),
                       opt_state=self.learner.init_opt(params), replay=rep,
@@ -402,11 +406,8 @@ class Stage:
     next_frames = ts.next_frames
     if self.keep_next_frames:
       nxt, final_frame = self._step_keeping_next_frame(ts.env_state, action, k_reset)
-      rp = ts.replay
-      slot = jnp.mod(rp.counts[rp.task], rp.capacity)  # where replay.add puts step t
-      next_frames = jax.lax.dynamic_update_slice(
-          next_frames, final_frame.astype(next_frames.dtype)[None, None],
-          (rp.task, slot) + (0,) * (next_frames.ndim - 2))
+      # only goal arrivals: elsewhere the replay's next frame is the true one
+      next_frames = replay_lib.goal_add(next_frames, ts.replay, final_frame, nxt.info["success"])
     else:
       nxt = self.venv.step(ts.env_state, action)
     rep = replay_lib.add(ts.replay, obs[..., -self.channels:], action, nxt.reward,

@@ -30,7 +30,7 @@ in this order:
   Reward pairing (``agent.sf_reward_pairing``, see config.py):
     'arrival' (default): D_R = (s_{t+1}, r_t) and the cumulant is φ(s_{t+1}) (``cumulant=
        "phi_t"``), so ψ(s, a)ᵀω = E[r_t + γ Q(s_{t+1}, a*)], the usual Q. s_{t+1} is rebuilt as
-       s_t's last three frames + the true next frame from ``ts.next_frames`` (the trainer writes
+       s_t's last three frames + the goal frame from ``ts.next_frames`` (``replay.GoalFrames``; the trainer writes
        it there; at a terminal step it is the goal frame that the auto-reset never stores), so
        D_R comes from ``replay.sample`` (transitions, truncated steps excluded), not from
        ``replay.sample_reward_data``.
@@ -102,23 +102,32 @@ def _masked_mean(x, valid):
   return jnp.sum(x * v) / jnp.maximum(jnp.sum(v), 1.0)
 
 
-def arrival_obs(tr: replay_lib.Transition, next_frames: jax.Array) -> jax.Array:
-  """s_{t+1} as the env rendered it: s_t's last three frames + next_frames[task, t % cap, env].
+def with_arrival(tr: replay_lib.Transition, goal: replay_lib.GoalFrames, capacity: int) -> replay_lib.Transition:
+  """The batch with s_{t+1} as the env rendered it (reward-on-arrival).
 
-  next_frames [K, cap, N, H, W, C] holds, at the ring slot of step t, the newest frame of the
-  env's true s_{t+1} (before any auto-reset). Equal to the replay's next_obs except where step t
-  ended an episode. Batches with a leading task axis ([K, B, ...]) are handled too.
+  Where step t did not end the episode the replay's next stack already is s_{t+1}; where it ended
+  at the goal, s_{t+1} is s_t's last three frames + the goal frame kept in ``goal``
+  (``replay.GoalFrames``); a terminal transition whose goal frame was overwritten is made
+  invalid. Batches with a leading task axis ([K, B, ...]) are handled too.
   """
   if tr.action.ndim == 2:
-    return jax.vmap(lambda t: arrival_obs(t, next_frames))(tr)
-  c = next_frames.shape[-1]
-  x = next_frames[tr.task, jnp.mod(tr.time, next_frames.shape[1]), tr.env]  # [B, H, W, C]
-  return jnp.concatenate([tr.obs[..., c:], x.astype(tr.obs.dtype)], axis=-1)
+    return jax.vmap(lambda t: with_arrival(t, goal, capacity))(tr)
+  frame, found = replay_lib.goal_lookup(goal, tr.task, tr.time, tr.env, capacity)  # [B, H, W, C]
+  c = frame.shape[-1]
+  arrived = jnp.concatenate([tr.obs[..., c:], frame.astype(tr.obs.dtype)], axis=-1)
+  term = tr.terminal.reshape((-1, 1, 1, 1))
+  return tr.replace(next_obs=jnp.where(term, arrived, tr.next_obs), valid=tr.valid & (~tr.terminal | found))
 
 
-def arrival_reward_data(tr: replay_lib.Transition, next_frames) -> replay_lib.RewardBatch:
+def arrival_obs(tr: replay_lib.Transition, goal: replay_lib.GoalFrames, capacity: int) -> jax.Array:
+  """s_{t+1} of ``with_arrival`` alone."""
+  return with_arrival(tr, goal, capacity).next_obs
+
+
+def arrival_reward_data(tr: replay_lib.Transition, goal, capacity: int) -> replay_lib.RewardBatch:
   """(s_{t+1}, r_t) pairs from a transition batch: D_R under reward-on-arrival."""
-  return replay_lib.RewardBatch(obs=arrival_obs(tr, next_frames), reward=tr.reward, valid=tr.valid,
+  tr = with_arrival(tr, goal, capacity)
+  return replay_lib.RewardBatch(obs=tr.next_obs, reward=tr.reward, valid=tr.valid,
                                 task=tr.task, time=tr.time, env=tr.env)
 
 
@@ -276,7 +285,7 @@ class SFLearner:
       else:
         batch = replay_lib.sample(ts.replay, k_t, agent.batch_size)
       if self.arrival:
-        batch = batch.replace(next_obs=arrival_obs(batch, ts.next_frames))
+        batch = with_arrival(batch, ts.next_frames, ts.replay.capacity)
       loss, g = jax.value_and_grad(self._sf_loss)(params["psi"], params, ts.target_params, memory,
                                                   batch, hp["gamma"])
       u, opt["sf"] = self.tx.update(g, opt["sf"], params["psi"])
@@ -284,8 +293,9 @@ class SFLearner:
       losses["sf_td"] = loss
     B = agent.batch_size
     if self.arrival:
-      rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames)
-      ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
+      cap = ts.replay.capacity
+      rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames, cap)
+      ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames, cap)
             if self.b_term else None)
     else:
       rb = replay_lib.sample_reward_data(ts.replay, k_r, B)
