@@ -69,10 +69,10 @@ class AgentConfig:
     huber_delta: float = 1.0  # DQN loss
     double_dqn: bool = False  # (silent) plain DQN as in Mnih et al. 2015
     supervised_samples: int = 160000  # (paper) 1.6e5 A*-labelled samples
-    # Storage of float (depth) frames in the replay and next-frame rings: float16 halves the
-    # biggest arrays of a depth run (2 rings x slots x capacity x 64x64 x 4 B = 6.6 GB per seed
-    # in float32 for map5_to_map6) at a spacing of <= 4 mm below 8 m, finer than the bf16
-    # network input (depth x 0.2) resolves; "float32" stores them as the env returns them.
+    # Storage of float (depth) frames in the replay (and SF-RL's goal frames): float16 halves the
+    # biggest array of a depth run (slots x capacity x 64x64 x 4 B = 3.3 GB per seed in float32
+    # for map5_to_map6) at a spacing of <= 4 mm below 8 m, finer than the bf16 network input
+    # (depth x 0.2) resolves; "float32" stores them as the env returns them.
     replay_float_dtype: str = "float16"
     # SF-RL reward-on-arrival keeps the frame each goal step arrived at (the auto-reset never
     # stores it) in a per-env ring of ceil(capacity x this) frames, instead of a second full ring:
@@ -84,8 +84,8 @@ class AgentConfig:
     # --- added by the trainer (sfjax/agent/trainer.py, update.py); the paper is silent on these.
     # Which state a reward belongs to in SF-RL (Eq. 6 cumulant and D_R of Eq. 7 / 11):
     #   arrival  - r_t is R(s_{t+1}), the state it was received in, cumulant φ(s_{t+1})
-    #              (losses cumulant="phi_t"); the trainer keeps the true s_{t+1} frame, terminal
-    #              frames included (the auto-reset discards them), in TrainState.next_frames.
+    #              (losses cumulant="phi_t"); the trainer keeps the goal steps' arrival frames
+    #              (the auto-reset discards them) in TrainState.next_frames (replay.GoalFrames).
     #   leaving  - r_t is R(s_t) (replay.sample_reward_data), cumulant φ(s_t) ("phi_tm1"). Because
     #              the env's +1 / -0.96 depend on a_t, Q(s, a) = R(s) + γE[V(s')] then gives every
     #              action in s the same immediate reward: facing the goal, "stand" (V > 0 forever)
