@@ -15,12 +15,14 @@
 # run does not compile again. What comes back: $OUT/TASK.tgz per task, the run dirs without
 # checkpoints/ and tb/. With SFJAX_POSE=1 every finished run also gets
 # `python -m sfjax.pose RUN_DIR $SFJAX_POSE_ARGS` (Fig. 7: pose.json and pose.png in the run dir,
-# so they come back in the tgz). XLA_PYTHON_CLIENT_MEM_FRACTION defaults to 0.9 / entries.
+# so they come back in the tgz). XLA_PYTHON_CLIENT_MEM_FRACTION defaults to 0.9 / entries;
+# $PYTHON (default: python, else python3) runs them.
 set -u
+py=${PYTHON:-$(command -v python || command -v python3)}
 task0=$1 budget=$2 entries=$3
 shift 3
 n=$(echo "$entries" | tr ',' '\n' | wc -l)
-export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(python3 -c "print(round(0.9 / $n, 2))")}
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$("$py" -c "print(round(0.9 / $n, 2))")}
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jaxcache
 pids=() names=() tasks=()
 for entry in ${entries//,/ }; do
@@ -28,7 +30,7 @@ for entry in ${entries//,/ }; do
   root=multirun/gpu/$task
   mkdir -p "$root"
   echo "== $(date -u +%FT%TZ) start: task=$task agent=$agent $*" >> "$root/$agent.log"
-  timeout -s TERM -k 120 "$budget" python -m sfjax.train task="$task" agent="$agent" resume=auto \
+  timeout -s TERM -k 120 "$budget" "$py" -m sfjax.train task="$task" agent="$agent" resume=auto \
     log.progress=false "$@" hydra.run.dir="$root/$agent" >> "$root/$agent.log" 2>&1 &
   pids+=($!) names+=("$task/$agent")
   [[ " ${tasks[*]-} " == *" $task "* ]] || tasks+=("$task")
@@ -42,7 +44,7 @@ if [ -n "${SFJAX_POSE:-}" ]; then  # Fig. 7 on every finished run, here where it
   for name in "${names[@]}"; do
     d=multirun/gpu/$name
     if [ -f "$d/results.json" ]; then
-      python -m sfjax.pose "$d" ${SFJAX_POSE_ARGS:-} >> "$d.pose.log" 2>&1
+      "$py" -m sfjax.pose "$d" ${SFJAX_POSE_ARGS:-} >> "$d.pose.log" 2>&1
       echo "$name: pose analysis exit status $?" | tee -a "multirun/gpu/${name%%/*}/status.txt"
     fi
   done

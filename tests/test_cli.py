@@ -500,3 +500,25 @@ def test_a_state_too_big_for_the_device_is_refused_before_training(tmp_path, stu
     # two seeds fit: the run goes on (and trains)
     rows = fake_run(tmp_path / "fits", overrides[:2] + ["run.num_seeds=2"] + overrides[3:], make_stage=big_stage)
     assert any(r["method"] == "sf_rl" for r in rows)
+
+
+def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
+    """scripts/gpu_runs.sh TASK BUDGET AGENT,TASK2:AGENT: one process per entry, run dirs
+    multirun/gpu/<task>/<agent>, a status line each, and one tgz per task without checkpoints."""
+    import tarfile
+
+    out = tmp_path / "out"
+    out.mkdir()
+    e = {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
+         "SFJAX_TEST_STUB_ENV": "1", "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, "OUT": str(out)}
+    p = subprocess.run(["bash", os.path.join(ROOT, "scripts", "gpu_runs.sh"), "map1", "300", "sf_rl,map2:dqn",
+                        *TINY, "log.tensorboard=false", "trainer=test_cli:make_fake_stage"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=600, env=e)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "map1/sf_rl: exit status 0" in p.stdout and "map2/dqn: exit status 0" in p.stdout, p.stdout
+    for task, agent in (("map1", "sf_rl"), ("map2", "dqn")):
+        run = tmp_path / "multirun" / "gpu" / task / agent
+        assert json.load(open(run / "results.json"))[-1]["method"] == agent
+        with tarfile.open(out / f"{task}.tgz") as tar:
+            names = tar.getnames()
+        assert f"{task}/{agent}/metrics.jsonl" in names and not any("checkpoints" in n for n in names)
