@@ -244,7 +244,7 @@ def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
     for cfg, rows in runs:
         task = (cfg.get("task") or {}).get("name")
         seed0 = int(cfg.get("seed", 0) or 0)
-        per_stage = defaultdict(dict)  # k -> step -> (means, stds)
+        per_stage = defaultdict(dict)  # k -> step -> [(mean, std, success) per seed]
         map_of = {}
         for r in rows:
             if r.get("event") == "eval" and r.get("stage") == r.get("task") and r.get("stage") is not None:
@@ -262,6 +262,16 @@ def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
                 out[(map_of[k], stage_method(cfg, k))].append(
                     (task, seed0 + i, {st: v[i] for st, v in curve.items()}))
     return dict(out)
+
+
+def _mean_over_seeds(seeds, steps, j: int) -> dict:
+    """{step: mean over the seeds' finite values of field j} (0 reward_mean, 2 success_rate) of
+    ``curves_by_map`` entries; NaN where no seed has one."""
+    out = {}
+    for st in steps:
+        vals = [c[st][j] for _, _, c in seeds if st in c and np.isfinite(c[st][j])]
+        out[st] = float(np.mean(vals)) if vals else float("nan")
+    return out
 
 
 def _astar_all(runs) -> dict:
@@ -295,8 +305,7 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
             c = colors[rank.get(method, len(rank)) % len(colors)]
             ax.plot(x, y, color=c, label=f"{method} ({len(seeds)} seeds)")
             ax.fill_between(x, y - sd, y + sd, color=c, alpha=0.15, linewidth=0)
-            succ = np.array([np.nanmean([c[st][2] for _, _, c in seeds if st in c]) for st in steps])
-            ax_s.plot(x, succ, color=c, label=method)
+            ax_s.plot(x, list(_mean_over_seeds(seeds, steps, 2).values()), color=c, label=method)
         if map_k in astar:
             ax.axhline(astar[map_k], color="k", linestyle="--", linewidth=1, label="A*")
         ax.set_title(f"test reward on {map_k} (mean ± std)", fontsize=9)
@@ -339,18 +348,13 @@ def steps_to_astar(runs: Sequence[tuple[dict, list[dict]]], frac: float = 0.9) -
         threshold = frac * a if a >= 0 else a - (1 - frac) * abs(a)
         seeds = groups[(map_k, method)]
         steps = sorted(set().union(*(c.keys() for _, _, c in seeds)))
-        def mean_curve(j):
-            out_j = {}
-            for st in steps:
-                vals = [c[st][j] for _, _, c in seeds if st in c and np.isfinite(c[st][j])]
-                out_j[st] = float(np.mean(vals)) if vals else float("nan")
-            return out_j
         out.append(dict(map=map_k, method=method, tasks=sorted({str(t) for t, _, _ in seeds}), astar_reward=a,
-                        fraction=frac, threshold=threshold, steps_mean_curve=_first_at_least(mean_curve(0), threshold),
+                        fraction=frac, threshold=threshold,
+                        steps_mean_curve=_first_at_least(_mean_over_seeds(seeds, steps, 0), threshold),
                         per_seed={f"{t}/{sd}": _first_at_least({st: v[0] for st, v in c.items()}, threshold)
                                   for t, sd, c in seeds},
                         success_threshold=frac,
-                        steps_success_mean_curve=_first_at_least(mean_curve(2), frac),
+                        steps_success_mean_curve=_first_at_least(_mean_over_seeds(seeds, steps, 2), frac),
                         last_test_step=steps[-1] if steps else None))
     return out
 

@@ -357,7 +357,7 @@ def test_goal_frames_give_the_true_arrival_stack(ring, loses):
                                 ("frame", "action", "reward", "terminal", "truncated", "first")))
     assert goal.frames.shape == (1, ring, N, H, W, C)
     out = jax.tree_util.tree_map(np.asarray, U.with_arrival(replay.sample(buf, jax.random.PRNGKey(3), 512),
-                                                            goal, CAP))
+                                                            goal))
     lost = terminal = 0
     for i in range(512):
         t, n = int(out.time[i]), int(out.env[i])

@@ -382,9 +382,9 @@ def goal_start_task(goal: GoalFrames, task) -> GoalFrames:
     return goal.replace(time=goal.time.at[task].set(-1), counts=goal.counts.at[task].set(0))
 
 
-def goal_lookup(goal: GoalFrames, task, time, env, capacity: int):
+def goal_lookup(goal: GoalFrames, task, time, env):
     """(arrival frames [B, H, W, C], found [B]) for terminal steps (task, time, env)."""
-    g = goal.ptr[task, jnp.mod(time, capacity), env]
+    g = goal.ptr[task, jnp.mod(time, goal.ptr.shape[1]), env]  # ptr has the replay's capacity
     return goal.frames[task, g, env], goal.time[task, g, env] == time
 
 

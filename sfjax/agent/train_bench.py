@@ -168,8 +168,8 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
   def batches(t, key):
     k1, k2 = jax.random.split(key)
     tr = replay_lib.sample(t.replay, k1, B)
-    tr = U.with_arrival(tr, t.next_frames, t.replay.capacity)
-    rb = U.arrival_reward_data(replay_lib.sample(t.replay, k2, B), t.next_frames, t.replay.capacity)
+    tr = U.with_arrival(tr, t.next_frames)
+    rb = U.arrival_reward_data(replay_lib.sample(t.replay, k2, B), t.next_frames)
     return tr, rb
 
   def part_eq6(t, key):

@@ -210,13 +210,13 @@ class Stage:
     self.capacity = max(replay_lib.STACK + 1, math.ceil(agent.replay_capacity / run.num_envs))
     # goal frames kept per env (replay.GoalFrames): a terminal step every 1 / goal_ring_fraction
     # steps or rarer loses none (episodes here take 5-500 steps)
-    self.goal_ring = max(1, math.ceil(self.capacity * getattr(agent, "goal_ring_fraction", 1.0)))
+    self.goal_ring = math.ceil(self.capacity * agent.goal_ring_fraction)
     self.model = build_model(agent, net, env)
     self.obs_shape = tuple(env.observation_shape)
     self.obs_dtype = env.obs_dtype
     # what the replay stores: uint8 images as they are, float (depth) frames as replay_float_dtype
     self.store_dtype = (self.obs_dtype if np.dtype(self.obs_dtype) == np.uint8
-                        else np.dtype(getattr(agent, "replay_float_dtype", "float32")))
+                        else np.dtype(agent.replay_float_dtype))
     self.channels = env.frame_shape[-1]
     self._dummy_obs = jnp.zeros((1,) + self.obs_shape, self.obs_dtype)
     if agent.kind == "sf_rl":

@@ -102,7 +102,7 @@ def _masked_mean(x, valid):
   return jnp.sum(x * v) / jnp.maximum(jnp.sum(v), 1.0)
 
 
-def with_arrival(tr: replay_lib.Transition, goal: replay_lib.GoalFrames, capacity: int) -> replay_lib.Transition:
+def with_arrival(tr: replay_lib.Transition, goal: replay_lib.GoalFrames) -> replay_lib.Transition:
   """The batch with s_{t+1} as the env rendered it (reward-on-arrival).
 
   Where step t did not end the episode the replay's next stack already is s_{t+1}; where it ended
@@ -111,22 +111,17 @@ def with_arrival(tr: replay_lib.Transition, goal: replay_lib.GoalFrames, capacit
   invalid. Batches with a leading task axis ([K, B, ...]) are handled too.
   """
   if tr.action.ndim == 2:
-    return jax.vmap(lambda t: with_arrival(t, goal, capacity))(tr)
-  frame, found = replay_lib.goal_lookup(goal, tr.task, tr.time, tr.env, capacity)  # [B, H, W, C]
+    return jax.vmap(lambda t: with_arrival(t, goal))(tr)
+  frame, found = replay_lib.goal_lookup(goal, tr.task, tr.time, tr.env)  # [B, H, W, C]
   c = frame.shape[-1]
   arrived = jnp.concatenate([tr.obs[..., c:], frame.astype(tr.obs.dtype)], axis=-1)
   term = tr.terminal.reshape((-1, 1, 1, 1))
   return tr.replace(next_obs=jnp.where(term, arrived, tr.next_obs), valid=tr.valid & (~tr.terminal | found))
 
 
-def arrival_obs(tr: replay_lib.Transition, goal: replay_lib.GoalFrames, capacity: int) -> jax.Array:
-  """s_{t+1} of ``with_arrival`` alone."""
-  return with_arrival(tr, goal, capacity).next_obs
-
-
-def arrival_reward_data(tr: replay_lib.Transition, goal, capacity: int) -> replay_lib.RewardBatch:
+def arrival_reward_data(tr: replay_lib.Transition, goal: replay_lib.GoalFrames) -> replay_lib.RewardBatch:
   """(s_{t+1}, r_t) pairs from a transition batch: D_R under reward-on-arrival."""
-  tr = with_arrival(tr, goal, capacity)
+  tr = with_arrival(tr, goal)
   return replay_lib.RewardBatch(obs=tr.next_obs, reward=tr.reward, valid=tr.valid,
                                 task=tr.task, time=tr.time, env=tr.env)
 
@@ -285,7 +280,7 @@ class SFLearner:
       else:
         batch = replay_lib.sample(ts.replay, k_t, agent.batch_size)
       if self.arrival:
-        batch = with_arrival(batch, ts.next_frames, ts.replay.capacity)
+        batch = with_arrival(batch, ts.next_frames)
       loss, g = jax.value_and_grad(self._sf_loss)(params["psi"], params, ts.target_params, memory,
                                                   batch, hp["gamma"])
       u, opt["sf"] = self.tx.update(g, opt["sf"], params["psi"])
@@ -293,9 +288,8 @@ class SFLearner:
       losses["sf_td"] = loss
     B = agent.batch_size
     if self.arrival:
-      cap = ts.replay.capacity
-      rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames, cap)
-      ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames, cap)
+      rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames)
+      ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
             if self.b_term else None)
     else:
       rb = replay_lib.sample_reward_data(ts.replay, k_r, B)
