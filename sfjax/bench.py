@@ -185,6 +185,8 @@ def main(argv=None):
     p.add_argument("--breakdown", action="store_true", help="train: also time the parts of an update")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="train: write a profiler trace of the K-seed update to DIR and print its top kernels")
+    p.add_argument("--unfused", action="store_true", help="train: also time the default network with "
+                   "agent.fused_update=false (two passes) and record the fused / unfused ratio")
     p.add_argument("--num-envs", type=int, default=16, help="train: envs per seed of the trainer-chunk records")
     p.add_argument("--variants", default="all", help="train: comma list of DTYPE-IMPL update variants "
                    "(float32-xla, bfloat16-xla, bfloat16-matmul) or 'all'")

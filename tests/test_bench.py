@@ -38,7 +38,7 @@ def test_bench_env_writes_the_contract_records(tmp_path):
 def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
     out = tmp_path / "bench.json"
     bench.main(["train", "--maze", "map1", "--seeds", "2,3", "--reps", "1", "--updates", "2", "--num-envs", "8",
-                "--variants", "bfloat16-matmul,bfloat16-phase", "--breakdown", "--profile", str(tmp_path / "prof"),
+                "--variants", "bfloat16-matmul,bfloat16-phase", "--breakdown", "--unfused", "--profile", str(tmp_path / "prof"),
                 "--env", "image_size=16", "--net", "conv_features=8,8,8",
                 "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16", "decoder_features=8,8",
                 "psi_hidden=16", "--out", str(out)])
@@ -50,7 +50,11 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
     assert recs["train.sf.env_steps_per_s"]["num_envs"] == 8
     assert "train.sf.updates_per_s.float32-xla" not in recs  # --variants
     assert recs["train.sf.updates_per_s.bfloat16-phase.k3"]["conv_impl"] == "phase"
-    for part in ("sample", "eq6", "eq7", "decoder", "adam"):  # --breakdown: the default's parts, 1 and K seeds
+    u = recs["train.sf.updates_per_s.unfused"]  # --unfused: the two-pass reference and the ratio
+    assert u["fused_update"] is False and u["seeds"] == 2 and recs["train.sf.updates_per_s.1seed.unfused"]["value"] > 0
+    ratio = recs["train.sf.fused_over_unfused"]["value"]
+    assert abs(ratio - recs["train.sf.updates_per_s"]["value"] / u["value"]) < 1e-9 * ratio
+    for part in ("sample", "eq6", "eq7", "fused", "decoder", "adam"):  # --breakdown: the default's parts, 1 and K seeds
         assert recs[f"train.sf.part.{part}"]["value"] > 0 and recs[f"train.sf.part.{part}.2seeds"]["n"] == 2
     assert recs["train.sf.part.decoder.2seeds.bfloat16-phase"]["conv_impl"] == "phase"  # the other variant's decoder
     assert "train.sf.part.eq6.bfloat16-phase" not in recs

@@ -270,6 +270,40 @@ def test_sf_update_variants_trace(env, overrides):
   assert (abstract.next_frames is None) == (agent.sf_reward_pairing == "leaving")
 
 
+@pytest.mark.parametrize("which", ["stage0", "sf_transfer"])
+def test_fused_update_equals_two_passes(request, which):
+  """agent.fused_update (the default): one pass gives exactly the gradients and losses of the
+  Eq. 6 / 10 step and the Eq. 7 / 11 step computed apart on the same batch."""
+  from sfjax.agent import replay as replay_lib, update as U
+
+  if which == "stage0":
+    stage, s = request.getfixturevalue("sf0"), request.getfixturevalue("sf0_history")[-1][0]
+  else:
+    stage, _, states, _ = request.getfixturevalue("sf_transfer")
+    s = states[-1]
+  s, L = _dev(s), stage.learner
+  assert L.fused and set(L.loss_keys) >= {"sf_td", "reward_loss", "recon"}
+  k1, k2 = jax.random.split(jax.random.PRNGKey(7))
+  B = UNIT.batch_size
+  batch = U.with_arrival(replay_lib.sample(s.replay, k1, B), s.next_frames)
+  ob = (U.arrival_reward_data(replay_lib.sample_all_tasks(s.replay, k2, B), s.next_frames)
+        if L.b_term else None)
+  l_sf, g_psi, terms, g_feat = jax.jit(L.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
+  l_sf2, g_psi2 = jax.value_and_grad(L._sf_loss)(s.params["psi"], s.params, s.target_params, s.memory,
+                                                 batch, s.hp["gamma"])
+  train_p = {key: s.params[key] for key in L.feat_keys}
+  (_, terms2), g_feat2 = jax.value_and_grad(L._feat_loss, has_aux=True)(
+      train_p, s.params, s.memory, U.reward_data_of(batch), ob, s.hp)
+  assert float(l_sf2) > 0 and max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(g_psi2)) > 0
+  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-7)
+  close(l_sf, l_sf2)
+  jax.tree_util.tree_map(close, terms, terms2)
+  jax.tree_util.tree_map(close, g_psi, g_psi2)
+  jax.tree_util.tree_map(close, g_feat, g_feat2)
+  if L.b_term:
+    assert float(jnp.abs(g_feat["B"]["w"][0]).max()) > 0  # Eq. 11's B^0 term is in the pass
+
+
 def test_stage_argument_errors(env):
   stage = trainer.make_stage(dataclasses.replace(UNIT, transfer="sf_transfer"), NET, UNIT_RUN,
                              env, 1, old_envs=(env,))

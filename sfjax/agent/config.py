@@ -99,6 +99,12 @@ class AgentConfig:
     # Old-task Q at test time: 8 = (B^i ψ^i(φ^k))ᵀω^i with the live head (Eq. 8), 9 = the preserved
     # head ψ^i(B^i φ^k)ᵀω^i (Eq. 9), 0 = Eq. 8 if train_old_heads else Eq. 9.
     old_task_eq: int = 0
+    # SF-RL: the Eq. 6 / 10 step and the Eq. 7 / 11 step from one pass on one shared batch (D_R =
+    # its arrival states), each still with its own clipped Adam step: the same gradients as two
+    # passes on that batch, φ(s_{t+1}) computed once (update.py, SFLearner.fused_grads). False:
+    # two passes, D_R sampled independently of D_T. The paper alternates the two steps and does
+    # not say whether their batches are shared; both batches are uniform draws from the replay.
+    fused_update: bool = True
 
 
 @dataclasses.dataclass(frozen=True)

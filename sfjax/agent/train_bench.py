@@ -9,6 +9,9 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   frames, batch 64. One record per network variant (``float32-xla`` is the plain reference,
   then bf16 with XLA convolutions and bf16 with the GEMM layers of ``layers.py``); the untagged
   names are the ``NetworkConfig()`` default, the trainer's.
+* with ``--unfused``, ``train.sf.updates_per_s[.1seed].unfused``: the same update with
+  ``agent.fused_update=False`` (Eq. 6 and Eq. 7 as two passes on two batches), and
+  ``train.sf.fused_over_unfused``, the K-seed ratio.
 * with ``--breakdown``, ``train.sf.part.*``: the update's parts timed alone (see ``_breakdown``).
 * with ``--profile DIR``: a JAX profiler trace of ``--updates`` K-seed updates in DIR and its
   per-kernel summary (``DIR/kernels.json``, the top 30 printed; ``sfjax.profiling``).
@@ -90,6 +93,7 @@ def run(args, command, record, timeit):
       return jax.lax.fori_loop(0, n_upd, lambda i, t: upd(t)[0], t)
     return jax.jit(many)
 
+  fused_k = None
   for dtype, impl in VARIANTS:
     if f"{dtype}-{impl}" not in chosen:
       continue
@@ -104,10 +108,24 @@ def run(args, command, record, timeit):
     print(f"  {dtype}/{impl}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
     for i, k in enumerate(seeds):
       tk = timeit(updates(learner, k), _tree_broadcast(ts, k), reps=reps)
+      if i == 0 and (dtype, impl) == (default.dtype, default.conv_impl):
+        fused_k = k * n_upd / tk  # the default's K-seed rate (agent.fused_update, the default)
       for tag in tags:
         yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
                       k, maze, command, seeds=k, **extra))
       print(f"  {dtype}/{impl}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
+
+  if getattr(args, "unfused", False):  # the reference: the two SGD steps as two passes
+    agent_u = dataclasses.replace(agent, fused_update=False)
+    learner = U.SFLearner(agent_u, trainer.build_model(agent_u, default, env), 0)
+    extra = dict(batch=agent.batch_size, dtype=default.dtype, conv_impl=default.conv_impl, fused_update=False)
+    t1 = timeit(updates(learner, 1), ts, reps=reps)
+    yield record("train.sf.updates_per_s.1seed.unfused", n_upd / t1, "updates/s", 1, maze, command, **extra)
+    tk = timeit(updates(learner, K), _tree_broadcast(ts, K), reps=reps)
+    yield record("train.sf.updates_per_s.unfused", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
+    if fused_k is not None:
+      yield record("train.sf.fused_over_unfused", fused_k / (K * n_upd / tk), "x", K, maze, command, seeds=K)
+    print(f"  unfused: 1 seed {n_upd / t1:,.0f}, {K} seeds {K * n_upd / tk:,.0f} updates/s", flush=True)
 
   if getattr(args, "profile", None):  # a trace of the default variant's K-seed updates
     from sfjax import profiling
@@ -156,6 +174,7 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
     sample    the three replay batches of an update (transitions, reward data, arrival frames)
     eq6       value_and_grad of Eq. 6 w.r.t. θ_ψ (two encoder passes, ψ heads), no optimiser
     eq7       value_and_grad of Eq. 7 w.r.t. θ_φ, θ_d, ω (encoder + decoder forward and backward)
+    fused     both gradients from one pass on one batch (``SFLearner.fused_grads``, the default)
     decoder   forward + backward of the decoder alone on a batch of φ
     adam      the two clipped Adam steps on gradients shaped like the parameters
   """
@@ -195,7 +214,12 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
     u, state = tx.update(g, state, t.params)
     return optax.apply_updates(t.params, u), state
 
-  parts = dict(sample=batches, eq6=part_eq6, eq7=part_eq7, decoder=part_decoder, adam=part_adam)
+  def part_fused(t, key):
+    tr, _ = batches(t, key)
+    return learner.fused_grads(t.params, t.target_params, t.memory, tr, None, t.hp)
+
+  parts = dict(sample=batches, eq6=part_eq6, eq7=part_eq7, fused=part_fused, decoder=part_decoder,
+               adam=part_adam)
   for name, fn in parts.items():
     if only is not None and name not in only:
       continue

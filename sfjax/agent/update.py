@@ -37,6 +37,10 @@ in this order:
     'leaving': D_R = (s_t, r_t) (``replay.sample_reward_data``) and the cumulant φ(s_t)
        (``"phi_tm1"``, the literal Eq. 6). Kept for reference: with this env's action-dependent
        rewards its greedy policy does not learn to enter the goal (config.py says why).
+  Fused (``agent.fused_update``, the default): steps 1 and 2 share one transition batch (D_R is
+  its arrival states) and one forward / backward pass (``SFLearner.fused_grads``), then each
+  objective takes its own clipped Adam step as above; the gradients equal the two separate
+  steps' on that batch. Only the sampling differs: the unfused update draws D_R independently.
   Per-slot masks (``tasks.slot_update_mask``) multiply the updates after Adam: heads i > k (and
   i < k with ``train_old_heads=False``) and B^k, B^{>k} never move.
   transfer 'omega': step 1 is skipped (ψ fixed) and step 2 trains ω^k only (reward regression
@@ -121,7 +125,11 @@ def with_arrival(tr: replay_lib.Transition, goal: replay_lib.GoalFrames) -> repl
 
 def arrival_reward_data(tr: replay_lib.Transition, goal: replay_lib.GoalFrames) -> replay_lib.RewardBatch:
   """(s_{t+1}, r_t) pairs from a transition batch: D_R under reward-on-arrival."""
-  tr = with_arrival(tr, goal)
+  return reward_data_of(with_arrival(tr, goal))
+
+
+def reward_data_of(tr: replay_lib.Transition) -> replay_lib.RewardBatch:
+  """(s_{t+1}, r_t) of a batch whose next_obs is already the arrival state (``with_arrival``)."""
   return replay_lib.RewardBatch(obs=tr.next_obs, reward=tr.reward, valid=tr.valid,
                                 task=tr.task, time=tr.time, env=tr.env)
 
@@ -150,6 +158,10 @@ class SFLearner:
     keys = (["sf_td"] if self.train_psi else []) + ["reward_loss"]
     keys += (["recon"] if self.recon else []) + (["b_reg"] if self.b_term else [])
     self.loss_keys = tuple(keys)
+    # One pass for both objectives (see fused_grads); the literal-Eq. 10 data ("own": old heads
+    # on their own tasks' batches), reward-on-leaving and ω-only transfer keep two passes.
+    self.fused = (agent.fused_update and self.arrival and self.train_psi
+                  and not (self.multihead and self.old_head_data == "own"))
 
   # ---- construction ---------------------------------------------------------------------
   def init_params(self, rng, obs):
@@ -186,7 +198,9 @@ class SFLearner:
       return self.model.apply(v, phi, method=self.model.psi_all)
     return self.model.apply(v, phi, head, method=self.model.psi)
 
-  def _sf_loss(self, psi_p, params, target_psi, memory, batch, gamma):
+  def _sf_loss(self, psi_p, params, target_psi, memory, batch, gamma, phis=None):
+    """Eq. 6 / 10 w.r.t. θ_ψ. ``phis``: (φ_s, φ_s') already computed (the fused update), else
+    both from ``params``' θ_φ here, without gradient either way."""
     agent, model = self.agent, self.model
     td = dict(cumulant=self.cumulant)
     if self.multihead and self.old_head_data == "own":
@@ -213,8 +227,10 @@ class SFLearner:
       w = mask[None, :] * batch.valid.T.astype(f32)
       return jnp.sum(per * w) / B
 
-    phi = jax.lax.stop_gradient(self._phi(params, jnp.concatenate([batch.obs, batch.next_obs], 0)))
-    phi_s, phi_s2 = jnp.split(phi, 2)
+    if phis is None:
+      phi = self._phi(params, jnp.concatenate([batch.obs, batch.next_obs], 0))
+      phis = jnp.split(phi, 2)
+    phi_s, phi_s2 = (jax.lax.stop_gradient(x) for x in phis)
     disc = gamma * batch.discount
     if self.multihead:  # Eq. 10 with every head on the current task's samples (footnote)
       psi_on = self._psi(params, psi_p, phi_s, None)  # [B, K, A, d]
@@ -241,11 +257,14 @@ class SFLearner:
         phi_s, batch.action, disc, phi_s2, psi_on, psi_tg, sel)
     return _masked_mean(per, batch.valid)
 
-  def _feat_loss(self, train_p, params, memory, rb, ob, hp):
+  def _feat_loss(self, train_p, params, memory, rb, ob, hp, phi=None):
+    """Eq. 7 / 11 w.r.t. ``train_p`` (θ_φ, θ_d, ω^k, B). ``phi``: φ(rb.obs) already computed
+    from ``train_p`` (the fused update), else computed here."""
     model = self.model
     p = {**params, **train_p}
     v = {"params": p}
-    phi = model.apply(v, rb.obs, method=model.phi)
+    if phi is None:
+      phi = model.apply(v, rb.obs, method=model.phi)
     omega = p["omega"]["w"]
     terms = {"reward_loss": _masked_mean(
         jax.vmap(L.reward_loss, in_axes=(0, 0, None))(rb.reward, phi, omega), rb.valid)}
@@ -274,6 +293,8 @@ class SFLearner:
     opt = dict(ts.opt_state)
     slot_mask = tasks.slot_update_mask(params, memory, agent.train_old_heads)
     losses = {}
+    if self.fused:
+      return self._fused_update(ts, rng, k_t, k_o, slot_mask)
     if self.train_psi:
       if self.multihead and self.old_head_data == "own":
         batch = replay_lib.sample_all_tasks(ts.replay, k_t, agent.batch_size)
@@ -301,10 +322,53 @@ class SFLearner:
     new_p = apply_updates(train_p, u, hp["lr"], {key: slot_mask[key] for key in self.feat_keys})
     params = {**params, **new_p}
     losses.update(terms)
+    return self._finish(ts, params, opt, rng, losses)
+
+  def _finish(self, ts, params, opt, rng, losses):
     updates = ts.updates + 1
-    target = copy_every(updates, agent.target_update_every, ts.target_params, params["psi"])
+    target = copy_every(updates, self.agent.target_update_every, ts.target_params, params["psi"])
     ts = ts.replace(params=params, target_params=target, opt_state=opt, rng=rng, updates=updates)
     return ts, {key: losses[key].astype(f32) for key in self.loss_keys}
+
+  def fused_grads(self, params, target_psi, memory, batch, ob, hp):
+    """(Eq. 6 / 10 loss, its gradient w.r.t. θ_ψ, Eq. 7 / 11 terms, their gradient w.r.t. the
+    feature parameters) from ONE forward / backward pass on one batch.
+
+    The two objectives share the batch: D_R is its arrival states (s_{t+1}, r_t). φ(s_{t+1}) is
+    computed once, with gradient for Eq. 7 and stopped for Eq. 6; φ(s_t) once, stopped. The
+    gradients are exactly those of the two separate steps on that batch: Eq. 6 reads θ_φ and ω
+    only without gradient (``params``, not the differentiated ``train_p``), and Eq. 7 does not
+    read θ_ψ (tests/test_trainer.py checks the equality)."""
+    train_p = {key: params[key] for key in self.feat_keys}
+    rb = reward_data_of(batch)
+
+    def total(psi_p, train_p):
+      phi_s = self._phi(params, batch.obs)
+      phi_s2 = self._phi({**params, **train_p}, batch.next_obs)
+      l_sf = self._sf_loss(psi_p, params, target_psi, memory, batch, hp["gamma"], phis=(phi_s, phi_s2))
+      l_feat, terms = self._feat_loss(train_p, params, memory, rb, ob, hp, phi=phi_s2)
+      return l_sf + l_feat, (l_sf, terms)
+
+    (_, (l_sf, terms)), (g_psi, g_feat) = jax.value_and_grad(total, argnums=(0, 1), has_aux=True)(
+        params["psi"], train_p)
+    return l_sf, g_psi, terms, g_feat
+
+  def _fused_update(self, ts, rng, k_t, k_o, slot_mask):
+    """``update`` with ``agent.fused_update``: both SGD steps from one pass (``fused_grads``),
+    each with its own clipped Adam state, as the unfused update."""
+    params, opt = ts.params, dict(ts.opt_state)
+    B = self.agent.batch_size
+    batch = with_arrival(replay_lib.sample(ts.replay, k_t, B), ts.next_frames)
+    ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
+          if self.b_term else None)
+    l_sf, g_psi, terms, g_feat = self.fused_grads(params, ts.target_params, ts.memory, batch, ob, ts.hp)
+    u, opt["sf"] = self.tx.update(g_psi, opt["sf"], params["psi"])
+    new_psi = apply_updates(params["psi"], u, ts.hp["lr"], slot_mask["psi"])
+    train_p = {key: params[key] for key in self.feat_keys}
+    u, opt["feat"] = self.tx.update(g_feat, opt["feat"], train_p)
+    new_p = apply_updates(train_p, u, ts.hp["lr"], {key: slot_mask[key] for key in self.feat_keys})
+    params = {**params, **new_p, "psi": new_psi}
+    return self._finish(ts, params, opt, rng, {"sf_td": l_sf, **terms})
 
 
 class DQNLearner:
