@@ -176,7 +176,8 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
     eq7       value_and_grad of Eq. 7 w.r.t. θ_φ, θ_d, ω (encoder + decoder forward and backward)
     fused     both gradients from one pass on one batch (``SFLearner.fused_grads``, the default)
     decoder   forward + backward of the decoder alone on a batch of φ
-    adam      the two clipped Adam steps on gradients shaped like the parameters
+    adam      the two clipped Adam steps (moments read and written) on gradients shaped like the
+              parameters
   """
   import optax
   from sfjax.agent import replay as replay_lib, trainer, update as U
@@ -208,11 +209,16 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
     return jax.grad(f)(t.params["decoder"])
 
   def part_adam(t, key):
-    tx = U.make_adam(agent.grad_clip)
+    # The two clipped Adam steps on the TrainState's own optimiser states (their moments are
+    # read and written, as in the update), gradients shaped like the parameters.
     g = jax.tree_util.tree_map(lambda x: x * 1e-3, t.params)
-    state = tx.init(t.params)
-    u, state = tx.update(g, state, t.params)
-    return optax.apply_updates(t.params, u), state
+    out = []
+    for name, keys in (("sf", ("psi",)), ("feat", learner.feat_keys)):
+      sub = {k: t.params[k] for k in keys} if name == "feat" else t.params["psi"]
+      gs = {k: g[k] for k in keys} if name == "feat" else g["psi"]
+      u, state = learner.tx.update(gs, t.opt_state[name], sub)
+      out.append((optax.apply_updates(sub, u), state))
+    return out
 
   def part_fused(t, key):
     tr, _ = batches(t, key)
