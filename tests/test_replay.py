@@ -339,6 +339,27 @@ def test_each_exclusion_rule_alone(fns):
     assert got == {(t, n) for t in range(11) for n in range(N)} - {(4, 0), (6, 1)}
 
 
+def test_rejection_sampling_shortfall_is_masked_never_wrong():
+    # Every step truncated but one: the 4 x B proposals rarely find the one valid transition, so
+    # most entries are unfilled; those are valid=False, and every valid entry is that transition.
+    s = make_stream(12)
+    s["first"][:] = False
+    s["first"][0] = True
+    s["terminal"][:] = False
+    s["truncated"][:] = True
+    s["truncated"][5, 2] = False
+    buf = feed(jitted(), replay.init(CAP, N, (H, W, C), num_tasks=1), s, 0, 12)
+    assert int(replay.num_transitions(buf)) == 1
+    hits = 0
+    for i in range(20):
+        b = jax.tree_util.tree_map(np.asarray, replay.sample(buf, jax.random.PRNGKey(i), 4))
+        assert not b.valid.all()
+        got = set(zip(b.time[b.valid].tolist(), b.env[b.valid].tolist()))
+        assert got <= {(5, 2)}
+        hits += int(b.valid.sum())
+    assert 0 < hits < 80  # found sometimes (1 of 33 proposals, 16 per call), never overfilled
+
+
 @pytest.mark.parametrize("ring,loses", [(CAP, False), (1, True)])
 def test_goal_frames_give_the_true_arrival_stack(ring, loses):
     """replay.GoalFrames + update.with_arrival: s_{t+1} of a goal step ends with the frame the env

@@ -69,7 +69,9 @@ s_{t+1} is the stack ending at t+1. An index t is valid iff
 * As a consistency guard, a non-terminal t whose next frame starts a new episode (first_{t+1})
   is dropped as well (this only happens if the trainer's flags disagree).
 
-``discount`` is 0/1 (1 - terminal); the loss multiplies by gamma.
+``discount`` is 0/1 (1 - terminal); the loss multiplies by gamma. The draw is rejection
+sampling over the retained window (``sample``): its cost depends on the batch, not on the
+capacity (an exact cumulative-sum draw read the whole [capacity, N] mask on every update).
 
 Reward data D_R (Eq. 7 / Eq. 11): which reward goes with which state
 ---------------------------------------------------------------------
@@ -167,7 +169,7 @@ class Transition:
     discount: jax.Array  # [B] float32, 0 at terminal steps else 1 (gamma not applied)
     next_obs: jax.Array  # [B, H, W, 4C] s_{t+1} (meaningless where terminal)
     terminal: jax.Array  # [B] bool
-    valid: jax.Array  # [B] bool, False only when the task holds no valid transition
+    valid: jax.Array  # [B] bool, False where ``sample`` found no valid transition to put (rare)
     task: jax.Array  # [B] int32
     time: jax.Array  # [B] int32, absolute step t within the task
     env: jax.Array  # [B] int32
@@ -492,24 +494,36 @@ def num_reward_states(buffer: ReplayBuffer, task=None) -> jax.Array:
 # ----------------------------------------------------------------------------- sampling
 
 
+CANDIDATES = 4  # proposals per sampled transition (``sample``'s rejection sampling)
+
+
 def sample(buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None) -> Transition:
     """Uniform batch of valid transitions of one task slot (default: the current one).
 
     ``batch_size`` must be static under jit. ``task``: None (current slot) or an int32 index;
     under jit pass it the same way every call (e.g. always ``jnp.int32(i)`` or ``buffer.task``):
-    None, a Python int (weakly typed) and an int32 array are three different traces. If the slot
-    has no valid transition, the batch is garbage with ``valid`` all False.
+    None, a Python int (weakly typed) and an int32 array are three different traces.
+
+    Rejection sampling, so the cost does not grow with the capacity: ``CANDIDATES x batch_size``
+    (t, env) proposals uniform over the retained window, the first ``batch_size`` valid ones in
+    draw order kept (i.i.d. uniform over the valid transitions). In the trainer's streams the
+    invalid steps inside the window are the truncated ones (one per episode cut by the step
+    limit), so a shortfall needs more than 3/4 of the proposals to be truncated steps; entries it leaves unfilled, and every entry of a
+    slot with no valid transition, have ``valid`` False (every loss masks them).
     """
     task = _task_index(buffer, task)
     cap, n_envs = buffer.capacity, buffer.num_envs
     count = buffer.counts[task]
-    mask = _transition_mask(buffer, task).reshape(-1)
-    csum = jnp.cumsum(mask.astype(jnp.int32))
-    total = csum[-1]
-    u = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(total, 1))
-    idx = jnp.minimum(jnp.searchsorted(csum, u, side="right"), mask.size - 1)
-    slot, env = idx // n_envs, idx % n_envs
-    t = _slot_times(count, cap)[slot]
+    lo = _lowest_time(count, cap)
+    span = jnp.maximum(count - 1 - lo, 0)  # t in [lo, count - 2]: s_{t+1} written, s_t intact
+    idx = jax.random.randint(rng, (CANDIDATES * batch_size,), 0, jnp.maximum(span * n_envs, 1))
+    t, env = lo + idx // n_envs, idx % n_envs
+    slot = jnp.mod(t, cap)
+    ok = (span > 0) & (buffer.terminals[task, slot, env]
+                       | (~buffer.truncations[task, slot, env]
+                          & ~buffer.firsts[task, jnp.mod(t + 1, cap), env]))
+    keep = jnp.argsort(~ok, stable=True)[:batch_size]  # the first batch_size valid proposals
+    t, env, slot, ok = t[keep], env[keep], slot[keep], ok[keep]
 
     firsts_k = buffer.firsts[task]
     times = jnp.concatenate(
@@ -525,7 +539,7 @@ def sample(buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None) -> 
         discount=1.0 - terminal.astype(jnp.float32),
         next_obs=next_obs,
         terminal=terminal,
-        valid=jnp.broadcast_to(total > 0, (batch_size,)),
+        valid=ok,
         task=jnp.broadcast_to(task, (batch_size,)),
         time=t,
         env=env,
