@@ -189,7 +189,7 @@ def main(argv=None):
                    "agent.fused_update=false (two passes) and record the fused / unfused ratio")
     p.add_argument("--num-envs", type=int, default=16, help="train: envs per seed of the trainer-chunk records")
     p.add_argument("--variants", default="all", help="train: comma list of DTYPE-IMPL update variants "
-                   "(float32-xla, bfloat16-xla, bfloat16-matmul) or 'all'")
+                   "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks) or 'all'")
     p.add_argument("--net", nargs="*", default=[], metavar="KEY=VALUE",
                    help="train: NetworkConfig overrides (default: the paper's network)")
     p.add_argument("--out", default=None, help="merge the records into this JSON file")

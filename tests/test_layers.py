@@ -40,12 +40,27 @@ def test_matmul_conv_is_nn_conv(size, cin, cout, k, s, pad):
   _check(nn.Conv(cout, (k, k), (s, s), padding=pad), layers.MatmulConv(cout, (k, k), (s, s), pad), x)
 
 
-@pytest.mark.parametrize("impl", ["matmul", "phase", "subpixel"])
+@pytest.mark.parametrize("impl", ["matmul", "phase", "subpixel", "blocks"])
 @pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
 def test_gemm_conv_transposes_are_nn_conv_transpose(size, cin, cout, k, s, pad, impl):
   x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
   _check(nn.ConvTranspose(cout, (k, k), (s, s), padding=pad),
          layers.conv_transpose_layer(impl)(cout, (k, k), (s, s), pad), x)
+
+
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
+def test_block_form_is_the_tap_form_at_every_size(size, cin, cout, k, s, pad):
+  # BlocksConvTranspose uses the block form only from BLOCKS_MIN_SIZE up; the form itself must
+  # hold at every size (values and both gradients).
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
+  w = jax.random.normal(jax.random.PRNGKey(1), (k, k, cin, cout))
+  f = lambda op: lambda x, w: jnp.sum(op(x, w, (s, s), pad) ** 2)
+  np.testing.assert_allclose(layers.conv_transpose2d_blocks(x, w, (s, s), pad),
+                             layers.conv_transpose2d(x, w, (s, s), pad), atol=1e-4, rtol=1e-5)
+  ga = jax.grad(f(layers.conv_transpose2d), argnums=(0, 1))(x, w)
+  gb = jax.grad(f(layers.conv_transpose2d_blocks), argnums=(0, 1))(x, w)
+  for u, v in zip(ga, gb):
+    np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
 
 
 def test_bad_shapes_are_refused():
@@ -63,7 +78,7 @@ SMALL = dict(obs_shape=(16, 16, 4), conv_features=(8, 8, 8), conv_kernels=(4, 3,
              sf_hidden=16, num_tasks=2)
 
 
-@pytest.mark.parametrize("impl", ["matmul", "phase"])
+@pytest.mark.parametrize("impl", ["matmul", "phase", "blocks"])
 @pytest.mark.parametrize("upsample", ["deconv", "resize_conv"])
 def test_networks_same_params_same_values(upsample, impl):
   """Switching network.conv_impl keeps the parameter tree and every output."""

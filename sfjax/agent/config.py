@@ -43,7 +43,10 @@ class NetworkConfig:
     # matmul 731 updates/s for 1 seed and 1432 in total for 8 vmapped seeds; xla 630 and 469
     # (vmap turns per-seed conv weights into slow grouped convolutions). "phase" / "subpixel"
     # compute the transposed convs per output phase (same params): slower on an H100 (439 / 531
-    # for 1 seed, 731 / 977 for 16, matmul 735 / 1392). docs/results/bench.json.
+    # for 1 seed, 731 / 977 for 16, matmul 735 / 1392). docs/results/bench.json. "blocks": one
+    # exact GEMM per input window + depth-to-space for the decoder's larger layers (no over-sized
+    # tap tensor to overlap-add, which the K-seed profile shows as ~30% of the update on an H200,
+    # docs/RESULTS.md); not yet timed on a GPU, so not the default.
     conv_impl: str = "matmul"
 
 
@@ -141,8 +144,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
                          f"choose one of {', '.join(VALID_TRANSFERS[agent.kind])}")
     if net.decoder_upsample not in ("deconv", "resize_conv"):
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
-    if net.conv_impl not in ("xla", "matmul", "phase", "subpixel"):
-        raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of xla, matmul, phase, subpixel")
+    if net.conv_impl not in ("xla", "matmul", "phase", "subpixel", "blocks"):
+        raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of xla, matmul, phase, subpixel, blocks")
     if net.dtype not in ("float32", "bfloat16", "float16"):
         raise ValueError(f"network.dtype={net.dtype!r} is not one of float32, bfloat16, float16")
     if len(task.stages) > agent.max_tasks:

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 Dtype = Any
 
-CONV_IMPLS = ("xla", "matmul", "phase", "subpixel")
+CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks")
 
 
 def _same_pads(size: int, k: int, s: int) -> Tuple[int, int]:
@@ -165,6 +165,41 @@ def conv_transpose2d_phase(x: jax.Array, kernel: jax.Array, strides: Tuple[int, 
   return y[:, :oh, :ow]
 
 
+def conv_transpose2d_blocks(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
+                           padding: str) -> jax.Array:
+  """The same transposed conv as ``conv_transpose2d``, as ONE exact GEMM per q x q input window.
+
+  In the 'full' output of ``conv_transpose2d`` (u = s*i + t', t' the flipped tap), cut into
+  s x s blocks u = s*m + r, block m receives input i = m - d with tap t' = r + s*d for d < q = k/s:
+  every block reads the same q x q window of the input, and every (window pixel, block pixel)
+  pair is a real tap. So patches [b, H+q-1, W+q-1, q*q*cin] @ [q*q*cin, s*s*cout] gives all the
+  blocks, then depth-to-space and the usual crop: the direct form's FLOPs, no over-sized
+  [b, h, w, k, k, cout] tap tensor to overlap-add, and a GEMM with q*q x the reduction and s*s x
+  the width of ``conv_transpose2d``'s. (``subpixel`` anchors its window at the output phase
+  instead of the block, which needs a (q+1) x (q+1) window with zero taps.)
+  """
+  (kh, kw, cin, cout), (sh, sw), (b, h, w, _), flipped = _transpose_args(x, kernel, strides)
+  qh, qw = kh // sh, kw // sw
+  xp = jnp.pad(x, ((0, 0), (qh - 1, qh - 1), (qw - 1, qw - 1), (0, 0)))
+  hb, wb = h + qh - 1, w + qw - 1  # blocks per axis: s * hb = s*(h-1) + k, the full length
+  # window[.., jy, jx, c] = xp[m + jy, n + jx] = x[m - d], d = q - 1 - j
+  patches = jnp.stack([jnp.stack([xp[:, jy:jy + hb, jx:jx + wb] for jx in range(qw)], 3)
+                       for jy in range(qh)], 3)  # [b, hb, wb, qh, qw, cin]
+  # wk[jy, jx, c, ry, rx, o] = flipped[ry + s*(q-1-jy), rx + s*(q-1-jx), c, o]
+  wk = flipped.reshape(qh, sh, qw, sw, cin, cout)[::-1, :, ::-1].transpose(0, 2, 4, 1, 3, 5)
+  y = jnp.einsum("bhwyxc,yxcpqo->bhpwqo", patches, wk)  # [b, hb, sh, wb, sw, cout]
+  full = y.reshape(b, hb * sh, wb * sw, cout)
+
+  def crop(size, k, s):
+    pa, pb = _transpose_pads(k, s, padding)
+    return k - 1 - pa, (size - 1) * s + 1 + pa + pb - k + 1
+
+  (y0, ho), (x0, wo) = crop(h, kh, sh), crop(w, kw, sw)
+  if y0 < 0 or x0 < 0:
+    raise ValueError(f"conv_transpose2d_blocks: padding {padding!r} pads more than the kernel")
+  return full[:, y0:y0 + ho, x0:x0 + wo]
+
+
 def _transpose_pads(k: int, s: int, padding: str) -> Tuple[int, int]:
   """lax.conv_transpose's padding of the dilated input for 'SAME' / 'VALID'."""
   if padding == "SAME":
@@ -219,6 +254,22 @@ class SubpixelConvTranspose(_MatmulLayer):
   op = staticmethod(lambda x, k, s, p: conv_transpose2d_phase(x, k, s, p, shared_window=True))
 
 
+BLOCKS_MIN_SIZE = 8  # inputs smaller than this use conv_transpose2d (see BlocksConvTranspose)
+
+
+def _blocks_or_taps(x, kernel, strides, padding):
+  small = min(x.shape[1], x.shape[2]) < BLOCKS_MIN_SIZE
+  return (conv_transpose2d if small else conv_transpose2d_blocks)(x, kernel, strides, padding)
+
+
+class BlocksConvTranspose(_MatmulLayer):
+  """``nn.ConvTranspose`` as one GEMM per input window + depth-to-space
+  (``conv_transpose2d_blocks``) for inputs of at least ``BLOCKS_MIN_SIZE`` pixels a side: its
+  (H+q-1) x (W+q-1) blocks waste (1 + (q-1)/H)^2 of the FLOPs on cropped border outputs, 2.25x
+  for the paper decoder's 2x2 input and 1.27x at 8x8, so smaller inputs keep the tap-GEMM form."""
+  op = staticmethod(_blocks_or_taps)
+
+
 def conv_layer(impl: str):
   """The conv module class of ``network.conv_impl``."""
   if impl not in CONV_IMPLS:
@@ -230,4 +281,4 @@ def conv_transpose_layer(impl: str):
   if impl not in CONV_IMPLS:
     raise ValueError(f"conv_impl must be one of {', '.join(CONV_IMPLS)}, got {impl!r}")
   return dict(xla=nn.ConvTranspose, matmul=MatmulConvTranspose, phase=PhaseConvTranspose,
-              subpixel=SubpixelConvTranspose)[impl]
+              subpixel=SubpixelConvTranspose, blocks=BlocksConvTranspose)[impl]
