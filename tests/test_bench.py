@@ -38,7 +38,7 @@ def test_bench_env_writes_the_contract_records(tmp_path):
 def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
     out = tmp_path / "bench.json"
     bench.main(["train", "--maze", "map1", "--seeds", "2,3", "--reps", "1", "--updates", "2", "--num-envs", "8",
-                "--variants", "bfloat16-matmul,bfloat16-phase", "--breakdown", "--unfused", "--profile", str(tmp_path / "prof"),
+                "--variants", "bfloat16-matmul,bfloat16-phase,bfloat16-blocks", "--breakdown", "--unfused", "--profile", str(tmp_path / "prof"),
                 "--env", "image_size=16", "--net", "conv_features=8,8,8",
                 "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16", "decoder_features=8,8",
                 "psi_hidden=16", "--out", str(out)])
@@ -50,6 +50,7 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
     assert recs["train.sf.env_steps_per_s"]["num_envs"] == 8
     assert "train.sf.updates_per_s.float32-xla" not in recs  # --variants
     assert recs["train.sf.updates_per_s.bfloat16-phase.k3"]["conv_impl"] == "phase"
+    assert recs["train.sf.updates_per_s.bfloat16-blocks"]["conv_impl"] == "blocks"
     u = recs["train.sf.updates_per_s.unfused"]  # --unfused: the two-pass reference and the ratio
     assert u["fused_update"] is False and u["seeds"] == 2 and recs["train.sf.updates_per_s.1seed.unfused"]["value"] > 0
     ratio = recs["train.sf.fused_over_unfused"]["value"]
