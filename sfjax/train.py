@@ -642,6 +642,48 @@ def check_state_memory(stage, k: int, setup) -> None:
             "or raise XLA_PYTHON_CLIENT_MEM_FRACTION")
 
 
+class _BackgroundCompiler:
+    """Compiles a stage's final-test programs (``Stage.precompile_tests``) in one worker thread
+    while the main thread runs the stage's tests and chunks (run.background_compile). XLA
+    compiles on the host, which otherwise waits on the GPU during chunks; the main thread waits
+    for the worker before the final tests, so no program is compiled twice. A failure there only
+    costs the compile it was meant to save: it is logged and the final test compiles inline."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self.pool, self.future = enabled, None, None
+
+    def submit(self, stage, ts) -> None:
+        fn = getattr(stage, "precompile_tests", None)
+        if not (self.enabled and callable(fn)):
+            return
+        import concurrent.futures
+
+        import jax
+
+        if self.pool is None:
+            self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sfjax-compile")
+        # shapes only, taken now: run_chunk donates ts's buffers
+        spec = jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)), ts)
+        self.future = self.pool.submit(fn, spec)
+
+    def wait(self, k: int) -> None:
+        if self.future is None:
+            return
+        try:
+            n = self.future.result()
+            log.debug("stage %d: %s final-test programs compiled in the background", k, n)
+        except Exception as e:  # noqa: BLE001 - the final test compiles inline instead
+            log.warning("stage %d: background compile of the final tests failed (%s: %s); compiling them "
+                        "inline", k, type(e).__name__, e)
+        self.future = None
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = None
+
+
 class _Loop:
     """The stage / chunk loop of one run, with its log, checkpoints and results."""
 
@@ -749,6 +791,7 @@ class _Loop:
         bar = runlog.Progress(K * run.steps_per_stage, initial=total_done, enabled=s.log.progress)
         self._rows, self._rlog, self._clock = rows, rlog, clock
         stop = _StopRequest()
+        compiler = _BackgroundCompiler(run.background_compile)
         try:
             stop.install()
             while k < K:
@@ -760,8 +803,11 @@ class _Loop:
                     prev = None
                     meta.update(stage=k, chunk=0, stage_done=False, env_steps=0, updates=0,
                                 next_eval=run.eval_every)
+                    compiler.submit(stage, ts)
                     self._astar(k, meta)
                     self._evaluate(stage, ts, k, meta)
+                else:  # a restored stage
+                    compiler.submit(stage, ts)
                 steps = int(stage.env_steps(ts))
                 while steps < run.steps_per_stage:
                     t0 = time.monotonic()
@@ -785,6 +831,7 @@ class _Loop:
                         if meta["chunk"] % s.checkpoint.every_chunks == 0 or stop.signum is not None:
                             self._save(ckpts, ts, meta)
                         self._check_stop(stop, k, steps)
+                compiler.wait(k)
                 for i in self.tasks(k):
                     self._final_test(stage, ts, k, i, meta)
                 meta["position"] += 1
@@ -800,6 +847,7 @@ class _Loop:
                 meta["env_steps"] = 0
                 prev, ts, stage, k = ts, None, None, k + 1
         finally:
+            compiler.close()
             stop.restore()
             bar.close()
             rlog.close()

@@ -238,6 +238,26 @@ def test_old_task_final_test_with_either_equation(sf_transfer):
     stage.final_test(last, 1, eq=9)
 
 
+def test_precompiled_final_tests_are_the_programs_final_test_runs(env, sf_transfer):
+  """Stage.precompile_tests (what sfjax.train runs in a background thread) compiles every
+  (task, equation) program from shapes alone; final_test then neither traces nor compiles again
+  and gives what a fresh stage gives."""
+  stage, _, states, _ = sf_transfer
+  ts = _dev(states[-1])
+  fresh = trainer.make_stage(dataclasses.replace(UNIT, transfer="sf_transfer"), NET, UNIT_RUN, env, 1,
+                             old_envs=(env,))
+  traces = []
+  one = fresh._test_one
+  fresh._test_one = lambda *a, **kw: (traces.append(a[3:]), one(*a, **kw))[1]
+  abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts)
+  assert fresh.precompile_tests(abstract) == 3  # task 0 with Eq. 8 and Eq. 9, task 1
+  assert len(traces) == 3
+  for task, eq in ((0, None), (0, 9 if fresh.old_task_eqs(0)[0] == 8 else 8), (1, None)):
+    got = fresh.final_test(ts, task, eq=eq)
+    assert got == stage.final_test(ts, task, eq=eq), (task, eq)
+  assert len(traces) == 3  # no retrace (and so no recompile) at test time
+
+
 def test_omega_transfer_trains_only_omega(env, sf0_history):
   agent = dataclasses.replace(UNIT, transfer="omega")
   stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))

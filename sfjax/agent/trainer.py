@@ -557,6 +557,14 @@ class Stage:
     (8 or 9, one of ``old_task_eqs(task)``) overrides agent.old_task_eq for an old task.
 
     Returns ``EpisodeStats.summary()`` (one seed) or a list of them, one per seed."""
+    stats = jax.device_get(self._final_test_fn(task, eq)(ts.params, ts.memory, ts.hp))
+    if self.num_seeds == 1:
+      return rollout.EpisodeStats(*stats).summary()
+    return [rollout.EpisodeStats(*(x[s] for x in stats)).summary() for s in range(self.num_seeds)]
+
+
+  def _final_test_fn(self, task: int, eq: Optional[int] = None):
+    """The jitted final-test program of (task, eq), made once."""
     self.task_env(task)
     eqs = self.old_task_eqs(task)
     if eq is not None and eq not in eqs:
@@ -566,10 +574,22 @@ class Stage:
     if (task, eq) not in self._test_fns:
       fn = lambda p, m, h: self._test_one(p, m, h, task, eq)
       self._test_fns[(task, eq)] = jax.jit(jax.vmap(fn) if self.num_seeds > 1 else fn)
-    stats = jax.device_get(self._test_fns[(task, eq)](ts.params, ts.memory, ts.hp))
-    if self.num_seeds == 1:
-      return rollout.EpisodeStats(*stats).summary()
-    return [rollout.EpisodeStats(*(x[s] for x in stats)).summary() for s in range(self.num_seeds)]
+    return self._test_fns[(task, eq)]
+
+  def precompile_tests(self, ts: TrainState) -> int:
+    """Compiles every final-test program of this stage (each task, each test-time equation) for
+    states shaped like ``ts`` (only shapes are read; ``ts`` may be abstract). ``sfjax.train``
+    runs it in a background thread while the stage trains, so the stage's end does not wait for
+    these compiles; a later ``final_test`` finds the program compiled. Returns the count."""
+    spec = jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)),
+        (ts.params, ts.memory, ts.hp))
+    n = 0
+    for task in range(self.k + 1):
+      for eq in self.old_task_eqs(task) or (None,):
+        self._final_test_fn(task, eq).lower(*spec).compile()
+        n += 1
+    return n
 
 
 def _path_name(path) -> str:
