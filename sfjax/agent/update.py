@@ -277,7 +277,9 @@ class SFLearner:
     if self.b_term:
       # Σ_{i<k} E_{D^i_R} ||φ^i_s − B^i φ^k_s||²: one batch per old slot (ob fields [K, B, ...]).
       phi_old, phi_k = tasks.feature_regression_inputs(model, p, memory, ob.obs)  # [B, K, d]
-      old_mask = memory.mask & ob.valid[:, 0]
+      # a slot takes part if it holds data (any sampled state valid); inside a slot every state is
+      # built from that task's own frames, so all B take part (the feature map needs no labels)
+      old_mask = memory.mask & jnp.any(ob.valid, axis=1)
       per = jax.vmap(L.feature_regression_loss, in_axes=(0, 0, None, None))(
           phi_old, phi_k, p["B"]["w"], old_mask)
       terms["b_reg"] = jnp.mean(per)
