@@ -658,14 +658,11 @@ class _BackgroundCompiler:
             return
         import concurrent.futures
 
-        import jax
+        from sfjax.agent.trainer import shapes_of
 
         if self.pool is None:
             self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sfjax-compile")
-        # shapes only, taken now: run_chunk donates ts's buffers
-        spec = jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)), ts)
-        self.future = self.pool.submit(fn, spec)
+        self.future = self.pool.submit(fn, shapes_of(ts))  # shapes taken now: run_chunk donates ts
 
     def wait(self, k: int) -> None:
         if self.future is None:
@@ -798,16 +795,16 @@ class _Loop:
                 self._check_stop(stop, k, None)
                 if stage is None:
                     stage = self.stage(k)
-                if ts is None:  # a new stage
+                new_stage = ts is None  # else a stage restored from a checkpoint
+                if new_stage:
                     ts = stage.init(self.key(0, k), prev)
                     prev = None
                     meta.update(stage=k, chunk=0, stage_done=False, env_steps=0, updates=0,
                                 next_eval=run.eval_every)
-                    compiler.submit(stage, ts)
+                compiler.submit(stage, ts)
+                if new_stage:
                     self._astar(k, meta)
                     self._evaluate(stage, ts, k, meta)
-                else:  # a restored stage
-                    compiler.submit(stage, ts)
                 steps = int(stage.env_steps(ts))
                 while steps < run.steps_per_stage:
                     t0 = time.monotonic()

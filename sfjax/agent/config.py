@@ -11,6 +11,7 @@ import dataclasses
 from typing import Optional
 
 AGENTS = ("sf_rl", "dqn", "supervised")
+CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks")  # network.conv_impl (agent/layers.py)
 # How stage k > 1 starts from stage k-1:
 #   none          - from scratch (SF-RL, DQN)
 #   sf_transfer   - SF-RL-Transfer: θφ, θψ from k-1, new ψ^k head and ω^k, B^i; Eq. 10/11
@@ -147,8 +148,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
                          f"choose one of {', '.join(VALID_TRANSFERS[agent.kind])}")
     if net.decoder_upsample not in ("deconv", "resize_conv"):
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
-    if net.conv_impl not in ("xla", "matmul", "phase", "subpixel", "blocks"):
-        raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of xla, matmul, phase, subpixel, blocks")
+    if net.conv_impl not in CONV_IMPLS:
+        raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of {', '.join(CONV_IMPLS)}")
     if net.dtype not in ("float32", "bfloat16", "float16"):
         raise ValueError(f"network.dtype={net.dtype!r} is not one of float32, bfloat16, float16")
     if len(task.stages) > agent.max_tasks:

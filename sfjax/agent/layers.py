@@ -24,9 +24,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-Dtype = Any
+from sfjax.agent.config import CONV_IMPLS
 
-CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks")
+Dtype = Any
 
 
 def _same_pads(size: int, k: int, s: int) -> Tuple[int, int]:

@@ -443,17 +443,23 @@ def _lowest_time(count, capacity):
     return jnp.where(count > capacity, count - capacity + (STACK - 1), 0)
 
 
+def _flags_ok(buffer: ReplayBuffer, task, t, env) -> jax.Array:
+    """The flag rules of a transition at absolute step t (retained, t + 1 written): terminal, or
+    neither truncated nor followed by an episode start."""
+    cap = buffer.capacity
+    slot = jnp.mod(t, cap)
+    return buffer.terminals[task, slot, env] | (
+        ~buffer.truncations[task, slot, env] & ~buffer.firsts[task, jnp.mod(t + 1, cap), env])
+
+
 def _transition_mask(buffer: ReplayBuffer, task) -> jax.Array:
     """[cap, N] bool: slots whose transition (s_t, a_t, r_t, s_{t+1}) may be sampled."""
     cap = buffer.capacity
     count = buffer.counts[task]
     t = _slot_times(count, cap)
     in_range = (t >= _lowest_time(count, cap)) & (t <= count - 2)
-    term = buffer.terminals[task]
-    trunc = buffer.truncations[task]
-    first_next = jnp.roll(buffer.firsts[task], -1, axis=0)  # first flag of step t + 1
-    ok = term | (~trunc & ~first_next)
-    return in_range[:, None] & ok
+    envs = jnp.arange(buffer.num_envs)
+    return in_range[:, None] & _flags_ok(buffer, task, t[:, None], envs[None, :])
 
 
 def _stack_times(firsts_k, t, env, capacity):
@@ -508,8 +514,9 @@ def sample(buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None) -> 
     (t, env) proposals uniform over the retained window, the first ``batch_size`` valid ones in
     draw order kept (i.i.d. uniform over the valid transitions). In the trainer's streams the
     invalid steps inside the window are the truncated ones (one per episode cut by the step
-    limit), so a shortfall needs more than 3/4 of the proposals to be truncated steps; entries it leaves unfilled, and every entry of a
-    slot with no valid transition, have ``valid`` False (every loss masks them).
+    limit), so a shortfall needs more than 3/4 of the proposals to be truncated steps; entries
+    it leaves unfilled, and every entry of a slot with no valid transition, have ``valid`` False
+    (every loss masks them).
     """
     task = _task_index(buffer, task)
     cap, n_envs = buffer.capacity, buffer.num_envs
@@ -518,12 +525,10 @@ def sample(buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None) -> 
     span = jnp.maximum(count - 1 - lo, 0)  # t in [lo, count - 2]: s_{t+1} written, s_t intact
     idx = jax.random.randint(rng, (CANDIDATES * batch_size,), 0, jnp.maximum(span * n_envs, 1))
     t, env = lo + idx // n_envs, idx % n_envs
-    slot = jnp.mod(t, cap)
-    ok = (span > 0) & (buffer.terminals[task, slot, env]
-                       | (~buffer.truncations[task, slot, env]
-                          & ~buffer.firsts[task, jnp.mod(t + 1, cap), env]))
+    ok = (span > 0) & _flags_ok(buffer, task, t, env)
     keep = jnp.argsort(~ok, stable=True)[:batch_size]  # the first batch_size valid proposals
-    t, env, slot, ok = t[keep], env[keep], slot[keep], ok[keep]
+    t, env, ok = t[keep], env[keep], ok[keep]
+    slot = jnp.mod(t, cap)
 
     firsts_k = buffer.firsts[task]
     times = jnp.concatenate(

@@ -211,13 +211,11 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
   def part_adam(t, key):
     # The two clipped Adam steps on the TrainState's own optimiser states (their moments are
     # read and written, as in the update), gradients shaped like the parameters.
-    g = jax.tree_util.tree_map(lambda x: x * 1e-3, t.params)
+    feat = {k: t.params[k] for k in learner.feat_keys}
     out = []
-    for name, keys in (("sf", ("psi",)), ("feat", learner.feat_keys)):
-      sub = {k: t.params[k] for k in keys} if name == "feat" else t.params["psi"]
-      gs = {k: g[k] for k in keys} if name == "feat" else g["psi"]
-      u, state = learner.tx.update(gs, t.opt_state[name], sub)
-      out.append((optax.apply_updates(sub, u), state))
+    for name, p in (("sf", t.params["psi"]), ("feat", feat)):
+      u, state = learner.tx.update(jax.tree_util.tree_map(lambda x: x * 1e-3, p), t.opt_state[name], p)
+      out.append((optax.apply_updates(p, u), state))
     return out
 
   def part_fused(t, key):

@@ -581,15 +581,20 @@ class Stage:
     states shaped like ``ts`` (only shapes are read; ``ts`` may be abstract). ``sfjax.train``
     runs it in a background thread while the stage trains, so the stage's end does not wait for
     these compiles; a later ``final_test`` finds the program compiled. Returns the count."""
-    spec = jax.tree_util.tree_map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)),
-        (ts.params, ts.memory, ts.hp))
+    spec = shapes_of((ts.params, ts.memory, ts.hp))
     n = 0
     for task in range(self.k + 1):
       for eq in self.old_task_eqs(task) or (None,):
         self._final_test_fn(task, eq).lower(*spec).compile()
         n += 1
     return n
+
+
+def shapes_of(tree: PyTree) -> PyTree:
+  """``tree`` with every leaf a ``jax.ShapeDtypeStruct`` (shape, dtype, weak type): what ``lower``
+  needs, holding no buffer (so it outlives a donated state)."""
+  return jax.tree_util.tree_map(
+      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)), tree)
 
 
 def _path_name(path) -> str:

@@ -343,9 +343,9 @@ class SFLearner:
     read θ_ψ (tests/test_trainer.py checks the equality)."""
     train_p = {key: params[key] for key in self.feat_keys}
     rb = reward_data_of(batch)
+    phi_s = self._phi(params, batch.obs)  # not differentiated: Eq. 6 stops it, Eq. 7 never reads it
 
     def total(psi_p, train_p):
-      phi_s = self._phi(params, batch.obs)
       phi_s2 = self._phi({**params, **train_p}, batch.next_obs)
       l_sf = self._sf_loss(psi_p, params, target_psi, memory, batch, hp["gamma"], phis=(phi_s, phi_s2))
       l_feat, terms = self._feat_loss(train_p, params, memory, rb, ob, hp, phi=phi_s2)
