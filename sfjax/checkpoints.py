@@ -10,8 +10,16 @@ save opportunity and is the same in a resumed and an uninterrupted run. ``meta``
 index, chunk, whether the stage is finished, the metrics.jsonl byte offset, the wall time, ...
 
 The restore target is built from ``template``: ``Stage.abstract_state()`` (ShapeDtypeStructs) or a
-concrete TrainState from ``Stage.init`` (structure, dtypes, shardings). Typed PRNG keys are
-stored as their raw key data.
+concrete TrainState from ``Stage.init`` (structure, dtypes). Typed PRNG keys are stored as their
+raw key data.
+
+``restore`` reads every leaf into host memory and hands it to the device *uncommitted*, like the
+outputs of jit and of ``Stage.init``. Why: jit keys its executables on committedness, and orbax
+restores device arrays committed to a device, so a resumed run compiled its chunk program again
+(twice: for the restored state, then for that call's committed outputs) -- on the GPU a second
+compile also autotunes its kernels again, under whatever else shares the GPU, and can pick other
+GEMM algorithms, so the resumed run's numerics drifted from an uninterrupted one's. Reading on
+the host also never holds two device copies of the replay.
 """
 
 from __future__ import annotations
@@ -63,14 +71,29 @@ def _abstract(template):
     return jax.tree.map(one, template)
 
 
+def _host_target(template):
+    """The restore target of ``_encode(template)`` as numpy arrays (orbax then reads into host
+    memory; ``np.empty`` reserves pages without touching them)."""
+    def one(x):
+        if _is_empty(x):
+            return np.empty((), _EMPTY.dtype)
+        if _is_key(x):
+            x = jax.eval_shape(jax.random.key_data, x)
+        if isinstance(x, (jax.Array, jax.ShapeDtypeStruct)):
+            return np.empty(x.shape, x.dtype)
+        return x
+    return jax.tree.map(one, template)
+
+
 def _decode(tree, template):
+    """Restored leaves -> the template's kinds, on the default device, uncommitted."""
     def one(x, t):
         if _is_empty(t):
             return jnp.zeros(t.shape, t.dtype)
         if _is_key(t):
             impl = jax.random.key_impl(t) if isinstance(t, jax.Array) else t.dtype._impl
-            return jax.random.wrap_key_data(x, impl=impl)
-        return x
+            return jax.random.wrap_key_data(jnp.asarray(x), impl=impl)
+        return jnp.asarray(x) if isinstance(x, np.ndarray) else x
     return jax.tree.map(one, tree, template)
 
 
@@ -101,7 +124,8 @@ class Checkpoints:
 
     def restore(self, position: int, template: Any) -> Any:
         ocp = self._ocp
-        out = self._manager.restore(position, args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(template))))
+        target = _host_target(template)
+        out = self._manager.restore(position, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
         return _decode(out["state"], template)
 
     def close(self) -> None:

@@ -148,6 +148,31 @@ def test_resume_from_checkpoint_is_bit_identical(sf0, sf0_history, tmp_path):
   assert sf0._chunk_fn._cache_size() == 1  # a restored state has the same avals
 
 
+def test_loop_checkpoints_restore_runs_the_same_executable(sf0, sf0_history, tmp_path):
+  """The training loop's own path (``sfjax.checkpoints.Checkpoints``, restore into
+  ``abstract_state()``): the state comes back exact and uncommitted, so ``run_chunk`` reuses its
+  executable -- a committed state compiled it twice more, and on the GPU a recompile autotunes
+  again and can change the numerics of a resumed run."""
+  from sfjax.checkpoints import Checkpoints
+
+  start = sf0_history[-1][0]
+  ts, _ = sf0.run_chunk(_dev(start))
+  saved = _host(ts)
+  ckpts = Checkpoints(tmp_path / "ckpt")
+  ckpts.save(7, ts, dict(stage=0))
+  ts, m_straight = sf0.run_chunk(ts)
+  restored = ckpts.restore(7, sf0.abstract_state())
+  ckpts.close()
+  _assert_equal(_host(restored), saved)
+  assert not any(x.committed for x in jax.tree_util.tree_leaves(restored) if isinstance(x, jax.Array))
+  n = sf0._chunk_fn._cache_size()
+  ts2, m_resumed = sf0.run_chunk(restored)
+  ts3, _ = sf0.run_chunk(ts2)
+  assert sf0._chunk_fn._cache_size() == n == 1
+  for key in m_straight:
+    np.testing.assert_array_equal(m_straight[key], m_resumed[key], err_msg=key)
+
+
 # ------------------------------------------------------------------------------ stage 1, SF-RL
 def _run_stage(stage, prev, rng, chunks, **init_kw):
   ts = stage.init(jax.random.PRNGKey(rng), None if prev is None else _dev(prev), **init_kw)
