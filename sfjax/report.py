@@ -7,6 +7,8 @@ rebuilt at any time::
     python -m sfjax.report multirun/table1                              # every run below, plus
                                                                       # table1.md, fig4_<map>.png and
                                                                       # steps_to_astar.{md,json}
+    python -m sfjax.report --table1 docs/results/table1.json ROOT...    # only the rows of all the
+                                                                      # ROOTs, in one file (+ .md)
 
 ``results.json`` is a list of Table 1 rows::
 
@@ -281,6 +283,18 @@ def _astar_all(runs) -> dict:
     return astar
 
 
+def _reward_ylim(late_lows, lows, highs):
+    """(bottom, top) for a reward axis whose early points (random play before learning starts,
+    often 10x the later scale) would squash every curve flat, else None: the axis then starts
+    below the lowest mean over the second half of any curve, the earlier points drawn off it."""
+    if not late_lows:
+        return None
+    top, late = max(highs), min(late_lows)
+    span = max(top - late, 1.0)
+    bottom = late - 0.25 * span
+    return (bottom, top + 0.1 * span) if min(lows) < bottom - span else None
+
+
 def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]]]) -> list[str]:
     """``fig4_<map>.png`` per map: the periodic test reward on that map of every method (mean over
     seeds ± pooled std), A* dashed -- the paper's Fig. 4, a panel per map; transfer stages and
@@ -295,6 +309,7 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
     paths = []
     for map_k in sorted({m for m, _ in groups}):
         fig, (ax, ax_s) = plt.subplots(1, 2, figsize=(10, 3.8))
+        late_lows, lows, highs = [], [], []  # for the reward axis (see _reward_ylim)
         for method in sorted((m for mk, m in groups if mk == map_k), key=lambda m: (rank.get(m, 99), m)):
             seeds = groups[(map_k, method)]
             steps = sorted(set().union(*(c.keys() for _, _, c in seeds)))
@@ -305,9 +320,18 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
             c = colors[rank.get(method, len(rank)) % len(colors)]
             ax.plot(x, y, color=c, label=f"{method} ({len(seeds)} seeds)")
             ax.fill_between(x, y - sd, y + sd, color=c, alpha=0.15, linewidth=0)
+            late_lows.append(float(np.nanmin(y[len(y) // 2:])))
+            lows.append(float(np.nanmin(y)))
+            highs.append(float(np.nanmax(y)))
             ax_s.plot(x, list(_mean_over_seeds(seeds, steps, 2).values()), color=c, label=method)
         if map_k in astar:
             ax.axhline(astar[map_k], color="k", linestyle="--", linewidth=1, label="A*")
+            highs.append(astar[map_k])
+        ylim = _reward_ylim(late_lows, lows, highs)
+        if ylim is not None:
+            ax.set_ylim(*ylim)
+            ax.text(0.01, 0.01, "earlier tests (before learning starts) lie below the axis",
+                    transform=ax.transAxes, fontsize=7, color="0.4")
         ax.set_title(f"test reward on {map_k} (mean ± std)", fontsize=9)
         ax_s.set_title(f"test success rate on {map_k} (mean over seeds)", fontsize=9)
         ax_s.set_ylim(-0.02, 1.02)
@@ -373,33 +397,51 @@ def steps_to_astar_markdown(rows: Sequence[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def one_astar_per_map(rows: Sequence[dict]) -> list[dict]:
+    """``rows`` with only the first A* row of each map: every run tests the same starts."""
+    seen, out = set(), []
+    for r in rows:
+        if r["method"] == "astar":
+            if r["test_map"] in seen:
+                continue
+            seen.add(r["test_map"])
+        out.append(r)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0 if argv else 2
+    table1_out = None
+    if argv[0] == "--table1":  # one Table 1 from several sweeps (e.g. runs of different sessions)
+        if len(argv) < 3 or not argv[1].endswith(".json"):
+            print("sfjax.report: error: --table1 needs an output PATH.json and at least one ROOT", file=sys.stderr)
+            return 2
+        table1_out, argv = argv[1], argv[2:]
+    combined, combined_other = [], []
     for root in argv:
         runs = find_runs(root)
         if not runs:
             print(f"sfjax.report: error: no run (a directory with {runlog.METRICS}) under {root}", file=sys.stderr)
             return 2
-        loaded, all_rows, other_eq, astar_maps = [], [], [], set()
+        loaded, all_rows, other_eq = [], [], []
         for d in runs:
             cfg, rows = load_run(d)
-            write_results(d, rows)
-            plot_run(d, rows, title=f"{(cfg.get('task') or {}).get('name', '')} {cfg.get('method', '')} "
-                                    f"seed {cfg.get('seed', '')}")
+            if table1_out is None:
+                write_results(d, rows)
+                plot_run(d, rows, title=f"{(cfg.get('task') or {}).get('name', '')} {cfg.get('method', '')} "
+                                        f"seed {cfg.get('seed', '')}")
             loaded.append((cfg, rows))
             other_eq += other_eq_results(rows)
             rows_d = results(rows)
-            for r in rows_d:  # one A* row per map: every run tests the same starts
-                if r["method"] == "astar":
-                    if r["test_map"] in astar_maps:
-                        continue
-                    astar_maps.add(r["test_map"])
-                all_rows.append(r)
+            all_rows += rows_d
             print(f"{d}: {len(rows_d)} result rows")
-        if len(runs) > 1 or os.path.abspath(runs[0]) != os.path.abspath(root):
+        all_rows = one_astar_per_map(all_rows)
+        combined += all_rows
+        combined_other += other_eq
+        if table1_out is None and (len(runs) > 1 or os.path.abspath(runs[0]) != os.path.abspath(root)):
             with open(os.path.join(root, "table1.md"), "w", encoding="utf-8") as f:
                 f.write(table1_markdown(all_rows))
                 if other_eq:
@@ -416,6 +458,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             with open(os.path.join(root, "steps_to_astar.md"), "w", encoding="utf-8") as f:
                 f.write(steps_to_astar_markdown(reach))
             print(os.path.join(root, "table1.md"))
+    if table1_out:
+        combined = one_astar_per_map(combined)
+        with open(table1_out, "w", encoding="utf-8") as f:
+            json.dump(combined, f, indent=1)
+        with open(table1_out[:-len(".json")] + ".md", "w", encoding="utf-8") as f:
+            f.write(table1_markdown(combined))
+            if combined_other:
+                f.write("\nSF-RL old tasks with the other test-time equation (Eq. 8: live heads, "
+                        "Eq. 9: preserved heads):\n\n")
+                f.write(table1_markdown(combined_other))
+        print(table1_out)
     return 0
 
 

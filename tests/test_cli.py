@@ -284,6 +284,32 @@ def test_old_tasks_are_also_tested_with_the_other_equation(tmp_path, stub_env):
     assert "| map1 | sf_rl_transfer (Eq. 9) | map1 / map2 |" in table
 
 
+def test_report_table1_combines_roots_and_writes_nothing_else(tmp_path, stub_env):
+    """`--table1 OUT ROOT...`: the rows of every ROOT in one file (one A* row per map), and no
+    file under the ROOTs is written (they may be published runs of another day)."""
+    fake_run(tmp_path / "a" / "dqn", ["task=map1_to_map2", "agent=dqn"] + TINY)
+    fake_run(tmp_path / "b" / "sf", ["task=map1", "agent=sf_rl"] + TINY)
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    out = tmp_path / "t1.json"
+    assert report.main(["--table1", str(out), str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file() and p.name[:3] != "t1."} == before
+    rows = json.load(open(out))
+    assert [(r["method"], r["test_map"]) for r in rows] == [
+        ("astar", "map1"), ("dqn", "map1"), ("astar", "map2"), ("dqn", "map2"), ("sf_rl", "map1")]
+    assert all(list(r) == list(report.TABLE1_KEYS) for r in rows)
+    assert "| map1 | sf_rl | map1 / - |" in open(tmp_path / "t1.md").read()
+    assert report.main(["--table1", str(tmp_path / "t1.txt"), str(tmp_path / "a")]) == 2  # not .json
+    assert report.main(["--table1", str(out), str(tmp_path / "none")]) == 2  # no run there
+
+
+def test_reward_axis_leaves_out_only_early_outliers():
+    # Random play at -130 before learning starts, curves between -8 and 0.6 after it.
+    bottom, top = report._reward_ylim(late_lows=[-6.0, -5.0], lows=[-130.0, -8.0], highs=[0.5, 0.6])
+    assert -6.0 > bottom > -10.0 and top > 0.6
+    assert report._reward_ylim(late_lows=[-6.0], lows=[-7.0], highs=[0.6]) is None  # nothing far below
+    assert report._reward_ylim([], [], []) is None
+
+
 def test_agents_without_transfer_restart_every_stage(tmp_path, stub_env):
     results = fake_run(tmp_path, ["task=map1_to_map2", "agent=dqn"] + TINY)
     assert [(r["method"], r["test_map"], r["pretrain_map"], r["transfer_map"]) for r in results] == [
