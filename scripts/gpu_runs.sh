@@ -3,9 +3,13 @@
 #
 #   scripts/gpu_runs.sh TASK BUDGET_S AGENT[,AGENT...] [OVERRIDES...]
 #   scripts/gpu_runs.sh TASK BUDGET_S AGENT,OTHER_TASK:AGENT,... [OVERRIDES...]
+#   scripts/gpu_runs.sh TASK BUDGET_S AGENT@0.17,OTHER_TASK:AGENT@0.26,... [OVERRIDES...]
 #
 # Each entry is its own `python -m sfjax.train task=TASK agent=AGENT resume=auto OVERRIDES`
-# process (an entry TASK2:AGENT runs task TASK2 instead of TASK), the GPU's memory split between
+# process (an entry TASK2:AGENT runs task TASK2 instead of TASK; AGENT@F gives that process the
+# fraction F of the GPU's memory, XLA_PYTHON_CLIENT_MEM_FRACTION, where runs need unequal shares:
+# a transfer run's replay holds one slot per task, the supervised learner's labelled set is one
+# 7.9 GB array), the GPU's memory split between
 # them (XLA compiles, which are CPU work, overlap the others' training), with its run dir
 # multirun/gpu/TASK/AGENT and log multirun/gpu/TASK/AGENT.log. At BUDGET seconds `timeout`
 # sends SIGTERM: the run writes a checkpoint after its current chunk and exits (status 3,
@@ -26,11 +30,13 @@ export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$("$py" 
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jaxcache
 pids=() names=() tasks=()
 for entry in ${entries//,/ }; do
+  frac=$XLA_PYTHON_CLIENT_MEM_FRACTION
+  if [[ $entry == *@* ]]; then frac=${entry##*@} entry=${entry%@*}; fi
   if [[ $entry == *:* ]]; then task=${entry%%:*} agent=${entry#*:}; else task=$task0 agent=$entry; fi
   root=multirun/gpu/$task
   mkdir -p "$root"
-  echo "== $(date -u +%FT%TZ) start: task=$task agent=$agent $*" >> "$root/$agent.log"
-  timeout -s TERM -k 120 "$budget" "$py" -m sfjax.train task="$task" agent="$agent" resume=auto \
+  echo "== $(date -u +%FT%TZ) start: task=$task agent=$agent mem_fraction=$frac $*" >> "$root/$agent.log"
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s TERM -k 120 "$budget" "$py" -m sfjax.train task="$task" agent="$agent" resume=auto \
     log.progress=false "$@" hydra.run.dir="$root/$agent" >> "$root/$agent.log" 2>&1 &
   pids+=($!) names+=("$task/$agent")
   [[ " ${tasks[*]-} " == *" $task "* ]] || tasks+=("$task")

@@ -530,15 +530,16 @@ def test_a_state_too_big_for_the_device_is_refused_before_training(tmp_path, stu
 
 
 def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
-    """scripts/gpu_runs.sh TASK BUDGET AGENT,TASK2:AGENT: one process per entry, run dirs
-    multirun/gpu/<task>/<agent>, a status line each, and one tgz per task without checkpoints."""
+    """scripts/gpu_runs.sh TASK BUDGET AGENT,TASK2:AGENT@F: one process per entry, run dirs
+    multirun/gpu/<task>/<agent>, a status line each, and one tgz per task without checkpoints;
+    @F sets that process's share of the GPU memory, the others get 0.9 / entries."""
     import tarfile
 
     out = tmp_path / "out"
     out.mkdir()
     e = {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
          "SFJAX_TEST_STUB_ENV": "1", "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, "OUT": str(out)}
-    p = subprocess.run(["bash", os.path.join(ROOT, "scripts", "gpu_runs.sh"), "map1", "300", "sf_rl,map2:dqn",
+    p = subprocess.run(["bash", os.path.join(ROOT, "scripts", "gpu_runs.sh"), "map1", "300", "sf_rl,map2:dqn@0.3",
                         *TINY, "log.tensorboard=false", "trainer=test_cli:make_fake_stage"],
                        cwd=tmp_path, capture_output=True, text=True, timeout=600, env=e)
     assert p.returncode == 0, p.stdout + p.stderr
@@ -549,3 +550,5 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
         with tarfile.open(out / f"{task}.tgz") as tar:
             names = tar.getnames()
         assert f"{task}/{agent}/metrics.jsonl" in names and not any("checkpoints" in n for n in names)
+    assert "mem_fraction=0.45 " in open(tmp_path / "multirun" / "gpu" / "map1" / "sf_rl.log").read()
+    assert "mem_fraction=0.3 " in open(tmp_path / "multirun" / "gpu" / "map2" / "dqn.log").read()
