@@ -68,7 +68,7 @@ run:                      # sfjax.agent.config.RunConfig
   chunk_steps: 2000
   seed: ${seed}           # set it with the top-level `seed=`
   num_seeds: 1
-  background_compile: true  # compile the stage's final tests in a background thread while it trains
+  background_compile: true  # compile the stage's tests and chunk in worker threads from its start
 
 task:                     # sfjax.agent.config.TaskConfig (task/ files set it)
   name: map1

@@ -643,17 +643,23 @@ def check_state_memory(stage, k: int, setup) -> None:
 
 
 class _BackgroundCompiler:
-    """Compiles a stage's final-test programs (``Stage.precompile_tests``) in one worker thread
-    while the main thread runs the stage's tests and chunks (run.background_compile). XLA
-    compiles on the host, which otherwise waits on the GPU during chunks; the main thread waits
-    for the worker before the final tests, so no program is compiled twice. A failure there only
-    costs the compile it was meant to save: it is logged and the final test compiles inline."""
+    """Compiles a stage's programs (``Stage.compile_jobs``: its periodic tests, its chunk, its
+    final tests) in worker threads from the stage's start (run.background_compile), while the
+    main thread compiles and runs the A* test, the first periodic tests and the chunks. XLA
+    compiles on the host, one program per thread, so the stage start waits for the longest
+    compile instead of their sum, and the final tests' compiles hide behind the training. Before
+    the loop runs a part it waits for that part's jobs (``wait``), so no program is compiled twice.
+    A failed job only costs the compile it was meant to save: it is logged and the program
+    compiles inline. On the GPU a background compile autotunes its kernels while the first tests
+    run: brief, small kernels beside it."""
+
+    WORKERS = 3  # one program each of eval, chunk, final at a time; at most cpu_count - 1
 
     def __init__(self, enabled: bool):
-        self.enabled, self.pool, self.future = enabled, None, None
+        self.enabled, self.pool, self.futures = enabled, None, {}
 
-    def submit(self, stage, ts) -> None:
-        fn = getattr(stage, "precompile_tests", None)
+    def submit(self, stage, ts, tasks) -> None:
+        fn = getattr(stage, "compile_jobs", None)
         if not (self.enabled and callable(fn)):
             return
         import concurrent.futures
@@ -661,19 +667,19 @@ class _BackgroundCompiler:
         from sfjax.agent.trainer import shapes_of
 
         if self.pool is None:
-            self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sfjax-compile")
-        self.future = self.pool.submit(fn, shapes_of(ts))  # shapes taken now: run_chunk donates ts
+            workers = max(1, min(self.WORKERS, (os.cpu_count() or 2) - 1))
+            self.pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="sfjax-compile")
+        jobs = fn(shapes_of(ts), tasks)  # shapes taken now: run_chunk donates ts
+        self.futures = {part: [self.pool.submit(job) for job in part_jobs] for part, part_jobs in jobs.items()}
 
-    def wait(self, k: int) -> None:
-        if self.future is None:
-            return
-        try:
-            n = self.future.result()
-            log.debug("stage %d: %s final-test programs compiled in the background", k, n)
-        except Exception as e:  # noqa: BLE001 - the final test compiles inline instead
-            log.warning("stage %d: background compile of the final tests failed (%s: %s); compiling them "
-                        "inline", k, type(e).__name__, e)
-        self.future = None
+    def wait(self, k: int, part: str) -> None:
+        """Block until ``part``'s programs are compiled (a no-op once waited for, or if none)."""
+        for future in self.futures.pop(part, []):
+            try:
+                future.result()
+            except Exception as e:  # noqa: BLE001 - the program compiles inline instead
+                log.warning("stage %d: background compile of a %s program failed (%s: %s); compiling it "
+                            "inline", k, part, type(e).__name__, e)
 
     def close(self) -> None:
         if self.pool is not None:
@@ -801,12 +807,14 @@ class _Loop:
                     prev = None
                     meta.update(stage=k, chunk=0, stage_done=False, env_steps=0, updates=0,
                                 next_eval=run.eval_every)
-                compiler.submit(stage, ts)
+                compiler.submit(stage, ts, self.tasks(k))
                 if new_stage:
                     self._astar(k, meta)
+                    compiler.wait(k, "eval")
                     self._evaluate(stage, ts, k, meta)
                 steps = int(stage.env_steps(ts))
                 while steps < run.steps_per_stage:
+                    compiler.wait(k, "chunk")
                     t0 = time.monotonic()
                     ts, m = stage.run_chunk(ts)
                     m = runlog.to_jsonable(dict(m))
@@ -822,13 +830,16 @@ class _Loop:
                     bar.update(new - steps, desc=f"{k + 1}/{K} {s.maps[k]}", **_postfix(m, self._last_eval(k)))
                     steps = new
                     if steps >= meta["next_eval"]:
+                        compiler.wait(k, "eval")
                         self._evaluate(stage, ts, k, meta)
                         meta["next_eval"] = (steps // run.eval_every + 1) * run.eval_every
                     if steps < run.steps_per_stage:  # (the stage's end has its own checkpoint)
                         if meta["chunk"] % s.checkpoint.every_chunks == 0 or stop.signum is not None:
                             self._save(ckpts, ts, meta)
                         self._check_stop(stop, k, steps)
-                compiler.wait(k)
+                compiler.wait(k, "eval")  # (a stage restored at its end has run none of them)
+                compiler.wait(k, "chunk")
+                compiler.wait(k, "final")
                 for i in self.tasks(k):
                     self._final_test(stage, ts, k, i, meta)
                 meta["position"] += 1

@@ -441,7 +441,7 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
         st = stages[k]
         return types.SimpleNamespace(
             init=st.init, evaluate=st.evaluate, final_test=st.final_test, env_steps=st.env_steps,
-            abstract_state=st.abstract_state, precompile_tests=st.precompile_tests,
+            abstract_state=st.abstract_state, compile_jobs=st.compile_jobs,
             run_chunk=lambda ts: (crash_check(), st.run_chunk(ts))[1])
 
     overrides = ["task=map1", "agent=sf_rl", "preset=cpu", "env.image_size=16", "env.step_limit=20",

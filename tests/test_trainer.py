@@ -283,6 +283,41 @@ def test_precompiled_final_tests_are_the_programs_final_test_runs(env, sf_transf
   assert len(traces) == 3  # no retrace (and so no recompile) at test time
 
 
+def test_compile_jobs_compile_the_programs_the_stage_then_runs(env):
+  """Stage.compile_jobs (what sfjax.train runs in worker threads from a stage's start): after its
+  jobs ran, in threads, from shapes alone, evaluate, run_chunk and final_test compile nothing;
+  without them each compiles. (Each stage has a ψ width no other test uses: JAX reuses an
+  executable compiled in the process for the same program, whichever jit object asked.)"""
+  import concurrent.futures
+
+  def calls(stage, ts):
+    rng = jax.random.PRNGKey(5)
+    _COMPILES[:] = ["counting"]
+    stage.evaluate(ts, rng, 0)
+    stage.final_test(ts, 0)
+    jax.block_until_ready(stage.run_chunk(ts))
+    n = len(_COMPILES) - 1
+    _COMPILES.clear()
+    return n
+
+  with_jobs = trainer.make_stage(UNIT, dataclasses.replace(NET, psi_hidden=48), UNIT_RUN, env, 0)
+  ts = with_jobs.init(jax.random.PRNGKey(0))
+  jobs = with_jobs.compile_jobs(trainer.shapes_of(ts))
+  assert {part: len(j) for part, j in jobs.items()} == dict(eval=1, chunk=1, final=1)
+  with concurrent.futures.ThreadPoolExecutor(3) as pool:
+    for f in [pool.submit(job) for part_jobs in jobs.values() for job in part_jobs]:
+      f.result()
+  assert calls(with_jobs, ts) == 0
+  inline = trainer.make_stage(UNIT, dataclasses.replace(NET, psi_hidden=40), UNIT_RUN, env, 0)
+  assert calls(inline, inline.init(jax.random.PRNGKey(0))) >= 3
+
+
+_COMPILES: list = []  # while it starts with "counting", every XLA compile appends to it
+jax.monitoring.register_event_duration_secs_listener(
+    lambda name, secs, **kw: _COMPILES.append(name)
+    if _COMPILES[:1] == ["counting"] and name == "/jax/core/compile/backend_compile_duration" else None)
+
+
 def test_omega_transfer_trains_only_omega(env, sf0_history):
   agent = dataclasses.replace(UNIT, transfer="omega")
   stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))

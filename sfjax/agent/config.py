@@ -127,8 +127,9 @@ class RunConfig:
     chunk_steps: int = 2000  # env steps per jitted chunk (a thin Python loop logs between chunks)
     seed: int = 0
     num_seeds: int = 1  # seeds vmapped into one program
-    # Compile a stage's final-test programs in a background thread while it trains (sfjax.train),
-    # so the stage's end does not wait for them (one compile per task and test-time equation).
+    # Compile a stage's programs (periodic tests, chunk, final tests) in worker threads from its
+    # start (sfjax.train), so the stage starts after the longest compile, not their sum, and its
+    # end does not wait for the final tests' compiles.
     background_compile: bool = True
 
 

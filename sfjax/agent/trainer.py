@@ -523,6 +523,14 @@ class Stage:
     head. Counting episodes that *end* in the window instead drops every one longer than the
     window (312 steps per env on 500-step maps), which made failing policies look good.
     Floats (one seed) or numpy arrays [S]."""
+    out = self._eval_fn(task)(ts.params, ts.memory, ts.hp, _raw_key(rng))
+    out = jax.device_get(out)
+    if self.num_seeds == 1:
+      return {key: (int(v) if key == "episodes" else float(v)) for key, v in out.items()}
+    return {key: np.asarray(v) for key, v in out.items()}
+
+  def _eval_fn(self, task: int):
+    """The jitted periodic-test program of task, made once."""
     self.task_env(task)
     if task not in self._eval_fns:
       fn = lambda p, m, h, r: self._eval_one(p, m, h, r, task)
@@ -530,11 +538,7 @@ class Stage:
         inner = jax.vmap(fn)
         fn = lambda p, m, h, r: inner(p, m, h, jax.random.split(r, self.num_seeds))
       self._eval_fns[task] = jax.jit(fn)
-    out = self._eval_fns[task](ts.params, ts.memory, ts.hp, _raw_key(rng))
-    out = jax.device_get(out)
-    if self.num_seeds == 1:
-      return {key: (int(v) if key == "episodes" else float(v)) for key, v in out.items()}
-    return {key: np.asarray(v) for key, v in out.items()}
+    return self._eval_fns[task]
 
   def _test_one(self, params, memory, hp, task, eq=None):
     def policy(state, rng):
@@ -576,18 +580,34 @@ class Stage:
       self._test_fns[(task, eq)] = jax.jit(jax.vmap(fn) if self.num_seeds > 1 else fn)
     return self._test_fns[(task, eq)]
 
-  def precompile_tests(self, ts: TrainState) -> int:
-    """Compiles every final-test program of this stage (each task, each test-time equation) for
-    states shaped like ``ts`` (only shapes are read; ``ts`` may be abstract). ``sfjax.train``
-    runs it in a background thread while the stage trains, so the stage's end does not wait for
-    these compiles; a later ``final_test`` finds the program compiled. Returns the count."""
+  def compile_jobs(self, ts: TrainState, tasks: Optional[Sequence[int]] = None) -> dict:
+    """{part: [job, ...]}: zero-argument callables that each compile one of this stage's programs
+    for states shaped like ``ts`` (only shapes are read; ``ts`` may be abstract), in the order a
+    stage needs them: 'eval' (the periodic test of each of ``tasks``, default 0..k), 'chunk' (``run_chunk``; RL
+    learners: the supervised learner's takes its dataset, built on first use), 'final' (every
+    final-test program: each of ``tasks``, each test-time equation). The jitted functions are made here,
+    in the caller's thread, so the jobs only lower and compile and may run in other threads
+    (``sfjax.train`` runs them beside the stage's first tests, run.background_compile); a later
+    call of the program finds it compiled (jit reuses an AOT-compiled executable of the same
+    lowering) instead of compiling it in the loop's critical path."""
+    tasks = range(self.k + 1) if tasks is None else tasks
     spec = shapes_of((ts.params, ts.memory, ts.hp))
-    n = 0
-    for task in range(self.k + 1):
-      for eq in self.old_task_eqs(task) or (None,):
-        self._final_test_fn(task, eq).lower(*spec).compile()
-        n += 1
-    return n
+    key = shapes_of(_raw_key(jax.random.PRNGKey(0)))
+    compile_ = lambda fn, *args: (lambda: fn.lower(*args).compile())
+    jobs = dict(eval=[compile_(self._eval_fn(task), *spec, key) for task in tasks], chunk=[],
+                final=[compile_(self._final_test_fn(task, eq), *spec)
+                       for task in tasks for eq in self.old_task_eqs(task) or (None,)])
+    if self.kind != "supervised":
+      jobs["chunk"].append(compile_(self._chunk_fn, shapes_of(ts)))
+    return jobs
+
+  def precompile_tests(self, ts: TrainState) -> int:
+    """Compiles every final-test program of this stage (``compile_jobs(ts)['final']``) here, at
+    once. Returns the count."""
+    jobs = self.compile_jobs(ts)["final"]
+    for job in jobs:
+      job()
+    return len(jobs)
 
 
 def shapes_of(tree: PyTree) -> PyTree:
