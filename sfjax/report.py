@@ -241,8 +241,13 @@ def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
     """{(map, method): [(task, seed, {env_steps: (reward_mean, reward_std, success_rate)})]}: every stage's
     periodic test on its own map, from every run, the method as ``stage_method`` (so DQN on
     task=map2 and DQN-Finetune's stage 1 of map1_to_map2 meet on one Map2 panel, the paper's
-    Fig. 4a). Env steps are the stage's own; the supervised learner's are matched updates."""
+    Fig. 4a). Env steps are the stage's own; the supervised learner's are matched updates.
+
+    Transfer agents that differ only in their transfer (DQN-Finetune and DQN-FixFeature, say)
+    run the same stage 0; of such copies of one stage-0 run (same config but for agent.transfer
+    and method) only the first is kept, so a seed is not drawn twice."""
     out = defaultdict(list)
+    seen_stage0 = set()
     for cfg, rows in runs:
         task = (cfg.get("task") or {}).get("name")
         seed0 = int(cfg.get("seed", 0) or 0)
@@ -258,6 +263,12 @@ def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
                 per_stage[k][r["env_steps"]] = [tuple(map(_num, v)) for v in zip(rm, rs, sr)]
                 map_of[k] = r["task_map"]
         for k, curve in sorted(per_stage.items()):
+            if k == 0 and stage_method(cfg, 0) != cfg.get("method"):  # a relabelled stage 0
+                same = {**cfg, "method": None, "agent": {**(cfg.get("agent") or {}), "transfer": None}}
+                sig = json.dumps(same, sort_keys=True, default=str)
+                if sig in seen_stage0:
+                    continue
+                seen_stage0.add(sig)
             curve = dict(sorted(curve.items()))
             n = len(next(iter(curve.values())))
             for i in range(n):

@@ -500,6 +500,12 @@ def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
     ft_rows[-1]["success_rate"] = 0.95
     got = {(r["map"], r["method"]): r for r in report.steps_to_astar([(ft, ft_rows)])}
     assert got[("map2", "dqn_finetune")]["steps_success_mean_curve"] == 10
+    # DQN-FixFeature runs the same stage 0 as DQN-Finetune: drawn once; one with another lr is not
+    fix = {**ft, "method": "dqn_fixfeature", "agent": {**ft["agent"], "transfer": "fix_features"}}
+    other_lr = {**ft, "agent": {**ft["agent"], "lr": 1e-4}}
+    curves = report.curves_by_map([(ft, ft_rows), (fix, ft_rows), (other_lr, ft_rows)])
+    assert [(t, s) for t, s, _ in curves[("map1", "dqn")]] == [("map1_to_map2", 0)] * 2
+    assert set(curves) == {("map1", "dqn"), ("map2", "dqn_finetune"), ("map2", "dqn_fixfeature")}
 
 
 def test_a_state_too_big_for_the_device_is_refused_before_training(tmp_path, stub_env, monkeypatch):
