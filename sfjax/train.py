@@ -672,14 +672,16 @@ class _BackgroundCompiler:
         jobs = fn(shapes_of(ts), tasks)  # shapes taken now: run_chunk donates ts
         self.futures = {part: [self.pool.submit(job) for job in part_jobs] for part, part_jobs in jobs.items()}
 
-    def wait(self, k: int, part: str) -> None:
-        """Block until ``part``'s programs are compiled (a no-op once waited for, or if none)."""
-        for future in self.futures.pop(part, []):
-            try:
-                future.result()
-            except Exception as e:  # noqa: BLE001 - the program compiles inline instead
-                log.warning("stage %d: background compile of a %s program failed (%s: %s); compiling it "
-                            "inline", k, part, type(e).__name__, e)
+    def wait(self, k: int, part: str | None = None) -> None:
+        """Block until ``part``'s programs (None: every part's) are compiled (a no-op once waited
+        for, or if none)."""
+        for p in list(self.futures) if part is None else [part]:
+            for future in self.futures.pop(p, []):
+                try:
+                    future.result()
+                except Exception as e:  # noqa: BLE001 - the program compiles inline instead
+                    log.warning("stage %d: background compile of a %s program failed (%s: %s); compiling "
+                                "it inline", k, p, type(e).__name__, e)
 
     def close(self) -> None:
         if self.pool is not None:
@@ -813,8 +815,8 @@ class _Loop:
                     compiler.wait(k, "eval")
                     self._evaluate(stage, ts, k, meta)
                 steps = int(stage.env_steps(ts))
+                compiler.wait(k, "chunk")
                 while steps < run.steps_per_stage:
-                    compiler.wait(k, "chunk")
                     t0 = time.monotonic()
                     ts, m = stage.run_chunk(ts)
                     m = runlog.to_jsonable(dict(m))
@@ -837,9 +839,7 @@ class _Loop:
                         if meta["chunk"] % s.checkpoint.every_chunks == 0 or stop.signum is not None:
                             self._save(ckpts, ts, meta)
                         self._check_stop(stop, k, steps)
-                compiler.wait(k, "eval")  # (a stage restored at its end has run none of them)
-                compiler.wait(k, "chunk")
-                compiler.wait(k, "final")
+                compiler.wait(k)  # the final tests' (and any part a restored stage did not run)
                 for i in self.tasks(k):
                     self._final_test(stage, ts, k, i, meta)
                 meta["position"] += 1
