@@ -44,6 +44,7 @@ agent:                    # sfjax.agent.config.AgentConfig
   old_head_data: current      # current | own (Eq. 10 data of the old heads)
   old_task_eq: 0              # 0 (auto) | 8 | 9 (old-task Q at test time)
   fused_update: true          # SF-RL: Eq. 6 and Eq. 7 steps from one pass on one shared batch (config.py)
+  adam_impl: optax            # optax | fused | pallas: how the clipped Adam step runs (agent/adam.py)
 
 network:                  # sfjax.agent.config.NetworkConfig
   conv_features: [32, 64, 64]

@@ -187,6 +187,9 @@ def main(argv=None):
                    help="train: write a profiler trace of the K-seed update to DIR and print its top kernels")
     p.add_argument("--unfused", action="store_true", help="train: also time the default network with "
                    "agent.fused_update=false (two passes) and record the fused / unfused ratio")
+    p.add_argument("--adam", default=None, help="train: comma list of agent.adam_impl values (optax, fused, "
+                   "pallas) to time with the default network, each against optax in the same run")
+    p.add_argument("--hlo", default=None, metavar="DIR", help="train: write the compiled HLO of the K-seed update to DIR")
     p.add_argument("--num-envs", type=int, default=16, help="train: envs per seed of the trainer-chunk records")
     p.add_argument("--variants", default="all", help="train: comma list of DTYPE-IMPL update variants "
                    "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks) or 'all'")

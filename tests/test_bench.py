@@ -39,6 +39,7 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
     out = tmp_path / "bench.json"
     bench.main(["train", "--maze", "map1", "--seeds", "2,3", "--reps", "1", "--updates", "2", "--num-envs", "8",
                 "--variants", "bfloat16-matmul,bfloat16-phase,bfloat16-blocks", "--breakdown", "--unfused", "--profile", str(tmp_path / "prof"),
+                "--adam", "fused,pallas", "--hlo", str(tmp_path / "hlo"),
                 "--env", "image_size=16", "--net", "conv_features=8,8,8",
                 "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16", "decoder_features=8,8",
                 "psi_hidden=16", "--out", str(out)])
@@ -59,6 +60,16 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
         assert recs[f"train.sf.part.{part}"]["value"] > 0 and recs[f"train.sf.part.{part}.2seeds"]["n"] == 2
     assert recs["train.sf.part.decoder.2seeds.bfloat16-phase"]["conv_impl"] == "phase"  # the other variant's decoder
     assert "train.sf.part.eq6.bfloat16-phase" not in recs
+    for impl in ("fused", "pallas"):  # --adam: each step against optax in the same run
+      r = recs[f"train.sf.updates_per_s.adam_{impl}"]
+      assert r["adam_impl"] == impl and r["seeds"] == 2 and r["max_abs_diff_vs_optax"] < 1e-6
+      assert recs[f"train.sf.adam_{impl}_over_optax"]["value"] > 0
+    assert (tmp_path / "hlo" / "update_k2.hlo.txt.gz").stat().st_size > 0  # --hlo
     prof = _load(tmp_path / "prof" / "kernels.json")  # --profile: the trace's per-event summary
     assert prof["seeds"] == 2 and prof["kernels"] and prof["kernels"][0]["total_ms"] > 0
     assert abs(sum(k["share"] for k in prof["kernels"]) - 1.0) < 1e-6
+
+
+def test_bench_train_refuses_an_unknown_adam_impl():
+  with pytest.raises(SystemExit, match="unknown --adam sgd; valid: optax, fused, pallas"):
+    bench.main(["train", "--maze", "map1", "--adam", "fused,sgd"])

@@ -384,6 +384,27 @@ def test_fused_update_equals_two_passes(request, which):
     assert float(jnp.abs(g_feat["B"]["w"][0]).max()) > 0  # Eq. 11's B^0 term is in the pass
 
 
+@pytest.mark.parametrize("impl", ["fused", "pallas"])
+def test_adam_impls_give_the_update_of_optax(request, monkeypatch, impl):
+  """agent.adam_impl changes how the clipped Adam step runs, not what it computes: one
+  SF-RL-Transfer update (both SGD steps, the slot masks, B) with each implementation equals the
+  optax one from the same state (the Pallas kernel interpreted on the CPU, on every leaf)."""
+  from sfjax.agent import adam as A, update as U
+
+  monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 256)
+  monkeypatch.setattr(A, "PALLAS_BLOCK", 128)
+  stage, _, states, _ = request.getfixturevalue("sf_transfer")
+  L = stage.learner
+  new = U.SFLearner(dataclasses.replace(L.agent, adam_impl=impl), L.model, L.k)
+  new.opt.pallas_off_gpu = True
+  want, want_l = jax.jit(L.update)(_dev(states[-1]))
+  got, got_l = jax.jit(new.update)(_dev(states[-1]))
+  assert jax.tree_util.tree_structure(got.opt_state) == jax.tree_util.tree_structure(want.opt_state)
+  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+  jax.tree_util.tree_map(close, (got.params, got.opt_state, got_l), (want.params, want.opt_state, want_l))
+  assert not _equal(_host(want.params), _host(states[-1].params))  # the update moved something
+
+
 def test_stage_argument_errors(env):
   stage = trainer.make_stage(dataclasses.replace(UNIT, transfer="sf_transfer"), NET, UNIT_RUN,
                              env, 1, old_envs=(env,))

@@ -11,6 +11,7 @@ import dataclasses
 from typing import Optional
 
 AGENTS = ("sf_rl", "dqn", "supervised")
+ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
 CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks")  # network.conv_impl (agent/layers.py)
 # How stage k > 1 starts from stage k-1:
 #   none          - from scratch (SF-RL, DQN)
@@ -109,6 +110,12 @@ class AgentConfig:
     # two passes, D_R sampled independently of D_T. The paper alternates the two steps and does
     # not say whether their batches are shared; both batches are uniform draws from the replay.
     fused_update: bool = True
+    # How the clipped Adam step runs (sfjax/agent/adam.py): "optax" (optax's chain: several
+    # passes over every parameter), "fused" (one elementwise expression per leaf) or "pallas"
+    # (one kernel per large leaf on the GPU, one read and one write of p, g, μ, ν; the fused
+    # expression elsewhere). Same optimiser state and maths (tests/test_adam.py); only speed and
+    # floating-point rounding order differ.
+    adam_impl: str = "optax"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,5 +175,7 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"agent.replay_float_dtype={agent.replay_float_dtype!r} is not one of float16, float32")
     if agent.old_task_eq not in (0, 8, 9):
         raise ValueError(f"agent.old_task_eq={agent.old_task_eq!r} is not one of 0 (auto), 8, 9")
+    if agent.adam_impl not in ADAM_IMPLS:
+        raise ValueError(f"agent.adam_impl={agent.adam_impl!r} is not one of {', '.join(ADAM_IMPLS)}")
     if agent.update_every < 1:
         raise ValueError(f"agent.update_every must be >= 1, got {agent.update_every}")

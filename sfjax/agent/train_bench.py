@@ -13,6 +13,11 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   ``agent.fused_update=False`` (Eq. 6 and Eq. 7 as two passes on two batches), and
   ``train.sf.fused_over_unfused``, the K-seed ratio.
 * with ``--breakdown``, ``train.sf.part.*``: the update's parts timed alone (see ``_breakdown``).
+* with ``--adam optax,fused,pallas``, ``train.sf.updates_per_s[.1seed].adam_<impl>``: the default
+  network's update with each ``agent.adam_impl`` (``sfjax.agent.adam``), and
+  ``train.sf.adam_<impl>_over_optax``, the K-seed ratio against optax's step in the same run.
+* with ``--hlo DIR``: the compiled HLO of the default K-seed update (``DIR/update_k<K>.hlo.txt.gz``;
+  its fusion names are the profile's kernel names).
 * with ``--profile DIR``: a JAX profiler trace of ``--updates`` K-seed updates in DIR and its
   per-kernel summary (``DIR/kernels.json``, the top 30 printed; ``sfjax.profiling``).
 * ``train.sf.env_steps_per_s`` (1 seed) and ``...{K}seeds`` (total): whole training chunks at the
@@ -77,6 +82,10 @@ def run(args, command, record, timeit):
   bad = [v for v in chosen if v not in names]
   if bad:
     raise SystemExit(f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all")
+  from sfjax.agent.config import ADAM_IMPLS
+  bad = [a for a in (getattr(args, "adam", None) or "").split(",") if a and a not in ADAM_IMPLS]
+  if bad:
+    raise SystemExit(f"bench train: unknown --adam {', '.join(bad)}; valid: {', '.join(ADAM_IMPLS)}")
 
   # A replay filled by the trainer itself: one chunk of FILL env steps, no update due yet.
   stage = trainer.make_stage(agent, default, run1, env, 0)
@@ -93,7 +102,7 @@ def run(args, command, record, timeit):
       return jax.lax.fori_loop(0, n_upd, lambda i, t: upd(t)[0], t)
     return jax.jit(many)
 
-  fused_k = None
+  fused_k = default_tk = None
   for dtype, impl in VARIANTS:
     if f"{dtype}-{impl}" not in chosen:
       continue
@@ -110,6 +119,7 @@ def run(args, command, record, timeit):
       tk = timeit(updates(learner, k), _tree_broadcast(ts, k), reps=reps)
       if i == 0 and (dtype, impl) == (default.dtype, default.conv_impl):
         fused_k = k * n_upd / tk  # the default's K-seed rate (agent.fused_update, the default)
+        default_tk = tk
       for tag in tags:
         yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
                       k, maze, command, seeds=k, **extra))
@@ -126,6 +136,21 @@ def run(args, command, record, timeit):
     if fused_k is not None:
       yield record("train.sf.fused_over_unfused", fused_k / (K * n_upd / tk), "x", K, maze, command, seeds=K)
     print(f"  unfused: 1 seed {n_upd / t1:,.0f}, {K} seeds {K * n_upd / tk:,.0f} updates/s", flush=True)
+
+  for impl in [a for a in (getattr(args, "adam", None) or "").split(",") if a]:
+    yield from _adam_variant(impl, agent, default, env, ts, K, n_upd, reps, updates, timeit, record,
+                             maze, command, default_tk)
+
+  if getattr(args, "hlo", None):  # the K-seed update as XLA compiled it (fusion names = the profile's)
+    import gzip
+
+    learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
+    text = updates(learner, K).lower(_tree_broadcast(ts, K)).compile().as_text()
+    os.makedirs(args.hlo, exist_ok=True)
+    path = os.path.join(args.hlo, f"update_k{K}.hlo.txt.gz")
+    with gzip.open(path, "wt", encoding="utf-8") as f:
+      f.write(text)
+    print(f"compiled HLO of the {K}-seed update: {path}", flush=True)
 
   if getattr(args, "profile", None):  # a trace of the default variant's K-seed updates
     from sfjax import profiling
@@ -164,6 +189,38 @@ def run(args, command, record, timeit):
   sec, tsk = _chunks_per_s(stage_k, tsk, reps)
   yield (record(f"train.sf.env_steps_per_s.{K}seeds", K * chunk / sec, "env-steps/s", K, maze,
                     command, seeds=K, **extra))
+
+
+def _adam_variant(impl, agent, net, env, ts, K, n_upd, reps, updates, timeit, record, maze, command,
+                  ref_tk=None):
+  """``--adam IMPL``: the default network's update with ``agent.adam_impl=IMPL``, 1 and K seeds,
+  ``train.sf.updates_per_s[.1seed].adam_IMPL``, and ``train.sf.adam_IMPL_over_optax`` (K seeds,
+  against ``adam_impl=optax`` timed in the same run: ``ref_tk``, the default variant's K-seed time,
+  or timed here). Each record carries
+  ``max_abs_diff_vs_optax``: the largest difference of any parameter after one update from the
+  same state, so a kernel that compiles but computes something else shows here."""
+  from sfjax.agent import trainer, update as U
+
+  def learner_of(a):
+    cfg = dataclasses.replace(agent, adam_impl=a)
+    return U.SFLearner(cfg, trainer.build_model(cfg, net, env), 0)
+
+  ref, new = learner_of("optax"), learner_of(impl)
+  one = lambda lr: jax.jit(lambda t: lr.update(t)[0].params)
+  diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
+      jax.tree_util.tree_leaves(one(new)(ts)), jax.tree_util.tree_leaves(one(ref)(ts))))
+  extra = dict(batch=agent.batch_size, dtype=net.dtype, conv_impl=net.conv_impl, adam_impl=impl,
+               max_abs_diff_vs_optax=diff)
+  t1 = timeit(updates(new, 1), ts, reps=reps)
+  yield record(f"train.sf.updates_per_s.1seed.adam_{impl}", n_upd / t1, "updates/s", 1, maze, command, **extra)
+  tk = timeit(updates(new, K), _tree_broadcast(ts, K), reps=reps)
+  tr = ref_tk if ref_tk is not None else timeit(updates(ref, K), _tree_broadcast(ts, K), reps=reps)
+  yield record(f"train.sf.updates_per_s.adam_{impl}", K * n_upd / tk, "updates/s", K, maze, command,
+               seeds=K, **extra)
+  yield record(f"train.sf.adam_{impl}_over_optax", tr / tk, "x", K, maze, command, seeds=K,
+               adam_impl=impl)
+  print(f"  adam_impl={impl}: 1 seed {n_upd / t1:,.0f}, {K} seeds {K * n_upd / tk:,.0f} updates/s "
+        f"(optax {K * n_upd / tr:,.0f}); max |param diff| vs optax after one update {diff:.2e}", flush=True)
 
 
 def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None, tag=""):

@@ -17,7 +17,9 @@ learning rate is a traced float32 leaf of the TrainState, so seeds vmapped into 
 use different rates. This is what ``optax.inject_hyperparams(optax.adam)`` would give, without
 burying the value inside nested ``multi_transform`` / ``chain`` states (where DQN-FixFeature's
 frozen-layer mask puts it). Defaults of ``scale_by_adam`` (b1 0.9, b2 0.999, eps 1e-8): the paper
-only names ADAM.
+only names ADAM. ``agent.adam_impl`` picks how the step runs (``sfjax.agent.adam``: optax's
+chain, one fused expression, or one Pallas kernel per large leaf on the GPU); same state, same
+maths.
 
 SF-RL (Sec. III, IV). One "update" is two SGD steps on two objectives with their own Adam states,
 in this order:
@@ -63,6 +65,7 @@ import jax.numpy as jnp
 import optax
 
 from sfjax.agent import losses as L
+from sfjax.agent.adam import Adam, apply_updates, make_adam  # noqa: F401 (re-exported)
 from sfjax.agent import replay as replay_lib
 from sfjax.agent import tasks
 
@@ -72,12 +75,6 @@ f32 = jnp.float32
 SF_SLOT_TRANSFERS = ("sf_transfer", "omega", "omega_psi")  # stages that add a task slot
 
 
-def make_adam(grad_clip: float) -> optax.GradientTransformation:
-  """Adam's direction (no learning rate) after global-norm clipping (none if grad_clip <= 0)."""
-  parts = [optax.clip_by_global_norm(grad_clip)] if grad_clip and grad_clip > 0 else []
-  return optax.chain(*parts, optax.scale_by_adam())
-
-
 def init_key(rng) -> jax.Array:
   """A typed 'rbg' key for parameter init, drawn from a raw threefry key.
 
@@ -85,14 +82,6 @@ def init_key(rng) -> jax.Array:
   the test-sized SF network on the 2-core CPU); the init is still a pure function of ``rng``.
   """
   return jax.random.wrap_key_data(jax.random.bits(rng, (4,), jnp.uint32), impl="rbg")
-
-
-def apply_updates(params: PyTree, updates: PyTree, lr, mask: Optional[PyTree] = None) -> PyTree:
-  """params - lr * updates (* mask), leaf dtypes kept."""
-  if mask is None:
-    mask = jax.tree_util.tree_map(lambda _: jnp.ones((), f32), params)
-  return jax.tree_util.tree_map(
-      lambda p, u, m: (p - lr * u.astype(f32) * m).astype(p.dtype), params, updates, mask)
 
 
 def copy_every(updates, period: int, target: PyTree, online: PyTree) -> PyTree:
@@ -149,7 +138,8 @@ class SFLearner:
     else:
       self.feat_keys = ("phi", "decoder", "omega") + (("B",) if self.b_term else ())
     self.recon = "decoder" in self.feat_keys
-    self.tx = make_adam(agent.grad_clip)
+    self.opt = Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"))
+    self.tx = self.opt.tx
     eq = getattr(agent, "old_task_eq", 0)
     self.eq = eq if eq in (8, 9) else (8 if agent.train_old_heads else 9)
     self.old_head_data = getattr(agent, "old_head_data", "current")
@@ -306,8 +296,8 @@ class SFLearner:
         batch = with_arrival(batch, ts.next_frames)
       loss, g = jax.value_and_grad(self._sf_loss)(params["psi"], params, ts.target_params, memory,
                                                   batch, hp["gamma"])
-      u, opt["sf"] = self.tx.update(g, opt["sf"], params["psi"])
-      params = {**params, "psi": apply_updates(params["psi"], u, hp["lr"], slot_mask["psi"])}
+      new_psi, opt["sf"] = self.opt.step(g, opt["sf"], params["psi"], hp["lr"], slot_mask["psi"])
+      params = {**params, "psi": new_psi}
       losses["sf_td"] = loss
     B = agent.batch_size
     if self.arrival:
@@ -320,8 +310,8 @@ class SFLearner:
     train_p = {key: params[key] for key in self.feat_keys}
     (_, terms), g = jax.value_and_grad(self._feat_loss, has_aux=True)(train_p, params, memory, rb,
                                                                      ob, hp)
-    u, opt["feat"] = self.tx.update(g, opt["feat"], train_p)
-    new_p = apply_updates(train_p, u, hp["lr"], {key: slot_mask[key] for key in self.feat_keys})
+    new_p, opt["feat"] = self.opt.step(g, opt["feat"], train_p, hp["lr"],
+                                       {key: slot_mask[key] for key in self.feat_keys})
     params = {**params, **new_p}
     losses.update(terms)
     return self._finish(ts, params, opt, rng, losses)
@@ -364,11 +354,10 @@ class SFLearner:
     ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
           if self.b_term else None)
     l_sf, g_psi, terms, g_feat = self.fused_grads(params, ts.target_params, ts.memory, batch, ob, ts.hp)
-    u, opt["sf"] = self.tx.update(g_psi, opt["sf"], params["psi"])
-    new_psi = apply_updates(params["psi"], u, ts.hp["lr"], slot_mask["psi"])
+    new_psi, opt["sf"] = self.opt.step(g_psi, opt["sf"], params["psi"], ts.hp["lr"], slot_mask["psi"])
     train_p = {key: params[key] for key in self.feat_keys}
-    u, opt["feat"] = self.tx.update(g_feat, opt["feat"], train_p)
-    new_p = apply_updates(train_p, u, ts.hp["lr"], {key: slot_mask[key] for key in self.feat_keys})
+    new_p, opt["feat"] = self.opt.step(g_feat, opt["feat"], train_p, ts.hp["lr"],
+                                       {key: slot_mask[key] for key in self.feat_keys})
     params = {**params, **new_p, "psi": new_psi}
     return self._finish(ts, params, opt, rng, {"sf_td": l_sf, **terms})
 
@@ -379,9 +368,10 @@ class DQNLearner:
   def __init__(self, agent, model, k: int, abstract_params):
     self.agent, self.model, self.k = agent, model, k
     self.transfer = agent.transfer if k > 0 else "none"
-    base = make_adam(agent.grad_clip)
-    self.tx = (tasks.masked_optimizer(base, abstract_params, "fix_features")
-               if self.transfer == "fix_features" else base)
+    self.opt = Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"))
+    # DQN-FixFeature's frozen conv layers: optax's masked chain (the one-pass step has no label tree)
+    self.tx = (tasks.masked_optimizer(self.opt.tx, abstract_params, "fix_features")
+               if self.transfer == "fix_features" else self.opt.tx)
     self.loss_keys = ("dqn", "q_mean")
 
   def init_params(self, rng, obs):
@@ -423,8 +413,11 @@ class DQNLearner:
     batch = replay_lib.sample(ts.replay, k_b, self.agent.batch_size)
     (loss, q_mean), g = jax.value_and_grad(self._loss, has_aux=True)(ts.params, ts.target_params,
                                                                     batch, ts.hp)
-    u, opt_q = self.tx.update(g, ts.opt_state["q"], ts.params)
-    params = apply_updates(ts.params, u, ts.hp["lr"])
+    if self.transfer == "fix_features":
+      u, opt_q = self.tx.update(g, ts.opt_state["q"], ts.params)
+      params = apply_updates(ts.params, u, ts.hp["lr"])
+    else:
+      params, opt_q = self.opt.step(g, ts.opt_state["q"], ts.params, ts.hp["lr"])
     updates = ts.updates + 1
     target = copy_every(updates, self.agent.target_update_every, ts.target_params, params)
     ts = ts.replace(params=params, target_params=target, opt_state={"q": opt_q}, rng=rng,
@@ -438,7 +431,8 @@ class SupervisedLearner:
   def __init__(self, agent, model, k: int):
     self.agent, self.model, self.k = agent, model, k
     self.transfer = agent.transfer if k > 0 else "none"
-    self.tx = make_adam(agent.grad_clip)
+    self.opt = Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"))
+    self.tx = self.opt.tx
     self.loss_keys = ("ce", "accuracy")
 
   def init_params(self, rng, obs):
@@ -468,7 +462,6 @@ class SupervisedLearner:
     idx = jax.random.randint(k_b, (self.agent.batch_size,), 0, labels_all.shape[0])
     (ce, acc), g = jax.value_and_grad(self._loss, has_aux=True)(ts.params, obs_all[idx],
                                                                labels_all[idx])
-    u, opt = self.tx.update(g, ts.opt_state["ce"], ts.params)
-    params = apply_updates(ts.params, u, ts.hp["lr"])
+    params, opt = self.opt.step(g, ts.opt_state["ce"], ts.params, ts.hp["lr"])
     ts = ts.replace(params=params, opt_state={"ce": opt}, rng=rng, updates=ts.updates + 1)
     return ts, {"ce": ce.astype(f32), "accuracy": acc.astype(f32)}

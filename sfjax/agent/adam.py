@@ -1,0 +1,163 @@
+"""The optimiser step of every learner: global-norm clipping, Adam, ``params -= lr * update``.
+
+Three implementations of the same step (``agent.adam_impl``), the same optax state (so
+checkpoints and ``init_opt`` do not depend on the choice):
+
+  optax   ``chain(clip_by_global_norm(c), scale_by_adam())`` then ``apply_updates``: the
+          reference. XLA runs it as several passes over every parameter: the norm, the clipped
+          gradient, μ, ν and the parameter each in their own loop (the compiled HLO on the CPU:
+          about 60 bytes moved per fp32 parameter).
+  fused   one elementwise expression per leaf (``_adam_math``: clip, μ, ν, bias correction and
+          the parameter step together), so XLA may fuse it into fewer passes.
+  pallas  ``_adam_math`` as one Pallas kernel per large leaf on the GPU: one read of p, g, μ, ν
+          and one write of p, μ, ν (28 bytes per parameter, plus 4 for the norm), written in place
+          (``input_output_aliases``). Leaves under ``PALLAS_MIN_SIZE`` elements or not divisible
+          into blocks, and every leaf off the GPU, use the ``fused`` expression (the kernel is
+          tested against optax in Pallas' interpret mode on the CPU, tests/test_adam.py).
+
+With K seeds the update is memory-bound and the parameters are a large part of what it moves
+(11.8 M of them in the paper's SF network, each read and written by two Adam steps per update),
+hence a one-pass step. The maths is optax's, operation for operation (Adam of Kingma & Ba with
+optax's defaults; the paper only names ADAM); the implementations differ only by floating-point
+rounding order.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import optax
+
+PyTree = Any
+f32 = jnp.float32
+from sfjax.agent.config import ADAM_IMPLS
+
+B1, B2, EPS = 0.9, 0.999, 1e-8  # scale_by_adam's defaults
+PALLAS_MIN_SIZE = 1 << 16  # smaller leaves: the fused expression (a kernel launch either way)
+PALLAS_BLOCK = 4096  # elements per kernel program
+
+
+def make_adam(grad_clip: float) -> optax.GradientTransformation:
+  """Adam's direction (no learning rate) after global-norm clipping (none if grad_clip <= 0)."""
+  parts = [optax.clip_by_global_norm(grad_clip)] if grad_clip and grad_clip > 0 else []
+  return optax.chain(*parts, optax.scale_by_adam(b1=B1, b2=B2, eps=EPS))
+
+
+def apply_updates(params: PyTree, updates: PyTree, lr, mask: Optional[PyTree] = None) -> PyTree:
+  """params - lr * updates (* mask), leaf dtypes kept."""
+  if mask is None:
+    mask = jax.tree_util.tree_map(lambda _: jnp.ones((), f32), params)
+  return jax.tree_util.tree_map(
+      lambda p, u, m: (p - lr * u.astype(f32) * m).astype(p.dtype), params, updates, mask)
+
+
+def _adam_math(p, g, mu, nu, clip, lr_m, bc1, bc2):
+  """One leaf's step, optax's operations in optax's order.
+
+  clip = (keep, g_norm, max_norm): g is kept where ``keep`` else scaled to max_norm
+  (``clip_by_global_norm``); lr_m = lr x the slot mask; bc1, bc2 = 1 - b^t (bias corrections).
+  Returns (p', μ', ν')."""
+  keep, g_norm, max_norm = clip
+  g = g.astype(f32)
+  g = jnp.where(keep, g, (g / g_norm) * max_norm)
+  mu = (1 - B1) * g + B1 * mu
+  nu = (1 - B2) * (g * g) + B2 * nu
+  u = (mu / bc1) / (jnp.sqrt(nu / bc2) + EPS)
+  return (p - lr_m * u).astype(p.dtype), mu, nu
+
+
+def _pallas_leaf(p, g, mu, nu, scal, rows: int):
+  """``_adam_math`` on one leaf as one kernel; ``scal`` [rows, 8] f32: keep, g_norm, max_norm,
+  bc1, bc2, lr x mask of each row (the leaf seen as [rows, size / rows])."""
+  from jax.experimental import pallas as pl
+
+  shape, n = p.shape, p.size
+  cols = n // rows
+  blk = PALLAS_BLOCK
+  view = lambda x: x.reshape(rows, cols)
+
+  def kernel(s_ref, p_ref, g_ref, mu_ref, nu_ref, p_out, mu_out, nu_out):
+    s = lambda j: s_ref[:, j:j + 1]  # [1, 1], broadcast over the block
+    clip = (s(0) > 0, s(1), s(2))
+    new_p, new_mu, new_nu = _adam_math(p_ref[...], g_ref[...], mu_ref[...], nu_ref[...], clip,
+                                       s(5), s(3), s(4))
+    p_out[...] = new_p
+    mu_out[...] = new_mu
+    nu_out[...] = new_nu
+
+  data = pl.BlockSpec((1, blk), lambda r, j: (r, j))
+  out = pl.pallas_call(
+      kernel,
+      out_shape=(jax.ShapeDtypeStruct((rows, cols), p.dtype),
+                 jax.ShapeDtypeStruct((rows, cols), f32), jax.ShapeDtypeStruct((rows, cols), f32)),
+      grid=(rows, cols // blk),
+      in_specs=[pl.BlockSpec((1, 8), lambda r, j: (r, 0)), data, data, data, data],
+      out_specs=(data, data, data),
+      input_output_aliases={1: 0, 3: 1, 4: 2},
+      interpret=jax.default_backend() != "gpu",
+  )(scal, view(p), view(g), view(mu), view(nu))
+  return tuple(x.reshape(shape) for x in out)
+
+
+def _pallas_fits(x, rows: int) -> bool:
+  return x.size >= PALLAS_MIN_SIZE and x.size % rows == 0 and (x.size // rows) % PALLAS_BLOCK == 0
+
+
+class Adam:
+  """``init(params)`` and ``step(grads, state, params, lr, mask) -> (params', state')``.
+
+  ``mask``: an optional tree of 0/1 factors on the *updates* (``tasks.slot_update_mask``: a leaf's
+  mask is () or [rows, 1, ...] for stacked task slots); μ and ν move either way, as with optax.
+  ``use_pallas_off_gpu``: run the Pallas kernel (interpreted) off the GPU too, for tests."""
+
+  def __init__(self, grad_clip: float, impl: str = "optax", use_pallas_off_gpu: bool = False):
+    if impl not in ADAM_IMPLS:
+      raise ValueError(f"agent.adam_impl={impl!r} is not one of {', '.join(ADAM_IMPLS)}")
+    self.grad_clip, self.impl, self.pallas_off_gpu = grad_clip, impl, use_pallas_off_gpu
+    self.tx = make_adam(grad_clip)
+
+  def init(self, params: PyTree):
+    return self.tx.init(params)
+
+  def step(self, grads: PyTree, state, params: PyTree, lr, mask: Optional[PyTree] = None):
+    if self.impl == "optax":
+      u, state = self.tx.update(grads, state, params)
+      return apply_updates(params, u, lr, mask), state
+    adam = state[-1]  # ScaleByAdamState after the clip's EmptyState (optax.chain's tuple)
+    if self.grad_clip and self.grad_clip > 0:  # clip_by_global_norm's operations
+      sq = optax.tree.norm(grads, squared=True)
+      keep = jnp.squeeze(jnp.sqrt(sq) < self.grad_clip)
+      g_norm = jnp.sqrt(jnp.where(keep, 1.0, sq))
+      max_norm = jnp.asarray(self.grad_clip, f32)
+    else:
+      keep, g_norm, max_norm = jnp.asarray(True), jnp.ones((), f32), jnp.ones((), f32)
+    count = optax.safe_increment(adam.count)
+    bc1 = (1 - B1 ** count).astype(f32)
+    bc2 = (1 - B2 ** count).astype(f32)
+    if mask is None:
+      mask = jax.tree_util.tree_map(lambda _: jnp.ones((), f32), params)
+    pallas = self.impl == "pallas" and (jax.default_backend() == "gpu" or self.pallas_off_gpu)
+    treedef = jax.tree_util.tree_structure(params)
+    leaves = zip(treedef.flatten_up_to(params), treedef.flatten_up_to(grads),
+                 treedef.flatten_up_to(adam.mu), treedef.flatten_up_to(adam.nu),
+                 treedef.flatten_up_to(mask))
+    new_p, new_mu, new_nu = [], [], []
+    for p, g, mu, nu, m in leaves:
+      lr_m = (lr * jnp.asarray(m, f32)).astype(f32)
+      rows = int(lr_m.size)
+      if pallas and _pallas_fits(p, rows):
+        lr_rows = lr_m.reshape(rows)
+        scal = jnp.zeros((rows, 8), f32)
+        for j, v in enumerate((keep.astype(f32), g_norm, max_norm, bc1, bc2)):
+          scal = scal.at[:, j].set(v)
+        scal = scal.at[:, 5].set(lr_rows)
+        out = _pallas_leaf(p, g, mu, nu, scal, rows)
+      else:
+        out = _adam_math(p, g, mu, nu, (keep, g_norm, max_norm), lr_m, bc1, bc2)
+      for acc, x in zip((new_p, new_mu, new_nu), out):
+        acc.append(x)
+    unflat = lambda xs: jax.tree_util.tree_unflatten(treedef, xs)
+    new_adam = adam._replace(count=count, mu=unflat(new_mu), nu=unflat(new_nu))
+    return unflat(new_p), tuple(state[:-1]) + (new_adam,)

@@ -1,0 +1,65 @@
+"""The optimiser step's three implementations (agent.adam_impl) against optax's chain."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfjax.agent import adam as A
+
+
+def _tree(key, scale):
+  k = jax.random.split(key, 3)
+  return {"psi": {"w": scale * jax.random.normal(k[0], (2, 64, 64))},
+          "fc": {"kernel": scale * jax.random.normal(k[1], (128, 64)),
+                 "bias": scale * jax.random.normal(k[2], (7,))}}
+
+
+@pytest.mark.parametrize("clip", [0.0, 1.0, 1e6])
+def test_fused_and_pallas_steps_equal_optax(monkeypatch, clip):
+  """Three steps of every implementation agree with optax's clip + Adam + apply_updates, slot
+  mask included (slot 1 of psi frozen: its parameters keep their values, its moments move);
+  the optax state structure is the same, so checkpoints do not depend on agent.adam_impl.
+  clip=1.0 clips every step (the gradients' norm is ~100), 1e6 never, 0 has no clip."""
+  monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 1024)  # the test-sized leaves take the kernel path
+  monkeypatch.setattr(A, "PALLAS_BLOCK", 512)
+  params = _tree(jax.random.PRNGKey(0), 0.1)
+  mask = {"psi": {"w": jnp.array([1.0, 0.0]).reshape(2, 1, 1)},
+          "fc": {"kernel": jnp.ones(()), "bias": jnp.ones(())}}
+  opts = {impl: A.Adam(clip, impl, use_pallas_off_gpu=True) for impl in A.ADAM_IMPLS}
+  state = {impl: (params, o.init(params)) for impl, o in opts.items()}
+  for t in range(3):
+    g = _tree(jax.random.PRNGKey(10 + t), 3.0)
+    for impl, o in opts.items():
+      p, s = state[impl]
+      state[impl] = jax.jit(o.step)(g, s, p, 1e-2, mask)
+  ref_p, ref_s = state["optax"]
+  for impl in ("fused", "pallas"):
+    p, s = state[impl]
+    assert jax.tree_util.tree_structure(s) == jax.tree_util.tree_structure(ref_s)
+    for a, b in zip(jax.tree_util.tree_leaves((p, s)), jax.tree_util.tree_leaves((ref_p, ref_s))):
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-6, atol=1e-7)
+  np.testing.assert_array_equal(np.asarray(ref_p["psi"]["w"][1]), np.asarray(params["psi"]["w"][1]))
+  assert not np.allclose(np.asarray(ref_p["psi"]["w"][0]), np.asarray(params["psi"]["w"][0]))
+  assert not np.allclose(np.asarray(ref_s[-1].mu["psi"]["w"][1]), 0.0)
+
+
+def test_pallas_step_vmaps_over_seeds(monkeypatch):
+  """The trainer vmaps the update over seeds: the kernel's batching gives each seed its own
+  step (equal to optax seed by seed), with per-seed learning rates."""
+  monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 1024)
+  monkeypatch.setattr(A, "PALLAS_BLOCK", 512)
+  keys = jax.random.split(jax.random.PRNGKey(1), 2)
+  params = jax.vmap(lambda k: _tree(k, 0.1))(keys)
+  grads = jax.vmap(lambda k: _tree(k, 3.0))(jax.random.split(jax.random.PRNGKey(2), 2))
+  lr = jnp.array([1e-2, 1e-3])
+  opt, ref = A.Adam(1.0, "pallas", use_pallas_off_gpu=True), A.Adam(1.0, "optax")
+  out = jax.jit(jax.vmap(lambda g, p, r: opt.step(g, opt.init(p), p, r)))(grads, params, lr)
+  want = jax.jit(jax.vmap(lambda g, p, r: ref.step(g, ref.init(p), p, r)))(grads, params, lr)
+  for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(want)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-6, atol=1e-7)
+
+
+def test_unknown_adam_impl_is_refused():
+  with pytest.raises(ValueError, match="optax, fused, pallas"):
+    A.Adam(1.0, "sgd")
