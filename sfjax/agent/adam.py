@@ -4,9 +4,9 @@ Three implementations of the same step (``agent.adam_impl``), the same optax sta
 checkpoints and ``init_opt`` do not depend on the choice):
 
   optax   ``chain(clip_by_global_norm(c), scale_by_adam())`` then ``apply_updates``: the
-          reference. XLA runs it as several passes over every parameter: the norm, the clipped
-          gradient, μ, ν and the parameter each in their own loop (the compiled HLO on the CPU:
-          about 60 bytes moved per fp32 parameter).
+          reference. On the CPU XLA runs it as several passes over every parameter (the norm,
+          the clipped gradient, μ, ν and the parameter each in their own loop: about 60 bytes
+          moved per fp32 parameter); on the GPU in one multi-output loop after the norm.
   fused   one elementwise expression per leaf (``_adam_math``: clip, μ, ν, bias correction and
           the parameter step together), so XLA may fuse it into fewer passes.
   pallas  ``_adam_math`` as one Pallas kernel per large leaf on the GPU: one read of p, g, μ, ν
@@ -17,7 +17,9 @@ checkpoints and ``init_opt`` do not depend on the choice):
 
 With K seeds the update is memory-bound and the parameters are a large part of what it moves
 (11.8 M of them in the paper's SF network, each read and written by two Adam steps per update),
-hence a one-pass step. The maths is optax's, operation for operation (Adam of Kingma & Ba with
+hence a one-pass step. Measured on an H100 (16 seeds, docs/RESULTS.md): on the GPU XLA already
+fuses optax's chain into multi-output loops over several leaves at once, near the memory
+bandwidth, so ``fused`` gains nothing and ``pallas`` is 8% slower; ``optax`` is the default. The maths is optax's, operation for operation (Adam of Kingma & Ba with
 optax's defaults; the paper only names ADAM); the implementations differ only by floating-point
 rounding order.
 """

@@ -47,8 +47,8 @@ class NetworkConfig:
     # compute the transposed convs per output phase (same params): slower on an H100 (439 / 531
     # for 1 seed, 731 / 977 for 16, matmul 735 / 1392). docs/results/bench.json. "blocks": one
     # exact GEMM per input window + depth-to-space for the decoder's larger layers (no over-sized
-    # tap tensor to overlap-add, which the K-seed profile shows as ~30% of the update on an H200,
-    # docs/RESULTS.md); not yet timed on a GPU, so not the default.
+    # tap tensor to overlap-add): slower on an H100, 930 / 1,429 updates/s (1 / 16 seeds) against
+    # matmul's 1,103 / 2,012 in the same run (docs/results/gpu_2026-12-14b/), so not the default.
     conv_impl: str = "matmul"
 
 
@@ -114,7 +114,8 @@ class AgentConfig:
     # passes over every parameter), "fused" (one elementwise expression per leaf) or "pallas"
     # (one kernel per large leaf on the GPU, one read and one write of p, g, μ, ν; the fused
     # expression elsewhere). Same optimiser state and maths (tests/test_adam.py); only speed and
-    # floating-point rounding order differ.
+    # floating-point rounding order differ. One H100, 16 seeds: optax 2,006, fused 2,004, pallas
+    # 1,852 updates/s (XLA already fuses optax's step into multi-output loops near bandwidth).
     adam_impl: str = "optax"
 
 
