@@ -40,6 +40,25 @@ def test_matmul_conv_is_nn_conv(size, cin, cout, k, s, pad):
   _check(nn.Conv(cout, (k, k), (s, s), padding=pad), layers.MatmulConv(cout, (k, k), (s, s), pad), x)
 
 
+@pytest.mark.parametrize("size,cin,cout,k,s", [(64, 4, 8, 8, 4), (15, 8, 16, 4, 2), (13, 3, 2, 4, 2)])
+def test_strided_conv_folded_to_depth_is_the_patch_form(size, cin, cout, k, s):
+  """conv2d runs k % s == 0 strides as a stride-1 conv on the input folded s x s into channels
+  (the paper's 8x8 / 4, 4x4 / 2); it equals the direct k x k patch product, a cropped row included
+  (15 and 13 leave rows the VALID conv never reads)."""
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
+  kern = jax.random.normal(jax.random.PRNGKey(1), (k, k, cin, cout))
+  ho = (size - k) // s + 1
+  patches = jnp.stack([jnp.stack([x[:, dy:dy + s * (ho - 1) + 1:s, dx:dx + s * (ho - 1) + 1:s]
+                                  for dx in range(k)], 3) for dy in range(k)], 3)
+  direct = jnp.einsum("bhwyxc,yxco->bhwo", patches, kern)
+  folded = layers.conv2d(x, kern, (s, s), "VALID")
+  assert folded.shape == direct.shape == (2, ho, ho, cout)
+  np.testing.assert_allclose(folded, direct, atol=1e-4, rtol=1e-5)
+  jaxpr = str(jax.make_jaxpr(lambda x: layers.conv2d(x, kern, (s, s), "VALID"))(x))
+  hc = ((ho - 1) * s + k) // s
+  assert f"f32[2,{hc},{hc},{s * s * cin}]" in jaxpr  # the folded input: the space-to-depth path ran
+
+
 @pytest.mark.parametrize("impl", ["matmul", "phase", "subpixel", "blocks"])
 @pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
 def test_gemm_conv_transposes_are_nn_conv_transpose(size, cin, cout, k, s, pad, impl):

@@ -49,11 +49,32 @@ def conv2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: s
   ho, wo = (h - kh) // sh + 1, (w - kw) // sw + 1
   if ho < 1 or wo < 1:
     raise ValueError(f"conv2d: input {h}x{w} is smaller than the kernel {kh}x{kw}")
+  if (sh > 1 or sw > 1) and kh % sh == 0 and kw % sw == 0:
+    return _conv2d_space_to_depth(x[:, :(ho - 1) * sh + kh, :(wo - 1) * sw + kw], kernel, strides)
   # patches[b, i, j, dy, dx, c] = x[b, s*i + dy, s*j + dx, c]
   rows = [x[:, dy:dy + sh * (ho - 1) + 1:sh] for dy in range(kh)]
   patches = jnp.stack([jnp.stack([r[:, :, dx:dx + sw * (wo - 1) + 1:sw] for dx in range(kw)], 3)
                        for r in rows], 3)  # [b, ho, wo, kh, kw, cin]
   return jnp.einsum("bhwyxc,yxco->bhwo", patches, kernel)
+
+
+def _conv2d_space_to_depth(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int]) -> jax.Array:
+  """A VALID strided conv with k % s == 0 (the paper's 8x8 / 4 and 4x4 / 2) as a stride-1 conv of
+  (k/s) x (k/s) taps on the input folded s x s into channels: the same products and sums.
+
+  Why: the patch tensor of the direct form for the first layer (64x64x4 frames, 8x8 / 4) is 64
+  strided slices with 4 channels (8-byte rows); the K-seed profile on an H100 showed its two
+  copies at 0.63 ms of an 8.1 ms update, far below the memory bandwidth. Folded, the 2x2 patches
+  are 4 slices of 64 contiguous channels. x must already be cropped to (out - 1) * s + k."""
+  kh, kw, cin, cout = kernel.shape
+  sh, sw = strides
+  b, h, w, _ = x.shape
+  # x2[b, i, j, (ry, rx, c)] = x[b, s*i + ry, s*j + rx, c]; k2[qy, qx, (ry, rx, c)] = k[s*qy + ry, s*qx + rx, c]
+  x2 = x.reshape(b, h // sh, sh, w // sw, sw, cin).transpose(0, 1, 3, 2, 4, 5)
+  x2 = x2.reshape(b, h // sh, w // sw, sh * sw * cin)
+  k2 = kernel.reshape(kh // sh, sh, kw // sw, sw, cin, cout).transpose(0, 2, 1, 3, 4, 5)
+  k2 = k2.reshape(kh // sh, kw // sw, sh * sw * cin, cout)
+  return conv2d(x2, k2, (1, 1), "VALID")
 
 
 def _transpose_args(x, kernel, strides):
@@ -73,20 +94,23 @@ def conv_transpose2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
   dilated input). With t' = k - 1 - t (a flipped kernel) the taps land at u = s*i + t' of a
   'full' output of length s*(H-1) + k, and the result is full[o + k - 1 - pa]. Needs k % s == 0
   (the paper's 4x4 / stride 2): then t' = s*q + r, u = s*(i + q) + r, and the overlap-add is
-  k/s x k/s shifted adds of [H, s] blocks.
+  k/s x k/s shifted adds of [H, W, s*s*cout] slabs, then depth-to-space.
   """
   (kh, kw, cin, cout), (sh, sw), (b, h, w, _), flipped = _transpose_args(x, kernel, strides)
   qh, qw = kh // sh, kw // sw
-  y = jnp.einsum("bhwc,yxco->bhwyxo", x, flipped)  # [b, h, w, kh, kw, cout]
-  y = y.reshape(b, h, w, qh, sh, qw, sw, cout)
+  # Taps ordered (q_y, q_x, r_y, r_x, cout): every shift (q_y, q_x) owns one contiguous slab of
+  # s*s*cout channels, so the overlap-add below (and, in the backward pass, the stack of slices
+  # that is its transpose) moves whole slabs. Ordered (q_y, r_y, q_x, r_x) instead, the K-seed
+  # profile on an H100 showed that backward assembly at 1.1 ms of an 8.1 ms update.
+  taps = flipped.reshape(qh, sh, qw, sw, cin, cout).transpose(4, 0, 2, 1, 3, 5)
+  y = jnp.einsum("bhwc,cyxpqo->bhwyxpqo", x, taps).reshape(b, h, w, qh, qw, sh * sw * cout)
   full = None
   for a in range(qh):
     for c in range(qw):
-      part = jnp.pad(y[:, :, :, a, :, c], ((0, 0), (a, qh - 1 - a), (c, qw - 1 - c),
-                                            (0, 0), (0, 0), (0, 0)))
-      full = part if full is None else full + part  # [b, h+qh-1, w+qw-1, sh, sw, cout]
+      part = jnp.pad(y[:, :, :, a, c], ((0, 0), (a, qh - 1 - a), (c, qw - 1 - c), (0, 0)))
+      full = part if full is None else full + part  # [b, h+qh-1, w+qw-1, sh*sw*cout]
   hf, wf = h + qh - 1, w + qw - 1
-  full = full.transpose(0, 1, 3, 2, 4, 5).reshape(b, hf * sh, wf * sw, cout)
+  full = full.reshape(b, hf, wf, sh, sw, cout).transpose(0, 1, 3, 2, 4, 5).reshape(b, hf * sh, wf * sw, cout)
 
   def crop(size, k, s):
     pa, pb = _transpose_pads(k, s, padding)
