@@ -73,3 +73,14 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
 def test_bench_train_refuses_an_unknown_adam_impl():
   with pytest.raises(SystemExit, match="unknown --adam sgd; valid: optax, fused, pallas"):
     bench.main(["train", "--maze", "map1", "--adam", "fused,sgd"])
+
+
+def test_bench_train_no_chunks_skips_the_env_steps_records(tmp_path):
+  out = tmp_path / "bench.json"
+  bench.main(["train", "--maze", "map1", "--seeds", "2", "--reps", "1", "--updates", "1", "--num-envs", "4",
+              "--variants", "bfloat16-matmul", "--no-chunks", "--env", "image_size=16", "--net",
+              "conv_features=8,8,8", "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16",
+              "decoder_features=8,8", "psi_hidden=16", "--out", str(out)])
+  recs = _load(out)
+  assert recs["train.sf.updates_per_s"]["seeds"] == 2
+  assert not [name for name in recs if "env_steps" in name]

@@ -22,7 +22,7 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   per-kernel summary (``DIR/kernels.json``, the top 30 printed; ``sfjax.profiling``).
 * ``train.sf.env_steps_per_s`` (1 seed) and ``...{K}seeds`` (total): whole training chunks at the
   paper's ratio (``--num-envs`` per seed, default 16; one update every 4 env steps): acting, env step with render, replay
-  writes and the updates due, with the default network.
+  writes and the updates due, with the default network (skipped with ``--no-chunks``).
 
 Each timing is the median of ``--reps`` calls after one compile + warm-up call.
 """
@@ -176,6 +176,8 @@ def run(args, command, record, timeit):
         yield from _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=("decoder",),
                               tag=f".{dtype}-{impl}")
 
+  if getattr(args, "no_chunks", False):
+    return
   # Whole chunks at the paper's ratio: the filled state continues with updates due from now on.
   sec, ts = _chunks_per_s(stage, ts, reps)
   extra = dict(num_envs=args.num_envs, update_every=agent.update_every, dtype=default.dtype,
