@@ -63,3 +63,30 @@ def test_pallas_step_vmaps_over_seeds(monkeypatch):
 def test_unknown_adam_impl_is_refused():
   with pytest.raises(ValueError, match="optax, fused, pallas"):
     A.Adam(1.0, "sgd")
+
+
+@pytest.mark.parametrize("impl", ["fused", "pallas"])
+def test_live_rows_skip_changes_no_value(monkeypatch, impl):
+  """Skipping the rows of task slots not yet begun (zero gradients, zero moments, masked
+  updates) gives bitwise the step over whole leaves; a leaf with no live row is left as it is."""
+  monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 1024)
+  monkeypatch.setattr(A, "PALLAS_BLOCK", 512)
+  params = {"psi": {"w": jax.random.normal(jax.random.PRNGKey(0), (3, 64, 64))},
+            "B": {"w": jax.random.normal(jax.random.PRNGKey(1), (3, 8, 8))},
+            "fc": {"kernel": jax.random.normal(jax.random.PRNGKey(2), (128, 64))}}
+  live = {"psi": {"w": 2}, "B": {"w": 0}, "fc": {"kernel": -1}}
+  mask = {"psi": {"w": jnp.array([1.0, 1.0, 0.0]).reshape(3, 1, 1)},
+          "B": {"w": jnp.zeros((3, 1, 1))}, "fc": {"kernel": jnp.ones(())}}
+  rows = jnp.arange(3).reshape(3, 1, 1)
+  opt = A.Adam(1.0, impl, use_pallas_off_gpu=True)
+  p, s, p2, s2 = params, opt.init(params), params, opt.init(params)
+  for t in range(3):
+    g = jax.tree_util.tree_map(lambda x: 3.0 * jax.random.normal(jax.random.PRNGKey(10 + t), x.shape), params)
+    g = {"psi": {"w": jnp.where(rows < 2, g["psi"]["w"], 0.0)}, "B": {"w": jnp.zeros_like(g["B"]["w"])},
+         "fc": g["fc"]}
+    p, s = jax.jit(opt.step)(g, s, p, 1e-2, mask)
+    p2, s2 = jax.jit(lambda g, s, p: opt.step(g, s, p, 1e-2, mask, live))(g, s2, p2)  # rows static
+  for a, b in zip(jax.tree_util.tree_leaves((p, s)), jax.tree_util.tree_leaves((p2, s2))):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  np.testing.assert_array_equal(np.asarray(p2["psi"]["w"][2]), np.asarray(params["psi"]["w"][2]))
+  assert not np.array_equal(np.asarray(p2["psi"]["w"][1]), np.asarray(params["psi"]["w"][1]))

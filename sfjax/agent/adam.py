@@ -8,12 +8,16 @@ checkpoints and ``init_opt`` do not depend on the choice):
           the clipped gradient, μ, ν and the parameter each in their own loop: about 60 bytes
           moved per fp32 parameter); on the GPU in one multi-output loop after the norm.
   fused   one elementwise expression per leaf (``_adam_math``: clip, μ, ν, bias correction and
-          the parameter step together), so XLA may fuse it into fewer passes.
+          the parameter step together), so XLA may fuse it into fewer passes; and only over the
+          rows of task slots that the stage can move (``live_rows``, ``tasks.live_slot_rows``:
+          a two-task run's first stage leaves ψ^1 alone, 11% of the optimiser's parameters),
+          which changes no value.
   pallas  ``_adam_math`` as one Pallas kernel per large leaf on the GPU: one read of p, g, μ, ν
           and one write of p, μ, ν (28 bytes per parameter, plus 4 for the norm), written in place
           (``input_output_aliases``). Leaves under ``PALLAS_MIN_SIZE`` elements or not divisible
           into blocks, and every leaf off the GPU, use the ``fused`` expression (the kernel is
-          tested against optax in Pallas' interpret mode on the CPU, tests/test_adam.py).
+          tested against optax in Pallas' interpret mode on the CPU, tests/test_adam.py). Live
+          rows as ``fused``.
 
 With K seeds the update is memory-bound and the parameters are a large part of what it moves
 (11.8 M of them in the paper's SF network, each read and written by two Adam steps per update),
@@ -123,10 +127,17 @@ class Adam:
   def init(self, params: PyTree):
     return self.tx.init(params)
 
-  def step(self, grads: PyTree, state, params: PyTree, lr, mask: Optional[PyTree] = None):
+  def step(self, grads: PyTree, state, params: PyTree, lr, mask: Optional[PyTree] = None,
+           live_rows: Optional[PyTree] = None):
+    """``live_rows`` (fused / pallas only): a tree like ``params`` of ints, the leading rows of
+    each leaf that can move (-1: all). Rows past it are task slots whose stage has not begun
+    (``tasks.live_slot_rows``): their gradients and moments are exactly zero and their updates
+    masked, so skipping them changes no value, it only saves their reads and writes."""
     if self.impl == "optax":
       u, state = self.tx.update(grads, state, params)
       return apply_updates(params, u, lr, mask), state
+    if live_rows is not None:
+      return self._step_live(grads, state, params, lr, mask, live_rows)
     adam = state[-1]  # ScaleByAdamState after the clip's EmptyState (optax.chain's tuple)
     if self.grad_clip and self.grad_clip > 0:  # clip_by_global_norm's operations
       sq = optax.tree.norm(grads, squared=True)
@@ -163,3 +174,26 @@ class Adam:
     unflat = lambda xs: jax.tree_util.tree_unflatten(treedef, xs)
     new_adam = adam._replace(count=count, mu=unflat(new_mu), nu=unflat(new_nu))
     return unflat(new_p), tuple(state[:-1]) + (new_adam,)
+
+  def _step_live(self, grads, state, params, lr, mask, live_rows):
+    """``step`` on each leaf's first ``live_rows`` rows, the rest left as they are."""
+    treedef = jax.tree_util.tree_structure(params)
+    n = treedef.flatten_up_to(live_rows)
+    cut = lambda tree: jax.tree_util.tree_unflatten(
+        treedef, [x if r < 0 else x[:r] for x, r in zip(treedef.flatten_up_to(tree), n)])
+    if mask is None:
+      mask = jax.tree_util.tree_map(lambda _: jnp.ones((), f32), params)
+    cut_mask = jax.tree_util.tree_unflatten(treedef, [
+        m if r < 0 or jnp.ndim(m) == 0 else m[:r] for m, r in zip(treedef.flatten_up_to(mask), n)])
+    adam = state[-1]
+    live_state = tuple(state[:-1]) + (adam._replace(mu=cut(adam.mu), nu=cut(adam.nu)),)
+    new_p, new_state = self.step(cut(grads), live_state, cut(params), lr, cut_mask)
+    new_adam = new_state[-1]
+
+    def paste(full, part):
+      return jax.tree_util.tree_unflatten(treedef, [
+          y if r < 0 else (x if r == 0 else jax.lax.dynamic_update_slice_in_dim(x, y, 0, 0))
+          for x, y, r in zip(treedef.flatten_up_to(full), treedef.flatten_up_to(part), n)])
+
+    out_adam = new_adam._replace(mu=paste(adam.mu, new_adam.mu), nu=paste(adam.nu, new_adam.nu))
+    return paste(params, new_p), tuple(new_state[:-1]) + (out_adam,)

@@ -115,7 +115,9 @@ class AgentConfig:
     # (one kernel per large leaf on the GPU, one read and one write of p, g, μ, ν; the fused
     # expression elsewhere). Same optimiser state and maths (tests/test_adam.py); only speed and
     # floating-point rounding order differ. One H100, 16 seeds: optax 2,006, fused 2,004, pallas
-    # 1,852 updates/s (XLA already fuses optax's step into multi-output loops near bandwidth).
+    # 1,852 updates/s (XLA already fuses optax's step into multi-output loops near bandwidth),
+    # measured before fused / pallas skipped the task slots a stage cannot move (adam.py).
+    # The ψ⁻ copy skips those slots under every impl.
     adam_impl: str = "optax"
 
 

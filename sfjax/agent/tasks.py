@@ -271,3 +271,14 @@ def slot_update_mask(params: PyTree, memory: TaskMemory, train_old_heads: bool =
     return jnp.ones((), x.dtype)
 
   return jax.tree_util.tree_map_with_path(f, params)
+
+
+def live_slot_rows(params: PyTree, k: int) -> PyTree:
+  """Per leaf of the SF params, the leading rows that stage k can move (-1: the whole leaf):
+  ψ^i for i <= k, B^i for i < k. Slots past them belong to tasks not yet begun: no loss reads
+  them, so their gradients are zero, their Adam moments (fresh each stage) stay zero and
+  ``slot_update_mask`` masks their updates; ``adam.Adam.step(live_rows=...)`` skips them."""
+  def f(path, x):
+    top = path[0].key
+    return k + 1 if top == "psi" else k if top == "B" else -1
+  return jax.tree_util.tree_map_with_path(f, params)

@@ -84,10 +84,22 @@ def init_key(rng) -> jax.Array:
   return jax.random.wrap_key_data(jax.random.bits(rng, (4,), jnp.uint32), impl="rbg")
 
 
-def copy_every(updates, period: int, target: PyTree, online: PyTree) -> PyTree:
-  """target <- online when ``updates`` (the count after this update) is a multiple of period."""
+def copy_every(updates, period: int, target: PyTree, online: PyTree,
+               live_rows: Optional[PyTree] = None) -> PyTree:
+  """target <- online when ``updates`` (the count after this update) is a multiple of period.
+  ``live_rows`` (``tasks.live_slot_rows``): only those leading rows, the rest being equal in both
+  (slots not yet begun never move), so the copy reads and writes less."""
   copy = jnp.mod(updates, period) == 0
-  return jax.tree_util.tree_map(lambda t, o: jnp.where(copy, o, t), target, online)
+  if live_rows is None:
+    return jax.tree_util.tree_map(lambda t, o: jnp.where(copy, o, t), target, online)
+
+  def one(t, o, n):
+    if n < 0:
+      return jnp.where(copy, o, t)
+    if n == 0:
+      return t
+    return jax.lax.dynamic_update_slice_in_dim(t, jnp.where(copy, o[:n], t[:n]), 0, 0)
+  return jax.tree_util.tree_map(one, target, online, live_rows)
 
 
 def _masked_mean(x, valid):
@@ -296,7 +308,9 @@ class SFLearner:
         batch = with_arrival(batch, ts.next_frames)
       loss, g = jax.value_and_grad(self._sf_loss)(params["psi"], params, ts.target_params, memory,
                                                   batch, hp["gamma"])
-      new_psi, opt["sf"] = self.opt.step(g, opt["sf"], params["psi"], hp["lr"], slot_mask["psi"])
+      live = tasks.live_slot_rows(params, self.k)
+      new_psi, opt["sf"] = self.opt.step(g, opt["sf"], params["psi"], hp["lr"], slot_mask["psi"],
+                                         live["psi"])
       params = {**params, "psi": new_psi}
       losses["sf_td"] = loss
     B = agent.batch_size
@@ -310,15 +324,18 @@ class SFLearner:
     train_p = {key: params[key] for key in self.feat_keys}
     (_, terms), g = jax.value_and_grad(self._feat_loss, has_aux=True)(train_p, params, memory, rb,
                                                                      ob, hp)
+    live = tasks.live_slot_rows(params, self.k)
     new_p, opt["feat"] = self.opt.step(g, opt["feat"], train_p, hp["lr"],
-                                       {key: slot_mask[key] for key in self.feat_keys})
+                                       {key: slot_mask[key] for key in self.feat_keys},
+                                       {key: live[key] for key in self.feat_keys})
     params = {**params, **new_p}
     losses.update(terms)
     return self._finish(ts, params, opt, rng, losses)
 
   def _finish(self, ts, params, opt, rng, losses):
     updates = ts.updates + 1
-    target = copy_every(updates, self.agent.target_update_every, ts.target_params, params["psi"])
+    target = copy_every(updates, self.agent.target_update_every, ts.target_params, params["psi"],
+                        tasks.live_slot_rows(params, self.k)["psi"])
     ts = ts.replace(params=params, target_params=target, opt_state=opt, rng=rng, updates=updates)
     return ts, {key: losses[key].astype(f32) for key in self.loss_keys}
 
@@ -354,10 +371,13 @@ class SFLearner:
     ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
           if self.b_term else None)
     l_sf, g_psi, terms, g_feat = self.fused_grads(params, ts.target_params, ts.memory, batch, ob, ts.hp)
-    new_psi, opt["sf"] = self.opt.step(g_psi, opt["sf"], params["psi"], ts.hp["lr"], slot_mask["psi"])
+    live = tasks.live_slot_rows(params, self.k)
+    new_psi, opt["sf"] = self.opt.step(g_psi, opt["sf"], params["psi"], ts.hp["lr"], slot_mask["psi"],
+                                       live["psi"])
     train_p = {key: params[key] for key in self.feat_keys}
     new_p, opt["feat"] = self.opt.step(g_feat, opt["feat"], train_p, ts.hp["lr"],
-                                       {key: slot_mask[key] for key in self.feat_keys})
+                                       {key: slot_mask[key] for key in self.feat_keys},
+                                       {key: live[key] for key in self.feat_keys})
     params = {**params, **new_p, "psi": new_psi}
     return self._finish(ts, params, opt, rng, {"sf_td": l_sf, **terms})
 
