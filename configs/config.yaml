@@ -69,7 +69,7 @@ run:                      # sfjax.agent.config.RunConfig
   chunk_steps: 2000
   seed: ${seed}           # set it with the top-level `seed=`
   num_seeds: 1
-  background_compile: true  # compile the stage's tests and chunk in worker threads from its start
+  background_compile: true  # compile the stage's tests and chunk (and the next stage's) in worker threads
 
 task:                     # sfjax.agent.config.TaskConfig (task/ files set it)
   name: map1

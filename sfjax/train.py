@@ -656,27 +656,45 @@ class _BackgroundCompiler:
     WORKERS = 3  # one program each of eval, chunk, final at a time; at most cpu_count - 1
 
     def __init__(self, enabled: bool):
-        self.enabled, self.pool, self.futures = enabled, None, {}
+        self.enabled, self.pool, self.futures = enabled, None, {}  # futures: {stage k: {part: [future]}}
+        self.queued: set = set()  # stages whose compile jobs are queued
 
-    def submit(self, stage, ts, tasks) -> None:
-        fn = getattr(stage, "compile_jobs", None)
-        if not (self.enabled and callable(fn)):
-            return
-        import concurrent.futures
-
-        from sfjax.agent.trainer import shapes_of
-
+    def _pool(self):
         if self.pool is None:
+            import concurrent.futures
+
             workers = max(1, min(self.WORKERS, (os.cpu_count() or 2) - 1))
             self.pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="sfjax-compile")
-        jobs = fn(shapes_of(ts), tasks)  # shapes taken now: run_chunk donates ts
-        self.futures = {part: [self.pool.submit(job) for job in part_jobs] for part, part_jobs in jobs.items()}
+        return self.pool
 
-    def wait(self, k: int, part: str | None = None) -> None:
-        """Block until ``part``'s programs (None: every part's) are compiled (a no-op once waited
-        for, or if none)."""
-        for p in list(self.futures) if part is None else [part]:
-            for future in self.futures.pop(p, []):
+    def submit(self, stage, ts, tasks, k: int = 0) -> None:
+        """Queue stage k's compile jobs for states shaped like ``ts`` (or its ``abstract_state()``),
+        unless they are queued already (a stage prefetched while the one before it trained)."""
+        fn = getattr(stage, "compile_jobs", None)
+        if not (self.enabled and callable(fn)) or k in self.queued:
+            return
+        from sfjax.agent.trainer import shapes_of
+
+        self.queued.add(k)
+        jobs = fn(shapes_of(ts), tasks)  # shapes taken now: run_chunk donates ts
+        pool, mine = self._pool(), self.futures.setdefault(k, {})
+        for part, part_jobs in jobs.items():
+            mine.setdefault(part, []).extend(pool.submit(job) for job in part_jobs)
+
+    def submit_call(self, k: int, part: str, fn) -> None:
+        """Queue one more job for stage k (e.g. its A* test), waited for like a compile."""
+        if self.enabled:
+            self.futures.setdefault(k, {}).setdefault(part, []).append(self._pool().submit(fn))
+
+    def wait(self, k: int, part: str | None = None, cancel_pending: bool = False) -> None:
+        """Block until stage k's ``part`` programs (None: every part's) are compiled (a no-op once
+        waited for, or if none). ``cancel_pending``: a job still queued is dropped instead (the
+        caller does the work itself rather than wait behind other jobs)."""
+        parts = self.futures.get(k, {})
+        for p in list(parts) if part is None else [part]:
+            for future in parts.pop(p, []):
+                if cancel_pending and future.cancel():
+                    continue
                 try:
                     future.result()
                 except Exception as e:  # noqa: BLE001 - the program compiles inline instead
@@ -797,20 +815,24 @@ class _Loop:
         self._rows, self._rlog, self._clock = rows, rlog, clock
         stop = _StopRequest()
         compiler = _BackgroundCompiler(run.background_compile)
+        prefetched: dict = {}  # stage k -> its Stage, made and queued for compiling while k - 1 trains
         try:
             stop.install()
             while k < K:
                 self._check_stop(stop, k, None)
                 if stage is None:
-                    stage = self.stage(k)
+                    stage = prefetched.pop(k, None) or self.stage(k)
                 new_stage = ts is None  # else a stage restored from a checkpoint
                 if new_stage:
                     ts = stage.init(self.key(0, k), prev)
                     prev = None
                     meta.update(stage=k, chunk=0, stage_done=False, env_steps=0, updates=0,
                                 next_eval=run.eval_every)
-                compiler.submit(stage, ts, self.tasks(k))
+                compiler.submit(stage, ts, self.tasks(k), k)
+                if compiler.enabled and k + 1 < K and k + 1 not in prefetched:
+                    prefetched[k + 1] = self._prefetch(compiler, k + 1)
                 if new_stage:
+                    compiler.wait(k, "astar", cancel_pending=True)  # prefetched, or computed here
                     self._astar(k, meta)
                     compiler.wait(k, "eval")
                     self._evaluate(stage, ts, k, meta)
@@ -940,6 +962,19 @@ class _Loop:
                 self._write(dict(event=event, stage=k, map=self.s.maps[k], task=i, **self._at(meta),
                                  test_map=self.s.maps[i], pretrain_map=pre, transfer_map=tr, method=self.s.method,
                                  seed=seed, **extra), r)
+
+    def _prefetch(self, compiler, k: int):
+        """Stage k, made now, its programs (for ``abstract_state()``, the shapes its TrainState
+        will have) and its A* test queued behind the current stage's compiles: the worker threads
+        compile them while the current stage trains, so stage k starts without waiting for XLA."""
+        stage = self.stage(k)
+        run = self.s.run
+        env = self.env(k)
+        compiler.submit_call(k, "astar", lambda: astar_test(env, run.test_seed, run.final_test_episodes))
+        abstract = getattr(stage, "abstract_state", None)
+        if callable(abstract):
+            compiler.submit(stage, abstract(), self.tasks(k), k)
+        return stage
 
     def _astar(self, k, meta):
         run = self.s.run

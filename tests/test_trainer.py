@@ -312,6 +312,32 @@ def test_compile_jobs_compile_the_programs_the_stage_then_runs(env):
   assert calls(inline, inline.init(jax.random.PRNGKey(0))) >= 3
 
 
+def test_next_stage_compiles_ahead_from_its_abstract_state(env):
+  """sfjax.train queues stage k+1's compile jobs for ``abstract_state()`` while stage k trains;
+  the TrainState stage k+1 then builds from stage k's has exactly those shapes: its periodic tests
+  (old task and new), final test and chunk compile nothing."""
+  import concurrent.futures
+
+  net = dataclasses.replace(NET, psi_hidden=56)  # a width no other test compiles
+  agent = dataclasses.replace(UNIT, transfer="sf_transfer")
+  stage0 = trainer.make_stage(agent, net, UNIT_RUN, env, 0)
+  stage1 = trainer.make_stage(agent, net, UNIT_RUN, env, 1, old_envs=(env,))
+  jobs = stage1.compile_jobs(stage1.abstract_state(), [0, 1])
+  with concurrent.futures.ThreadPoolExecutor(3) as pool:
+    for f in [pool.submit(job) for part_jobs in jobs.values() for job in part_jobs]:
+      f.result()
+  ts = stage1.init(jax.random.PRNGKey(1), stage0.init(jax.random.PRNGKey(0)))
+  _COMPILES[:] = ["counting"]
+  rng = jax.random.PRNGKey(5)
+  stage1.evaluate(ts, rng, 0)
+  stage1.evaluate(ts, rng, 1)
+  stage1.final_test(ts, 1)
+  jax.block_until_ready(stage1.run_chunk(ts))
+  n = len(_COMPILES) - 1
+  _COMPILES.clear()
+  assert n == 0
+
+
 _COMPILES: list = []  # while it starts with "counting", every XLA compile appends to it
 jax.monitoring.register_event_duration_secs_listener(
     lambda name, secs, **kw: _COMPILES.append(name)

@@ -139,7 +139,8 @@ class RunConfig:
     num_seeds: int = 1  # seeds vmapped into one program
     # Compile a stage's programs (periodic tests, chunk, final tests) in worker threads from its
     # start (sfjax.train), so the stage starts after the longest compile, not their sum, and its
-    # end does not wait for the final tests' compiles.
+    # end does not wait for the final tests' compiles; the next stage's programs (for its
+    # abstract_state()) and its A* test are queued behind them, done while this stage trains.
     background_compile: bool = True
 
 
