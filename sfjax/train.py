@@ -647,8 +647,10 @@ class _BackgroundCompiler:
     final tests) in worker threads from the stage's start (run.background_compile), while the
     main thread compiles and runs the A* test, the first periodic tests and the chunks. XLA
     compiles on the host, one program per thread, so the stage start waits for the longest
-    compile instead of their sum, and the final tests' compiles hide behind the training. Before
-    the loop runs a part it waits for that part's jobs (``wait``), so no program is compiled twice.
+    compile instead of their sum, and the final tests' compiles hide behind the training. The
+    next stage's jobs and A* test are queued behind them (``_Loop._prefetch``), so they are done
+    while this stage trains. Before the loop runs a part it waits for that part's jobs of that
+    stage (``wait``), so no program is compiled twice.
     A failed job only costs the compile it was meant to save: it is logged and the program
     compiles inline. On the GPU a background compile autotunes its kernels while the first tests
     run: brief, small kernels beside it."""

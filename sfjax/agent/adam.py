@@ -23,9 +23,10 @@ With K seeds the update is memory-bound and the parameters are a large part of w
 (11.8 M of them in the paper's SF network, each read and written by two Adam steps per update),
 hence a one-pass step. Measured on an H100 (16 seeds, docs/RESULTS.md): on the GPU XLA already
 fuses optax's chain into multi-output loops over several leaves at once, near the memory
-bandwidth, so ``fused`` gains nothing and ``pallas`` is 8% slower; ``optax`` is the default. The maths is optax's, operation for operation (Adam of Kingma & Ba with
-optax's defaults; the paper only names ADAM); the implementations differ only by floating-point
-rounding order.
+bandwidth, so ``fused`` gains nothing and ``pallas`` is 8% slower (both timed before they
+skipped the slots not yet begun); ``optax`` is the default. The maths is optax's, operation for
+operation (Adam of Kingma & Ba with optax's defaults; the paper only names ADAM); the
+implementations differ only by floating-point rounding order.
 """
 
 from __future__ import annotations
@@ -36,10 +37,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-PyTree = Any
-f32 = jnp.float32
 from sfjax.agent.config import ADAM_IMPLS
 
+PyTree = Any
+f32 = jnp.float32
 B1, B2, EPS = 0.9, 0.999, 1e-8  # scale_by_adam's defaults
 PALLAS_MIN_SIZE = 1 << 16  # smaller leaves: the fused expression (a kernel launch either way)
 PALLAS_BLOCK = 4096  # elements per kernel program
