@@ -162,11 +162,9 @@ class Adam:
       lr_m = (lr * jnp.asarray(m, f32)).astype(f32)
       rows = int(lr_m.size)
       if pallas and _pallas_fits(p, rows):
-        lr_rows = lr_m.reshape(rows)
-        scal = jnp.zeros((rows, 8), f32)
-        for j, v in enumerate((keep.astype(f32), g_norm, max_norm, bc1, bc2)):
-          scal = scal.at[:, j].set(v)
-        scal = scal.at[:, 5].set(lr_rows)
+        shared = jnp.stack([keep.astype(f32), g_norm, max_norm, bc1, bc2])
+        scal = jnp.concatenate([jnp.broadcast_to(shared, (rows, 5)), lr_m.reshape(rows, 1),
+                                jnp.zeros((rows, 2), f32)], axis=1)
         out = _pallas_leaf(p, g, mu, nu, scal, rows)
       else:
         out = _adam_math(p, g, mu, nu, (keep, g_norm, max_norm), lr_m, bc1, bc2)
@@ -182,9 +180,7 @@ class Adam:
     n = treedef.flatten_up_to(live_rows)
     cut = lambda tree: jax.tree_util.tree_unflatten(
         treedef, [x if r < 0 else x[:r] for x, r in zip(treedef.flatten_up_to(tree), n)])
-    if mask is None:
-      mask = jax.tree_util.tree_map(lambda _: jnp.ones((), f32), params)
-    cut_mask = jax.tree_util.tree_unflatten(treedef, [
+    cut_mask = None if mask is None else jax.tree_util.tree_unflatten(treedef, [
         m if r < 0 or jnp.ndim(m) == 0 else m[:r] for m, r in zip(treedef.flatten_up_to(mask), n)])
     adam = state[-1]
     live_state = tuple(state[:-1]) + (adam._replace(mu=cut(adam.mu), nu=cut(adam.nu)),)
@@ -193,7 +189,7 @@ class Adam:
 
     def paste(full, part):
       return jax.tree_util.tree_unflatten(treedef, [
-          y if r < 0 else (x if r == 0 else jax.lax.dynamic_update_slice_in_dim(x, y, 0, 0))
+          y if r < 0 else jax.lax.dynamic_update_slice_in_dim(x, y, 0, 0)
           for x, y, r in zip(treedef.flatten_up_to(full), treedef.flatten_up_to(part), n)])
 
     out_adam = new_adam._replace(mu=paste(adam.mu, new_adam.mu), nu=paste(adam.nu, new_adam.nu))

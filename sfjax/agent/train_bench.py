@@ -208,7 +208,7 @@ def _adam_variant(impl, agent, net, env, ts, K, n_upd, reps, updates, timeit, re
     return U.SFLearner(cfg, trainer.build_model(cfg, net, env), 0)
 
   ref, new = learner_of("optax"), learner_of(impl)
-  one = lambda lr: jax.jit(lambda t: lr.update(t)[0].params)
+  one = lambda learner: jax.jit(lambda t: learner.update(t)[0].params)
   diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
       jax.tree_util.tree_leaves(one(new)(ts)), jax.tree_util.tree_leaves(one(ref)(ts))))
   extra = dict(batch=agent.batch_size, dtype=net.dtype, conv_impl=net.conv_impl, adam_impl=impl,

@@ -96,8 +96,6 @@ def copy_every(updates, period: int, target: PyTree, online: PyTree,
   def one(t, o, n):
     if n < 0:
       return jnp.where(copy, o, t)
-    if n == 0:
-      return t
     return jax.lax.dynamic_update_slice_in_dim(t, jnp.where(copy, o[:n], t[:n]), 0, 0)
   return jax.tree_util.tree_map(one, target, online, live_rows)
 
@@ -296,9 +294,10 @@ class SFLearner:
     params, memory, hp = ts.params, ts.memory, ts.hp
     opt = dict(ts.opt_state)
     slot_mask = tasks.slot_update_mask(params, memory, agent.train_old_heads)
+    live = tasks.live_slot_rows(params, self.k)  # static: the rows stage k can move
     losses = {}
     if self.fused:
-      return self._fused_update(ts, rng, k_t, k_o, slot_mask)
+      return self._fused_update(ts, rng, k_t, k_o, slot_mask, live)
     if self.train_psi:
       if self.multihead and self.old_head_data == "own":
         batch = replay_lib.sample_all_tasks(ts.replay, k_t, agent.batch_size)
@@ -308,7 +307,6 @@ class SFLearner:
         batch = with_arrival(batch, ts.next_frames)
       loss, g = jax.value_and_grad(self._sf_loss)(params["psi"], params, ts.target_params, memory,
                                                   batch, hp["gamma"])
-      live = tasks.live_slot_rows(params, self.k)
       new_psi, opt["sf"] = self.opt.step(g, opt["sf"], params["psi"], hp["lr"], slot_mask["psi"],
                                          live["psi"])
       params = {**params, "psi": new_psi}
@@ -324,18 +322,17 @@ class SFLearner:
     train_p = {key: params[key] for key in self.feat_keys}
     (_, terms), g = jax.value_and_grad(self._feat_loss, has_aux=True)(train_p, params, memory, rb,
                                                                      ob, hp)
-    live = tasks.live_slot_rows(params, self.k)
     new_p, opt["feat"] = self.opt.step(g, opt["feat"], train_p, hp["lr"],
                                        {key: slot_mask[key] for key in self.feat_keys},
                                        {key: live[key] for key in self.feat_keys})
     params = {**params, **new_p}
     losses.update(terms)
-    return self._finish(ts, params, opt, rng, losses)
+    return self._finish(ts, params, opt, rng, losses, live)
 
-  def _finish(self, ts, params, opt, rng, losses):
+  def _finish(self, ts, params, opt, rng, losses, live):
     updates = ts.updates + 1
     target = copy_every(updates, self.agent.target_update_every, ts.target_params, params["psi"],
-                        tasks.live_slot_rows(params, self.k)["psi"])
+                        live["psi"])
     ts = ts.replace(params=params, target_params=target, opt_state=opt, rng=rng, updates=updates)
     return ts, {key: losses[key].astype(f32) for key in self.loss_keys}
 
@@ -362,7 +359,7 @@ class SFLearner:
         params["psi"], train_p)
     return l_sf, g_psi, terms, g_feat
 
-  def _fused_update(self, ts, rng, k_t, k_o, slot_mask):
+  def _fused_update(self, ts, rng, k_t, k_o, slot_mask, live):
     """``update`` with ``agent.fused_update``: both SGD steps from one pass (``fused_grads``),
     each with its own clipped Adam state, as the unfused update."""
     params, opt = ts.params, dict(ts.opt_state)
@@ -371,7 +368,6 @@ class SFLearner:
     ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
           if self.b_term else None)
     l_sf, g_psi, terms, g_feat = self.fused_grads(params, ts.target_params, ts.memory, batch, ob, ts.hp)
-    live = tasks.live_slot_rows(params, self.k)
     new_psi, opt["sf"] = self.opt.step(g_psi, opt["sf"], params["psi"], ts.hp["lr"], slot_mask["psi"],
                                        live["psi"])
     train_p = {key: params[key] for key in self.feat_keys}
@@ -379,7 +375,7 @@ class SFLearner:
                                        {key: slot_mask[key] for key in self.feat_keys},
                                        {key: live[key] for key in self.feat_keys})
     params = {**params, **new_p, "psi": new_psi}
-    return self._finish(ts, params, opt, rng, {"sf_td": l_sf, **terms})
+    return self._finish(ts, params, opt, rng, {"sf_td": l_sf, **terms}, live)
 
 
 class DQNLearner:
