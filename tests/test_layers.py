@@ -82,6 +82,18 @@ def test_block_form_is_the_tap_form_at_every_size(size, cin, cout, k, s, pad):
     np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
 
 
+def test_blocks_take_the_block_form_only_where_it_pays():
+  # the paper decoder (2x2x512 -> 64x64x4): block form on the 8x8 and 16x16 layers alone
+  chosen = [layers.blocks_pay(h, h, cin, cout, 4, 2)
+            for h, cin, cout in [(2, 512, 512), (4, 512, 256), (8, 256, 128), (16, 128, 64), (32, 64, 4)]]
+  assert chosen == [False, False, True, True, False]
+  jaxpr = lambda cin: str(jax.make_jaxpr(lambda x: layers._blocks_or_taps(
+      x, jnp.zeros((4, 4, cin, 1)), (2, 2), "SAME"))(jnp.zeros((1, 8, 8, cin))))
+  assert "f32[1,9,9,2,2,2]" in jaxpr(2)      # windows 81*4*2 <= taps 64*16*1: the block form
+  assert "f32[1,9,9,2,2,8]" not in jaxpr(8)   # 81*4*8 > 64*16: the tap form
+  assert "f32[1,8,8,2,2,4]" in jaxpr(8)
+
+
 def test_bad_shapes_are_refused():
   x = jnp.zeros((1, 8, 8, 2))
   with pytest.raises(ValueError, match="kernel % stride"):
