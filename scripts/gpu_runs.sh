@@ -21,7 +21,29 @@
 # `python -m sfjax.pose RUN_DIR $SFJAX_POSE_ARGS` (Fig. 7: pose.json and pose.png in the run dir,
 # so they come back in the tgz). XLA_PYTHON_CLIENT_MEM_FRACTION defaults to 0.9 / entries;
 # $PYTHON (default: python, else python3) runs them.
+#
+# Detached: `scripts/gpu_runs.sh --detach TASK BUDGET_S ENTRIES [OVERRIDES...]` returns at once and
+# leaves the same runs going in a new process session (setsid), which a device command does not
+# kill when it returns (the machine keeps running it while it is held, warm 30 s after a call).
+# Then `scripts/gpu_wait.sh SECONDS [NAME]` in this command and the next ones (each issued at once)
+# waits for them and packs what has finished into $OUT/NAME.tgz. Runs longer than one 10-minute
+# command then need no SIGTERM, checkpoint and resume between commands (a resume cost each
+# process about 100 s of restore and compile on 2026-12-14); BUDGET_S still bounds every run.
 set -u
+if [ "${1:-}" = "--detach" ]; then
+  shift
+  mkdir -p multirun/gpu
+  token=$(date +%s%N)
+  : > "multirun/gpu/running.$token"  # made before the runner starts: gpu_wait.sh never misses it
+  OUT= GPU_RUNS_TOKEN=$token setsid -f bash "$0" "$@" > "multirun/gpu/detached.$token.log" 2>&1 < /dev/null
+  echo "gpu_runs: detached, log multirun/gpu/detached.$token.log; scripts/gpu_wait.sh waits for it"
+  exit 0
+fi
+if [ -n "${GPU_RUNS_TOKEN:-}" ]; then  # the detached runner: its pid in the marker, removed at its end
+  marker=multirun/gpu/running.$GPU_RUNS_TOKEN
+  echo $$ > "$marker"
+  trap 'rm -f "$marker"' EXIT
+fi
 py=${PYTHON:-$(command -v python || command -v python3)}
 task0=$1 budget=$2 entries=$3
 shift 3

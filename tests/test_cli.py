@@ -558,3 +558,31 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
         assert f"{task}/{agent}/metrics.jsonl" in names and not any("checkpoints" in n for n in names)
     assert "mem_fraction=0.45 " in open(tmp_path / "multirun" / "gpu" / "map1" / "sf_rl.log").read()
     assert "mem_fraction=0.3 " in open(tmp_path / "multirun" / "gpu" / "map2" / "dqn.log").read()
+
+
+def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
+    """gpu_runs.sh --detach returns at once with its runs going in a new session; gpu_wait.sh
+    reports them running (exit 1) until they end, then exits 0 and packs $OUT/NAME.tgz."""
+    import tarfile
+
+    out = tmp_path / "out"
+    out.mkdir()
+    e = {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
+         "SFJAX_TEST_STUB_ENV": "1", "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, "OUT": str(out)}
+    script = lambda name: os.path.join(ROOT, "scripts", name)
+    p = subprocess.run(["bash", script("gpu_runs.sh"), "--detach", "map1", "300", "sf_rl", *TINY,
+                        "log.tensorboard=false", "trainer=test_cli:make_fake_stage"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=60, env=e)
+    assert p.returncode == 0 and "detached" in p.stdout, p.stdout + p.stderr
+    now = subprocess.run(["bash", script("gpu_wait.sh"), "0", "early"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=60, env=e)
+    assert now.returncode == 1 and "1 runner(s) still going" in now.stdout, now.stdout + now.stderr
+    done = subprocess.run(["bash", script("gpu_wait.sh"), "500", "late"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=600, env=e)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "0 runner(s) still going" in done.stdout and "map1/sf_rl: exit status 0" in done.stdout, done.stdout
+    with tarfile.open(out / "late.tgz") as tar:
+        names = tar.getnames()
+    assert "./map1/sf_rl/metrics.jsonl" in names and not any("checkpoints" in n for n in names), names
+    assert not list((tmp_path / "multirun" / "gpu").glob("running.*"))  # the runner removed its marker
+    assert not (out / "map1.tgz").exists()  # the detached runner packs nothing itself
