@@ -586,3 +586,8 @@ def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
     assert "./map1/sf_rl/metrics.jsonl" in names and not any("checkpoints" in n for n in names), names
     assert not list((tmp_path / "multirun" / "gpu").glob("running.*"))  # the runner removed its marker
     assert not (out / "map1.tgz").exists()  # the detached runner packs nothing itself
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    lost = subprocess.run(["bash", script("gpu_wait.sh"), "5"], cwd=fresh, capture_output=True, text=True,
+                          timeout=60, env=e)
+    assert lost.returncode == 2 and "no multirun/gpu" in lost.stderr, lost.stdout + lost.stderr
