@@ -32,6 +32,7 @@
 set -u
 if [ "${1:-}" = "--detach" ]; then
   shift
+  command -v setsid >/dev/null || { echo "gpu_runs: --detach needs setsid (util-linux)" >&2; exit 2; }
   mkdir -p multirun/gpu
   token=$(date +%s%N)
   : > "multirun/gpu/running.$token"  # made before the runner starts: gpu_wait.sh never misses it
