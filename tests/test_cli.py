@@ -535,6 +535,12 @@ def test_a_state_too_big_for_the_device_is_refused_before_training(tmp_path, stu
     assert any(r["method"] == "sf_rl" for r in rows)
 
 
+def _gpu_script_env(out):
+    """The environment scripts/gpu_*.sh run under in the tests: the stub env, the CPU, $OUT."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
+            "SFJAX_TEST_STUB_ENV": "1", "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, "OUT": str(out)}
+
+
 def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
     """scripts/gpu_runs.sh TASK BUDGET AGENT,TASK2:AGENT@F: one process per entry, run dirs
     multirun/gpu/<task>/<agent>, a status line each, and one tgz per task without checkpoints;
@@ -543,8 +549,7 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
 
     out = tmp_path / "out"
     out.mkdir()
-    e = {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
-         "SFJAX_TEST_STUB_ENV": "1", "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, "OUT": str(out)}
+    e = _gpu_script_env(out)
     p = subprocess.run(["bash", os.path.join(ROOT, "scripts", "gpu_runs.sh"), "map1", "300", "sf_rl,map2:dqn@0.3",
                         *TINY, "log.tensorboard=false", "trainer=test_cli:make_fake_stage"],
                        cwd=tmp_path, capture_output=True, text=True, timeout=600, env=e)
@@ -567,8 +572,7 @@ def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
 
     out = tmp_path / "out"
     out.mkdir()
-    e = {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
-         "SFJAX_TEST_STUB_ENV": "1", "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, "OUT": str(out)}
+    e = _gpu_script_env(out)
     script = lambda name: os.path.join(ROOT, "scripts", name)
     p = subprocess.run(["bash", script("gpu_runs.sh"), "--detach", "map1", "300", "sf_rl", *TINY,
                         "log.tensorboard=false", "trainer=test_cli:make_fake_stage"],
