@@ -5,6 +5,7 @@ import json
 import pytest
 
 from sfjax import bench
+from sfjax.agent import train_bench
 
 FIELDS = {"value", "unit", "device", "jax", "n", "maze", "command", "date"}
 
@@ -35,11 +36,20 @@ def test_bench_env_writes_the_contract_records(tmp_path):
     assert recs["env.step"]["env_overrides"] == {"image_size": 8}
 
 
-def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
+def _small_fill(monkeypatch):
+    # The records' format does not depend on how full the replay is; 256 env steps instead of
+    # 2,048 make every fill and timed chunk (updates included) 8x shorter on the CI's CPU.
+    monkeypatch.setattr(train_bench, "FILL", 256)
+
+
+def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
+    _small_fill(monkeypatch)
     out = tmp_path / "bench.json"
+    # One variant besides the default and one --adam step keep every record kind covered; each
+    # more costs XLA:CPU compiles (tests/test_layers.py and tests/test_adam.py check their math).
     bench.main(["train", "--maze", "map1", "--seeds", "2,3", "--reps", "1", "--updates", "2", "--num-envs", "8",
-                "--variants", "bfloat16-matmul,bfloat16-phase,bfloat16-blocks", "--breakdown", "--unfused", "--profile", str(tmp_path / "prof"),
-                "--adam", "fused,pallas", "--hlo", str(tmp_path / "hlo"),
+                "--variants", "bfloat16-matmul,bfloat16-blocks", "--breakdown", "--unfused", "--profile", str(tmp_path / "prof"),
+                "--adam", "fused", "--hlo", str(tmp_path / "hlo"),
                 "--env", "image_size=16", "--net", "conv_features=8,8,8",
                 "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16", "decoder_features=8,8",
                 "psi_hidden=16", "--out", str(out)])
@@ -50,20 +60,20 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path):
     assert recs["train.sf.updates_per_s"]["seeds"] == 2 and recs["train.sf.updates_per_s.k3"]["seeds"] == 3
     assert recs["train.sf.env_steps_per_s"]["num_envs"] == 8
     assert "train.sf.updates_per_s.float32-xla" not in recs  # --variants
-    assert recs["train.sf.updates_per_s.bfloat16-phase.k3"]["conv_impl"] == "phase"
-    assert recs["train.sf.updates_per_s.bfloat16-blocks"]["conv_impl"] == "blocks"
+    assert recs["train.sf.updates_per_s.bfloat16-blocks.k3"]["conv_impl"] == "blocks"
+    assert recs["train.sf.updates_per_s.bfloat16-blocks"]["seeds"] == 2
+    assert "train.sf.updates_per_s.bfloat16-phase" not in recs
     u = recs["train.sf.updates_per_s.unfused"]  # --unfused: the two-pass reference and the ratio
     assert u["fused_update"] is False and u["seeds"] == 2 and recs["train.sf.updates_per_s.1seed.unfused"]["value"] > 0
     ratio = recs["train.sf.fused_over_unfused"]["value"]
     assert abs(ratio - recs["train.sf.updates_per_s"]["value"] / u["value"]) < 1e-9 * ratio
     for part in ("sample", "eq6", "eq7", "fused", "decoder", "adam"):  # --breakdown: the default's parts, 1 and K seeds
         assert recs[f"train.sf.part.{part}"]["value"] > 0 and recs[f"train.sf.part.{part}.2seeds"]["n"] == 2
-    assert recs["train.sf.part.decoder.2seeds.bfloat16-phase"]["conv_impl"] == "phase"  # the other variant's decoder
-    assert "train.sf.part.eq6.bfloat16-phase" not in recs
-    for impl in ("fused", "pallas"):  # --adam: each step against optax in the same run
-      r = recs[f"train.sf.updates_per_s.adam_{impl}"]
-      assert r["adam_impl"] == impl and r["seeds"] == 2 and r["max_abs_diff_vs_optax"] < 1e-6
-      assert recs[f"train.sf.adam_{impl}_over_optax"]["value"] > 0
+    assert recs["train.sf.part.decoder.2seeds.bfloat16-blocks"]["conv_impl"] == "blocks"  # the other variant's decoder
+    assert "train.sf.part.eq6.bfloat16-blocks" not in recs
+    r = recs["train.sf.updates_per_s.adam_fused"]  # --adam: the step against optax in the same run
+    assert r["adam_impl"] == "fused" and r["seeds"] == 2 and r["max_abs_diff_vs_optax"] < 1e-6
+    assert recs["train.sf.adam_fused_over_optax"]["value"] > 0 and "train.sf.updates_per_s.adam_pallas" not in recs
     assert (tmp_path / "hlo" / "update_k2.hlo.txt.gz").stat().st_size > 0  # --hlo
     prof = _load(tmp_path / "prof" / "kernels.json")  # --profile: the trace's per-event summary
     assert prof["seeds"] == 2 and prof["kernels"] and prof["kernels"][0]["total_ms"] > 0
@@ -75,7 +85,8 @@ def test_bench_train_refuses_an_unknown_adam_impl():
     bench.main(["train", "--maze", "map1", "--adam", "fused,sgd"])
 
 
-def test_bench_train_no_chunks_skips_the_env_steps_records(tmp_path):
+def test_bench_train_no_chunks_skips_the_env_steps_records(tmp_path, monkeypatch):
+  _small_fill(monkeypatch)
   out = tmp_path / "bench.json"
   bench.main(["train", "--maze", "map1", "--seeds", "2", "--reps", "1", "--updates", "1", "--num-envs", "4",
               "--variants", "bfloat16-matmul", "--no-chunks", "--env", "image_size=16", "--net",
