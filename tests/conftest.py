@@ -1,6 +1,24 @@
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+# The suite is bound by XLA:CPU compiles, and many tests (and the `python -m sfjax.train`
+# subprocesses of test_cli, which inherit this environment) compile the same tiny programs again.
+# JAX's persistent compilation cache, one directory per pytest run shared by its xdist workers,
+# lets every later compile of an identical program load the first one's executable. Only
+# programs that took >= 0.5 s to compile are written (cheap ones cost more to store than to
+# rebuild). A fresh directory per run keeps the run's timings honest and stale files out;
+# SFJAX_TEST_JAXCACHE=DIR names a directory to keep across runs instead, SFJAX_TEST_JAXCACHE=off
+# turns the cache off.
+_RUN = os.environ.setdefault("SFJAX_TEST_RUN", str(os.getpid()))  # xdist workers inherit the controller's
+_OWN_CACHE = "SFJAX_TEST_JAXCACHE" not in os.environ
+_CACHE = os.environ.get("SFJAX_TEST_JAXCACHE") or os.path.join(
+    tempfile.gettempdir(), f"sfjax-test-jaxcache-{_RUN}")
+if _CACHE != "off":
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import chex
 import pytest
@@ -11,3 +29,9 @@ def _fresh_trace_counts():
     """chex.assert_max_traces counts per function name across tests; start every test at zero."""
     chex.clear_trace_counter()
     yield
+
+
+def pytest_sessionfinish(session):
+    """The controller (not an xdist worker) removes the run's own cache directory at the end."""
+    if _OWN_CACHE and _CACHE != "off" and "PYTEST_XDIST_WORKER" not in os.environ:
+        shutil.rmtree(_CACHE, ignore_errors=True)
