@@ -33,5 +33,5 @@ def _fresh_trace_counts():
 
 def pytest_sessionfinish(session):
     """The controller (not an xdist worker) removes the run's own cache directory at the end."""
-    if _OWN_CACHE and _CACHE != "off" and "PYTEST_XDIST_WORKER" not in os.environ:
+    if _OWN_CACHE and "PYTEST_XDIST_WORKER" not in os.environ:
         shutil.rmtree(_CACHE, ignore_errors=True)
