@@ -191,6 +191,8 @@ def main(argv=None):
                    "pallas) to time with the default network, each against optax in the same run")
     p.add_argument("--hlo", default=None, metavar="DIR", help="train: write the compiled HLO of the K-seed update to DIR")
     p.add_argument("--no-chunks", action="store_true", help="train: skip the trainer-chunk env-steps/s records")
+    p.add_argument("--no-1seed", action="store_true", help="train: skip the one-seed update timings (the K-seed "
+                   "records alone: one compile less per variant, for a short device command)")
     p.add_argument("--num-envs", type=int, default=16, help="train: envs per seed of the trainer-chunk records")
     p.add_argument("--variants", default="all", help="train: comma list of DTYPE-IMPL update variants "
                    "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks) or 'all'")

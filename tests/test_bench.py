@@ -89,9 +89,11 @@ def test_bench_train_no_chunks_skips_the_env_steps_records(tmp_path, monkeypatch
   _small_fill(monkeypatch)
   out = tmp_path / "bench.json"
   bench.main(["train", "--maze", "map1", "--seeds", "2", "--reps", "1", "--updates", "1", "--num-envs", "4",
-              "--variants", "bfloat16-matmul", "--no-chunks", "--env", "image_size=16", "--net",
+              "--variants", "bfloat16-matmul", "--no-chunks", "--no-1seed", "--env", "image_size=16", "--net",
               "conv_features=8,8,8", "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16",
               "decoder_features=8,8", "psi_hidden=16", "--out", str(out)])
   recs = _load(out)
   assert recs["train.sf.updates_per_s"]["seeds"] == 2
+  assert recs["train.sf.updates_per_s.bfloat16-matmul"]["value"] > 0
   assert not [name for name in recs if "env_steps" in name]
+  assert not [name for name in recs if "1seed" in name]  # --no-1seed

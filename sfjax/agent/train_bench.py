@@ -24,7 +24,9 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   paper's ratio (``--num-envs`` per seed, default 16; one update every 4 env steps): acting, env step with render, replay
   writes and the updates due, with the default network (skipped with ``--no-chunks``).
 
-Each timing is the median of ``--reps`` calls after one compile + warm-up call.
+Each timing is the median of ``--reps`` calls after one compile + warm-up call. ``--no-1seed``
+skips every ``.1seed`` record (the K-seed ones alone, one compile less per variant: a shorter
+device command where device time is short).
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ def run(args, command, record, timeit):
   env = sfjax.make_env(maze, **args.env)
   seeds = [int(x) for x in str(args.seeds).split(",")]  # K, and more K timed as ...updates_per_s.k<K>
   K, reps, n_upd = seeds[0], args.reps, args.updates
+  one_seed = not getattr(args, "no_1seed", False)  # --no-1seed: the K-seed records alone (one compile less each)
   default = NetworkConfig(**args.net)
   # Paper values otherwise; two task slots (a transfer run's ψ heads and replay). The replay holds
   # the FILL steps with room to spare: an update samples by index, so its cost does not depend on
@@ -110,11 +113,12 @@ def run(args, command, record, timeit):
     learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
     tags = [f".{dtype}-{impl}"] + ([""] if (dtype, impl) == (default.dtype, default.conv_impl) else [])
     extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
-    t1 = timeit(updates(learner, 1), ts, reps=reps)
-    for tag in tags:
-      yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
-                        command, **extra))
-    print(f"  {dtype}/{impl}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
+    if one_seed:
+      t1 = timeit(updates(learner, 1), ts, reps=reps)
+      for tag in tags:
+        yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
+                          command, **extra))
+      print(f"  {dtype}/{impl}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
     for i, k in enumerate(seeds):
       tk = timeit(updates(learner, k), _tree_broadcast(ts, k), reps=reps)
       if i == 0 and (dtype, impl) == (default.dtype, default.conv_impl):
@@ -129,17 +133,19 @@ def run(args, command, record, timeit):
     agent_u = dataclasses.replace(agent, fused_update=False)
     learner = U.SFLearner(agent_u, trainer.build_model(agent_u, default, env), 0)
     extra = dict(batch=agent.batch_size, dtype=default.dtype, conv_impl=default.conv_impl, fused_update=False)
-    t1 = timeit(updates(learner, 1), ts, reps=reps)
-    yield record("train.sf.updates_per_s.1seed.unfused", n_upd / t1, "updates/s", 1, maze, command, **extra)
+    if one_seed:
+      t1 = timeit(updates(learner, 1), ts, reps=reps)
+      yield record("train.sf.updates_per_s.1seed.unfused", n_upd / t1, "updates/s", 1, maze, command, **extra)
     tk = timeit(updates(learner, K), _tree_broadcast(ts, K), reps=reps)
     yield record("train.sf.updates_per_s.unfused", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
     if fused_k is not None:
       yield record("train.sf.fused_over_unfused", fused_k / (K * n_upd / tk), "x", K, maze, command, seeds=K)
-    print(f"  unfused: 1 seed {n_upd / t1:,.0f}, {K} seeds {K * n_upd / tk:,.0f} updates/s", flush=True)
+    print(f"  unfused: " + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
+          + f"{K} seeds {K * n_upd / tk:,.0f} updates/s", flush=True)
 
   for impl in [a for a in (getattr(args, "adam", None) or "").split(",") if a]:
     yield from _adam_variant(impl, agent, default, env, ts, K, n_upd, reps, updates, timeit, record,
-                             maze, command, default_tk)
+                             maze, command, default_tk, one_seed)
 
   if getattr(args, "hlo", None):  # the K-seed update as XLA compiled it (fusion names = the profile's)
     import gzip
@@ -194,7 +200,7 @@ def run(args, command, record, timeit):
 
 
 def _adam_variant(impl, agent, net, env, ts, K, n_upd, reps, updates, timeit, record, maze, command,
-                  ref_tk=None):
+                  ref_tk=None, one_seed=True):
   """``--adam IMPL``: the default network's update with ``agent.adam_impl=IMPL``, 1 and K seeds,
   ``train.sf.updates_per_s[.1seed].adam_IMPL``, and ``train.sf.adam_IMPL_over_optax`` (K seeds,
   against ``adam_impl=optax`` timed in the same run: ``ref_tk``, the default variant's K-seed time,
@@ -213,16 +219,18 @@ def _adam_variant(impl, agent, net, env, ts, K, n_upd, reps, updates, timeit, re
       jax.tree_util.tree_leaves(one(new)(ts)), jax.tree_util.tree_leaves(one(ref)(ts))))
   extra = dict(batch=agent.batch_size, dtype=net.dtype, conv_impl=net.conv_impl, adam_impl=impl,
                max_abs_diff_vs_optax=diff)
-  t1 = timeit(updates(new, 1), ts, reps=reps)
-  yield record(f"train.sf.updates_per_s.1seed.adam_{impl}", n_upd / t1, "updates/s", 1, maze, command, **extra)
+  if one_seed:
+    t1 = timeit(updates(new, 1), ts, reps=reps)
+    yield record(f"train.sf.updates_per_s.1seed.adam_{impl}", n_upd / t1, "updates/s", 1, maze, command, **extra)
   tk = timeit(updates(new, K), _tree_broadcast(ts, K), reps=reps)
   tr = ref_tk if ref_tk is not None else timeit(updates(ref, K), _tree_broadcast(ts, K), reps=reps)
   yield record(f"train.sf.updates_per_s.adam_{impl}", K * n_upd / tk, "updates/s", K, maze, command,
                seeds=K, **extra)
   yield record(f"train.sf.adam_{impl}_over_optax", tr / tk, "x", K, maze, command, seeds=K,
                adam_impl=impl)
-  print(f"  adam_impl={impl}: 1 seed {n_upd / t1:,.0f}, {K} seeds {K * n_upd / tk:,.0f} updates/s "
-        f"(optax {K * n_upd / tr:,.0f}); max |param diff| vs optax after one update {diff:.2e}", flush=True)
+  print(f"  adam_impl={impl}: " + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
+        + f"{K} seeds {K * n_upd / tk:,.0f} updates/s (optax {K * n_upd / tr:,.0f}); "
+        f"max |param diff| vs optax after one update {diff:.2e}", flush=True)
 
 
 def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None, tag=""):
