@@ -85,7 +85,7 @@ def test_bench_train_refuses_an_unknown_adam_impl():
     bench.main(["train", "--maze", "map1", "--adam", "fused,sgd"])
 
 
-def test_bench_train_no_chunks_skips_the_env_steps_records(tmp_path, monkeypatch):
+def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeypatch):
   _small_fill(monkeypatch)
   out = tmp_path / "bench.json"
   bench.main(["train", "--maze", "map1", "--seeds", "2", "--reps", "1", "--updates", "1", "--num-envs", "4",

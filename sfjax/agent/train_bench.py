@@ -140,7 +140,7 @@ def run(args, command, record, timeit):
     yield record("train.sf.updates_per_s.unfused", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
     if fused_k is not None:
       yield record("train.sf.fused_over_unfused", fused_k / (K * n_upd / tk), "x", K, maze, command, seeds=K)
-    print(f"  unfused: " + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
+    print("  unfused: " + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
           + f"{K} seeds {K * n_upd / tk:,.0f} updates/s", flush=True)
 
   for impl in [a for a in (getattr(args, "adam", None) or "").split(",") if a]:
