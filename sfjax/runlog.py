@@ -33,7 +33,7 @@ METRICS = "metrics.jsonl"
 TIMING_KEYS = ("time", "wall_time", "steps_per_sec", "seconds")
 # Keys that describe a row rather than measure something (not sent to TensorBoard).
 ROW_KEYS = ("event", "stage", "map", "chunk", "env_steps", "total_env_steps", "updates", "task",
-            "task_map", "test_map", "pretrain_map", "transfer_map", "method", "seed") + TIMING_KEYS
+            "task_map", "test_map", "pretrain_map", "transfer_map", "method", "seed", "eval_group") + TIMING_KEYS
 
 
 def to_jsonable(x: Any) -> Any:

@@ -238,6 +238,28 @@ def test_evaluate_old_task_with_its_head(sf_transfer):
     stage.evaluate(_dev(states[-1]), jax.random.PRNGKey(3), 2)
 
 
+def _assert_same_tests(together, alone):
+  assert len(together) == len(alone)
+  for a, b in zip(together, alone):
+    assert set(a) == set(b)
+    np.testing.assert_array_equal(a["episodes"], b["episodes"])
+    for key in a:
+      np.testing.assert_allclose(a[key], b[key], rtol=1e-6, err_msg=key)
+
+
+def test_evaluate_tasks_together_gives_each_task_s_own_test(sf_transfer):
+  """The tests of tasks 0 and 1 in one loop (what sfjax.train runs at every test point of a
+  transfer stage) give each the numbers of its own test: a task whose test ended waits (its
+  state kept) while the other's goes on."""
+  stage, _, states, _ = sf_transfer
+  ts = _dev(states[-1])
+  keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(4)]
+  alone = [stage.evaluate(ts, keys[0], 0), stage.evaluate(ts, keys[1], 1)]
+  _assert_same_tests(stage.evaluate_tasks(ts, keys, [0, 1]), alone)
+  with pytest.raises(ValueError, match="one key per task"):
+    stage.evaluate_tasks(ts, keys[:1], [0, 1])
+
+
 def test_evaluate_runs_the_window_s_episodes_to_their_end(env, sf0_history):
   """A window of one step per env counts exactly each env's first episode, however long."""
   run = dataclasses.replace(UNIT_RUN, eval_steps=UNIT_RUN.eval_envs)
@@ -329,8 +351,8 @@ def test_next_stage_compiles_ahead_from_its_abstract_state(env):
   ts = stage1.init(jax.random.PRNGKey(1), stage0.init(jax.random.PRNGKey(0)))
   _COMPILES[:] = ["counting"]
   rng = jax.random.PRNGKey(5)
-  stage1.evaluate(ts, rng, 0)
-  stage1.evaluate(ts, rng, 1)
+  assert stage1.eval_groups([0, 1]) == [(0, 1)]  # what sfjax.train tests with: one program
+  stage1.evaluate_tasks(ts, [rng, rng], [0, 1])
   stage1.final_test(ts, 1)
   jax.block_until_ready(stage1.run_chunk(ts))
   n = len(_COMPILES) - 1
@@ -471,6 +493,11 @@ def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
   assert not _equal(last.params["q"], init.params["q"])
   assert not _equal(_slot(last.params, 0), _slot(last.params, 1))  # seeds are independent
   assert last.memory is None and last.next_frames is None
+  # vmapped seeds: both tasks' tests in one program give each seed each task's own numbers
+  keys = [jax.random.PRNGKey(6), jax.random.PRNGKey(7)]
+  alone = [stage.evaluate(_dev(last), keys[i], i) for i in (0, 1)]
+  assert alone[0]["episodes"].shape == (2,)
+  _assert_same_tests(stage.evaluate_tasks(_dev(last), keys, [0, 1]), alone)
 
 
 # ---------------------------------------------------------------------------------- supervised

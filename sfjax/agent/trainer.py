@@ -5,6 +5,7 @@
     ts, m = stage.run_chunk(ts)         # one jitted lax.scan over run.chunk_steps env steps
     ev = stage.evaluate(ts, rng, task)  # the paper's periodic test on task i <= k
     row = stage.final_test(ts, task)    # 50 starts from run.test_seed: Table 1 columns
+    evs = stage.evaluate_tasks(ts, rngs, tasks)  # several tasks' tests, one program
     stage.env_steps(ts) -> int
     tree = checkpoint_tree(ts); ts = stage.restore_checkpoint(tree)   # orbax-safe flat dict
 
@@ -93,6 +94,7 @@ iteration), ``env_steps``, ``updates`` (stage totals), ``chunk_updates``.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Optional, Sequence
 
@@ -478,43 +480,66 @@ class Stage:
     return int(np.asarray(ts.env_steps).reshape(-1)[0])
 
   # ---- tests --------------------------------------------------------------------------------
-  def _eval_one(self, params, memory, hp, rng, task):
+  def _eval_loops(self, params, memory, hp, keys, tasks: tuple):
+    """The periodic tests of ``tasks`` (raw keys [len(tasks), 2], one per task) as one while
+    loop: each iteration steps every task's run.eval_envs envs, and a task whose own test has
+    ended keeps its state (a select) while the others go on. Each task's statistics are those of
+    its test run alone (the same keys, steps and counts as a loop of its own): only the
+    iterations are shared, which is the point, since each is a latency-bound env step of a small
+    batch (a transfer stage tests k + 1 maps at every point). Returns one dict per task."""
     run = self.run
-    env = self.task_env(task)
-    venv = batched(env)
     n_env = run.eval_envs
     window = max(1, math.ceil(run.eval_steps / n_env))  # iterations in which counted episodes start
-    k_reset, k_run = jax.random.split(rng)
-    s0 = venv.reset(jax.random.split(k_reset, n_env))
     zero = jnp.zeros((), f32)
-    sums0 = dict(n=zero, ret=zero, ret2=zero, succ=zero, steps=zero)
 
-    def cond(carry):
-      s, t, _, _ = carry
+    def start(task, key):
+      k_reset, k_run = jax.random.split(key)
+      s0 = batched(self.task_env(task)).reset(jax.random.split(k_reset, n_env))
+      return s0, k_run, dict(n=zero, ret=zero, ret2=zero, succ=zero, steps=zero)
+
+    def live(task, s, t):
       # an episode in progress took its first step at iteration t - info['steps'] and counts if
       # that is < window (a done env resets at t: its next episode starts at t + 1)
       pending = jnp.any(~s.done & (t - s.info["steps"] < window))
-      return (t < window) | (pending & (t < window + env.step_limit + 1))
+      return (t < window) | (pending & (t < window + self.task_env(task).step_limit + 1))
 
-    def body(carry):
-      s, t, key, sums = carry
+    def advance(task, loop, t):
+      s, key, sums = loop
       key, k = jax.random.split(key)
       q = self.learner.q_task(params, memory, s.obs, task, self.k)
-      s2 = venv.step(s, acting.eps_greedy(k, q, hp["eps_eval"]))
+      s2 = batched(self.task_env(task)).step(s, acting.eps_greedy(k, q, hp["eps_eval"]))
       length = s2.metrics["episode_steps"]
       counted = (s2.done & (t + 1 - length < window)).astype(f32)  # began inside the window
       ret = s2.metrics["episode_return"].astype(f32)
       add = dict(n=counted, ret=counted * ret, ret2=counted * ret * ret,
                  succ=counted * s2.info["success"].astype(f32), steps=counted * length.astype(f32))
-      sums = {key_: sums[key_] + jnp.sum(v) for key_, v in add.items()}
-      return s2, t + 1, key, sums
+      return s2, key, {key_: sums[key_] + jnp.sum(v) for key_, v in add.items()}
 
-    _, _, _, sums = jax.lax.while_loop(cond, body, (s0, jnp.zeros((), i32), k_run, sums0))
-    n = sums["n"]
-    mean = _nan_div(sums["ret"], n)
-    var = jnp.maximum(_nan_div(sums["ret2"], n) - jnp.square(mean), 0.0)
-    return dict(reward_mean=mean, reward_std=jnp.sqrt(var), episodes=n.astype(i32),
-                success_rate=_nan_div(sums["succ"], n), steps_mean=_nan_div(sums["steps"], n))
+    def cond(carry):
+      loops, t = carry
+      return functools.reduce(jnp.logical_or, [live(task, loop[0], t) for task, loop in zip(tasks, loops)])
+
+    def body(carry):
+      loops, t = carry
+      out = []
+      for task, loop in zip(tasks, loops):
+        nxt = advance(task, loop, t)
+        if len(tasks) > 1:  # (alone, the loop's cond is this task's: no select needed)
+          on = live(task, loop[0], t)
+          nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), nxt, loop)
+        out.append(nxt)
+      return tuple(out), t + 1
+
+    loops0 = tuple(start(task, keys[j]) for j, task in enumerate(tasks))
+    loops, _ = jax.lax.while_loop(cond, body, (loops0, jnp.zeros((), i32)))
+    results = []
+    for _, _, sums in loops:
+      n = sums["n"]
+      mean = _nan_div(sums["ret"], n)
+      var = jnp.maximum(_nan_div(sums["ret2"], n) - jnp.square(mean), 0.0)
+      results.append(dict(reward_mean=mean, reward_std=jnp.sqrt(var), episodes=n.astype(i32),
+                          success_rate=_nan_div(sums["succ"], n), steps_mean=_nan_div(sums["steps"], n)))
+    return tuple(results)
 
   def evaluate(self, ts: TrainState, rng, task: int) -> dict:
     """The periodic test on task's map: the episodes that start within run.eval_steps env steps
@@ -523,22 +548,35 @@ class Stage:
     head. Counting episodes that *end* in the window instead drops every one longer than the
     window (312 steps per env on 500-step maps), which made failing policies look good.
     Floats (one seed) or numpy arrays [S]."""
-    out = self._eval_fn(task)(ts.params, ts.memory, ts.hp, _raw_key(rng))
-    out = jax.device_get(out)
-    if self.num_seeds == 1:
-      return {key: (int(v) if key == "episodes" else float(v)) for key, v in out.items()}
-    return {key: np.asarray(v) for key, v in out.items()}
+    return self.evaluate_tasks(ts, [rng], [task])[0]
 
-  def _eval_fn(self, task: int):
-    """The jitted periodic-test program of task, made once."""
-    self.task_env(task)
-    if task not in self._eval_fns:
-      fn = lambda p, m, h, r: self._eval_one(p, m, h, r, task)
+  def evaluate_tasks(self, ts: TrainState, rngs: Sequence, tasks: Sequence[int]) -> list[dict]:
+    """``[evaluate(ts, rng, task) for rng, task in zip(rngs, tasks)]``, the same numbers, as one
+    program whose loop steps all tasks' envs together (``_eval_loops``): the test iterations of a
+    stage that tests several maps are shared instead of run one map after another."""
+    tasks = tuple(int(t) for t in tasks)
+    if len(rngs) != len(tasks) or not tasks:
+      raise ValueError(f"evaluate_tasks: {len(rngs)} keys for tasks {tasks} (one key per task, at least one)")
+    keys = jnp.stack([_raw_key(r) for r in rngs])
+    out = jax.device_get(self._eval_fn(tasks)(ts.params, ts.memory, ts.hp, keys))
+    if self.num_seeds == 1:
+      return [{key: (int(v) if key == "episodes" else float(v)) for key, v in o.items()} for o in out]
+    return [{key: np.asarray(v) for key, v in o.items()} for o in out]
+
+  def _eval_fn(self, tasks):
+    """The jitted periodic-test program of ``tasks`` (a task or a tuple of them), made once."""
+    tasks = (int(tasks),) if np.ndim(tasks) == 0 else tuple(int(t) for t in tasks)
+    for task in tasks:
+      self.task_env(task)
+    if tasks not in self._eval_fns:
+      fn = lambda p, m, h, keys: self._eval_loops(p, m, h, keys, tasks)
       if self.num_seeds > 1:
         inner = jax.vmap(fn)
-        fn = lambda p, m, h, r: inner(p, m, h, jax.random.split(r, self.num_seeds))
-      self._eval_fns[task] = jax.jit(fn)
-    return self._eval_fns[task]
+        # each task's key split into one per seed, as a test of its own splits it
+        fn = lambda p, m, h, keys: inner(p, m, h, jnp.stack(
+            [jax.random.split(keys[j], self.num_seeds) for j in range(len(tasks))], axis=1))
+      self._eval_fns[tasks] = jax.jit(fn)
+    return self._eval_fns[tasks]
 
   def _test_one(self, params, memory, hp, task, eq=None):
     def policy(state, rng):
@@ -580,6 +618,14 @@ class Stage:
       self._test_fns[(task, eq)] = jax.jit(jax.vmap(fn) if self.num_seeds > 1 else fn)
     return self._test_fns[(task, eq)]
 
+  def eval_groups(self, tasks: Sequence[int]) -> list[tuple]:
+    """How ``tasks``' periodic tests run: one program for all of them (run.eval_tasks_together,
+    ``evaluate_tasks``), else one per task. sfjax.train tests by these groups."""
+    tasks = tuple(int(t) for t in tasks)
+    if self.run.eval_tasks_together and len(tasks) > 1:
+      return [tasks]
+    return [(t,) for t in tasks]
+
   def compile_jobs(self, ts: TrainState, tasks: Optional[Sequence[int]] = None) -> dict:
     """{part: [job, ...]}: zero-argument callables that each compile one of this stage's programs
     for states shaped like ``ts`` (only shapes are read; ``ts`` may be abstract), in the order a
@@ -590,11 +636,13 @@ class Stage:
     (``sfjax.train`` runs them beside the stage's first tests, run.background_compile); a later
     call of the program finds it compiled (jit reuses an AOT-compiled executable of the same
     lowering) instead of compiling it in the loop's critical path."""
-    tasks = range(self.k + 1) if tasks is None else tasks
+    tasks = tuple(range(self.k + 1) if tasks is None else tasks)
     spec = shapes_of((ts.params, ts.memory, ts.hp))
     key = shapes_of(_raw_key(jax.random.PRNGKey(0)))
+    keys = lambda n: jax.ShapeDtypeStruct((n,) + key.shape, key.dtype)
     compile_ = lambda fn, *args: (lambda: fn.lower(*args).compile())
-    jobs = dict(eval=[compile_(self._eval_fn(task), *spec, key) for task in tasks], chunk=[],
+    groups = self.eval_groups(tasks)
+    jobs = dict(eval=[compile_(self._eval_fn(g), *spec, keys(len(g))) for g in groups], chunk=[],
                 final=[compile_(self._final_test_fn(task, eq), *spec)
                        for task in tasks for eq in self.old_task_eqs(task) or (None,)])
     if self.kind != "supervised":
