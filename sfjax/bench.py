@@ -11,7 +11,8 @@ env: ``env.step`` (physics substeps + render + reward + frame stack + auto-reset
 renderer; ``env.step.n<N>`` for the other ``--n``), ``env.physics`` (the substeps alone),
 ``env.render.fused`` (the default fused caster, ``renderer="columns"``), ``env.render.fused_pixels``
 (the per-pixel slab caster, ``renderer="fused"``), ``env.render.mjx_ray`` (the reference) and their
-ratios. train: see ``sfjax/agent/train_bench.py``.
+ratios. train: see ``sfjax/agent/train_bench.py``. eval: a transfer stage's periodic tests one
+after another against one program for all (``sfjax/agent/eval_bench.py``).
 """
 
 from __future__ import annotations
@@ -153,6 +154,12 @@ def bench_train(args, command):
     return train_bench.run(args, command, record, timeit)
 
 
+def bench_eval(args, command):
+    from sfjax.agent import eval_bench
+
+    return eval_bench.run(args, command, record, timeit)
+
+
 def _literal(v: str):
     for cast in (int, float):
         try:
@@ -171,7 +178,7 @@ def _net_value(v: str):
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m sfjax.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["env", "train"])
+    p.add_argument("what", choices=["env", "train", "eval"])
     p.add_argument("--maze", default="map3")
     p.add_argument("--n", default=None, help="batched envs (default 16384,4096 on GPU, 64 on CPU); a comma "
                    "list (16384,4096) times everything at the first and env.step and env.physics at the others, "
@@ -193,7 +200,12 @@ def main(argv=None):
     p.add_argument("--no-chunks", action="store_true", help="train: skip the trainer-chunk env-steps/s records")
     p.add_argument("--no-1seed", action="store_true", help="train: skip the one-seed update timings (the K-seed "
                    "records alone: one compile less per variant, for a short device command)")
-    p.add_argument("--num-envs", type=int, default=16, help="train: envs per seed of the trainer-chunk records")
+    p.add_argument("--num-envs", type=int, default=16, help="train: envs per seed of the trainer-chunk records; "
+                   "eval: the stage's acting envs")
+    p.add_argument("--eval-envs", type=int, default=None, help="eval: the periodic test's envs (default: "
+                   "RunConfig().eval_envs)")
+    p.add_argument("--eval-steps", type=int, default=None, help="eval: the periodic test's env steps (default: "
+                   "RunConfig().eval_steps, the paper's 5,000)")
     p.add_argument("--variants", default="all", help="train: comma list of DTYPE-IMPL update variants "
                    "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks) or 'all'")
     p.add_argument("--net", nargs="*", default=[], metavar="KEY=VALUE",
@@ -213,7 +225,9 @@ def main(argv=None):
     print(f"{'benchmark':34s} {'value':>14s}  unit          n  device", flush=True)
     # Records arrive one by one and each is merged into --out at once: a run stopped half-way
     # (a device time limit) keeps every figure it had measured.
-    for name, r in (_env_all(args, command, ns) if args.what == "env" else bench_train(args, command)):
+    benches = dict(env=lambda: _env_all(args, command, ns), train=lambda: bench_train(args, command),
+                   eval=lambda: bench_eval(args, command))
+    for name, r in benches[args.what]():
         if args.env:
             r["env_overrides"] = args.env
         if args.net:

@@ -97,3 +97,22 @@ def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeyp
   assert recs["train.sf.updates_per_s.bfloat16-matmul"]["value"] > 0
   assert not [name for name in recs if "env_steps" in name]
   assert not [name for name in recs if "1seed" in name]  # --no-1seed
+
+
+TINY_NET = ["--net", "conv_features=8,8,8", "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16",
+            "decoder_features=8,8", "psi_hidden=16"]
+
+
+def test_bench_eval_times_a_transfer_stage_s_tests_both_ways(tmp_path):
+    out = tmp_path / "bench.json"
+    bench.main(["eval", "--maze", "map1,map2", "--reps", "1", "--num-envs", "4", "--eval-envs", "8",
+                "--eval-steps", "64", "--env", "image_size=16"] + TINY_NET + ["--out", str(out)])
+    recs = _load(out)
+    for name in ("eval.alone", "eval.together", "eval.alone_over_together"):
+        assert FIELDS <= set(recs[name]) and recs[name]["value"] > 0, name
+        assert recs[name]["maze"] == "map1,map2" and recs[name]["tasks"] == 2 and recs[name]["n"] == 8
+    assert recs["eval.alone"]["unit"] == "s" and len(recs["eval.alone"]["episodes"]) == 2
+    assert recs["eval.alone_over_together"]["value"] == pytest.approx(
+        recs["eval.alone"]["value"] / recs["eval.together"]["value"])
+    with pytest.raises(SystemExit, match="at least two maps"):
+        bench.main(["eval", "--maze", "map1"])

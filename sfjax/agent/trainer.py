@@ -482,11 +482,11 @@ class Stage:
   # ---- tests --------------------------------------------------------------------------------
   def _eval_loops(self, params, memory, hp, keys, tasks: tuple):
     """The periodic tests of ``tasks`` (raw keys [len(tasks), 2], one per task) as one while
-    loop: each iteration steps every task's run.eval_envs envs, and a task whose own test has
-    ended keeps its state (a select) while the others go on. Each task's statistics are those of
-    its test run alone (the same keys, steps and counts as a loop of its own): only the
-    iterations are shared, which is the point, since each is a latency-bound env step of a small
-    batch (a transfer stage tests k + 1 maps at every point). Returns one dict per task."""
+    loop: each iteration steps every task's run.eval_envs envs until every task's test has
+    ended. Each task's statistics are those of its test run alone (the same keys, steps and
+    counts as a loop of its own): only the iterations are shared, which is the point, since each
+    is a latency-bound env step of a small batch (a transfer stage tests k + 1 maps at every
+    point). Returns one dict per task."""
     run = self.run
     n_env = run.eval_envs
     window = max(1, math.ceil(run.eval_steps / n_env))  # iterations in which counted episodes start
@@ -521,14 +521,9 @@ class Stage:
 
     def body(carry):
       loops, t = carry
-      out = []
-      for task, loop in zip(tasks, loops):
-        nxt = advance(task, loop, t)
-        if len(tasks) > 1:  # (alone, the loop's cond is this task's: no select needed)
-          on = live(task, loop[0], t)
-          nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), nxt, loop)
-        out.append(nxt)
-      return tuple(out), t + 1
+      # A task whose test has ended steps on with the others: its sums cannot change, since
+      # every episode that began in the window has ended and later ones are never counted.
+      return tuple(advance(task, loop, t) for task, loop in zip(tasks, loops)), t + 1
 
     loops0 = tuple(start(task, keys[j]) for j, task in enumerate(tasks))
     loops, _ = jax.lax.while_loop(cond, body, (loops0, jnp.zeros((), i32)))
