@@ -136,8 +136,8 @@ class RunConfig:
     # runs their tests as one program whose loop steps all their envs together
     # (Stage.evaluate_tasks): the same numbers as one test after another (tests/test_trainer.py),
     # with the latency-bound iterations shared, but every map steps until the longest test ends.
-    # Off until timed on a GPU (`python -m sfjax.bench eval`, docs/RESULTS.md): on the 2-core CPU,
-    # where a step costs its compute, together was the slower (0.85x, tiny network).
+    # Off until timed on a GPU (`python -m sfjax.bench eval`, docs/RESULTS.md, "A stage's tests
+    # together"); on the 2-core CPU it was 1.18x faster, for tests of equal length (untrained).
     eval_tasks_together: bool = False
     final_test_episodes: int = 50  # (paper) 50 random starts
     test_seed: int = 12345  # the final test's starts come from this seed, never seen in training
