@@ -10,7 +10,7 @@ then runs the stages of the task through the trainer contract (docs/DESIGN.md)::
         A* test of map k; a test on every task i <= k at env step 0
         while stage.env_steps(ts) < run.steps_per_stage:
             ts, m = stage.run_chunk(ts)            # a row of metrics.jsonl per chunk
-            every run.eval_every steps: stage.evaluate_tasks(ts, keys, tasks 0..k)  (one program)
+            every run.eval_every steps: the tests of tasks 0..k, by stage.eval_groups
             every checkpoint.every_chunks chunks: an orbax checkpoint
         stage.final_test(ts, i) for i <= k;  a checkpoint
     results.json (Table 1 rows) and the learning-curve PNGs

@@ -11,7 +11,7 @@ untrained state tests every task:
 * ``eval.alone``: seconds of ``Stage.evaluate(ts, key_i, i)`` for i = 0..k, one program per task
   run one after another (``run.eval_tasks_together=false``);
 * ``eval.together``: seconds of ``Stage.evaluate_tasks(ts, keys, 0..k)``, one program whose loop
-  steps every task's envs (the trainer's default);
+  steps every task's envs (``run.eval_tasks_together=true``);
 * ``eval.alone_over_together``: the ratio (> 1: together is faster), from the same run.
 
 Both give the same numbers (tests/test_trainer.py); the bench also checks that before it times.
@@ -59,7 +59,7 @@ def run(args, command, record, timeit):
   episodes = [b[i]["episodes"] for i in tasks]
   t_alone, t_together = timeit(alone, reps=args.reps), timeit(together, reps=args.reps)
   maze = ",".join(maps)
-  extra = dict(tasks=len(tasks), eval_envs=eval_envs, eval_steps=run_cfg.eval_steps, episodes=episodes,
+  extra = dict(tasks=len(tasks), eval_envs=eval_envs, eval_steps=eval_steps, episodes=episodes,
                dtype=net.dtype, conv_impl=net.conv_impl)
   print(f"  {len(tasks)} tests of {eval_envs} envs: one after another {t_alone:.3f} s, together "
         f"{t_together:.3f} s", flush=True)

@@ -491,23 +491,25 @@ class Stage:
     n_env = run.eval_envs
     window = max(1, math.ceil(run.eval_steps / n_env))  # iterations in which counted episodes start
     zero = jnp.zeros((), f32)
+    envs = {task: self.task_env(task) for task in tasks}
+    venvs = {task: batched(env) for task, env in envs.items()}
 
     def start(task, key):
       k_reset, k_run = jax.random.split(key)
-      s0 = batched(self.task_env(task)).reset(jax.random.split(k_reset, n_env))
+      s0 = venvs[task].reset(jax.random.split(k_reset, n_env))
       return s0, k_run, dict(n=zero, ret=zero, ret2=zero, succ=zero, steps=zero)
 
     def live(task, s, t):
       # an episode in progress took its first step at iteration t - info['steps'] and counts if
       # that is < window (a done env resets at t: its next episode starts at t + 1)
       pending = jnp.any(~s.done & (t - s.info["steps"] < window))
-      return (t < window) | (pending & (t < window + self.task_env(task).step_limit + 1))
+      return (t < window) | (pending & (t < window + envs[task].step_limit + 1))
 
     def advance(task, loop, t):
       s, key, sums = loop
       key, k = jax.random.split(key)
       q = self.learner.q_task(params, memory, s.obs, task, self.k)
-      s2 = batched(self.task_env(task)).step(s, acting.eps_greedy(k, q, hp["eps_eval"]))
+      s2 = venvs[task].step(s, acting.eps_greedy(k, q, hp["eps_eval"]))
       length = s2.metrics["episode_steps"]
       counted = (s2.done & (t + 1 - length < window)).astype(f32)  # began inside the window
       ret = s2.metrics["episode_return"].astype(f32)
@@ -558,9 +560,8 @@ class Stage:
       return [{key: (int(v) if key == "episodes" else float(v)) for key, v in o.items()} for o in out]
     return [{key: np.asarray(v) for key, v in o.items()} for o in out]
 
-  def _eval_fn(self, tasks):
-    """The jitted periodic-test program of ``tasks`` (a task or a tuple of them), made once."""
-    tasks = (int(tasks),) if np.ndim(tasks) == 0 else tuple(int(t) for t in tasks)
+  def _eval_fn(self, tasks: tuple):
+    """The jitted periodic-test program of the tuple ``tasks``, made once."""
     for task in tasks:
       self.task_env(task)
     if tasks not in self._eval_fns:
