@@ -28,7 +28,7 @@ tree (see ``sfjax.agent.tasks``).
 
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence, Tuple, Union
+from typing import Any, ClassVar, Optional, Sequence, Tuple, Union
 
 import chex
 import flax.linen as nn
@@ -311,11 +311,11 @@ class SFNetwork(nn.Module):
                 B_phi=self.map_features(phi), q=self._q_from_psi(psi[:, 0]))
 
 
-class DQNNetwork(nn.Module):
-  """DQN baseline (Mnih et al. 2015): the same CNN encoder (ReLU on the 512 units) + linear Q.
-
-  params: {'phi': <as SFNetwork>, 'q': {'kernel': [512, A], 'bias': [A]}}. __call__ -> [B, A] fp32.
-  """
+class _EncoderLinearHead(nn.Module):
+  """The paper's CNN encoder (ReLU on its 512 units) and one linear layer of ``num_actions``
+  outputs named ``head_name``: the DQN and Supervised baselines differ only in that name (and in
+  their loss). params: {'phi': <as SFNetwork>, head_name: {'kernel': [512, A], 'bias': [A]}}."""
+  head_name: ClassVar[str] = ""
   num_actions: int = 4
   conv_features: Sequence[int] = (32, 64, 64)
   conv_kernels: Sequence[IntOrPair] = (8, 4, 3)
@@ -334,31 +334,21 @@ class DQNNetwork(nn.Module):
     x = Encoder(self.conv_features, self.conv_kernels, self.conv_strides, self.conv_padding,
                 self.feature_dim, self.phi_relu, self.depth_scale, name="phi",
                 conv_impl=self.conv_impl, **kw)(obs)
-    return nn.Dense(self.num_actions, name="q", **kw)(x).astype(jnp.float32)
+    return nn.Dense(self.num_actions, name=self.head_name, **kw)(x).astype(jnp.float32)
 
 
-class SupervisedNetwork(nn.Module):
+class DQNNetwork(_EncoderLinearHead):
+  """DQN baseline (Mnih et al. 2015): the same CNN encoder (ReLU on the 512 units) + linear Q.
+
+  params: {'phi': <as SFNetwork>, 'q': {'kernel': [512, A], 'bias': [A]}}. __call__ -> [B, A] fp32.
+  """
+  head_name: ClassVar[str] = "q"
+
+
+class SupervisedNetwork(_EncoderLinearHead):
   """Supervised A* imitation baseline: the same CNN, its 512 units fed to softmax logits.
 
   params: {'phi': <as SFNetwork>, 'logits': {'kernel', 'bias'}}. __call__ -> logits [B, A] fp32
   (the softmax lives in ``losses.supervised_loss``).
   """
-  num_actions: int = 4
-  conv_features: Sequence[int] = (32, 64, 64)
-  conv_kernels: Sequence[IntOrPair] = (8, 4, 3)
-  conv_strides: Sequence[IntOrPair] = (4, 2, 1)
-  conv_padding: str = "VALID"
-  feature_dim: int = 512
-  phi_relu: bool = True
-  depth_scale: float = DEFAULT_DEPTH_SCALE
-  dtype: Dtype = jnp.float32
-  param_dtype: Dtype = jnp.float32
-  conv_impl: str = "xla"
-
-  @nn.compact
-  def __call__(self, obs):
-    kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-    x = Encoder(self.conv_features, self.conv_kernels, self.conv_strides, self.conv_padding,
-                self.feature_dim, self.phi_relu, self.depth_scale, name="phi",
-                conv_impl=self.conv_impl, **kw)(obs)
-    return nn.Dense(self.num_actions, name="logits", **kw)(x).astype(jnp.float32)
+  head_name: ClassVar[str] = "logits"
