@@ -8,6 +8,9 @@ from sfjax import bench
 from sfjax.agent import train_bench
 
 FIELDS = {"value", "unit", "device", "jax", "n", "maze", "command", "date"}
+# A paper-shaped network at toy widths, so that XLA:CPU compiles the update in seconds.
+TINY_NET = ["--net", "conv_features=8,8,8", "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16",
+            "decoder_features=8,8", "psi_hidden=16"]
 
 
 def _load(path):
@@ -50,9 +53,7 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     bench.main(["train", "--maze", "map1", "--seeds", "2,3", "--reps", "1", "--updates", "2", "--num-envs", "8",
                 "--variants", "bfloat16-matmul,bfloat16-blocks", "--breakdown", "--unfused", "--profile", str(tmp_path / "prof"),
                 "--adam", "fused", "--hlo", str(tmp_path / "hlo"),
-                "--env", "image_size=16", "--net", "conv_features=8,8,8",
-                "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16", "decoder_features=8,8",
-                "psi_hidden=16", "--out", str(out)])
+                "--env", "image_size=16"] + TINY_NET + ["--out", str(out)])
     recs = _load(out)
     for name in ("train.sf.updates_per_s.1seed", "train.sf.updates_per_s", "train.sf.updates_per_s.k3",
                  "train.sf.env_steps_per_s", "train.sf.env_steps_per_s.2seeds"):
@@ -89,18 +90,13 @@ def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeyp
   _small_fill(monkeypatch)
   out = tmp_path / "bench.json"
   bench.main(["train", "--maze", "map1", "--seeds", "2", "--reps", "1", "--updates", "1", "--num-envs", "4",
-              "--variants", "bfloat16-matmul", "--no-chunks", "--no-1seed", "--env", "image_size=16", "--net",
-              "conv_features=8,8,8", "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16",
-              "decoder_features=8,8", "psi_hidden=16", "--out", str(out)])
+              "--variants", "bfloat16-matmul", "--no-chunks", "--no-1seed", "--env", "image_size=16"]
+             + TINY_NET + ["--out", str(out)])
   recs = _load(out)
   assert recs["train.sf.updates_per_s"]["seeds"] == 2
   assert recs["train.sf.updates_per_s.bfloat16-matmul"]["value"] > 0
   assert not [name for name in recs if "env_steps" in name]
   assert not [name for name in recs if "1seed" in name]  # --no-1seed
-
-
-TINY_NET = ["--net", "conv_features=8,8,8", "conv_kernels=4,3,3", "conv_strides=2,2,1", "feature_dim=16",
-            "decoder_features=8,8", "psi_hidden=16"]
 
 
 def test_bench_eval_times_a_transfer_stage_s_tests_both_ways(tmp_path):
