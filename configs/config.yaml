@@ -56,7 +56,7 @@ network:                  # sfjax.agent.config.NetworkConfig
   psi_hidden: 512
   dtype: bfloat16             # float32 | bfloat16 | float16
   depth_scale: 0.2
-  conv_impl: matmul           # matmul | blocks | phase | subpixel | xla: the same layers, as GEMMs or lax convs (config.py)
+  conv_impl: matmul           # matmul | implicit | blocks | phase | subpixel | xla: the same layers, as GEMMs or lax convs (config.py)
 
 run:                      # sfjax.agent.config.RunConfig
   num_envs: 16

@@ -59,7 +59,7 @@ def test_strided_conv_folded_to_depth_is_the_patch_form(size, cin, cout, k, s):
   assert f"f32[2,{hc},{hc},{s * s * cin}]" in jaxpr  # the folded input: the space-to-depth path ran
 
 
-@pytest.mark.parametrize("impl", ["matmul", "phase", "subpixel", "blocks"])
+@pytest.mark.parametrize("impl", ["matmul", "phase", "subpixel", "blocks", "implicit"])
 @pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
 def test_gemm_conv_transposes_are_nn_conv_transpose(size, cin, cout, k, s, pad, impl):
   x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
@@ -109,7 +109,7 @@ SMALL = dict(obs_shape=(16, 16, 4), conv_features=(8, 8, 8), conv_kernels=(4, 3,
              sf_hidden=16, num_tasks=2)
 
 
-@pytest.mark.parametrize("impl", ["matmul", "phase", "blocks"])
+@pytest.mark.parametrize("impl", ["matmul", "phase", "blocks", "implicit"])
 @pytest.mark.parametrize("upsample", ["deconv", "resize_conv"])
 def test_networks_same_params_same_values(upsample, impl):
   """Switching network.conv_impl keeps the parameter tree and every output."""

@@ -12,7 +12,7 @@ from typing import Optional
 
 AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
-CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks")  # network.conv_impl (agent/layers.py)
+CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks", "implicit")  # network.conv_impl (agent/layers.py)
 # How stage k > 1 starts from stage k-1:
 #   none          - from scratch (SF-RL, DQN)
 #   sf_transfer   - SF-RL-Transfer: θφ, θψ from k-1, new ψ^k head and ω^k, B^i; Eq. 10/11

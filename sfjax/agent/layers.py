@@ -24,6 +24,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sfjax.agent import implicit_gemm
 from sfjax.agent.config import CONV_IMPLS
 
 Dtype = Any
@@ -36,21 +37,29 @@ def _same_pads(size: int, k: int, s: int) -> Tuple[int, int]:
   return total // 2, total - total // 2
 
 
-def conv2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: str) -> jax.Array:
-  """NHWC cross-correlation, as ``lax.conv_general_dilated`` (no dilation), via one GEMM."""
-  kh, kw, cin, cout = kernel.shape
+def _conv_input(x, kernel, strides, padding, who):
+  """Pads x as ``padding`` asks, checks it holds the kernel, and folds a strided conv with
+  k % s == 0 to stride 1 (``_space_to_depth``). Returns (x, kernel, strides, ho, wo)."""
+  kh, kw = kernel.shape[:2]
   sh, sw = strides
   if padding == "SAME":
-    ph, pw = _same_pads(x.shape[1], kh, sh), _same_pads(x.shape[2], kw, sw)
-    x = jnp.pad(x, ((0, 0), ph, pw, (0, 0)))
+    x = jnp.pad(x, ((0, 0), _same_pads(x.shape[1], kh, sh), _same_pads(x.shape[2], kw, sw), (0, 0)))
   elif padding != "VALID":
     raise ValueError(f"padding must be 'SAME' or 'VALID', got {padding!r}")
-  b, h, w, _ = x.shape
+  h, w = x.shape[1:3]
   ho, wo = (h - kh) // sh + 1, (w - kw) // sw + 1
   if ho < 1 or wo < 1:
-    raise ValueError(f"conv2d: input {h}x{w} is smaller than the kernel {kh}x{kw}")
+    raise ValueError(f"{who}: input {h}x{w} is smaller than the kernel {kh}x{kw}")
   if (sh > 1 or sw > 1) and kh % sh == 0 and kw % sw == 0:
-    return _conv2d_space_to_depth(x[:, :(ho - 1) * sh + kh, :(wo - 1) * sw + kw], kernel, strides)
+    x, kernel = _space_to_depth(x[:, :(ho - 1) * sh + kh, :(wo - 1) * sw + kw], kernel, strides)
+    strides = (1, 1)
+  return x, kernel, strides, ho, wo
+
+
+def conv2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: str) -> jax.Array:
+  """NHWC cross-correlation, as ``lax.conv_general_dilated`` (no dilation), via one GEMM."""
+  x, kernel, (sh, sw), ho, wo = _conv_input(x, kernel, strides, padding, "conv2d")
+  kh, kw = kernel.shape[:2]
   # patches[b, i, j, dy, dx, c] = x[b, s*i + dy, s*j + dx, c]
   rows = [x[:, dy:dy + sh * (ho - 1) + 1:sh] for dy in range(kh)]
   patches = jnp.stack([jnp.stack([r[:, :, dx:dx + sw * (wo - 1) + 1:sw] for dx in range(kw)], 3)
@@ -58,9 +67,10 @@ def conv2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: s
   return jnp.einsum("bhwyxc,yxco->bhwo", patches, kernel)
 
 
-def _conv2d_space_to_depth(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int]) -> jax.Array:
+def _space_to_depth(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int]):
   """A VALID strided conv with k % s == 0 (the paper's 8x8 / 4 and 4x4 / 2) as a stride-1 conv of
   (k/s) x (k/s) taps on the input folded s x s into channels: the same products and sums.
+  Returns the folded (input, kernel) for that stride-1 conv.
 
   Why: the patch tensor of the direct form for the first layer (64x64x4 frames, 8x8 / 4) is 64
   strided slices with 4 channels (8-byte rows); the K-seed profile on an H100 showed its two
@@ -74,7 +84,7 @@ def _conv2d_space_to_depth(x: jax.Array, kernel: jax.Array, strides: Tuple[int, 
   x2 = x2.reshape(b, h // sh, w // sw, sh * sw * cin)
   k2 = kernel.reshape(kh // sh, sh, kw // sw, sw, cin, cout).transpose(0, 2, 1, 3, 4, 5)
   k2 = k2.reshape(kh // sh, kw // sw, sh * sw * cin, cout)
-  return conv2d(x2, k2, (1, 1), "VALID")
+  return x2, k2
 
 
 def _transpose_args(x, kernel, strides):
@@ -224,6 +234,58 @@ def conv_transpose2d_blocks(x: jax.Array, kernel: jax.Array, strides: Tuple[int,
   return full[:, y0:y0 + ho, x0:x0 + wo]
 
 
+def conv2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: str,
+                    impl: str = "auto") -> jax.Array:
+  """The same conv as ``conv2d``, as an implicit GEMM (``implicit_gemm.shift_matmul``): no patch
+  tensor. A strided conv with k % s == 0 is first folded to stride 1 (``_space_to_depth``); the
+  stride-1 conv of a [b, h, w, c] input is then the shift-sum over the image flattened to
+  [b*h*w, c] with row stride w, whose outputs past column w - kw or row h - kh are cropped (the
+  wasted products: h*w / (ho*wo), 1.14x for the paper's first layer after folding)."""
+  x, kernel, strides, ho, wo = _conv_input(x, kernel, strides, padding, "conv2d_implicit")
+  if strides != (1, 1):
+    return conv2d(x, kernel, strides, "VALID")  # k % s != 0: no stride-1 form, the patch GEMM
+  b, h, w, cin = x.shape
+  cout = kernel.shape[-1]
+  rows = b * h * w
+  flat = x.reshape(rows, cin)
+  flat = jnp.pad(flat, ((0, implicit_gemm.rows_needed(kernel.shape, w, rows) - rows), (0, 0)))
+  y = implicit_gemm.shift_matmul(flat, kernel, w, rows, impl).reshape(b, h, w, cout)
+  return y[:, :ho, :wo]
+
+
+def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
+                              padding: str, impl: str = "auto") -> jax.Array:
+  """The block form of ``conv_transpose2d_blocks`` as an implicit GEMM: no window tensor and no
+  tap tensor. The input padded by q - 1 a side, [b, Hp, Wp, cin], flattened with row stride Wp:
+  block (m, n) = sum_{jy, jx} xp[m + jy, n + jx] @ wk[jy, jx] is ``shift_matmul`` row m*Wp + n,
+  to s*s*cout channels; blocks n >= W + q - 1 (and m >= H + q - 1) are junk and cropped, then
+  depth-to-space and the crop of the 'full' output as in ``conv_transpose2d``. The products
+  wasted on border blocks and junk: Hp*Wp / (H*W), 1.56x at 8x8, 1.27x at 16x16, 1.13x at 32x32
+  (``ImplicitConvTranspose`` keeps the tap form below ``BLOCKS_MIN_SIZE``)."""
+  (kh, kw, cin, cout), (sh, sw), (b, h, w, _), flipped = _transpose_args(x, kernel, strides)
+  qh, qw = kh // sh, kw // sw
+  xp = jnp.pad(x, ((0, 0), (qh - 1, qh - 1), (qw - 1, qw - 1), (0, 0)))
+  hp, wp = h + 2 * (qh - 1), w + 2 * (qw - 1)
+  hb, wb = h + qh - 1, w + qw - 1
+  # wk[jy, jx, c, (ry, rx, o)] = flipped[ry + s*(q-1-jy), rx + s*(q-1-jx), c, o], as in blocks
+  wk = flipped.reshape(qh, sh, qw, sw, cin, cout)[::-1, :, ::-1].transpose(0, 2, 4, 1, 3, 5)
+  wk = wk.reshape(qh, qw, cin, sh * sw * cout)
+  rows = b * hp * wp
+  flat = jnp.pad(xp.reshape(rows, cin), ((0, implicit_gemm.rows_needed(wk.shape, wp, rows) - rows), (0, 0)))
+  y = implicit_gemm.shift_matmul(flat, wk, wp, rows, impl).reshape(b, hp, wp, sh, sw, cout)
+  full = y[:, :hb, :wb].transpose(0, 1, 3, 2, 4, 5).reshape(b, hb * sh, wb * sw, cout)
+  y0, ho = kh - 1 - _transpose_pads(kh, sh, padding)[0], _transpose_out(h, kh, sh, padding)
+  x0, wo = kw - 1 - _transpose_pads(kw, sw, padding)[0], _transpose_out(w, kw, sw, padding)
+  if y0 < 0 or x0 < 0:
+    raise ValueError(f"conv_transpose2d_implicit: padding {padding!r} pads more than the kernel")
+  return full[:, y0:y0 + ho, x0:x0 + wo]
+
+
+def _transpose_out(size: int, k: int, s: int, padding: str) -> int:
+  pa, pb = _transpose_pads(k, s, padding)
+  return (size - 1) * s + 1 + pa + pb - k + 1
+
+
 def _transpose_pads(k: int, s: int, padding: str) -> Tuple[int, int]:
   """lax.conv_transpose's padding of the dilated input for 'SAME' / 'VALID'."""
   if padding == "SAME":
@@ -310,10 +372,29 @@ class BlocksConvTranspose(_MatmulLayer):
   op = staticmethod(_blocks_or_taps)
 
 
+class ImplicitConv(_MatmulLayer):
+  """``nn.Conv`` as an implicit GEMM (``conv2d_implicit``: Pallas on the GPU, XLA elsewhere)."""
+  op = staticmethod(conv2d_implicit)
+
+
+def _implicit_or_taps(x, kernel, strides, padding):
+  small = min(x.shape[1], x.shape[2]) < BLOCKS_MIN_SIZE
+  return (conv_transpose2d if small else conv_transpose2d_implicit)(x, kernel, strides, padding)
+
+
+class ImplicitConvTranspose(_MatmulLayer):
+  """``nn.ConvTranspose`` as an implicit GEMM (``conv_transpose2d_implicit``) from
+  ``BLOCKS_MIN_SIZE`` up; below it (the paper decoder's 2x2 and 4x4 inputs) the border and junk
+  blocks would be 4x and 2.25x the products, and the tap form's tensor is small there."""
+  op = staticmethod(_implicit_or_taps)
+
+
 def conv_layer(impl: str):
   """The conv module class of ``network.conv_impl``."""
   if impl not in CONV_IMPLS:
     raise ValueError(f"conv_impl must be one of {', '.join(CONV_IMPLS)}, got {impl!r}")
+  if impl == "implicit":
+    return ImplicitConv
   return nn.Conv if impl == "xla" else MatmulConv  # the encoder's convs are GEMMs in every other impl
 
 
@@ -321,4 +402,5 @@ def conv_transpose_layer(impl: str):
   if impl not in CONV_IMPLS:
     raise ValueError(f"conv_impl must be one of {', '.join(CONV_IMPLS)}, got {impl!r}")
   return dict(xla=nn.ConvTranspose, matmul=MatmulConvTranspose, phase=PhaseConvTranspose,
-              subpixel=SubpixelConvTranspose, blocks=BlocksConvTranspose)[impl]
+              subpixel=SubpixelConvTranspose, blocks=BlocksConvTranspose,
+              implicit=ImplicitConvTranspose)[impl]

@@ -42,7 +42,7 @@ import numpy as np
 
 FILL = 2048  # env steps of random play that fill the replay before updates are timed
 VARIANTS = (("float32", "xla"), ("bfloat16", "xla"), ("bfloat16", "matmul"), ("bfloat16", "phase"),
-            ("bfloat16", "subpixel"), ("bfloat16", "blocks"))
+            ("bfloat16", "subpixel"), ("bfloat16", "blocks"), ("bfloat16", "implicit"))
 
 
 def _tree_broadcast(tree, k):

@@ -1,0 +1,101 @@
+"""The Pallas implicit-GEMM layers (network.conv_impl=implicit) against the GEMM layers they replace,
+at the paper network's shapes with K vmapped seeds, on the GPU: agreement and time of each layer.
+
+  python scripts/check_implicit.py [--seeds 16] [--batch 64] [--reps 5] [--out FILE.json]
+
+For every encoder conv and every decoder deconv from 8x8 up (the layers conv_impl=implicit changes),
+the bf16 layer's output and both gradients of a weighted sum (``jax.value_and_grad``) in the
+Pallas form and in the matmul form (``layers.conv2d`` / ``conv_transpose2d``, conv_impl=matmul):
+the largest difference relative to the largest value, and the median time of one forward +
+backward (10 per timed call). Exits 1 where a difference exceeds --tol. The update's own rate
+is ``python -m sfjax.bench train --variants bfloat16-matmul,bfloat16-implicit``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+from sfjax.agent import layers
+
+# (name, input size, cin, cout, kernel, stride, padding, transposed): Fig. 3 on 64x64x4 frames
+LAYERS = [("conv_0", 64, 4, 32, 8, 4, "VALID", False), ("conv_1", 15, 32, 64, 4, 2, "VALID", False),
+          ("conv_2", 6, 64, 64, 3, 1, "VALID", False), ("up_2", 8, 256, 128, 4, 2, "SAME", True),
+          ("up_3", 16, 128, 64, 4, 2, "SAME", True), ("up_4", 32, 64, 4, 4, 2, "SAME", True)]
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--seeds", type=int, default=16)
+  p.add_argument("--batch", type=int, default=64)
+  p.add_argument("--reps", type=int, default=5)
+  p.add_argument("--tol", type=float, default=2e-2, help="largest relative difference allowed (bf16)")
+  p.add_argument("--impl", default="auto", help="implicit_gemm impl: auto (Pallas on a GPU), interpret, xla")
+  p.add_argument("--out", default=None)
+  args = p.parse_args(argv)
+  rows, bad = [], []
+  for name, size, cin, cout, k, s, pad, transposed in LAYERS:
+    kx, kw, kg = jax.random.split(jax.random.PRNGKey(0), 3)
+    x = jax.random.normal(kx, (args.seeds, args.batch, size, size, cin), jnp.bfloat16)
+    w = (jax.random.normal(kw, (args.seeds, k, k, cin, cout)) / (k * (cin ** 0.5))).astype(jnp.bfloat16)
+    ref_op = layers.conv_transpose2d if transposed else layers.conv2d
+    new_op = layers.conv_transpose2d_implicit if transposed else layers.conv2d_implicit
+    out_shape = jax.eval_shape(lambda x, w: ref_op(x, w, (s, s), pad), x[0], w[0]).shape
+    g = jax.random.normal(kg, (args.seeds,) + out_shape, jnp.float32)
+
+    def make(op, **kw_):
+      loss = lambda x, w, g: jnp.sum(op(x, w, (s, s), pad, **kw_).astype(jnp.float32) * g)
+      one = jax.vmap(jax.value_and_grad(loss, argnums=(0, 1)))
+
+      def many(x, w, g):  # 10 forward + backward passes per call, chained so none is dropped
+        def body(i, c):
+          v, (dx, dw) = one(x + c[0], w, g)
+          return (c[0] + 1e-3 * dx, c[1] + v.sum(), dw)
+        return jax.lax.fori_loop(0, 10, body, (jnp.zeros_like(x), 0.0, jnp.zeros_like(w)))
+      return jax.jit(one), jax.jit(many)
+
+    results = {}
+    for label, op, kw_ in (("matmul", ref_op, {}), ("implicit", new_op, dict(impl=args.impl))):
+      one, many = make(op, **kw_)
+      val = jax.block_until_ready(one(x, w, g))
+      jax.block_until_ready(many(x, w, g))
+      times = []
+      for _ in range(args.reps):
+        t = time.perf_counter()
+        jax.block_until_ready(many(x, w, g))
+        times.append((time.perf_counter() - t) / 10)
+      results[label] = (val, sorted(times)[len(times) // 2])
+    (va, (dxa, dwa)), ta = results["matmul"]
+    (vb, (dxb, dwb)), tb = results["implicit"]
+    rel = lambda a, b: float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
+                             / (jnp.max(jnp.abs(a.astype(jnp.float32))) + 1e-30))
+    err = dict(value=rel(va, vb), dx=rel(dxa, dxb), dw=rel(dwa, dwb))
+    row = dict(layer=name, input=[size, size, cin], cout=cout, kernel=k, stride=s, seeds=args.seeds,
+               batch=args.batch, matmul_ms=ta * 1e3, implicit_ms=tb * 1e3, matmul_over_implicit=ta / tb,
+               rel_err=err)
+    rows.append(row)
+    if max(err.values()) > args.tol:
+      bad.append(name)
+    print(f"{name:7s} {size:3d}x{size:<3d}x{cin:<4d}-> {cout:4d}  matmul {ta * 1e3:7.3f} ms  implicit "
+          f"{tb * 1e3:7.3f} ms  ({ta / tb:4.2f}x)  rel err value {err['value']:.1e} dx {err['dx']:.1e} "
+          f"dw {err['dw']:.1e}", flush=True)
+  total = lambda key: sum(r[key] for r in rows)
+  print(f"all     matmul {total('matmul_ms'):.3f} ms  implicit {total('implicit_ms'):.3f} ms  "
+        f"({total('matmul_ms') / total('implicit_ms'):.2f}x)  device {jax.devices()[0].device_kind}")
+  if args.out:
+    with open(args.out, "w", encoding="utf-8") as f:
+      json.dump(dict(command="python scripts/check_implicit.py " + " ".join(argv or sys.argv[1:]),
+                     device=jax.devices()[0].device_kind, jax=jax.__version__, layers=rows), f, indent=1)
+  if bad:
+    print(f"check_implicit: {', '.join(bad)} differ by more than --tol {args.tol}", file=sys.stderr)
+    return 1
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,213 @@
+"""Implicit-GEMM convolution: a sum of row-shifted matrix products, as Pallas (Triton) kernels.
+
+Why. ``layers.conv_transpose2d`` writes every input pixel's k x k output taps to memory and
+overlap-adds them; ``conv2d`` writes the k x k patch of every output pixel. On an H100 the 16-seed
+update spent 2.24 of its 8.07 ms moving the decoder's tap tensors and 0.86 ms on the first conv's
+patches (docs/RESULTS.md, the profile). Every layer of the paper network is, on its input
+flattened row-major with row stride S (one row per pixel), the same primitive
+
+    out[r] = sum_{jy < qy, jx < qx}  x[r + jy*S + jx] @ w[jy, jx]              (``shift_matmul``)
+
+a stride-1 qy x qx correlation (a strided conv after space-to-depth, a transposed conv in block
+form: ``layers``); the outputs whose window wraps past a row's end are junk the caller crops.
+Here each output tile loads its qy*qx shifted input tiles straight from x, so no patch or tap
+tensor ever exists. The VJP is two kernels of the same kind:
+
+    dx = the same sum over dout (front-padded), with w flipped in (jy, jx) and transposed
+    dw[jy, jx] = x[off : off + rows]^T @ dout,  off = jy*S + jx   (split over rows, then summed)
+
+Off the GPU (or where a width does not suit Triton) ``impl='auto'`` takes the XLA form: the same
+sum as qy*qx GEMMs of row slices. ``impl='interpret'`` runs the Pallas kernels in Pallas'
+interpreter on any backend, which is how tests/test_implicit_gemm.py checks them on the CPU.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Tuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+IMPLS = ("auto", "pallas", "interpret", "xla")
+BLOCK_M = 64      # output rows per program (forward, dx)
+BLOCK_N = 128     # output columns per program
+BLOCK_K = 64      # reduction chunk: input channels (forward, dx) or rows (dw)
+DW_ROWS_PER_SPLIT = 2048  # dw: each program reduces about this many rows; the splits are summed
+DW_MAX_SPLITS = 64
+MIN_WIDTH = 16    # Triton's smallest dot operand: narrower channel counts are zero-padded
+NUM_WARPS, NUM_STAGES = 4, 3  # Triton launch: 128 threads a program, loads pipelined 3 deep
+
+
+def offsets(qy: int, qx: int, stride: int) -> Tuple[int, ...]:
+  """The row shifts jy*stride + jx of a qy x qx window, in w's (jy, jx) order."""
+  return tuple(jy * stride + jx for jy in range(qy) for jx in range(qx))
+
+
+def rows_needed(w_shape, stride: int, rows: int) -> int:
+  """How many rows x must have for ``rows`` outputs: rows + the largest shift."""
+  qy, qx = w_shape[:2]
+  return rows + (qy - 1) * stride + qx - 1
+
+
+def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str = "auto") -> jax.Array:
+  """out[r] = sum_{jy, jx} x[r + jy*stride + jx] @ w[jy, jx] for r < rows.
+
+  x: [L, cin] with L >= ``rows_needed``; w: [qy, qx, cin, n]. Returns [rows, n] in x's dtype,
+  accumulated in float32. Unbatched: ``jax.vmap`` over seeds adds a grid axis to the kernels.
+  """
+  if impl not in IMPLS:
+    raise ValueError(f"shift_matmul: impl must be one of {', '.join(IMPLS)}, got {impl!r}")
+  qy, qx, cin, n = w.shape
+  if x.ndim != 2 or x.shape[1] != cin:
+    raise ValueError(f"shift_matmul: x {x.shape} does not match w {w.shape} (x: [rows, {cin}])")
+  if x.shape[0] < rows_needed(w.shape, stride, rows):
+    raise ValueError(f"shift_matmul: x has {x.shape[0]} rows, {rows} outputs with shifts up to "
+                     f"{(qy - 1) * stride + qx - 1} need {rows_needed(w.shape, stride, rows)}")
+  if impl == "auto":
+    impl = "pallas" if jax.default_backend() == "gpu" else "xla"
+  if impl == "xla":
+    return _shift_matmul_xla(x, w, stride, rows)
+  # Triton wants power-of-two tiles of at least 16: pad the channel counts with zeros.
+  cp, np_ = _padded_width(cin), _padded_width(n)
+  if cp != cin:
+    x = jnp.pad(x, ((0, 0), (0, cp - cin)))
+  if cp != cin or np_ != n:
+    w = jnp.pad(w, ((0, 0), (0, 0), (0, cp - cin), (0, np_ - n)))
+  out = _shift_matmul_pallas(x, w, stride, rows, impl == "interpret")
+  return out[:, :n] if np_ != n else out
+
+
+def _padded_width(c: int) -> int:
+  return max(MIN_WIDTH, 1 << (c - 1).bit_length())
+
+
+def _shift_matmul_xla(x, w, stride, rows):
+  """The reference: qy*qx GEMMs of row slices (XLA copies each slice)."""
+  qy, qx = w.shape[:2]
+  acc = None
+  for j, off in enumerate(offsets(qy, qx, stride)):
+    part = jnp.dot(x[off:off + rows], w[j // qx, j % qx], preferred_element_type=jnp.float32)
+    acc = part if acc is None else acc + part
+  return acc.astype(x.dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _shift_matmul_pallas(x, w, stride, rows, interpret):
+  return _forward_call(x, w, stride, rows, interpret)
+
+
+def _fwd(x, w, stride, rows, interpret):
+  return _forward_call(x, w, stride, rows, interpret), (x, w)
+
+
+def _bwd(stride, rows, interpret, res, g):
+  x, w = res
+  qy, qx = w.shape[:2]
+  big = (qy - 1) * stride + qx - 1
+  # dx[t] = sum_j g[t - off_j] @ w_j^T = sum_j gpad[t + (big - off_j)] @ w_j^T: the reversed
+  # window has shift big - off_j, so it is the forward kernel on gpad with w flipped, transposed.
+  gpad = jnp.pad(g, ((big, x.shape[0] - rows), (0, 0)))
+  wt = jnp.swapaxes(w[::-1, ::-1], 2, 3)
+  dx = _forward_call(gpad, wt, stride, x.shape[0], interpret)
+  dw = _dw_call(x, g, qy, qx, stride, rows, interpret)
+  return dx.astype(x.dtype), dw.astype(w.dtype)
+
+
+_shift_matmul_pallas.defvjp(_fwd, _bwd)
+
+
+def _cdiv(a: int, b: int) -> int:
+  return -(-a // b)
+
+
+def _pad_rows(x, length: int):
+  return jnp.pad(x, ((0, length - x.shape[0]), (0, 0))) if x.shape[0] < length else x
+
+
+def _compiler_params(interpret):
+  if interpret:
+    return {}
+  from jax.experimental.pallas import triton as plgpu
+  return dict(compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=NUM_STAGES))
+
+
+def _forward_call(x, w, stride, rows, interpret):
+  """The forward kernel: one program per (BLOCK_M rows, BLOCK_N columns) of the output, its
+  reduction a loop over (shift, channel chunk) that Triton can software-pipeline."""
+  from jax.experimental import pallas as pl
+
+  qy, qx, cin, n = w.shape
+  big = (qy - 1) * stride + qx - 1
+  bm, bn, bk = BLOCK_M, min(n, BLOCK_N), min(cin, BLOCK_K)
+  chunks = cin // bk
+  rows_p = _cdiv(rows, bm) * bm
+  x = _pad_rows(x, rows_p + big)  # every tile's shifted loads stay inside x
+  w = w.reshape(qy * qx, cin, n)
+
+  def kernel(x_ref, w_ref, o_ref):
+    r0 = pl.program_id(0) * bm
+
+    def body(t, acc):
+      j, c0 = lax.div(t, chunks), lax.rem(t, chunks) * bk
+      off = lax.div(j, qx) * stride + lax.rem(j, qx)
+      a = x_ref[pl.ds(r0 + off, bm), pl.ds(c0, bk)]
+      b = w_ref[j, pl.ds(c0, bk), :]
+      return acc + jnp.dot(a, b, preferred_element_type=jnp.float32)
+
+    acc = lax.fori_loop(0, qy * qx * chunks, body, jnp.zeros((bm, bn), jnp.float32))
+    o_ref[...] = acc.astype(o_ref.dtype)
+
+  out = pl.pallas_call(
+      kernel,
+      out_shape=jax.ShapeDtypeStruct((rows_p, n), x.dtype),
+      grid=(rows_p // bm, n // bn),
+      in_specs=[pl.BlockSpec(x.shape, lambda i, k: (0, 0)),
+                pl.BlockSpec((qy * qx, cin, bn), lambda i, k: (0, 0, k))],
+      out_specs=pl.BlockSpec((bm, bn), lambda i, k: (i, k)),
+      interpret=interpret,
+      name="shift_matmul",
+      **_compiler_params(interpret),
+  )(x, w)
+  return out[:rows]
+
+
+def _dw_call(x, g, qy, qx, stride, rows, interpret):
+  """dw[jy, jx] = x[off : off + rows]^T @ g, float32: one program per (shift, cin block,
+  n block, split of the rows); the splits keep enough programs in flight and are summed here."""
+  from jax.experimental import pallas as pl
+
+  cin, n = x.shape[1], g.shape[1]
+  bc, bn, bk = min(cin, BLOCK_K), min(n, BLOCK_N), BLOCK_K
+  splits = max(1, min(DW_MAX_SPLITS, rows // DW_ROWS_PER_SPLIT))
+  chunk = _cdiv(_cdiv(rows, splits), bk) * bk
+  rows_p = chunk * splits
+  g = _pad_rows(g[:rows], rows_p)  # zero rows add nothing
+  x = _pad_rows(x, rows_p + (qy - 1) * stride + qx - 1)
+
+  def kernel(x_ref, g_ref, o_ref):
+    j = pl.program_id(0)
+    off = lax.div(j, qx) * stride + lax.rem(j, qx)
+    c0, n0, s0 = pl.program_id(1) * bc, pl.program_id(2) * bn, pl.program_id(3) * chunk
+
+    def body(t, acc):
+      r = s0 + t * bk
+      a = x_ref[pl.ds(r + off, bk), pl.ds(c0, bc)]
+      b = g_ref[pl.ds(r, bk), pl.ds(n0, bn)]
+      return acc + jnp.dot(a.T, b, preferred_element_type=jnp.float32)
+
+    o_ref[...] = lax.fori_loop(0, chunk // bk, body, jnp.zeros((bc, bn), jnp.float32))
+
+  part = pl.pallas_call(
+      kernel,
+      out_shape=jax.ShapeDtypeStruct((splits, qy * qx, cin, n), jnp.float32),
+      grid=(qy * qx, cin // bc, n // bn, splits),
+      in_specs=[pl.BlockSpec(x.shape, lambda j, c, k, s: (0, 0)),
+                pl.BlockSpec(g.shape, lambda j, c, k, s: (0, 0))],
+      out_specs=pl.BlockSpec((None, None, bc, bn), lambda j, c, k, s: (s, j, c, k)),
+      interpret=interpret,
+      name="shift_matmul_dw",
+      **_compiler_params(interpret),
+  )(x, g)
+  return part.sum(0).reshape(qy, qx, cin, n)

@@ -1,0 +1,115 @@
+"""The implicit-GEMM kernels (sfjax/agent/implicit_gemm.py), run in Pallas' interpreter on the CPU,
+equal the XLA reference and the Flax layers they stand for: values, both gradients, under vmap."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfjax.agent import implicit_gemm as ig
+from sfjax.agent import layers
+
+from test_layers import CONVS, DECONVS
+
+
+def _xw(rows, cin, n, qy, qx, stride, seed=0):
+  kx, kw = jax.random.split(jax.random.PRNGKey(seed))
+  x = jax.random.normal(kx, (ig.rows_needed((qy, qx), stride, rows), cin))
+  return x, jax.random.normal(kw, (qy, qx, cin, n))
+
+
+# (rows, cin, n, qy, qx, stride): Triton-sized widths; widths padded to 16 / a power of two;
+# cin > BLOCK_K (two reduction chunks) and n > BLOCK_N (two column blocks); rows not a multiple
+# of BLOCK_M; enough rows for dw to split (rows // DW_ROWS_PER_SPLIT = 2 splits).
+SHAPES = [(50, 16, 16, 2, 2, 5), (77, 20, 24, 3, 3, 7), (130, 128, 256, 2, 2, 10),
+          (2 * ig.DW_ROWS_PER_SPLIT + 37, 16, 4, 2, 2, 34)]
+
+
+@pytest.mark.parametrize("rows,cin,n,qy,qx,stride", SHAPES)
+def test_kernels_are_the_xla_sum(rows, cin, n, qy, qx, stride):
+  x, w = _xw(rows, cin, n, qy, qx, stride)
+  ref = ig.shift_matmul(x, w, stride, rows, "xla")
+  out = ig.shift_matmul(x, w, stride, rows, "interpret")
+  assert out.shape == ref.shape == (rows, n)
+  np.testing.assert_allclose(out, ref, atol=1e-4, rtol=1e-5)
+  # the definition itself, one output row by hand
+  r = rows // 2
+  by_hand = sum(x[r + jy * stride + jx] @ w[jy, jx] for jy in range(qy) for jx in range(qx))
+  np.testing.assert_allclose(out[r], by_hand, atol=1e-4, rtol=1e-5)
+  # the VJP kernels (dx: flipped, transposed forward kernel; dw: split row reduction)
+  g = jax.random.normal(jax.random.PRNGKey(3), ref.shape)
+  loss = lambda impl: lambda x, w: jnp.sum(ig.shift_matmul(x, w, stride, rows, impl) * g)
+  ga = jax.grad(loss("xla"), argnums=(0, 1))(x, w)
+  gb = jax.grad(loss("interpret"), argnums=(0, 1))(x, w)
+  for u, v in zip(ga, gb):
+    assert u.shape == v.shape
+    np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
+
+
+def test_vmap_over_seeds_is_one_by_one():
+  """Per-seed weights under vmap: the grid gains a seed axis; same values and grads as a loop."""
+  rows, stride = 40, 5
+  x = jax.random.normal(jax.random.PRNGKey(0), (3, ig.rows_needed((2, 2), stride, rows), 16))
+  w = jax.random.normal(jax.random.PRNGKey(1), (3, 2, 2, 16, 32))
+  f = lambda x, w: jnp.sum(ig.shift_matmul(x, w, stride, rows, "interpret") ** 2)
+  vals, grads = jax.vmap(jax.value_and_grad(f, argnums=(0, 1)))(x, w)
+  for i in range(3):
+    v, g = jax.value_and_grad(f, argnums=(0, 1))(x[i], w[i])
+    np.testing.assert_allclose(vals[i], v, rtol=1e-5)
+    for u, b in zip(g, grads):
+      np.testing.assert_allclose(b[i], u, atol=1e-3, rtol=1e-5)
+
+
+def test_bfloat16_in_float32_accumulation():
+  x, w = _xw(64, 32, 16, 2, 2, 8)
+  xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+  out = ig.shift_matmul(xb, wb, 8, 64, "interpret")
+  assert out.dtype == jnp.bfloat16
+  exact = ig.shift_matmul(xb.astype(jnp.float32), wb.astype(jnp.float32), 8, 64, "xla")
+  np.testing.assert_allclose(out.astype(jnp.float32), exact, atol=0.1, rtol=1e-2)
+
+
+def _same_layer(ref_op, new_op, size, cin, cout, k, s, pad):
+  """new_op (in the XLA form and in the interpreted kernels) is ref_op: values, both gradients."""
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
+  kern = jax.random.normal(jax.random.PRNGKey(1), (k, k, cin, cout))
+  loss = lambda op: lambda x, kern: jnp.sum(jnp.sin(op(x, kern)))
+  ref = lambda x, kern: ref_op(x, kern, (s, s), pad)
+  for impl in ("xla", "interpret"):
+    new = lambda x, kern: new_op(x, kern, (s, s), pad, impl)
+    np.testing.assert_allclose(new(x, kern), ref(x, kern), atol=1e-4, rtol=1e-5)
+    ga = jax.grad(loss(ref), argnums=(0, 1))(x, kern)
+    gb = jax.grad(loss(new), argnums=(0, 1))(x, kern)
+    for u, v in zip(ga, gb):
+      np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
+
+
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", CONVS)
+def test_implicit_conv_is_the_patch_conv(size, cin, cout, k, s, pad):
+  _same_layer(layers.conv2d, layers.conv2d_implicit, size, cin, cout, k, s, pad)
+
+
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
+def test_implicit_conv_transpose_is_the_tap_form(size, cin, cout, k, s, pad):
+  _same_layer(layers.conv_transpose2d, layers.conv_transpose2d_implicit, size, cin, cout, k, s, pad)
+
+
+def test_implicit_layer_keeps_the_tap_form_below_the_minimum_size():
+  jaxpr = lambda h: str(jax.make_jaxpr(lambda x: layers._implicit_or_taps(
+      x, jnp.zeros((4, 4, 2, 3)), (2, 2), "SAME"))(jnp.zeros((1, h, h, 2))))
+  assert "f32[1,4,4,2,2,12]" in jaxpr(4)      # the tap tensor [b, h, w, q, q, s*s*cout]
+  small, big = jaxpr(layers.BLOCKS_MIN_SIZE - 1), jaxpr(layers.BLOCKS_MIN_SIZE)
+  hp = layers.BLOCKS_MIN_SIZE + 2
+  assert f"f32[{hp * hp},2]" not in small and f"f32[{hp * hp},2]" in big  # the flat padded image
+  b = layers.BLOCKS_MIN_SIZE
+  assert f"f32[1,{b},{b},2,2,12]" not in big and f"f32[1,{b - 1},{b - 1},2,2,12]" in small  # taps
+
+
+def test_bad_input_is_refused():
+  x, w = _xw(10, 16, 16, 2, 2, 4)
+  with pytest.raises(ValueError, match="rows"):
+    ig.shift_matmul(x[:-1], w, 4, 10)
+  with pytest.raises(ValueError, match="impl must be one of"):
+    ig.shift_matmul(x, w, 4, 10, "cuda")
+  with pytest.raises(ValueError, match="does not match"):
+    ig.shift_matmul(x[:, :8], w, 4, 10)
