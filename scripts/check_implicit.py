@@ -21,12 +21,9 @@ import time
 import jax
 import jax.numpy as jnp
 
-from sfjax.agent import layers
+from sfjax.agent import implicit_gemm, layers
 
-# (name, input size, cin, cout, kernel, stride, padding, transposed): Fig. 3 on 64x64x4 frames
-LAYERS = [("conv_0", 64, 4, 32, 8, 4, "VALID", False), ("conv_1", 15, 32, 64, 4, 2, "VALID", False),
-          ("conv_2", 6, 64, 64, 3, 1, "VALID", False), ("up_2", 8, 256, 128, 4, 2, "SAME", True),
-          ("up_3", 16, 128, 64, 4, 2, "SAME", True), ("up_4", 32, 64, 4, 4, 2, "SAME", True)]
+LAYERS = implicit_gemm.PAPER_LAYERS
 
 
 def main(argv=None):

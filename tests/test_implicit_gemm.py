@@ -113,3 +113,22 @@ def test_bad_input_is_refused():
     ig.shift_matmul(x, w, 4, 10, "cuda")
   with pytest.raises(ValueError, match="does not match"):
     ig.shift_matmul(x[:, :8], w, 4, 10)
+
+
+@pytest.mark.parametrize("name,size,cin,cout,k,s,pad,transposed",
+                         ig.PAPER_LAYERS)
+def test_kernels_lower_to_triton_at_the_paper_shapes(name, size, cin, cout, k, s, pad, transposed):
+  """No GPU here, but Pallas' Triton lowering runs at export time: every kernel of the paper
+  network's changed layers (forward, dx, dw; vmapped over 2 seeds, bf16) must pass it, Triton's
+  power-of-two tile rules included. What is left to the GPU: Triton's compile and the speed."""
+  from jax import export
+
+  op = layers.conv_transpose2d_implicit if transposed else layers.conv2d_implicit
+  loss = lambda x, w: jnp.sum(op(x, w, (s, s), pad, "pallas").astype(jnp.float32))
+  f = jax.jit(jax.vmap(jax.value_and_grad(loss, argnums=(0, 1))))
+  x = jax.ShapeDtypeStruct((2, 4, size, size, cin), jnp.bfloat16)
+  w = jax.ShapeDtypeStruct((2, k, k, cin, cout), jnp.bfloat16)
+  target = "__gpu$xla.gpu.triton"
+  exp = export.export(f, platforms=["cuda"],
+                      disabled_checks=[export.DisabledSafetyCheck.custom_call(target)])(x, w)
+  assert exp.mlir_module().count(f"custom_call @{target}(") == 3, name  # forward, dx, dw

@@ -39,6 +39,13 @@ DW_MAX_SPLITS = 64
 MIN_WIDTH = 16    # Triton's smallest dot operand: narrower channel counts are zero-padded
 NUM_WARPS, NUM_STAGES = 4, 3  # Triton launch: 128 threads a program, loads pipelined 3 deep
 
+# The layers of Fig. 3 (64x64x4 frames) that network.conv_impl=implicit computes here:
+# (name, input size, cin, cout, kernel, stride, padding, transposed). The decoder's 2x2 and 4x4
+# layers keep the tap form (layers.ImplicitConvTranspose).
+PAPER_LAYERS = (("conv_0", 64, 4, 32, 8, 4, "VALID", False), ("conv_1", 15, 32, 64, 4, 2, "VALID", False),
+                ("conv_2", 6, 64, 64, 3, 1, "VALID", False), ("up_2", 8, 256, 128, 4, 2, "SAME", True),
+                ("up_3", 16, 128, 64, 4, 2, "SAME", True), ("up_4", 32, 64, 4, 4, 2, "SAME", True))
+
 
 def offsets(qy: int, qx: int, stride: int) -> Tuple[int, ...]:
   """The row shifts jy*stride + jx of a qy x qx window, in w's (jy, jx) order."""
