@@ -4,10 +4,10 @@ at the paper network's shapes with K vmapped seeds, on the GPU: agreement and ti
   python scripts/check_implicit.py [--seeds 16] [--batch 64] [--reps 5] [--out FILE.json]
 
 For every encoder conv and every decoder deconv from 8x8 up (the layers conv_impl=implicit changes),
-the bf16 layer's output and both gradients of a weighted sum (``jax.value_and_grad``) in the
+the bf16 layer's output and both gradients of a weighted sum of it in the
 Pallas form and in the matmul form (``layers.conv2d`` / ``conv_transpose2d``, conv_impl=matmul):
 the largest difference relative to the largest value, and the median time of one forward +
-backward (10 per timed call). Exits 1 where a difference exceeds --tol. The update's own rate
+backward (10 per timed call; the implicit form's best over --blocks tiles). Exits 1 where a difference exceeds --tol. The update's own rate
 is ``python -m sfjax.bench train --variants bfloat16-matmul,bfloat16-implicit``.
 """
 
@@ -33,8 +33,12 @@ def main(argv=None):
   p.add_argument("--reps", type=int, default=5)
   p.add_argument("--tol", type=float, default=2e-2, help="largest relative difference allowed (bf16)")
   p.add_argument("--impl", default="auto", help="implicit_gemm impl: auto (Pallas on a GPU), interpret, xla")
+  p.add_argument("--blocks", default=f"{implicit_gemm.BLOCK_M}x{implicit_gemm.BLOCK_N}",
+                 help="comma list of BLOCK_MxBLOCK_N tiles to time the kernels with (the first is checked "
+                      "for agreement too), e.g. 64x128,128x128,128x64")
   p.add_argument("--out", default=None)
   args = p.parse_args(argv)
+  tiles = [tuple(int(v) for v in t.split("x")) for t in args.blocks.split(",")]
   rows, bad = [], []
   for name, size, cin, cout, k, s, pad, transposed in LAYERS:
     kx, kw, kg = jax.random.split(jax.random.PRNGKey(0), 3)
@@ -56,31 +60,39 @@ def main(argv=None):
         return jax.lax.fori_loop(0, 10, body, (jnp.zeros_like(x), 0.0, jnp.zeros_like(w)))
       return jax.jit(one), jax.jit(many)
 
-    results = {}
-    for label, op, kw_ in (("matmul", ref_op, {}), ("implicit", new_op, dict(impl=args.impl))):
+    def timed(op, **kw_):
       one, many = make(op, **kw_)
-      val = jax.block_until_ready(one(x, w, g))
+      out = jax.jit(jax.vmap(lambda x, w: op(x, w, (s, s), pad, **kw_)))(x, w)
+      val = (out, jax.block_until_ready(one(x, w, g))[1])
       jax.block_until_ready(many(x, w, g))
       times = []
       for _ in range(args.reps):
         t = time.perf_counter()
         jax.block_until_ready(many(x, w, g))
         times.append((time.perf_counter() - t) / 10)
-      results[label] = (val, sorted(times)[len(times) // 2])
-    (va, (dxa, dwa)), ta = results["matmul"]
-    (vb, (dxb, dwb)), tb = results["implicit"]
+      return val, sorted(times)[len(times) // 2]
+
+    (va, (dxa, dwa)), ta = timed(ref_op)
+    by_tile = {}
+    for bm, bn in tiles:  # the module's tile sizes are read when a kernel is traced
+      implicit_gemm.BLOCK_M, implicit_gemm.BLOCK_N = bm, bn
+      res = timed(new_op, impl=args.impl)
+      by_tile[f"{bm}x{bn}"] = res[1] * 1e3
+      if (bm, bn) == tiles[0]:
+        (vb, (dxb, dwb)), tb = res
+    tb = min(by_tile.values()) / 1e3
     rel = lambda a, b: float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
                              / (jnp.max(jnp.abs(a.astype(jnp.float32))) + 1e-30))
-    err = dict(value=rel(va, vb), dx=rel(dxa, dxb), dw=rel(dwa, dwb))
+    err = dict(out=rel(va, vb), dx=rel(dxa, dxb), dw=rel(dwa, dwb))
     row = dict(layer=name, input=[size, size, cin], cout=cout, kernel=k, stride=s, seeds=args.seeds,
                batch=args.batch, matmul_ms=ta * 1e3, implicit_ms=tb * 1e3, matmul_over_implicit=ta / tb,
-               rel_err=err)
+               implicit_ms_by_tile=by_tile, rel_err=err)
     rows.append(row)
     if max(err.values()) > args.tol:
       bad.append(name)
     print(f"{name:7s} {size:3d}x{size:<3d}x{cin:<4d}-> {cout:4d}  matmul {ta * 1e3:7.3f} ms  implicit "
-          f"{tb * 1e3:7.3f} ms  ({ta / tb:4.2f}x)  rel err value {err['value']:.1e} dx {err['dx']:.1e} "
-          f"dw {err['dw']:.1e}", flush=True)
+          f"{tb * 1e3:7.3f} ms  ({ta / tb:4.2f}x)  rel err out {err['out']:.1e} dx {err['dx']:.1e} "
+          f"dw {err['dw']:.1e}  tiles " + " ".join(f"{t} {v:.3f}" for t, v in by_tile.items()), flush=True)
   total = lambda key: sum(r[key] for r in rows)
   print(f"all     matmul {total('matmul_ms'):.3f} ms  implicit {total('implicit_ms'):.3f} ms  "
         f"({total('matmul_ms') / total('implicit_ms'):.2f}x)  device {jax.devices()[0].device_kind}")
