@@ -16,9 +16,10 @@ tensor ever exists. The VJP is two kernels of the same kind:
     dx = the same sum over dout (front-padded), with w flipped in (jy, jx) and transposed
     dw[jy, jx] = x[off : off + rows]^T @ dout,  off = jy*S + jx   (split over rows, then summed)
 
-Off the GPU (or where a width does not suit Triton) ``impl='auto'`` takes the XLA form: the same
-sum as qy*qx GEMMs of row slices. ``impl='interpret'`` runs the Pallas kernels in Pallas'
-interpreter on any backend, which is how tests/test_implicit_gemm.py checks them on the CPU.
+Off the GPU ``impl='auto'`` takes the XLA form: the same sum as qy*qx GEMMs of row slices. On it,
+channel counts that do not suit Triton's tiles (powers of two, at least 16) are zero-padded.
+``impl='interpret'`` runs the Pallas kernels in Pallas' interpreter on any backend, which is how
+tests/test_implicit_gemm.py checks them on the CPU; it also lowers them to Triton there.
 """
 
 from __future__ import annotations
