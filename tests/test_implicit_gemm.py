@@ -132,3 +132,30 @@ def test_kernels_lower_to_triton_at_the_paper_shapes(name, size, cin, cout, k, s
   exp = export.export(f, platforms=["cuda"],
                       disabled_checks=[export.DisabledSafetyCheck.custom_call(target)])(x, w)
   assert exp.mlir_module().count(f"custom_call @{target}(") == 3, name  # forward, dx, dw
+
+
+def test_the_trainers_update_lowers_with_the_kernels():
+  """The whole SF-RL update of the paper network (bf16, conv_impl=implicit, 2 vmapped seeds),
+  exported for CUDA: ``impl='auto'`` picks the kernels by the platform lowered for, and every
+  one of them passes Pallas' Triton lowering inside the update, gradients and vmap included."""
+  import dataclasses
+
+  from jax import export
+
+  import sfjax
+  from sfjax.agent import trainer
+  from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
+
+  net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl="implicit")
+  stage = trainer.make_stage(dataclasses.replace(AgentConfig(), replay_capacity=256), net,
+                             RunConfig(num_envs=16), sfjax.make_env("map3"), 0)
+  abstract = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((2,) + a.shape, a.dtype),
+                                    stage.abstract_state())
+  target = "__gpu$xla.gpu.triton"
+  exp = export.export(jax.jit(jax.vmap(stage.learner.update)), platforms=["cuda"],
+                      disabled_checks=[export.DisabledSafetyCheck.custom_call(target)])(abstract)
+  # 3 encoder convs x (forward, dx, dw) on s_t and on s_t+1 where they are trained, the three
+  # decoder layers from 8x8 up x 3: at least the decoder's 9 and the encoder's forward passes
+  assert exp.mlir_module().count(f"custom_call @{target}(") >= 12
+  cpu = jax.jit(jax.vmap(stage.learner.update)).lower(abstract).as_text()
+  assert "triton" not in cpu  # lowered for the CPU: the XLA form, no kernel

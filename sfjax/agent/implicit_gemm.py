@@ -16,10 +16,12 @@ tensor ever exists. The VJP is two kernels of the same kind:
     dx = the same sum over dout (front-padded), with w flipped in (jy, jx) and transposed
     dw[jy, jx] = x[off : off + rows]^T @ dout,  off = jy*S + jx   (split over rows, then summed)
 
-Off the GPU ``impl='auto'`` takes the XLA form: the same sum as qy*qx GEMMs of row slices. On it,
-channel counts that do not suit Triton's tiles (powers of two, at least 16) are zero-padded.
-``impl='interpret'`` runs the Pallas kernels in Pallas' interpreter on any backend, which is how
-tests/test_implicit_gemm.py checks them on the CPU; it also lowers them to Triton there.
+``impl='auto'`` takes the kernels where the program is lowered for CUDA (``lax.platform_dependent``,
+so a jax.export for CUDA from a CPU host gets them too) and elsewhere the XLA form: the same sum
+as qy*qx GEMMs of row slices. For the kernels, channel counts that do not suit Triton's tiles
+(powers of two, at least 16) are zero-padded. ``impl='interpret'`` runs the kernels in Pallas'
+interpreter on any backend, which is how tests/test_implicit_gemm.py checks them on the CPU; it
+also lowers them to Triton there.
 """
 
 from __future__ import annotations
@@ -73,17 +75,24 @@ def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str =
   if x.shape[0] < rows_needed(w.shape, stride, rows):
     raise ValueError(f"shift_matmul: x has {x.shape[0]} rows, {rows} outputs with shifts up to "
                      f"{(qy - 1) * stride + qx - 1} need {rows_needed(w.shape, stride, rows)}")
-  if impl == "auto":
-    impl = "pallas" if jax.default_backend() == "gpu" else "xla"
+  if impl == "auto":  # chosen when lowering, by the platform lowered for (jax.export included)
+    return lax.platform_dependent(x, w, default=lambda x, w: _shift_matmul_xla(x, w, stride, rows),
+                                  cuda=lambda x, w: _kernels(x, w, stride, rows, False))
   if impl == "xla":
     return _shift_matmul_xla(x, w, stride, rows)
-  # Triton wants power-of-two tiles of at least 16: pad the channel counts with zeros.
+  return _kernels(x, w, stride, rows, impl == "interpret")
+
+
+def _kernels(x, w, stride, rows, interpret):
+  """The Pallas kernels. Triton wants power-of-two tiles of at least 16: channel counts are
+  zero-padded to that and the padding cropped from the output."""
+  cin, n = w.shape[2:]
   cp, np_ = _padded_width(cin), _padded_width(n)
   if cp != cin:
     x = jnp.pad(x, ((0, 0), (0, cp - cin)))
   if cp != cin or np_ != n:
     w = jnp.pad(w, ((0, 0), (0, 0), (0, cp - cin), (0, np_ - n)))
-  out = _shift_matmul_pallas(x, w, stride, rows, impl == "interpret")
+  out = _shift_matmul_pallas(x, w, stride, rows, interpret)
   return out[:, :n] if np_ != n else out
 
 
