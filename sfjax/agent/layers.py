@@ -121,17 +121,7 @@ def conv_transpose2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
       full = part if full is None else full + part  # [b, h+qh-1, w+qw-1, sh*sw*cout]
   hf, wf = h + qh - 1, w + qw - 1
   full = full.reshape(b, hf, wf, sh, sw, cout).transpose(0, 1, 3, 2, 4, 5).reshape(b, hf * sh, wf * sw, cout)
-
-  def crop(size, k, s):
-    pa, pb = _transpose_pads(k, s, padding)
-    out = (size - 1) * s + 1 + pa + pb - k + 1
-    start = k - 1 - pa
-    return start, out
-
-  (y0, ho), (x0, wo) = crop(h, kh, sh), crop(w, kw, sw)
-  if y0 < 0 or x0 < 0:
-    raise ValueError(f"conv_transpose2d: padding {padding!r} pads more than the kernel")
-  return full[:, y0:y0 + ho, x0:x0 + wo]
+  return _crop_full(full, h, w, (kh, kw), (sh, sw), padding, "conv_transpose2d")
 
 
 def _phase_taps(size: int, k: int, s: int, padding: str):
@@ -223,15 +213,7 @@ def conv_transpose2d_blocks(x: jax.Array, kernel: jax.Array, strides: Tuple[int,
   wk = flipped.reshape(qh, sh, qw, sw, cin, cout)[::-1, :, ::-1].transpose(0, 2, 4, 1, 3, 5)
   y = jnp.einsum("bhwyxc,yxcpqo->bhpwqo", patches, wk)  # [b, hb, sh, wb, sw, cout]
   full = y.reshape(b, hb * sh, wb * sw, cout)
-
-  def crop(size, k, s):
-    pa, pb = _transpose_pads(k, s, padding)
-    return k - 1 - pa, (size - 1) * s + 1 + pa + pb - k + 1
-
-  (y0, ho), (x0, wo) = crop(h, kh, sh), crop(w, kw, sw)
-  if y0 < 0 or x0 < 0:
-    raise ValueError(f"conv_transpose2d_blocks: padding {padding!r} pads more than the kernel")
-  return full[:, y0:y0 + ho, x0:x0 + wo]
+  return _crop_full(full, h, w, (kh, kw), (sh, sw), padding, "conv_transpose2d_blocks")
 
 
 def conv2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: str,
@@ -274,16 +256,20 @@ def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[in
   flat = jnp.pad(xp.reshape(rows, cin), ((0, implicit_gemm.rows_needed(wk.shape, wp, rows) - rows), (0, 0)))
   y = implicit_gemm.shift_matmul(flat, wk, wp, rows, impl).reshape(b, hp, wp, sh, sw, cout)
   full = y[:, :hb, :wb].transpose(0, 1, 3, 2, 4, 5).reshape(b, hb * sh, wb * sw, cout)
-  y0, ho = kh - 1 - _transpose_pads(kh, sh, padding)[0], _transpose_out(h, kh, sh, padding)
-  x0, wo = kw - 1 - _transpose_pads(kw, sw, padding)[0], _transpose_out(w, kw, sw, padding)
+  return _crop_full(full, h, w, (kh, kw), (sh, sw), padding, "conv_transpose2d_implicit")
+
+
+def _crop_full(full, h, w, kernel_hw, strides, padding, who):
+  """The transposed conv's output cut from its 'full' output of length s*(H-1) + k an axis:
+  it starts at k - 1 - pa and is (H-1)*s + 1 + pa + pb - k + 1 long (pa, pb: lax's pads)."""
+  def crop(size, k, s):
+    pa, pb = _transpose_pads(k, s, padding)
+    return k - 1 - pa, (size - 1) * s + 1 + pa + pb - k + 1
+
+  (y0, ho), (x0, wo) = crop(h, kernel_hw[0], strides[0]), crop(w, kernel_hw[1], strides[1])
   if y0 < 0 or x0 < 0:
-    raise ValueError(f"conv_transpose2d_implicit: padding {padding!r} pads more than the kernel")
+    raise ValueError(f"{who}: padding {padding!r} pads more than the kernel")
   return full[:, y0:y0 + ho, x0:x0 + wo]
-
-
-def _transpose_out(size: int, k: int, s: int, padding: str) -> int:
-  pa, pb = _transpose_pads(k, s, padding)
-  return (size - 1) * s + 1 + pa + pb - k + 1
 
 
 def _transpose_pads(k: int, s: int, padding: str) -> Tuple[int, int]:
