@@ -20,7 +20,7 @@ def _xw(rows, cin, n, qy, qx, stride, seed=0):
 
 # (rows, cin, n, qy, qx, stride): Triton-sized widths; widths padded to 16 / a power of two;
 # cin > BLOCK_K (two reduction chunks) and n > BLOCK_N (two column blocks); rows not a multiple
-# of BLOCK_M; enough rows for dw to split (rows // DW_ROWS_PER_SPLIT = 2 splits).
+# of BLOCK_M; dw split over rows (130 rows: 2 splits of 2 chunks' rows; the last: 8 splits).
 SHAPES = [(50, 16, 16, 2, 2, 5), (77, 20, 24, 3, 3, 7), (130, 128, 256, 2, 2, 10),
           (2 * ig.DW_ROWS_PER_SPLIT + 37, 16, 4, 2, 2, 34)]
 
@@ -44,6 +44,18 @@ def test_kernels_are_the_xla_sum(rows, cin, n, qy, qx, stride):
   for u, v in zip(ga, gb):
     assert u.shape == v.shape
     np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
+
+
+def test_dw_splits_keep_programs_in_flight():
+  """dw's row splits: about DW_ROWS_PER_SPLIT rows each, more where a call has few tiles (the
+  encoder's conv_1: 8 tiles of 3,136 rows), never a split under BLOCK_K rows, at most
+  DW_MAX_SPLITS; and the split reduction is the unsplit one (test_kernels_are_the_xla_sum)."""
+  assert ig.dw_splits(3136, 8) * 8 >= ig.DW_MIN_PROGRAMS  # conv_1: was 1 split, 8 programs
+  assert ig.dw_splits(2304, 9) * 9 >= ig.DW_MIN_PROGRAMS  # conv_2
+  assert ig.dw_splits(6400, 64) == 6400 // ig.DW_ROWS_PER_SPLIT  # up_2: enough tiles already
+  assert ig.dw_splits(50, 4) == 1 and ig.dw_splits(130, 16) == 2  # >= BLOCK_K rows a split
+  assert ig.dw_splits(10 ** 7, 1) == ig.DW_MAX_SPLITS
+  assert ig.dw_splits(4133, 4) == 8
 
 
 def test_vmap_over_seeds_is_one_by_one():

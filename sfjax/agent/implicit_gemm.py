@@ -38,6 +38,7 @@ BLOCK_M = 64      # output rows per program (forward, dx)
 BLOCK_N = 128     # output columns per program
 BLOCK_K = 64      # reduction chunk: input channels (forward, dx) or rows (dw)
 DW_ROWS_PER_SPLIT = 2048  # dw: each program reduces about this many rows; the splits are summed
+DW_MIN_PROGRAMS = 32  # dw: split the rows further until a call (one seed) has this many programs
 DW_MAX_SPLITS = 64
 MIN_WIDTH = 16    # Triton's smallest dot operand: narrower channel counts are zero-padded
 NUM_WARPS, NUM_STAGES = 4, 3  # Triton launch: 128 threads a program, loads pipelined 3 deep
@@ -190,6 +191,16 @@ def _forward_call(x, w, stride, rows, interpret):
   return out[:rows]
 
 
+def dw_splits(rows: int, tiles: int) -> int:
+  """How many row splits dw's reduction of ``rows`` rows gets, for ``tiles`` (shift, cin block,
+  n block) output tiles: about DW_ROWS_PER_SPLIT rows each, and at least DW_MIN_PROGRAMS programs
+  in all. Why the floor: the encoder's small layers have only 8 or 9 tiles a seed, so one split
+  is 128-144 programs for 16 seeds, one 128-thread program per SM of an H100, each reducing all
+  2,304-3,136 rows alone (scripts/aot_gpu.py lists the launches). Never below BLOCK_K rows a split."""
+  splits = max(rows // DW_ROWS_PER_SPLIT, _cdiv(DW_MIN_PROGRAMS, tiles))
+  return max(1, min(DW_MAX_SPLITS, splits, rows // BLOCK_K))
+
+
 def _dw_call(x, g, qy, qx, stride, rows, interpret):
   """dw[jy, jx] = x[off : off + rows]^T @ g, float32: one program per (shift, cin block,
   n block, split of the rows); the splits keep enough programs in flight and are summed here."""
@@ -197,7 +208,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret):
 
   cin, n = x.shape[1], g.shape[1]
   bc, bn, bk = min(cin, BLOCK_K), min(n, BLOCK_N), BLOCK_K
-  splits = max(1, min(DW_MAX_SPLITS, rows // DW_ROWS_PER_SPLIT))
+  splits = dw_splits(rows, qy * qx * (cin // bc) * (n // bn))
   chunk = _cdiv(_cdiv(rows, splits), bk) * bk
   rows_p = chunk * splits
   g = _pad_rows(g[:rows], rows_p)  # zero rows add nothing
