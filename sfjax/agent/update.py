@@ -93,6 +93,11 @@ def copy_every(updates, period: int, target: PyTree, online: PyTree,
   if live_rows is None:
     return jax.tree_util.tree_map(lambda t, o: jnp.where(copy, o, t), target, online)
 
+  # The barrier keeps the in-place row update out of the optimiser step's fusion: XLA fused the
+  # two, and a multi-output fusion with a dynamic-update-slice gets fresh buffers for its other
+  # outputs (θ_ψ, μ, ν), copied back every update (1.0 GB at 16 seeds; scripts/aot_gpu.py).
+  online = jax.lax.optimization_barrier(online)
+
   def one(t, o, n):
     if n < 0:
       return jnp.where(copy, o, t)
@@ -243,7 +248,9 @@ class SFLearner:
       def one(p_s, a, d, p_s2, on, tg, s):
         return L.sf_transfer_td_loss(p_s, a, d, p_s2, on, tg, omegas, mask, s, **td)
     else:  # Eq. 6 on head k
-      head = memory.k
+      # the stage's own slot, static (memory.k == self.k): θ_ψ^k is then a slice and its gradient
+      # a pad, where a traced index made it a scatter into every slot (0.8 GB at 16 seeds)
+      head = self.k
       psi_on = self._psi(params, psi_p, phi_s, head)  # [B, A, d]
       psi_tg = self._psi(params, target_psi, phi_s2, head)
       sel = (jax.lax.stop_gradient(self._psi(params, psi_p, phi_s2, head))
