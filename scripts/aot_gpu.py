@@ -1,15 +1,19 @@
 """Compile for an H100 on a machine with no GPU: the Pallas kernels of network.conv_impl=implicit
 (Triton -> PTX -> cubin) and the whole K-seed SF update, with the kernels XLA would launch.
 
-  python scripts/aot_gpu.py [--seeds 16] [--batch 64] [--blocks 64x128,128x128] [--out FILE.json]
+  python scripts/aot_gpu.py [--seeds 16] [--batch 64] [--blocks 64x128,128x128]
+      [--update-variants matmul,implicit,matmul:fused] [--top 8] [--out FILE.json]
 
 Deviceless ahead-of-time compilation (jax.experimental.topologies with an XLA GPU target config):
 XLA runs its whole GPU pipeline, Triton's compile of every ``pallas_call`` and ptxas included, for
 the device the config describes (``--target-config``, default an H100 SXM: sm_90, 132 SMs, 228 KiB
 of shared memory a block). What it shows, before any GPU time is spent: that each kernel compiles
 for sm_90 at each tile size, its launch (grid, 128-thread programs, shared memory), and the update's
-kernel sequence for conv_impl=matmul and =implicit. What it cannot show: any time. XLA cannot
-autotune without the device either, so its GEMM choices here are its defaults, not the GPU's.
+kernel sequence, and the bytes each of its ops reads and writes, for conv_impl=matmul and
+=implicit (``--update-variants``; the update in a loop as `python -m sfjax.bench train` times it,
+so its carry is updated in place). The update is memory-bound at 16 seeds, so those bytes are the
+first thing a change to it must lower. What it cannot show: any time. XLA cannot autotune
+without the device either, so its GEMM choices here are its defaults, not the GPU's.
 
 Needs jax with the CUDA plugin of the GPU machine's version (there: jax 0.11.2 with CUDA 13, which
 wants Python 3.12); on a CPU machine, for example:
@@ -72,6 +76,83 @@ def thunks(lowered, dump_root):
   return compiled, out
 
 
+DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "bf16": 2, "f16": 2, "s16": 2, "u16": 2, "f32": 4, "s32": 4,
+               "u32": 4, "f64": 8, "s64": 8, "u64": 8}
+SHAPE = re.compile(r"\b(" + "|".join(DTYPE_BYTES) + r")\[([0-9,]*)\]")
+INSTR = re.compile(r"\s*(?:ROOT )?%(\S+) = (.+?) ([\w-]+)\((.*?)\)(?:, |$)")
+FREE = ("parameter", "get-tuple-element", "tuple", "bitcast", "constant", "while", "conditional",
+        "after-all", "partition-id", "replica-id")
+
+
+def _nbytes(ty):
+  total = 0
+  for dt, dims in SHAPE.findall(ty):
+    n = 1
+    for d in dims.split(","):
+      n *= int(d) if d else 1
+    total += n * DTYPE_BYTES[dt]
+  return total
+
+
+def traffic(hlo_text):
+  """Bytes each top-level op of the compiled loop's body reads and writes: its operands' and
+  its result's sizes, where an operand that a fusion only gathers or slices from (the replay)
+  counts as what those ops return. A static count, no time: an op served from cache, or one
+  that reads an operand twice, is counted once; each kernel's work on top of it is not counted."""
+  bodies = re.findall(r"while\(.*?body=%?([\w.\-]+)", hlo_text)
+  comps = {m.group(1): m.start() for m in re.finditer(r"\n%?([\w.\-]+) [^\n]*\{\n", hlo_text)}
+
+  def sliced_reads(callee):
+    """{operand index: bytes} for the fused parameters used only by gathers / slices."""
+    if callee not in comps:
+      return {}
+    i = comps[callee]
+    lines = hlo_text[i:hlo_text.index("\n}\n", i)].splitlines()[1:]
+    params, uses = {}, {}
+    for line in lines:
+      m = INSTR.match(line)
+      if not m:
+        continue
+      name, ty, op, args = m.groups()
+      if op == "parameter":
+        params[name] = int(args)
+        continue
+      for a in [a.strip().lstrip("%") for a in args.split(",") if a.strip().startswith("%")]:
+        uses.setdefault(a, []).append((op, _nbytes(ty)))
+    out = {}
+    for pname, idx in params.items():
+      u = uses.get(pname, [])
+      if u and all(op in ("gather", "dynamic-slice", "slice") for op, _ in u):
+        out[idx] = sum(b for _, b in u)
+    return out
+
+  rows = []
+  for body in bodies:
+    i = hlo_text.index(f"\n%{body} ")
+    sizes = {}
+    for line in hlo_text[i:hlo_text.index("\n}\n", i)].splitlines()[1:]:
+      m = INSTR.match(line)
+      if not m:
+        continue
+      name, ty, op, args = m.groups()
+      sizes[name] = out = _nbytes(ty)
+      if op in FREE:
+        continue
+      operands = [a.strip().lstrip("%") for a in args.split(",") if a.strip().startswith("%")]
+      if op in ("gather", "dynamic-slice", "slice"):
+        reads = out
+      else:
+        callee = re.search(r"calls=%?([\w.\-]+)", line)
+        partial = sliced_reads(callee.group(1)) if callee else {}
+        reads = sum(partial.get(j, sizes.get(a, 0)) for j, a in enumerate(operands))
+      kind = ("pallas" if "__gpu$xla.gpu.triton" in line else "gemm" if ("gemm" in name or "cublas" in line)
+              else "copy" if op == "copy" else "fusion" if op == "fusion" else op)
+      on = re.search(r'op_name="([^"]+)"', line)
+      rows.append(dict(name=name, kind=kind, bytes=out + reads,
+                       op_name=(on.group(1).split("eval_jaxpr/")[-1] if on else "")[-100:]))
+  return rows
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--seeds", type=int, default=16)
@@ -79,6 +160,9 @@ def main(argv=None):
   p.add_argument("--blocks", default="64x128,128x128,128x64,64x64", help="BLOCK_MxBLOCK_N tiles")
   p.add_argument("--target-config", default=None, help="an XLA GpuTargetConfig text proto (default: H100)")
   p.add_argument("--no-update", action="store_true", help="only the layers")
+  p.add_argument("--update-variants", default="matmul,implicit",
+                 help="comma list of CONV_IMPL[:ADAM_IMPL] for the update, e.g. matmul,implicit,matmul:fused")
+  p.add_argument("--top", type=int, default=8, help="the update's largest ops listed")
   p.add_argument("--out", default=None)
   args = p.parse_args(argv)
   from jax.experimental import topologies
@@ -129,27 +213,38 @@ def main(argv=None):
     from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 
     report["update"] = {}
-    for impl in ("matmul", "implicit"):
+    for variant in args.update_variants.split(","):
+      impl, _, adam = variant.partition(":")
+      # as `python -m sfjax.bench train`: two task slots, the update in a loop (its carry in place)
+      agent = dataclasses.replace(AgentConfig(), replay_capacity=4096, max_tasks=2, adam_impl=adam or "optax")
       net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl=impl)
-      stage = trainer.make_stage(dataclasses.replace(AgentConfig(), replay_capacity=4096), net,
-                                 RunConfig(num_envs=80), sfjax.make_env("map3"), 0)
+      stage = trainer.make_stage(agent, net, RunConfig(num_envs=80), sfjax.make_env("map3"), 0)
       state = jax.tree_util.tree_map(lambda a: sds((K,) + a.shape, a.dtype), stage.abstract_state())
+      upd = jax.vmap(stage.learner.update)
+      many = lambda ts: jax.lax.fori_loop(0, 2, lambda i, t: upd(t)[0], ts)
       t = time.perf_counter()
       try:
-        _, seq = thunks(lower(jax.vmap(stage.learner.update), state), dump_root)
-        kinds = {}
-        for r in seq:
-          kinds[r["kind"]] = kinds.get(r["kind"], 0) + 1
+        compiled, seq = thunks(lower(many, state), dump_root)
         launches = [r for r in seq if "programs" in r]
-        row = dict(compile_s=round(time.perf_counter() - t, 1), thunks=kinds, launches=len(launches),
-                   triton_kernels=sorted({r["name"] for r in launches if r["name"].startswith("shift_matmul")}))
-        print(f"update  {impl:8s} ok  {len(launches)} kernel launches, {len(row['triton_kernels'])} "
-              f"Pallas kernels, thunks {kinds}", flush=True)
+        moved = traffic(compiled.as_text())
+        by_kind = {}
+        for r in moved:
+          by_kind[r["kind"]] = by_kind.get(r["kind"], 0) + r["bytes"]
+        gb = sum(by_kind.values()) / 1e9
+        row = dict(compile_s=round(time.perf_counter() - t, 1), launches=len(launches),
+                   triton_kernels=len({r["name"] for r in launches if r["name"].startswith("shift_matmul")}),
+                   bytes_per_update=int(gb * 1e9), bytes_by_kind={k: int(v) for k, v in by_kind.items()},
+                   largest=sorted(moved, key=lambda r: -r["bytes"])[:args.top])
+        kinds = "  ".join(f"{k} {v / 1e9:.2f}" for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1]))
+        print(f"update  {variant:14s} ok  {len(launches)} kernel launches ({row['triton_kernels']} Pallas), "
+              f"{gb:.2f} GB a update ({kinds})", flush=True)
+        for r in row["largest"]:
+          print(f"          {r['bytes'] / 1e6:7.1f} MB  {r['kind']:7s} {r['name'][:40]:40s} {r['op_name']}", flush=True)
       except Exception as e:  # noqa: BLE001
         row = dict(error=f"{type(e).__name__}: {e}"[:4000])
-        failed.append(f"update {impl}")
-        print(f"update  {impl:8s} FAILED {row['error'][:800]}", flush=True)
-      report["update"][impl] = row
+        failed.append(f"update {variant}")
+        print(f"update  {variant:14s} FAILED {row['error'][:800]}", flush=True)
+      report["update"][variant] = row
   report["command"] = "python scripts/aot_gpu.py " + " ".join(argv if argv is not None else sys.argv[1:])
   if args.out:
     with open(args.out, "w", encoding="utf-8") as f:
