@@ -11,8 +11,9 @@ of shared memory a block). What it shows, before any GPU time is spent: that eac
 for sm_90 at each tile size, its launch (grid, 128-thread programs, shared memory), and the update's
 kernel sequence, and the bytes each of its ops reads and writes, for conv_impl=matmul and
 =implicit (``--update-variants``; the update in a loop as `python -m sfjax.bench train` times it,
-so its carry is updated in place). The update is memory-bound at 16 seeds, so those bytes are the
-first thing a change to it must lower. What it cannot show: any time. XLA cannot autotune
+so its carry is updated in place), and apart the casts of its carried weights to bf16 (their
+converts and re-layouts: what a bf16 working copy of the weights would change). The update is
+memory-bound at 16 seeds, so those bytes are the first thing a change to it must lower. What it cannot show: any time. XLA cannot autotune
 without the device either, so its GEMM choices here are its defaults, not the GPU's.
 
 Needs jax with the CUDA plugin of the GPU machine's version (there: jax 0.11.2 with CUDA 13, which
@@ -129,16 +130,19 @@ def traffic(hlo_text):
   rows = []
   for body in bodies:
     i = hlo_text.index(f"\n%{body} ")
-    sizes = {}
+    sizes, ops, carried = {}, {}, set()
     for line in hlo_text[i:hlo_text.index("\n}\n", i)].splitlines()[1:]:
       m = INSTR.match(line)
       if not m:
         continue
       name, ty, op, args = m.groups()
       sizes[name] = out = _nbytes(ty)
+      ops[name] = op
+      operands = [a.strip().lstrip("%") for a in args.split(",") if a.strip().startswith("%")]
+      if op == "get-tuple-element" and operands and ops.get(operands[0]) == "parameter":
+        carried.add(name)  # an element of the loop's carry: the weights, the optimiser state, ...
       if op in FREE:
         continue
-      operands = [a.strip().lstrip("%") for a in args.split(",") if a.strip().startswith("%")]
       if op in ("gather", "dynamic-slice", "slice"):
         reads = out
       else:
@@ -148,7 +152,11 @@ def traffic(hlo_text):
       kind = ("pallas" if "__gpu$xla.gpu.triton" in line else "gemm" if ("gemm" in name or "cublas" in line)
               else "copy" if op == "copy" else "fusion" if op == "fusion" else op)
       on = re.search(r'op_name="([^"]+)"', line)
-      rows.append(dict(name=name, kind=kind, bytes=out + reads,
+      # a cast of carried state: reads only the carry and writes bf16 (a weight's convert or
+      # re-layout for its GEMM), what a bf16 working copy of the weights would change
+      cast = (op == "fusion" and bool(operands) and all(a in carried for a in operands)
+              and "bf16[" in ty and "f32[" not in ty)
+      rows.append(dict(name=name, kind=kind, bytes=out + reads, written=out, casts_carry=cast,
                        op_name=(on.group(1).split("eval_jaxpr/")[-1] if on else "")[-100:]))
   return rows
 
@@ -235,11 +243,18 @@ def main(argv=None):
                    triton_kernels=len({r["name"] for r in launches if r["name"].startswith("shift_matmul")}),
                    bytes_per_update=int(gb * 1e9), bytes_by_kind={k: int(v) for k, v in by_kind.items()},
                    largest=sorted(moved, key=lambda r: -r["bytes"])[:args.top])
+        casts = [r for r in moved if r["casts_carry"]]
+        row["carry_casts"] = dict(ops=len(casts), bytes=sum(r["bytes"] for r in casts),
+                                  bf16_elements=sum(r["written"] for r in casts) // 2,
+                                  by_op={r["name"]: r["bytes"] for r in casts})
         kinds = "  ".join(f"{k} {v / 1e9:.2f}" for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1]))
         print(f"update  {variant:14s} ok  {len(launches)} kernel launches ({row['triton_kernels']} Pallas), "
               f"{gb:.2f} GB a update ({kinds})", flush=True)
         for r in row["largest"]:
           print(f"          {r['bytes'] / 1e6:7.1f} MB  {r['kind']:7s} {r['name'][:40]:40s} {r['op_name']}", flush=True)
+        cc = row["carry_casts"]
+        print(f"          casts of carried state to bf16 (the weights' converts and re-layouts): {cc['ops']} ops, "
+              f"{cc['bytes'] / 1e9:.2f} GB, {cc['bf16_elements'] / 1e6:.0f} M bf16 elements written", flush=True)
       except Exception as e:  # noqa: BLE001
         row = dict(error=f"{type(e).__name__}: {e}"[:4000])
         failed.append(f"update {variant}")

@@ -33,3 +33,32 @@ def test_traffic_counts_the_loop_body_and_only_what_is_gathered():
   assert rows and all(r["bytes"] >= 0 for r in rows)
   assert total >= 2 * 1000 * 4  # x read and written each iteration
   assert total < 4096 * 256 * 4 // 4  # nowhere near the whole table
+
+
+HLO_CAST = """HloModule m
+
+%body (p: (s32[], f32[64,32])) -> (s32[], f32[64,32]) {
+  %p = (s32[], f32[64,32]{1,0}) parameter(0)
+  %w = f32[64,32]{1,0} get-tuple-element(%p), index=1
+  %i = s32[] get-tuple-element(%p), index=0
+  %cast = bf16[32,64]{1,0} fusion(%w), kind=kLoop, calls=%fused_transpose
+  %other = bf16[64,32]{1,0} fusion(%cast), kind=kLoop, calls=%fused_transpose.1
+  %use = f32[64,32]{1,0} fusion(%other, %w), kind=kLoop, calls=%fused_add
+  ROOT %t = (s32[], f32[64,32]{1,0}) tuple(%i, %use)
+}
+
+ENTRY %main (a: (s32[], f32[64,32])) -> (s32[], f32[64,32]) {
+  %a = (s32[], f32[64,32]{1,0}) parameter(0)
+  ROOT %while = (s32[], f32[64,32]{1,0}) while(%a), condition=%cond, body=%body
+}
+"""
+
+
+def test_traffic_flags_casts_of_the_carried_weights():
+  """A fusion that reads only the loop's carry and writes bf16 (a weight's convert or re-layout
+  for its GEMM) is a carry cast; one that reads another op's result, or writes f32, is not."""
+  rows = {r["name"]: r for r in aot.traffic(HLO_CAST)}
+  assert rows["cast"]["casts_carry"] and rows["cast"]["bytes"] == 64 * 32 * (4 + 2)
+  assert rows["cast"]["written"] == 64 * 32 * 2
+  assert not rows["other"]["casts_carry"]  # its operand is not carried
+  assert not rows["use"]["casts_carry"]  # writes f32
