@@ -13,8 +13,9 @@ kernel sequence, and the bytes each of its ops reads and writes, for conv_impl=m
 =implicit (``--update-variants``; the update in a loop as `python -m sfjax.bench train` times it,
 so its carry is updated in place), and apart the casts of its carried weights to bf16 (their
 converts and re-layouts: what a bf16 working copy of the weights would change). The update is
-memory-bound at 16 seeds, so those bytes are the first thing a change to it must lower. What it cannot show: any time. XLA cannot autotune
-without the device either, so its GEMM choices here are its defaults, not the GPU's.
+memory-bound at 16 seeds, so those bytes are the first thing a change to it must lower. What it
+cannot show: any time. XLA cannot autotune without the device either, so its GEMM choices here
+are its defaults, not the GPU's.
 
 Needs jax with the CUDA plugin of the GPU machine's version (there: jax 0.11.2 with CUDA 13, which
 wants Python 3.12); on a CPU machine, for example:
@@ -130,16 +131,17 @@ def traffic(hlo_text):
   rows = []
   for body in bodies:
     i = hlo_text.index(f"\n%{body} ")
-    sizes, ops, carried = {}, {}, set()
+    sizes, params, carried = {}, set(), set()
     for line in hlo_text[i:hlo_text.index("\n}\n", i)].splitlines()[1:]:
       m = INSTR.match(line)
       if not m:
         continue
       name, ty, op, args = m.groups()
       sizes[name] = out = _nbytes(ty)
-      ops[name] = op
       operands = [a.strip().lstrip("%") for a in args.split(",") if a.strip().startswith("%")]
-      if op == "get-tuple-element" and operands and ops.get(operands[0]) == "parameter":
+      if op == "parameter":
+        params.add(name)
+      elif op == "get-tuple-element" and operands and operands[0] in params:
         carried.add(name)  # an element of the loop's carry: the weights, the optimiser state, ...
       if op in FREE:
         continue
