@@ -11,8 +11,11 @@ of shared memory a block). What it shows, before any GPU time is spent: that eac
 for sm_90 at each tile size, its launch (grid, 128-thread programs, shared memory), and the update's
 kernel sequence, and the bytes each of its ops reads and writes, for conv_impl=matmul and
 =implicit (``--update-variants``; the update in a loop as `python -m sfjax.bench train` times it,
-so its carry is updated in place), and apart the casts of its carried weights to bf16 (their
-converts and re-layouts: what a bf16 working copy of the weights would change). The update is
+so its carry is updated in place), summed by what each op does (a fusion's root: pad, select,
+transpose, ...; gemm; pallas) and by the network part and pass it belongs to ('decoder/up_3 bwd',
+'outside the network': the optimiser, the replay, the losses), and apart the casts of its carried
+weights to bf16 (their converts and re-layouts: what a bf16 working copy of the weights would
+change). The update is
 memory-bound at 16 seeds, so those bytes are the first thing a change to it must lower. What it
 cannot show: any time. XLA cannot autotune without the device either, so its GEMM choices here
 are its defaults, not the GPU's.
@@ -154,13 +157,38 @@ def traffic(hlo_text):
       kind = ("pallas" if "__gpu$xla.gpu.triton" in line else "gemm" if ("gemm" in name or "cublas" in line)
               else "copy" if op == "copy" else "fusion" if op == "fusion" else op)
       on = re.search(r'op_name="([^"]+)"', line)
+      full = on.group(1).split("eval_jaxpr/")[-1] if on else ""
       # a cast of carried state: reads only the carry and writes bf16 (a weight's convert or
       # re-layout for its GEMM), what a bf16 working copy of the weights would change
       cast = (op == "fusion" and bool(operands) and all(a in carried for a in operands)
               and "bf16[" in ty and "f32[" not in ty)
       rows.append(dict(name=name, kind=kind, bytes=out + reads, written=out, casts_carry=cast,
-                       op_name=(on.group(1).split("eval_jaxpr/")[-1] if on else "")[-100:]))
+                       root=root_of(name, kind), scope=scope_of(full), op_name=full[-100:]))
   return rows
+
+
+def root_of(name, kind):
+  """What an op does, from its name: a fusion's root op as XLA names the fusion (loop_pad_fusion.4
+  -> pad, input_reduce_fusion -> reduce, wrapped_convert -> convert), else its kind (gemm, pallas)."""
+  if kind != "fusion":
+    return kind
+  base = re.sub(r"\.\d+$", "", name)
+  return re.sub(r"_fusion$", "", re.sub(r"^(loop|input|wrapped)_", "", base)) or base
+
+
+def scope_of(op_name):
+  """The network part an op belongs to and its pass, from its op_name: the Flax scope after the
+  network's method ('decoder/up_3', 'phi/conv_0', 'psi') with ' bwd' where a transpose( wraps
+  the method (the VJP) and ' fwd' where none does; 'outside the network' for the rest (the
+  optimiser's steps, the replay's gathers, the losses), whose op_names name no module."""
+  parts = op_name.split("/")
+  for i, seg in enumerate(parts):
+    if "SFNetwork." in seg and i + 1 < len(parts):
+      scope = parts[i + 1]
+      if i + 2 < len(parts) and re.fullmatch(r"(conv|up|fc|dense|head|B)(_\d+)?", parts[i + 2]):
+        scope += "/" + parts[i + 2]
+      return scope + (" bwd" if "transpose(" in seg else " fwd")
+  return "outside the network"
 
 
 def main(argv=None):
@@ -245,6 +273,11 @@ def main(argv=None):
                    triton_kernels=len({r["name"] for r in launches if r["name"].startswith("shift_matmul")}),
                    bytes_per_update=int(gb * 1e9), bytes_by_kind={k: int(v) for k, v in by_kind.items()},
                    largest=sorted(moved, key=lambda r: -r["bytes"])[:args.top])
+        for group in ("root", "scope"):
+          sums = {}
+          for r in moved:
+            sums[r[group]] = sums.get(r[group], 0) + r["bytes"]
+          row[f"bytes_by_{group}"] = dict(sorted(sums.items(), key=lambda kv: -kv[1]))
         casts = [r for r in moved if r["casts_carry"]]
         row["carry_casts"] = dict(ops=len(casts), bytes=sum(r["bytes"] for r in casts),
                                   bf16_elements=sum(r["written"] for r in casts) // 2,
@@ -254,6 +287,9 @@ def main(argv=None):
               f"{gb:.2f} GB a update ({kinds})", flush=True)
         for r in row["largest"]:
           print(f"          {r['bytes'] / 1e6:7.1f} MB  {r['kind']:7s} {r['name'][:40]:40s} {r['op_name']}", flush=True)
+        for group in ("root", "scope"):
+          top = list(row[f"bytes_by_{group}"].items())[:12]
+          print(f"          by {group}: " + ", ".join(f"{k} {v / 1e9:.2f}" for k, v in top), flush=True)
         cc = row["carry_casts"]
         print(f"          casts of carried state to bf16 (the weights' converts and re-layouts): {cc['ops']} ops, "
               f"{cc['bytes'] / 1e9:.2f} GB, {cc['bf16_elements'] / 1e6:.0f} M bf16 elements written", flush=True)

@@ -62,3 +62,45 @@ def test_traffic_flags_casts_of_the_carried_weights():
   assert rows["cast"]["written"] == 64 * 32 * 2
   assert not rows["other"]["casts_carry"]  # its operand is not carried
   assert not rows["use"]["casts_carry"]  # writes f32
+
+
+def test_root_and_scope_of_an_op():
+  """The groups the byte count is summed by: a fusion's root op from its name, the network part
+  and pass from its op_name (a transpose( around the module's method is the backward pass)."""
+  assert aot.root_of("loop_pad_fusion.4", "fusion") == "pad"
+  assert aot.root_of("input_reduce_fusion", "fusion") == "reduce"
+  assert aot.root_of("wrapped_convert.3", "fusion") == "convert"
+  assert aot.root_of("loop_add_subtract_fusion.1", "fusion") == "add_subtract"
+  assert aot.root_of("gemm_fusion_dot.6", "gemm") == "gemm"
+  assert aot.scope_of("vmap(transpose(jvp(SFNetwork.decode)))/decoder/up_3/cond/branch_0_fun/"
+                      "shift_matmul_dw/pallas_call") == "decoder/up_3 bwd"
+  assert aot.scope_of("vmap(jvp(SFNetwork.decode))/decoder/up_0/reshape") == "decoder/up_0 fwd"
+  assert aot.scope_of("vmap(SFNetwork.phi)/phi/conv_0/jit(_pad)/pad") == "phi/conv_0 fwd"
+  assert aot.scope_of("vmap(jvp(SFNetwork.psi))/psi/slice") == "psi fwd"
+  assert aot.scope_of("vmap()/sub") == "outside the network"
+
+
+HLO_SCOPES = """HloModule m
+
+%body (p: (s32[], f32[64,32])) -> (s32[], f32[64,32]) {
+  %p = (s32[], f32[64,32]{1,0}) parameter(0)
+  %w = f32[64,32]{1,0} get-tuple-element(%p), index=1
+  %i = s32[] get-tuple-element(%p), index=0
+  %loop_pad_fusion.2 = f32[80,32]{1,0} fusion(%w), kind=kLoop, calls=%fused_pad, metadata={op_name="jit(f)/vmap(transpose(jvp(SFNetwork.decode)))/decoder/up_4/jit(_pad)/pad"}
+  %loop_add_subtract_fusion = f32[64,32]{1,0} fusion(%loop_pad_fusion.2, %w), kind=kLoop, calls=%fused_sub, metadata={op_name="jit(f)/vmap()/sub"}
+  ROOT %t = (s32[], f32[64,32]{1,0}) tuple(%i, %loop_add_subtract_fusion)
+}
+
+ENTRY %main (a: (s32[], f32[64,32])) -> (s32[], f32[64,32]) {
+  %a = (s32[], f32[64,32]{1,0}) parameter(0)
+  ROOT %while = (s32[], f32[64,32]{1,0}) while(%a), condition=%cond, body=%body
+}
+"""
+
+
+def test_traffic_rows_carry_root_and_scope():
+  rows = {r["name"]: r for r in aot.traffic(HLO_SCOPES)}
+  pad, sub = rows["loop_pad_fusion.2"], rows["loop_add_subtract_fusion"]
+  assert pad["root"] == "pad" and pad["scope"] == "decoder/up_4 bwd"
+  assert pad["bytes"] == (80 + 64) * 32 * 4
+  assert sub["root"] == "add_subtract" and sub["scope"] == "outside the network"
