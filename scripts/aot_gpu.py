@@ -15,9 +15,8 @@ so its carry is updated in place), summed by what each op does (a fusion's root:
 transpose, ...; gemm; pallas) and by the network part and pass it belongs to ('decoder/up_3 bwd',
 'outside the network': the optimiser, the replay, the losses), and apart the casts of its carried
 weights to bf16 (their converts and re-layouts: what a bf16 working copy of the weights would
-change). The update is
-memory-bound at 16 seeds, so those bytes are the first thing a change to it must lower. What it
-cannot show: any time. XLA cannot autotune without the device either, so its GEMM choices here
+change). The update is memory-bound at 16 seeds, so those bytes are the first thing a change to
+it must lower. What it cannot show: any time. XLA cannot autotune without the device either, so its GEMM choices here
 are its defaults, not the GPU's.
 
 Needs jax with the CUDA plugin of the GPU machine's version (there: jax 0.11.2 with CUDA 13, which
