@@ -9,15 +9,15 @@ XLA runs its whole GPU pipeline, Triton's compile of every ``pallas_call`` and p
 the device the config describes (``--target-config``, default an H100 SXM: sm_90, 132 SMs, 228 KiB
 of shared memory a block). What it shows, before any GPU time is spent: that each kernel compiles
 for sm_90 at each tile size, its launch (grid, 128-thread programs, shared memory), and the update's
-kernel sequence, and the bytes each of its ops reads and writes, for conv_impl=matmul and
-=implicit (``--update-variants``; the update in a loop as `python -m sfjax.bench train` times it,
-so its carry is updated in place), summed by what each op does (a fusion's root: pad, select,
-transpose, ...; gemm; pallas) and by the network part and pass it belongs to ('decoder/up_3 bwd',
-'outside the network': the optimiser, the replay, the losses), and apart the casts of its carried
-weights to bf16 (their converts and re-layouts: what a bf16 working copy of the weights would
-change). The update is memory-bound at 16 seeds, so those bytes are the first thing a change to
-it must lower. What it cannot show: any time. XLA cannot autotune without the device either, so its GEMM choices here
-are its defaults, not the GPU's.
+kernel sequence, and the bytes each of its ops reads and writes, for conv_impl=matmul and =implicit
+(``--update-variants``; the update in a loop as `python -m sfjax.bench train` times it, so its carry
+is updated in place), summed by what each op does (a fusion's root: pad, select, transpose, ...;
+gemm; pallas) and by the network part and pass it belongs to ('decoder/up_3 bwd', 'outside the
+network': the optimiser, the replay, the losses), and apart the casts of its carried weights to bf16
+(their converts and re-layouts: what a bf16 working copy of the weights would change). The update is
+memory-bound at 16 seeds, so those bytes are the first thing a change to it must lower. What it
+cannot show: any time. XLA cannot autotune without the device either, so its GEMM choices here are
+its defaults, not the GPU's.
 
 Needs jax with the CUDA plugin of the GPU machine's version (there: jax 0.11.2 with CUDA 13, which
 wants Python 3.12); on a CPU machine, for example:
