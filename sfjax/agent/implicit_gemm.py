@@ -19,7 +19,10 @@ tensor ever exists. The VJP is two kernels of the same kind:
 ``impl='auto'`` takes the kernels where the program is lowered for CUDA (``lax.platform_dependent``,
 so a jax.export for CUDA from a CPU host gets them too) and elsewhere the XLA form: the same sum
 as qy*qx GEMMs of row slices. For the kernels, channel counts that do not suit Triton's tiles
-(powers of two, at least 16) are zero-padded. ``impl='interpret'`` runs the kernels in Pallas'
+(powers of two, at least 16) are zero-padded; rows are not: a tile that runs past an operand's end
+loads it masked (zeros there), so x, dout and the residual x of dw are read where they lie instead
+of copied into longer buffers first (0.67 GB a 16-seed update, scripts/aot_gpu.py); only dx's front
+pad of dout is still a copy. ``impl='interpret'`` runs the kernels in Pallas'
 interpreter on any backend, which is how tests/test_implicit_gemm.py checks them on the CPU; it
 also lowers them to Triton there.
 """
@@ -126,7 +129,9 @@ def _bwd(stride, rows, interpret, res, g):
   big = (qy - 1) * stride + qx - 1
   # dx[t] = sum_j g[t - off_j] @ w_j^T = sum_j gpad[t + (big - off_j)] @ w_j^T: the reversed
   # window has shift big - off_j, so it is the forward kernel on gpad with w flipped, transposed.
-  gpad = jnp.pad(g, ((big, x.shape[0] - rows), (0, 0)))
+  # (The front pad stays a copy: a masked load at a negative row is fine for Triton, but Pallas'
+  # interpreter, which the CPU tests run, reads NaN there.)
+  gpad = jnp.pad(g, ((big, 0), (0, 0)))  # rows past its end: the forward kernel's masked loads
   wt = jnp.swapaxes(w[::-1, ::-1], 2, 3)
   dx = _forward_call(gpad, wt, stride, x.shape[0], interpret)
   dw = _dw_call(x, g, qy, qx, stride, rows, interpret)
@@ -140,8 +145,12 @@ def _cdiv(a: int, b: int) -> int:
   return -(-a // b)
 
 
-def _pad_rows(x, length: int):
-  return jnp.pad(x, ((0, length - x.shape[0]), (0, 0))) if x.shape[0] < length else x
+def _load(ref, mask):
+  """A masked load of a block view (``ref.at[...]``): zeros where ``mask`` is false, so a tile
+  may run past the array's end without the array being padded first. Triton never dereferences
+  the masked lanes; Pallas' interpreter reads past the end as padding, which the mask zeroes."""
+  from jax.experimental.pallas import triton as plgpu
+  return plgpu.load(ref, mask=mask, other=0)
 
 
 def _compiler_params(interpret):
@@ -157,20 +166,22 @@ def _forward_call(x, w, stride, rows, interpret):
   from jax.experimental import pallas as pl
 
   qy, qx, cin, n = w.shape
-  big = (qy - 1) * stride + qx - 1
   bm, bn, bk = BLOCK_M, min(n, BLOCK_N), min(cin, BLOCK_K)
   chunks = cin // bk
   rows_p = _cdiv(rows, bm) * bm
-  x = _pad_rows(x, rows_p + big)  # every tile's shifted loads stay inside x
+  length = x.shape[0]
   w = w.reshape(qy * qx, cin, n)
 
   def kernel(x_ref, w_ref, o_ref):
     r0 = pl.program_id(0) * bm
+    r = r0 + lax.broadcasted_iota(jnp.int32, (bm, bk), 0)
 
     def body(t, acc):
       j, c0 = lax.div(t, chunks), lax.rem(t, chunks) * bk
       off = lax.div(j, qx) * stride + lax.rem(j, qx)
-      a = x_ref[pl.ds(r0 + off, bm), pl.ds(c0, bk)]
+      # the last tile's rows past x's end are junk outputs (cropped): masked, not padded, so x
+      # is read where it lies instead of copied into a longer buffer first
+      a = _load(x_ref.at[pl.ds(r0 + off, bm), pl.ds(c0, bk)], r + off < length)
       b = w_ref[j, pl.ds(c0, bk), :]
       return acc + jnp.dot(a, b, preferred_element_type=jnp.float32)
 
@@ -210,9 +221,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret):
   bc, bn, bk = min(cin, BLOCK_K), min(n, BLOCK_N), BLOCK_K
   splits = dw_splits(rows, qy * qx * (cin // bc) * (n // bn))
   chunk = _cdiv(_cdiv(rows, splits), bk) * bk
-  rows_p = chunk * splits
-  g = _pad_rows(g[:rows], rows_p)  # zero rows add nothing
-  x = _pad_rows(x, rows_p + (qy - 1) * stride + qx - 1)
+  g = g[:rows] if g.shape[0] > rows else g
 
   def kernel(x_ref, g_ref, o_ref):
     j = pl.program_id(0)
@@ -221,8 +230,11 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret):
 
     def body(t, acc):
       r = s0 + t * bk
-      a = x_ref[pl.ds(r + off, bk), pl.ds(c0, bc)]
-      b = g_ref[pl.ds(r, bk), pl.ds(n0, bn)]
+      # rows past the last output (the last split's tail) are masked to zero on both sides: zero
+      # rows add nothing, and x[r + off] exists for every r < rows (rows_needed)
+      live = r + lax.broadcasted_iota(jnp.int32, (bk, 1), 0) < rows
+      a = _load(x_ref.at[pl.ds(r + off, bk), pl.ds(c0, bc)], jnp.broadcast_to(live, (bk, bc)))
+      b = _load(g_ref.at[pl.ds(r, bk), pl.ds(n0, bn)], jnp.broadcast_to(live, (bk, bn)))
       return acc + jnp.dot(a.T, b, preferred_element_type=jnp.float32)
 
     o_ref[...] = lax.fori_loop(0, chunk // bk, body, jnp.zeros((bc, bn), jnp.float32))
