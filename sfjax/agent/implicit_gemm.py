@@ -22,7 +22,8 @@ as qy*qx GEMMs of row slices. For the kernels, channel counts that do not suit T
 (powers of two, at least 16) are zero-padded; rows are not: a tile that runs past an operand's end
 loads it masked (zeros there), so x, dout and the residual x of dw are read where they lie instead
 of copied into longer buffers first (0.67 GB a 16-seed update, scripts/aot_gpu.py); only dx's front
-pad of dout is still a copy. ``impl='interpret'`` runs the kernels in Pallas'
+pad of dout is still a copy, and dw reads dout inside it, so that dout is written once, not once
+plain and once padded (0.70 GB more). ``impl='interpret'`` runs the kernels in Pallas'
 interpreter on any backend, which is how tests/test_implicit_gemm.py checks them on the CPU; it
 also lowers them to Triton there.
 """
@@ -134,7 +135,10 @@ def _bwd(stride, rows, interpret, res, g):
   gpad = jnp.pad(g, ((big, 0), (0, 0)))  # rows past its end: the forward kernel's masked loads
   wt = jnp.swapaxes(w[::-1, ::-1], 2, 3)
   dx = _forward_call(gpad, wt, stride, x.shape[0], interpret)
-  dw = _dw_call(x, g, qy, qx, stride, rows, interpret)
+  # dw reads g inside gpad (from row big) rather than g itself: g is usually a fusion's output
+  # (the caller's crop and depth-to-space, transposed), and with both kernels on one buffer XLA
+  # writes it once instead of once plain and once padded
+  dw = _dw_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big)
   return dx.astype(x.dtype), dw.astype(w.dtype)
 
 
@@ -212,16 +216,18 @@ def dw_splits(rows: int, tiles: int) -> int:
   return max(1, min(DW_MAX_SPLITS, splits, rows // BLOCK_K))
 
 
-def _dw_call(x, g, qy, qx, stride, rows, interpret):
-  """dw[jy, jx] = x[off : off + rows]^T @ g, float32: one program per (shift, cin block,
-  n block, split of the rows); the splits keep enough programs in flight and are summed here."""
+def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0):
+  """dw[jy, jx] = x[off : off + rows]^T @ g[g_off : g_off + rows], float32: one program per
+  (shift, cin block, n block, split of the rows); the splits keep enough programs in flight and
+  are summed here."""
   from jax.experimental import pallas as pl
 
   cin, n = x.shape[1], g.shape[1]
+  if g.shape[0] < g_off + rows:
+    raise ValueError(f"_dw_call: g has {g.shape[0]} rows, {rows} from row {g_off} need {g_off + rows}")
   bc, bn, bk = min(cin, BLOCK_K), min(n, BLOCK_N), BLOCK_K
   splits = dw_splits(rows, qy * qx * (cin // bc) * (n // bn))
   chunk = _cdiv(_cdiv(rows, splits), bk) * bk
-  g = g[:rows] if g.shape[0] > rows else g
 
   def kernel(x_ref, g_ref, o_ref):
     j = pl.program_id(0)
@@ -234,7 +240,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret):
       # rows add nothing, and x[r + off] exists for every r < rows (rows_needed)
       live = r + lax.broadcasted_iota(jnp.int32, (bk, 1), 0) < rows
       a = _load(x_ref.at[pl.ds(r + off, bk), pl.ds(c0, bc)], jnp.broadcast_to(live, (bk, bc)))
-      b = _load(g_ref.at[pl.ds(r, bk), pl.ds(n0, bn)], jnp.broadcast_to(live, (bk, bn)))
+      b = _load(g_ref.at[pl.ds(r + g_off, bk), pl.ds(n0, bn)], jnp.broadcast_to(live, (bk, bn)))
       return acc + jnp.dot(a.T, b, preferred_element_type=jnp.float32)
 
     o_ref[...] = lax.fori_loop(0, chunk // bk, body, jnp.zeros((bc, bn), jnp.float32))
