@@ -57,6 +57,7 @@ network:                  # sfjax.agent.config.NetworkConfig
   dtype: bfloat16             # float32 | bfloat16 | float16
   depth_scale: 0.2
   conv_impl: matmul           # matmul | implicit | blocks | phase | subpixel | xla: the same layers, as GEMMs or lax convs (config.py)
+  kernel_layout: hwio         # hwio | gemm: deconv kernels stored as nn.ConvTranspose's or in their GEMM's order (matmul, implicit; config.py)
 
 run:                      # sfjax.agent.config.RunConfig
   num_envs: 16

@@ -195,6 +195,8 @@ def test_every_task_and_agent_composes_and_validates():
     (["shard=3/2"], ["shard='3/2'"]),
     (["preset=gpu"], ["unknown preset 'gpu'; valid presets: cpu"]),
     (["env.image_size=48"], ["not divisible by 2^5"]),
+    (["network.kernel_layout=ohwi"], ["network.kernel_layout='ohwi' is not one of hwio, gemm"]),
+    (["network.kernel_layout=gemm", "network.conv_impl=xla"], ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"]),
 ])
 def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):
     with pytest.raises(train.ConfigError) as e:

@@ -139,3 +139,51 @@ def test_vmapped_seeds_match_one_by_one():
   for i in range(3):
     one = f(jax.tree_util.tree_map(lambda x: x[i], params))
     np.testing.assert_allclose(batched[i], one, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("shape,s", [((4, 4, 3, 5), 2), ((6, 6, 2, 3), 2), ((3, 3, 2, 4), 1), ((4, 2, 3, 2), 2)])
+def test_gemm_orders_are_permutations_with_inverses(shape, s):
+  """taps_order / blocks_order move every kernel entry once (no entry lost or repeated), and
+  taps_to_hwio / blocks_to_hwio undo them."""
+  k = jnp.arange(np.prod(shape), dtype=jnp.float32).reshape(shape)
+  for order, back in ((layers.taps_order, layers.taps_to_hwio),
+                      (layers.blocks_order, lambda w: layers.blocks_to_hwio(w, (s, s)))):
+    w = order(k, (s, s))
+    assert sorted(np.asarray(w).ravel().tolist()) == list(range(int(np.prod(shape))))
+    np.testing.assert_array_equal(back(w), k)
+
+
+def _to_hwio(stored, hwio_like):
+  """A decoder kernel of either layout as [kh, kw, cin, cout] (the paper decoder's 4x4 / 2)."""
+  if stored.ndim == 6:
+    return layers.taps_to_hwio(stored)
+  return stored if stored.shape == hwio_like.shape else layers.blocks_to_hwio(stored, (2, 2))
+
+
+@pytest.mark.parametrize("impl", ["matmul", "implicit"])
+def test_gemm_kernel_layout_is_the_same_network(impl):
+  """network.kernel_layout=gemm: every deconv kernel is its hwio draw in GEMM order, so the
+  network computes the same outputs, and its gradients are the hwio gradients in that order."""
+  obs = jax.random.randint(jax.random.PRNGKey(0), (3, 16, 16, 4), 0, 256).astype(jnp.uint8)
+  hwio = SFNetwork(conv_impl=impl, **SMALL)
+  gemm = SFNetwork(conv_impl=impl, kernel_layout="gemm", **SMALL)
+  ph, pg = hwio.init(jax.random.PRNGKey(1), obs), gemm.init(jax.random.PRNGKey(1), obs)
+  dec_h, dec_g = ph["params"]["decoder"], pg["params"]["decoder"]
+  changed = [n for n in dec_h if n.startswith("up_") and dec_g[n]["kernel"].shape != dec_h[n]["kernel"].shape]
+  # matmul: every deconv in tap order; implicit: the 2x2 / 4x4 inputs in tap order, 8x8 in block order
+  assert changed == ["up_0", "up_1", "up_2"], changed
+  if impl == "implicit":
+    assert dec_g["up_2"]["kernel"].ndim == 4 and dec_g["up_1"]["kernel"].ndim == 6
+  for n in changed:
+    np.testing.assert_array_equal(_to_hwio(dec_g[n]["kernel"], dec_h[n]["kernel"]), dec_h[n]["kernel"])
+  a, b = hwio.apply(ph, obs), gemm.apply(pg, obs)
+  for key in a:
+    np.testing.assert_allclose(b[key], a[key], atol=1e-5, rtol=1e-5, err_msg=key)
+  w = jax.random.normal(jax.random.PRNGKey(2), a["s_hat"].shape)
+  grad = lambda net, p: jax.grad(lambda p: jnp.sum(net.apply(p, obs)["s_hat"] * w))(p)["params"]["decoder"]
+  gh, gg = grad(hwio, ph), grad(gemm, pg)
+  for n in gh:
+    for leaf in gh[n]:
+      ref = gh[n][leaf]
+      got = _to_hwio(gg[n][leaf], ref) if leaf == "kernel" and n in changed else gg[n][leaf]
+      np.testing.assert_allclose(got, ref, atol=1e-4, rtol=1e-4, err_msg=f"{n}/{leaf}")

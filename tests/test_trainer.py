@@ -457,6 +457,33 @@ def test_adam_impls_give_the_update_of_optax(request, monkeypatch, impl):
   assert not _equal(_host(want.params), _host(states[-1].params))  # the update moved something
 
 
+def test_gemm_kernel_layout_trains_the_same_network(env):
+  """network.kernel_layout=gemm stores the deconv kernels in their GEMM's order: the same draws
+  re-ordered, so from the same key the stage acts, learns and tests the same. Three chunks
+  (updates included) give the same losses, and the same parameters and Adam moments once the
+  kernels are put back in [kh, kw, cin, cout]."""
+  from sfjax.agent import layers
+
+  net_h = dataclasses.replace(NET, decoder_upsample="deconv", conv_impl="matmul")
+  net_g = dataclasses.replace(net_h, kernel_layout="gemm")
+  runs = []
+  for net in (net_h, net_g):
+    stage = trainer.make_stage(UNIT, net, UNIT_RUN, env, 0)
+    ts, ms = stage.init(jax.random.PRNGKey(0)), []
+    for _ in range(3):
+      ts, m = stage.run_chunk(ts)
+      ms.append(_host(m))
+    runs.append((_host(ts), ms))
+  (th, mh), (tg, mg) = runs
+  assert int(th.updates) > 0
+  back = lambda tree: jax.tree_util.tree_map(lambda k: layers.taps_to_hwio(k) if k.ndim == 6 else k, tree)
+  assert any(k.ndim == 6 for k in jax.tree_util.tree_leaves(tg.params["decoder"]))
+  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+  jax.tree_util.tree_map(close, back(tg.params), th.params)
+  jax.tree_util.tree_map(close, back(tg.opt_state), th.opt_state)
+  jax.tree_util.tree_map(close, mg, mh)
+
+
 def test_stage_argument_errors(env):
   stage = trainer.make_stage(dataclasses.replace(UNIT, transfer="sf_transfer"), NET, UNIT_RUN,
                              env, 1, old_envs=(env,))

@@ -13,6 +13,8 @@ from typing import Optional
 AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
 CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks", "implicit")  # network.conv_impl (agent/layers.py)
+KERNEL_LAYOUTS = ("hwio", "gemm")  # network.kernel_layout (agent/layers.py)
+GEMM_LAYOUT_IMPLS = ("matmul", "implicit")  # the conv_impls whose deconvs have a GEMM-order kernel
 # How stage k > 1 starts from stage k-1:
 #   none          - from scratch (SF-RL, DQN)
 #   sf_transfer   - SF-RL-Transfer: θφ, θψ from k-1, new ψ^k head and ω^k, B^i; Eq. 10/11
@@ -50,6 +52,13 @@ class NetworkConfig:
     # tap tensor to overlap-add): slower on an H100, 930 / 1,429 updates/s (1 / 16 seeds) against
     # matmul's 1,103 / 2,012 in the same run (docs/results/gpu_2026-12-14b/), so not the default.
     conv_impl: str = "matmul"
+    # How the decoder's deconvolution kernels are stored: "hwio" ([kh, kw, cin, cout], as
+    # nn.ConvTranspose) or "gemm" (in the order their GEMM reads them, layers.taps_order /
+    # blocks_order: the same initial values, re-ordered, so the same network and the same
+    # training; conv_impl matmul or implicit only). "gemm" removes the kernels' re-layouts from
+    # every forward and backward pass (scripts/aot_gpu.py counts about 1 GB a 16-seed update);
+    # untimed on a GPU, so not yet the default. A checkpoint holds the layout it was trained with.
+    kernel_layout: str = "hwio"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,6 +178,11 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
     if net.conv_impl not in CONV_IMPLS:
         raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of {', '.join(CONV_IMPLS)}")
+    if net.kernel_layout not in KERNEL_LAYOUTS:
+        raise ValueError(f"network.kernel_layout={net.kernel_layout!r} is not one of {', '.join(KERNEL_LAYOUTS)}")
+    if net.kernel_layout == "gemm" and net.conv_impl not in GEMM_LAYOUT_IMPLS:
+        raise ValueError(f"network.kernel_layout=gemm needs network.conv_impl in {', '.join(GEMM_LAYOUT_IMPLS)}, "
+                         f"got {net.conv_impl!r}")
     if net.dtype not in ("float32", "bfloat16", "float16"):
         raise ValueError(f"network.dtype={net.dtype!r} is not one of float32, bfloat16, float16")
     if len(task.stages) > agent.max_tasks:

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from sfjax.agent import implicit_gemm
-from sfjax.agent.config import CONV_IMPLS
+from sfjax.agent.config import CONV_IMPLS, KERNEL_LAYOUTS
 
 Dtype = Any
 
@@ -96,23 +96,71 @@ def _transpose_args(x, kernel, strides):
   return kernel.shape, (sh, sw), x.shape, kernel[::-1, ::-1]
 
 
+def taps_order(kernel: jax.Array, strides: Tuple[int, int]) -> jax.Array:
+  """An [kh, kw, cin, cout] kernel as the operand of ``conv_transpose2d``'s GEMM: flipped, in
+  [cin, qh, qw, sh, sw, cout] (q = k/s). Taps ordered (q_y, q_x, r_y, r_x, cout): every shift
+  (q_y, q_x) owns one contiguous slab of s*s*cout channels, so the overlap-add (and, in the
+  backward pass, the stack of slices that is its transpose) moves whole slabs. Ordered (q_y, r_y,
+  q_x, r_x) instead, the K-seed profile on an H100 showed that backward assembly at 1.1 ms of an
+  8.1 ms update."""
+  (kh, kw, cin, cout), (sh, sw) = kernel.shape, strides
+  if kh % sh or kw % sw:
+    raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
+  return kernel[::-1, ::-1].reshape(kh // sh, sh, kw // sw, sw, cin, cout).transpose(4, 0, 2, 1, 3, 5)
+
+
+def taps_to_hwio(taps: jax.Array) -> jax.Array:
+  """The inverse of ``taps_order``."""
+  cin, qh, qw, sh, sw, cout = taps.shape
+  return taps.transpose(1, 3, 2, 4, 0, 5).reshape(qh * sh, qw * sw, cin, cout)[::-1, ::-1]
+
+
+def blocks_order(kernel: jax.Array, strides: Tuple[int, int]) -> jax.Array:
+  """An [kh, kw, cin, cout] kernel as the operand of the block form's q x q shift-sum
+  (``conv_transpose2d_implicit``): [qh, qw, cin, sh*sw*cout] with
+  wk[jy, jx, c, (ry, rx, o)] = flipped[ry + s*(q-1-jy), rx + s*(q-1-jx), c, o]."""
+  (kh, kw, cin, cout), (sh, sw) = kernel.shape, strides
+  if kh % sh or kw % sw:
+    raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
+  qh, qw = kh // sh, kw // sw
+  wk = kernel[::-1, ::-1].reshape(qh, sh, qw, sw, cin, cout)[::-1, :, ::-1].transpose(0, 2, 4, 1, 3, 5)
+  return wk.reshape(qh, qw, cin, sh * sw * cout)
+
+
+def blocks_to_hwio(wk: jax.Array, strides: Tuple[int, int]) -> jax.Array:
+  """The inverse of ``blocks_order``."""
+  (qh, qw, cin, n), (sh, sw) = wk.shape, strides
+  t = wk.reshape(qh, qw, cin, sh, sw, n // (sh * sw)).transpose(0, 3, 1, 4, 2, 5)[::-1, :, ::-1]
+  return t.reshape(qh * sh, qw * sw, cin, n // (sh * sw))[::-1, ::-1]
+
+
+def _gemm_kernel(kernel, strides, layout, order, expect_ndim, who):
+  """The GEMM operand: ``order(kernel)`` for an hwio kernel, the kernel itself for 'gemm'."""
+  if layout == "hwio":
+    return order(kernel, strides)
+  if layout != "gemm" or kernel.ndim != expect_ndim:
+    raise ValueError(f"{who}: layout {layout!r} with a kernel of shape {kernel.shape} (hwio: "
+                     f"[kh, kw, cin, cout]; gemm: the operand, rank {expect_ndim})")
+  return kernel
+
+
 def conv_transpose2d(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
-                     padding: str) -> jax.Array:
+                     padding: str, layout: str = "hwio") -> jax.Array:
   """NHWC transposed conv, as ``lax.conv_transpose(..., transpose_kernel=False)``, via one GEMM.
 
   Input pixel i meets kernel tap t at output o = s*i + pa - t (pa: lax's padding before the
   dilated input). With t' = k - 1 - t (a flipped kernel) the taps land at u = s*i + t' of a
   'full' output of length s*(H-1) + k, and the result is full[o + k - 1 - pa]. Needs k % s == 0
   (the paper's 4x4 / stride 2): then t' = s*q + r, u = s*(i + q) + r, and the overlap-add is
-  k/s x k/s shifted adds of [H, W, s*s*cout] slabs, then depth-to-space.
+  k/s x k/s shifted adds of [H, W, s*s*cout] slabs, then depth-to-space. ``layout='gemm'``: the
+  kernel is already the GEMM's operand (``taps_order``), kept so by ``kernel_layout='gemm'``.
   """
-  (kh, kw, cin, cout), (sh, sw), (b, h, w, _), flipped = _transpose_args(x, kernel, strides)
-  qh, qw = kh // sh, kw // sw
-  # Taps ordered (q_y, q_x, r_y, r_x, cout): every shift (q_y, q_x) owns one contiguous slab of
-  # s*s*cout channels, so the overlap-add below (and, in the backward pass, the stack of slices
-  # that is its transpose) moves whole slabs. Ordered (q_y, r_y, q_x, r_x) instead, the K-seed
-  # profile on an H100 showed that backward assembly at 1.1 ms of an 8.1 ms update.
-  taps = flipped.reshape(qh, sh, qw, sw, cin, cout).transpose(4, 0, 2, 1, 3, 5)
+  taps = _gemm_kernel(kernel, strides, layout, taps_order, 6, "conv_transpose2d")
+  cin, qh, qw, sh, sw, cout = taps.shape
+  if (sh, sw) != tuple(strides):
+    raise ValueError(f"conv_transpose2d: a gemm-layout kernel of strides {(sh, sw)} used with {strides}")
+  kh, kw = qh * sh, qw * sw
+  b, h, w, _ = x.shape
   y = jnp.einsum("bhwc,cyxpqo->bhwyxpqo", x, taps).reshape(b, h, w, qh, qw, sh * sw * cout)
   full = None
   for a in range(qh):
@@ -236,22 +284,21 @@ def conv2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], p
 
 
 def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
-                              padding: str, impl: str = "auto") -> jax.Array:
+                              padding: str, impl: str = "auto", layout: str = "hwio") -> jax.Array:
   """The block form of ``conv_transpose2d_blocks`` as an implicit GEMM: no window tensor and no
   tap tensor. The input padded by q - 1 a side, [b, Hp, Wp, cin], flattened with row stride Wp:
   block (m, n) = sum_{jy, jx} xp[m + jy, n + jx] @ wk[jy, jx] is ``shift_matmul`` row m*Wp + n,
   to s*s*cout channels; blocks n >= W + q - 1 (and m >= H + q - 1) are junk and cropped, then
   depth-to-space and the crop of the 'full' output as in ``conv_transpose2d``. The products
   wasted on border blocks and junk: Hp*Wp / (H*W), 1.56x at 8x8, 1.27x at 16x16, 1.13x at 32x32
-  (``ImplicitConvTranspose`` keeps the tap form below ``BLOCKS_MIN_SIZE``)."""
-  (kh, kw, cin, cout), (sh, sw), (b, h, w, _), flipped = _transpose_args(x, kernel, strides)
-  qh, qw = kh // sh, kw // sw
+  (``ImplicitConvTranspose`` keeps the tap form below ``BLOCKS_MIN_SIZE``). ``layout='gemm'``:
+  the kernel is already the sum's operand (``blocks_order``)."""
+  wk = _gemm_kernel(kernel, strides, layout, blocks_order, 4, "conv_transpose2d_implicit")
+  (qh, qw, cin, n), (sh, sw), (b, h, w, _) = wk.shape, strides, x.shape
+  kh, kw, cout = qh * sh, qw * sw, n // (sh * sw)
   xp = jnp.pad(x, ((0, 0), (qh - 1, qh - 1), (qw - 1, qw - 1), (0, 0)))
   hp, wp = h + 2 * (qh - 1), w + 2 * (qw - 1)
   hb, wb = h + qh - 1, w + qw - 1
-  # wk[jy, jx, c, (ry, rx, o)] = flipped[ry + s*(q-1-jy), rx + s*(q-1-jx), c, o], as in blocks
-  wk = flipped.reshape(qh, sh, qw, sw, cin, cout)[::-1, :, ::-1].transpose(0, 2, 4, 1, 3, 5)
-  wk = wk.reshape(qh, qw, cin, sh * sw * cout)
   rows = b * hp * wp
   flat = jnp.pad(xp.reshape(rows, cin), ((0, implicit_gemm.rows_needed(wk.shape, wp, rows) - rows), (0, 0)))
   y = implicit_gemm.shift_matmul(flat, wk, wp, rows, impl).reshape(b, hp, wp, sh, sw, cout)
@@ -285,24 +332,51 @@ def _transpose_pads(k: int, s: int, padding: str) -> Tuple[int, int]:
   return pad_a, pad_len - pad_a
 
 
+GEMM_ORDERS = {"taps": taps_order, "blocks": blocks_order}
+
+
 class _MatmulLayer(nn.Module):
-  """Parameters as ``nn.Conv`` / ``nn.ConvTranspose`` (lecun-normal kernel, zero bias)."""
+  """Parameters as ``nn.Conv`` / ``nn.ConvTranspose`` (lecun-normal kernel, zero bias).
+
+  ``kernel_layout='gemm'``: a layer whose op has a GEMM operand form (``gemm_form``) stores its
+  kernel in that form instead of [kh, kw, cin, cout] (``taps_order`` / ``blocks_order`` of the
+  same lecun-normal draw, so the network is the same function at init; ``taps_to_hwio`` /
+  ``blocks_to_hwio`` map a kernel back). Why: the operand is otherwise re-laid out from the f32 kernel on every pass,
+  forward and backward, and the kernel's gradient laid back (scripts/aot_gpu.py: 1.6 GB of the
+  16-seed update for the paper decoder's 2x2 and 4x4 layers); stored in operand order, the f32 ->
+  bf16 cast is the only copy and the gradient comes out of the GEMM in the parameter's order."""
   features: int
   kernel_size: Tuple[int, int]
   strides: Tuple[int, int] = (1, 1)
   padding: str = "SAME"
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  kernel_layout: str = "hwio"
 
   op = None  # conv2d or conv_transpose2d: set by the subclasses below
 
+  def gemm_form(self, x_shape):
+    """'taps' / 'blocks': the operand form ``op`` takes for this input under
+    kernel_layout='gemm'; None: the kernel stays [kh, kw, cin, cout]."""
+    return None
+
   @nn.compact
   def __call__(self, x):
+    if self.kernel_layout not in KERNEL_LAYOUTS:
+      raise ValueError(f"kernel_layout must be one of {', '.join(KERNEL_LAYOUTS)}, got {self.kernel_layout!r}")
     kh, kw = self.kernel_size
-    kernel = self.param("kernel", nn.initializers.lecun_normal(),
-                        (kh, kw, x.shape[-1], self.features), self.param_dtype)
+    hwio, strides = (kh, kw, x.shape[-1], self.features), tuple(self.strides)
+    form = self.gemm_form(x.shape) if self.kernel_layout == "gemm" else None
+    if form is None:
+      kernel = self.param("kernel", nn.initializers.lecun_normal(), hwio, self.param_dtype)
+      kw_op = {}
+    else:
+      order = GEMM_ORDERS[form]
+      kernel = self.param("kernel", lambda rng: order(
+          nn.initializers.lecun_normal()(rng, hwio, self.param_dtype), strides))
+      kw_op = dict(layout="gemm")
     bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
-    y = self.op(x.astype(self.dtype), kernel.astype(self.dtype), tuple(self.strides), self.padding)
+    y = self.op(x.astype(self.dtype), kernel.astype(self.dtype), strides, self.padding, **kw_op)
     return y + bias.astype(self.dtype)
 
 
@@ -314,6 +388,9 @@ class MatmulConv(_MatmulLayer):
 class MatmulConvTranspose(_MatmulLayer):
   """Drop-in for ``nn.ConvTranspose(features, kernel_size, strides, padding)``."""
   op = staticmethod(conv_transpose2d)
+
+  def gemm_form(self, x_shape):
+    return "taps"
 
 
 class PhaseConvTranspose(_MatmulLayer):
@@ -363,9 +440,13 @@ class ImplicitConv(_MatmulLayer):
   op = staticmethod(conv2d_implicit)
 
 
-def _implicit_or_taps(x, kernel, strides, padding):
-  small = min(x.shape[1], x.shape[2]) < BLOCKS_MIN_SIZE
-  return (conv_transpose2d if small else conv_transpose2d_implicit)(x, kernel, strides, padding)
+def _implicit_small(x_shape) -> bool:
+  return min(x_shape[1], x_shape[2]) < BLOCKS_MIN_SIZE
+
+
+def _implicit_or_taps(x, kernel, strides, padding, layout="hwio"):
+  op = conv_transpose2d if _implicit_small(x.shape) else conv_transpose2d_implicit
+  return op(x, kernel, strides, padding, layout=layout)
 
 
 class ImplicitConvTranspose(_MatmulLayer):
@@ -373,6 +454,9 @@ class ImplicitConvTranspose(_MatmulLayer):
   ``BLOCKS_MIN_SIZE`` up; below it (the paper decoder's 2x2 and 4x4 inputs) the border and junk
   blocks would be 4x and 2.25x the products, and the tap form's tensor is small there."""
   op = staticmethod(_implicit_or_taps)
+
+  def gemm_form(self, x_shape):
+    return "taps" if _implicit_small(x_shape) else "blocks"
 
 
 def conv_layer(impl: str):

@@ -115,6 +115,7 @@ class Decoder(nn.Module):
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
   conv_impl: str = "xla"
+  kernel_layout: str = "hwio"  # layers._MatmulLayer: 'gemm' stores the deconv kernels in GEMM order
 
   @nn.compact
   def __call__(self, phi: jax.Array) -> jax.Array:
@@ -128,13 +129,14 @@ class Decoder(nn.Module):
     if self.upsample not in ("deconv", "resize_conv"):
       raise ValueError(f"unknown upsample {self.upsample!r}")
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+    dkw = dict(kw, kernel_layout=self.kernel_layout) if self.kernel_layout != "hwio" else kw
     x = nn.Dense((h // f) * (w // f) * self.widths[0], name="fc", **kw)(phi)
     x = nn.relu(x).reshape((phi.shape[0], h // f, w // f, self.widths[0]))
     out_widths = list(self.widths) + [c]
     conv, deconv = layers.conv_layer(self.conv_impl), layers.conv_transpose_layer(self.conv_impl)
     for i, feat in enumerate(out_widths):
       if self.upsample == "deconv":
-        x = deconv(feat, (4, 4), (2, 2), padding="SAME", name=f"up_{i}", **kw)(x)
+        x = deconv(feat, (4, 4), (2, 2), padding="SAME", name=f"up_{i}", **dkw)(x)
       else:
         x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)  # nearest-neighbour x2
         x = conv(feat, (3, 3), padding="SAME", name=f"up_{i}", **kw)(x)
@@ -260,6 +262,7 @@ class SFNetwork(nn.Module):
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
   conv_impl: str = "xla"
+  kernel_layout: str = "hwio"
 
   def setup(self):
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
@@ -267,7 +270,7 @@ class SFNetwork(nn.Module):
                            self.conv_padding, self.feature_dim, self.phi_relu, self.depth_scale,
                            name="phi", conv_impl=self.conv_impl, **kw)
     self.decoder = Decoder(tuple(self.obs_shape), self.decoder_widths, self.upsample,
-                           name="decoder", conv_impl=self.conv_impl, **kw)
+                           name="decoder", conv_impl=self.conv_impl, kernel_layout=self.kernel_layout, **kw)
     self.reward_weights = RewardWeights(param_dtype=self.param_dtype, name="omega")
     self.sf_head = SFHead(self.num_actions, self.sf_hidden, self.num_tasks, name="psi", **kw)
     self.feature_maps = FeatureMaps(self.num_tasks, self.param_dtype, name="B")

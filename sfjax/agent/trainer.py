@@ -168,7 +168,8 @@ def build_model(agent: AgentConfig, net: NetworkConfig, env):
     return nets.SFNetwork(obs_shape=tuple(env.observation_shape),
                           decoder_widths=tuple(net.decoder_features),
                           upsample=net.decoder_upsample, sf_hidden=net.psi_hidden,
-                          num_tasks=agent.max_tasks, **common)
+                          num_tasks=agent.max_tasks, kernel_layout=getattr(net, "kernel_layout", "hwio"),
+                          **common)
   if agent.kind == "dqn":
     return nets.DQNNetwork(**common)
   if agent.kind == "supervised":
