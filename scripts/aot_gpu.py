@@ -198,7 +198,8 @@ def main(argv=None):
   p.add_argument("--target-config", default=None, help="an XLA GpuTargetConfig text proto (default: H100)")
   p.add_argument("--no-update", action="store_true", help="only the layers")
   p.add_argument("--update-variants", default="matmul,implicit",
-                 help="comma list of CONV_IMPL[:ADAM_IMPL] for the update, e.g. matmul,implicit,matmul:fused")
+                 help="comma list of CONV_IMPL[-KERNEL_LAYOUT][:ADAM_IMPL] for the update, e.g. "
+                      "matmul,implicit,matmul:fused,implicit-gemm")
   p.add_argument("--top", type=int, default=8, help="the update's largest ops listed")
   p.add_argument("--out", default=None)
   args = p.parse_args(argv)
@@ -252,9 +253,10 @@ def main(argv=None):
     report["update"] = {}
     for variant in args.update_variants.split(","):
       impl, _, adam = variant.partition(":")
+      impl, _, layout = impl.partition("-")  # implicit-gemm: network.kernel_layout=gemm
       # as `python -m sfjax.bench train`: two task slots, the update in a loop (its carry in place)
       agent = dataclasses.replace(AgentConfig(), replay_capacity=4096, max_tasks=2, adam_impl=adam or "optax")
-      net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl=impl)
+      net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl=impl, kernel_layout=layout or "hwio")
       stage = trainer.make_stage(agent, net, RunConfig(num_envs=80), sfjax.make_env("map3"), 0)
       state = jax.tree_util.tree_map(lambda a: sds((K,) + a.shape, a.dtype), stage.abstract_state())
       upd = jax.vmap(stage.learner.update)

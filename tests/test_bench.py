@@ -51,7 +51,7 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     # One variant besides the default and one --adam step keep every record kind covered; each
     # more costs XLA:CPU compiles (tests/test_layers.py and tests/test_adam.py check their math).
     bench.main(["train", "--maze", "map1", "--seeds", "2,3", "--reps", "1", "--updates", "2", "--num-envs", "8",
-                "--variants", "bfloat16-matmul,bfloat16-blocks", "--breakdown", "--unfused", "--profile", str(tmp_path / "prof"),
+                "--variants", "bfloat16-matmul,bfloat16-matmul-gemm", "--breakdown", "--unfused", "--profile", str(tmp_path / "prof"),
                 "--adam", "fused", "--hlo", str(tmp_path / "hlo"),
                 "--env", "image_size=16"] + TINY_NET + ["--out", str(out)])
     recs = _load(out)
@@ -61,8 +61,10 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     assert recs["train.sf.updates_per_s"]["seeds"] == 2 and recs["train.sf.updates_per_s.k3"]["seeds"] == 3
     assert recs["train.sf.env_steps_per_s"]["num_envs"] == 8
     assert "train.sf.updates_per_s.float32-xla" not in recs  # --variants
-    assert recs["train.sf.updates_per_s.bfloat16-blocks.k3"]["conv_impl"] == "blocks"
-    assert recs["train.sf.updates_per_s.bfloat16-blocks"]["seeds"] == 2
+    g = recs["train.sf.updates_per_s.bfloat16-matmul-gemm.k3"]  # its own parameters (another layout)
+    assert g["conv_impl"] == "matmul" and g["kernel_layout"] == "gemm" and g["value"] > 0
+    assert recs["train.sf.updates_per_s.bfloat16-matmul-gemm"]["seeds"] == 2
+    assert "kernel_layout" not in recs["train.sf.updates_per_s.bfloat16-matmul"]
     assert "train.sf.updates_per_s.bfloat16-phase" not in recs
     u = recs["train.sf.updates_per_s.unfused"]  # --unfused: the two-pass reference and the ratio
     assert u["fused_update"] is False and u["seeds"] == 2 and recs["train.sf.updates_per_s.1seed.unfused"]["value"] > 0
@@ -70,8 +72,8 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     assert abs(ratio - recs["train.sf.updates_per_s"]["value"] / u["value"]) < 1e-9 * ratio
     for part in ("sample", "eq6", "eq7", "fused", "decoder", "adam"):  # --breakdown: the default's parts, 1 and K seeds
         assert recs[f"train.sf.part.{part}"]["value"] > 0 and recs[f"train.sf.part.{part}.2seeds"]["n"] == 2
-    assert recs["train.sf.part.decoder.2seeds.bfloat16-blocks"]["conv_impl"] == "blocks"  # the other variant's decoder
-    assert "train.sf.part.eq6.bfloat16-blocks" not in recs
+    assert recs["train.sf.part.decoder.2seeds.bfloat16-matmul-gemm"]["value"] > 0  # the other variant's decoder
+    assert "train.sf.part.eq6.bfloat16-matmul-gemm" not in recs
     r = recs["train.sf.updates_per_s.adam_fused"]  # --adam: the step against optax in the same run
     assert r["adam_impl"] == "fused" and r["seeds"] == 2 and r["max_abs_diff_vs_optax"] < 1e-6
     assert recs["train.sf.adam_fused_over_optax"]["value"] > 0 and "train.sf.updates_per_s.adam_pallas" not in recs

@@ -41,8 +41,22 @@ import jax.numpy as jnp
 import numpy as np
 
 FILL = 2048  # env steps of random play that fill the replay before updates are timed
-VARIANTS = (("float32", "xla"), ("bfloat16", "xla"), ("bfloat16", "matmul"), ("bfloat16", "phase"),
-            ("bfloat16", "subpixel"), ("bfloat16", "blocks"), ("bfloat16", "implicit"))
+# (dtype, conv_impl, kernel_layout): named dtype-impl, with -gemm for network.kernel_layout=gemm
+VARIANTS = (("float32", "xla", "hwio"), ("bfloat16", "xla", "hwio"), ("bfloat16", "matmul", "hwio"),
+            ("bfloat16", "phase", "hwio"), ("bfloat16", "subpixel", "hwio"), ("bfloat16", "blocks", "hwio"),
+            ("bfloat16", "implicit", "hwio"), ("bfloat16", "matmul", "gemm"), ("bfloat16", "implicit", "gemm"))
+
+
+def variant_name(dtype: str, impl: str, layout: str) -> str:
+  return f"{dtype}-{impl}" + ("" if layout == "hwio" else f"-{layout}")
+
+
+def _with_own_params(learner, ts, obs):
+  """``ts`` with the parameters, ψ⁻ and Adam states of ``learner``'s network (another kernel
+  layout has other shapes); the replay and everything else as they were."""
+  params = learner.init_params(jax.random.PRNGKey(0), obs)
+  return ts.replace(params=params, target_params=learner.init_target(params),
+                    opt_state=learner.init_opt(params))
 
 
 def _tree_broadcast(tree, k):
@@ -80,7 +94,7 @@ def run(args, command, record, timeit):
   # are still 67 MB per slot, more than the GPU's L2 cache, so sampling is not flattered.
   agent = AgentConfig(kind="sf_rl", learning_starts=FILL, max_tasks=2, replay_capacity=8 * FILL)
   run1 = RunConfig(num_envs=args.num_envs, chunk_steps=FILL, num_seeds=1)
-  names = [f"{d}-{i}" for d, i in VARIANTS]
+  names = [variant_name(*v) for v in VARIANTS]
   chosen = names if args.variants == "all" else args.variants.split(",")
   bad = [v for v in chosen if v not in names]
   if bad:
@@ -106,22 +120,25 @@ def run(args, command, record, timeit):
     return jax.jit(many)
 
   fused_k = default_tk = None
-  for dtype, impl in VARIANTS:
-    if f"{dtype}-{impl}" not in chosen:
-      continue
-    net = dataclasses.replace(default, dtype=dtype, conv_impl=impl)
+  base = (default.dtype, default.conv_impl, default.kernel_layout)
+  # in the order asked for: where a device command may be cut short, the first ones come back
+  for dtype, impl, layout in [v for name in chosen for v in VARIANTS if variant_name(*v) == name]:
+    net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
     learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
-    tags = [f".{dtype}-{impl}"] + ([""] if (dtype, impl) == (default.dtype, default.conv_impl) else [])
+    tags = ["." + variant_name(dtype, impl, layout)] + ([""] if (dtype, impl, layout) == base else [])
     extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
+    if layout != "hwio":
+      extra["kernel_layout"] = layout
+    vts = ts if layout == default.kernel_layout else _with_own_params(learner, ts, stage._dummy_obs)
     if one_seed:
-      t1 = timeit(updates(learner, 1), ts, reps=reps)
+      t1 = timeit(updates(learner, 1), vts, reps=reps)
       for tag in tags:
         yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
                           command, **extra))
       print(f"  {dtype}/{impl}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
     for i, k in enumerate(seeds):
-      tk = timeit(updates(learner, k), _tree_broadcast(ts, k), reps=reps)
-      if i == 0 and (dtype, impl) == (default.dtype, default.conv_impl):
+      tk = timeit(updates(learner, k), _tree_broadcast(vts, k), reps=reps)
+      if i == 0 and (dtype, impl, layout) == base:
         fused_k = k * n_upd / tk  # the default's K-seed rate (agent.fused_update, the default)
         default_tk = tk
       for tag in tags:
@@ -176,11 +193,11 @@ def run(args, command, record, timeit):
 
   if args.breakdown:
     yield from _breakdown(args, command, record, timeit, agent, default, env, ts, K)
-    for dtype, impl in VARIANTS:  # the decoder alone under every other variant asked for
-      if f"{dtype}-{impl}" in chosen and (dtype, impl) != (default.dtype, default.conv_impl):
-        net = dataclasses.replace(default, dtype=dtype, conv_impl=impl)
+    for dtype, impl, layout in VARIANTS:  # the decoder alone under every other variant asked for
+      if variant_name(dtype, impl, layout) in chosen and (dtype, impl, layout) != base:
+        net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
         yield from _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=("decoder",),
-                              tag=f".{dtype}-{impl}")
+                              tag="." + variant_name(dtype, impl, layout))
 
   if getattr(args, "no_chunks", False):
     return
@@ -251,6 +268,8 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
 
   learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
   model, B, n = learner.model, agent.batch_size, args.updates
+  if net.kernel_layout != "hwio":  # ts holds the default network's (hwio) parameters
+    ts = _with_own_params(learner, ts, jnp.zeros((1,) + tuple(env.observation_shape), ts.replay.frames.dtype))
 
   def batches(t, key):
     k1, k2 = jax.random.split(key)
