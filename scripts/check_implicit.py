@@ -4,7 +4,8 @@ at the paper network's shapes with K vmapped seeds, on the GPU: agreement and ti
   python scripts/check_implicit.py [--seeds 16] [--batch 64] [--reps 5] [--out FILE.json]
 
 For every encoder conv and every decoder deconv from 8x8 up (the layers conv_impl=implicit changes),
-the bf16 layer's output and both gradients of a weighted sum of it in the
+the bf16 layer's output (with a bias, added in the kernels as the trainer's layers do) and the
+gradients of its input, kernel and bias of a weighted sum of it in the
 Pallas form and in the matmul form (``layers.conv2d`` / ``conv_transpose2d``, conv_impl=matmul):
 the largest difference relative to the largest value, and the median time of one forward +
 backward (10 per timed call; the implicit form's best over --blocks tiles). Exits 1 where a difference exceeds --tol. The update's own rate
@@ -41,58 +42,66 @@ def main(argv=None):
   tiles = [tuple(int(v) for v in t.split("x")) for t in args.blocks.split(",")]
   rows, bad = [], []
   for name, size, cin, cout, k, s, pad, transposed in LAYERS:
-    kx, kw, kg = jax.random.split(jax.random.PRNGKey(0), 3)
+    kx, kw, kg, kb = jax.random.split(jax.random.PRNGKey(0), 4)
     x = jax.random.normal(kx, (args.seeds, args.batch, size, size, cin), jnp.bfloat16)
     w = (jax.random.normal(kw, (args.seeds, k, k, cin, cout)) / (k * (cin ** 0.5))).astype(jnp.bfloat16)
+    b = (0.1 * jax.random.normal(kb, (args.seeds, cout))).astype(jnp.bfloat16)
     ref_op = layers.conv_transpose2d if transposed else layers.conv2d
     new_op = layers.conv_transpose2d_implicit if transposed else layers.conv2d_implicit
+    # with a bias, as the trainer's layers: added after the matmul form, in the implicit kernels
+    ref_fn = lambda x, w, b: ref_op(x, w, (s, s), pad) + b
+    new_fn = lambda x, w, b, **kw_: new_op(x, w, (s, s), pad, bias=b, **kw_)
     out_shape = jax.eval_shape(lambda x, w: ref_op(x, w, (s, s), pad), x[0], w[0]).shape
     g = jax.random.normal(kg, (args.seeds,) + out_shape, jnp.float32)
 
-    def make(op, **kw_):
-      loss = lambda x, w, g: jnp.sum(op(x, w, (s, s), pad, **kw_).astype(jnp.float32) * g)
-      one = jax.vmap(jax.value_and_grad(loss, argnums=(0, 1)))
+    def make(fn, **kw_):
+      loss = lambda x, w, b, g: jnp.sum(fn(x, w, b, **kw_).astype(jnp.float32) * g)
+      one = jax.vmap(jax.value_and_grad(loss, argnums=(0, 1, 2)))
 
-      def many(x, w, g):  # 10 forward + backward passes per call, chained so none is dropped
+      def many(x, w, b, g):  # 10 forward + backward passes per call, chained so none is dropped
         def body(i, c):
-          v, (dx, dw) = one(x + c[0], w, g)
-          return (c[0] + 1e-3 * dx, c[1] + v.sum(), dw)
+          v, (dx, dw, db) = one(x + c[0], w, b, g)
+          return (c[0] + 1e-3 * dx, c[1] + v.sum() + db.sum(), dw)
         return jax.lax.fori_loop(0, 10, body, (jnp.zeros_like(x), 0.0, jnp.zeros_like(w)))
       return jax.jit(one), jax.jit(many)
 
-    def timed(op, **kw_):
-      one, many = make(op, **kw_)
-      out = jax.jit(jax.vmap(lambda x, w: op(x, w, (s, s), pad, **kw_)))(x, w)
-      val = (out, jax.block_until_ready(one(x, w, g))[1])
-      jax.block_until_ready(many(x, w, g))
+    def timed(fn, **kw_):
+      one, many = make(fn, **kw_)
+      out = jax.jit(jax.vmap(lambda x, w, b: fn(x, w, b, **kw_)))(x, w, b)
+      val = (out, jax.block_until_ready(one(x, w, b, g))[1])
+      jax.block_until_ready(many(x, w, b, g))
       times = []
       for _ in range(args.reps):
         t = time.perf_counter()
-        jax.block_until_ready(many(x, w, g))
+        jax.block_until_ready(many(x, w, b, g))
         times.append((time.perf_counter() - t) / 10)
       return val, sorted(times)[len(times) // 2]
 
-    (va, (dxa, dwa)), ta = timed(ref_op)
+    (va, (dxa, dwa, dba)), ta = timed(ref_fn)
     by_tile = {}
     for bm, bn in tiles:  # the module's tile sizes are read when a kernel is traced
       implicit_gemm.BLOCK_M, implicit_gemm.BLOCK_N = bm, bn
-      res = timed(new_op, impl=args.impl)
+      res = timed(new_fn, impl=args.impl)
       by_tile[f"{bm}x{bn}"] = res[1] * 1e3
       if (bm, bn) == tiles[0]:
-        (vb, (dxb, dwb)), tb = res
+        (vb, (dxb, dwb, dbb)), tb = res
     tb = min(by_tile.values()) / 1e3
     rel = lambda a, b: float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
                              / (jnp.max(jnp.abs(a.astype(jnp.float32))) + 1e-30))
-    err = dict(out=rel(va, vb), dx=rel(dxa, dxb), dw=rel(dwa, dwb))
+    # the bias's gradient is the output cotangent (bf16(g)) summed over batch and pixels: taken
+    # exactly here, since the matmul form's bf16 reduction is itself off by a few percent
+    db_exact = g.astype(jnp.bfloat16).astype(jnp.float32).sum(axis=(1, 2, 3))
+    err = dict(out=rel(va, vb), dx=rel(dxa, dxb), dw=rel(dwa, dwb), db=rel(db_exact, dbb),
+               db_matmul=rel(db_exact, dba))
     row = dict(layer=name, input=[size, size, cin], cout=cout, kernel=k, stride=s, seeds=args.seeds,
                batch=args.batch, matmul_ms=ta * 1e3, implicit_ms=tb * 1e3, matmul_over_implicit=ta / tb,
                implicit_ms_by_tile=by_tile, rel_err=err)
     rows.append(row)
-    if max(err.values()) > args.tol:
+    if max(v for key, v in err.items() if key != "db_matmul") > args.tol:
       bad.append(name)
     print(f"{name:7s} {size:3d}x{size:<3d}x{cin:<4d}-> {cout:4d}  matmul {ta * 1e3:7.3f} ms  implicit "
           f"{tb * 1e3:7.3f} ms  ({ta / tb:4.2f}x)  rel err out {err['out']:.1e} dx {err['dx']:.1e} "
-          f"dw {err['dw']:.1e}  tiles " + " ".join(f"{t} {v:.3f}" for t, v in by_tile.items()), flush=True)
+          f"dw {err['dw']:.1e} db {err['db']:.1e} (matmul's {err['db_matmul']:.1e})  tiles " + " ".join(f"{t} {v:.3f}" for t, v in by_tile.items()), flush=True)
   total = lambda key: sum(r[key] for r in rows)
   print(f"all     matmul {total('matmul_ms'):.3f} ms  implicit {total('implicit_ms'):.3f} ms  "
         f"({total('matmul_ms') / total('implicit_ms'):.2f}x)  device {jax.devices()[0].device_kind}")

@@ -25,25 +25,31 @@ SHAPES = [(50, 16, 16, 2, 2, 5), (77, 20, 24, 3, 3, 7), (130, 128, 256, 2, 2, 10
           (2 * ig.DW_ROWS_PER_SPLIT + 37, 16, 4, 2, 2, 34)]
 
 
+@pytest.mark.parametrize("with_bias", [False, True])
 @pytest.mark.parametrize("rows,cin,n,qy,qx,stride", SHAPES)
-def test_kernels_are_the_xla_sum(rows, cin, n, qy, qx, stride):
+def test_kernels_are_the_xla_sum(rows, cin, n, qy, qx, stride, with_bias):
   x, w = _xw(rows, cin, n, qy, qx, stride)
-  ref = ig.shift_matmul(x, w, stride, rows, "xla")
-  out = ig.shift_matmul(x, w, stride, rows, "interpret")
+  b = jax.random.normal(jax.random.PRNGKey(4), (n,)) if with_bias else None
+  ref = ig.shift_matmul(x, w, stride, rows, "xla", b)
+  out = ig.shift_matmul(x, w, stride, rows, "interpret", b)
   assert out.shape == ref.shape == (rows, n)
   np.testing.assert_allclose(out, ref, atol=1e-4, rtol=1e-5)
   # the definition itself, one output row by hand
   r = rows // 2
   by_hand = sum(x[r + jy * stride + jx] @ w[jy, jx] for jy in range(qy) for jx in range(qx))
-  np.testing.assert_allclose(out[r], by_hand, atol=1e-4, rtol=1e-5)
-  # the VJP kernels (dx: flipped, transposed forward kernel; dw: split row reduction)
+  np.testing.assert_allclose(out[r], by_hand + (0 if b is None else b), atol=1e-4, rtol=1e-5)
+  # the VJP kernels (dx: flipped, transposed forward kernel; dw: split row reduction, and the
+  # bias's gradient, g's column sums, from the same kernel)
   g = jax.random.normal(jax.random.PRNGKey(3), ref.shape)
-  loss = lambda impl: lambda x, w: jnp.sum(ig.shift_matmul(x, w, stride, rows, impl) * g)
-  ga = jax.grad(loss("xla"), argnums=(0, 1))(x, w)
-  gb = jax.grad(loss("interpret"), argnums=(0, 1))(x, w)
+  args = (x, w) if b is None else (x, w, b)
+  loss = lambda impl: lambda x, w, *b: jnp.sum(ig.shift_matmul(x, w, stride, rows, impl, *b) * g)
+  ga = jax.grad(loss("xla"), argnums=tuple(range(len(args))))(*args)
+  gb = jax.grad(loss("interpret"), argnums=tuple(range(len(args))))(*args)
   for u, v in zip(ga, gb):
     assert u.shape == v.shape
     np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
+  if b is not None:
+    np.testing.assert_allclose(gb[2], g.sum(0), atol=1e-3, rtol=1e-4)
 
 
 def test_dw_splits_keep_programs_in_flight():
@@ -82,16 +88,20 @@ def test_bfloat16_in_float32_accumulation():
 
 
 def _same_layer(ref_op, new_op, size, cin, cout, k, s, pad):
-  """new_op (in the XLA form and in the interpreted kernels) is ref_op: values, both gradients."""
+  """new_op (in the XLA form and in the interpreted kernels) is ref_op: values and the gradients
+  of the input, the kernel and a bias (added after ref_op, passed to new_op's kernels)."""
   x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
   kern = jax.random.normal(jax.random.PRNGKey(1), (k, k, cin, cout))
-  loss = lambda op: lambda x, kern: jnp.sum(jnp.sin(op(x, kern)))
-  ref = lambda x, kern: ref_op(x, kern, (s, s), pad)
+  bias = jax.random.normal(jax.random.PRNGKey(2), (cout,))
+  loss = lambda op: lambda x, kern, bias: jnp.sum(jnp.sin(op(x, kern, bias)))
+  ref = lambda x, kern, bias: ref_op(x, kern, (s, s), pad) + bias
   for impl in ("xla", "interpret"):
-    new = lambda x, kern: new_op(x, kern, (s, s), pad, impl)
-    np.testing.assert_allclose(new(x, kern), ref(x, kern), atol=1e-4, rtol=1e-5)
-    ga = jax.grad(loss(ref), argnums=(0, 1))(x, kern)
-    gb = jax.grad(loss(new), argnums=(0, 1))(x, kern)
+    new = lambda x, kern, bias: new_op(x, kern, (s, s), pad, impl, bias=bias)
+    np.testing.assert_allclose(new(x, kern, bias), ref(x, kern, bias), atol=1e-4, rtol=1e-5)
+    np.testing.assert_allclose(new_op(x, kern, (s, s), pad, impl), ref_op(x, kern, (s, s), pad),
+                               atol=1e-4, rtol=1e-5)
+    ga = jax.grad(loss(ref), argnums=(0, 1, 2))(x, kern, bias)
+    gb = jax.grad(loss(new), argnums=(0, 1, 2))(x, kern, bias)
     for u, v in zip(ga, gb):
       np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
 
@@ -125,6 +135,8 @@ def test_bad_input_is_refused():
     ig.shift_matmul(x, w, 4, 10, "cuda")
   with pytest.raises(ValueError, match="does not match"):
     ig.shift_matmul(x[:, :8], w, 4, 10)
+  with pytest.raises(ValueError, match="bias"):
+    ig.shift_matmul(x, w, 4, 10, "xla", jnp.zeros(8))
 
 
 @pytest.mark.parametrize("name,size,cin,cout,k,s,pad,transposed",

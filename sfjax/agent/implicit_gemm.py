@@ -16,6 +16,10 @@ tensor ever exists. The VJP is two kernels of the same kind:
     dx = the same sum over dout (front-padded), with w flipped in (jy, jx) and transposed
     dw[jy, jx] = x[off : off + rows]^T @ dout,  off = jy*S + jx   (split over rows, then summed)
 
+With a bias (``shift_matmul(..., bias=)``, what the layers pass) the forward kernel adds it to
+its accumulator and dw's kernel also sums the dout tiles it loads into the bias's gradient, so
+no pass of its own re-reads the layer's output gradient for it.
+
 ``impl='auto'`` takes the kernels where the program is lowered for CUDA (``lax.platform_dependent``,
 so a jax.export for CUDA from a CPU host gets them too) and elsewhere the XLA form: the same sum
 as qy*qx GEMMs of row slices. For the kernels, channel counts that do not suit Triton's tiles
@@ -66,11 +70,17 @@ def rows_needed(w_shape, stride: int, rows: int) -> int:
   return rows + (qy - 1) * stride + qx - 1
 
 
-def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str = "auto") -> jax.Array:
-  """out[r] = sum_{jy, jx} x[r + jy*stride + jx] @ w[jy, jx] for r < rows.
+def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str = "auto",
+                 bias=None) -> jax.Array:
+  """out[r] = sum_{jy, jx} x[r + jy*stride + jx] @ w[jy, jx] (+ bias) for r < rows.
 
-  x: [L, cin] with L >= ``rows_needed``; w: [qy, qx, cin, n]. Returns [rows, n] in x's dtype,
-  accumulated in float32. Unbatched: ``jax.vmap`` over seeds adds a grid axis to the kernels.
+  x: [L, cin] with L >= ``rows_needed``; w: [qy, qx, cin, n]; bias: [n] or None. Returns [rows, n]
+  in x's dtype, accumulated in float32. Unbatched: ``jax.vmap`` over seeds adds a grid axis to
+  the kernels. The kernels add the bias to the accumulator and reduce its gradient (the column
+  sums of the output gradient) in dw's kernel, which reads that gradient anyway; added after the
+  call, XLA reduces it in a pass of its own over the layer's output gradient (0.6 GB a 16-seed
+  update, scripts/aot_gpu.py). Rows the caller crops must get a zero gradient (they do: a crop's
+  transpose pads with zeros), since every row's gradient enters the bias's.
   """
   if impl not in IMPLS:
     raise ValueError(f"shift_matmul: impl must be one of {', '.join(IMPLS)}, got {impl!r}")
@@ -80,15 +90,17 @@ def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str =
   if x.shape[0] < rows_needed(w.shape, stride, rows):
     raise ValueError(f"shift_matmul: x has {x.shape[0]} rows, {rows} outputs with shifts up to "
                      f"{(qy - 1) * stride + qx - 1} need {rows_needed(w.shape, stride, rows)}")
+  if bias is not None and bias.shape != (n,):
+    raise ValueError(f"shift_matmul: bias {bias.shape} does not match w {w.shape} (bias: [{n}])")
   if impl == "auto":  # chosen when lowering, by the platform lowered for (jax.export included)
-    return lax.platform_dependent(x, w, default=lambda x, w: _shift_matmul_xla(x, w, stride, rows),
-                                  cuda=lambda x, w: _kernels(x, w, stride, rows, False))
+    return lax.platform_dependent(x, w, bias, default=lambda x, w, b: _shift_matmul_xla(x, w, stride, rows, b),
+                                  cuda=lambda x, w, b: _kernels(x, w, stride, rows, False, b))
   if impl == "xla":
-    return _shift_matmul_xla(x, w, stride, rows)
-  return _kernels(x, w, stride, rows, impl == "interpret")
+    return _shift_matmul_xla(x, w, stride, rows, bias)
+  return _kernels(x, w, stride, rows, impl == "interpret", bias)
 
 
-def _kernels(x, w, stride, rows, interpret):
+def _kernels(x, w, stride, rows, interpret, bias=None):
   """The Pallas kernels. Triton wants power-of-two tiles of at least 16: channel counts are
   zero-padded to that and the padding cropped from the output."""
   cin, n = w.shape[2:]
@@ -97,7 +109,11 @@ def _kernels(x, w, stride, rows, interpret):
     x = jnp.pad(x, ((0, 0), (0, cp - cin)))
   if cp != cin or np_ != n:
     w = jnp.pad(w, ((0, 0), (0, 0), (0, cp - cin), (0, np_ - n)))
-  out = _shift_matmul_pallas(x, w, stride, rows, interpret)
+  if bias is None:
+    out = _shift_matmul_pallas(x, w, stride, rows, interpret)
+  else:
+    out = _shift_matmul_bias_pallas(x, w, jnp.pad(bias, (0, np_ - n)) if np_ != n else bias,
+                                    stride, rows, interpret)
   return out[:, :n] if np_ != n else out
 
 
@@ -105,13 +121,15 @@ def _padded_width(c: int) -> int:
   return max(MIN_WIDTH, 1 << (c - 1).bit_length())
 
 
-def _shift_matmul_xla(x, w, stride, rows):
+def _shift_matmul_xla(x, w, stride, rows, bias=None):
   """The reference: qy*qx GEMMs of row slices (XLA copies each slice)."""
   qy, qx = w.shape[:2]
   acc = None
   for j, off in enumerate(offsets(qy, qx, stride)):
     part = jnp.dot(x[off:off + rows], w[j // qx, j % qx], preferred_element_type=jnp.float32)
     acc = part if acc is None else acc + part
+  if bias is not None:
+    acc = acc + bias.astype(jnp.float32)
   return acc.astype(x.dtype)
 
 
@@ -124,25 +142,54 @@ def _fwd(x, w, stride, rows, interpret):
   return _forward_call(x, w, stride, rows, interpret), (x, w)
 
 
-def _bwd(stride, rows, interpret, res, g):
-  x, w = res
+def _front_pad(g, w, stride):
+  """dx[t] = sum_j g[t - off_j] @ w_j^T = sum_j gpad[t + (big - off_j)] @ w_j^T: the reversed
+  window has shift big - off_j, so dx is the forward kernel on gpad with w flipped, transposed.
+  (The front pad stays a copy: a masked load at a negative row is fine for Triton, but Pallas'
+  interpreter, which the CPU tests run, reads NaN there. Rows past g's end: the forward kernel's
+  masked loads.) Returns (gpad, big)."""
   qy, qx = w.shape[:2]
   big = (qy - 1) * stride + qx - 1
-  # dx[t] = sum_j g[t - off_j] @ w_j^T = sum_j gpad[t + (big - off_j)] @ w_j^T: the reversed
-  # window has shift big - off_j, so it is the forward kernel on gpad with w flipped, transposed.
-  # (The front pad stays a copy: a masked load at a negative row is fine for Triton, but Pallas'
-  # interpreter, which the CPU tests run, reads NaN there.)
-  gpad = jnp.pad(g, ((big, 0), (0, 0)))  # rows past its end: the forward kernel's masked loads
-  wt = jnp.swapaxes(w[::-1, ::-1], 2, 3)
-  dx = _forward_call(gpad, wt, stride, x.shape[0], interpret)
+  return jnp.pad(g, ((big, 0), (0, 0))), big
+
+
+def _flip_transpose(w):
+  return jnp.swapaxes(w[::-1, ::-1], 2, 3)
+
+
+def _bwd(stride, rows, interpret, res, g):
+  x, w = res
+  gpad, big = _front_pad(g, w, stride)
+  dx = _forward_call(gpad, _flip_transpose(w), stride, x.shape[0], interpret)
   # dw reads g inside gpad (from row big) rather than g itself: g is usually a fusion's output
   # (the caller's crop and depth-to-space, transposed), and with both kernels on one buffer XLA
   # writes it once instead of once plain and once padded
-  dw = _dw_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big)
+  dw = _dw_call(x, gpad, w.shape[0], w.shape[1], stride, rows, interpret, g_off=big)
   return dx.astype(x.dtype), dw.astype(w.dtype)
 
 
 _shift_matmul_pallas.defvjp(_fwd, _bwd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def _shift_matmul_bias_pallas(x, w, b, stride, rows, interpret):
+  return _forward_call(x, w, stride, rows, interpret, b)
+
+
+def _fwd_bias(x, w, b, stride, rows, interpret):
+  return _forward_call(x, w, stride, rows, interpret, b), (x, w, b)
+
+
+def _bwd_bias(stride, rows, interpret, res, g):
+  """``_bwd``, and the bias's gradient (g's column sums) from dw's kernel."""
+  x, w, b = res
+  gpad, big = _front_pad(g, w, stride)
+  dx = _forward_call(gpad, _flip_transpose(w), stride, x.shape[0], interpret)
+  dw, db = _dw_call(x, gpad, w.shape[0], w.shape[1], stride, rows, interpret, g_off=big, col_sums=True)
+  return dx.astype(x.dtype), dw.astype(w.dtype), db.astype(b.dtype)
+
+
+_shift_matmul_bias_pallas.defvjp(_fwd_bias, _bwd_bias)
 
 
 def _cdiv(a: int, b: int) -> int:
@@ -164,9 +211,10 @@ def _compiler_params(interpret):
   return dict(compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=NUM_STAGES))
 
 
-def _forward_call(x, w, stride, rows, interpret):
+def _forward_call(x, w, stride, rows, interpret, bias=None):
   """The forward kernel: one program per (BLOCK_M rows, BLOCK_N columns) of the output, its
-  reduction a loop over (shift, channel chunk) that Triton can software-pipeline."""
+  reduction a loop over (shift, channel chunk) that Triton can software-pipeline; ``bias`` [n]
+  added to the float32 accumulator."""
   from jax.experimental import pallas as pl
 
   qy, qx, cin, n = w.shape
@@ -176,7 +224,8 @@ def _forward_call(x, w, stride, rows, interpret):
   length = x.shape[0]
   w = w.reshape(qy * qx, cin, n)
 
-  def kernel(x_ref, w_ref, o_ref):
+  def kernel(x_ref, w_ref, *refs):
+    o_ref = refs[-1]
     r0 = pl.program_id(0) * bm
     r = r0 + lax.broadcasted_iota(jnp.int32, (bm, bk), 0)
 
@@ -190,19 +239,26 @@ def _forward_call(x, w, stride, rows, interpret):
       return acc + jnp.dot(a, b, preferred_element_type=jnp.float32)
 
     acc = lax.fori_loop(0, qy * qx * chunks, body, jnp.zeros((bm, bn), jnp.float32))
+    if bias is not None:
+      acc = acc + refs[0][...].astype(jnp.float32)[None, :]
     o_ref[...] = acc.astype(o_ref.dtype)
 
+  in_specs = [pl.BlockSpec(x.shape, lambda i, k: (0, 0)),
+              pl.BlockSpec((qy * qx, cin, bn), lambda i, k: (0, 0, k))]
+  operands = (x, w)
+  if bias is not None:
+    in_specs.append(pl.BlockSpec((bn,), lambda i, k: (k,)))
+    operands += (bias,)
   out = pl.pallas_call(
       kernel,
       out_shape=jax.ShapeDtypeStruct((rows_p, n), x.dtype),
       grid=(rows_p // bm, n // bn),
-      in_specs=[pl.BlockSpec(x.shape, lambda i, k: (0, 0)),
-                pl.BlockSpec((qy * qx, cin, bn), lambda i, k: (0, 0, k))],
+      in_specs=in_specs,
       out_specs=pl.BlockSpec((bm, bn), lambda i, k: (i, k)),
       interpret=interpret,
       name="shift_matmul",
       **_compiler_params(interpret),
-  )(x, w)
+  )(*operands)
   return out[:rows]
 
 
@@ -216,10 +272,11 @@ def dw_splits(rows: int, tiles: int) -> int:
   return max(1, min(DW_MAX_SPLITS, splits, rows // BLOCK_K))
 
 
-def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0):
+def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
   """dw[jy, jx] = x[off : off + rows]^T @ g[g_off : g_off + rows], float32: one program per
   (shift, cin block, n block, split of the rows); the splits keep enough programs in flight and
-  are summed here."""
+  are summed here. ``col_sums``: also g's column sums over those rows (a bias's gradient), each
+  program summing the g tiles it loads; returns (dw, sums)."""
   from jax.experimental import pallas as pl
 
   cin, n = x.shape[1], g.shape[1]
@@ -229,31 +286,44 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0):
   splits = dw_splits(rows, qy * qx * (cin // bc) * (n // bn))
   chunk = _cdiv(_cdiv(rows, splits), bk) * bk
 
-  def kernel(x_ref, g_ref, o_ref):
+  def kernel(x_ref, g_ref, o_ref, *sum_ref):
     j = pl.program_id(0)
     off = lax.div(j, qx) * stride + lax.rem(j, qx)
     c0, n0, s0 = pl.program_id(1) * bc, pl.program_id(2) * bn, pl.program_id(3) * chunk
 
-    def body(t, acc):
+    def body(t, carry):
+      acc, cs = carry
       r = s0 + t * bk
       # rows past the last output (the last split's tail) are masked to zero on both sides: zero
       # rows add nothing, and x[r + off] exists for every r < rows (rows_needed)
       live = r + lax.broadcasted_iota(jnp.int32, (bk, 1), 0) < rows
       a = _load(x_ref.at[pl.ds(r + off, bk), pl.ds(c0, bc)], jnp.broadcast_to(live, (bk, bc)))
       b = _load(g_ref.at[pl.ds(r + g_off, bk), pl.ds(n0, bn)], jnp.broadcast_to(live, (bk, bn)))
-      return acc + jnp.dot(a.T, b, preferred_element_type=jnp.float32)
+      if col_sums:
+        cs = cs + jnp.sum(b.astype(jnp.float32), axis=0)
+      return acc + jnp.dot(a.T, b, preferred_element_type=jnp.float32), cs
 
-    o_ref[...] = lax.fori_loop(0, chunk // bk, body, jnp.zeros((bc, bn), jnp.float32))
+    acc, cs = lax.fori_loop(0, chunk // bk, body, (jnp.zeros((bc, bn), jnp.float32),
+                                                    jnp.zeros((bn,), jnp.float32)))
+    o_ref[...] = acc
+    if col_sums:
+      sum_ref[0][...] = cs
 
-  part = pl.pallas_call(
+  out_shape = [jax.ShapeDtypeStruct((splits, qy * qx, cin, n), jnp.float32)]
+  out_specs = [pl.BlockSpec((None, None, bc, bn), lambda j, c, k, s: (s, j, c, k))]
+  if col_sums:  # every program's sums; those of shift 0 and cin block 0 are the ones kept
+    out_shape.append(jax.ShapeDtypeStruct((splits, qy * qx, cin // bc, n), jnp.float32))
+    out_specs.append(pl.BlockSpec((None, None, None, bn), lambda j, c, k, s: (s, j, c, k)))
+  outs = pl.pallas_call(
       kernel,
-      out_shape=jax.ShapeDtypeStruct((splits, qy * qx, cin, n), jnp.float32),
+      out_shape=tuple(out_shape),
       grid=(qy * qx, cin // bc, n // bn, splits),
       in_specs=[pl.BlockSpec(x.shape, lambda j, c, k, s: (0, 0)),
                 pl.BlockSpec(g.shape, lambda j, c, k, s: (0, 0))],
-      out_specs=pl.BlockSpec((None, None, bc, bn), lambda j, c, k, s: (s, j, c, k)),
+      out_specs=tuple(out_specs),
       interpret=interpret,
       name="shift_matmul_dw",
       **_compiler_params(interpret),
   )(x, g)
-  return part.sum(0).reshape(qy, qx, cin, n)
+  dw = outs[0].sum(0).reshape(qy, qx, cin, n)
+  return (dw, outs[1][:, 0, 0].sum(0)) if col_sums else dw

@@ -265,26 +265,29 @@ def conv_transpose2d_blocks(x: jax.Array, kernel: jax.Array, strides: Tuple[int,
 
 
 def conv2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: str,
-                    impl: str = "auto") -> jax.Array:
+                    impl: str = "auto", bias=None) -> jax.Array:
   """The same conv as ``conv2d``, as an implicit GEMM (``implicit_gemm.shift_matmul``): no patch
   tensor. A strided conv with k % s == 0 is first folded to stride 1 (``_space_to_depth``); the
   stride-1 conv of a [b, h, w, c] input is then the shift-sum over the image flattened to
   [b*h*w, c] with row stride w, whose outputs past column w - kw or row h - kh are cropped (the
-  wasted products: h*w / (ho*wo), 1.14x for the paper's first layer after folding)."""
+  wasted products: h*w / (ho*wo), 1.14x for the paper's first layer after folding). ``bias``
+  [cout]: added in the kernel, its gradient reduced there (``implicit_gemm.shift_matmul``)."""
   x, kernel, strides, ho, wo = _conv_input(x, kernel, strides, padding, "conv2d_implicit")
-  if strides != (1, 1):
-    return conv2d(x, kernel, strides, "VALID")  # k % s != 0: no stride-1 form, the patch GEMM
+  if strides != (1, 1):  # k % s != 0: no stride-1 form, the patch GEMM
+    y = conv2d(x, kernel, strides, "VALID")
+    return y if bias is None else y + bias
   b, h, w, cin = x.shape
   cout = kernel.shape[-1]
   rows = b * h * w
   flat = x.reshape(rows, cin)
   flat = jnp.pad(flat, ((0, implicit_gemm.rows_needed(kernel.shape, w, rows) - rows), (0, 0)))
-  y = implicit_gemm.shift_matmul(flat, kernel, w, rows, impl).reshape(b, h, w, cout)
+  y = implicit_gemm.shift_matmul(flat, kernel, w, rows, impl, bias).reshape(b, h, w, cout)
   return y[:, :ho, :wo]
 
 
 def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int],
-                              padding: str, impl: str = "auto", layout: str = "hwio") -> jax.Array:
+                              padding: str, impl: str = "auto", layout: str = "hwio",
+                              bias=None) -> jax.Array:
   """The block form of ``conv_transpose2d_blocks`` as an implicit GEMM: no window tensor and no
   tap tensor. The input padded by q - 1 a side, [b, Hp, Wp, cin], flattened with row stride Wp:
   block (m, n) = sum_{jy, jx} xp[m + jy, n + jx] @ wk[jy, jx] is ``shift_matmul`` row m*Wp + n,
@@ -292,7 +295,8 @@ def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[in
   depth-to-space and the crop of the 'full' output as in ``conv_transpose2d``. The products
   wasted on border blocks and junk: Hp*Wp / (H*W), 1.56x at 8x8, 1.27x at 16x16, 1.13x at 32x32
   (``ImplicitConvTranspose`` keeps the tap form below ``BLOCKS_MIN_SIZE``). ``layout='gemm'``:
-  the kernel is already the sum's operand (``blocks_order``)."""
+  the kernel is already the sum's operand (``blocks_order``). ``bias`` [cout]: added in the kernel
+  (every output phase's copy of it), its gradient reduced there."""
   wk = _gemm_kernel(kernel, strides, layout, blocks_order, 4, "conv_transpose2d_implicit")
   (qh, qw, cin, n), (sh, sw), (b, h, w, _) = wk.shape, strides, x.shape
   kh, kw, cout = qh * sh, qw * sw, n // (sh * sw)
@@ -301,7 +305,8 @@ def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[in
   hb, wb = h + qh - 1, w + qw - 1
   rows = b * hp * wp
   flat = jnp.pad(xp.reshape(rows, cin), ((0, implicit_gemm.rows_needed(wk.shape, wp, rows) - rows), (0, 0)))
-  y = implicit_gemm.shift_matmul(flat, wk, wp, rows, impl).reshape(b, hp, wp, sh, sw, cout)
+  bias_blocks = None if bias is None else jnp.tile(bias, sh * sw)  # channels (ry, rx, o)
+  y = implicit_gemm.shift_matmul(flat, wk, wp, rows, impl, bias_blocks).reshape(b, hp, wp, sh, sw, cout)
   full = y[:, :hb, :wb].transpose(0, 1, 3, 2, 4, 5).reshape(b, hb * sh, wb * sw, cout)
   return _crop_full(full, h, w, (kh, kw), (sh, sw), padding, "conv_transpose2d_implicit")
 
@@ -354,6 +359,7 @@ class _MatmulLayer(nn.Module):
   kernel_layout: str = "hwio"
 
   op = None  # conv2d or conv_transpose2d: set by the subclasses below
+  fuses_bias = False  # op(..., bias=) adds the bias itself (the implicit kernels)
 
   def gemm_form(self, x_shape):
     """'taps' / 'blocks': the operand form ``op`` takes for this input under
@@ -375,9 +381,11 @@ class _MatmulLayer(nn.Module):
       kernel = self.param("kernel", lambda rng: order(
           nn.initializers.lecun_normal()(rng, hwio, self.param_dtype), strides))
       kw_op = dict(layout="gemm")
-    bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+    bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype).astype(self.dtype)
+    if self.fuses_bias:
+      return self.op(x.astype(self.dtype), kernel.astype(self.dtype), strides, self.padding, bias=bias, **kw_op)
     y = self.op(x.astype(self.dtype), kernel.astype(self.dtype), strides, self.padding, **kw_op)
-    return y + bias.astype(self.dtype)
+    return y + bias
 
 
 class MatmulConv(_MatmulLayer):
@@ -438,15 +446,18 @@ class BlocksConvTranspose(_MatmulLayer):
 class ImplicitConv(_MatmulLayer):
   """``nn.Conv`` as an implicit GEMM (``conv2d_implicit``: Pallas on the GPU, XLA elsewhere)."""
   op = staticmethod(conv2d_implicit)
+  fuses_bias = True
 
 
 def _implicit_small(x_shape) -> bool:
   return min(x_shape[1], x_shape[2]) < BLOCKS_MIN_SIZE
 
 
-def _implicit_or_taps(x, kernel, strides, padding, layout="hwio"):
-  op = conv_transpose2d if _implicit_small(x.shape) else conv_transpose2d_implicit
-  return op(x, kernel, strides, padding, layout=layout)
+def _implicit_or_taps(x, kernel, strides, padding, layout="hwio", bias=None):
+  if _implicit_small(x.shape):
+    y = conv_transpose2d(x, kernel, strides, padding, layout=layout)
+    return y if bias is None else y + bias
+  return conv_transpose2d_implicit(x, kernel, strides, padding, layout=layout, bias=bias)
 
 
 class ImplicitConvTranspose(_MatmulLayer):
@@ -454,6 +465,7 @@ class ImplicitConvTranspose(_MatmulLayer):
   ``BLOCKS_MIN_SIZE`` up; below it (the paper decoder's 2x2 and 4x4 inputs) the border and junk
   blocks would be 4x and 2.25x the products, and the tap form's tensor is small there."""
   op = staticmethod(_implicit_or_taps)
+  fuses_bias = True
 
   def gemm_form(self, x_shape):
     return "taps" if _implicit_small(x_shape) else "blocks"
