@@ -13,7 +13,10 @@ A matrix product with batched weights is a batched GEMM, which vmaps for free. S
 Both do exactly the FLOPs of the direct form (no zero taps) and read the parameters of the Flax
 layers they replace ({'kernel': [kh, kw, cin, cout], 'bias': [cout]}, the same initialisers), so
 ``network.conv_impl`` can be switched on an existing checkpoint; tests/test_layers.py checks
-outputs and gradients against ``nn.Conv`` / ``nn.ConvTranspose``.
+outputs and gradients against ``nn.Conv`` / ``nn.ConvTranspose``. With ``kernel_layout='gemm'``
+(``network.kernel_layout``) the transposed convs store their kernels in the order their GEMM
+reads instead (``taps_order`` / ``blocks_order``; ``taps_to_hwio`` / ``blocks_to_hwio`` map
+them back): the same draws and the same function, another checkpoint layout.
 """
 
 from __future__ import annotations
