@@ -109,11 +109,9 @@ def _kernels(x, w, stride, rows, interpret, bias=None):
     x = jnp.pad(x, ((0, 0), (0, cp - cin)))
   if cp != cin or np_ != n:
     w = jnp.pad(w, ((0, 0), (0, 0), (0, cp - cin), (0, np_ - n)))
-  if bias is None:
-    out = _shift_matmul_pallas(x, w, stride, rows, interpret)
-  else:
-    out = _shift_matmul_bias_pallas(x, w, jnp.pad(bias, (0, np_ - n)) if np_ != n else bias,
-                                    stride, rows, interpret)
+  if bias is not None and np_ != n:
+    bias = jnp.pad(bias, (0, np_ - n))
+  out = _shift_matmul_pallas(x, w, bias, stride, rows, interpret)
   return out[:, :n] if np_ != n else out
 
 
@@ -133,63 +131,38 @@ def _shift_matmul_xla(x, w, stride, rows, bias=None):
   return acc.astype(x.dtype)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _shift_matmul_pallas(x, w, stride, rows, interpret):
-  return _forward_call(x, w, stride, rows, interpret)
-
-
-def _fwd(x, w, stride, rows, interpret):
-  return _forward_call(x, w, stride, rows, interpret), (x, w)
-
-
-def _front_pad(g, w, stride):
-  """dx[t] = sum_j g[t - off_j] @ w_j^T = sum_j gpad[t + (big - off_j)] @ w_j^T: the reversed
-  window has shift big - off_j, so dx is the forward kernel on gpad with w flipped, transposed.
-  (The front pad stays a copy: a masked load at a negative row is fine for Triton, but Pallas'
-  interpreter, which the CPU tests run, reads NaN there. Rows past g's end: the forward kernel's
-  masked loads.) Returns (gpad, big)."""
-  qy, qx = w.shape[:2]
-  big = (qy - 1) * stride + qx - 1
-  return jnp.pad(g, ((big, 0), (0, 0))), big
-
-
-def _flip_transpose(w):
-  return jnp.swapaxes(w[::-1, ::-1], 2, 3)
-
-
-def _bwd(stride, rows, interpret, res, g):
-  x, w = res
-  gpad, big = _front_pad(g, w, stride)
-  dx = _forward_call(gpad, _flip_transpose(w), stride, x.shape[0], interpret)
-  # dw reads g inside gpad (from row big) rather than g itself: g is usually a fusion's output
-  # (the caller's crop and depth-to-space, transposed), and with both kernels on one buffer XLA
-  # writes it once instead of once plain and once padded
-  dw = _dw_call(x, gpad, w.shape[0], w.shape[1], stride, rows, interpret, g_off=big)
-  return dx.astype(x.dtype), dw.astype(w.dtype)
-
-
-_shift_matmul_pallas.defvjp(_fwd, _bwd)
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
-def _shift_matmul_bias_pallas(x, w, b, stride, rows, interpret):
+def _shift_matmul_pallas(x, w, b, stride, rows, interpret):
   return _forward_call(x, w, stride, rows, interpret, b)
 
 
-def _fwd_bias(x, w, b, stride, rows, interpret):
+def _fwd(x, w, b, stride, rows, interpret):
   return _forward_call(x, w, stride, rows, interpret, b), (x, w, b)
 
 
-def _bwd_bias(stride, rows, interpret, res, g):
-  """``_bwd``, and the bias's gradient (g's column sums) from dw's kernel."""
+def _bwd(stride, rows, interpret, res, g):
   x, w, b = res
-  gpad, big = _front_pad(g, w, stride)
-  dx = _forward_call(gpad, _flip_transpose(w), stride, x.shape[0], interpret)
-  dw, db = _dw_call(x, gpad, w.shape[0], w.shape[1], stride, rows, interpret, g_off=big, col_sums=True)
+  qy, qx = w.shape[:2]
+  big = (qy - 1) * stride + qx - 1
+  # dx[t] = sum_j g[t - off_j] @ w_j^T = sum_j gpad[t + (big - off_j)] @ w_j^T: the reversed
+  # window has shift big - off_j, so it is the forward kernel on gpad with w flipped, transposed.
+  # (The front pad stays a copy: a masked load at a negative row is fine for Triton, but Pallas'
+  # interpreter, which the CPU tests run, reads NaN there.)
+  gpad = jnp.pad(g, ((big, 0), (0, 0)))  # rows past its end: the forward kernel's masked loads
+  wt = jnp.swapaxes(w[::-1, ::-1], 2, 3)
+  dx = _forward_call(gpad, wt, stride, x.shape[0], interpret)
+  # dw reads g inside gpad (from row big) rather than g itself: g is usually a fusion's output
+  # (the caller's crop and depth-to-space, transposed), and with both kernels on one buffer XLA
+  # writes it once instead of once plain and once padded. With a bias, dw's kernel also sums g's
+  # columns: the bias's gradient.
+  dw = _dw_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big, col_sums=b is not None)
+  if b is None:
+    return dx.astype(x.dtype), dw.astype(w.dtype), None
+  dw, db = dw
   return dx.astype(x.dtype), dw.astype(w.dtype), db.astype(b.dtype)
 
 
-_shift_matmul_bias_pallas.defvjp(_fwd_bias, _bwd_bias)
+_shift_matmul_pallas.defvjp(_fwd, _bwd)
 
 
 def _cdiv(a: int, b: int) -> int:

@@ -90,13 +90,16 @@ def _space_to_depth(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int]):
   return x2, k2
 
 
-def _transpose_args(x, kernel, strides):
-  """Shapes of a transposed conv and its flipped kernel; k % s == 0 is required."""
-  kh, kw, _, _ = kernel.shape
-  sh, sw = strides
+def _check_divisible(kernel_shape, strides):
+  (kh, kw), (sh, sw) = kernel_shape[:2], strides
   if kh % sh or kw % sw:
     raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
-  return kernel.shape, (sh, sw), x.shape, kernel[::-1, ::-1]
+
+
+def _transpose_args(x, kernel, strides):
+  """Shapes of a transposed conv and its flipped kernel; k % s == 0 is required."""
+  _check_divisible(kernel.shape, strides)
+  return kernel.shape, tuple(strides), x.shape, kernel[::-1, ::-1]
 
 
 def taps_order(kernel: jax.Array, strides: Tuple[int, int]) -> jax.Array:
@@ -106,9 +109,8 @@ def taps_order(kernel: jax.Array, strides: Tuple[int, int]) -> jax.Array:
   backward pass, the stack of slices that is its transpose) moves whole slabs. Ordered (q_y, r_y,
   q_x, r_x) instead, the K-seed profile on an H100 showed that backward assembly at 1.1 ms of an
   8.1 ms update."""
+  _check_divisible(kernel.shape, strides)
   (kh, kw, cin, cout), (sh, sw) = kernel.shape, strides
-  if kh % sh or kw % sw:
-    raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
   return kernel[::-1, ::-1].reshape(kh // sh, sh, kw // sw, sw, cin, cout).transpose(4, 0, 2, 1, 3, 5)
 
 
@@ -122,9 +124,8 @@ def blocks_order(kernel: jax.Array, strides: Tuple[int, int]) -> jax.Array:
   """An [kh, kw, cin, cout] kernel as the operand of the block form's q x q shift-sum
   (``conv_transpose2d_implicit``): [qh, qw, cin, sh*sw*cout] with
   wk[jy, jx, c, (ry, rx, o)] = flipped[ry + s*(q-1-jy), rx + s*(q-1-jx), c, o]."""
+  _check_divisible(kernel.shape, strides)
   (kh, kw, cin, cout), (sh, sw) = kernel.shape, strides
-  if kh % sh or kw % sw:
-    raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
   qh, qw = kh // sh, kw // sw
   wk = kernel[::-1, ::-1].reshape(qh, sh, qw, sw, cin, cout)[::-1, :, ::-1].transpose(0, 2, 4, 1, 3, 5)
   return wk.reshape(qh, qw, cin, sh * sw * cout)
@@ -253,15 +254,14 @@ def conv_transpose2d_blocks(x: jax.Array, kernel: jax.Array, strides: Tuple[int,
   the width of ``conv_transpose2d``'s. (``subpixel`` anchors its window at the output phase
   instead of the block, which needs a (q+1) x (q+1) window with zero taps.)
   """
-  (kh, kw, cin, cout), (sh, sw), (b, h, w, _), flipped = _transpose_args(x, kernel, strides)
+  (kh, kw, cin, cout), (sh, sw), (b, h, w, _), _ = _transpose_args(x, kernel, strides)
   qh, qw = kh // sh, kw // sw
   xp = jnp.pad(x, ((0, 0), (qh - 1, qh - 1), (qw - 1, qw - 1), (0, 0)))
   hb, wb = h + qh - 1, w + qw - 1  # blocks per axis: s * hb = s*(h-1) + k, the full length
   # window[.., jy, jx, c] = xp[m + jy, n + jx] = x[m - d], d = q - 1 - j
   patches = jnp.stack([jnp.stack([xp[:, jy:jy + hb, jx:jx + wb] for jx in range(qw)], 3)
                        for jy in range(qh)], 3)  # [b, hb, wb, qh, qw, cin]
-  # wk[jy, jx, c, ry, rx, o] = flipped[ry + s*(q-1-jy), rx + s*(q-1-jx), c, o]
-  wk = flipped.reshape(qh, sh, qw, sw, cin, cout)[::-1, :, ::-1].transpose(0, 2, 4, 1, 3, 5)
+  wk = blocks_order(kernel, strides).reshape(qh, qw, cin, sh, sw, cout)
   y = jnp.einsum("bhwyxc,yxcpqo->bhpwqo", patches, wk)  # [b, hb, sh, wb, sw, cout]
   full = y.reshape(b, hb * sh, wb * sw, cout)
   return _crop_full(full, h, w, (kh, kw), (sh, sw), padding, "conv_transpose2d_blocks")
@@ -386,9 +386,9 @@ class _MatmulLayer(nn.Module):
       kw_op = dict(layout="gemm")
     bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype).astype(self.dtype)
     if self.fuses_bias:
-      return self.op(x.astype(self.dtype), kernel.astype(self.dtype), strides, self.padding, bias=bias, **kw_op)
+      kw_op["bias"] = bias
     y = self.op(x.astype(self.dtype), kernel.astype(self.dtype), strides, self.padding, **kw_op)
-    return y + bias
+    return y if self.fuses_bias else y + bias
 
 
 class MatmulConv(_MatmulLayer):
