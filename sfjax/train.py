@@ -901,13 +901,19 @@ class _Loop:
 
     def _restore(self, ckpts, pos, stage, k):
         errors = []
-        ways = (["abstract"] if callable(getattr(stage, "abstract_state", None)) else []) + ["init"]
-        for how in ways + (["chain"] if k > 0 else []):
+        ways = ["abstract"] if callable(getattr(stage, "abstract_state", None)) else []
+        if getattr(getattr(stage, "learner", None), "copy_dtype", None) is not None:
+            ways.append("without_copy")  # saved before agent.weight_copy existed: the copy is rebuilt
+        for how in ways + ["init"] + (["chain"] if k > 0 else []):
             try:
+                if how == "without_copy":
+                    ts = stage.with_weight_copy(ckpts.restore(pos, stage.abstract_state_without_copy()))
+                    log.info("resume: checkpoint %d holds no working copy of the weights; made from them", pos)
+                    return ts
                 template = self.template(stage, k, how)
                 return ckpts.restore(pos, template)
             except Exception as e:  # a template of another structure: try the next
-                errors.append(f"{type(e).__name__}: {e}")
+                errors.append(f"{how}: {type(e).__name__}: {e}")
         raise RuntimeError(f"cannot restore checkpoint {pos} of {self.dir} into stage {k}'s TrainState: "
                            + " | ".join(errors))
 

@@ -173,6 +173,35 @@ def test_loop_checkpoints_restore_runs_the_same_executable(sf0, sf0_history, tmp
     np.testing.assert_array_equal(m_straight[key], m_resumed[key], err_msg=key)
 
 
+def test_checkpoint_without_weight_copy_resumes_a_stage_that_keeps_one(env, sf0_history, tmp_path):
+  """A checkpoint saved without the weights' working copy (agent.weight_copy=false, or before the
+  copy existed) resumes a bf16 stage that keeps one: the loop's restore makes the copy from the
+  saved weights and casts ψ⁻, as the updates would have written them, and compiles nothing."""
+  from types import SimpleNamespace
+  from sfjax import train
+  from sfjax.checkpoints import Checkpoints
+
+  net = dataclasses.replace(NET, dtype="bfloat16")
+  off = trainer.make_stage(dataclasses.replace(UNIT, weight_copy=False), net, UNIT_RUN, env, 0)
+  on = trainer.make_stage(UNIT, net, UNIT_RUN, env, 0)
+  saved = sf0_history[-1][0]  # fp32 network: the tree of a bf16 one without the copy
+  assert jax.tree_util.tree_structure(saved) == jax.tree_util.tree_structure(off.abstract_state())
+  ckpts = Checkpoints(tmp_path / "ckpt")
+  ckpts.save(3, _dev(saved), dict(stage=0))
+  loop = SimpleNamespace(dir=str(tmp_path), template=lambda st, k, how: train._Loop.template(None, st, k, how))
+  ts = train._Loop._restore(loop, ckpts, 3, on, 0)
+  ckpts.close()
+  want = on.abstract_state()
+  assert jax.tree_util.tree_structure(ts) == jax.tree_util.tree_structure(want)
+  for a, b in zip(jax.tree_util.tree_leaves(ts), jax.tree_util.tree_leaves(want)):
+    assert (a.shape, a.dtype) == (b.shape, b.dtype)
+  bf16 = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x).astype(jnp.bfloat16), tree)
+  _assert_equal(_host(ts.params), saved.params)
+  _assert_equal(_host(ts.compute_params), bf16({k: saved.params[k] for k in ("phi", "decoder", "psi")}))
+  _assert_equal(_host(ts.target_params), bf16(saved.target_params))
+  _assert_equal(_host(ts.replay), saved.replay)
+
+
 # ------------------------------------------------------------------------------ stage 1, SF-RL
 def _run_stage(stage, prev, rng, chunks, **init_kw):
   ts = stage.init(jax.random.PRNGKey(rng), None if prev is None else _dev(prev), **init_kw)
@@ -482,6 +511,48 @@ def test_gemm_kernel_layout_trains_the_same_network(env):
   jax.tree_util.tree_map(close, back(tg.params), th.params)
   jax.tree_util.tree_map(close, back(tg.opt_state), th.opt_state)
   jax.tree_util.tree_map(close, mg, mh)
+
+
+def _with_copy(learner, s):
+  """State ``s`` (kept without a copy) as ``learner`` keeps it: the weights' working copy, ψ⁻
+  (SF-RL) / Q⁻ (DQN) in bf16."""
+  bf16 = lambda tree: jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), tree)
+  return s.replace(compute_params=learner.working_copy(s.params), target_params=bf16(s.target_params))
+
+
+@pytest.mark.parametrize("which", ["sf_transfer", "sf_transfer_unfused", "dqn"])
+def test_weight_copy_updates_as_the_casts_inside(request, env, which):
+  """agent.weight_copy (bf16 network): the update reads a bf16 copy of the weights kept in the
+  state instead of casting the fp32 weights inside; one update from the same state gives the same
+  losses, fp32 weights and Adam moments as the casts inside, and leaves the copy equal to the cast
+  of the new weights (ω and B, which SF-RL multiplies in fp32, are not in it) and ψ⁻ in bf16."""
+  from sfjax.agent import update as U
+
+  stage, _, states, _ = request.getfixturevalue("sf_transfer")
+  s = _dev(states[-1])
+  bf16 = stage.model.clone(dtype=jnp.bfloat16)
+  if which == "dqn":  # DQN's network and optimiser on the same replay
+    agent = dataclasses.replace(stage.agent, kind="dqn", transfer="none")
+    model = trainer.build_model(agent, dataclasses.replace(NET, dtype="bfloat16"), env)
+    make = lambda a: U.DQNLearner(a, model, 0, None)
+    params = make(agent).init_params(jax.random.PRNGKey(3), s.env_state.obs)
+    s = s.replace(params=params, target_params=params, opt_state=make(agent).init_opt(params),
+                  memory=None)
+  else:
+    agent = dataclasses.replace(stage.agent, fused_update=which == "sf_transfer")
+    make = lambda a: U.SFLearner(a, bf16, stage.k)
+  off, on = make(dataclasses.replace(agent, weight_copy=False)), make(agent)
+  assert agent.weight_copy and off.working_copy(s.params) is None
+  want, want_l = jax.jit(off.update)(s)
+  got, got_l = jax.jit(on.update)(_with_copy(on, s))
+  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-8)
+  jax.tree_util.tree_map(close, (got.params, got.opt_state, got_l), (want.params, want.opt_state, want_l))
+  assert not _equal(_host(want.params), _host(s.params))  # the update moved something
+  copy = got.compute_params
+  assert set(copy) == set(s.params) - set(on.fp32_keys)
+  assert which == "dqn" or {"omega", "B"} <= set(s.params) - set(copy)
+  _assert_equal(copy, jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), {k: got.params[k] for k in copy}))
+  assert {x.dtype for x in jax.tree_util.tree_leaves(got.target_params)} == {jnp.dtype(jnp.bfloat16)}
 
 
 def test_stage_argument_errors(env):

@@ -128,6 +128,12 @@ class AgentConfig:
     # measured before fused / pallas skipped the task slots a stage cannot move (adam.py).
     # The ψ⁻ copy skips those slots under every impl.
     adam_impl: str = "optax"
+    # Keep the weights in the compute dtype beside the fp32 master weights (TrainState.
+    # compute_params, written by the optimiser step) and ψ⁻ in that dtype, so no update re-casts
+    # them; only where network.dtype is not float32 (update.py, "Working copy"). Same values
+    # as casting inside the update; the 16-seed update moves 0.7 GB less (13.30 -> 12.59 GB,
+    # scripts/aot_gpu.py, implicit-gemm). False: cast inside every forward pass.
+    weight_copy: bool = True
 
 
 @dataclasses.dataclass(frozen=True)

@@ -245,6 +245,9 @@ class SFNetwork(nn.Module):
   θ_ψ only and φ is shaped by Eq. 7 / 11 alone. Letting the SF TD error into θ_φ would also offer
   it the trivial minimiser φ ≡ 0.
   """
+  # the collections this model multiplies in fp32 whatever ``dtype`` (RewardWeights, FeatureMaps):
+  # the update's bf16 working copy of the weights leaves them out (update.py, "Working copy")
+  fp32_params: ClassVar[Tuple[str, ...]] = ("omega", "B")
   obs_shape: Tuple[int, int, int] = (64, 64, 4)
   num_actions: int = 4
   conv_features: Sequence[int] = (32, 64, 64)
@@ -319,6 +322,7 @@ class _EncoderLinearHead(nn.Module):
   outputs named ``head_name``: the DQN and Supervised baselines differ only in that name (and in
   their loss). params: {'phi': <as SFNetwork>, head_name: {'kernel': [512, A], 'bias': [A]}}."""
   head_name: ClassVar[str] = ""
+  fp32_params: ClassVar[Tuple[str, ...]] = ()  # every collection computes in ``dtype``
   num_actions: int = 4
   conv_features: Sequence[int] = (32, 64, 64)
   conv_kernels: Sequence[IntOrPair] = (8, 4, 3)

@@ -47,8 +47,20 @@ VARIANTS = (("float32", "xla", "hwio"), ("bfloat16", "xla", "hwio"), ("bfloat16"
             ("bfloat16", "implicit", "hwio"), ("bfloat16", "matmul", "gemm"), ("bfloat16", "implicit", "gemm"))
 
 
+CAST = "+cast"  # a variant name's suffix: agent.weight_copy=False (the weights cast inside the update)
+
+
 def variant_name(dtype: str, impl: str, layout: str) -> str:
   return f"{dtype}-{impl}" + ("" if layout == "hwio" else f"-{layout}")
+
+
+def _kept_by(learner, ts):
+  """``ts`` with the weights' working copy and ψ⁻ as ``learner`` keeps them (another dtype, or
+  agent.weight_copy=False, keeps none and ψ⁻ in fp32); the ψ⁻ values as they were."""
+  copy = learner.working_copy(ts.params)
+  dtype = lambda p: learner.copy_dtype if copy is not None else p.dtype
+  target = jax.tree_util.tree_map(lambda t, p: t.astype(dtype(p)), ts.target_params, ts.params["psi"])
+  return ts.replace(compute_params=copy, target_params=target)
 
 
 def _with_own_params(learner, ts, obs):
@@ -56,7 +68,7 @@ def _with_own_params(learner, ts, obs):
   layout has other shapes); the replay and everything else as they were."""
   params = learner.init_params(jax.random.PRNGKey(0), obs)
   return ts.replace(params=params, target_params=learner.init_target(params),
-                    opt_state=learner.init_opt(params))
+                    opt_state=learner.init_opt(params), compute_params=learner.working_copy(params))
 
 
 def _tree_broadcast(tree, k):
@@ -96,9 +108,10 @@ def run(args, command, record, timeit):
   run1 = RunConfig(num_envs=args.num_envs, chunk_steps=FILL, num_seeds=1)
   names = [variant_name(*v) for v in VARIANTS]
   chosen = names if args.variants == "all" else args.variants.split(",")
-  bad = [v for v in chosen if v not in names]
+  bad = [v for v in chosen if v.removesuffix(CAST) not in names]
   if bad:
-    raise SystemExit(f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all")
+    raise SystemExit(f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all "
+                     f"(each may end in {CAST}: agent.weight_copy=false)")
   from sfjax.agent.config import ADAM_IMPLS
   bad = [a for a in (getattr(args, "adam", None) or "").split(",") if a and a not in ADAM_IMPLS]
   if bad:
@@ -122,29 +135,36 @@ def run(args, command, record, timeit):
   fused_k = default_tk = None
   base = (default.dtype, default.conv_impl, default.kernel_layout)
   # in the order asked for: where a device command may be cut short, the first ones come back
-  for dtype, impl, layout in [v for name in chosen for v in VARIANTS if variant_name(*v) == name]:
+  for name in chosen:
+    dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == name.removesuffix(CAST))
+    copy = not name.endswith(CAST)
     net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
-    learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
-    tags = ["." + variant_name(dtype, impl, layout)] + ([""] if (dtype, impl, layout) == base else [])
+    agent_v = dataclasses.replace(agent, weight_copy=copy)
+    learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
+    is_base = (dtype, impl, layout) == base and copy == agent.weight_copy
+    tags = ["." + name] + ([""] if is_base else [])
     extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
     if layout != "hwio":
       extra["kernel_layout"] = layout
-    vts = ts if layout == default.kernel_layout else _with_own_params(learner, ts, stage._dummy_obs)
+    if not copy:
+      extra["weight_copy"] = False
+    vts = (_kept_by(learner, ts) if layout == default.kernel_layout
+           else _with_own_params(learner, ts, stage._dummy_obs))
     if one_seed:
       t1 = timeit(updates(learner, 1), vts, reps=reps)
       for tag in tags:
         yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
                           command, **extra))
-      print(f"  {dtype}/{impl}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
+      print(f"  {name}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
     for i, k in enumerate(seeds):
       tk = timeit(updates(learner, k), _tree_broadcast(vts, k), reps=reps)
-      if i == 0 and (dtype, impl, layout) == base:
+      if i == 0 and is_base:
         fused_k = k * n_upd / tk  # the default's K-seed rate (agent.fused_update, the default)
         default_tk = tk
       for tag in tags:
         yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
                       k, maze, command, seeds=k, **extra))
-      print(f"  {dtype}/{impl}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
+      print(f"  {name}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
 
   if getattr(args, "unfused", False):  # the reference: the two SGD steps as two passes
     agent_u = dataclasses.replace(agent, fused_update=False)
@@ -194,7 +214,7 @@ def run(args, command, record, timeit):
   if args.breakdown:
     yield from _breakdown(args, command, record, timeit, agent, default, env, ts, K)
     for dtype, impl, layout in VARIANTS:  # the decoder alone under every other variant asked for
-      if variant_name(dtype, impl, layout) in chosen and (dtype, impl, layout) != base:
+      if variant_name(dtype, impl, layout) in {c.removesuffix(CAST) for c in chosen} and (dtype, impl, layout) != base:
         net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
         yield from _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=("decoder",),
                               tag="." + variant_name(dtype, impl, layout))
@@ -270,6 +290,8 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
   model, B, n = learner.model, agent.batch_size, args.updates
   if net.kernel_layout != "hwio":  # ts holds the default network's (hwio) parameters
     ts = _with_own_params(learner, ts, jnp.zeros((1,) + tuple(env.observation_shape), ts.replay.frames.dtype))
+  else:  # and its working copy (none for another dtype)
+    ts = _kept_by(learner, ts)
 
   def batches(t, key):
     k1, k2 = jax.random.split(key)
@@ -280,19 +302,21 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
 
   def part_eq6(t, key):
     tr, _ = batches(t, key)
-    return jax.grad(learner._sf_loss)(t.params["psi"], t.params, t.target_params, t.memory, tr,
-                                      t.hp["gamma"])
+    fwd = learner.forward_params(t)
+    return jax.grad(learner._sf_loss)(fwd["psi"], fwd, t.target_params, t.memory, tr, t.hp["gamma"])
 
   def part_eq7(t, key):
     _, rb = batches(t, key)
-    train_p = {k: t.params[k] for k in learner.feat_keys}
-    return jax.grad(lambda p: learner._feat_loss(p, t.params, t.memory, rb, None, t.hp)[0])(train_p)
+    fwd = learner.forward_params(t)
+    train_p = {k: fwd[k] for k in learner.feat_keys}
+    return jax.grad(lambda p: learner._feat_loss(p, fwd, t.memory, rb, None, t.hp)[0])(train_p)
 
   def part_decoder(t, key):
     phi = jax.random.normal(key, (B, net.feature_dim))
-    f = lambda p: jnp.sum(model.apply({"params": {**t.params, "decoder": p}}, phi,
+    fwd = learner.forward_params(t)
+    f = lambda p: jnp.sum(model.apply({"params": {**fwd, "decoder": p}}, phi,
                                       method=model.decode).astype(jnp.float32) ** 2)
-    return jax.grad(f)(t.params["decoder"])
+    return jax.grad(f)(fwd["decoder"])
 
   def part_adam(t, key):
     # The two clipped Adam steps on the TrainState's own optimiser states (their moments are
@@ -306,7 +330,7 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
 
   def part_fused(t, key):
     tr, _ = batches(t, key)
-    return learner.fused_grads(t.params, t.target_params, t.memory, tr, None, t.hp)
+    return learner.fused_grads(learner.forward_params(t), t.target_params, t.memory, tr, None, t.hp)
 
   parts = dict(sample=batches, eq6=part_eq6, eq7=part_eq7, fused=part_fused, decoder=part_decoder,
                adam=part_adam)

@@ -125,7 +125,8 @@ class TrainState:
   """Everything a stage's training carries; a pytree of arrays (orbax / flax.serialization).
 
   params          variables['params'] of the agent's network
-  target_params   SF-RL: θ⁻_ψ (params['psi'] layout); DQN: the full Q⁻ params; supervised: None
+  target_params   SF-RL: θ⁻_ψ (params['psi'] layout); DQN: the full Q⁻ params; supervised: None;
+                  in the compute dtype where ``compute_params`` is kept (only forward passes read it)
   opt_state       dict of optax states: SF-RL {'sf', 'feat'} ('sf' absent in 'omega' stages),
                   DQN {'q'}, supervised {'ce'}
   replay          ``replay.ReplayBuffer`` (None for supervised)
@@ -139,6 +140,9 @@ class TrainState:
   rng             uint32 [2] raw PRNG key; all training randomness is split from it (and from the
                   envs' own keys in env_state), so a restored state continues bit-identically
   env_steps, updates, episodes   int32 stage counters (supervised: env-step equivalents)
+  compute_params  ``agent.weight_copy`` with a non-fp32 ``network.dtype``: the weights the forward
+                  passes read, cast to that dtype (params' collections but the model's
+                  ``fp32_params``), rewritten after every update; else None (update.py)
   """
   params: PyTree
   target_params: PyTree
@@ -152,6 +156,7 @@ class TrainState:
   env_steps: jax.Array
   updates: jax.Array
   episodes: jax.Array
+  compute_params: PyTree = None
 
 
 def default_hparams(agent: AgentConfig) -> dict:
@@ -299,7 +304,7 @@ class Stage:
                       opt_state=self.learner.init_opt(params), replay=rep,
                       next_frames=next_frames, env_state=env_state,
                       memory=memory, hp=hp, rng=k_state, env_steps=zero, updates=zero,
-                      episodes=zero)
+                      episodes=zero, compute_params=self.learner.working_copy(params))
 
   def _init_all(self, rng, prev, hp):
     if self.num_seeds == 1:
@@ -346,6 +351,24 @@ class Stage:
     if self.from_prev:
       prev = jax.eval_shape(lambda r, h: self._init_all(r, None, h), rng, hp)
     return jax.eval_shape(self._init_all, rng, prev, hp)
+
+  def abstract_state_without_copy(self) -> PyTree:
+    """``abstract_state()`` as a checkpoint saved without the weights' working copy holds it
+    (``agent.weight_copy=false``, or saved before the copy existed): no ``compute_params``, ψ⁻ in
+    the weights' fp32. Restore into it, then ``with_weight_copy``."""
+    a = self.abstract_state()
+    fp32 = lambda x: jax.ShapeDtypeStruct(x.shape, f32)
+    return a.replace(compute_params=None, target_params=jax.tree_util.tree_map(fp32, a.target_params))
+
+  def with_weight_copy(self, ts: TrainState) -> TrainState:
+    """A TrainState restored without the working copy as this stage keeps it: the copy cast from
+    its weights, ψ⁻ cast to the copy's dtype (what every update would have written)."""
+    L = self.learner
+    if L.copy_dtype is None:
+      return ts
+    cast = lambda x: x.astype(L.copy_dtype)
+    return ts.replace(compute_params=L.working_copy(ts.params),
+                      target_params=jax.tree_util.tree_map(cast, ts.target_params))
 
   def abstract_checkpoint(self) -> dict:
     """``checkpoint_tree`` of ``abstract_state()``: the orbax restore target."""
@@ -403,7 +426,7 @@ class Stage:
     rng, k_act, k_reset = jax.random.split(ts.rng, 3)
     eps = acting.epsilon(ts.env_steps, ts.hp, agent.learning_starts)
     obs = ts.env_state.obs
-    q = self.learner.q_act(ts.params, ts.memory, obs)
+    q = self.learner.q_act(self.learner.forward_params(ts), ts.memory, obs)
     action = acting.eps_greedy(k_act, q, eps)
     first = ts.env_state.info["steps"] == 0
     next_frames = ts.next_frames

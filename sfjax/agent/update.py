@@ -54,6 +54,18 @@ params['phi']['conv_*'] with ``tasks.masked_optimizer``.
 
 Supervised: cross-entropy of softmax(logits) against A* labels, minibatches drawn uniformly with
 replacement from the fixed labelled set.
+
+Working copy (``agent.weight_copy``, on by default; only where ``network.dtype`` is not float32).
+The fp32 ``ts.params`` are the master weights; every forward pass reads them cast to the compute
+dtype. Cast inside the update, each large kernel was read in fp32 and written in bf16 once more per
+update, because the GEMM or Pallas kernel that reads it cannot fuse the convert. With the copy,
+``ts.compute_params`` holds those casts (every top-level collection but the model's
+``fp32_params``, e.g. SF-RL's ω and B, which it multiplies in fp32), written by the optimiser step's
+own loop right after the fp32 step (``_finish``); the forward and backward passes read the copy,
+and the gradients w.r.t. it are cast back to fp32 before clipping and Adam. ψ⁻ (θ⁻_ψ, DQN's Q⁻) is
+kept in the compute dtype too: it is only ever read by forward passes. Values are those of the
+cast-inside update: a bf16 copy is exactly what the cast gave, and a weight's gradient is its bf16
+cotangent cast to fp32 either way (tests/test_trainer.py). Cost: 2 bytes of memory per weight.
 """
 
 from __future__ import annotations
@@ -138,11 +150,44 @@ def reward_data_of(tr: replay_lib.Transition) -> replay_lib.RewardBatch:
                                 task=tr.task, time=tr.time, env=tr.env)
 
 
-class SFLearner:
+def _as_dtypes(grads: PyTree, like: PyTree) -> PyTree:
+  """``grads`` cast leaf by leaf to the dtypes of ``like`` (gradients w.r.t. the working copy ->
+  those of the fp32 master weights, before clipping sums their squares)."""
+  return jax.tree_util.tree_map(lambda g, p: g.astype(p.dtype), grads, like)
+
+
+class _WeightCopy:
+  """``agent.weight_copy`` for every learner (the module docstring: "Working copy")."""
+
+  def _init_copy(self, agent, model):
+    dtype = jnp.dtype(getattr(model, "dtype", f32))
+    on = getattr(agent, "weight_copy", False) and dtype != jnp.dtype(f32)
+    self.copy_dtype = dtype if on else None
+    self.fp32_keys = tuple(getattr(model, "fp32_params", ()))
+
+  def working_copy(self, params) -> Optional[dict]:
+    """The collections of ``params`` the network computes with in its compute dtype, cast to it;
+    None without a copy."""
+    if self.copy_dtype is None:
+      return None
+    cast = lambda x: x.astype(self.copy_dtype)
+    return {key: jax.tree_util.tree_map(cast, sub) for key, sub in params.items()
+            if key not in self.fp32_keys}
+
+  def forward_of(self, params, copy: Optional[dict]):
+    """The parameters as forward passes read them: ``params`` with ``copy``'s collections."""
+    return params if copy is None else {**params, **copy}
+
+  def forward_params(self, ts):
+    return self.forward_of(ts.params, ts.compute_params)
+
+
+class SFLearner(_WeightCopy):
   """SF-RL / SF-RL-Transfer on an ``SFNetwork(num_tasks=K_max)``."""
 
   def __init__(self, agent, model, k: int):
     self.agent, self.model, self.k = agent, model, k
+    self._init_copy(agent, model)
     self.transfer = agent.transfer if k > 0 else "none"
     self.uses_slots = self.transfer in SF_SLOT_TRANSFERS
     self.train_psi = self.transfer != "omega"
@@ -173,7 +218,7 @@ class SFLearner:
     return self.model.init(init_key(rng), obs)["params"]
 
   def init_target(self, params):
-    return params["psi"]
+    return self.forward_of(params, self.working_copy(params))["psi"]
 
   def init_opt(self, params):
     opt = {"feat": self.tx.init({key: params[key] for key in self.feat_keys})}
@@ -299,6 +344,7 @@ class SFLearner:
     agent = self.agent
     rng, k_t, k_r, k_o = jax.random.split(ts.rng, 4)
     params, memory, hp = ts.params, ts.memory, ts.hp
+    fwd = self.forward_params(ts)
     opt = dict(ts.opt_state)
     slot_mask = tasks.slot_update_mask(params, memory, agent.train_old_heads)
     live = tasks.live_slot_rows(params, self.k)  # static: the rows stage k can move
@@ -312,8 +358,9 @@ class SFLearner:
         batch = replay_lib.sample(ts.replay, k_t, agent.batch_size)
       if self.arrival:
         batch = with_arrival(batch, ts.next_frames)
-      loss, g = jax.value_and_grad(self._sf_loss)(params["psi"], params, ts.target_params, memory,
+      loss, g = jax.value_and_grad(self._sf_loss)(fwd["psi"], fwd, ts.target_params, memory,
                                                   batch, hp["gamma"])
+      g = _as_dtypes(g, params["psi"])
       new_psi, opt["sf"] = self.opt.step(g, opt["sf"], params["psi"], hp["lr"], slot_mask["psi"],
                                          live["psi"])
       params = {**params, "psi": new_psi}
@@ -327,8 +374,10 @@ class SFLearner:
       rb = replay_lib.sample_reward_data(ts.replay, k_r, B)
       ob = replay_lib.sample_reward_data_all_tasks(ts.replay, k_o, B) if self.b_term else None
     train_p = {key: params[key] for key in self.feat_keys}
-    (_, terms), g = jax.value_and_grad(self._feat_loss, has_aux=True)(train_p, params, memory, rb,
-                                                                     ob, hp)
+    # Eq. 7 / 11 does not read θ_ψ: the copy from before the Eq. 6 step serves
+    (_, terms), g = jax.value_and_grad(self._feat_loss, has_aux=True)(
+        {key: fwd[key] for key in self.feat_keys}, fwd, memory, rb, ob, hp)
+    g = _as_dtypes(g, train_p)
     new_p, opt["feat"] = self.opt.step(g, opt["feat"], train_p, hp["lr"],
                                        {key: slot_mask[key] for key in self.feat_keys},
                                        {key: live[key] for key in self.feat_keys})
@@ -338,9 +387,11 @@ class SFLearner:
 
   def _finish(self, ts, params, opt, rng, losses, live):
     updates = ts.updates + 1
-    target = copy_every(updates, self.agent.target_update_every, ts.target_params, params["psi"],
-                        live["psi"])
-    ts = ts.replace(params=params, target_params=target, opt_state=opt, rng=rng, updates=updates)
+    copy = self.working_copy(params)
+    target = copy_every(updates, self.agent.target_update_every, ts.target_params,
+                        self.forward_of(params, copy)["psi"], live["psi"])
+    ts = ts.replace(params=params, target_params=target, opt_state=opt, rng=rng, updates=updates,
+                    compute_params=copy)
     return ts, {key: losses[key].astype(f32) for key in self.loss_keys}
 
   def fused_grads(self, params, target_psi, memory, batch, ob, hp):
@@ -374,10 +425,12 @@ class SFLearner:
     batch = with_arrival(replay_lib.sample(ts.replay, k_t, B), ts.next_frames)
     ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
           if self.b_term else None)
-    l_sf, g_psi, terms, g_feat = self.fused_grads(params, ts.target_params, ts.memory, batch, ob, ts.hp)
+    l_sf, g_psi, terms, g_feat = self.fused_grads(self.forward_params(ts), ts.target_params, ts.memory,
+                                                  batch, ob, ts.hp)
+    train_p = {key: params[key] for key in self.feat_keys}
+    g_psi, g_feat = _as_dtypes(g_psi, params["psi"]), _as_dtypes(g_feat, train_p)
     new_psi, opt["sf"] = self.opt.step(g_psi, opt["sf"], params["psi"], ts.hp["lr"], slot_mask["psi"],
                                        live["psi"])
-    train_p = {key: params[key] for key in self.feat_keys}
     new_p, opt["feat"] = self.opt.step(g_feat, opt["feat"], train_p, ts.hp["lr"],
                                        {key: slot_mask[key] for key in self.feat_keys},
                                        {key: live[key] for key in self.feat_keys})
@@ -385,11 +438,12 @@ class SFLearner:
     return self._finish(ts, params, opt, rng, {"sf_td": l_sf, **terms}, live)
 
 
-class DQNLearner:
+class DQNLearner(_WeightCopy):
   """DQN / DQN-Finetune / DQN-FixFeature on a ``DQNNetwork``."""
 
   def __init__(self, agent, model, k: int, abstract_params):
     self.agent, self.model, self.k = agent, model, k
+    self._init_copy(agent, model)
     self.transfer = agent.transfer if k > 0 else "none"
     self.opt = Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"))
     # DQN-FixFeature's frozen conv layers: optax's masked chain (the one-pass step has no label tree)
@@ -401,7 +455,7 @@ class DQNLearner:
     return self.model.init(init_key(rng), obs)["params"]
 
   def init_target(self, params):
-    return params
+    return self.forward_of(params, self.working_copy(params))
 
   def init_opt(self, params):
     return {"q": self.tx.init(params)}
@@ -434,25 +488,29 @@ class DQNLearner:
     del data
     rng, k_b = jax.random.split(ts.rng)
     batch = replay_lib.sample(ts.replay, k_b, self.agent.batch_size)
-    (loss, q_mean), g = jax.value_and_grad(self._loss, has_aux=True)(ts.params, ts.target_params,
-                                                                    batch, ts.hp)
+    (loss, q_mean), g = jax.value_and_grad(self._loss, has_aux=True)(self.forward_params(ts),
+                                                                    ts.target_params, batch, ts.hp)
+    g = _as_dtypes(g, ts.params)
     if self.transfer == "fix_features":
       u, opt_q = self.tx.update(g, ts.opt_state["q"], ts.params)
       params = apply_updates(ts.params, u, ts.hp["lr"])
     else:
       params, opt_q = self.opt.step(g, ts.opt_state["q"], ts.params, ts.hp["lr"])
     updates = ts.updates + 1
-    target = copy_every(updates, self.agent.target_update_every, ts.target_params, params)
+    copy = self.working_copy(params)
+    target = copy_every(updates, self.agent.target_update_every, ts.target_params,
+                        self.forward_of(params, copy))
     ts = ts.replace(params=params, target_params=target, opt_state={"q": opt_q}, rng=rng,
-                    updates=updates)
+                    updates=updates, compute_params=copy)
     return ts, {"dqn": loss.astype(f32), "q_mean": q_mean.astype(f32)}
 
 
-class SupervisedLearner:
+class SupervisedLearner(_WeightCopy):
   """The A*-imitation baseline on a ``SupervisedNetwork``; ``data`` = (obs [M, ...], labels [M])."""
 
   def __init__(self, agent, model, k: int):
     self.agent, self.model, self.k = agent, model, k
+    self._init_copy(agent, model)
     self.transfer = agent.transfer if k > 0 else "none"
     self.opt = Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"))
     self.tx = self.opt.tx
@@ -483,8 +541,9 @@ class SupervisedLearner:
     obs_all, labels_all = data
     rng, k_b = jax.random.split(ts.rng)
     idx = jax.random.randint(k_b, (self.agent.batch_size,), 0, labels_all.shape[0])
-    (ce, acc), g = jax.value_and_grad(self._loss, has_aux=True)(ts.params, obs_all[idx],
+    (ce, acc), g = jax.value_and_grad(self._loss, has_aux=True)(self.forward_params(ts), obs_all[idx],
                                                                labels_all[idx])
-    params, opt = self.opt.step(g, ts.opt_state["ce"], ts.params, ts.hp["lr"])
-    ts = ts.replace(params=params, opt_state={"ce": opt}, rng=rng, updates=ts.updates + 1)
+    params, opt = self.opt.step(_as_dtypes(g, ts.params), ts.opt_state["ce"], ts.params, ts.hp["lr"])
+    ts = ts.replace(params=params, opt_state={"ce": opt}, rng=rng, updates=ts.updates + 1,
+                    compute_params=self.working_copy(params))
     return ts, {"ce": ce.astype(f32), "accuracy": acc.astype(f32)}
