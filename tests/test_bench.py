@@ -114,3 +114,27 @@ def test_bench_eval_times_a_transfer_stage_s_tests_both_ways(tmp_path):
         recs["eval.alone"]["value"] / recs["eval.together"]["value"])
     with pytest.raises(SystemExit, match="at least two maps"):
         bench.main(["eval", "--maze", "map1"])
+
+
+def test_bench_train_goes_on_past_a_variant_that_fails(tmp_path, monkeypatch, capsys):
+  # On a GPU a variant's kernels may fail at their first compile or run: the variants after it
+  # must still be timed and written, and the bench must end with an error that names it.
+  from sfjax.agent import trainer
+  _small_fill(monkeypatch)
+  build = trainer.build_model
+
+  def build_or_fail(agent, net, env):
+    if net.kernel_layout == "gemm":
+      raise RuntimeError("Triton compile failed (simulated)")
+    return build(agent, net, env)
+
+  monkeypatch.setattr(trainer, "build_model", build_or_fail)
+  out = tmp_path / "bench.json"
+  with pytest.raises(SystemExit, match="bfloat16-matmul-gemm failed"):
+    bench.main(["train", "--maze", "map1", "--seeds", "2", "--reps", "1", "--updates", "1", "--num-envs", "4",
+                "--variants", "bfloat16-matmul-gemm,bfloat16-matmul", "--no-chunks", "--no-1seed",
+                "--env", "image_size=16"] + TINY_NET + ["--out", str(out)])
+  recs = _load(out)
+  assert recs["train.sf.updates_per_s.bfloat16-matmul"]["value"] > 0  # the one after the failure
+  assert "train.sf.updates_per_s.bfloat16-matmul-gemm" not in recs
+  assert "bfloat16-matmul-gemm: FAILED, no record: RuntimeError: Triton compile failed" in capsys.readouterr().out

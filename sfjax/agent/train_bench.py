@@ -26,7 +26,9 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
 
 Each timing is the median of ``--reps`` calls after one compile + warm-up call. ``--no-1seed``
 skips every ``.1seed`` record (the K-seed ones alone, one compile less per variant: a shorter
-device command where device time is short).
+device command where device time is short). A variant that fails (its kernels' first compile or
+run on a GPU, out of memory) is named with its error and skipped, the others still timed; the
+bench then exits with status 1.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import dataclasses
 import json
 import os
 import time
+import traceback
 
 import jax
 import jax.numpy as jnp
@@ -88,7 +91,57 @@ def _chunks_per_s(stage, ts, reps):
   return float(np.median(times)), ts
 
 
+def _variant(name, default, agent, env, ts, stage, seeds, reps, n_upd, one_seed, base, updates, timeit,
+             record, maze, command):
+  """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
+  where it is the default network, else None."""
+  from sfjax.agent import trainer, update as U
+
+  dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == name.removesuffix(CAST))
+  copy = not name.endswith(CAST)
+  net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
+  agent_v = dataclasses.replace(agent, weight_copy=copy)
+  learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
+  is_base = (dtype, impl, layout) == base and copy == agent.weight_copy
+  tags = ["." + name] + ([""] if is_base else [])
+  extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
+  if layout != "hwio":
+    extra["kernel_layout"] = layout
+  if not copy:
+    extra["weight_copy"] = False
+  vts = (_kept_by(learner, ts) if layout == default.kernel_layout
+         else _with_own_params(learner, ts, stage._dummy_obs))
+  if one_seed:
+    t1 = timeit(updates(learner, 1), vts, reps=reps)
+    for tag in tags:
+      yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
+                        command, **extra))
+    print(f"  {name}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
+  got = None
+  for i, k in enumerate(seeds):
+    tk = timeit(updates(learner, k), _tree_broadcast(vts, k), reps=reps)
+    if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default) and time
+      got = (k * n_upd / tk, tk)
+    for tag in tags:
+      yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
+                    k, maze, command, seeds=k, **extra))
+    print(f"  {name}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
+  return got
+
+
 def run(args, command, record, timeit):
+  """The records of ``python -m sfjax.bench train``, one by one (the module docstring lists them).
+  A ``--variants`` entry that fails (its kernels' first compile or run on a GPU, out of memory) is
+  named with its error and skipped; the others and the later records still come, and the bench
+  then exits with status 1 naming what failed."""
+  failed = []
+  yield from _run(args, command, record, timeit, failed)
+  if failed:
+    raise SystemExit(f"bench train: variant(s) {', '.join(failed)} failed (their errors above); "
+                     "every other record was written")
+
+
+def _run(args, command, record, timeit, failed):
   import sfjax
   from sfjax.agent import trainer, update as U
   from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
@@ -136,35 +189,18 @@ def run(args, command, record, timeit):
   base = (default.dtype, default.conv_impl, default.kernel_layout)
   # in the order asked for: where a device command may be cut short, the first ones come back
   for name in chosen:
-    dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == name.removesuffix(CAST))
-    copy = not name.endswith(CAST)
-    net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
-    agent_v = dataclasses.replace(agent, weight_copy=copy)
-    learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
-    is_base = (dtype, impl, layout) == base and copy == agent.weight_copy
-    tags = ["." + name] + ([""] if is_base else [])
-    extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
-    if layout != "hwio":
-      extra["kernel_layout"] = layout
-    if not copy:
-      extra["weight_copy"] = False
-    vts = (_kept_by(learner, ts) if layout == default.kernel_layout
-           else _with_own_params(learner, ts, stage._dummy_obs))
-    if one_seed:
-      t1 = timeit(updates(learner, 1), vts, reps=reps)
-      for tag in tags:
-        yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
-                          command, **extra))
-      print(f"  {name}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
-    for i, k in enumerate(seeds):
-      tk = timeit(updates(learner, k), _tree_broadcast(vts, k), reps=reps)
-      if i == 0 and is_base:
-        fused_k = k * n_upd / tk  # the default's K-seed rate (agent.fused_update, the default)
-        default_tk = tk
-      for tag in tags:
-        yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
-                      k, maze, command, seeds=k, **extra))
-      print(f"  {name}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
+    try:
+      got = yield from _variant(name, default, agent, env, ts, stage, seeds, reps, n_upd, one_seed,
+                                base, updates, timeit, record, maze, command)
+    except Exception as e:  # noqa: BLE001 -- one variant's failure must not cost the others' times
+      # (a kernel's first compile or run on a GPU, an out-of-memory): say which and go on
+      failed.append(name)
+      traceback.print_exc()
+      first = (str(e).strip().splitlines() or [""])[0][:300]
+      print(f"  {name}: FAILED, no record: {type(e).__name__}: {first}", flush=True)
+      continue
+    if got is not None:
+      fused_k, default_tk = got
 
   if getattr(args, "unfused", False):  # the reference: the two SGD steps as two passes
     agent_u = dataclasses.replace(agent, fused_update=False)
