@@ -250,14 +250,15 @@ def main(argv=None):
     import sfjax
     from sfjax.agent import trainer
     from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
+    from sfjax.agent.train_bench import CAST  # the bench's suffix: agent.weight_copy=false
 
     report["update"] = {}
     for variant in args.update_variants.split(","):
-      impl, _, adam = variant.removesuffix("+cast").partition(":")  # +cast: agent.weight_copy=false
+      impl, _, adam = variant.removesuffix(CAST).partition(":")
       impl, _, layout = impl.partition("-")  # implicit-gemm: network.kernel_layout=gemm
       # as `python -m sfjax.bench train`: two task slots, the update in a loop (its carry in place)
       agent = dataclasses.replace(AgentConfig(), replay_capacity=4096, max_tasks=2, adam_impl=adam or "optax",
-                                  weight_copy=not variant.endswith("+cast"))
+                                  weight_copy=not variant.endswith(CAST))
       net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl=impl, kernel_layout=layout or "hwio")
       stage = trainer.make_stage(agent, net, RunConfig(num_envs=80), sfjax.make_env("map3"), 0)
       state = jax.tree_util.tree_map(lambda a: sds((K,) + a.shape, a.dtype), stage.abstract_state())

@@ -907,7 +907,7 @@ class _Loop:
         for how in ways + ["init"] + (["chain"] if k > 0 else []):
             try:
                 if how == "without_copy":
-                    ts = stage.with_weight_copy(ckpts.restore(pos, stage.abstract_state_without_copy()))
+                    ts = stage.learner.kept(ckpts.restore(pos, stage.abstract_state_without_copy()))
                     log.info("resume: checkpoint %d holds no working copy of the weights; made from them", pos)
                     return ts
                 template = self.template(stage, k, how)

@@ -57,15 +57,6 @@ def variant_name(dtype: str, impl: str, layout: str) -> str:
   return f"{dtype}-{impl}" + ("" if layout == "hwio" else f"-{layout}")
 
 
-def _kept_by(learner, ts):
-  """``ts`` with the weights' working copy and ψ⁻ as ``learner`` keeps them (another dtype, or
-  agent.weight_copy=False, keeps none and ψ⁻ in fp32); the ψ⁻ values as they were."""
-  copy = learner.working_copy(ts.params)
-  dtype = lambda p: learner.copy_dtype if copy is not None else p.dtype
-  target = jax.tree_util.tree_map(lambda t, p: t.astype(dtype(p)), ts.target_params, ts.params["psi"])
-  return ts.replace(compute_params=copy, target_params=target)
-
-
 def _with_own_params(learner, ts, obs):
   """``ts`` with the parameters, ψ⁻ and Adam states of ``learner``'s network (another kernel
   layout has other shapes); the replay and everything else as they were."""
@@ -89,44 +80,6 @@ def _chunks_per_s(stage, ts, reps):
     jax.block_until_ready(ts)
     times.append(time.perf_counter() - t)
   return float(np.median(times)), ts
-
-
-def _variant(name, default, agent, env, ts, stage, seeds, reps, n_upd, one_seed, base, updates, timeit,
-             record, maze, command):
-  """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
-  where it is the default network, else None."""
-  from sfjax.agent import trainer, update as U
-
-  dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == name.removesuffix(CAST))
-  copy = not name.endswith(CAST)
-  net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
-  agent_v = dataclasses.replace(agent, weight_copy=copy)
-  learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
-  is_base = (dtype, impl, layout) == base and copy == agent.weight_copy
-  tags = ["." + name] + ([""] if is_base else [])
-  extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
-  if layout != "hwio":
-    extra["kernel_layout"] = layout
-  if not copy:
-    extra["weight_copy"] = False
-  vts = (_kept_by(learner, ts) if layout == default.kernel_layout
-         else _with_own_params(learner, ts, stage._dummy_obs))
-  if one_seed:
-    t1 = timeit(updates(learner, 1), vts, reps=reps)
-    for tag in tags:
-      yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
-                        command, **extra))
-    print(f"  {name}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
-  got = None
-  for i, k in enumerate(seeds):
-    tk = timeit(updates(learner, k), _tree_broadcast(vts, k), reps=reps)
-    if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default) and time
-      got = (k * n_upd / tk, tk)
-    for tag in tags:
-      yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
-                    k, maze, command, seeds=k, **extra))
-    print(f"  {name}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
-  return got
 
 
 def run(args, command, record, timeit):
@@ -185,13 +138,47 @@ def _run(args, command, record, timeit, failed):
       return jax.lax.fori_loop(0, n_upd, lambda i, t: upd(t)[0], t)
     return jax.jit(many)
 
-  fused_k = default_tk = None
   base = (default.dtype, default.conv_impl, default.kernel_layout)
+
+  def variant(name):
+    """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
+    where it is the default network, else None."""
+    dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == name.removesuffix(CAST))
+    copy = not name.endswith(CAST)
+    net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
+    agent_v = dataclasses.replace(agent, weight_copy=copy)
+    learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
+    is_base = (dtype, impl, layout) == base and copy == agent.weight_copy
+    tags = ["." + name] + ([""] if is_base else [])
+    extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
+    if layout != "hwio":
+      extra["kernel_layout"] = layout
+    if not copy:
+      extra["weight_copy"] = False
+    vts = (learner.kept(ts) if layout == default.kernel_layout
+           else _with_own_params(learner, ts, stage._dummy_obs))
+    if one_seed:
+      t1 = timeit(updates(learner, 1), vts, reps=reps)
+      for tag in tags:
+        yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
+                          command, **extra))
+      print(f"  {name}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
+    got = None
+    for i, k in enumerate(seeds):
+      tk = timeit(updates(learner, k), _tree_broadcast(vts, k), reps=reps)
+      if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default) and time
+        got = (k * n_upd / tk, tk)
+      for tag in tags:
+        yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
+                      k, maze, command, seeds=k, **extra))
+      print(f"  {name}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
+    return got
+
+  fused_k = default_tk = None
   # in the order asked for: where a device command may be cut short, the first ones come back
   for name in chosen:
     try:
-      got = yield from _variant(name, default, agent, env, ts, stage, seeds, reps, n_upd, one_seed,
-                                base, updates, timeit, record, maze, command)
+      got = yield from variant(name)
     except Exception as e:  # noqa: BLE001 -- one variant's failure must not cost the others' times
       # (a kernel's first compile or run on a GPU, an out-of-memory): say which and go on
       failed.append(name)
@@ -327,7 +314,7 @@ def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None,
   if net.kernel_layout != "hwio":  # ts holds the default network's (hwio) parameters
     ts = _with_own_params(learner, ts, jnp.zeros((1,) + tuple(env.observation_shape), ts.replay.frames.dtype))
   else:  # and its working copy (none for another dtype)
-    ts = _kept_by(learner, ts)
+    ts = learner.kept(ts)
 
   def batches(t, key):
     k1, k2 = jax.random.split(key)

@@ -355,20 +355,10 @@ class Stage:
   def abstract_state_without_copy(self) -> PyTree:
     """``abstract_state()`` as a checkpoint saved without the weights' working copy holds it
     (``agent.weight_copy=false``, or saved before the copy existed): no ``compute_params``, ψ⁻ in
-    the weights' fp32. Restore into it, then ``with_weight_copy``."""
+    the weights' fp32. Restore into it, then ``learner.kept``."""
     a = self.abstract_state()
     fp32 = lambda x: jax.ShapeDtypeStruct(x.shape, f32)
     return a.replace(compute_params=None, target_params=jax.tree_util.tree_map(fp32, a.target_params))
-
-  def with_weight_copy(self, ts: TrainState) -> TrainState:
-    """A TrainState restored without the working copy as this stage keeps it: the copy cast from
-    its weights, ψ⁻ cast to the copy's dtype (what every update would have written)."""
-    L = self.learner
-    if L.copy_dtype is None:
-      return ts
-    cast = lambda x: x.astype(L.copy_dtype)
-    return ts.replace(compute_params=L.working_copy(ts.params),
-                      target_params=jax.tree_util.tree_map(cast, ts.target_params))
 
   def abstract_checkpoint(self) -> dict:
     """``checkpoint_tree`` of ``abstract_state()``: the orbax restore target."""

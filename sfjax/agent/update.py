@@ -181,6 +181,15 @@ class _WeightCopy:
   def forward_params(self, ts):
     return self.forward_of(ts.params, ts.compute_params)
 
+  def kept(self, ts):
+    """``ts`` with the working copy and ψ⁻ / Q⁻ as this learner keeps them, made from its fp32
+    weights: for a state restored without the copy, or built for another learner (the bench's
+    variants); ψ⁻'s values as they were, in the copy's dtype (what every update would have
+    written) or, without a copy, in fp32."""
+    copy = self.working_copy(ts.params)
+    cast = lambda x: x.astype(f32 if copy is None else self.copy_dtype)
+    return ts.replace(compute_params=copy, target_params=jax.tree_util.tree_map(cast, ts.target_params))
+
 
 class SFLearner(_WeightCopy):
   """SF-RL / SF-RL-Transfer on an ``SFNetwork(num_tasks=K_max)``."""
