@@ -15,7 +15,7 @@ is updated in place), summed by what each op does (a fusion's root: pad, select,
 gemm; pallas) and by the network part and pass it belongs to ('decoder/up_3 bwd', 'outside the
 network': the optimiser, the replay, the losses), and apart the casts of its carried weights to bf16
 (their converts and re-layouts: what ``agent.weight_copy``, the default, removes; a variant ending in
-``+cast`` compiles the update without it). The update is
+``+cast`` compiles the update without it; ``+mu16`` with ``agent.adam_mu_dtype=bfloat16``). The update is
 memory-bound at 16 seeds, so those bytes are the first thing a change to it must lower. What it
 cannot show: any time. XLA cannot autotune without the device either, so its GEMM choices here are
 its defaults, not the GPU's.
@@ -199,8 +199,9 @@ def main(argv=None):
   p.add_argument("--target-config", default=None, help="an XLA GpuTargetConfig text proto (default: H100)")
   p.add_argument("--no-update", action="store_true", help="only the layers")
   p.add_argument("--update-variants", default="matmul,implicit",
-                 help="comma list of CONV_IMPL[-KERNEL_LAYOUT][:ADAM_IMPL][+cast] for the update "
-                      "(+cast: agent.weight_copy=false), e.g. matmul,implicit,matmul:fused,implicit-gemm+cast")
+                 help="comma list of CONV_IMPL[-KERNEL_LAYOUT][:ADAM_IMPL][+cast][+mu16] for the update "
+                      "(+cast: agent.weight_copy=false, +mu16: agent.adam_mu_dtype=bfloat16), "
+                      "e.g. matmul,implicit,matmul:fused,implicit-gemm+cast,implicit-gemm+mu16")
   p.add_argument("--top", type=int, default=8, help="the update's largest ops listed")
   p.add_argument("--out", default=None)
   args = p.parse_args(argv)
@@ -250,15 +251,16 @@ def main(argv=None):
     import sfjax
     from sfjax.agent import trainer
     from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
-    from sfjax.agent.train_bench import CAST  # the bench's suffix: agent.weight_copy=false
+    from sfjax.agent.train_bench import split_variant  # the bench's suffixes (+cast, +mu16)
 
     report["update"] = {}
     for variant in args.update_variants.split(","):
-      impl, _, adam = variant.removesuffix(CAST).partition(":")
+      base, changes = split_variant(variant)
+      impl, _, adam = base.partition(":")
       impl, _, layout = impl.partition("-")  # implicit-gemm: network.kernel_layout=gemm
       # as `python -m sfjax.bench train`: two task slots, the update in a loop (its carry in place)
       agent = dataclasses.replace(AgentConfig(), replay_capacity=4096, max_tasks=2, adam_impl=adam or "optax",
-                                  weight_copy=not variant.endswith(CAST))
+                                  **changes)
       net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl=impl, kernel_layout=layout or "hwio")
       stage = trainer.make_stage(agent, net, RunConfig(num_envs=80), sfjax.make_env("map3"), 0)
       state = jax.tree_util.tree_map(lambda a: sds((K,) + a.shape, a.dtype), stage.abstract_state())

@@ -208,8 +208,9 @@ def main(argv=None):
                    "RunConfig().eval_steps, the paper's 5,000)")
     p.add_argument("--variants", default="all", help="train: comma list of DTYPE-IMPL[-gemm] update variants "
                    "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks, "
-                   "bfloat16-implicit; -gemm: network.kernel_layout=gemm, matmul and implicit; a suffix +cast: "
-                   "agent.weight_copy=false, the weights cast inside the update) or 'all'")
+                   "bfloat16-implicit; -gemm: network.kernel_layout=gemm, matmul and implicit; suffixes +cast: "
+                   "agent.weight_copy=false, the weights cast inside the update, and +mu16: "
+                   "agent.adam_mu_dtype=bfloat16) or 'all'")
     p.add_argument("--net", nargs="*", default=[], metavar="KEY=VALUE",
                    help="train: NetworkConfig overrides (default: the paper's network)")
     p.add_argument("--out", default=None, help="merge the records into this JSON file")

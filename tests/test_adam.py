@@ -90,3 +90,43 @@ def test_live_rows_skip_changes_no_value(monkeypatch, impl):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   np.testing.assert_array_equal(np.asarray(p2["psi"]["w"][2]), np.asarray(params["psi"]["w"][2]))
   assert not np.array_equal(np.asarray(p2["psi"]["w"][1]), np.asarray(params["psi"]["w"][1]))
+
+
+def test_bf16_mu_is_stored_rounded_and_every_impl_agrees(monkeypatch):
+  """agent.adam_mu_dtype=bfloat16: μ is stored in bf16 (ν, parameters fp32) under every impl,
+  and fused / pallas give optax's ``mu_dtype`` step (μ computed in fp32 from the stored bf16 μ,
+  rounded when stored). Three steps stay within bf16's rounding of the fp32-μ run."""
+  monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 1024)
+  monkeypatch.setattr(A, "PALLAS_BLOCK", 512)
+  params = _tree(jax.random.PRNGKey(0), 0.1)
+  opts = {impl: A.Adam(1.0, impl, use_pallas_off_gpu=True, mu_dtype="bfloat16") for impl in A.ADAM_IMPLS}
+  opts["fp32"] = A.Adam(1.0, "optax")
+  state = {impl: (params, o.init(params)) for impl, o in opts.items()}
+  for t in range(3):
+    g = _tree(jax.random.PRNGKey(10 + t), 3.0)
+    for impl, o in opts.items():
+      p, s = state[impl]
+      state[impl] = jax.jit(o.step)(g, s, p, 1e-2)
+  ref_p, ref_s = state["optax"]
+  assert {x.dtype for x in jax.tree_util.tree_leaves(ref_s[-1].mu)} == {jnp.dtype(jnp.bfloat16)}
+  assert {x.dtype for x in jax.tree_util.tree_leaves((ref_p, ref_s[-1].nu))} == {jnp.dtype(jnp.float32)}
+  for impl in ("fused", "pallas"):
+    p, s = state[impl]
+    assert jax.tree_util.tree_structure(s) == jax.tree_util.tree_structure(ref_s)
+    for a, b in zip(jax.tree_util.tree_leaves((p, s)), jax.tree_util.tree_leaves((ref_p, ref_s))):
+      assert a.dtype == b.dtype
+      np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32), rtol=1e-2, atol=1e-6)
+  fp_p, fp_s = state["fp32"]
+  for a, b in zip(jax.tree_util.tree_leaves(ref_s[-1].mu), jax.tree_util.tree_leaves(fp_s[-1].mu)):
+    # each stored μ is off by half a bf16 ulp of its size; later steps carry that error on
+    np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b), rtol=0,
+                               atol=2 ** -7 * float(np.abs(np.asarray(b)).max()))
+    assert not np.array_equal(np.asarray(a, np.float32), np.asarray(b))  # rounded: not fp32's μ
+  step = lambda p: jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x, y: x - y, p, params))
+  for a, b in zip(step(ref_p), step(fp_p)):  # three steps of 1e-2: the same within rounding
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=2 ** -7 * float(np.abs(np.asarray(b)).max()))
+
+
+def test_unknown_mu_dtype_is_refused():
+  with pytest.raises(ValueError, match="float32, bfloat16"):
+    A.Adam(1.0, "optax", mu_dtype="float16")

@@ -83,6 +83,16 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     assert abs(sum(k["share"] for k in prof["kernels"]) - 1.0) < 1e-6
 
 
+def test_variant_suffixes_are_agent_changes_in_any_order():
+  from sfjax.agent.train_bench import split_variant
+  want = ("bfloat16-implicit-gemm", {"weight_copy": False, "adam_mu_dtype": "bfloat16"})
+  assert split_variant("bfloat16-implicit-gemm+cast+mu16") == want
+  assert split_variant("bfloat16-implicit-gemm+mu16+cast") == want
+  assert split_variant("bfloat16-matmul") == ("bfloat16-matmul", {})
+  with pytest.raises(SystemExit, match=r"unknown --variants bfloat16-matmul\+fast; valid: .*\+mu16"):
+    bench.main(["train", "--maze", "map1", "--variants", "bfloat16-matmul+fast"])
+
+
 def test_bench_train_refuses_an_unknown_adam_impl():
   with pytest.raises(SystemExit, match="unknown --adam sgd; valid: optax, fused, pallas"):
     bench.main(["train", "--maze", "map1", "--adam", "fused,sgd"])
@@ -92,11 +102,14 @@ def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeyp
   _small_fill(monkeypatch)
   out = tmp_path / "bench.json"
   bench.main(["train", "--maze", "map1", "--seeds", "2", "--reps", "1", "--updates", "1", "--num-envs", "4",
-              "--variants", "bfloat16-matmul", "--no-chunks", "--no-1seed", "--env", "image_size=16"]
-             + TINY_NET + ["--out", str(out)])
+              "--variants", "bfloat16-matmul,bfloat16-matmul+mu16+cast", "--no-chunks", "--no-1seed",
+              "--env", "image_size=16"] + TINY_NET + ["--out", str(out)])
   recs = _load(out)
   assert recs["train.sf.updates_per_s"]["seeds"] == 2
   assert recs["train.sf.updates_per_s.bfloat16-matmul"]["value"] > 0
+  assert "adam_mu_dtype" not in recs["train.sf.updates_per_s.bfloat16-matmul"]
+  suffixed = recs["train.sf.updates_per_s.bfloat16-matmul+mu16+cast"]  # both suffixes, any order
+  assert suffixed["value"] > 0 and suffixed["adam_mu_dtype"] == "bfloat16" and suffixed["weight_copy"] is False
   assert not [name for name in recs if "env_steps" in name]
   assert not [name for name in recs if "1seed" in name]  # --no-1seed
 

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sfjax.agent.config import ADAM_IMPLS
+from sfjax.agent.config import ADAM_IMPLS, MU_DTYPES
 
 PyTree = Any
 f32 = jnp.float32
@@ -46,10 +46,11 @@ PALLAS_MIN_SIZE = 1 << 16  # smaller leaves: the fused expression (a kernel laun
 PALLAS_BLOCK = 4096  # elements per kernel program
 
 
-def make_adam(grad_clip: float) -> optax.GradientTransformation:
-  """Adam's direction (no learning rate) after global-norm clipping (none if grad_clip <= 0)."""
+def make_adam(grad_clip: float, mu_dtype: str = "float32") -> optax.GradientTransformation:
+  """Adam's direction (no learning rate) after global-norm clipping (none if grad_clip <= 0);
+  μ stored in ``mu_dtype`` (optax's ``mu_dtype``: computed in fp32, rounded when stored)."""
   parts = [optax.clip_by_global_norm(grad_clip)] if grad_clip and grad_clip > 0 else []
-  return optax.chain(*parts, optax.scale_by_adam(b1=B1, b2=B2, eps=EPS))
+  return optax.chain(*parts, optax.scale_by_adam(b1=B1, b2=B2, eps=EPS, mu_dtype=jnp.dtype(mu_dtype)))
 
 
 def apply_updates(params: PyTree, updates: PyTree, lr, mask: Optional[PyTree] = None) -> PyTree:
@@ -65,14 +66,16 @@ def _adam_math(p, g, mu, nu, clip, lr_m, bc1, bc2):
 
   clip = (keep, g_norm, max_norm): g is kept where ``keep`` else scaled to max_norm
   (``clip_by_global_norm``); lr_m = lr x the slot mask; bc1, bc2 = 1 - b^t (bias corrections).
-  Returns (p', μ', ν')."""
+  Returns (p', μ', ν'); μ' in μ's dtype, rounded after the step used it in fp32 (optax's
+  ``mu_dtype``)."""
   keep, g_norm, max_norm = clip
   g = g.astype(f32)
   g = jnp.where(keep, g, (g / g_norm) * max_norm)
+  mu_dtype = mu.dtype
   mu = (1 - B1) * g + B1 * mu
   nu = (1 - B2) * (g * g) + B2 * nu
   u = (mu / bc1) / (jnp.sqrt(nu / bc2) + EPS)
-  return (p - lr_m * u).astype(p.dtype), mu, nu
+  return (p - lr_m * u).astype(p.dtype), mu.astype(mu_dtype), nu
 
 
 def _pallas_leaf(p, g, mu, nu, scal, rows: int):
@@ -98,7 +101,7 @@ def _pallas_leaf(p, g, mu, nu, scal, rows: int):
   out = pl.pallas_call(
       kernel,
       out_shape=(jax.ShapeDtypeStruct((rows, cols), p.dtype),
-                 jax.ShapeDtypeStruct((rows, cols), f32), jax.ShapeDtypeStruct((rows, cols), f32)),
+                 jax.ShapeDtypeStruct((rows, cols), mu.dtype), jax.ShapeDtypeStruct((rows, cols), f32)),
       grid=(rows, cols // blk),
       in_specs=[pl.BlockSpec((1, 8), lambda r, j: (r, 0)), data, data, data, data],
       out_specs=(data, data, data),
@@ -117,13 +120,17 @@ class Adam:
 
   ``mask``: an optional tree of 0/1 factors on the *updates* (``tasks.slot_update_mask``: a leaf's
   mask is () or [rows, 1, ...] for stacked task slots); μ and ν move either way, as with optax.
-  ``use_pallas_off_gpu``: run the Pallas kernel (interpreted) off the GPU too, for tests."""
+  ``use_pallas_off_gpu``: run the Pallas kernel (interpreted) off the GPU too, for tests.
+  ``mu_dtype`` (``agent.adam_mu_dtype``): the dtype μ is stored in, under every impl."""
 
-  def __init__(self, grad_clip: float, impl: str = "optax", use_pallas_off_gpu: bool = False):
+  def __init__(self, grad_clip: float, impl: str = "optax", use_pallas_off_gpu: bool = False,
+               mu_dtype: str = "float32"):
     if impl not in ADAM_IMPLS:
       raise ValueError(f"agent.adam_impl={impl!r} is not one of {', '.join(ADAM_IMPLS)}")
+    if mu_dtype not in MU_DTYPES:
+      raise ValueError(f"agent.adam_mu_dtype={mu_dtype!r} is not one of {', '.join(MU_DTYPES)}")
     self.grad_clip, self.impl, self.pallas_off_gpu = grad_clip, impl, use_pallas_off_gpu
-    self.tx = make_adam(grad_clip)
+    self.tx = make_adam(grad_clip, mu_dtype)
 
   def init(self, params: PyTree):
     return self.tx.init(params)

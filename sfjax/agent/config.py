@@ -12,6 +12,7 @@ from typing import Optional
 
 AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
+MU_DTYPES = ("float32", "bfloat16")  # agent.adam_mu_dtype (agent/adam.py)
 CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks", "implicit")  # network.conv_impl (agent/layers.py)
 KERNEL_LAYOUTS = ("hwio", "gemm")  # network.kernel_layout (agent/layers.py)
 GEMM_LAYOUT_IMPLS = ("matmul", "implicit")  # the conv_impls whose deconvs have a GEMM-order kernel
@@ -128,6 +129,13 @@ class AgentConfig:
     # measured before fused / pallas skipped the task slots a stage cannot move (adam.py).
     # The ψ⁻ copy skips those slots under every impl.
     adam_impl: str = "optax"
+    # The dtype Adam's first moment μ is stored in (optax's mu_dtype: each step computes μ in
+    # fp32 and rounds it when storing it; ν and the master weights stay fp32 under every choice:
+    # bf16's 8-bit mantissa would lose ν's (1 - β2) = 0.001 increments). The paper names ADAM
+    # only; float32 is plain Adam. bfloat16 moves 4 bytes less per parameter and step (the
+    # optimiser is the largest part of the multi-seed update's traffic, docs/RESULTS.md); off by
+    # default until learning with it is shown to match on the GPU.
+    adam_mu_dtype: str = "float32"
     # Keep the weights in the compute dtype beside the fp32 master weights (TrainState.
     # compute_params, written by the optimiser step) and ψ⁻ in that dtype, so no update re-casts
     # them; only where network.dtype is not float32 (update.py, "Working copy"). Same values
@@ -208,5 +216,7 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"agent.old_task_eq={agent.old_task_eq!r} is not one of 0 (auto), 8, 9")
     if agent.adam_impl not in ADAM_IMPLS:
         raise ValueError(f"agent.adam_impl={agent.adam_impl!r} is not one of {', '.join(ADAM_IMPLS)}")
+    if agent.adam_mu_dtype not in MU_DTYPES:
+        raise ValueError(f"agent.adam_mu_dtype={agent.adam_mu_dtype!r} is not one of {', '.join(MU_DTYPES)}")
     if agent.update_every < 1:
         raise ValueError(f"agent.update_every must be >= 1, got {agent.update_every}")

@@ -50,7 +50,22 @@ VARIANTS = (("float32", "xla", "hwio"), ("bfloat16", "xla", "hwio"), ("bfloat16"
             ("bfloat16", "implicit", "hwio"), ("bfloat16", "matmul", "gemm"), ("bfloat16", "implicit", "gemm"))
 
 
-CAST = "+cast"  # a variant name's suffix: agent.weight_copy=False (the weights cast inside the update)
+# A variant name's suffixes, each an AgentConfig change, in any order (bfloat16-implicit-gemm+cast+mu16)
+CAST = "+cast"  # agent.weight_copy=False (the weights cast inside the update)
+MU16 = "+mu16"  # agent.adam_mu_dtype=bfloat16 (Adam's μ stored in bf16)
+SUFFIXES = {CAST: ("weight_copy", False), MU16: ("adam_mu_dtype", "bfloat16")}
+
+
+def split_variant(name: str):
+  """``name`` -> (the network variant's name, {AgentConfig field: value} of its suffixes)."""
+  changes = {}
+  while True:
+    suffix = next((x for x in SUFFIXES if name.endswith(x)), None)
+    if suffix is None:
+      return name, changes
+    name = name[:-len(suffix)]
+    key, value = SUFFIXES[suffix]
+    changes[key] = value
 
 
 def variant_name(dtype: str, impl: str, layout: str) -> str:
@@ -114,10 +129,10 @@ def _run(args, command, record, timeit, failed):
   run1 = RunConfig(num_envs=args.num_envs, chunk_steps=FILL, num_seeds=1)
   names = [variant_name(*v) for v in VARIANTS]
   chosen = names if args.variants == "all" else args.variants.split(",")
-  bad = [v for v in chosen if v.removesuffix(CAST) not in names]
+  bad = [v for v in chosen if split_variant(v)[0] not in names]
   if bad:
     raise SystemExit(f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all "
-                     f"(each may end in {CAST}: agent.weight_copy=false)")
+                     f"(each may end in {CAST}: agent.weight_copy=false, and {MU16}: agent.adam_mu_dtype=bfloat16)")
   from sfjax.agent.config import ADAM_IMPLS
   bad = [a for a in (getattr(args, "adam", None) or "").split(",") if a and a not in ADAM_IMPLS]
   if bad:
@@ -143,18 +158,17 @@ def _run(args, command, record, timeit, failed):
   def variant(name):
     """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
     where it is the default network, else None."""
-    dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == name.removesuffix(CAST))
-    copy = not name.endswith(CAST)
+    net_name, changes = split_variant(name)
+    dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == net_name)
     net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
-    agent_v = dataclasses.replace(agent, weight_copy=copy)
+    agent_v = dataclasses.replace(agent, **changes)
     learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
-    is_base = (dtype, impl, layout) == base and copy == agent.weight_copy
+    is_base = (dtype, impl, layout) == base and agent_v == agent
     tags = ["." + name] + ([""] if is_base else [])
     extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
     if layout != "hwio":
       extra["kernel_layout"] = layout
-    if not copy:
-      extra["weight_copy"] = False
+    extra.update({k: v for k, v in changes.items() if getattr(agent, k) != v})
     vts = (learner.kept(ts) if layout == default.kernel_layout
            else _with_own_params(learner, ts, stage._dummy_obs))
     if one_seed:
@@ -237,7 +251,7 @@ def _run(args, command, record, timeit, failed):
   if args.breakdown:
     yield from _breakdown(args, command, record, timeit, agent, default, env, ts, K)
     for dtype, impl, layout in VARIANTS:  # the decoder alone under every other variant asked for
-      if variant_name(dtype, impl, layout) in {c.removesuffix(CAST) for c in chosen} and (dtype, impl, layout) != base:
+      if variant_name(dtype, impl, layout) in {split_variant(c)[0] for c in chosen} and (dtype, impl, layout) != base:
         net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
         yield from _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=("decoder",),
                               tag="." + variant_name(dtype, impl, layout))

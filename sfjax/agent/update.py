@@ -156,6 +156,12 @@ def _as_dtypes(grads: PyTree, like: PyTree) -> PyTree:
   return jax.tree_util.tree_map(lambda g, p: g.astype(p.dtype), grads, like)
 
 
+def _adam_of(agent) -> Adam:
+  """The learner's optimiser step from ``agent.adam_impl`` and ``agent.adam_mu_dtype``."""
+  return Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"),
+              mu_dtype=getattr(agent, "adam_mu_dtype", "float32"))
+
+
 class _WeightCopy:
   """``agent.weight_copy`` for every learner (the module docstring: "Working copy")."""
 
@@ -182,13 +188,16 @@ class _WeightCopy:
     return self.forward_of(ts.params, ts.compute_params)
 
   def kept(self, ts):
-    """``ts`` with the working copy and ψ⁻ / Q⁻ as this learner keeps them, made from its fp32
-    weights: for a state restored without the copy, or built for another learner (the bench's
-    variants); ψ⁻'s values as they were, in the copy's dtype (what every update would have
-    written) or, without a copy, in fp32."""
+    """``ts`` with the working copy, ψ⁻ / Q⁻ and the optimiser's moments as this learner keeps
+    them, made from its fp32 weights: for a state restored without the copy, or built for another
+    learner (the bench's variants); ψ⁻'s values as they were, in the copy's dtype (what every
+    update would have written) or, without a copy, in fp32; μ in ``agent.adam_mu_dtype``."""
     copy = self.working_copy(ts.params)
     cast = lambda x: x.astype(f32 if copy is None else self.copy_dtype)
-    return ts.replace(compute_params=copy, target_params=jax.tree_util.tree_map(cast, ts.target_params))
+    like = jax.eval_shape(self.init_opt, ts.params)  # the dtypes this learner's step keeps
+    opt = jax.tree_util.tree_map(lambda x, t: x.astype(t.dtype), ts.opt_state, like)
+    return ts.replace(compute_params=copy, target_params=jax.tree_util.tree_map(cast, ts.target_params),
+                      opt_state=opt)
 
 
 class SFLearner(_WeightCopy):
@@ -207,7 +216,7 @@ class SFLearner(_WeightCopy):
     else:
       self.feat_keys = ("phi", "decoder", "omega") + (("B",) if self.b_term else ())
     self.recon = "decoder" in self.feat_keys
-    self.opt = Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"))
+    self.opt = _adam_of(agent)
     self.tx = self.opt.tx
     eq = getattr(agent, "old_task_eq", 0)
     self.eq = eq if eq in (8, 9) else (8 if agent.train_old_heads else 9)
@@ -454,7 +463,7 @@ class DQNLearner(_WeightCopy):
     self.agent, self.model, self.k = agent, model, k
     self._init_copy(agent, model)
     self.transfer = agent.transfer if k > 0 else "none"
-    self.opt = Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"))
+    self.opt = _adam_of(agent)
     # DQN-FixFeature's frozen conv layers: optax's masked chain (the one-pass step has no label tree)
     self.tx = (tasks.masked_optimizer(self.opt.tx, abstract_params, "fix_features")
                if self.transfer == "fix_features" else self.opt.tx)
@@ -521,7 +530,7 @@ class SupervisedLearner(_WeightCopy):
     self.agent, self.model, self.k = agent, model, k
     self._init_copy(agent, model)
     self.transfer = agent.transfer if k > 0 else "none"
-    self.opt = Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"))
+    self.opt = _adam_of(agent)
     self.tx = self.opt.tx
     self.loss_keys = ("ce", "accuracy")
 
