@@ -132,7 +132,8 @@ def _run(args, command, record, timeit, failed):
   bad = [v for v in chosen if split_variant(v)[0] not in names]
   if bad:
     raise SystemExit(f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all "
-                     f"(each may end in {CAST}: agent.weight_copy=false, and {MU16}: agent.adam_mu_dtype=bfloat16)")
+                     "(each may end in " + ", ".join(f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items())
+                     + ")")
   from sfjax.agent.config import ADAM_IMPLS
   bad = [a for a in (getattr(args, "adam", None) or "").split(",") if a and a not in ADAM_IMPLS]
   if bad:
