@@ -7,8 +7,10 @@ For every encoder conv and every decoder deconv from 8x8 up (the layers conv_imp
 the bf16 layer's output (with a bias, added in the kernels as the trainer's layers do) and the
 gradients of its input, kernel and bias of a weighted sum of it in the
 Pallas form and in the matmul form (``layers.conv2d`` / ``conv_transpose2d``, conv_impl=matmul):
-the largest difference relative to the largest value, and the median time of one forward +
-backward (10 per timed call; the implicit form's best over --blocks tiles). Exits 1 where a difference exceeds --tol. The update's own rate
+each form's largest difference from the exact values (the same bf16 inputs in float32 at full
+precision) relative to the largest exact value, and the median time of one forward + backward (10
+per timed call; the implicit form's best over --blocks tiles). Exits 1 where the implicit form's
+difference exceeds --tol (the matmul form's are reported beside it, not checked). The update's own rate
 is ``python -m sfjax.bench train --variants bfloat16-matmul,bfloat16-implicit``.
 """
 
@@ -25,6 +27,7 @@ import jax.numpy as jnp
 from sfjax.agent import implicit_gemm, layers
 
 LAYERS = implicit_gemm.PAPER_LAYERS
+CHECKED = ("out", "dx", "dw", "db")  # the implicit form's, against the exact values; --tol applies
 
 
 def main(argv=None):
@@ -37,11 +40,18 @@ def main(argv=None):
   p.add_argument("--blocks", default=f"{implicit_gemm.BLOCK_M}x{implicit_gemm.BLOCK_N}",
                  help="comma list of BLOCK_MxBLOCK_N tiles to time the kernels with (the first is checked "
                       "for agreement too), e.g. 64x128,128x128,128x64")
+  p.add_argument("--layers", default=",".join(l[0] for l in LAYERS),
+                 help="comma list of the layers to check (default: all of them)")
   p.add_argument("--out", default=None)
   args = p.parse_args(argv)
+  names = [l[0] for l in LAYERS]
+  unknown = [n for n in args.layers.split(",") if n not in names]
+  if unknown:
+    p.error(f"--layers: unknown layer(s) {', '.join(unknown)}; valid: {', '.join(names)}")
+  chosen = [l for l in LAYERS if l[0] in args.layers.split(",")]
   tiles = [tuple(int(v) for v in t.split("x")) for t in args.blocks.split(",")]
   rows, bad = [], []
-  for name, size, cin, cout, k, s, pad, transposed in LAYERS:
+  for name, size, cin, cout, k, s, pad, transposed in chosen:
     kx, kw, kg, kb = jax.random.split(jax.random.PRNGKey(0), 4)
     x = jax.random.normal(kx, (args.seeds, args.batch, size, size, cin), jnp.bfloat16)
     w = (jax.random.normal(kw, (args.seeds, k, k, cin, cout)) / (k * (cin ** 0.5))).astype(jnp.bfloat16)
@@ -64,6 +74,15 @@ def main(argv=None):
           return (c[0] + 1e-3 * dx, c[1] + v.sum() + db.sum(), dw)
         return jax.lax.fori_loop(0, 10, body, (jnp.zeros_like(x), 0.0, jnp.zeros_like(w)))
       return jax.jit(one), jax.jit(many)
+
+    @jax.jit
+    def exact(x, w, b, g):
+      f32 = lambda v: v.astype(jnp.float32)
+      loss = lambda x, w, b, g: jnp.sum((ref_op(x, w, (s, s), pad) + b) * g)
+      with jax.default_matmul_precision("highest"):
+        out = jax.vmap(lambda x, w, b: ref_op(x, w, (s, s), pad) + b)(f32(x), f32(w), f32(b))
+        grads = jax.vmap(jax.grad(loss, argnums=(0, 1, 2)))(f32(x), f32(w), f32(b), f32(g.astype(jnp.bfloat16)))
+      return out, grads
 
     def timed(fn, **kw_):
       one, many = make(fn, **kw_)
@@ -88,20 +107,26 @@ def main(argv=None):
     tb = min(by_tile.values()) / 1e3
     rel = lambda a, b: float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
                              / (jnp.max(jnp.abs(a.astype(jnp.float32))) + 1e-30))
-    # the bias's gradient is the output cotangent (bf16(g)) summed over batch and pixels: taken
-    # exactly here, since the matmul form's bf16 reduction is itself off by a few percent
+    # Both forms against the exact values: the same bf16 inputs in float32 at full precision
+    # (no TF32, no bf16 rounding of a GEMM's output or of split-K partial sums). On the H100 on
+    # 2026-12-21 the two forms' dw differed by 3.7% (up_2) and 2.8% (up_3) while dw's kernel
+    # accumulates in float32: a difference says nothing of which form is off, the exact one does.
+    # The cotangent is bf16(g), as each bf16 layer's backward pass sees it.
+    (ve, (dxe, dwe, _)) = exact(x, w, b, g)
     db_exact = g.astype(jnp.bfloat16).astype(jnp.float32).sum(axis=(1, 2, 3))
-    err = dict(out=rel(va, vb), dx=rel(dxa, dxb), dw=rel(dwa, dwb), db=rel(db_exact, dbb),
-               db_matmul=rel(db_exact, dba))
+    err = dict(out=rel(ve, vb), dx=rel(dxe, dxb), dw=rel(dwe, dwb), db=rel(db_exact, dbb),
+               out_matmul=rel(ve, va), dx_matmul=rel(dxe, dxa), dw_matmul=rel(dwe, dwa),
+               db_matmul=rel(db_exact, dba), dw_forms=rel(dwa, dwb))
     row = dict(layer=name, input=[size, size, cin], cout=cout, kernel=k, stride=s, seeds=args.seeds,
                batch=args.batch, matmul_ms=ta * 1e3, implicit_ms=tb * 1e3, matmul_over_implicit=ta / tb,
                implicit_ms_by_tile=by_tile, rel_err=err)
     rows.append(row)
-    if max(v for key, v in err.items() if key != "db_matmul") > args.tol:
+    if max(err[key] for key in CHECKED) > args.tol:
       bad.append(name)
     print(f"{name:7s} {size:3d}x{size:<3d}x{cin:<4d}-> {cout:4d}  matmul {ta * 1e3:7.3f} ms  implicit "
-          f"{tb * 1e3:7.3f} ms  ({ta / tb:4.2f}x)  rel err out {err['out']:.1e} dx {err['dx']:.1e} "
-          f"dw {err['dw']:.1e} db {err['db']:.1e} (matmul's {err['db_matmul']:.1e})  tiles " + " ".join(f"{t} {v:.3f}" for t, v in by_tile.items()), flush=True)
+          f"{tb * 1e3:7.3f} ms  ({ta / tb:4.2f}x)  rel err to exact: implicit / matmul  "
+          + "  ".join(f"{key} {err[key]:.1e} / {err[key + '_matmul']:.1e}" for key in CHECKED)
+          + "  tiles " + " ".join(f"{t} {v:.3f}" for t, v in by_tile.items()), flush=True)
   total = lambda key: sum(r[key] for r in rows)
   print(f"all     matmul {total('matmul_ms'):.3f} ms  implicit {total('implicit_ms'):.3f} ms  "
         f"({total('matmul_ms') / total('implicit_ms'):.2f}x)  device {jax.devices()[0].device_kind}")
