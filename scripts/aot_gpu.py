@@ -225,6 +225,7 @@ def main(argv=None):
   K, B, report, failed = args.seeds, args.batch, dict(device=device, jax=jax.__version__), []
   tiles = [tuple(int(v) for v in t.split("x")) for t in args.blocks.split(",")]
   report["layers"] = []
+  measured_tiles, implicit_gemm.LAYER_TILES = implicit_gemm.LAYER_TILES, {}  # each layer at every tile
   for name, size, cin, cout, k, s, pad, transposed in implicit_gemm.PAPER_LAYERS:
     op = layers.conv_transpose2d_implicit if transposed else layers.conv2d_implicit
     x, w = sds((K, B, size, size, cin), jnp.bfloat16), sds((K, k, k, cin, cout), jnp.bfloat16)
@@ -246,7 +247,9 @@ def main(argv=None):
         failed.append(f"{name} {bm}x{bn}")
         print(f"{name:7s} {bm:3d}x{bn:<3d} FAILED {row['error'][:800]}", flush=True)
       report["layers"].append(row)
+  # the update as the trainer runs it: tiles[0] where LAYER_TILES names no tile of its own
   implicit_gemm.BLOCK_M, implicit_gemm.BLOCK_N = tiles[0]
+  implicit_gemm.LAYER_TILES = measured_tiles
   if not args.no_update:
     import sfjax
     from sfjax.agent import trainer

@@ -50,6 +50,17 @@ def main(argv=None):
     p.error(f"--layers: unknown layer(s) {', '.join(unknown)}; valid: {', '.join(names)}")
   chosen = [l for l in LAYERS if l[0] in args.layers.split(",")]
   tiles = [tuple(int(v) for v in t.split("x")) for t in args.blocks.split(",")]
+  # each layer at every tile of --blocks (LAYER_TILES would override them); the module's state
+  # is put back after, for a caller in the same process (the tests)
+  saved = implicit_gemm.LAYER_TILES, implicit_gemm.BLOCK_M, implicit_gemm.BLOCK_N
+  implicit_gemm.LAYER_TILES = {}
+  try:
+    return _check(args, tiles, chosen, argv)
+  finally:
+    implicit_gemm.LAYER_TILES, implicit_gemm.BLOCK_M, implicit_gemm.BLOCK_N = saved
+
+
+def _check(args, tiles, chosen, argv):
   rows, bad = [], []
   for name, size, cin, cout, k, s, pad, transposed in chosen:
     kx, kw, kg, kb = jax.random.split(jax.random.PRNGKey(0), 4)

@@ -17,8 +17,10 @@ SMALL = ["--seeds", "1", "--batch", "2", "--reps", "1", "--impl", "interpret", "
 
 
 def test_both_forms_are_measured_against_the_exact_values(tmp_path):
-  out = tmp_path / "c.json"
+  from sfjax.agent import implicit_gemm
+  out, tiles = tmp_path / "c.json", dict(implicit_gemm.LAYER_TILES)
   assert check.main(SMALL + ["--out", str(out)]) == 0
+  assert implicit_gemm.LAYER_TILES == tiles  # cleared for the sweep, put back after
   rows = json.loads(out.read_text())["layers"]
   assert [r["layer"] for r in rows] == ["conv_2", "up_4"]
   for r in rows:

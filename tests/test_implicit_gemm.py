@@ -183,3 +183,40 @@ def test_the_trainers_update_lowers_with_the_kernels():
   assert exp.mlir_module().count(f"custom_call @{target}(") >= 12
   cpu = jax.jit(jax.vmap(stage.learner.update)).lower(abstract).as_text()
   assert "triton" not in cpu  # lowered for the CPU: the XLA form, no kernel
+
+
+def test_the_tile_changes_no_value():
+  """The forward and dx kernels' output tile (``shift_matmul(tile=)``, ``LAYER_TILES``) moves
+  which program computes a row and how wide each dot is, not what is summed: values and
+  gradients agree at every tile to float32 rounding (a backend's dot may order a wider product's
+  sum differently), rows not a multiple of any of them."""
+  rows, cin, n, qy, qx, stride = 200, 32, 64, 2, 2, 9
+  x, w = _xw(rows, cin, n, qy, qx, stride)
+  b = jax.random.normal(jax.random.PRNGKey(4), (n,))
+  g = jax.random.normal(jax.random.PRNGKey(3), (rows, n))
+  loss = lambda tile: lambda x, w, b: jnp.sum(ig.shift_matmul(x, w, stride, rows, "interpret", b, tile) * g)
+  runs = [(ig.shift_matmul(x, w, stride, rows, "interpret", b, t), jax.grad(loss(t), argnums=(0, 1, 2))(x, w, b))
+          for t in (None, (128, 128), (16, 32))]
+  for out, grads in runs[1:]:
+    np.testing.assert_allclose(out, runs[0][0], atol=1e-4, rtol=1e-5)
+    for u, v in zip(grads, runs[0][1]):
+      np.testing.assert_allclose(u, v, atol=1e-3, rtol=1e-5)
+
+
+def test_paper_layers_get_their_measured_tile(monkeypatch):
+  """``layer_tile`` finds a paper layer by its shape (the layer functions pass it on to the
+  kernels); other shapes, and a cleared table, get the default; a bad tile is refused."""
+  assert ig.layer_tile((8, 8), 256, 128, 4, 2, True) == ig.LAYER_TILES["up_2"]
+  assert ig.layer_tile((8, 8), 256, 128, 4, 2, False) is None  # a conv of that shape: not a paper layer
+  assert ig.layer_tile((9, 9), 256, 128, 4, 2, True) is None
+  seen = []
+  real = ig.shift_matmul
+  monkeypatch.setattr(ig, "shift_matmul", lambda *a, **k: seen.append(a[6] if len(a) > 6 else k.get("tile")) or real(*a, **k))
+  x = jnp.zeros((1, 8, 8, 256), jnp.bfloat16)
+  layers.conv_transpose2d_implicit(x, jnp.zeros((4, 4, 256, 128), jnp.bfloat16), (2, 2), "SAME", "xla")
+  layers.conv2d_implicit(jnp.zeros((1, 15, 15, 32)), jnp.zeros((4, 4, 32, 64)), (2, 2), "VALID", "xla")
+  assert seen == [ig.LAYER_TILES["up_2"], ig.layer_tile((15, 15), 32, 64, 4, 2, False)]
+  monkeypatch.setattr(ig, "LAYER_TILES", {})
+  assert ig.layer_tile((8, 8), 256, 128, 4, 2, True) is None
+  with pytest.raises(ValueError, match="tile must be two powers of two"):
+    ig.shift_matmul(jnp.zeros((20, 16)), jnp.zeros((1, 1, 16, 16)), 1, 20, "xla", tile=(96, 128))

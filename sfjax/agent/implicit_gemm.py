@@ -35,7 +35,7 @@ also lowers them to Triton there.
 from __future__ import annotations
 
 import functools
-from typing import Tuple
+from typing import Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -51,12 +51,31 @@ DW_MAX_SPLITS = 64
 MIN_WIDTH = 16    # Triton's smallest dot operand: narrower channel counts are zero-padded
 NUM_WARPS, NUM_STAGES = 4, 3  # Triton launch: 128 threads a program, loads pipelined 3 deep
 
+# The tile of a paper layer's forward and dx kernels where it is not (BLOCK_M, BLOCK_N): the best
+# of `python scripts/check_implicit.py --blocks 64x128,128x128` on an H100 (2026-12-21,
+# docs/results/gpu_2026-12-21/check.log): up_2's forward + backward ran 1.154 ms at 128x128
+# against 1.457 at 64x128 (16 seeds x 64 frames), conv_0's 0.241 against 0.248; the other four
+# were fastest at 64x128. Any tile gives the same sums (to float32 rounding: a dot's width may
+# change its order); a layer of another shape gets the default. Clear it to time every layer
+# at one tile.
+LAYER_TILES = {"conv_0": (128, 128), "up_2": (128, 128)}
+
 # The layers of Fig. 3 (64x64x4 frames) that network.conv_impl=implicit computes here:
 # (name, input size, cin, cout, kernel, stride, padding, transposed). The decoder's 2x2 and 4x4
 # layers keep the tap form (layers.ImplicitConvTranspose).
 PAPER_LAYERS = (("conv_0", 64, 4, 32, 8, 4, "VALID", False), ("conv_1", 15, 32, 64, 4, 2, "VALID", False),
                 ("conv_2", 6, 64, 64, 3, 1, "VALID", False), ("up_2", 8, 256, 128, 4, 2, "SAME", True),
                 ("up_3", 16, 128, 64, 4, 2, "SAME", True), ("up_4", 32, 64, 4, 4, 2, "SAME", True))
+
+
+def layer_tile(size: Tuple[int, int], cin: int, cout: int, kernel: int, stride: int,
+               transposed: bool) -> Optional[Tuple[int, int]]:
+  """``LAYER_TILES``' tile of the paper layer of this shape (input size (h, w), channels, square
+  kernel and stride, a deconvolution or not), else None (the default tile)."""
+  for name, n, ci, co, k, s, _, tr in PAPER_LAYERS:
+    if (tuple(size), ci, co, k, s, tr) == ((n, n), cin, cout, kernel, stride, transposed):
+      return LAYER_TILES.get(name)
+  return None
 
 
 def offsets(qy: int, qx: int, stride: int) -> Tuple[int, ...]:
@@ -71,7 +90,7 @@ def rows_needed(w_shape, stride: int, rows: int) -> int:
 
 
 def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str = "auto",
-                 bias=None) -> jax.Array:
+                 bias=None, tile: Optional[Tuple[int, int]] = None) -> jax.Array:
   """out[r] = sum_{jy, jx} x[r + jy*stride + jx] @ w[jy, jx] (+ bias) for r < rows.
 
   x: [L, cin] with L >= ``rows_needed``; w: [qy, qx, cin, n]; bias: [n] or None. Returns [rows, n]
@@ -80,7 +99,9 @@ def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str =
   sums of the output gradient) in dw's kernel, which reads that gradient anyway; added after the
   call, XLA reduces it in a pass of its own over the layer's output gradient (0.6 GB a 16-seed
   update, scripts/aot_gpu.py). Rows the caller crops must get a zero gradient (they do: a crop's
-  transpose pads with zeros), since every row's gradient enters the bias's.
+  transpose pads with zeros), since every row's gradient enters the bias's. ``tile`` (block_m,
+  block_n): the forward and dx kernels' output tile (default (BLOCK_M, BLOCK_N)); the values
+  depend on it only by float32 rounding.
   """
   if impl not in IMPLS:
     raise ValueError(f"shift_matmul: impl must be one of {', '.join(IMPLS)}, got {impl!r}")
@@ -90,17 +111,20 @@ def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str =
   if x.shape[0] < rows_needed(w.shape, stride, rows):
     raise ValueError(f"shift_matmul: x has {x.shape[0]} rows, {rows} outputs with shifts up to "
                      f"{(qy - 1) * stride + qx - 1} need {rows_needed(w.shape, stride, rows)}")
+  if tile is not None and not (len(tile) == 2 and all(t >= MIN_WIDTH and t & (t - 1) == 0 for t in tile)):
+    raise ValueError(f"shift_matmul: tile must be two powers of two >= {MIN_WIDTH}, got {tile!r}")
+  tile = None if tile is None else tuple(int(t) for t in tile)
   if bias is not None and bias.shape != (n,):
     raise ValueError(f"shift_matmul: bias {bias.shape} does not match w {w.shape} (bias: [{n}])")
   if impl == "auto":  # chosen when lowering, by the platform lowered for (jax.export included)
     return lax.platform_dependent(x, w, bias, default=lambda x, w, b: _shift_matmul_xla(x, w, stride, rows, b),
-                                  cuda=lambda x, w, b: _kernels(x, w, stride, rows, False, b))
+                                  cuda=lambda x, w, b: _kernels(x, w, stride, rows, False, b, tile))
   if impl == "xla":
     return _shift_matmul_xla(x, w, stride, rows, bias)
-  return _kernels(x, w, stride, rows, impl == "interpret", bias)
+  return _kernels(x, w, stride, rows, impl == "interpret", bias, tile)
 
 
-def _kernels(x, w, stride, rows, interpret, bias=None):
+def _kernels(x, w, stride, rows, interpret, bias=None, tile=None):
   """The Pallas kernels. Triton wants power-of-two tiles of at least 16: channel counts are
   zero-padded to that and the padding cropped from the output."""
   cin, n = w.shape[2:]
@@ -111,7 +135,7 @@ def _kernels(x, w, stride, rows, interpret, bias=None):
     w = jnp.pad(w, ((0, 0), (0, 0), (0, cp - cin), (0, np_ - n)))
   if bias is not None and np_ != n:
     bias = jnp.pad(bias, (0, np_ - n))
-  out = _shift_matmul_pallas(x, w, bias, stride, rows, interpret)
+  out = _shift_matmul_pallas(x, w, bias, stride, rows, interpret, tile)
   return out[:, :n] if np_ != n else out
 
 
@@ -131,16 +155,16 @@ def _shift_matmul_xla(x, w, stride, rows, bias=None):
   return acc.astype(x.dtype)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
-def _shift_matmul_pallas(x, w, b, stride, rows, interpret):
-  return _forward_call(x, w, stride, rows, interpret, b)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5, 6))
+def _shift_matmul_pallas(x, w, b, stride, rows, interpret, tile):
+  return _forward_call(x, w, stride, rows, interpret, b, tile)
 
 
-def _fwd(x, w, b, stride, rows, interpret):
-  return _forward_call(x, w, stride, rows, interpret, b), (x, w, b)
+def _fwd(x, w, b, stride, rows, interpret, tile):
+  return _forward_call(x, w, stride, rows, interpret, b, tile), (x, w, b)
 
 
-def _bwd(stride, rows, interpret, res, g):
+def _bwd(stride, rows, interpret, tile, res, g):
   x, w, b = res
   qy, qx = w.shape[:2]
   big = (qy - 1) * stride + qx - 1
@@ -150,7 +174,7 @@ def _bwd(stride, rows, interpret, res, g):
   # interpreter, which the CPU tests run, reads NaN there.)
   gpad = jnp.pad(g, ((big, 0), (0, 0)))  # rows past its end: the forward kernel's masked loads
   wt = jnp.swapaxes(w[::-1, ::-1], 2, 3)
-  dx = _forward_call(gpad, wt, stride, x.shape[0], interpret)
+  dx = _forward_call(gpad, wt, stride, x.shape[0], interpret, tile=tile)
   # dw reads g inside gpad (from row big) rather than g itself: g is usually a fusion's output
   # (the caller's crop and depth-to-space, transposed), and with both kernels on one buffer XLA
   # writes it once instead of once plain and once padded. With a bias, dw's kernel also sums g's
@@ -184,14 +208,15 @@ def _compiler_params(interpret):
   return dict(compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=NUM_STAGES))
 
 
-def _forward_call(x, w, stride, rows, interpret, bias=None):
+def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None):
   """The forward kernel: one program per (BLOCK_M rows, BLOCK_N columns) of the output, its
   reduction a loop over (shift, channel chunk) that Triton can software-pipeline; ``bias`` [n]
   added to the float32 accumulator."""
   from jax.experimental import pallas as pl
 
   qy, qx, cin, n = w.shape
-  bm, bn, bk = BLOCK_M, min(n, BLOCK_N), min(cin, BLOCK_K)
+  bm, bn = tile or (BLOCK_M, BLOCK_N)
+  bn, bk = min(n, bn), min(cin, BLOCK_K)
   chunks = cin // bk
   rows_p = _cdiv(rows, bm) * bm
   length = x.shape[0]

@@ -274,7 +274,10 @@ def conv2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], p
   stride-1 conv of a [b, h, w, c] input is then the shift-sum over the image flattened to
   [b*h*w, c] with row stride w, whose outputs past column w - kw or row h - kh are cropped (the
   wasted products: h*w / (ho*wo), 1.14x for the paper's first layer after folding). ``bias``
-  [cout]: added in the kernel, its gradient reduced there (``implicit_gemm.shift_matmul``)."""
+  [cout]: added in the kernel, its gradient reduced there (``implicit_gemm.shift_matmul``). The
+  kernels' tile: ``implicit_gemm.layer_tile`` (measured per paper layer)."""
+  tile = implicit_gemm.layer_tile(x.shape[1:3], x.shape[-1], kernel.shape[-1], kernel.shape[0],
+                                  strides[0], False) if kernel.shape[0] == kernel.shape[1] and strides[0] == strides[1] else None
   x, kernel, strides, ho, wo = _conv_input(x, kernel, strides, padding, "conv2d_implicit")
   if strides != (1, 1):  # k % s != 0: no stride-1 form, the patch GEMM
     y = conv2d(x, kernel, strides, "VALID")
@@ -284,7 +287,7 @@ def conv2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], p
   rows = b * h * w
   flat = x.reshape(rows, cin)
   flat = jnp.pad(flat, ((0, implicit_gemm.rows_needed(kernel.shape, w, rows) - rows), (0, 0)))
-  y = implicit_gemm.shift_matmul(flat, kernel, w, rows, impl, bias).reshape(b, h, w, cout)
+  y = implicit_gemm.shift_matmul(flat, kernel, w, rows, impl, bias, tile).reshape(b, h, w, cout)
   return y[:, :ho, :wo]
 
 
@@ -299,7 +302,8 @@ def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[in
   wasted on border blocks and junk: Hp*Wp / (H*W), 1.56x at 8x8, 1.27x at 16x16, 1.13x at 32x32
   (``ImplicitConvTranspose`` keeps the tap form below ``BLOCKS_MIN_SIZE``). ``layout='gemm'``:
   the kernel is already the sum's operand (``blocks_order``). ``bias`` [cout]: added in the kernel
-  (every output phase's copy of it), its gradient reduced there."""
+  (every output phase's copy of it), its gradient reduced there. The kernels' tile:
+  ``implicit_gemm.layer_tile``."""
   wk = _gemm_kernel(kernel, strides, layout, blocks_order, 4, "conv_transpose2d_implicit")
   (qh, qw, cin, n), (sh, sw), (b, h, w, _) = wk.shape, strides, x.shape
   kh, kw, cout = qh * sh, qw * sw, n // (sh * sw)
@@ -309,7 +313,8 @@ def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[in
   rows = b * hp * wp
   flat = jnp.pad(xp.reshape(rows, cin), ((0, implicit_gemm.rows_needed(wk.shape, wp, rows) - rows), (0, 0)))
   bias_blocks = None if bias is None else jnp.tile(bias, sh * sw)  # channels (ry, rx, o)
-  y = implicit_gemm.shift_matmul(flat, wk, wp, rows, impl, bias_blocks).reshape(b, hp, wp, sh, sw, cout)
+  tile = implicit_gemm.layer_tile((h, w), cin, cout, kh, sh, True) if (kh, sh) == (kw, sw) else None
+  y = implicit_gemm.shift_matmul(flat, wk, wp, rows, impl, bias_blocks, tile).reshape(b, hp, wp, sh, sw, cout)
   full = y[:, :hb, :wb].transpose(0, 1, 3, 2, 4, 5).reshape(b, hb * sh, wb * sw, cout)
   return _crop_full(full, h, w, (kh, kw), (sh, sw), padding, "conv_transpose2d_implicit")
 
