@@ -44,11 +44,11 @@ def main(argv=None):
                  help="comma list of the layers to check (default: all of them)")
   p.add_argument("--out", default=None)
   args = p.parse_args(argv)
-  names = [l[0] for l in LAYERS]
-  unknown = [n for n in args.layers.split(",") if n not in names]
+  names, wanted = [l[0] for l in LAYERS], args.layers.split(",")
+  unknown = [n for n in wanted if n not in names]
   if unknown:
     p.error(f"--layers: unknown layer(s) {', '.join(unknown)}; valid: {', '.join(names)}")
-  chosen = [l for l in LAYERS if l[0] in args.layers.split(",")]
+  chosen = [l for l in LAYERS if l[0] in wanted]
   tiles = [tuple(int(v) for v in t.split("x")) for t in args.blocks.split(",")]
   # each layer at every tile of --blocks (LAYER_TILES would override them); the module's state
   # is put back after, for a caller in the same process (the tests)
@@ -87,13 +87,13 @@ def _check(args, tiles, chosen, argv):
       return jax.jit(one), jax.jit(many)
 
     @jax.jit
-    def exact(x, w, b, g):
+    def exact(x, w, b, g):  # ref_fn in float32: its output and the gradients of sum(out * g)
+      def one(x, w, b, g):
+        out, vjp = jax.vjp(ref_fn, x, w, b)
+        return out, vjp(g)
       f32 = lambda v: v.astype(jnp.float32)
-      loss = lambda x, w, b, g: jnp.sum((ref_op(x, w, (s, s), pad) + b) * g)
       with jax.default_matmul_precision("highest"):
-        out = jax.vmap(lambda x, w, b: ref_op(x, w, (s, s), pad) + b)(f32(x), f32(w), f32(b))
-        grads = jax.vmap(jax.grad(loss, argnums=(0, 1, 2)))(f32(x), f32(w), f32(b), f32(g.astype(jnp.bfloat16)))
-      return out, grads
+        return jax.vmap(one)(f32(x), f32(w), f32(b), f32(g.astype(jnp.bfloat16)))
 
     def timed(fn, **kw_):
       one, many = make(fn, **kw_)
@@ -123,11 +123,10 @@ def _check(args, tiles, chosen, argv):
     # 2026-12-21 the two forms' dw differed by 3.7% (up_2) and 2.8% (up_3) while dw's kernel
     # accumulates in float32: a difference says nothing of which form is off, the exact one does.
     # The cotangent is bf16(g), as each bf16 layer's backward pass sees it.
-    (ve, (dxe, dwe, _)) = exact(x, w, b, g)
-    db_exact = g.astype(jnp.bfloat16).astype(jnp.float32).sum(axis=(1, 2, 3))
-    err = dict(out=rel(ve, vb), dx=rel(dxe, dxb), dw=rel(dwe, dwb), db=rel(db_exact, dbb),
+    ve, (dxe, dwe, dbe) = exact(x, w, b, g)
+    err = dict(out=rel(ve, vb), dx=rel(dxe, dxb), dw=rel(dwe, dwb), db=rel(dbe, dbb),
                out_matmul=rel(ve, va), dx_matmul=rel(dxe, dxa), dw_matmul=rel(dwe, dwa),
-               db_matmul=rel(db_exact, dba), dw_forms=rel(dwa, dwb))
+               db_matmul=rel(dbe, dba), dw_forms=rel(dwa, dwb))
     row = dict(layer=name, input=[size, size, cin], cout=cout, kernel=k, stride=s, seeds=args.seeds,
                batch=args.batch, matmul_ms=ta * 1e3, implicit_ms=tb * 1e3, matmul_over_implicit=ta / tb,
                implicit_ms_by_tile=by_tile, rel_err=err)

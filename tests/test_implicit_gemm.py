@@ -206,17 +206,17 @@ def test_the_tile_changes_no_value():
 def test_paper_layers_get_their_measured_tile(monkeypatch):
   """``layer_tile`` finds a paper layer by its shape (the layer functions pass it on to the
   kernels); other shapes, and a cleared table, get the default; a bad tile is refused."""
-  assert ig.layer_tile((8, 8), 256, 128, 4, 2, True) == ig.LAYER_TILES["up_2"]
-  assert ig.layer_tile((8, 8), 256, 128, 4, 2, False) is None  # a conv of that shape: not a paper layer
-  assert ig.layer_tile((9, 9), 256, 128, 4, 2, True) is None
+  assert ig.layer_tile((8, 8), 256, 128, (4, 4), (2, 2), True) == ig.LAYER_TILES["up_2"]
+  assert ig.layer_tile((8, 8), 256, 128, (4, 4), (2, 2), False) is None  # a conv of that shape: not a paper layer
+  assert ig.layer_tile((9, 9), 256, 128, (4, 4), (2, 2), True) is None
   seen = []
   real = ig.shift_matmul
   monkeypatch.setattr(ig, "shift_matmul", lambda *a, **k: seen.append(a[6] if len(a) > 6 else k.get("tile")) or real(*a, **k))
   x = jnp.zeros((1, 8, 8, 256), jnp.bfloat16)
   layers.conv_transpose2d_implicit(x, jnp.zeros((4, 4, 256, 128), jnp.bfloat16), (2, 2), "SAME", "xla")
   layers.conv2d_implicit(jnp.zeros((1, 15, 15, 32)), jnp.zeros((4, 4, 32, 64)), (2, 2), "VALID", "xla")
-  assert seen == [ig.LAYER_TILES["up_2"], ig.layer_tile((15, 15), 32, 64, 4, 2, False)]
+  assert seen == [ig.LAYER_TILES["up_2"], ig.layer_tile((15, 15), 32, 64, (4, 4), (2, 2), False)]
   monkeypatch.setattr(ig, "LAYER_TILES", {})
-  assert ig.layer_tile((8, 8), 256, 128, 4, 2, True) is None
+  assert ig.layer_tile((8, 8), 256, 128, (4, 4), (2, 2), True) is None
   with pytest.raises(ValueError, match="tile must be two powers of two"):
     ig.shift_matmul(jnp.zeros((20, 16)), jnp.zeros((1, 1, 16, 16)), 1, 20, "xla", tile=(96, 128))

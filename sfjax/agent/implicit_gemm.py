@@ -68,12 +68,13 @@ PAPER_LAYERS = (("conv_0", 64, 4, 32, 8, 4, "VALID", False), ("conv_1", 15, 32, 
                 ("up_3", 16, 128, 64, 4, 2, "SAME", True), ("up_4", 32, 64, 4, 4, 2, "SAME", True))
 
 
-def layer_tile(size: Tuple[int, int], cin: int, cout: int, kernel: int, stride: int,
-               transposed: bool) -> Optional[Tuple[int, int]]:
-  """``LAYER_TILES``' tile of the paper layer of this shape (input size (h, w), channels, square
-  kernel and stride, a deconvolution or not), else None (the default tile)."""
+def layer_tile(size: Tuple[int, int], cin: int, cout: int, kernel: Tuple[int, int],
+               strides: Tuple[int, int], transposed: bool) -> Optional[Tuple[int, int]]:
+  """``LAYER_TILES``' tile of the paper layer of this shape (input size (h, w), channels, kernel
+  size (kh, kw), strides, a deconvolution or not), else None (the default tile)."""
+  key = (tuple(size), cin, cout, tuple(kernel), tuple(strides), transposed)
   for name, n, ci, co, k, s, _, tr in PAPER_LAYERS:
-    if (tuple(size), ci, co, k, s, tr) == ((n, n), cin, cout, kernel, stride, transposed):
+    if key == ((n, n), ci, co, (k, k), (s, s), tr):
       return LAYER_TILES.get(name)
   return None
 

@@ -276,8 +276,7 @@ def conv2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], p
   wasted products: h*w / (ho*wo), 1.14x for the paper's first layer after folding). ``bias``
   [cout]: added in the kernel, its gradient reduced there (``implicit_gemm.shift_matmul``). The
   kernels' tile: ``implicit_gemm.layer_tile`` (measured per paper layer)."""
-  tile = implicit_gemm.layer_tile(x.shape[1:3], x.shape[-1], kernel.shape[-1], kernel.shape[0],
-                                  strides[0], False) if kernel.shape[0] == kernel.shape[1] and strides[0] == strides[1] else None
+  tile = implicit_gemm.layer_tile(x.shape[1:3], x.shape[-1], kernel.shape[-1], kernel.shape[:2], strides, False)
   x, kernel, strides, ho, wo = _conv_input(x, kernel, strides, padding, "conv2d_implicit")
   if strides != (1, 1):  # k % s != 0: no stride-1 form, the patch GEMM
     y = conv2d(x, kernel, strides, "VALID")
@@ -313,7 +312,7 @@ def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[in
   rows = b * hp * wp
   flat = jnp.pad(xp.reshape(rows, cin), ((0, implicit_gemm.rows_needed(wk.shape, wp, rows) - rows), (0, 0)))
   bias_blocks = None if bias is None else jnp.tile(bias, sh * sw)  # channels (ry, rx, o)
-  tile = implicit_gemm.layer_tile((h, w), cin, cout, kh, sh, True) if (kh, sh) == (kw, sw) else None
+  tile = implicit_gemm.layer_tile((h, w), cin, cout, (kh, kw), strides, True)
   y = implicit_gemm.shift_matmul(flat, wk, wp, rows, impl, bias_blocks, tile).reshape(b, hp, wp, sh, sw, cout)
   full = y[:, :hb, :wb].transpose(0, 1, 3, 2, 4, 5).reshape(b, hb * sh, wb * sw, cout)
   return _crop_full(full, h, w, (kh, kw), (sh, sw), padding, "conv_transpose2d_implicit")
