@@ -121,7 +121,9 @@ def _check(args, tiles, chosen, argv):
     # Both forms against the exact values: the same bf16 inputs in float32 at full precision
     # (no TF32, no bf16 rounding of a GEMM's output or of split-K partial sums). On the H100 on
     # 2026-12-21 the two forms' dw differed by 3.7% (up_2) and 2.8% (up_3) while dw's kernel
-    # accumulates in float32: a difference says nothing of which form is off, the exact one does.
+    # accumulates in float32: a difference says nothing of which form is off, the exact one does
+    # (on the H200 the same day: the implicit one, by a miscompile of dw's kernel taking the bias's
+    # sums, scripts/diag_dw.py; implicit_gemm.DW_COL_SUMS).
     # The cotangent is bf16(g), as each bf16 layer's backward pass sees it.
     ve, (dxe, dwe, dbe) = exact(x, w, b, g)
     err = dict(out=rel(ve, vb), dx=rel(dxe, dxb), dw=rel(dwe, dwb), db=rel(dbe, dbb),

@@ -17,8 +17,9 @@ tensor ever exists. The VJP is two kernels of the same kind:
     dw[jy, jx] = x[off : off + rows]^T @ dout,  off = jy*S + jx   (split over rows, then summed)
 
 With a bias (``shift_matmul(..., bias=)``, what the layers pass) the forward kernel adds it to
-its accumulator and dw's kernel also sums the dout tiles it loads into the bias's gradient, so
-no pass of its own re-reads the layer's output gradient for it.
+its accumulator; the bias's gradient, dout's column sums, is XLA's reduction in the VJP
+(``DW_COL_SUMS``: dw's kernel summing the dout tiles it loads miscompiled on the GPU, and was
+slower).
 
 ``impl='auto'`` takes the kernels where the program is lowered for CUDA (``lax.platform_dependent``,
 so a jax.export for CUDA from a CPU host gets them too) and elsewhere the XLA form: the same sum
@@ -50,6 +51,14 @@ DW_MIN_PROGRAMS = 32  # dw: split the rows further until a call (one seed) has t
 DW_MAX_SPLITS = 64
 MIN_WIDTH = 16    # Triton's smallest dot operand: narrower channel counts are zero-padded
 NUM_WARPS, NUM_STAGES = 4, 3  # Triton launch: 128 threads a program, loads pipelined 3 deep
+# The bias's gradient is XLA's column sum of dout, not dw's kernel's: with the sums taken from the
+# same pipelined dout tile as the dot, Triton's code on an H200 (jax 0.11.2) gave dw off by up to
+# 4-7% of its largest value at up_2 / up_3 (64% at BLOCK_N = 256), while no sums, 1 stage,
+# BLOCK_N = 64 or BLOCK_K = 32 each gave float32 rounding (scripts/diag_dw.py,
+# docs/results/gpu_2026-12-21_h200/diag_dw*.log): a miscompile, not rounding. Without the sums the
+# kernel also ran 0.53 / 0.39 ms at up_2 / up_3 (16 seeds) against 0.90 / 0.81 with them unpipelined.
+DW_COL_SUMS = False
+DW_NUM_STAGES = NUM_STAGES
 
 # The tile of a paper layer's forward and dx kernels where it is not (BLOCK_M, BLOCK_N): the best
 # of `python scripts/check_implicit.py --blocks 64x128,128x128` on an H100 (2026-12-21,
@@ -96,11 +105,11 @@ def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str =
 
   x: [L, cin] with L >= ``rows_needed``; w: [qy, qx, cin, n]; bias: [n] or None. Returns [rows, n]
   in x's dtype, accumulated in float32. Unbatched: ``jax.vmap`` over seeds adds a grid axis to
-  the kernels. The kernels add the bias to the accumulator and reduce its gradient (the column
-  sums of the output gradient) in dw's kernel, which reads that gradient anyway; added after the
-  call, XLA reduces it in a pass of its own over the layer's output gradient (0.6 GB a 16-seed
-  update, scripts/aot_gpu.py). Rows the caller crops must get a zero gradient (they do: a crop's
-  transpose pads with zeros), since every row's gradient enters the bias's. ``tile`` (block_m,
+  the kernels. The forward kernel adds the bias to its accumulator (added after the call, XLA
+  would write and re-read the layer's output for it); its gradient, the column sums of the output
+  gradient, is reduced by XLA in the VJP (``DW_COL_SUMS``). Rows the caller crops must get a zero
+  gradient (they do: a crop's transpose pads with zeros), since every row's gradient enters the
+  bias's. ``tile`` (block_m,
   block_n): the forward and dx kernels' output tile (default (BLOCK_M, BLOCK_N)); the values
   depend on it only by float32 rounding.
   """
@@ -180,10 +189,11 @@ def _bwd(stride, rows, interpret, tile, res, g):
   # (the caller's crop and depth-to-space, transposed), and with both kernels on one buffer XLA
   # writes it once instead of once plain and once padded. With a bias, dw's kernel also sums g's
   # columns: the bias's gradient.
-  dw = _dw_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big, col_sums=b is not None)
+  sums = b is not None and DW_COL_SUMS
+  dw = _dw_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big, col_sums=sums)
   if b is None:
     return dx.astype(x.dtype), dw.astype(w.dtype), None
-  dw, db = dw
+  dw, db = dw if sums else (dw, jnp.sum(g, axis=0, dtype=jnp.float32))
   return dx.astype(x.dtype), dw.astype(w.dtype), db.astype(b.dtype)
 
 
@@ -202,11 +212,12 @@ def _load(ref, mask):
   return plgpu.load(ref, mask=mask, other=0)
 
 
-def _compiler_params(interpret):
+def _compiler_params(interpret, num_stages=None):
   if interpret:
     return {}
   from jax.experimental.pallas import triton as plgpu
-  return dict(compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=NUM_STAGES))
+  stages = NUM_STAGES if num_stages is None else num_stages
+  return dict(compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=stages))
 
 
 def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None):
@@ -275,7 +286,8 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
   """dw[jy, jx] = x[off : off + rows]^T @ g[g_off : g_off + rows], float32: one program per
   (shift, cin block, n block, split of the rows); the splits keep enough programs in flight and
   are summed here. ``col_sums``: also g's column sums over those rows (a bias's gradient), each
-  program summing the g tiles it loads; returns (dw, sums)."""
+  program summing the g tiles it loads; returns (dw, sums). Off in the VJP (``DW_COL_SUMS``): kept
+  as the miscompile's reproduction for scripts/diag_dw.py, and tested in the interpreter."""
   from jax.experimental import pallas as pl
 
   cin, n = x.shape[1], g.shape[1]
@@ -322,7 +334,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
       out_specs=tuple(out_specs),
       interpret=interpret,
       name="shift_matmul_dw",
-      **_compiler_params(interpret),
+      **_compiler_params(interpret, DW_NUM_STAGES),
   )(x, g)
   dw = outs[0].sum(0).reshape(qy, qx, cin, n)
   return (dw, outs[1][:, 0, 0].sum(0)) if col_sums else dw
