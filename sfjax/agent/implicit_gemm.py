@@ -193,7 +193,10 @@ def _bwd(stride, rows, interpret, tile, res, g):
   dw = _dw_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big, col_sums=sums)
   if b is None:
     return dx.astype(x.dtype), dw.astype(w.dtype), None
-  dw, db = dw if sums else (dw, jnp.sum(g, axis=0, dtype=jnp.float32))
+  # db from gpad (its front rows are zeros): the buffer the kernels read anyway, so XLA reduces a
+  # bf16 array instead of recomputing g's producer (12.12 GB a 16-seed update against 12.46 from
+  # g, scripts/aot_gpu.py)
+  dw, db = dw if sums else (dw, jnp.sum(gpad, axis=0, dtype=jnp.float32))
   return dx.astype(x.dtype), dw.astype(w.dtype), db.astype(b.dtype)
 
 
