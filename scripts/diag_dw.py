@@ -12,7 +12,8 @@ output columns (n = 512 and 256 at BLOCK_N = 128). Each variant changes one laun
 by shift j and column block, so one run on the device says which choice the error follows. It
 followed the bias's column sums taken in the kernel (pipelined 2 or 3 deep); the VJP now leaves
 them to XLA (``implicit_gemm.DW_COL_SUMS``). Exits 1 where a variant that the VJP can run
-("default", "stages1") is off by more than --tol; the "sums" variants are reported, not checked.
+("default", "stages1") is off by more than --tol; the "sums" and "tune" variants are reported, not
+checked (a "tune" launch that is off is a finding, not a failure of what the VJP runs).
 """
 
 from __future__ import annotations
@@ -45,7 +46,21 @@ VARIANTS = {
     "sums_bk32": ({"BLOCK_K": 32}, True, True),
     "sums_one_seed": ({}, True, False),
     "sums_bn64_stages1": ({"BLOCK_N": 64, "DW_NUM_STAGES": 1}, True, True),
+    # launches of the committed kernel to time against "default" (dw is about a third of the
+    # implicit layers' time): wider tiles and more warps suit Hopper's wgmma, untried there so far
+    "tune_bn256": ({"BLOCK_N": 256}, False, True),
+    "tune_bk128": ({"BLOCK_K": 128}, False, True),
+    "tune_warps8": ({"NUM_WARPS": 8}, False, True),
+    "tune_bn256_warps8": ({"BLOCK_N": 256, "NUM_WARPS": 8}, False, True),
+    "tune_bk128_warps8": ({"BLOCK_K": 128, "NUM_WARPS": 8}, False, True),
+    "tune_stages4": ({"DW_NUM_STAGES": 4}, False, True),
+    # all four shifts in one program (implicit_gemm.DW_SHIFTS_TOGETHER): g read once, not 4 times
+    "shifts": ({"DW_SHIFTS_TOGETHER": 4}, False, True),
+    "shifts_bn64": ({"DW_SHIFTS_TOGETHER": 4, "BLOCK_N": 64}, False, True),
+    "shifts_warps8": ({"DW_SHIFTS_TOGETHER": 4, "NUM_WARPS": 8}, False, True),
+    "shifts_bn64_warps8": ({"DW_SHIFTS_TOGETHER": 4, "BLOCK_N": 64, "NUM_WARPS": 8}, False, True),
 }
+CHECKED = ("default", "stages1")  # the launches the VJP runs, as committed or with DW_NUM_STAGES = 1
 
 
 def block_shapes(size: int, batch: int, qy: int = 2, qx: int = 2):
@@ -71,8 +86,13 @@ def run_variant(name, x, g, s, interpret, reps=0):
   for k, v in attrs.items():
     setattr(ig, k, v)
   try:
-    fn = lambda x, g: ig._dw_call(x, g, s["qy"], s["qx"], s["stride"], s["rows"], interpret,
-                                  g_off=s["g_off"], col_sums=col_sums)
+    together = s["qy"] * s["qx"] <= ig.DW_SHIFTS_TOGETHER and not col_sums  # as _bwd chooses
+    if together:
+      fn = lambda x, g: ig._dw_shifts_call(x, g, s["qy"], s["qx"], s["stride"], s["rows"], interpret,
+                                           g_off=s["g_off"])
+    else:
+      fn = lambda x, g: ig._dw_call(x, g, s["qy"], s["qx"], s["stride"], s["rows"], interpret,
+                                    g_off=s["g_off"], col_sums=col_sums)
     call, args = (jax.jit(jax.vmap(fn)), (x, g)) if vmapped else (jax.jit(fn), (x[0], g[0]))
     out = jax.block_until_ready(call(*args))  # traced here, with the variant's attributes
     if not vmapped:
@@ -142,7 +162,7 @@ def main(argv=None):
       r = dict(ms=ms, **breakdown(dw, ref[:seeds], min(n, VARIANTS[v][0].get("BLOCK_N", ig.BLOCK_N))))
       if sums is not None:
         r["db_rel"] = float(jnp.max(jnp.abs(sums - ref_sums[:seeds])) / (jnp.max(jnp.abs(ref_sums)) + 1e-30))
-      if not VARIANTS[v][1] and r["rel"] > args.tol:
+      if v in CHECKED and r["rel"] > args.tol:
         bad.append(f"{name} {v}")
       rows.append(dict(layer=name, variant=v, cin=cin, n=n, **{k_: s[k_] for k_ in ("rows", "stride")}, **r))
       print(f"{name} {v:12s} dw rel {r['rel']:.1e}  >1%: {r['share_over_1pct']:.1e}  by shift "

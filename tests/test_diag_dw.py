@@ -21,7 +21,7 @@ def test_every_variant_is_exact_in_the_interpreter(tmp_path):
   from sfjax.agent import implicit_gemm as ig
   saved = {k: getattr(ig, k) for k in ("DW_NUM_STAGES", "BLOCK_N", "BLOCK_K", "DW_MIN_PROGRAMS")}
   out = tmp_path / "d.json"
-  variants = "default,sums,sums_bn64_stages1,sums_one_seed"
+  variants = "default,sums,sums_bn64_stages1,sums_one_seed,shifts_bn64"
   assert diag.main(SMALL + ["--variants", variants, "--reps", "1", "--out", str(out)]) == 0
   assert {k: getattr(ig, k) for k in saved} == saved
   rows = json.loads(out.read_text())["rows"]

@@ -52,6 +52,28 @@ def test_kernels_are_the_xla_sum(rows, cin, n, qy, qx, stride, with_bias):
     np.testing.assert_allclose(gb[2], g.sum(0), atol=1e-3, rtol=1e-4)
 
 
+@pytest.mark.parametrize("rows,cin,n,qy,qx,stride", SHAPES)
+def test_dw_with_the_shifts_together_is_the_same_sum(monkeypatch, rows, cin, n, qy, qx, stride):
+  """DW_SHIFTS_TOGETHER: every shift of a window of at most that many in one program (each g
+  tile loaded once); windows of more keep one program per shift. The same dw, under vmap too."""
+  x, w = _xw(rows, cin, n, qy, qx, stride, seed=5)
+  g = jax.random.normal(jax.random.PRNGKey(6), (rows, n))
+  dw_of = lambda impl: jax.grad(lambda w: jnp.sum(ig.shift_matmul(x, w, stride, rows, impl) * g))(w)
+  ref = dw_of("xla")
+  monkeypatch.setattr(ig, "DW_SHIFTS_TOGETHER", 4)
+  calls = []
+  real = ig._dw_shifts_call
+  monkeypatch.setattr(ig, "_dw_shifts_call", lambda *a, **k: calls.append(a[2:4]) or real(*a, **k))
+  np.testing.assert_allclose(dw_of("interpret"), ref, atol=1e-3, rtol=1e-4)
+  assert calls == ([(qy, qx)] if qy * qx <= 4 else [])
+  if qy * qx <= 4:  # two seeds vmapped: the grid's extra axis
+    xs, gs = jnp.stack([x, 2 * x]), jnp.stack([g, -g])
+    many = jax.vmap(lambda x, g: ig._dw_shifts_call(x, jnp.pad(g, ((1, 0), (0, 0))), qy, qx, stride,
+                                                     rows, True, g_off=1))(xs, gs)
+    np.testing.assert_allclose(many[0], ref, atol=1e-3, rtol=1e-4)
+    np.testing.assert_allclose(many[1], -2 * ref, atol=2e-3, rtol=1e-4)
+
+
 def test_dw_splits_keep_programs_in_flight():
   """dw's row splits: about DW_ROWS_PER_SPLIT rows each, more where a call has few tiles (the
   encoder's conv_1: 8 tiles of 3,136 rows), never a split under BLOCK_K rows, at most

@@ -59,6 +59,12 @@ NUM_WARPS, NUM_STAGES = 4, 3  # Triton launch: 128 threads a program, loads pipe
 # kernel also ran 0.53 / 0.39 ms at up_2 / up_3 (16 seeds) against 0.90 / 0.81 with them unpipelined.
 DW_COL_SUMS = False
 DW_NUM_STAGES = NUM_STAGES
+# dw with all of a window's shifts in one program (``_dw_shifts_call``) where it has at most this
+# many (0: never): each dout tile is loaded once for the qy*qx shifts' products instead of once
+# per shift (4x fewer dout reads at the decoder's 2x2 block windows), at qy*qx float32
+# accumulators a program (so not the 3x3 encoder window's 9). Off until timed on a GPU
+# (scripts/diag_dw.py, its "shifts" variants); the same sums in the interpreter (tests).
+DW_SHIFTS_TOGETHER = 0
 
 # The tile of a paper layer's forward and dx kernels where it is not (BLOCK_M, BLOCK_N): the best
 # of `python scripts/check_implicit.py --blocks 64x128,128x128` on an H100 (2026-12-21,
@@ -190,7 +196,10 @@ def _bwd(stride, rows, interpret, tile, res, g):
   # writes it once instead of once plain and once padded. With a bias, dw's kernel also sums g's
   # columns: the bias's gradient.
   sums = b is not None and DW_COL_SUMS
-  dw = _dw_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big, col_sums=sums)
+  if qy * qx <= DW_SHIFTS_TOGETHER and not sums:
+    dw = _dw_shifts_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big)
+  else:
+    dw = _dw_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big, col_sums=sums)
   if b is None:
     return dx.astype(x.dtype), dw.astype(w.dtype), None
   # db from gpad (its front rows are zeros): the buffer the kernels read anyway, so XLA reduces a
@@ -293,10 +302,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
   as the miscompile's reproduction for scripts/diag_dw.py, and tested in the interpreter."""
   from jax.experimental import pallas as pl
 
-  cin, n = x.shape[1], g.shape[1]
-  if g.shape[0] < g_off + rows:
-    raise ValueError(f"_dw_call: g has {g.shape[0]} rows, {rows} from row {g_off} need {g_off + rows}")
-  bc, bn, bk = min(cin, BLOCK_K), min(n, BLOCK_N), BLOCK_K
+  cin, n, (bc, bn, bk) = x.shape[1], g.shape[1], _dw_tiles(x, g, rows, g_off)
   splits = dw_splits(rows, qy * qx * (cin // bc) * (n // bn))
   chunk = _cdiv(_cdiv(rows, splits), bk) * bk
 
@@ -308,11 +314,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
     def body(t, carry):
       acc, cs = carry
       r = s0 + t * bk
-      # rows past the last output (the last split's tail) are masked to zero on both sides: zero
-      # rows add nothing, and x[r + off] exists for every r < rows (rows_needed)
-      live = r + lax.broadcasted_iota(jnp.int32, (bk, 1), 0) < rows
-      a = _load(x_ref.at[pl.ds(r + off, bk), pl.ds(c0, bc)], jnp.broadcast_to(live, (bk, bc)))
-      b = _load(g_ref.at[pl.ds(r + g_off, bk), pl.ds(n0, bn)], jnp.broadcast_to(live, (bk, bn)))
+      (a,), b = _dw_tile_loads(x_ref, g_ref, r, (off,), g_off, c0, n0, (bc, bn, bk), rows)
       if col_sums:
         cs = cs + jnp.sum(b.astype(jnp.float32), axis=0)
       return acc + jnp.dot(a.T, b, preferred_element_type=jnp.float32), cs
@@ -341,3 +343,58 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
   )(x, g)
   dw = outs[0].sum(0).reshape(qy, qx, cin, n)
   return (dw, outs[1][:, 0, 0].sum(0)) if col_sums else dw
+
+
+def _dw_tiles(x, g, rows, g_off):
+  """dw's (cin block, n block, row chunk), after checking g holds the rows read."""
+  if g.shape[0] < g_off + rows:
+    raise ValueError(f"_dw_call: g has {g.shape[0]} rows, {rows} from row {g_off} need {g_off + rows}")
+  return min(x.shape[1], BLOCK_K), min(g.shape[1], BLOCK_N), BLOCK_K
+
+
+def _dw_tile_loads(x_ref, g_ref, r, offs, g_off, c0, n0, tiles, rows):
+  """One row chunk of dw's products: the x tile at rows r + off for each shift of ``offs``, and
+  the g tile at rows r + g_off, loaded once. Rows past the last output (the last split's tail)
+  are masked to zero on both sides: zero rows add nothing, and x[r + off] exists for every
+  r < rows (rows_needed)."""
+  from jax.experimental import pallas as pl
+  bc, bn, bk = tiles
+  live = r + lax.broadcasted_iota(jnp.int32, (bk, 1), 0) < rows
+  xs = [_load(x_ref.at[pl.ds(r + off, bk), pl.ds(c0, bc)], jnp.broadcast_to(live, (bk, bc))) for off in offs]
+  return xs, _load(g_ref.at[pl.ds(r + g_off, bk), pl.ds(n0, bn)], jnp.broadcast_to(live, (bk, bn)))
+
+
+def _dw_shifts_call(x, g, qy, qx, stride, rows, interpret, g_off=0):
+  """``_dw_call``'s dw (no column sums) with one program per (cin block, n block, split): each g
+  tile it loads enters the qy*qx shifts' products, one float32 accumulator each
+  (``DW_SHIFTS_TOGETHER``)."""
+  from jax.experimental import pallas as pl
+
+  cin, n, (bc, bn, bk) = x.shape[1], g.shape[1], _dw_tiles(x, g, rows, g_off)
+  shifts = offsets(qy, qx, stride)
+  splits = dw_splits(rows, (cin // bc) * (n // bn))
+  chunk = _cdiv(_cdiv(rows, splits), bk) * bk
+
+  def kernel(x_ref, g_ref, o_ref):
+    c0, n0, s0 = pl.program_id(0) * bc, pl.program_id(1) * bn, pl.program_id(2) * chunk
+
+    def body(t, accs):
+      xs, b = _dw_tile_loads(x_ref, g_ref, s0 + t * bk, shifts, g_off, c0, n0, (bc, bn, bk), rows)
+      return tuple(acc + jnp.dot(a.T, b, preferred_element_type=jnp.float32) for acc, a in zip(accs, xs))
+
+    accs = lax.fori_loop(0, chunk // bk, body, tuple(jnp.zeros((bc, bn), jnp.float32) for _ in shifts))
+    for j, acc in enumerate(accs):
+      o_ref[j] = acc
+
+  out = pl.pallas_call(
+      kernel,
+      out_shape=jax.ShapeDtypeStruct((splits, qy * qx, cin, n), jnp.float32),
+      grid=(cin // bc, n // bn, splits),
+      in_specs=[pl.BlockSpec(x.shape, lambda c, k, s: (0, 0)),
+                pl.BlockSpec(g.shape, lambda c, k, s: (0, 0))],
+      out_specs=pl.BlockSpec((None, qy * qx, bc, bn), lambda c, k, s: (s, 0, c, k)),
+      interpret=interpret,
+      name="shift_matmul_dw",
+      **_compiler_params(interpret, DW_NUM_STAGES),
+  )(x, g)
+  return out.sum(0).reshape(qy, qx, cin, n)
