@@ -169,6 +169,28 @@ def _literal(v: str):
     return {"true": True, "false": False}.get(v.lower(), v)
 
 
+# implicit_gemm's launch constants that --kernel may set (read when a kernel is traced)
+KERNEL_KNOBS = ("BLOCK_M", "BLOCK_N", "BLOCK_K", "NUM_WARPS", "NUM_STAGES", "DW_NUM_STAGES",
+                "DW_SHIFTS_TOGETHER", "DW_ROWS_PER_SPLIT", "DW_MIN_PROGRAMS", "DW_MAX_SPLITS")
+
+
+def _kernel_knobs(items) -> dict:
+    """--kernel NAME=INT pairs, checked, and set on implicit_gemm (before any trace)."""
+    from sfjax.agent import implicit_gemm
+    out = {}
+    for kv in items:
+        name, _, value = kv.partition("=")
+        if name not in KERNEL_KNOBS:
+            raise SystemExit(f"bench: --kernel: unknown {name!r}; valid: {', '.join(KERNEL_KNOBS)}")
+        try:
+            out[name] = int(value)
+        except ValueError:
+            raise SystemExit(f"bench: --kernel {name}: {value!r} is not an integer")
+    for name, value in out.items():
+        setattr(implicit_gemm, name, value)
+    return out
+
+
 def _net_value(v: str):
     if "," in v:  # widths: 16,32,32
         return tuple(_literal(x) for x in v.split(",") if x)
@@ -213,12 +235,17 @@ def main(argv=None):
                    "agent.adam_mu_dtype=bfloat16) or 'all'")
     p.add_argument("--net", nargs="*", default=[], metavar="KEY=VALUE",
                    help="train: NetworkConfig overrides (default: the paper's network)")
+    p.add_argument("--kernel", nargs="*", default=[], metavar="NAME=INT",
+                   help="train: implicit_gemm launch constants set before anything is traced, for "
+                        "the implicit variants (e.g. DW_SHIFTS_TOGETHER=4 NUM_WARPS=8); valid: "
+                        + ", ".join(KERNEL_KNOBS))
     p.add_argument("--out", default=None, help="merge the records into this JSON file")
     p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="make_env overrides")
     p.add_argument("--only", default=None, help="env: run only benchmarks whose name contains this")
     args = p.parse_args(argv)
     args.env = {k: _literal(v) for k, v in (kv.split("=", 1) for kv in args.env)}
     args.net = {k: _net_value(v) for k, v in (kv.split("=", 1) for kv in args.net)}
+    args.kernel = _kernel_knobs(args.kernel)
     # GPU default: the env step at 16,384 envs (the issue's target is for N >= 4096) and at 4,096
     ns = [int(x) for x in str(args.n).split(",")] if args.n is not None else (
         [16384, 4096] if jax.default_backend() == "gpu" else [64])
@@ -233,6 +260,8 @@ def main(argv=None):
     for name, r in benches[args.what]():
         if args.env:
             r["env_overrides"] = args.env
+        if args.kernel:
+            r["kernel_overrides"] = args.kernel
         if args.net:
             r["net_overrides"] = {k: list(v) if isinstance(v, tuple) else v for k, v in args.net.items()}
         recs.append((name, r))

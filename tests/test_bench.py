@@ -98,13 +98,25 @@ def test_bench_train_refuses_an_unknown_adam_impl():
     bench.main(["train", "--maze", "map1", "--adam", "fused,sgd"])
 
 
+def test_bench_train_refuses_a_bad_kernel_constant():
+  with pytest.raises(SystemExit, match="--kernel: unknown 'WARPS'; valid: .*DW_SHIFTS_TOGETHER"):
+    bench.main(["train", "--maze", "map1", "--kernel", "WARPS=8"])
+  with pytest.raises(SystemExit, match="--kernel NUM_WARPS: 'eight' is not an integer"):
+    bench.main(["train", "--maze", "map1", "--kernel", "NUM_WARPS=eight"])
+
+
 def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeypatch):
+  """... and --kernel sets implicit_gemm's launch constants before any trace, recorded."""
+  from sfjax.agent import implicit_gemm as ig
+  monkeypatch.setattr(ig, "DW_SHIFTS_TOGETHER", ig.DW_SHIFTS_TOGETHER)  # put back after
   _small_fill(monkeypatch)
   out = tmp_path / "bench.json"
   bench.main(["train", "--maze", "map1", "--seeds", "2", "--reps", "1", "--updates", "1", "--num-envs", "4",
               "--variants", "bfloat16-matmul,bfloat16-matmul+mu16+cast", "--no-chunks", "--no-1seed",
-              "--env", "image_size=16"] + TINY_NET + ["--out", str(out)])
+              "--kernel", "DW_SHIFTS_TOGETHER=4", "--env", "image_size=16"] + TINY_NET + ["--out", str(out)])
+  assert ig.DW_SHIFTS_TOGETHER == 4
   recs = _load(out)
+  assert all(r["kernel_overrides"] == {"DW_SHIFTS_TOGETHER": 4} for r in recs.values())
   assert recs["train.sf.updates_per_s"]["seeds"] == 2
   assert recs["train.sf.updates_per_s.bfloat16-matmul"]["value"] > 0
   assert "adam_mu_dtype" not in recs["train.sf.updates_per_s.bfloat16-matmul"]
