@@ -1,4 +1,4 @@
-"""Where the implicit-GEMM dw kernel is off on the GPU: ``implicit_gemm._dw_call`` alone at a
+"""Where the implicit-GEMM dw kernel is off on the GPU: ``implicit_gemm._dw`` alone at a
 decoder layer's block-form shapes, against the exact product in float32, under launch variants.
 
   python scripts/diag_dw.py [--layers up_2,up_3] [--seeds 16] [--batch 64] [--out FILE.json]
@@ -86,13 +86,8 @@ def run_variant(name, x, g, s, interpret, reps=0):
   for k, v in attrs.items():
     setattr(ig, k, v)
   try:
-    together = s["qy"] * s["qx"] <= ig.DW_SHIFTS_TOGETHER and not col_sums  # as _bwd chooses
-    if together:
-      fn = lambda x, g: ig._dw_shifts_call(x, g, s["qy"], s["qx"], s["stride"], s["rows"], interpret,
-                                           g_off=s["g_off"])
-    else:
-      fn = lambda x, g: ig._dw_call(x, g, s["qy"], s["qx"], s["stride"], s["rows"], interpret,
-                                    g_off=s["g_off"], col_sums=col_sums)
+    fn = lambda x, g: ig._dw(x, g, s["qy"], s["qx"], s["stride"], s["rows"], interpret,
+                             g_off=s["g_off"], col_sums=col_sums)  # the kernel _bwd would pick
     call, args = (jax.jit(jax.vmap(fn)), (x, g)) if vmapped else (jax.jit(fn), (x[0], g[0]))
     out = jax.block_until_ready(call(*args))  # traced here, with the variant's attributes
     if not vmapped:

@@ -193,13 +193,9 @@ def _bwd(stride, rows, interpret, tile, res, g):
   dx = _forward_call(gpad, wt, stride, x.shape[0], interpret, tile=tile)
   # dw reads g inside gpad (from row big) rather than g itself: g is usually a fusion's output
   # (the caller's crop and depth-to-space, transposed), and with both kernels on one buffer XLA
-  # writes it once instead of once plain and once padded. With a bias, dw's kernel also sums g's
-  # columns: the bias's gradient.
+  # writes it once instead of once plain and once padded.
   sums = b is not None and DW_COL_SUMS
-  if qy * qx <= DW_SHIFTS_TOGETHER and not sums:
-    dw = _dw_shifts_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big)
-  else:
-    dw = _dw_call(x, gpad, qy, qx, stride, rows, interpret, g_off=big, col_sums=sums)
+  dw = _dw(x, gpad, qy, qx, stride, rows, interpret, g_off=big, col_sums=sums)
   if b is None:
     return dx.astype(x.dtype), dw.astype(w.dtype), None
   # db from gpad (its front rows are zeros): the buffer the kernels read anyway, so XLA reduces a
@@ -294,6 +290,14 @@ def dw_splits(rows: int, tiles: int) -> int:
   return max(1, min(DW_MAX_SPLITS, splits, rows // BLOCK_K))
 
 
+def _dw(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
+  """dw by the kernel the launch constants choose: all of a window's shifts in one program
+  (``DW_SHIFTS_TOGETHER``, no column sums) or one program per shift (``_dw_call``)."""
+  if qy * qx <= DW_SHIFTS_TOGETHER and not col_sums:
+    return _dw_shifts_call(x, g, qy, qx, stride, rows, interpret, g_off=g_off)
+  return _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=g_off, col_sums=col_sums)
+
+
 def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
   """dw[jy, jx] = x[off : off + rows]^T @ g[g_off : g_off + rows], float32: one program per
   (shift, cin block, n block, split of the rows); the splits keep enough programs in flight and
@@ -348,7 +352,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
 def _dw_tiles(x, g, rows, g_off):
   """dw's (cin block, n block, row chunk), after checking g holds the rows read."""
   if g.shape[0] < g_off + rows:
-    raise ValueError(f"_dw_call: g has {g.shape[0]} rows, {rows} from row {g_off} need {g_off + rows}")
+    raise ValueError(f"dw: g has {g.shape[0]} rows, {rows} from row {g_off} need {g_off + rows}")
   return min(x.shape[1], BLOCK_K), min(g.shape[1], BLOCK_N), BLOCK_K
 
 

@@ -274,7 +274,7 @@ def conv2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], p
   stride-1 conv of a [b, h, w, c] input is then the shift-sum over the image flattened to
   [b*h*w, c] with row stride w, whose outputs past column w - kw or row h - kh are cropped (the
   wasted products: h*w / (ho*wo), 1.14x for the paper's first layer after folding). ``bias``
-  [cout]: added in the kernel, its gradient reduced there (``implicit_gemm.shift_matmul``). The
+  [cout]: added in the kernel, its gradient summed by XLA (``implicit_gemm.shift_matmul``). The
   kernels' tile: ``implicit_gemm.layer_tile`` (measured per paper layer)."""
   tile = implicit_gemm.layer_tile(x.shape[1:3], x.shape[-1], kernel.shape[-1], kernel.shape[:2], strides, False)
   x, kernel, strides, ho, wo = _conv_input(x, kernel, strides, padding, "conv2d_implicit")
@@ -301,7 +301,7 @@ def conv_transpose2d_implicit(x: jax.Array, kernel: jax.Array, strides: Tuple[in
   wasted on border blocks and junk: Hp*Wp / (H*W), 1.56x at 8x8, 1.27x at 16x16, 1.13x at 32x32
   (``ImplicitConvTranspose`` keeps the tap form below ``BLOCKS_MIN_SIZE``). ``layout='gemm'``:
   the kernel is already the sum's operand (``blocks_order``). ``bias`` [cout]: added in the kernel
-  (every output phase's copy of it), its gradient reduced there. The kernels' tile:
+  (every output phase's copy of it), its gradient summed by XLA. The kernels' tile:
   ``implicit_gemm.layer_tile``."""
   wk = _gemm_kernel(kernel, strides, layout, blocks_order, 4, "conv_transpose2d_implicit")
   (qh, qw, cin, n), (sh, sw), (b, h, w, _) = wk.shape, strides, x.shape
