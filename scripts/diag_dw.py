@@ -2,6 +2,12 @@
 decoder layer's block-form shapes, against the exact product in float32, under launch variants.
 
   python scripts/diag_dw.py [--layers up_2,up_3] [--seeds 16] [--batch 64] [--out FILE.json]
+                            [--reps 20 --best-out FILE]
+
+With ``--reps`` and ``--best-out``, FILE gets the ``--kernel NAME=INT`` arguments of
+``python -m sfjax.bench train`` for the fastest launch (over all --layers' summed time) that is
+exact to --tol on every layer and beats "default" by --margin, or nothing where none does: a
+device command can time that launch in the whole update without a person reading the log.
 
 Why. On an H200 (2026-12-21, docs/results/gpu_2026-12-21_h200/check.log) the implicit form's dw
 of up_2 and up_3 was 4.1% and 2.8% (of the largest value) from the exact values while the matmul
@@ -118,6 +124,25 @@ def breakdown(dw, ref, n_block):
               share_over_1pct=float((d > 0.01 * scale).mean()))
 
 
+def best_launch(rows, tol: float, margin: float) -> dict:
+  """The attributes of the fastest exact variant without in-kernel sums, summed over layers,
+  if it is faster than "default" by the fraction ``margin``; else {} (keep the committed one)."""
+  total, exact, seen = {}, {}, {}
+  for r in rows:
+    v = r["variant"]
+    if VARIANTS[v][1] or not VARIANTS[v][2] or r.get("ms") is None:
+      continue  # the sums form (not what the VJP runs), the one-seed call, failed or untimed rows
+    total[v] = total.get(v, 0.0) + r["ms"]
+    exact[v] = exact.get(v, True) and r["rel"] <= tol
+    seen[v] = seen.get(v, 0) + 1
+  layers = len({r["layer"] for r in rows})
+  ok = [v for v in total if exact[v] and seen[v] == layers]  # timed and exact on every layer
+  if "default" not in ok:
+    return {}
+  best = min(ok, key=total.get)
+  return dict(VARIANTS[best][0]) if total[best] < (1 - margin) * total["default"] else {}
+
+
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--layers", default="up_2,up_3")
@@ -129,7 +154,13 @@ def main(argv=None):
                  " variants (both sides see the same bf16 inputs: float32 rounding only)")
   p.add_argument("--reps", type=int, default=0, help="time each variant: the median ms of this many calls")
   p.add_argument("--out", default=None)
+  p.add_argument("--best-out", default=None, help="write the fastest exact launch's --kernel"
+                 " arguments here (empty: keep the committed launch); needs --reps")
+  p.add_argument("--margin", type=float, default=0.03, help="--best-out: how much faster than"
+                 " default a launch must be (fraction of the summed time)")
   args = p.parse_args(argv)
+  if args.best_out and not args.reps:
+    p.error("--best-out needs --reps (the launches' times)")
   layers = {l[0]: l for l in ig.PAPER_LAYERS if l[7]}
   for name in args.layers.split(","):
     if name not in layers:
@@ -170,6 +201,12 @@ def main(argv=None):
     with open(args.out, "w", encoding="utf-8") as f:
       json.dump(dict(command="python scripts/diag_dw.py " + " ".join(argv or sys.argv[1:]),
                      device=jax.devices()[0].device_kind, jax=jax.__version__, rows=rows), f, indent=1)
+  if args.best_out:
+    best = best_launch(rows, args.tol, args.margin)
+    line = " ".join(f"--kernel {k}={v}" for k, v in best.items())
+    print(f"diag_dw: best launch: {line or 'default (the committed one)'}", flush=True)
+    with open(args.best_out, "w", encoding="utf-8") as f:
+      f.write(line + "\n" if line else "")
   if bad:
     print(f"diag_dw: {', '.join(bad)} off by more than --tol {args.tol}", file=sys.stderr)
     return 1

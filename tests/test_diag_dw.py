@@ -50,3 +50,24 @@ def test_an_off_checked_variant_fails(monkeypatch):
   real = diag.exact_dw
   monkeypatch.setattr(diag, "exact_dw", lambda x, g, s: (lambda r: (1.05 * r[0], r[1]))(real(x, g, s)))
   assert diag.main(SMALL + ["--variants", "default"]) == 1
+
+
+def test_best_launch_is_the_fastest_exact_one():
+  row = lambda layer, v, ms, rel=1e-6: dict(layer=layer, variant=v, ms=ms, rel=rel)
+  rows = [row("up_2", "default", 1.0), row("up_3", "default", 1.0),
+          row("up_2", "shifts", 0.5), row("up_3", "shifts", 0.6),
+          row("up_2", "tune_bn256", 0.1, rel=0.05), row("up_3", "tune_bn256", 0.1),  # off: no
+          row("up_2", "sums", 0.1), row("up_3", "sums", 0.1),  # the sums form: never
+          row("up_2", "tune_warps8", 0.2)]  # one layer only (the other failed): no
+  assert diag.best_launch(rows, 1e-3, 0.03) == {"DW_SHIFTS_TOGETHER": 4}
+  assert diag.best_launch(rows, 1e-3, 0.5) == {}  # 1.1 vs 2.0 ms: not 50% faster
+  assert diag.best_launch([r for r in rows if r["variant"] != "default"], 1e-3, 0.0) == {}
+
+
+def test_best_out_writes_bench_arguments(tmp_path, monkeypatch):
+  monkeypatch.setattr(diag, "best_launch", lambda rows, tol, margin: {"DW_SHIFTS_TOGETHER": 4, "NUM_WARPS": 8})
+  out = tmp_path / "best"
+  assert diag.main(SMALL + ["--variants", "default", "--reps", "1", "--best-out", str(out)]) == 0
+  assert out.read_text().split() == ["--kernel", "DW_SHIFTS_TOGETHER=4", "--kernel", "NUM_WARPS=8"]
+  with pytest.raises(SystemExit):
+    diag.main(SMALL + ["--best-out", str(out)])  # no --reps: no times to choose by
