@@ -204,6 +204,8 @@ def main(argv=None):
                       "e.g. matmul,implicit,matmul:fused,implicit-gemm+cast,implicit-gemm+mu16")
   p.add_argument("--top", type=int, default=8, help="the update's largest ops listed")
   p.add_argument("--out", default=None)
+  p.add_argument("--hlo-out", default=None, help="write each update variant's compiled HLO to"
+                 " DIR/update_VARIANT.hlo.txt (to read an op of --top back to what it fuses)")
   args = p.parse_args(argv)
   from jax.experimental import topologies
   from jax.sharding import NamedSharding, PartitionSpec
@@ -273,7 +275,12 @@ def main(argv=None):
       try:
         compiled, seq = thunks(lower(many, state), dump_root)
         launches = [r for r in seq if "programs" in r]
-        moved = traffic(compiled.as_text())
+        hlo = compiled.as_text()
+        if args.hlo_out:
+          os.makedirs(args.hlo_out, exist_ok=True)
+          with open(os.path.join(args.hlo_out, f"update_{variant}.hlo.txt"), "w", encoding="utf-8") as f:
+            f.write(hlo)
+        moved = traffic(hlo)
         by_kind = {}
         for r in moved:
           by_kind[r["kind"]] = by_kind.get(r["kind"], 0) + r["bytes"]
