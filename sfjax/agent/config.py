@@ -13,9 +13,9 @@ from typing import Optional
 AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
 MU_DTYPES = ("float32", "bfloat16")  # agent.adam_mu_dtype (agent/adam.py)
-CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks", "implicit")  # network.conv_impl (agent/layers.py)
+CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks", "implicit", "chain")  # network.conv_impl (agent/layers.py)
 KERNEL_LAYOUTS = ("hwio", "gemm")  # network.kernel_layout (agent/layers.py)
-GEMM_LAYOUT_IMPLS = ("matmul", "implicit")  # the conv_impls whose deconvs have a GEMM-order kernel
+GEMM_LAYOUT_IMPLS = ("matmul", "implicit", "chain")  # the conv_impls whose deconvs have a GEMM-order kernel
 # How stage k > 1 starts from stage k-1:
 #   none          - from scratch (SF-RL, DQN)
 #   sf_transfer   - SF-RL-Transfer: θφ, θψ from k-1, new ψ^k head and ω^k, B^i; Eq. 10/11
@@ -52,6 +52,10 @@ class NetworkConfig:
     # exact GEMM per input window + depth-to-space for the decoder's larger layers (no over-sized
     # tap tensor to overlap-add): slower on an H100, 930 / 1,429 updates/s (1 / 16 seeds) against
     # matmul's 1,103 / 2,012 in the same run (docs/results/gpu_2026-12-14b/), so not the default.
+    # "implicit": every conv and the deconvs from 8x8 up as implicit GEMMs (Pallas kernels on the
+    # GPU, agent/implicit_gemm.py). "chain": the same, with the decoder's block-form deconvs as
+    # one chain whose kernels write the next layer's input layout themselves (agent/
+    # implicit_chain.py: 2.33 GB of layout moves fewer by count). Same parameters as "implicit".
     conv_impl: str = "matmul"
     # How the decoder's deconvolution kernels are stored: "hwio" ([kh, kw, cin, cout], as
     # nn.ConvTranspose) or "gemm" (in the order their GEMM reads them, layers.taps_order /

@@ -228,10 +228,16 @@ def _compiler_params(interpret, num_stages=None):
   return dict(compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=stages))
 
 
-def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None):
+def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None, row_ok=None, epilogue=None):
   """The forward kernel: one program per (BLOCK_M rows, BLOCK_N columns) of the output, its
   reduction a loop over (shift, channel chunk) that Triton can software-pipeline; ``bias`` [n]
-  added to the float32 accumulator."""
+  added to the float32 accumulator.
+
+  For ``implicit_chain`` (the decoder's layers writing each other's layouts): ``row_ok(q)``, q an
+  int32 [bm, 1] of x's rows, masks x's rows that hold no data (an input whose junk rows were never
+  written), and ``epilogue`` stores the accumulator itself (``epilogue.store``: anywhere in an
+  output of ``epilogue.out_shape``, with ``epilogue.operands`` as extra inputs) instead of as the
+  [rows, n] output."""
   from jax.experimental import pallas as pl
 
   qy, qx, cin, n = w.shape
@@ -242,24 +248,36 @@ def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None):
   length = x.shape[0]
   w = w.reshape(qy * qx, cin, n)
 
+  extra = () if epilogue is None else tuple(epilogue.operands)
+
   def kernel(x_ref, w_ref, *refs):
     o_ref = refs[-1]
     r0 = pl.program_id(0) * bm
-    r = r0 + lax.broadcasted_iota(jnp.int32, (bm, bk), 0)
+    if row_ok is None:
+      r = r0 + lax.broadcasted_iota(jnp.int32, (bm, bk), 0)
+    else:
+      r = r0 + lax.broadcasted_iota(jnp.int32, (bm, 1), 0)  # the predicate on a column, broadcast
 
     def body(t, acc):
       j, c0 = lax.div(t, chunks), lax.rem(t, chunks) * bk
       off = lax.div(j, qx) * stride + lax.rem(j, qx)
       # the last tile's rows past x's end are junk outputs (cropped): masked, not padded, so x
       # is read where it lies instead of copied into a longer buffer first
-      a = _load(x_ref.at[pl.ds(r0 + off, bm), pl.ds(c0, bk)], r + off < length)
+      ok = r + off < length
+      if row_ok is not None:
+        ok = jnp.broadcast_to(ok & row_ok(r + off), (bm, bk))
+      a = _load(x_ref.at[pl.ds(r0 + off, bm), pl.ds(c0, bk)], ok)
       b = w_ref[j, pl.ds(c0, bk), :]
       return acc + jnp.dot(a, b, preferred_element_type=jnp.float32)
 
     acc = lax.fori_loop(0, qy * qx * chunks, body, jnp.zeros((bm, bn), jnp.float32))
     if bias is not None:
       acc = acc + refs[0][...].astype(jnp.float32)[None, :]
-    o_ref[...] = acc.astype(o_ref.dtype)
+    if epilogue is None:
+      o_ref[...] = acc.astype(o_ref.dtype)
+    else:
+      first = 0 if bias is None else 1
+      epilogue.store(o_ref, refs[first:first + len(extra)], acc, r0, pl.program_id(1) * bn, (bm, bn))
 
   in_specs = [pl.BlockSpec(x.shape, lambda i, k: (0, 0)),
               pl.BlockSpec((qy * qx, cin, bn), lambda i, k: (0, 0, k))]
@@ -267,17 +285,25 @@ def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None):
   if bias is not None:
     in_specs.append(pl.BlockSpec((bn,), lambda i, k: (k,)))
     operands += (bias,)
+  for a in extra:  # whole arrays: the epilogue indexes them itself
+    in_specs.append(pl.BlockSpec(a.shape, lambda i, k, nd=a.ndim: (0,) * nd))
+    operands += (a,)
+  if epilogue is None:
+    out_shape, out_spec = (rows_p, n), pl.BlockSpec((bm, bn), lambda i, k: (i, k))
+  else:
+    out_shape = tuple(epilogue.out_shape)
+    out_spec = pl.BlockSpec(out_shape, lambda i, k: (0,) * len(out_shape))
   out = pl.pallas_call(
       kernel,
-      out_shape=jax.ShapeDtypeStruct((rows_p, n), x.dtype),
+      out_shape=jax.ShapeDtypeStruct(out_shape, x.dtype),
       grid=(rows_p // bm, n // bn),
       in_specs=in_specs,
-      out_specs=pl.BlockSpec((bm, bn), lambda i, k: (i, k)),
+      out_specs=out_spec,
       interpret=interpret,
       name="shift_matmul",
       **_compiler_params(interpret),
   )(*operands)
-  return out[:rows]
+  return out[:rows] if epilogue is None else out
 
 
 def dw_splits(rows: int, tiles: int) -> int:
@@ -290,15 +316,18 @@ def dw_splits(rows: int, tiles: int) -> int:
   return max(1, min(DW_MAX_SPLITS, splits, rows // BLOCK_K))
 
 
-def _dw(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
+def _dw(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False, g_ok=None):
   """dw by the kernel the launch constants choose: all of a window's shifts in one program
-  (``DW_SHIFTS_TOGETHER``, no column sums) or one program per shift (``_dw_call``)."""
+  (``DW_SHIFTS_TOGETHER``, no column sums) or one program per shift (``_dw_call``). ``g_ok(r)``,
+  r an int32 [bk, 1] of output rows: which of g's rows hold data (``implicit_chain``: a g whose
+  junk rows were never written); x's rows past its end are then masked too, since such an x has
+  no ``rows_needed`` tail."""
   if qy * qx <= DW_SHIFTS_TOGETHER and not col_sums:
-    return _dw_shifts_call(x, g, qy, qx, stride, rows, interpret, g_off=g_off)
-  return _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=g_off, col_sums=col_sums)
+    return _dw_shifts_call(x, g, qy, qx, stride, rows, interpret, g_off=g_off, g_ok=g_ok)
+  return _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=g_off, col_sums=col_sums, g_ok=g_ok)
 
 
-def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
+def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False, g_ok=None):
   """dw[jy, jx] = x[off : off + rows]^T @ g[g_off : g_off + rows], float32: one program per
   (shift, cin block, n block, split of the rows); the splits keep enough programs in flight and
   are summed here. ``col_sums``: also g's column sums over those rows (a bias's gradient), each
@@ -318,7 +347,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False):
     def body(t, carry):
       acc, cs = carry
       r = s0 + t * bk
-      (a,), b = _dw_tile_loads(x_ref, g_ref, r, (off,), g_off, c0, n0, (bc, bn, bk), rows)
+      (a,), b = _dw_tile_loads(x_ref, g_ref, r, (off,), g_off, c0, n0, (bc, bn, bk), rows, g_ok)
       if col_sums:
         cs = cs + jnp.sum(b.astype(jnp.float32), axis=0)
       return acc + jnp.dot(a.T, b, preferred_element_type=jnp.float32), cs
@@ -356,19 +385,27 @@ def _dw_tiles(x, g, rows, g_off):
   return min(x.shape[1], BLOCK_K), min(g.shape[1], BLOCK_N), BLOCK_K
 
 
-def _dw_tile_loads(x_ref, g_ref, r, offs, g_off, c0, n0, tiles, rows):
+def _dw_tile_loads(x_ref, g_ref, r, offs, g_off, c0, n0, tiles, rows, g_ok=None):
   """One row chunk of dw's products: the x tile at rows r + off for each shift of ``offs``, and
   the g tile at rows r + g_off, loaded once. Rows past the last output (the last split's tail)
   are masked to zero on both sides: zero rows add nothing, and x[r + off] exists for every
-  r < rows (rows_needed)."""
+  r < rows (rows_needed). With ``g_ok`` (``_dw``), g's rows without data are masked as well, and
+  x's past its end (zeros x NaN garbage would still be NaN)."""
   from jax.experimental import pallas as pl
   bc, bn, bk = tiles
-  live = r + lax.broadcasted_iota(jnp.int32, (bk, 1), 0) < rows
-  xs = [_load(x_ref.at[pl.ds(r + off, bk), pl.ds(c0, bc)], jnp.broadcast_to(live, (bk, bc))) for off in offs]
+  rr = r + lax.broadcasted_iota(jnp.int32, (bk, 1), 0)
+  live = rr < rows
+  if g_ok is None:
+    x_live = [live] * len(offs)
+  else:
+    x_live = [live & (rr + off < x_ref.shape[0]) for off in offs]
+    live = live & g_ok(rr)
+  xs = [_load(x_ref.at[pl.ds(r + off, bk), pl.ds(c0, bc)], jnp.broadcast_to(ok, (bk, bc)))
+        for off, ok in zip(offs, x_live)]
   return xs, _load(g_ref.at[pl.ds(r + g_off, bk), pl.ds(n0, bn)], jnp.broadcast_to(live, (bk, bn)))
 
 
-def _dw_shifts_call(x, g, qy, qx, stride, rows, interpret, g_off=0):
+def _dw_shifts_call(x, g, qy, qx, stride, rows, interpret, g_off=0, g_ok=None):
   """``_dw_call``'s dw (no column sums) with one program per (cin block, n block, split): each g
   tile it loads enters the qy*qx shifts' products, one float32 accumulator each
   (``DW_SHIFTS_TOGETHER``)."""
@@ -383,7 +420,7 @@ def _dw_shifts_call(x, g, qy, qx, stride, rows, interpret, g_off=0):
     c0, n0, s0 = pl.program_id(0) * bc, pl.program_id(1) * bn, pl.program_id(2) * chunk
 
     def body(t, accs):
-      xs, b = _dw_tile_loads(x_ref, g_ref, s0 + t * bk, shifts, g_off, c0, n0, (bc, bn, bk), rows)
+      xs, b = _dw_tile_loads(x_ref, g_ref, s0 + t * bk, shifts, g_off, c0, n0, (bc, bn, bk), rows, g_ok)
       return tuple(acc + jnp.dot(a.T, b, preferred_element_type=jnp.float32) for acc, a in zip(accs, xs))
 
     accs = lax.fori_loop(0, chunk // bk, body, tuple(jnp.zeros((bc, bn), jnp.float32) for _ in shifts))

@@ -364,6 +364,11 @@ class _MatmulLayer(nn.Module):
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
   kernel_layout: str = "hwio"
+  # Only declare the parameters and return (kernel, bias) as ``op`` would get them (cast to
+  # ``dtype``; the kernel in ``gemm_form``'s operand order, converted from hwio where stored so):
+  # for ``implicit_chain.deconv_chain``, which computes several layers at once. x: anything with
+  # the input's .shape.
+  params_only: bool = False
 
   op = None  # conv2d or conv_transpose2d: set by the subclasses below
   fuses_bias = False  # op(..., bias=) adds the bias itself (the implicit kernels)
@@ -389,6 +394,12 @@ class _MatmulLayer(nn.Module):
           nn.initializers.lecun_normal()(rng, hwio, self.param_dtype), strides))
       kw_op = dict(layout="gemm")
     bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype).astype(self.dtype)
+    if self.params_only:
+      kernel = kernel.astype(self.dtype)
+      form = self.gemm_form(x.shape)
+      if form is not None and self.kernel_layout == "hwio":
+        kernel = GEMM_ORDERS[form](kernel, strides)
+      return kernel, bias
     if self.fuses_bias:
       kw_op["bias"] = bias
     y = self.op(x.astype(self.dtype), kernel.astype(self.dtype), strides, self.padding, **kw_op)
@@ -479,10 +490,11 @@ class ImplicitConvTranspose(_MatmulLayer):
 
 
 def conv_layer(impl: str):
-  """The conv module class of ``network.conv_impl``."""
+  """The conv module class of ``network.conv_impl`` ('chain': 'implicit' a layer at a time; the
+  Decoder takes its block-form deconvolutions together, ``implicit_chain``)."""
   if impl not in CONV_IMPLS:
     raise ValueError(f"conv_impl must be one of {', '.join(CONV_IMPLS)}, got {impl!r}")
-  if impl == "implicit":
+  if impl in ("implicit", "chain"):
     return ImplicitConv
   return nn.Conv if impl == "xla" else MatmulConv  # the encoder's convs are GEMMs in every other impl
 
@@ -492,4 +504,4 @@ def conv_transpose_layer(impl: str):
     raise ValueError(f"conv_impl must be one of {', '.join(CONV_IMPLS)}, got {impl!r}")
   return dict(xla=nn.ConvTranspose, matmul=MatmulConvTranspose, phase=PhaseConvTranspose,
               subpixel=SubpixelConvTranspose, blocks=BlocksConvTranspose,
-              implicit=ImplicitConvTranspose)[impl]
+              implicit=ImplicitConvTranspose, chain=ImplicitConvTranspose)[impl]

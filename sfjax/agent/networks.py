@@ -35,7 +35,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sfjax.agent import layers
+from sfjax.agent import implicit_chain, layers
 
 Dtype = Any
 IntOrPair = Union[int, Tuple[int, int]]
@@ -117,6 +117,21 @@ class Decoder(nn.Module):
   conv_impl: str = "xla"
   kernel_layout: str = "hwio"  # layers._MatmulLayer: 'gemm' stores the deconv kernels in GEMM order
 
+  def _chain_start(self, x_shape, out_widths):
+    """conv_impl='chain': the first layer of the block-form run (inputs from
+    ``layers.BLOCKS_MIN_SIZE`` up) that ``implicit_chain`` computes together, if it fits
+    (``implicit_chain.fits``) and has two layers or more; else None (each layer alone)."""
+    if self.conv_impl != "chain" or self.upsample != "deconv":
+      return None
+    _, h, w, _ = x_shape
+    for i in range(len(out_widths)):
+      if min(h, w) * 2 ** i >= layers.BLOCKS_MIN_SIZE:
+        widths = [out_widths[i - 1] if i else x_shape[-1]] + list(out_widths[i:])
+        size = (h * 2 ** i, w * 2 ** i)
+        ok = len(out_widths) - i >= 2 and implicit_chain.fits(size, widths, (4, 4), (2, 2), "SAME")
+        return i if ok else None
+    return None
+
   @nn.compact
   def __call__(self, phi: jax.Array) -> jax.Array:
     chex.assert_rank(phi, 2)
@@ -134,7 +149,15 @@ class Decoder(nn.Module):
     x = nn.relu(x).reshape((phi.shape[0], h // f, w // f, self.widths[0]))
     out_widths = list(self.widths) + [c]
     conv, deconv = layers.conv_layer(self.conv_impl), layers.conv_transpose_layer(self.conv_impl)
+    chain = self._chain_start(x.shape, out_widths)
     for i, feat in enumerate(out_widths):
+      if i == chain:  # the rest as one chain of kernels (implicit_chain), the same parameters
+        specs = []
+        for j in range(i, len(out_widths)):
+          size = (x.shape[1] * 2 ** (j - i), x.shape[2] * 2 ** (j - i), out_widths[j - 1])
+          specs.append(deconv(out_widths[j], (4, 4), (2, 2), padding="SAME", name=f"up_{j}",
+                              params_only=True, **dkw)(jax.ShapeDtypeStruct((x.shape[0],) + size, x.dtype)))
+        return implicit_chain.deconv_chain(x.astype(self.dtype), [k for k, _ in specs], [b for _, b in specs])
       if self.upsample == "deconv":
         x = deconv(feat, (4, 4), (2, 2), padding="SAME", name=f"up_{i}", **dkw)(x)
       else:

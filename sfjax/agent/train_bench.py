@@ -47,7 +47,8 @@ FILL = 2048  # env steps of random play that fill the replay before updates are 
 # (dtype, conv_impl, kernel_layout): named dtype-impl, with -gemm for network.kernel_layout=gemm
 VARIANTS = (("float32", "xla", "hwio"), ("bfloat16", "xla", "hwio"), ("bfloat16", "matmul", "hwio"),
             ("bfloat16", "phase", "hwio"), ("bfloat16", "subpixel", "hwio"), ("bfloat16", "blocks", "hwio"),
-            ("bfloat16", "implicit", "hwio"), ("bfloat16", "matmul", "gemm"), ("bfloat16", "implicit", "gemm"))
+            ("bfloat16", "implicit", "hwio"), ("bfloat16", "matmul", "gemm"), ("bfloat16", "implicit", "gemm"),
+            ("bfloat16", "chain", "gemm"))
 
 
 # A variant name's suffixes, each an AgentConfig change, in any order (bfloat16-implicit-gemm+cast+mu16)
