@@ -180,10 +180,12 @@ def test_kernels_lower_to_triton_at_the_paper_shapes(name, size, cin, cout, k, s
   assert exp.mlir_module().count(f"custom_call @{target}(") == 3, name  # forward, dx, dw
 
 
-def test_the_trainers_update_lowers_with_the_kernels():
-  """The whole SF-RL update of the paper network (bf16, conv_impl=implicit, 2 vmapped seeds),
-  exported for CUDA: ``impl='auto'`` picks the kernels by the platform lowered for, and every
-  one of them passes Pallas' Triton lowering inside the update, gradients and vmap included."""
+@pytest.mark.parametrize("conv_impl", ["implicit", "chain"])
+def test_the_trainers_update_lowers_with_the_kernels(conv_impl):
+  """The whole SF-RL update of the paper network (bf16, conv_impl=implicit or chain, 2 vmapped
+  seeds), exported for CUDA: ``impl='auto'`` picks the kernels by the platform lowered for, and
+  every one of them passes Pallas' Triton lowering inside the update, gradients and vmap included
+  (for chain: the decoder's three layers as one chain, its epilogues' scatters too)."""
   import dataclasses
 
   from jax import export
@@ -192,7 +194,7 @@ def test_the_trainers_update_lowers_with_the_kernels():
   from sfjax.agent import trainer
   from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 
-  net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl="implicit")
+  net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl=conv_impl)
   stage = trainer.make_stage(dataclasses.replace(AgentConfig(), replay_capacity=256), net,
                              RunConfig(num_envs=16), sfjax.make_env("map3"), 0)
   abstract = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((2,) + a.shape, a.dtype),
