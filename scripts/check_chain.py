@@ -31,7 +31,8 @@ SIZE = 8
 
 
 def per_layer(x, ks, bs, impl):
-  """conv_impl=implicit's decoder from up_2 on: one shift_matmul (and its VJP) a layer."""
+  """conv_impl=implicit's decoder from up_1's ReLU on: one shift_matmul (and its VJP) a layer."""
+  x = jax.nn.relu(x)  # the decoder's ReLU after up_1 (the chain takes it: relu_input)
   for i, (k, b) in enumerate(zip(ks, bs)):
     x = layers.conv_transpose2d_implicit(x, k, (2, 2), "SAME", impl=impl, layout="gemm", bias=b)
     x = jax.nn.relu(x) if i < len(ks) - 1 else x
@@ -49,7 +50,7 @@ def main(argv=None):
   args = p.parse_args(argv)
   K, B = args.seeds, args.batch
   keys = jax.random.split(jax.random.PRNGKey(0), 8)
-  x = jax.nn.relu(jax.random.normal(keys[0], (K, B, SIZE, SIZE, WIDTHS[0]))).astype(jnp.bfloat16)
+  x = jax.random.normal(keys[0], (K, B, SIZE, SIZE, WIDTHS[0])).astype(jnp.bfloat16)  # up_1's pre-activation
   ks = tuple((jax.random.normal(keys[1 + i], (K, 2, 2, WIDTHS[i], 4 * WIDTHS[i + 1])) * (4 * WIDTHS[i]) ** -0.5)
              .astype(jnp.bfloat16) for i in range(3))
   bs = tuple((0.1 * jax.random.normal(keys[4 + i], (K, WIDTHS[i + 1]))).astype(jnp.bfloat16) for i in range(3))
@@ -62,7 +63,7 @@ def main(argv=None):
       return (y,) + vjp(g.astype(y.dtype))
     return jax.jit(jax.vmap(one))
 
-  forms = {"chain": lambda x, k, b: implicit_chain.deconv_chain(x, k, b, args.impl),
+  forms = {"chain": lambda x, k, b: implicit_chain.deconv_chain(x, k, b, args.impl, relu_input=True),
            "per_layer": lambda x, k, b: per_layer(x, k, b, args.impl)}
   f32 = lambda t: jax.tree_util.tree_map(lambda a: a.astype(jnp.float32), t)
   exact = jax.tree_util.tree_leaves(jax.jit(jax.vmap(lambda *a: (lambda y, vjp: (y,) + vjp(a[3]))(

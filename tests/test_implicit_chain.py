@@ -22,22 +22,26 @@ def _layers(key, b, h, widths, dtype=jnp.float32):
   return x, kern, bias
 
 
-def _value_and_grads(impl, x, kern, bias):
+def _value_and_grads(impl, x, kern, bias, relu_input=False):
   def f(x, k, b):
-    y = ic.deconv_chain(x, k, b, impl)
+    y = ic.deconv_chain(x, k, b, impl, relu_input)
     return jnp.sum(jnp.sin(y.astype(jnp.float32)) * y), y  # a loss whose gradient varies by pixel
   (_, y), g = jax.value_and_grad(f, argnums=(0, 1, 2), has_aux=True)(x, kern, bias)
   return y, g
 
 
-@pytest.mark.parametrize("b,h,widths", [(2, 8, (32, 16, 16, 4)), (1, 8, (16, 32, 1)), (2, 4, (16, 16))])
-def test_chain_is_the_layers_one_at_a_time(b, h, widths):
+@pytest.mark.parametrize("b,h,widths,relu_input", [(2, 8, (32, 16, 16, 4), False), (2, 8, (32, 16, 16, 4), True),
+                                                    (1, 8, (16, 32, 1), False), (2, 4, (16, 16), True)])
+def test_chain_is_the_layers_one_at_a_time(b, h, widths, relu_input):
   """Values and every gradient (input, kernels, biases) of the interpreted kernels are the XLA
   form's, layer by layer with ReLU between: three layers, a last layer of one channel (padded to
-  four inside), one of two."""
+  four inside), one of two; with the input's ReLU in the chain (its input then a pre-activation,
+  half of it negative) and without."""
   x, kern, bias = _layers(jax.random.PRNGKey(0), b, h, widths)
-  y_ref, g_ref = _value_and_grads("xla", x, kern, bias)
-  y, g = _value_and_grads("interpret", x, kern, bias)
+  if relu_input:
+    x = x - 0.5 * jnp.mean(x)  # negative entries, and some zeros exactly where the mask must be 0
+  y_ref, g_ref = _value_and_grads("xla", x, kern, bias, relu_input)
+  y, g = _value_and_grads("interpret", x, kern, bias, relu_input)
   assert y.shape == (b, h * 2 ** (len(widths) - 1), h * 2 ** (len(widths) - 1), widths[-1])
   np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
   for a, r in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_ref)):
@@ -99,7 +103,7 @@ def test_decoder_chain_is_the_implicit_decoder(monkeypatch, layout):
   calls = []
   real = ic.deconv_chain
   monkeypatch.setattr(networks.implicit_chain, "deconv_chain",
-                      lambda *a, **k: calls.append(len(a[1])) or real(*a, impl="interpret"))
+                      lambda *a, **k: calls.append(len(a[1])) or real(*a, **dict(k, impl="interpret")))
   loss = lambda d: lambda p: jnp.sum(jnp.sin(d.apply(p, phi)))
   g_chain, g_impl = jax.grad(loss(d_chain))(p_chain), jax.grad(loss(d_impl))(p_impl)
   assert calls == [2]  # one chain of two layers

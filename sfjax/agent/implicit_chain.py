@@ -166,6 +166,33 @@ class ToPrevBlocks:
     _store(o_ref, jnp.broadcast_to(dst, (bm, bn)), phase * c + col, val, jnp.broadcast_to(live, (bm, bn)))
 
 
+@dataclasses.dataclass(frozen=True)
+class ToInputImage:
+  """Backward epilogue of the first layer's dx where the chain applied the ReLU to its input
+  itself (``deconv_chain(..., relu_input=True)``): times the mask (``operands[0]``, the padded
+  input, > 0), the ring cropped, stored as the gradient of the pre-activation image."""
+  g: Grid
+  operands: Tuple = ()
+
+  @property
+  def out_shape(self):
+    return (self.g.b * self.g.h * self.g.w, self.g.cin)
+
+  def store(self, o_ref, extra, acc, r0, c0, tile):
+    from jax.experimental import pallas as pl
+    g, (bm, bn) = self.g, tile
+    r = r0 + lax.broadcasted_iota(jnp.int32, (bm, 1), 0)
+    col = c0 + lax.broadcasted_iota(jnp.int32, (1, bn), 1)
+    live = r < g.rows
+    mask = implicit_gemm._load(extra[0].at[pl.ds(r0, bm), pl.ds(c0, bn)], jnp.broadcast_to(live, (bm, bn)))
+    bb, rem = lax.div(r, g.hp * g.wp), lax.rem(r, g.hp * g.wp)
+    y, x = lax.div(rem, g.wp), lax.rem(rem, g.wp)
+    ok = live & (y >= 1) & (y <= g.h) & (x >= 1) & (x <= g.w)
+    dst = (bb * g.h + y - 1) * g.w + x - 1
+    _store(o_ref, jnp.broadcast_to(dst, (bm, bn)), jnp.broadcast_to(col, (bm, bn)),
+           jnp.where(mask > 0, acc, 0.0), jnp.broadcast_to(ok, (bm, bn)))
+
+
 def _tile(g: Grid):
   return implicit_gemm.layer_tile((g.h, g.w), g.cin, g.cout, (K, K), (S, S), True)
 
@@ -184,14 +211,14 @@ def _grids(dims, ws):
   return tuple(out)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def _chain(x, ws, bs, dims, interpret):
-  return _chain_fwd(x, ws, bs, dims, interpret)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def _chain(x, ws, bs, dims, interpret, relu_input):
+  return _chain_fwd(x, ws, bs, dims, interpret, relu_input)[0]
 
 
-def _chain_fwd(x, ws, bs, dims, interpret):
+def _chain_fwd(x, ws, bs, dims, interpret, relu_input):
   grids = _grids(dims, ws)
-  xs, a = [], _pad_flat(x)
+  xs, a = [], _pad_flat(jax.nn.relu(x) if relu_input else x)
   for i, (g, wk, b) in enumerate(zip(grids, ws, bs)):
     xs.append(a)
     epi = ToNextInput(g, last=i == len(grids) - 1)
@@ -201,7 +228,7 @@ def _chain_fwd(x, ws, bs, dims, interpret):
   return a.reshape(g.b, 2 * g.h, 2 * g.w, g.cout), (tuple(xs), ws, bs)
 
 
-def _chain_bwd(dims, interpret, res, dy):
+def _chain_bwd(dims, interpret, relu_input, res, dy):
   xs, ws, bs = res
   grids = _grids(dims, ws)
   g = grids[-1]
@@ -219,11 +246,16 @@ def _chain_bwd(dims, interpret, res, dy):
     db = jnp.sum(jnp.where(real, gb[g.big:], 0), axis=0, dtype=jnp.float32)
     dbs[i] = db.reshape(S * S, g.cout).sum(0).astype(bs[i].dtype)
     wt = jnp.swapaxes(wk[::-1, ::-1], 2, 3)  # dx: the forward kernel on gb, the window reversed
-    epi = ToPrevBlocks(g, grids[i - 1], operands=(x,)) if i > 0 else None
+    if i > 0:
+      epi = ToPrevBlocks(g, grids[i - 1], operands=(x,))
+    else:
+      epi = ToInputImage(g, operands=(x,)) if relu_input else None
     out = implicit_gemm._forward_call(gb, wt, g.wp, g.rows, interpret, tile=_tile(g),
                                       row_ok=g.real_grad_row, epilogue=epi)
     if i > 0:
       gb = out
+    elif relu_input:
+      dx = out.reshape(g.b, g.h, g.w, g.cin)
     else:
       dx = out.reshape(g.b, g.hp, g.wp, g.cin)[:, 1:-1, 1:-1]
   return dx.astype(xs[0].dtype), tuple(dws), tuple(dbs)
@@ -233,12 +265,15 @@ _chain.defvjp(_chain_fwd, _chain_bwd)
 
 
 def deconv_chain(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array],
-                 impl: str = "auto") -> jax.Array:
+                 impl: str = "auto", relu_input: bool = False) -> jax.Array:
   """relu(...relu(x ⋆ w_0 + b_0)...) ⋆ w_n + b_n: the 4x4 / stride-2 'SAME' deconvolutions of
   ``kernels`` (block-order operands, ``layers.blocks_order``: [2, 2, cin, 4*cout]) with ReLU
   between them and none after the last, on x [b, h, w, cin] -> [b, h*2^n, w*2^n, cout_last].
   ``impl``: as ``implicit_gemm.shift_matmul`` ('xla': ``layers.conv_transpose2d_implicit`` a layer
-  at a time, the reference). The last layer's cout is padded to ``out_width`` inside."""
+  at a time, the reference). The last layer's cout is padded to ``out_width`` inside.
+  ``relu_input``: x is a pre-activation and the chain starts with relu(x); backward, the first
+  dx kernel then applies its mask and crops in its epilogue (``ToInputImage``), so XLA neither
+  re-derives the mask from x's producer nor crops dx."""
   if impl not in implicit_gemm.IMPLS:
     raise ValueError(f"deconv_chain: impl must be one of {', '.join(implicit_gemm.IMPLS)}, got {impl!r}")
   kernels, biases = list(kernels), list(biases)
@@ -252,6 +287,7 @@ def deconv_chain(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[ja
                      f"a power of two >= {implicit_gemm.MIN_WIDTH})")
 
   def xla(x, kernels, biases):
+    x = jax.nn.relu(x) if relu_input else x
     for i, (k, b) in enumerate(zip(kernels, biases)):
       x = layers.conv_transpose2d_implicit(x, k, (S, S), "SAME", impl="xla", layout="gemm", bias=b)
       x = jax.nn.relu(x) if i < len(kernels) - 1 else x
@@ -263,7 +299,8 @@ def deconv_chain(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[ja
     if cp != cout:  # zero output channels so the last blocks are s*s*cp wide; cropped below
       k = jnp.pad(k.reshape(2, 2, k.shape[2], S * S, cout), ((0, 0),) * 4 + ((0, cp - cout),))
       k, b = k.reshape(2, 2, -1, S * S * cp), jnp.pad(b, (0, cp - cout))
-    y = _chain(x, tuple(kernels[:-1]) + (k,), tuple(biases[:-1]) + (b,), tuple(x.shape[:3]), interpret)
+    y = _chain(x, tuple(kernels[:-1]) + (k,), tuple(biases[:-1]) + (b,), tuple(x.shape[:3]), interpret,
+               relu_input)
     return y[..., :cout] if cp != cout else y
 
   if impl == "auto":

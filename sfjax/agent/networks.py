@@ -145,8 +145,9 @@ class Decoder(nn.Module):
       raise ValueError(f"unknown upsample {self.upsample!r}")
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
     dkw = dict(kw, kernel_layout=self.kernel_layout) if self.kernel_layout != "hwio" else kw
-    x = nn.Dense((h // f) * (w // f) * self.widths[0], name="fc", **kw)(phi)
-    x = nn.relu(x).reshape((phi.shape[0], h // f, w // f, self.widths[0]))
+    z = nn.Dense((h // f) * (w // f) * self.widths[0], name="fc", **kw)(phi)
+    z = z.reshape((phi.shape[0], h // f, w // f, self.widths[0]))  # z: a pre-activation, x = relu(z)
+    x = nn.relu(z)
     out_widths = list(self.widths) + [c]
     conv, deconv = layers.conv_layer(self.conv_impl), layers.conv_transpose_layer(self.conv_impl)
     chain = self._chain_start(x.shape, out_widths)
@@ -154,17 +155,18 @@ class Decoder(nn.Module):
       if i == chain:  # the rest as one chain of kernels (implicit_chain), the same parameters
         specs = []
         for j in range(i, len(out_widths)):
-          size = (x.shape[1] * 2 ** (j - i), x.shape[2] * 2 ** (j - i), out_widths[j - 1])
+          size = (x.shape[1] * 2 ** (j - i), x.shape[2] * 2 ** (j - i), out_widths[j - 1] if j else x.shape[-1])
           specs.append(deconv(out_widths[j], (4, 4), (2, 2), padding="SAME", name=f"up_{j}",
                               params_only=True, **dkw)(jax.ShapeDtypeStruct((x.shape[0],) + size, x.dtype)))
-        return implicit_chain.deconv_chain(x.astype(self.dtype), [k for k, _ in specs], [b for _, b in specs])
+        return implicit_chain.deconv_chain(z.astype(self.dtype), [k for k, _ in specs], [b for _, b in specs],
+                                           relu_input=True)  # the ReLU before it, in its kernels
       if self.upsample == "deconv":
         x = deconv(feat, (4, 4), (2, 2), padding="SAME", name=f"up_{i}", **dkw)(x)
       else:
         x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)  # nearest-neighbour x2
         x = conv(feat, (3, 3), padding="SAME", name=f"up_{i}", **kw)(x)
       if i < len(out_widths) - 1:
-        x = nn.relu(x)
+        z, x = x, nn.relu(x)
     return x
 
 
