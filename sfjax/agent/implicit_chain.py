@@ -21,8 +21,8 @@ layout themselves (``implicit_gemm._forward_call``'s ``epilogue``):
                             layer i-1's block-form gradient, after its front rows.
 
 A block-form gradient written so has rows no kernel writes (its front rows and the junk blocks
-past the grid's h+1 x w+1): the kernels reading it mask them (``row_ok`` / ``g_ok``), and the
-bias's gradient sums only real rows. Every element of a next input and of the image is written
+past the grid's h+1 x w+1): the kernels reading it mask them (``row_ok`` / ``g_ok``). Its bias's
+gradient is summed by the kernel that writes it (``ToPrevBlocks.col_sums``), not read back. Every element of a next input and of the image is written
 exactly once. The values are those of the per-layer form (tests/test_implicit_chain.py checks
 outputs and gradients against it in Pallas' interpreter); ``impl='auto'`` takes the kernels where
 the program is lowered for CUDA and elsewhere the per-layer XLA form.
@@ -142,10 +142,13 @@ class ToNextInput:
 @dataclasses.dataclass(frozen=True)
 class ToPrevBlocks:
   """Backward epilogue of layer ``g``'s dx: times the ReLU's mask (``operands[0]``, layer g's
-  input, > 0), stored as the previous layer ``prev``'s block-form gradient (after its front rows)."""
+  input, > 0), stored as the previous layer ``prev``'s block-form gradient (after its front rows).
+  Every element of that gradient's real rows is stored once, so the column sums of what a program
+  stores, summed over programs, are prev's bias gradient (``col_sums``): no pass over it for them."""
   g: Grid
   prev: Grid
   operands: Tuple = ()
+  col_sums = True
 
   @property
   def out_shape(self):
@@ -164,6 +167,8 @@ class ToPrevBlocks:
     dst = p.big + (bb * p.hp + lax.div(y, 2)) * p.wp + lax.div(x, 2)
     phase = lax.rem(y, 2) * 2 + lax.rem(x, 2)
     _store(o_ref, jnp.broadcast_to(dst, (bm, bn)), phase * c + col, val, jnp.broadcast_to(live, (bm, bn)))
+    # rows past g.rows hold acc of masked-zero input, but their val is not stored: zero them here
+    return jnp.sum(jnp.where(live, val, 0.0), axis=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,12 +244,11 @@ def _chain_bwd(dims, interpret, relu_input, res, dy):
   d = jnp.pad(d, ((0, 0), (0, 1), (0, 1), (0, 0))).reshape(g.rows, S * S * g.cout)
   gb = jnp.pad(d, ((g.big, 0), (0, 0)))
   dws, dbs, dx = [None] * len(ws), [None] * len(ws), None
+  # the last layer's bias gradient from the image itself (the blocks' sum is the pixels' sum)
+  dbs[-1] = jnp.sum(dy, axis=(0, 1, 2), dtype=jnp.float32).astype(bs[-1].dtype)
   for i in reversed(range(len(ws))):
     g, wk, x = grids[i], ws[i], xs[i]
     dws[i] = implicit_gemm._dw(x, gb, S, S, g.wp, g.rows, interpret, g_off=g.big, g_ok=g.real).astype(wk.dtype)
-    real = g.real(lax.iota(jnp.int32, g.rows))[:, None]
-    db = jnp.sum(jnp.where(real, gb[g.big:], 0), axis=0, dtype=jnp.float32)
-    dbs[i] = db.reshape(S * S, g.cout).sum(0).astype(bs[i].dtype)
     wt = jnp.swapaxes(wk[::-1, ::-1], 2, 3)  # dx: the forward kernel on gb, the window reversed
     if i > 0:
       epi = ToPrevBlocks(g, grids[i - 1], operands=(x,))
@@ -253,7 +257,8 @@ def _chain_bwd(dims, interpret, relu_input, res, dy):
     out = implicit_gemm._forward_call(gb, wt, g.wp, g.rows, interpret, tile=_tile(g),
                                       row_ok=g.real_grad_row, epilogue=epi)
     if i > 0:
-      gb = out
+      gb, part = out
+      dbs[i - 1] = part.sum(0).astype(bs[i - 1].dtype)  # the programs' sums of what they stored
     elif relu_input:
       dx = out.reshape(g.b, g.h, g.w, g.cin)
     else:

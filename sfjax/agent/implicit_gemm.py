@@ -237,7 +237,9 @@ def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None, row_ok=No
   int32 [bm, 1] of x's rows, masks x's rows that hold no data (an input whose junk rows were never
   written), and ``epilogue`` stores the accumulator itself (``epilogue.store``: anywhere in an
   output of ``epilogue.out_shape``, with ``epilogue.operands`` as extra inputs) instead of as the
-  [rows, n] output."""
+  [rows, n] output. With ``epilogue.col_sums`` its ``store`` also returns a float32 [bn] sum of
+  what it stored, each program's written to a second output [programs along the rows, n], so
+  the call returns (out, sums)."""
   from jax.experimental import pallas as pl
 
   qy, qx, cin, n = w.shape
@@ -277,7 +279,10 @@ def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None, row_ok=No
       o_ref[...] = acc.astype(o_ref.dtype)
     else:
       first = 0 if bias is None else 1
-      epilogue.store(o_ref, refs[first:first + len(extra)], acc, r0, pl.program_id(1) * bn, (bm, bn))
+      o_ref = refs[-2] if sums else o_ref
+      part = epilogue.store(o_ref, refs[first:first + len(extra)], acc, r0, pl.program_id(1) * bn, (bm, bn))
+      if sums:
+        refs[-1][...] = part
 
   in_specs = [pl.BlockSpec(x.shape, lambda i, k: (0, 0)),
               pl.BlockSpec((qy * qx, cin, bn), lambda i, k: (0, 0, k))]
@@ -288,14 +293,19 @@ def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None, row_ok=No
   for a in extra:  # whole arrays: the epilogue indexes them itself
     in_specs.append(pl.BlockSpec(a.shape, lambda i, k, nd=a.ndim: (0,) * nd))
     operands += (a,)
+  sums = epilogue is not None and getattr(epilogue, "col_sums", False)
   if epilogue is None:
     out_shape, out_spec = (rows_p, n), pl.BlockSpec((bm, bn), lambda i, k: (i, k))
   else:
     out_shape = tuple(epilogue.out_shape)
     out_spec = pl.BlockSpec(out_shape, lambda i, k: (0,) * len(out_shape))
+  out_struct = jax.ShapeDtypeStruct(out_shape, x.dtype)
+  if sums:
+    out_struct = (out_struct, jax.ShapeDtypeStruct((rows_p // bm, n), jnp.float32))
+    out_spec = (out_spec, pl.BlockSpec((None, bn), lambda i, k: (i, k)))
   out = pl.pallas_call(
       kernel,
-      out_shape=jax.ShapeDtypeStruct(out_shape, x.dtype),
+      out_shape=out_struct,
       grid=(rows_p // bm, n // bn),
       in_specs=in_specs,
       out_specs=out_spec,
