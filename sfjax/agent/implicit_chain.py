@@ -22,8 +22,10 @@ layout themselves (``implicit_gemm._forward_call``'s ``epilogue``):
 
 A block-form gradient written so has rows no kernel writes (its front rows and the junk blocks
 past the grid's h+1 x w+1): the kernels reading it mask them (``row_ok`` / ``g_ok``). Its bias's
-gradient is summed by the kernel that writes it (``ToPrevBlocks.col_sums``), not read back. Every element of a next input and of the image is written
-exactly once. The values are those of the per-layer form (tests/test_implicit_chain.py checks
+gradient is summed by the kernel that writes it (``ToPrevBlocks.col_sums``), not read back.
+Every element of a next input and of the image is written exactly once. With ``relu_input`` the
+chain also takes the ReLU before its first layer: the first dx kernel applies that mask and crops
+the ring (``ToInputImage``). The values are those of the per-layer form (tests/test_implicit_chain.py checks
 outputs and gradients against it in Pallas' interpreter); ``impl='auto'`` takes the kernels where
 the program is lowered for CUDA and elsewhere the per-layer XLA form.
 """
