@@ -30,6 +30,14 @@ WIDTHS = (256, 128, 64, 4)  # up_2's input, then up_2 / up_3 / up_4's outputs (F
 SIZE = 8
 
 
+def forward_backward(fn):
+  """fn's output and its VJP of g, for one seed: (out, dx, dws, dbs)."""
+  def one(x, ks, bs, g):
+    y, vjp = jax.vjp(fn, x, ks, bs)
+    return (y,) + vjp(g.astype(y.dtype))
+  return one
+
+
 def per_layer(x, ks, bs, impl):
   """conv_impl=implicit's decoder from up_1's ReLU on: one shift_matmul (and its VJP) a layer."""
   x = jax.nn.relu(x)  # the decoder's ReLU after up_1 (the chain takes it: relu_input)
@@ -57,33 +65,27 @@ def main(argv=None):
   out_size = SIZE * 8
   g = jax.random.normal(keys[7], (K, B, out_size, out_size, WIDTHS[-1])).astype(jnp.bfloat16)
 
-  def grads(fn):
-    def one(x, ks, bs, g):
-      y, vjp = jax.vjp(fn, x, ks, bs)
-      return (y,) + vjp(g.astype(y.dtype))
-    return jax.jit(jax.vmap(one))
-
   forms = {"chain": lambda x, k, b: implicit_chain.deconv_chain(x, k, b, args.impl, relu_input=True),
            "per_layer": lambda x, k, b: per_layer(x, k, b, args.impl)}
   f32 = lambda t: jax.tree_util.tree_map(lambda a: a.astype(jnp.float32), t)
-  exact = jax.tree_util.tree_leaves(jax.jit(jax.vmap(lambda *a: (lambda y, vjp: (y,) + vjp(a[3]))(
-      *jax.vjp(lambda x, k, b: per_layer(x, k, b, "xla"), *a[:3]))))(*f32((x, ks, bs, g))))
+  exact = jax.tree_util.tree_leaves(jax.jit(jax.vmap(forward_backward(
+      lambda x, k, b: per_layer(x, k, b, "xla"))))(*f32((x, ks, bs, g))))
   names = ["out", "dx"] + [f"dw_{i}" for i in range(3)] + [f"db_{i}" for i in range(3)]
   report = dict(device=jax.devices()[0].device_kind, seeds=K, batch=B, impl=args.impl,
                 command="python scripts/check_chain.py " + " ".join(argv or sys.argv[1:]))
   rel = lambda got, ref: {n: float(jnp.abs(a.astype(jnp.float32) - e.astype(jnp.float32)).max()
                                   / jnp.maximum(jnp.abs(e.astype(jnp.float32)).max(), 1e-30))
                           for n, a, e in zip(names, got, ref)}
-  outs = {form: jax.tree_util.tree_leaves(grads(fn)(x, ks, bs, g)) for form, fn in forms.items()}
+  outs = {form: jax.tree_util.tree_leaves(jax.jit(jax.vmap(forward_backward(fn)))(x, ks, bs, g))
+          for form, fn in forms.items()}
   vs_layers = rel(outs["chain"], outs["per_layer"])
   for form, fn in forms.items():
     diffs = rel(outs[form], exact)
 
     def many(x, ks, bs, g):  # 10 forward + backward passes a call, chained so none is dropped
       def body(i, c):
-        out = jax.tree_util.tree_leaves(jax.vmap(lambda *a: (lambda y, vjp: (y,) + vjp(a[3]))(
-            *jax.vjp(fn, *a[:3])))(c, ks, bs, g))
-        return c + 0 * out[1].astype(c.dtype)
+        out = jax.vmap(forward_backward(fn))(c, ks, bs, g)
+        return c + 0 * out[1].astype(c.dtype)  # dx
       return jax.lax.fori_loop(0, 10, body, x)
     timed = jax.jit(many)
     jax.block_until_ready(timed(x, ks, bs, g))

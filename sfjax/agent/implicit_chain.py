@@ -57,12 +57,12 @@ def out_width(cout: int) -> int:
   return max(4, 1 << (cout - 1).bit_length())
 
 
-def fits(size: Tuple[int, int], widths: Sequence[int], kernel, strides, padding) -> bool:
-  """Whether a run of deconvolutions (input ``size``, channels ``widths`` = cin, then each layer's
-  cout) can be one chain: 4x4 / stride 2 / 'SAME', inputs at least ``layers.BLOCKS_MIN_SIZE`` (the
-  caller's rule) and every width but the last output's a power of two >= 16."""
+def fits(widths: Sequence[int], kernel, strides, padding) -> bool:
+  """Whether a run of deconvolutions (channels ``widths`` = cin, then each layer's cout) can be
+  one chain: 4x4 / stride 2 / 'SAME' and every width but the last output's a power of two >= 16.
+  (Which layers to chain, those from ``layers.BLOCKS_MIN_SIZE`` up, is the caller's rule.)"""
   return (tuple(kernel) == (K, K) and tuple(strides) == (S, S) and padding == "SAME"
-          and len(widths) >= 2 and all(width_fits(c) for c in widths[:-1]) and min(size) >= 1)
+          and len(widths) >= 2 and all(width_fits(c) for c in widths[:-1]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,9 +91,15 @@ class Grid:
   def big(self):  # dx's shift of the 2x2 window: (q-1)*wp + q-1, the front rows of a gradient
     return self.wp + 1
 
+  def cell(self, r):
+    """Row r (int32 array, r >= 0) as (image, grid row, grid column) of the hp x wp grid."""
+    rem = lax.rem(r, self.hp * self.wp)
+    return lax.div(r, self.hp * self.wp), lax.div(rem, self.wp), lax.rem(rem, self.wp)
+
   def real(self, r):
     """Whether block row r (int32 array, r >= 0) is one of the h+1 x w+1 real blocks."""
-    return (lax.rem(lax.div(r, self.wp), self.hp) < self.h + 1) & (lax.rem(r, self.wp) < self.w + 1)
+    _, m, n = self.cell(r)
+    return (m < self.h + 1) & (n < self.w + 1)
 
   def real_grad_row(self, q):
     """Whether row q of a block-form gradient (front rows first) holds data."""
@@ -107,6 +113,21 @@ def _store(o_ref, rows, cols, val, ok):
   from jax.experimental.pallas import triton as plgpu
   rows = jnp.where(ok, rows, o_ref.shape[0])
   plgpu.store(o_ref.at[rows, cols], val.astype(o_ref.dtype), mask=ok)
+
+
+def _tile_index(r0, c0, tile):
+  """The epilogue's output tile as its rows [bm, 1] and columns [1, bn]."""
+  bm, bn = tile
+  return (r0 + lax.broadcasted_iota(jnp.int32, (bm, 1), 0),
+          c0 + lax.broadcasted_iota(jnp.int32, (1, bn), 1))
+
+
+def _relu_masked(mask_ref, acc, r0, c0, tile, live):
+  """acc where the ReLU output at the same rows and columns (``mask_ref``, masked to ``live``
+  rows) is > 0, else 0: the ReLU's derivative, 0 at 0 as jax.nn.relu's."""
+  from jax.experimental import pallas as pl
+  mask = implicit_gemm._load(mask_ref.at[pl.ds(r0, tile[0]), pl.ds(c0, tile[1])], jnp.broadcast_to(live, tile))
+  return jnp.where(mask > 0, acc, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,10 +145,8 @@ class ToNextInput:
 
   def store(self, o_ref, extra, acc, r0, c0, tile):
     g, (bm, bn), c = self.g, tile, self.g.cout
-    r = r0 + lax.broadcasted_iota(jnp.int32, (bm, 1), 0)
-    col = c0 + lax.broadcasted_iota(jnp.int32, (1, bn), 1)
-    bb, rem = lax.div(r, g.hp * g.wp), lax.rem(r, g.hp * g.wp)
-    m, n = lax.div(rem, g.wp), lax.rem(rem, g.wp)
+    r, col = _tile_index(r0, c0, tile)
+    bb, m, n = g.cell(r)
     ry, rx, o = lax.div(col, 2 * c), lax.rem(lax.div(col, c), 2), lax.rem(col, c)
     y, x = 2 * m + ry, 2 * n + rx  # [bm, bn]: the pixel of the full output, = of the padded next input
     h2, w2 = 2 * g.h, 2 * g.w
@@ -157,18 +176,14 @@ class ToPrevBlocks:
     return (self.prev.big + self.prev.rows, 4 * self.prev.cout)
 
   def store(self, o_ref, extra, acc, r0, c0, tile):
-    from jax.experimental import pallas as pl
-    g, p, (bm, bn), c = self.g, self.prev, tile, self.g.cin
-    r = r0 + lax.broadcasted_iota(jnp.int32, (bm, 1), 0)
-    col = c0 + lax.broadcasted_iota(jnp.int32, (1, bn), 1)
+    g, p, c = self.g, self.prev, self.g.cin
+    r, col = _tile_index(r0, c0, tile)
     live = r < g.rows
-    mask = implicit_gemm._load(extra[0].at[pl.ds(r0, bm), pl.ds(c0, bn)], jnp.broadcast_to(live, (bm, bn)))
-    val = jnp.where(mask > 0, acc, 0.0)
-    bb, rem = lax.div(r, g.hp * g.wp), lax.rem(r, g.hp * g.wp)
-    y, x = lax.div(rem, g.wp), lax.rem(rem, g.wp)  # pixel of the padded input = of prev's full output
+    val = _relu_masked(extra[0], acc, r0, c0, tile, live)
+    bb, y, x = g.cell(r)  # pixel of the padded input = of prev's full output
     dst = p.big + (bb * p.hp + lax.div(y, 2)) * p.wp + lax.div(x, 2)
     phase = lax.rem(y, 2) * 2 + lax.rem(x, 2)
-    _store(o_ref, jnp.broadcast_to(dst, (bm, bn)), phase * c + col, val, jnp.broadcast_to(live, (bm, bn)))
+    _store(o_ref, jnp.broadcast_to(dst, tile), phase * c + col, val, jnp.broadcast_to(live, tile))
     # rows past g.rows hold acc of masked-zero input, but their val is not stored: zero them here
     return jnp.sum(jnp.where(live, val, 0.0), axis=0)
 
@@ -186,18 +201,14 @@ class ToInputImage:
     return (self.g.b * self.g.h * self.g.w, self.g.cin)
 
   def store(self, o_ref, extra, acc, r0, c0, tile):
-    from jax.experimental import pallas as pl
-    g, (bm, bn) = self.g, tile
-    r = r0 + lax.broadcasted_iota(jnp.int32, (bm, 1), 0)
-    col = c0 + lax.broadcasted_iota(jnp.int32, (1, bn), 1)
+    g = self.g
+    r, col = _tile_index(r0, c0, tile)
     live = r < g.rows
-    mask = implicit_gemm._load(extra[0].at[pl.ds(r0, bm), pl.ds(c0, bn)], jnp.broadcast_to(live, (bm, bn)))
-    bb, rem = lax.div(r, g.hp * g.wp), lax.rem(r, g.hp * g.wp)
-    y, x = lax.div(rem, g.wp), lax.rem(rem, g.wp)
+    bb, y, x = g.cell(r)
     ok = live & (y >= 1) & (y <= g.h) & (x >= 1) & (x <= g.w)
     dst = (bb * g.h + y - 1) * g.w + x - 1
-    _store(o_ref, jnp.broadcast_to(dst, (bm, bn)), jnp.broadcast_to(col, (bm, bn)),
-           jnp.where(mask > 0, acc, 0.0), jnp.broadcast_to(ok, (bm, bn)))
+    _store(o_ref, jnp.broadcast_to(dst, tile), jnp.broadcast_to(col, tile),
+           _relu_masked(extra[0], acc, r0, c0, tile, live), jnp.broadcast_to(ok, tile))
 
 
 def _tile(g: Grid):
@@ -289,7 +300,7 @@ def deconv_chain(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[ja
     if k.ndim != 4 or k.shape[:2] != (2, 2) or k.shape[2] != widths[i] or b.shape != (widths[i + 1],):
       raise ValueError(f"deconv_chain: layer {i} kernel {k.shape} / bias {b.shape} do not follow "
                        f"channels {widths} (kernel [2, 2, cin, 4*cout], bias [cout])")
-  if not fits(x.shape[1:3], widths, (K, K), (S, S), "SAME"):
+  if not fits(widths, (K, K), (S, S), "SAME"):
     raise ValueError(f"deconv_chain: channels {widths} do not fit the kernels (all but the last "
                      f"a power of two >= {implicit_gemm.MIN_WIDTH})")
 

@@ -127,8 +127,7 @@ class Decoder(nn.Module):
     for i in range(len(out_widths)):
       if min(h, w) * 2 ** i >= layers.BLOCKS_MIN_SIZE:
         widths = [out_widths[i - 1] if i else x_shape[-1]] + list(out_widths[i:])
-        size = (h * 2 ** i, w * 2 ** i)
-        ok = len(out_widths) - i >= 2 and implicit_chain.fits(size, widths, (4, 4), (2, 2), "SAME")
+        ok = len(out_widths) - i >= 2 and implicit_chain.fits(widths, (4, 4), (2, 2), "SAME")
         return i if ok else None
     return None
 
