@@ -9,6 +9,8 @@ rebuilt at any time::
                                                                       # steps_to_astar.{md,json}
     python -m sfjax.report --table1 docs/results/table1.json ROOT...    # only the rows of all the
                                                                       # ROOTs, in one file (+ .md)
+    python -m sfjax.report --compare RUN_DIR RUN_DIR... [--stage 0] [--at 60000,120000]
+                                    # runs that differ in their config, against the first: a table
 
 ``results.json`` is a list of Table 1 rows::
 
@@ -420,11 +422,125 @@ def one_astar_per_map(rows: Sequence[dict]) -> list[dict]:
     return out
 
 
+def _flat(d, prefix=""):
+    """A nested config as {dotted.key: value}."""
+    out = {}
+    for k, v in (d or {}).items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+# keys that say where and how a run logged, not what it learned
+_COMPARE_IGNORE = ("hydra.", "log.", "resume", "out_dir")
+
+
+def config_diff(cfg: dict, ref: dict) -> dict:
+    """{key: value} of ``cfg``'s training keys whose values differ from (or are missing in) ``ref``."""
+    a, b = _flat(cfg), _flat(ref)
+    return {k: a.get(k) for k in sorted(set(a) | set(b))
+            if a.get(k) != b.get(k) and not k.startswith(_COMPARE_IGNORE)}
+
+
+def welch_t(x, y) -> float | None:
+    """Welch's t of mean(x) - mean(y) (None with fewer than two values a side or no spread)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if len(x) < 2 or len(y) < 2:
+        return None
+    se = math.sqrt(x.var(ddof=1) / len(x) + y.var(ddof=1) / len(y))
+    return None if se == 0 else float((x.mean() - y.mean()) / se)
+
+
+def stage_summary(rows: Sequence[dict], stage: int = 0) -> dict | None:
+    """One stage of one run, on the stage's own map: the final test's successes per seed, the mean
+    success rate (over seeds) of every periodic test by env step, and the run's clock at the
+    stage's last training chunk. None where the run has no test of that stage."""
+    ev = [r for r in rows if r.get("event") == "eval" and r.get("stage") == stage]
+    if not ev:
+        return None
+    map_k = ev[0]["map"]
+    curve = {}
+    for r in ev:
+        if r.get("task_map", map_k) == map_k:
+            sr = r.get("success_rate")
+            vals = [v for v in (sr if isinstance(sr, list) else [sr]) if v is not None]
+            curve[r["env_steps"]] = float(np.mean(vals)) if vals else float("nan")
+    fin = [r for r in rows if r.get("event") == "final_test" and r.get("stage") == stage
+           and r.get("test_map") == map_k]
+    train = [r for r in rows if r.get("event") == "train" and r.get("stage") == stage]
+    return dict(map=map_k, successes=[r["successes"] for r in fin], episodes=[r["episodes"] for r in fin],
+                seeds=[r.get("seed") for r in fin], curve=dict(sorted(curve.items())),
+                wall_time=train[-1]["wall_time"] if train else None)
+
+
+def compare_markdown(runs: Sequence[tuple[str, dict, list[dict]]], stage: int = 0,
+                     at: Sequence[int] | None = None) -> str:
+    """A table of runs that differ in their config (e.g. a conv_impl or a dtype against the
+    default), the first run the reference: each row's config keys that differ from it, the final
+    test's successes (total and per seed), Welch's t of the per-seed final success rates against
+    the first run's, the mean test success rate at the env steps ``at`` (default: about five of
+    the first run's test steps), and the run's clock at the stage's end (compile included; runs
+    sharing a GPU run slower)."""
+    sums = [(name, cfg, stage_summary(rows, stage)) for name, cfg, rows in runs]
+    missing = [name for name, _, s in sums if s is None]
+    if missing:
+        raise ValueError(f"no test of stage {stage} in: {', '.join(missing)}")
+    ref_name, ref_cfg, ref = sums[0]
+    if at is None:  # five of the reference's test steps after 0, evenly spread, its last included
+        steps = [a for a in ref["curve"] if a > 0] or list(ref["curve"])
+        at = [steps[i] for i in sorted(set(np.linspace(0, len(steps) - 1, min(5, len(steps))).round().astype(int)))]
+    rate = lambda s: [n / e for n, e in zip(s["successes"], s["episodes"]) if e]
+    head = ("| run | config (against the first) | final | t vs first | "
+            + " | ".join(f"{a // 1000}k" if a % 1000 == 0 else str(a) for a in at) + " | wall at end |")
+    lines = [f"Stage {stage} ({ref['map']}): final test successes (per seed), mean test success rate "
+             f"by env step.", "", head, "|" + "---|" * (5 + len(at))]
+    for i, (name, cfg, s) in enumerate(sums):
+        diff = "(reference)" if i == 0 else (
+            ", ".join(f"{k}={v}" for k, v in config_diff(cfg, ref_cfg).items()) or "(same config)")
+        t = None if i == 0 else welch_t(rate(s), rate(ref))
+        fin = (f"{sum(s['successes'])}/{sum(s['episodes'])} ({', '.join(map(str, s['successes']))})"
+               if s["successes"] else "-")
+        cells = [f"{s['curve'][a]:.2f}" if a in s["curve"] else "-" for a in at]
+        wall = f"{s['wall_time']:.0f} s" if s["wall_time"] is not None else "-"
+        lines.append(f"| {name} | {diff} | {fin} | {'-' if t is None else f'{t:+.1f}'} | "
+                     + " | ".join(cells) + f" | {wall} |")
+    return "\n".join(lines) + "\n"
+
+
+def _compare_main(argv: list[str]) -> int:
+    import argparse
+    p = argparse.ArgumentParser(prog="python -m sfjax.report --compare",
+                                description="Compare runs (one table, printed; nothing written): "
+                                            + compare_markdown.__doc__.split(":")[0])
+    p.add_argument("runs", nargs="+", help="run directories (each with a metrics.jsonl); the first is the reference")
+    p.add_argument("--stage", type=int, default=0)
+    p.add_argument("--at", default=None, help="comma list of env steps (default: about five test steps)")
+    a = p.parse_args(argv)
+    loaded = []
+    for d in a.runs:
+        if not os.path.exists(os.path.join(d, runlog.METRICS)):
+            print(f"sfjax.report: error: --compare: no {runlog.METRICS} in {d}", file=sys.stderr)
+            return 2
+        cfg, rows = load_run(d)
+        loaded.append((d, cfg, rows))
+    try:
+        at = None if a.at is None else [int(x) for x in a.at.split(",")]
+        print(compare_markdown(loaded, a.stage, at), end="")
+    except ValueError as e:
+        print(f"sfjax.report: error: --compare: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0 if argv else 2
+    if argv[0] == "--compare":
+        return _compare_main(argv[1:])
     table1_out = None
     if argv[0] == "--table1":  # one Table 1 from several sweeps (e.g. runs of different sessions)
         if len(argv) < 3 or not argv[1].endswith(".json"):

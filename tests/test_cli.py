@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import re
@@ -332,6 +333,32 @@ def test_report_table1_combines_roots_and_writes_nothing_else(tmp_path, stub_env
     assert "| map1 | sf_rl | map1 / - |" in open(tmp_path / "t1.md").read()
     assert report.main(["--table1", str(tmp_path / "t1.txt"), str(tmp_path / "a")]) == 2  # not .json
     assert report.main(["--table1", str(out), str(tmp_path / "none")]) == 2  # no run there
+
+
+def test_report_compare_tables_runs_against_the_first(tmp_path, stub_env, capsys):
+    """`--compare RUN...`: one row a run, its config keys that differ from the first run's, its
+    final test (from metrics.jsonl, as results.json has it) and its periodic tests; nothing written."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    ra = fake_run(a, ["task=map1", "run.num_seeds=3"] + TINY)
+    rb = fake_run(b, ["task=map1", "run.num_seeds=3", "seed=7", "network.conv_impl=implicit"] + TINY)
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    assert report.main(["--compare", str(a), str(b), "--at", "500,2000"]) == 0
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()} == before
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| ")]
+    assert lines[0].split(" | ")[4:6] == ["500", "2k"]
+    row_a, row_b = lines[1], lines[2]
+    assert "(reference)" in row_a and "| network.conv_impl=implicit, run.seed=7, seed=7 |" in row_b
+    for row, res in ((row_a, ra), (row_b, rb)):
+        tests = [r for r in res if r["method"] == "sf_rl"]
+        succ = f"{sum(r['successes'] for r in tests)}/{sum(r['episodes'] for r in tests)}"
+        assert succ + " (" + ", ".join(str(r["successes"]) for r in tests) + ")" in row
+    ev = [r for r in runlog.read_rows(b / "metrics.jsonl") if r["event"] == "eval" and r["env_steps"] == 2000]
+    assert f"| {np.mean(ev[0]['success_rate']):.2f} |" in row_b
+    assert report.main(["--compare", str(a), str(b), "--stage", "1"]) == 2  # map1 has one stage
+    assert report.main(["--compare", str(a), str(tmp_path)]) == 2  # not a run dir
+    assert report.welch_t([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]) == 0.0
+    assert report.welch_t([0.6, 0.7], [0.2, 0.3]) == pytest.approx(0.4 / math.sqrt(0.005 / 2 + 0.005 / 2))
+    assert report.welch_t([1.0], [0.0, 1.0]) is None
 
 
 def test_reward_axis_leaves_out_only_early_outliers():
