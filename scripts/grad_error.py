@@ -1,0 +1,102 @@
+"""How far each conv_impl's bf16 gradients lie from float32, per parameter of the paper's SF network.
+
+  python scripts/grad_error.py [--forms xla,matmul,implicit,chain] [--batch 8] [--impl auto|interpret]
+                               [--out FILE.json]
+
+For every form: the gradient of a fixed random linear function of all of ``SFNetwork``'s outputs
+(φ, the reconstruction, the reward, ψ, Bφ, Q) with respect to every parameter, with the network in
+bf16 (``network.dtype``'s default), against the same gradient in float32 through XLA. The
+reference has the form's own parameter layout (``kernel_layout='gemm'`` for implicit and chain),
+and every form starts from the same initial values (each layout draws the same hwio kernels).
+Printed and written per leaf: ||g - g_ref|| / ||g_ref||.
+
+``--impl auto`` runs the Pallas kernels on a GPU (XLA's reference form elsewhere); ``interpret``
+runs them in Pallas' interpreter on any backend, so on the CPU this shows the kernels' own
+rounding. A GPU run that shows larger errors than the interpreter's on the same inputs would
+point to the GPU's kernels: that was the open question after the chain learned worse on Map3
+(docs/RESULTS.md, "The chain in learning").
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+
+from sfjax.agent import implicit_chain, implicit_gemm, networks as nets
+
+FORMS = {"xla": "hwio", "matmul": "hwio", "implicit": "gemm", "chain": "gemm"}
+
+
+@functools.lru_cache(maxsize=None)
+def _force(impl: str):
+  """Make the kernels' impl='auto' calls take ``impl`` (shift_matmul, deconv_chain: module attributes)."""
+  sm, dc = implicit_gemm.shift_matmul, implicit_chain.deconv_chain
+  def shift_matmul(x, w, stride, rows, i="auto", *a, **k):
+    return sm(x, w, stride, rows, impl if i == "auto" else i, *a, **k)
+  def deconv_chain(x, ks, bs, i="auto", **k):
+    return dc(x, ks, bs, impl if i == "auto" else i, **k)
+  return shift_matmul, deconv_chain, sm, dc
+
+
+def grads(form: str, dtype, impl: str, obs, cot, key):
+  """d<cot, outputs>/d params of one form, its kernels in ``impl`` (see the module doc)."""
+  net = nets.SFNetwork(dtype=dtype, conv_impl=form, kernel_layout=FORMS[form], num_tasks=2)
+  params = net.init(key, obs)
+  loss = lambda p: sum(jnp.vdot(cot[k], o.astype(jnp.float32)) for k, o in net.apply(p, obs).items())
+  fs, fc, sm, dc = _force(impl)
+  implicit_gemm.shift_matmul, implicit_chain.deconv_chain = fs, fc
+  try:
+    return jax.jit(jax.grad(loss))(params)
+  finally:
+    implicit_gemm.shift_matmul, implicit_chain.deconv_chain = sm, dc
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--forms", default="xla,matmul,implicit,chain")
+  p.add_argument("--batch", type=int, default=8)
+  p.add_argument("--impl", default="auto", choices=("auto", "interpret"))
+  p.add_argument("--out", default=None)
+  args = p.parse_args(argv)
+  forms = args.forms.split(",")
+  bad = [f for f in forms if f not in FORMS]
+  if bad:
+    print(f"grad_error: unknown form(s) {', '.join(bad)}; valid: {', '.join(FORMS)}", file=sys.stderr)
+    return 2
+  k_obs, k_init, k_cot = jax.random.split(jax.random.PRNGKey(0), 3)
+  obs = jax.random.uniform(k_obs, (args.batch, 64, 64, 4))
+  shapes = jax.eval_shape(nets.SFNetwork(num_tasks=2).init_with_output, k_init, obs)[0]
+  leaves, tree = jax.tree_util.tree_flatten(shapes)
+  cot = jax.tree_util.tree_unflatten(tree, [jax.random.normal(k, s.shape) for k, s in
+                                            zip(jax.random.split(k_cot, len(leaves)), leaves)])
+  report = dict(device=jax.devices()[0].device_kind, batch=args.batch, impl=args.impl,
+                command="python scripts/grad_error.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+                forms={})
+  refs = {}
+  for form in forms:
+    layout = FORMS[form]
+    if layout not in refs:  # float32 through XLA, in this layout
+      refs[layout] = grads("xla" if layout == "hwio" else "implicit", jnp.float32, "xla", obs, cot, k_init)
+    g = grads(form, jnp.bfloat16, args.impl, obs, cot, k_init)
+    rel = {}
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g)[0], jax.tree_util.tree_leaves(refs[layout])):
+      a = a.astype(jnp.float32)
+      rel[jax.tree_util.keystr(path)] = float(jnp.linalg.norm(a - b) / jnp.maximum(jnp.linalg.norm(b), 1e-30))
+    report["forms"][form] = rel
+  names = list(report["forms"][forms[0]])
+  print(f"{'parameter':50s} " + " ".join(f"{f:>9s}" for f in forms))
+  for n in names:
+    print(f"{n:50s} " + " ".join(f"{report['forms'][f].get(n, float('nan')):9.2e}" for f in forms))
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(report, f, indent=1)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
