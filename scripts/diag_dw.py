@@ -53,12 +53,15 @@ VARIANTS = {
     "sums_one_seed": ({}, True, False),
     "sums_bn64_stages1": ({"BLOCK_N": 64, "DW_NUM_STAGES": 1}, True, True),
     # launches of the committed kernel to time against "default" (dw is about a third of the
-    # implicit layers' time): wider tiles and more warps suit Hopper's wgmma, untried there so far
-    "tune_bn256": ({"BLOCK_N": 256}, False, True),
-    "tune_bk128": ({"BLOCK_K": 128}, False, True),
-    "tune_warps8": ({"NUM_WARPS": 8}, False, True),
-    "tune_bn256_warps8": ({"BLOCK_N": 256, "NUM_WARPS": 8}, False, True),
-    "tune_bk128_warps8": ({"BLOCK_K": 128, "NUM_WARPS": 8}, False, True),
+    # implicit layers' time): wider tiles and more warps suit Hopper's wgmma. dw's own constants
+    # (DW_*), so that --best-out's launch leaves the forward and dx kernels as they are (the same
+    # launch for every kernel slowed the update: docs/results/gpu_2026-12-22/knobs/); until
+    # 2026-12-22 these set BLOCK_N / BLOCK_K / NUM_WARPS, the same dw kernels
+    "tune_bn256": ({"DW_BLOCK_N": 256}, False, True),
+    "tune_bk128": ({"DW_BLOCK_K": 128}, False, True),
+    "tune_warps8": ({"DW_NUM_WARPS": 8}, False, True),
+    "tune_bn256_warps8": ({"DW_BLOCK_N": 256, "DW_NUM_WARPS": 8}, False, True),
+    "tune_bk128_warps8": ({"DW_BLOCK_K": 128, "DW_NUM_WARPS": 8}, False, True),
     "tune_stages4": ({"DW_NUM_STAGES": 4}, False, True),
     # all four shifts in one program (implicit_gemm.DW_SHIFTS_TOGETHER): g read once, not 4 times
     "shifts": ({"DW_SHIFTS_TOGETHER": 4}, False, True),
@@ -185,7 +188,7 @@ def main(argv=None):
         rows.append(dict(layer=name, variant=v, error=f"{type(e).__name__}: {str(e)[:500]}"))
         continue
       seeds = dw.shape[0]
-      r = dict(ms=ms, **breakdown(dw, ref[:seeds], min(n, VARIANTS[v][0].get("BLOCK_N", ig.BLOCK_N))))
+      r = dict(ms=ms, **breakdown(dw, ref[:seeds], min(n, VARIANTS[v][0].get("DW_BLOCK_N") or VARIANTS[v][0].get("BLOCK_N", ig.BLOCK_N))))
       if sums is not None:
         r["db_rel"] = float(jnp.max(jnp.abs(sums - ref_sums[:seeds])) / (jnp.max(jnp.abs(ref_sums)) + 1e-30))
       if v in CHECKED and r["rel"] > args.tol:

@@ -171,7 +171,8 @@ def _literal(v: str):
 
 # implicit_gemm's launch constants that --kernel may set (read when a kernel is traced)
 KERNEL_KNOBS = ("BLOCK_M", "BLOCK_N", "BLOCK_K", "NUM_WARPS", "NUM_STAGES", "DW_NUM_STAGES",
-                "DW_SHIFTS_TOGETHER", "DW_ROWS_PER_SPLIT", "DW_MIN_PROGRAMS", "DW_MAX_SPLITS")
+                "DW_BLOCK_K", "DW_BLOCK_N", "DW_NUM_WARPS", "DW_SHIFTS_TOGETHER", "DW_ROWS_PER_SPLIT",
+                "DW_MIN_PROGRAMS", "DW_MAX_SPLITS")
 
 
 def _kernel_knobs(items) -> dict:

@@ -64,6 +64,15 @@ def test_best_launch_is_the_fastest_exact_one():
   assert diag.best_launch([r for r in rows if r["variant"] != "default"], 1e-3, 0.0) == {}
 
 
+def test_the_tuned_launches_set_dw_alone():
+  """--best-out's launch goes to bench's --kernel: the tune_* variants set dw's own constants, so
+  the forward and dx kernels keep theirs (the same constants for all slowed the update)."""
+  from sfjax import bench
+  for name, (attrs, _, _) in diag.VARIANTS.items():
+    if name.startswith("tune_"):
+      assert attrs and all(k.startswith("DW_") and k in bench.KERNEL_KNOBS for k in attrs), name
+
+
 def test_best_out_writes_bench_arguments(tmp_path, monkeypatch):
   monkeypatch.setattr(diag, "best_launch", lambda rows, tol, margin: {"DW_SHIFTS_TOGETHER": 4, "NUM_WARPS": 8})
   out = tmp_path / "best"

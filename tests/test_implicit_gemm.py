@@ -74,6 +74,24 @@ def test_dw_with_the_shifts_together_is_the_same_sum(monkeypatch, rows, cin, n, 
     np.testing.assert_allclose(many[1], -2 * ref, atol=2e-3, rtol=1e-4)
 
 
+def test_dw_has_its_own_launch(monkeypatch):
+  """DW_BLOCK_K / DW_BLOCK_N / DW_NUM_WARPS: dw's chunk, column block and warps apart from the
+  forward's and dx's (0 follows BLOCK_K / BLOCK_N / NUM_WARPS): the same dw at every setting, and
+  the split floor follows dw's chunk."""
+  rows, cin, n, qy, qx, stride = 130, 128, 256, 2, 2, 10
+  x, w = _xw(rows, cin, n, qy, qx, stride, seed=7)
+  g = jax.random.normal(jax.random.PRNGKey(8), (rows, n))
+  dw_of = lambda impl: jax.grad(lambda w: jnp.sum(ig.shift_matmul(x, w, stride, rows, impl) * g))(w)
+  ref = dw_of("xla")
+  assert ig._dw_tiles(x, g, rows, 0) == (64, 128, 64)  # the defaults follow BLOCK_K, BLOCK_N
+  for k, v in (("DW_BLOCK_K", 32), ("DW_BLOCK_N", 64), ("DW_NUM_WARPS", 8)):
+    monkeypatch.setattr(ig, k, v)
+  assert ig._dw_tiles(x, g, rows, 0) == (32, 64, 32)
+  assert (ig.BLOCK_K, ig.BLOCK_N) == (64, 128)  # the forward's and dx's unchanged
+  assert ig.dw_splits(130, 1) == 4  # 130 // 32: a split may now be 32 rows (2 at BLOCK_K = 64)
+  np.testing.assert_allclose(dw_of("interpret"), ref, atol=1e-3, rtol=1e-4)
+
+
 def test_dw_splits_keep_programs_in_flight():
   """dw's row splits: about DW_ROWS_PER_SPLIT rows each, more where a call has few tiles (the
   encoder's conv_1: 8 tiles of 3,136 rows), never a split under BLOCK_K rows, at most

@@ -59,6 +59,15 @@ NUM_WARPS, NUM_STAGES = 4, 3  # Triton launch: 128 threads a program, loads pipe
 # kernel also ran 0.53 / 0.39 ms at up_2 / up_3 (16 seeds) against 0.90 / 0.81 with them unpipelined.
 DW_COL_SUMS = False
 DW_NUM_STAGES = NUM_STAGES
+# dw's own reduction chunk (its rows, and its cin block), column block and warps; 0: BLOCK_K /
+# BLOCK_N / NUM_WARPS. Set
+# apart because the best launch for dw is not the forward's and dx's: on an H100 (2026-12-22,
+# docs/results/gpu_2026-12-22/diag_dw.log) dw alone ran fastest at BLOCK_K = 128, NUM_WARPS = 8
+# (up_2 0.414 -> 0.396 ms, up_3 0.406 -> 0.359, 16 seeds), while the same constants for every
+# kernel slowed the whole update from 2,911 to 2,679 updates/s (knobs/). Untimed in the update.
+DW_BLOCK_K = 0
+DW_BLOCK_N = 0
+DW_NUM_WARPS = 0
 # dw with all of a window's shifts in one program (``_dw_shifts_call``) where it has at most this
 # many (0: never): each dout tile is loaded once for the qy*qx shifts' products instead of once
 # per shift (4x fewer dout reads at the decoder's 2x2 block windows), at qy*qx float32
@@ -220,12 +229,17 @@ def _load(ref, mask):
   return plgpu.load(ref, mask=mask, other=0)
 
 
-def _compiler_params(interpret, num_stages=None):
+def _compiler_params(interpret, num_stages=None, num_warps=None):
   if interpret:
     return {}
   from jax.experimental.pallas import triton as plgpu
   stages = NUM_STAGES if num_stages is None else num_stages
-  return dict(compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=stages))
+  return dict(compiler_params=plgpu.CompilerParams(num_warps=num_warps or NUM_WARPS, num_stages=stages))
+
+
+def _dw_block_k() -> int:
+  """dw's reduction chunk (``DW_BLOCK_K``, else ``BLOCK_K``)."""
+  return DW_BLOCK_K or BLOCK_K
 
 
 def _forward_call(x, w, stride, rows, interpret, bias=None, tile=None, row_ok=None, epilogue=None):
@@ -321,9 +335,10 @@ def dw_splits(rows: int, tiles: int) -> int:
   n block) output tiles: about DW_ROWS_PER_SPLIT rows each, and at least DW_MIN_PROGRAMS programs
   in all. Why the floor: the encoder's small layers have only 8 or 9 tiles a seed, so one split
   is 128-144 programs for 16 seeds, one 128-thread program per SM of an H100, each reducing all
-  2,304-3,136 rows alone (scripts/aot_gpu.py lists the launches). Never below BLOCK_K rows a split."""
+  2,304-3,136 rows alone (scripts/aot_gpu.py lists the launches). Never below dw's BLOCK_K rows
+  a split (``DW_BLOCK_K``)."""
   splits = max(rows // DW_ROWS_PER_SPLIT, _cdiv(DW_MIN_PROGRAMS, tiles))
-  return max(1, min(DW_MAX_SPLITS, splits, rows // BLOCK_K))
+  return max(1, min(DW_MAX_SPLITS, splits, rows // _dw_block_k()))
 
 
 def _dw(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False, g_ok=None):
@@ -382,7 +397,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False, g_o
       out_specs=tuple(out_specs),
       interpret=interpret,
       name="shift_matmul_dw",
-      **_compiler_params(interpret, DW_NUM_STAGES),
+      **_compiler_params(interpret, DW_NUM_STAGES, DW_NUM_WARPS),
   )(x, g)
   dw = outs[0].sum(0).reshape(qy, qx, cin, n)
   return (dw, outs[1][:, 0, 0].sum(0)) if col_sums else dw
@@ -392,7 +407,8 @@ def _dw_tiles(x, g, rows, g_off):
   """dw's (cin block, n block, row chunk), after checking g holds the rows read."""
   if g.shape[0] < g_off + rows:
     raise ValueError(f"dw: g has {g.shape[0]} rows, {rows} from row {g_off} need {g_off + rows}")
-  return min(x.shape[1], BLOCK_K), min(g.shape[1], BLOCK_N), BLOCK_K
+  bk = _dw_block_k()
+  return min(x.shape[1], bk), min(g.shape[1], DW_BLOCK_N or BLOCK_N), bk
 
 
 def _dw_tile_loads(x_ref, g_ref, r, offs, g_off, c0, n0, tiles, rows, g_ok=None):
@@ -446,6 +462,6 @@ def _dw_shifts_call(x, g, qy, qx, stride, rows, interpret, g_off=0, g_ok=None):
       out_specs=pl.BlockSpec((None, qy * qx, bc, bn), lambda c, k, s: (s, 0, c, k)),
       interpret=interpret,
       name="shift_matmul_dw",
-      **_compiler_params(interpret, DW_NUM_STAGES),
+      **_compiler_params(interpret, DW_NUM_STAGES, DW_NUM_WARPS),
   )(x, g)
   return out.sum(0).reshape(qy, qx, cin, n)
