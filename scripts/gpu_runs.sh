@@ -20,7 +20,10 @@
 # checkpoints/ and tb/. With SFJAX_POSE=1 every finished run also gets
 # `python -m sfjax.pose RUN_DIR $SFJAX_POSE_ARGS` (Fig. 7: pose.json and pose.png in the run dir,
 # so they come back in the tgz). XLA_PYTHON_CLIENT_MEM_FRACTION defaults to 0.9 / entries;
-# $PYTHON (default: python, else python3) runs them.
+# $PYTHON (default: python, else python3) runs them. GPU_RUNS_TAG=T puts this invocation's runs
+# under multirun/gpu/TASK_T/AGENT (and $OUT/TASK_T.tgz): two invocations of the same task and
+# agent with other overrides (e.g. the default form and conv_impl=chain) side by side, detached,
+# each with its own @F share.
 #
 # Detached: `scripts/gpu_runs.sh --detach TASK BUDGET_S ENTRIES [OVERRIDES...]` returns at once and
 # leaves the same runs going in a new process session (setsid), which a device command does not
@@ -56,13 +59,14 @@ for entry in ${entries//,/ }; do
   frac=$XLA_PYTHON_CLIENT_MEM_FRACTION
   if [[ $entry == *@* ]]; then frac=${entry##*@} entry=${entry%@*}; fi
   if [[ $entry == *:* ]]; then task=${entry%%:*} agent=${entry#*:}; else task=$task0 agent=$entry; fi
-  root=multirun/gpu/$task
+  dir=$task${GPU_RUNS_TAG:+_$GPU_RUNS_TAG}
+  root=multirun/gpu/$dir
   mkdir -p "$root"
   echo "== $(date -u +%FT%TZ) start: task=$task agent=$agent mem_fraction=$frac $*" >> "$root/$agent.log"
   XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s TERM -k 120 "$budget" "$py" -m sfjax.train task="$task" agent="$agent" resume=auto \
     log.progress=false "$@" hydra.run.dir="$root/$agent" >> "$root/$agent.log" 2>&1 &
-  pids+=($!) names+=("$task/$agent")
-  [[ " ${tasks[*]-} " == *" $task "* ]] || tasks+=("$task")
+  pids+=($!) names+=("$dir/$agent")
+  [[ " ${tasks[*]-} " == *" $dir "* ]] || tasks+=("$dir")
 done
 for i in "${!pids[@]}"; do
   wait "${pids[$i]}"

@@ -622,6 +622,18 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
         assert f"{task}/{agent}/metrics.jsonl" in names and not any("checkpoints" in n for n in names)
     assert "mem_fraction=0.45 " in open(tmp_path / "multirun" / "gpu" / "map1" / "sf_rl.log").read()
     assert "mem_fraction=0.3 " in open(tmp_path / "multirun" / "gpu" / "map2" / "dqn.log").read()
+    # GPU_RUNS_TAG: the same task and agent again, with other overrides, in a directory of its own
+    p = subprocess.run(["bash", os.path.join(ROOT, "scripts", "gpu_runs.sh"), "map2", "300", "dqn@0.3",
+                        *TINY, "log.tensorboard=false", "trainer=test_cli:make_fake_stage", "agent.gamma=0.9"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                       env={**e, "GPU_RUNS_TAG": "g09"})
+    assert p.returncode == 0 and "map2_g09/dqn: exit status 0" in p.stdout, p.stdout + p.stderr
+    tagged = tmp_path / "multirun" / "gpu" / "map2_g09" / "dqn"
+    assert json.load(open(tagged / "results.json"))[-1]["test_map"] == "map2"
+    assert "agent.gamma=0.9" in open(tagged.parent / "dqn.log").read()
+    with tarfile.open(out / "map2_g09.tgz") as tar:
+        assert "map2_g09/dqn/metrics.jsonl" in tar.getnames()
+    assert "agent.gamma=0.9" not in open(tmp_path / "multirun" / "gpu" / "map2" / "dqn.log").read()
 
 
 def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
