@@ -8,7 +8,9 @@ For every form: the gradient of a fixed random linear function of all of ``SFNet
 bf16 (``network.dtype``'s default), against the same gradient in float32 through XLA. The
 reference has the form's own parameter layout (``kernel_layout='gemm'`` for implicit and chain),
 and every form starts from the same initial values (each layout draws the same hwio kernels).
-Printed and written per leaf: ||g - g_ref|| / ||g_ref||.
+Printed and written per leaf: ||g - g_ref|| / ||g_ref||; and the same for every output (φ, the
+reconstruction, ψ, Q, ...) of the forward pass, which is also what acting and the tests compute
+(``--batch 80``: the acting batch of the published runs, whose rows fill no whole tile, unlike 64).
 
 ``--impl auto`` runs the Pallas kernels on a GPU (XLA's reference form elsewhere); ``interpret``
 runs them in Pallas' interpreter on any backend, so on the CPU this shows the kernels' own
@@ -44,16 +46,27 @@ def _force(impl: str):
 
 
 def grads(form: str, dtype, impl: str, obs, cot, key):
-  """d<cot, outputs>/d params of one form, its kernels in ``impl`` (see the module doc)."""
+  """(d<cot, outputs>/d params, outputs) of one form, its kernels in ``impl`` (see the module doc)."""
   net = nets.SFNetwork(dtype=dtype, conv_impl=form, kernel_layout=FORMS[form], num_tasks=2)
   params = net.init(key, obs)
-  loss = lambda p: sum(jnp.vdot(cot[k], o.astype(jnp.float32)) for k, o in net.apply(p, obs).items())
+  def loss(p):
+    out = {k: o.astype(jnp.float32) for k, o in net.apply(p, obs).items()}
+    return sum(jnp.vdot(cot[k], o) for k, o in out.items()), out
   fs, fc, sm, dc = _force(impl)
   implicit_gemm.shift_matmul, implicit_chain.deconv_chain = fs, fc
   try:
-    return jax.jit(jax.grad(loss))(params)
+    return jax.jit(jax.grad(loss, has_aux=True))(params)
   finally:
     implicit_gemm.shift_matmul, implicit_chain.deconv_chain = sm, dc
+
+
+def rel_errors(tree, ref) -> dict:
+  """{leaf path: ||a - b|| / ||b||} of two trees of one structure (b the reference)."""
+  out = {}
+  for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(tree)[0], jax.tree_util.tree_leaves(ref)):
+    a = a.astype(jnp.float32)
+    out[jax.tree_util.keystr(path)] = float(jnp.linalg.norm(a - b) / jnp.maximum(jnp.linalg.norm(b), 1e-30))
+  return out
 
 
 def main(argv=None) -> int:
@@ -76,22 +89,19 @@ def main(argv=None) -> int:
                                             zip(jax.random.split(k_cot, len(leaves)), leaves)])
   report = dict(device=jax.devices()[0].device_kind, batch=args.batch, impl=args.impl,
                 command="python scripts/grad_error.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-                forms={})
+                forms={}, outputs={})
   refs = {}
   for form in forms:
     layout = FORMS[form]
     if layout not in refs:  # float32 through XLA, in this layout
       refs[layout] = grads("xla" if layout == "hwio" else "implicit", jnp.float32, "xla", obs, cot, k_init)
-    g = grads(form, jnp.bfloat16, args.impl, obs, cot, k_init)
-    rel = {}
-    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g)[0], jax.tree_util.tree_leaves(refs[layout])):
-      a = a.astype(jnp.float32)
-      rel[jax.tree_util.keystr(path)] = float(jnp.linalg.norm(a - b) / jnp.maximum(jnp.linalg.norm(b), 1e-30))
-    report["forms"][form] = rel
-  names = list(report["forms"][forms[0]])
-  print(f"{'parameter':50s} " + " ".join(f"{f:>9s}" for f in forms))
-  for n in names:
-    print(f"{n:50s} " + " ".join(f"{report['forms'][f].get(n, float('nan')):9.2e}" for f in forms))
+    g, out = grads(form, jnp.bfloat16, args.impl, obs, cot, k_init)
+    report["forms"][form] = rel_errors(g, refs[layout][0])
+    report["outputs"][form] = rel_errors(out, refs[layout][1])
+  for what, title in (("outputs", "output"), ("forms", "parameter gradient")):
+    print(f"{title:50s} " + " ".join(f"{f:>9s}" for f in forms))
+    for n in report[what][forms[0]]:
+      print(f"{n:50s} " + " ".join(f"{report[what][f].get(n, float('nan')):9.2e}" for f in forms))
   if args.out:
     with open(args.out, "w") as f:
       json.dump(report, f, indent=1)

@@ -26,7 +26,11 @@ def test_every_parameter_gets_its_bf16_error(tmp_path, capsys):
   for name in xla:
     if "['psi']" in name or "['omega']" in name or "['B']" in name:
       assert abs(xla[name] - imp[name]) <= 1e-6 + 1e-3 * xla[name], name
-  assert "['params']['decoder']['up_4']['kernel']" in capsys.readouterr().out
+  # the forward's outputs too (what acting computes): every one, bf16-close to float32
+  assert set(r["outputs"]["xla"]) == set(r["outputs"]["implicit"]) >= {"['phi']", "['psi']", "['s_hat']"}
+  assert all(0 < v < 0.1 for f in ("xla", "implicit") for v in r["outputs"][f].values()), r["outputs"]
+  printed = capsys.readouterr().out
+  assert "['params']['decoder']['up_4']['kernel']" in printed and "['s_hat']" in printed
 
 
 def test_an_unknown_form_is_refused(capsys):
