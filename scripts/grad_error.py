@@ -93,8 +93,9 @@ def main(argv=None) -> int:
   refs = {}
   for form in forms:
     layout = FORMS[form]
-    if layout not in refs:  # float32 through XLA, in this layout
-      refs[layout] = grads("xla" if layout == "hwio" else "implicit", jnp.float32, "xla", obs, cot, k_init)
+    if layout not in refs:  # float32 through XLA, in this layout; full precision (a GPU's default is TF32)
+      with jax.default_matmul_precision("highest"):
+        refs[layout] = grads("xla" if layout == "hwio" else "implicit", jnp.float32, "xla", obs, cot, k_init)
     g, out = grads(form, jnp.bfloat16, args.impl, obs, cot, k_init)
     report["forms"][form] = rel_errors(g, refs[layout][0])
     report["outputs"][form] = rel_errors(out, refs[layout][1])
