@@ -513,6 +513,49 @@ def test_gemm_kernel_layout_trains_the_same_network(env):
   jax.tree_util.tree_map(close, mg, mh)
 
 
+@pytest.mark.parametrize("impl", ["xla", "interpret"])
+def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
+  """network.conv_impl=implicit and =chain (kernel_layout=gemm) are the matmul form's network
+  computed by other kernels: from the same key, six chunks (acting, updates, the ψ⁻ copy) give
+  the same losses, parameters and Adam moments in float32, with the kernels' XLA reference
+  (``impl='auto'`` on a CPU) and with the Pallas kernels themselves in the interpreter. A 32x32
+  frame, so that the decoder's last two layers (from 8x8 up) do run as one chain."""
+  from sfjax.agent import implicit_chain, implicit_gemm
+  env32 = sfjax.make_env(parse(TINY, name="tiny4x5"), image_size=32, obs="rgb", step_limit=20)
+  sm, dc, chained = implicit_gemm.shift_matmul, implicit_chain.deconv_chain, []
+  monkeypatch.setattr(implicit_gemm, "shift_matmul",
+                      lambda x, w, s, r, i="auto", *a, **k: sm(x, w, s, r, impl if i == "auto" else i, *a, **k))
+  monkeypatch.setattr(implicit_chain, "deconv_chain",
+                      lambda x, ks, bs, i="auto", **k: chained.append(len(ks)) or dc(x, ks, bs, impl if i == "auto" else i, **k))
+  runs = {}
+  for form in ("matmul", "implicit", "chain"):
+    net = dataclasses.replace(NET, decoder_upsample="deconv", conv_impl=form, kernel_layout="gemm")
+    stage = trainer.make_stage(UNIT, net, UNIT_RUN, env32, 0)
+    ts, ms = stage.init(jax.random.PRNGKey(0)), []
+    for _ in range(6):
+      ts, m = stage.run_chunk(ts)
+      ms.append(_host(m))
+    runs[form] = (_host(ts), ms)
+  assert chained and set(chained) == {2}  # the chain ran, over up_2 and up_3
+  from sfjax.agent import layers
+
+  def hwio(path, k):  # each form's GEMM layout of the decoder's kernels, back in [kh, kw, cin, cout]
+    if "decoder" not in jax.tree_util.keystr(path):
+      return k
+    if k.ndim == 6:  # taps (matmul, and the implicit form's layers under 8x8)
+      return layers.taps_to_hwio(k)
+    return layers.blocks_to_hwio(k, (2, 2)) if k.ndim == 4 and k.shape[0] == 2 else k
+  back = lambda tree: jax.tree_util.tree_map_with_path(hwio, tree)
+  (tm, mm) = runs["matmul"]
+  assert int(tm.updates) >= 4  # past learning_starts and a ψ⁻ copy (every 3 updates)
+  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
+  for form in ("implicit", "chain"):
+    t, m = runs[form]
+    jax.tree_util.tree_map(close, back(t.params), back(tm.params))
+    jax.tree_util.tree_map(close, back(t.opt_state), back(tm.opt_state))
+    jax.tree_util.tree_map(close, m, mm)
+
+
 def _with_copy(learner, s):
   """State ``s`` (kept without a copy) as ``learner`` keeps it: the weights' working copy, ψ⁻
   (SF-RL) / Q⁻ (DQN) in bf16."""
