@@ -22,27 +22,15 @@ point to the GPU's kernels: that was the open question after the chain learned w
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import sys
 
 import jax
 import jax.numpy as jnp
 
-from sfjax.agent import implicit_chain, implicit_gemm, networks as nets
+from sfjax.agent import implicit_gemm, networks as nets
 
 FORMS = {"xla": "hwio", "matmul": "hwio", "implicit": "gemm", "chain": "gemm"}
-
-
-@functools.lru_cache(maxsize=None)
-def _force(impl: str):
-  """Make the kernels' impl='auto' calls take ``impl`` (shift_matmul, deconv_chain: module attributes)."""
-  sm, dc = implicit_gemm.shift_matmul, implicit_chain.deconv_chain
-  def shift_matmul(x, w, stride, rows, i="auto", *a, **k):
-    return sm(x, w, stride, rows, impl if i == "auto" else i, *a, **k)
-  def deconv_chain(x, ks, bs, i="auto", **k):
-    return dc(x, ks, bs, impl if i == "auto" else i, **k)
-  return shift_matmul, deconv_chain, sm, dc
 
 
 def grads(form: str, dtype, impl: str, obs, cot, key):
@@ -52,12 +40,11 @@ def grads(form: str, dtype, impl: str, obs, cot, key):
   def loss(p):
     out = {k: o.astype(jnp.float32) for k, o in net.apply(p, obs).items()}
     return sum(jnp.vdot(cot[k], o) for k, o in out.items()), out
-  fs, fc, sm, dc = _force(impl)
-  implicit_gemm.shift_matmul, implicit_chain.deconv_chain = fs, fc
+  saved, implicit_gemm.AUTO_IMPL = implicit_gemm.AUTO_IMPL, None if impl == "auto" else impl
   try:
     return jax.jit(jax.grad(loss, has_aux=True))(params)
   finally:
-    implicit_gemm.shift_matmul, implicit_chain.deconv_chain = sm, dc
+    implicit_gemm.AUTO_IMPL = saved
 
 
 def rel_errors(tree, ref) -> dict:

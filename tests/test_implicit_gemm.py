@@ -262,3 +262,22 @@ def test_paper_layers_get_their_measured_tile(monkeypatch):
   assert ig.layer_tile((8, 8), 256, 128, (4, 4), (2, 2), True) is None
   with pytest.raises(ValueError, match="tile must be two powers of two"):
     ig.shift_matmul(jnp.zeros((20, 16)), jnp.zeros((1, 1, 16, 16)), 1, 20, "xla", tile=(96, 128))
+
+
+def test_auto_impl_sets_what_auto_calls_run(monkeypatch):
+  """implicit_gemm.AUTO_IMPL: an impl='auto' call takes it when traced (None: by platform, XLA's
+  reference on the CPU); an explicit impl is left alone."""
+  rows, stride = 40, 5
+  x = jax.random.normal(jax.random.PRNGKey(0), (ig.rows_needed((2, 2), stride, rows), 16))
+  w = jax.random.normal(jax.random.PRNGKey(1), (2, 2, 16, 32))
+  calls = []
+  real = ig._kernels
+  monkeypatch.setattr(ig, "_kernels", lambda *a, **k: calls.append(a[4]) or real(*a, **k))
+  ref = ig.shift_matmul(x, w, stride, rows, "xla")
+  np.testing.assert_allclose(ig.shift_matmul(x, w, stride, rows), ref, rtol=1e-5, atol=1e-5)
+  monkeypatch.setattr(ig, "AUTO_IMPL", "interpret")
+  np.testing.assert_allclose(ig.shift_matmul(x, w, stride, rows), ref, rtol=1e-5, atol=1e-4)
+  assert True in calls  # the kernels ran, in the interpreter
+  n = len(calls)
+  ig.shift_matmul(x, w, stride, rows, "xla")
+  assert len(calls) == n  # an explicit impl is not overridden

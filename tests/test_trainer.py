@@ -522,11 +522,9 @@ def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
   frame, so that the decoder's last two layers (from 8x8 up) do run as one chain."""
   from sfjax.agent import implicit_chain, implicit_gemm
   env32 = sfjax.make_env(parse(TINY, name="tiny4x5"), image_size=32, obs="rgb", step_limit=20)
-  sm, dc, chained = implicit_gemm.shift_matmul, implicit_chain.deconv_chain, []
-  monkeypatch.setattr(implicit_gemm, "shift_matmul",
-                      lambda x, w, s, r, i="auto", *a, **k: sm(x, w, s, r, impl if i == "auto" else i, *a, **k))
-  monkeypatch.setattr(implicit_chain, "deconv_chain",
-                      lambda x, ks, bs, i="auto", **k: chained.append(len(ks)) or dc(x, ks, bs, impl if i == "auto" else i, **k))
+  monkeypatch.setattr(implicit_gemm, "AUTO_IMPL", impl)  # what the layers' impl='auto' calls take
+  dc, chained = implicit_chain.deconv_chain, []
+  monkeypatch.setattr(implicit_chain, "deconv_chain", lambda x, ks, *a, **k: chained.append(len(ks)) or dc(x, ks, *a, **k))
   runs = {}
   for form in ("matmul", "implicit", "chain"):
     net = dataclasses.replace(NET, decoder_upsample="deconv", conv_impl=form, kernel_layout="gemm")

@@ -294,6 +294,7 @@ def deconv_chain(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[ja
   re-derives the mask from x's producer nor crops dx."""
   if impl not in implicit_gemm.IMPLS:
     raise ValueError(f"deconv_chain: impl must be one of {', '.join(implicit_gemm.IMPLS)}, got {impl!r}")
+  impl = (implicit_gemm.AUTO_IMPL or impl) if impl == "auto" else impl
   kernels, biases = list(kernels), list(biases)
   widths = [x.shape[-1]] + [k.shape[-1] // (S * S) for k in kernels]
   for i, (k, b) in enumerate(zip(kernels, biases)):

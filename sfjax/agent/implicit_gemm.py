@@ -43,6 +43,11 @@ import jax.numpy as jnp
 from jax import lax
 
 IMPLS = ("auto", "pallas", "interpret", "xla")
+# What impl='auto' calls (``shift_matmul``, ``implicit_chain.deconv_chain``) take, read when they
+# are traced. None: by the platform lowered for (the Pallas kernels on a GPU, XLA's reference form
+# elsewhere). "interpret" runs the kernels' own arithmetic through a whole network on the CPU
+# (scripts/grad_error.py, scripts/update_error.py, tests); any other of IMPLS likewise everywhere.
+AUTO_IMPL = None
 BLOCK_M = 64      # output rows per program (forward, dx)
 BLOCK_N = 128     # output columns per program
 BLOCK_K = 64      # reduction chunk: input channels (forward, dx) or rows (dw)
@@ -130,6 +135,7 @@ def shift_matmul(x: jax.Array, w: jax.Array, stride: int, rows: int, impl: str =
   """
   if impl not in IMPLS:
     raise ValueError(f"shift_matmul: impl must be one of {', '.join(IMPLS)}, got {impl!r}")
+  impl = (AUTO_IMPL or impl) if impl == "auto" else impl
   qy, qx, cin, n = w.shape
   if x.ndim != 2 or x.shape[1] != cin:
     raise ValueError(f"shift_matmul: x {x.shape} does not match w {w.shape} (x: [rows, {cin}])")
