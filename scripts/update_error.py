@@ -1,0 +1,175 @@
+"""How far each network form's bf16 SF-RL update lies from float32: the trainer's own update.
+
+  python scripts/update_error.py [--maze map3] [--forms bfloat16-matmul,bfloat16-chain-gemm+mu16,...]
+                                 [--at 1,10,50] [--impl auto|interpret] [--fill 2048] [--num-envs 16]
+                                 [--net KEY=VALUE ...] [--env KEY=VALUE ...] [--out FILE.json]
+
+From one TrainState -- a replay filled by the trainer's own env steps on the maze (``--fill``
+steps, ``python -m sfjax.bench train``'s state), the network's initial weights from one key (every
+kernel layout draws the same values), one RNG, so that every form samples the same batches --
+each form (``bench train``'s variant names, any dtype with any impl: dtype-impl[-gemm][+mu16][+cast]) runs ``SFLearner.update``
+n times, and so does the reference, ``float32-xla`` at full matmul precision. Printed and written,
+per form and per n of ``--at``: ``||Δθ - Δθ_ref|| / ||Δθ_ref||``, Δθ the parameters' change since
+the start, per group (φ, the decoder, ω, ψ, B; the gemm layouts' kernels put back in
+[kh, kw, cin, cout]), and each update's losses against the reference's (the largest relative
+difference up to n).
+
+This is grad_error.py's question asked of the update itself, with the real losses (Eq. 6, Eq. 7),
+batches and Adam: whether a form's bf16 steps go where float32's go as well as the default
+form's do. Adam's first steps are about lr x sign(g), so at n = 1 every gradient entry whose sign
+rounding flips counts; later n average that out. ``--impl interpret`` runs the Pallas kernels in
+the interpreter on any backend (``implicit_gemm.AUTO_IMPL``); ``auto`` runs them on a GPU and
+XLA's reference form elsewhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import sfjax
+from sfjax import bench
+from sfjax.agent import implicit_gemm, layers, train_bench, trainer, update as U
+from sfjax.agent.config import CONV_IMPLS, GEMM_LAYOUT_IMPLS, AgentConfig, NetworkConfig, RunConfig
+
+REFERENCE = "float32-xla"
+
+
+def hwio(tree):
+  """A parameter tree with the decoder's GEMM-layout kernels put back in [kh, kw, cin, cout], float32."""
+  def one(path, k):
+    k = jnp.asarray(k, jnp.float32)
+    if "decoder" in jax.tree_util.keystr(path):
+      if k.ndim == 6:  # taps order (matmul-gemm; implicit's layers under 8x8)
+        return layers.taps_to_hwio(k)
+      if k.ndim == 4 and k.shape[0] == 2:  # block order of a 4x4 / stride-2 kernel (implicit, chain)
+        return layers.blocks_to_hwio(k, (2, 2))
+    return k
+  return jax.tree_util.tree_map_with_path(one, tree)
+
+
+def group_errors(delta, ref) -> dict:
+  """{group: ||delta - ref|| / ||ref||} over each top-level parameter collection."""
+  out = {}
+  for g in ref:
+    num = sum(float(jnp.sum((a - b) ** 2)) for a, b in zip(jax.tree_util.tree_leaves(delta[g]),
+                                                            jax.tree_util.tree_leaves(ref[g])))
+    den = sum(float(jnp.sum(b ** 2)) for b in jax.tree_util.tree_leaves(ref[g]))
+    out[g] = float(np.sqrt(num / den)) if den > 0 else None
+  return out
+
+
+def parse_form(name):
+  """'bfloat16-chain-gemm+mu16' -> (dtype, conv_impl, kernel_layout, {AgentConfig changes}); None
+  if it names no dtype, conv_impl or valid layout (any dtype with any impl, unlike bench's list)."""
+  net_name, changes = train_bench.split_variant(name)
+  dtype, _, impl = net_name.partition("-")
+  layout = "gemm" if impl.endswith("-gemm") else "hwio"
+  impl = impl[:-len("-gemm")] if layout == "gemm" else impl
+  ok = (dtype in ("float32", "bfloat16") and impl in CONV_IMPLS
+        and (layout == "hwio" or impl in GEMM_LAYOUT_IMPLS))
+  return (dtype, impl, layout, changes) if ok else None
+
+
+def trajectory(name, base_agent, base_net, env, ts0, obs, at):
+  """Form ``name``'s parameter changes at every n of ``at`` (hwio, float32) and its losses per update."""
+  dtype, impl, layout, changes = parse_form(name)
+  net = dataclasses.replace(base_net, dtype=dtype, conv_impl=impl, kernel_layout=layout)
+  agent = dataclasses.replace(base_agent, **changes)
+  learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
+  ts = train_bench._with_own_params(learner, ts0, obs)
+  start = hwio(ts.params)
+  step = jax.jit(learner.update)
+  deltas, losses = {}, []
+  for n in range(1, max(at) + 1):
+    ts, m = step(ts)
+    losses.append({k: float(v) for k, v in m.items() if jnp.ndim(v) == 0})
+    if n in at:
+      deltas[n] = jax.tree_util.tree_map(lambda a, b: a - b, hwio(ts.params), start)
+  return deltas, losses
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--maze", default="map3")
+  p.add_argument("--forms", default="bfloat16-matmul,bfloat16-implicit-gemm,bfloat16-chain-gemm,bfloat16-chain-gemm+mu16")
+  p.add_argument("--at", default="1,10,50", help="comma list of update counts to compare at")
+  p.add_argument("--impl", default="auto", choices=("auto", "interpret"))
+  p.add_argument("--fill", type=int, default=train_bench.FILL, help="env steps of random play in the replay")
+  p.add_argument("--num-envs", type=int, default=16)
+  p.add_argument("--net", nargs="*", default=[], metavar="KEY=VALUE", help="NetworkConfig overrides")
+  p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="make_env overrides")
+  p.add_argument("--out", default=None)
+  args = p.parse_args(argv)
+  forms = args.forms.split(",")
+  bad = [f for f in forms if parse_form(f) is None]
+  if bad:
+    p.error(f"--forms: unknown {', '.join(bad)}; a form is DTYPE-IMPL[-gemm][+mu16][+cast], DTYPE float32 "
+            f"or bfloat16, IMPL one of {', '.join(CONV_IMPLS)}, -gemm with {', '.join(GEMM_LAYOUT_IMPLS)}")
+  try:
+    at = sorted({int(x) for x in args.at.split(",")})
+  except ValueError:
+    p.error(f"--at: {args.at!r} is not a comma list of integers")
+  if at[0] < 1:
+    p.error("--at: update counts start at 1")
+  if args.fill % args.num_envs:
+    p.error(f"--fill {args.fill} is not a multiple of --num-envs {args.num_envs}")
+  env_kw = {k: bench._literal(v) for k, v in (kv.split("=", 1) for kv in args.env)}
+  base_net = NetworkConfig(**{k: bench._net_value(v) for k, v in (kv.split("=", 1) for kv in args.net)})
+
+  env = sfjax.make_env(args.maze, **env_kw)
+  # bench train's state: two task slots, the replay filled by one chunk, no update yet
+  agent = AgentConfig(kind="sf_rl", learning_starts=args.fill, max_tasks=2, replay_capacity=8 * args.fill)
+  stage = trainer.make_stage(agent, base_net, RunConfig(num_envs=args.num_envs, chunk_steps=args.fill,
+                                                        num_seeds=1), env, 0)
+  ts0, _ = stage.run_chunk(stage.init(jax.random.PRNGKey(0)))
+  obs = stage._dummy_obs
+
+  with jax.default_matmul_precision("highest"):  # a GPU's float32 default is TF32
+    saved, implicit_gemm.AUTO_IMPL = implicit_gemm.AUTO_IMPL, "xla"
+    try:
+      ref, ref_losses = trajectory(REFERENCE, agent, base_net, env, ts0, obs, at)
+    finally:
+      implicit_gemm.AUTO_IMPL = saved
+  report = dict(command="python scripts/update_error.py " + " ".join(sys.argv[1:] if argv is None else argv),
+                device=jax.devices()[0].device_kind, maze=args.maze, impl=args.impl, at=at,
+                reference=REFERENCE, reference_losses=ref_losses, forms={})
+  for form in forms:
+    saved, implicit_gemm.AUTO_IMPL = implicit_gemm.AUTO_IMPL, None if args.impl == "auto" else args.impl
+    try:
+      deltas, losses = trajectory(form, agent, base_net, env, ts0, obs, at)
+    finally:
+      implicit_gemm.AUTO_IMPL = saved
+    loss_rel = {}
+    for n in at:
+      worst = {}
+      for a, b in zip(losses[:n], ref_losses[:n]):
+        for k, v in b.items():
+          if k in a and v != 0:
+            worst[k] = max(worst.get(k, 0.0), abs(a[k] - v) / abs(v))
+      loss_rel[n] = worst
+    report["forms"][form] = dict(delta_rel={n: group_errors(deltas[n], ref[n]) for n in at},
+                                 loss_rel=loss_rel, losses=losses)
+  groups = list(ref[at[0]])
+  print(f"||Δθ - Δθ_ref|| / ||Δθ_ref|| against {REFERENCE} (full precision), impl {args.impl}")
+  print(f"{'form':34s} {'n':>4s} " + " ".join(f"{g:>9s}" for g in groups) + "  worst loss rel")
+  for form, r in report["forms"].items():
+    for n in at:
+      e = r["delta_rel"][n]
+      worst = max(r["loss_rel"][n].values(), default=float("nan"))
+      print(f"{form:34s} {n:4d} " + " ".join(f"{e[g]:9.2e}" if e[g] is not None else f"{'-':>9s}" for g in groups)
+            + f"  {worst:9.2e}")
+  if args.out:
+    with open(args.out, "w", encoding="utf-8") as f:
+      json.dump(report, f, indent=1)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,43 @@
+"""scripts/update_error.py on the CPU: each form's SF-RL updates from one state against float32
+at full precision, the Pallas kernels in the interpreter (a small network whose decoder's last
+two layers run as a chain)."""
+
+import importlib.util
+import json
+import pathlib
+
+import pytest
+
+_spec = importlib.util.spec_from_file_location(
+    "update_error", pathlib.Path(__file__).resolve().parents[1] / "scripts" / "update_error.py")
+update_error = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(update_error)
+
+SMALL = ["--maze", "map1", "--env", "image_size=32", "--net", "conv_features=16,16,16", "conv_kernels=4,3,3",
+         "conv_strides=2,1,1", "feature_dim=32", "decoder_features=32,16,16", "psi_hidden=64",
+         "--fill", "32", "--num-envs", "16", "--impl", "interpret"]
+
+
+def test_float32_kernels_follow_the_reference_and_bf16_does_not(tmp_path, capsys):
+  out = tmp_path / "u.json"
+  assert update_error.main(SMALL + ["--at", "1,3", "--forms", "float32-chain-gemm,bfloat16-matmul",
+                                    "--out", str(out)]) == 0
+  r = json.loads(out.read_text())
+  assert r["at"] == [1, 3] and len(r["reference_losses"]) == 3
+  f32, bf16 = r["forms"]["float32-chain-gemm"], r["forms"]["bfloat16-matmul"]
+  for n in ("1", "3"):
+    for g in ("phi", "decoder", "psi"):
+      assert f32["delta_rel"][n][g] < 1e-3, (n, g, f32["delta_rel"][n])  # the same steps, to f32 rounding
+      assert 1e-3 < bf16["delta_rel"][n][g] < 1.0, (n, g, bf16["delta_rel"][n])  # bf16's own, not garbage
+    assert f32["loss_rel"][n] and max(f32["loss_rel"][n].values()) < 1e-4
+  assert len(f32["losses"]) == 3 and set(f32["losses"][0]) == set(r["reference_losses"][0])
+  assert "float32-chain-gemm" in capsys.readouterr().out
+
+
+def test_bad_input_is_refused(capsys):
+  for args, says in ((["--forms", "bfloat16-chains"], "DTYPE-IMPL"), (["--forms", "float16-xla"], "float16-xla"),
+                     (["--forms", "bfloat16-xla-gemm"], "-gemm with"), (["--at", "0,5"], "start at 1"),
+                     (["--fill", "30", "--num-envs", "16"], "multiple")):
+    with pytest.raises(SystemExit):
+      update_error.main(args)
+    assert says in capsys.readouterr().err, args
