@@ -234,14 +234,14 @@ def main(argv=None):
                    "bfloat16-implicit; -gemm: network.kernel_layout=gemm, matmul and implicit; suffixes +cast: "
                    "agent.weight_copy=false, the weights cast inside the update, and +mu16: "
                    "agent.adam_mu_dtype=bfloat16) or 'all'")
-    p.add_argument("--net", nargs="*", default=[], metavar="KEY=VALUE",
+    p.add_argument("--net", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="train: NetworkConfig overrides (default: the paper's network)")
-    p.add_argument("--kernel", nargs="*", default=[], metavar="NAME=INT",
+    p.add_argument("--kernel", nargs="+", action="extend", default=[], metavar="NAME=INT",
                    help="train: implicit_gemm launch constants set before anything is traced, for "
                         "the implicit variants (e.g. DW_SHIFTS_TOGETHER=4 NUM_WARPS=8); valid: "
                         + ", ".join(KERNEL_KNOBS))
     p.add_argument("--out", default=None, help="merge the records into this JSON file")
-    p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="make_env overrides")
+    p.add_argument("--env", nargs="+", action="extend", default=[], metavar="KEY=VALUE", help="make_env overrides")
     p.add_argument("--only", default=None, help="env: run only benchmarks whose name contains this")
     args = p.parse_args(argv)
     args.env = {k: _literal(v) for k, v in (kv.split("=", 1) for kv in args.env)}

@@ -103,6 +103,10 @@ def test_bench_train_refuses_a_bad_kernel_constant():
     bench.main(["train", "--maze", "map1", "--kernel", "WARPS=8"])
   with pytest.raises(SystemExit, match="--kernel NUM_WARPS: 'eight' is not an integer"):
     bench.main(["train", "--maze", "map1", "--kernel", "NUM_WARPS=eight"])
+  # a repeated --kernel adds to the earlier ones (diag_dw --best-out writes one per constant):
+  # the bad first one is still seen, not replaced by the second
+  with pytest.raises(SystemExit, match="--kernel: unknown 'WARPS'"):
+    bench.main(["train", "--maze", "map1", "--kernel", "WARPS=8", "--kernel", "DW_NUM_WARPS=8"])
 
 
 def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeypatch):
