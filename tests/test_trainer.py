@@ -505,11 +505,10 @@ def test_gemm_kernel_layout_trains_the_same_network(env):
     runs.append((_host(ts), ms))
   (th, mh), (tg, mg) = runs
   assert int(th.updates) > 0
-  back = lambda tree: jax.tree_util.tree_map(lambda k: layers.taps_to_hwio(k) if k.ndim == 6 else k, tree)
   assert any(k.ndim == 6 for k in jax.tree_util.tree_leaves(tg.params["decoder"]))
   close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-  jax.tree_util.tree_map(close, back(tg.params), th.params)
-  jax.tree_util.tree_map(close, back(tg.opt_state), th.opt_state)
+  jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.params, th.params), th.params)
+  jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.opt_state, th.opt_state), th.opt_state)
   jax.tree_util.tree_map(close, mg, mh)
 
 
@@ -537,20 +536,14 @@ def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
   assert chained and set(chained) == {2}  # the chain ran, over up_2 and up_3
   from sfjax.agent import layers
 
-  def hwio(path, k):  # each form's GEMM layout of the decoder's kernels, back in [kh, kw, cin, cout]
-    if "decoder" not in jax.tree_util.keystr(path):
-      return k
-    if k.ndim == 6:  # taps (matmul, and the implicit form's layers under 8x8)
-      return layers.taps_to_hwio(k)
-    return layers.blocks_to_hwio(k, (2, 2)) if k.ndim == 4 and k.shape[0] == 2 else k
-  back = lambda tree: jax.tree_util.tree_map_with_path(hwio, tree)
-  (tm, mm) = runs["matmul"]
+  (tm, mm) = runs["matmul"]  # each form's GEMM layout of the decoder's kernels, back in hwio
   assert int(tm.updates) >= 4  # past learning_starts and a ψ⁻ copy (every 3 updates)
+  hw_p, hw_o = layers.tree_to_hwio(tm.params), layers.tree_to_hwio(tm.opt_state)  # matmul's: taps order
   close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
   for form in ("implicit", "chain"):
     t, m = runs[form]
-    jax.tree_util.tree_map(close, back(t.params), back(tm.params))
-    jax.tree_util.tree_map(close, back(t.opt_state), back(tm.opt_state))
+    jax.tree_util.tree_map(close, layers.tree_to_hwio(t.params, hw_p), hw_p)
+    jax.tree_util.tree_map(close, layers.tree_to_hwio(t.opt_state, hw_o), hw_o)
     jax.tree_util.tree_map(close, m, mm)
 
 

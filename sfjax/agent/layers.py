@@ -138,6 +138,36 @@ def blocks_to_hwio(wk: jax.Array, strides: Tuple[int, int]) -> jax.Array:
   return t.reshape(qh * sh, qw * sw, cin, n // (sh * sw))[::-1, ::-1]
 
 
+def kernel_to_hwio(stored: jax.Array, hwio_shape=None) -> jax.Array:
+  """A transposed conv's kernel as ``kernel_layout`` stores it, back in [kh, kw, cin, cout]:
+  from ``taps_order`` (6-d, which names its own shape), else against ``hwio_shape``: as it is where
+  the shapes agree (hwio, or a leaf no layout changes), from ``blocks_order`` where they do not
+  (4-d; the strides kh/qh, kw/qw). Without ``hwio_shape`` a leaf that is not 6-d stays as it is.
+  For comparing the layouts' parameters, gradients or Adam moments entry by entry. (A stride-1
+  block order would keep the hwio shape and pass as it is; the decoder's deconvs all have stride 2.)"""
+  if stored.ndim == 6:
+    out = taps_to_hwio(stored)
+  elif hwio_shape is None or stored.shape == tuple(hwio_shape):
+    return stored
+  elif stored.ndim == 4 and len(hwio_shape) == 4 and hwio_shape[0] % stored.shape[0] == 0 \
+      and hwio_shape[1] % stored.shape[1] == 0:
+    out = blocks_to_hwio(stored, (hwio_shape[0] // stored.shape[0], hwio_shape[1] // stored.shape[1]))
+  else:
+    out = None
+  if out is None or (hwio_shape is not None and out.shape != tuple(hwio_shape)):
+    raise ValueError(f"kernel_to_hwio: a {stored.shape} leaf is no GEMM layout of a {tuple(hwio_shape)} kernel")
+  return out
+
+
+def tree_to_hwio(tree, like=None):
+  """``kernel_to_hwio`` over a tree (parameters, gradients, an optimizer state) against ``like``,
+  the same tree in the hwio layout (its leaves' shapes are used, e.g. ``jax.eval_shape``'s); without
+  ``like`` only the taps-order (6-d) leaves are put back, which is all of ``conv_impl=matmul``'s."""
+  if like is None:
+    return jax.tree_util.tree_map(kernel_to_hwio, tree)
+  return jax.tree_util.tree_map(lambda a, b: kernel_to_hwio(a, b.shape), tree, like)
+
+
 def _gemm_kernel(kernel, strides, layout, order, expect_ndim, who):
   """The GEMM operand: ``order(kernel)`` for an hwio kernel, the kernel itself for 'gemm'."""
   if layout == "hwio":
