@@ -11,6 +11,7 @@ rebuilt at any time::
                                                                       # ROOTs, in one file (+ .md)
     python -m sfjax.report --compare RUN_DIR RUN_DIR... [--stage 0] [--at 60000,120000]
                                     # runs that differ in their config, against the first: a table
+                                    # ('A + B': runs A and B, other seeds of one config, as one row)
 
 ``results.json`` is a list of Table 1 rows::
 
@@ -475,19 +476,49 @@ def stage_summary(rows: Sequence[dict], stage: int = 0) -> dict | None:
                 wall_time=train[-1]["wall_time"] if train else None)
 
 
-def compare_markdown(runs: Sequence[tuple[str, dict, list[dict]]], stage: int = 0,
+# keys in which the runs pooled into one row of --compare may differ: which seeds each ran
+_SEED_KEYS = ("seed", "run.seed", "run.num_seeds")
+
+
+def pool_summaries(sums: Sequence[dict]) -> dict:
+    """One stage summary of several runs of one config on other seeds (``stage_summary``'s form):
+    the final tests' seeds concatenated, the curve the seed-weighted mean at the test steps every
+    run has, the clock the slowest run's."""
+    maps = sorted({s["map"] for s in sums})
+    if len(maps) > 1:
+        raise ValueError(f"pooled runs test different maps: {', '.join(maps)}")
+    steps = set.intersection(*(set(s["curve"]) for s in sums))
+    w = [max(len(s["successes"]), 1) for s in sums]
+    walls = [s["wall_time"] for s in sums if s["wall_time"] is not None]
+    return dict(map=maps[0], successes=[n for s in sums for n in s["successes"]],
+                episodes=[e for s in sums for e in s["episodes"]], seeds=[x for s in sums for x in s["seeds"]],
+                curve={a: float(np.average([s["curve"][a] for s in sums], weights=w)) for a in sorted(steps)},
+                wall_time=max(walls) if walls else None)
+
+
+def compare_markdown(runs: Sequence[tuple[str, Sequence[tuple[dict, list[dict]]]]], stage: int = 0,
                      at: Sequence[int] | None = None) -> str:
     """A table of runs that differ in their config (e.g. a conv_impl or a dtype against the
-    default), the first run the reference: each row's config keys that differ from it, the final
+    default), the first row the reference: each row's config keys that differ from it, the final
     test's successes (total and per seed), Welch's t of the per-seed final success rates against
-    the first run's, the mean test success rate at the env steps ``at`` (default: about five of
-    the first run's test steps), and the run's clock at the stage's end (compile included; runs
-    sharing a GPU run slower)."""
-    sums = [(name, cfg, stage_summary(rows, stage)) for name, cfg, rows in runs]
-    missing = [name for name, _, s in sums if s is None]
-    if missing:
-        raise ValueError(f"no test of stage {stage} in: {', '.join(missing)}")
-    ref_name, ref_cfg, ref = sums[0]
+    the first row's, the mean test success rate at the env steps ``at`` (default: about five of
+    the first row's test steps), and the run's clock at the stage's end (compile included; runs
+    sharing a GPU run slower). A row is (name, [(config, metrics rows), ...]): several runs of one
+    config on other seeds pool into one row (their configs may differ only in the seed keys, which
+    the row's config column then leaves out; its clock is the slowest run's)."""
+    sums, cfgs = [], []
+    for name, members in runs:
+        ss = [stage_summary(rows, stage) for _, rows in members]
+        if any(s is None for s in ss):
+            raise ValueError(f"no test of stage {stage} in: {name}")
+        for cfg, _ in members[1:]:
+            bad = [k for k in config_diff(cfg, members[0][0]) if k not in _SEED_KEYS]
+            if bad:
+                raise ValueError(f"pooled runs of {name} differ in {', '.join(bad)} (only "
+                                 f"{', '.join(_SEED_KEYS)} may)")
+        sums.append((name, len(members) > 1, ss[0] if len(ss) == 1 else pool_summaries(ss)))
+        cfgs.append(members[0][0])
+    ref_name, _, ref = sums[0]
     if at is None:  # five of the reference's test steps after 0, evenly spread, its last included
         steps = [a for a in ref["curve"] if a > 0] or list(ref["curve"])
         at = [steps[i] for i in sorted(set(np.linspace(0, len(steps) - 1, min(5, len(steps))).round().astype(int)))]
@@ -496,9 +527,11 @@ def compare_markdown(runs: Sequence[tuple[str, dict, list[dict]]], stage: int = 
             + " | ".join(f"{a // 1000}k" if a % 1000 == 0 else str(a) for a in at) + " | wall at end |")
     lines = [f"Stage {stage} ({ref['map']}): final test successes (per seed), mean test success rate "
              f"by env step.", "", head, "|" + "---|" * (5 + len(at))]
-    for i, (name, cfg, s) in enumerate(sums):
-        diff = "(reference)" if i == 0 else (
-            ", ".join(f"{k}={v}" for k, v in config_diff(cfg, ref_cfg).items()) or "(same config)")
+    for i, (name, pooled, s) in enumerate(sums):
+        d = config_diff(cfgs[i], cfgs[0])
+        if pooled or sums[0][1]:  # pools hold other seeds by design
+            d = {k: v for k, v in d.items() if k not in _SEED_KEYS}
+        diff = "(reference)" if i == 0 else ", ".join(f"{k}={v}" for k, v in d.items()) or "(same config)"
         t = None if i == 0 else welch_t(rate(s), rate(ref))
         fin = (f"{sum(s['successes'])}/{sum(s['episodes'])} ({', '.join(map(str, s['successes']))})"
                if s["successes"] else "-")
@@ -509,22 +542,46 @@ def compare_markdown(runs: Sequence[tuple[str, dict, list[dict]]], stage: int = 
     return "\n".join(lines) + "\n"
 
 
+def _pools(tokens: Sequence[str]) -> list[list[str]]:
+    """``A + B C`` -> [[A, B], [C]]: a standalone ``+`` joins the run dirs on its sides into one row."""
+    groups, join = [], False
+    for t in tokens:
+        if t == "+":
+            if not groups or join:
+                raise ValueError("'+' must stand between two run directories")
+            join = True
+        elif join:
+            groups[-1].append(t)
+            join = False
+        else:
+            groups.append([t])
+    if join:
+        raise ValueError("'+' must stand between two run directories")
+    return groups
+
+
 def _compare_main(argv: list[str]) -> int:
     import argparse
     p = argparse.ArgumentParser(prog="python -m sfjax.report --compare",
                                 description="Compare runs (one table, printed; nothing written): "
                                             + compare_markdown.__doc__.split(":")[0])
-    p.add_argument("runs", nargs="+", help="run directories (each with a metrics.jsonl); the first is the reference")
+    p.add_argument("runs", nargs="+", help="run directories (each with a metrics.jsonl); the first row is the "
+                                           "reference; 'A + B' pools runs A and B (other seeds) into one row")
     p.add_argument("--stage", type=int, default=0)
     p.add_argument("--at", default=None, help="comma list of env steps (default: about five test steps)")
     a = p.parse_args(argv)
+    try:
+        groups = _pools(a.runs)
+    except ValueError as e:
+        print(f"sfjax.report: error: --compare: {e}", file=sys.stderr)
+        return 2
     loaded = []
-    for d in a.runs:
-        if not os.path.exists(os.path.join(d, runlog.METRICS)):
-            print(f"sfjax.report: error: --compare: no {runlog.METRICS} in {d}", file=sys.stderr)
-            return 2
-        cfg, rows = load_run(d)
-        loaded.append((d, cfg, rows))
+    for group in groups:
+        for d in group:
+            if not os.path.exists(os.path.join(d, runlog.METRICS)):
+                print(f"sfjax.report: error: --compare: no {runlog.METRICS} in {d}", file=sys.stderr)
+                return 2
+        loaded.append((" + ".join(group), [load_run(d) for d in group]))
     try:
         at = None if a.at is None else [int(x) for x in a.at.split(",")]
         print(compare_markdown(loaded, a.stage, at), end="")
