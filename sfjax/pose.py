@@ -199,7 +199,8 @@ def encoder_of(model):
 
     return nets.Encoder(tuple(model.conv_features), tuple(model.conv_kernels), tuple(model.conv_strides),
                         model.conv_padding, model.feature_dim, model.phi_relu, model.depth_scale,
-                        dtype=model.dtype, param_dtype=model.param_dtype, conv_impl=model.conv_impl)
+                        dtype=model.dtype, param_dtype=model.param_dtype,
+                        conv_impl=getattr(model, "encoder_impl", None) or model.conv_impl)
 
 
 def feature_fn(model) -> Callable:

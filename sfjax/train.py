@@ -189,8 +189,9 @@ def _plain(node):
     return node
 
 
-def _coerce(where: str, value, default):
-    """``value`` as the type of the dataclass field whose default is ``default``."""
+def _coerce(where: str, value, default, annotation=""):
+    """``value`` as the type of the dataclass field whose default is ``default`` (and whose type
+    annotation, a string under ``from __future__ import annotations``, tells a None default's)."""
     def bad(expected):
         return ConfigError(f"{where}={value!r}: expected {expected}")
 
@@ -218,6 +219,10 @@ def _coerce(where: str, value, default):
         if not isinstance(value, (list, tuple)):
             raise bad(f"a list like {list(default)}")
         return tuple(_coerce(f"{where}[{i}]", v, default[0]) if default else v for i, v in enumerate(value))
+    if default is None and "str" in str(annotation):  # Optional[str]
+        if value is not None and not isinstance(value, str):
+            raise bad("a string or null")
+        return value
     if default is None:  # Optional[dict]
         if value is not None and not isinstance(value, dict):
             raise bad("a mapping or null")
@@ -236,7 +241,7 @@ def _section(cls, name: str, node, extra: Sequence[str] = ()) -> tuple[Any, dict
     for key in d:
         if key not in fields and key not in extra:
             raise ConfigError(f"unknown key {name}.{key}; valid keys of {name}: {', '.join(list(fields) + list(extra))}")
-    kwargs = {k: _coerce(f"{name}.{k}", v, fields[k].default) for k, v in d.items() if k in fields}
+    kwargs = {k: _coerce(f"{name}.{k}", v, fields[k].default, fields[k].type) for k, v in d.items() if k in fields}
     return cls(**kwargs), {k: d[k] for k in extra if k in d}
 
 

@@ -151,13 +151,37 @@ def test_gemm_orders_are_permutations_with_inverses(shape, s):
     w = order(k, (s, s))
     assert sorted(np.asarray(w).ravel().tolist()) == list(range(int(np.prod(shape))))
     np.testing.assert_array_equal(back(w), k)
+    if s > 1:  # kernel_to_hwio tells the layout by the shapes (a stride-1 block order keeps them)
+      np.testing.assert_array_equal(layers.kernel_to_hwio(w, k.shape), k)
+  assert layers.kernel_to_hwio(k, k.shape) is k
+  with pytest.raises(ValueError, match="no GEMM layout"):
+    layers.kernel_to_hwio(k.reshape(-1), k.shape)
 
 
-def _to_hwio(stored, hwio_like):
-  """A decoder kernel of either layout as [kh, kw, cin, cout] (the paper decoder's 4x4 / 2)."""
-  if stored.ndim == 6:
-    return layers.taps_to_hwio(stored)
-  return stored if stored.shape == hwio_like.shape else layers.blocks_to_hwio(stored, (2, 2))
+def test_encoder_impl_sets_the_encoders_layers_alone(monkeypatch):
+  """network.encoder_impl: φ's convs in one conv_impl, the decoder's in another. The implicit-GEMM
+  calls of (conv_impl=implicit, encoder_impl=matmul) and (matmul, implicit) add up to those of
+  implicit throughout; the same parameters and, in float32, the same outputs."""
+  from sfjax.agent import implicit_gemm
+  calls = []
+  real = implicit_gemm.shift_matmul
+  monkeypatch.setattr(implicit_gemm, "shift_matmul", lambda x, w, *a, **k: calls.append(w.shape) or real(x, w, *a, **k))
+  obs = jax.random.randint(jax.random.PRNGKey(0), (2, 32, 32, 4), 0, 256).astype(jnp.uint8)
+  small = dict(SMALL, obs_shape=(32, 32, 4), conv_strides=(2, 1, 1), decoder_widths=(16, 8, 8))
+  ref = SFNetwork(conv_impl="matmul", **small)
+  p = ref.init(jax.random.PRNGKey(1), obs)
+  want = ref.apply(p, obs)
+  counts = {}
+  for impl, enc in (("implicit", None), ("implicit", "matmul"), ("matmul", "implicit")):
+    net = SFNetwork(conv_impl=impl, encoder_impl=enc, **small)
+    assert jax.tree_util.tree_structure(net.init(jax.random.PRNGKey(1), obs)) == jax.tree_util.tree_structure(p)
+    calls.clear()
+    got = net.apply(p, obs)
+    counts[impl, enc] = len(calls)
+    for key in want:
+      np.testing.assert_allclose(got[key], want[key], atol=1e-5, rtol=1e-5, err_msg=f"{impl}/{enc}: {key}")
+  dec, enc = counts["implicit", "matmul"], counts["matmul", "implicit"]
+  assert dec > 0 and enc > 0 and dec + enc == counts["implicit", None], counts
 
 
 @pytest.mark.parametrize("impl", ["matmul", "implicit"])
@@ -175,7 +199,7 @@ def test_gemm_kernel_layout_is_the_same_network(impl):
   if impl == "implicit":
     assert dec_g["up_2"]["kernel"].ndim == 4 and dec_g["up_1"]["kernel"].ndim == 6
   for n in changed:
-    np.testing.assert_array_equal(_to_hwio(dec_g[n]["kernel"], dec_h[n]["kernel"]), dec_h[n]["kernel"])
+    np.testing.assert_array_equal(layers.kernel_to_hwio(dec_g[n]["kernel"], dec_h[n]["kernel"].shape), dec_h[n]["kernel"])
   a, b = hwio.apply(ph, obs), gemm.apply(pg, obs)
   for key in a:
     np.testing.assert_allclose(b[key], a[key], atol=1e-5, rtol=1e-5, err_msg=key)
@@ -185,5 +209,5 @@ def test_gemm_kernel_layout_is_the_same_network(impl):
   for n in gh:
     for leaf in gh[n]:
       ref = gh[n][leaf]
-      got = _to_hwio(gg[n][leaf], ref) if leaf == "kernel" and n in changed else gg[n][leaf]
+      got = layers.kernel_to_hwio(gg[n][leaf], ref.shape) if leaf == "kernel" and n in changed else gg[n][leaf]
       np.testing.assert_allclose(got, ref, atol=1e-4, rtol=1e-4, err_msg=f"{n}/{leaf}")

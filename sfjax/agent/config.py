@@ -57,6 +57,12 @@ class NetworkConfig:
     # one chain whose kernels write the next layer's input layout themselves (agent/
     # implicit_chain.py: 2.33 GB of layout moves fewer by count). Same parameters as "implicit".
     conv_impl: str = "matmul"
+    # The encoder φ's conv_impl where it should differ from the decoder's (None: conv_impl's),
+    # e.g. encoder_impl=matmul with conv_impl=chain: the decoder's chain of kernels, the encoder
+    # as XLA's GEMMs. Why: on an H100 the kernels' forms learned less on Map3 (docs/RESULTS.md,
+    # "The chain in learning, twelve seeds a side"), and φ's updates were where they strayed
+    # from float32 further than the default form's; this splits the question by half-network.
+    encoder_impl: Optional[str] = None
     # How the decoder's deconvolution kernels are stored: "hwio" ([kh, kw, cin, cout], as
     # nn.ConvTranspose) or "gemm" (in the order their GEMM reads them, layers.taps_order /
     # blocks_order: the same initial values, re-ordered, so the same network and the same
@@ -196,6 +202,9 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
     if net.conv_impl not in CONV_IMPLS:
         raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of {', '.join(CONV_IMPLS)}")
+    if net.encoder_impl is not None and net.encoder_impl not in CONV_IMPLS:
+        raise ValueError(f"network.encoder_impl={net.encoder_impl!r} is not one of {', '.join(CONV_IMPLS)} "
+                         f"(or null: network.conv_impl's)")
     if net.kernel_layout not in KERNEL_LAYOUTS:
         raise ValueError(f"network.kernel_layout={net.kernel_layout!r} is not one of {', '.join(KERNEL_LAYOUTS)}")
     if net.kernel_layout == "gemm" and net.conv_impl not in GEMM_LAYOUT_IMPLS:

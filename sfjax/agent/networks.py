@@ -290,12 +290,13 @@ class SFNetwork(nn.Module):
   param_dtype: Dtype = jnp.float32
   conv_impl: str = "xla"
   kernel_layout: str = "hwio"
+  encoder_impl: Optional[str] = None  # φ's conv_impl where it differs from the decoder's (None: conv_impl)
 
   def setup(self):
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
     self.encoder = Encoder(self.conv_features, self.conv_kernels, self.conv_strides,
                            self.conv_padding, self.feature_dim, self.phi_relu, self.depth_scale,
-                           name="phi", conv_impl=self.conv_impl, **kw)
+                           name="phi", conv_impl=self.encoder_impl or self.conv_impl, **kw)
     self.decoder = Decoder(tuple(self.obs_shape), self.decoder_widths, self.upsample,
                            name="decoder", conv_impl=self.conv_impl, kernel_layout=self.kernel_layout, **kw)
     self.reward_weights = RewardWeights(param_dtype=self.param_dtype, name="omega")

@@ -55,18 +55,29 @@ VARIANTS = (("float32", "xla", "hwio"), ("bfloat16", "xla", "hwio"), ("bfloat16"
 CAST = "+cast"  # agent.weight_copy=False (the weights cast inside the update)
 MU16 = "+mu16"  # agent.adam_mu_dtype=bfloat16 (Adam's μ stored in bf16)
 SUFFIXES = {CAST: ("weight_copy", False), MU16: ("adam_mu_dtype", "bfloat16")}
+# ... and those that are NetworkConfig changes
+ENC_MATMUL = "+encmm"  # network.encoder_impl=matmul: φ as XLA's GEMMs, the decoder as the variant says
+NET_SUFFIXES = {ENC_MATMUL: ("encoder_impl", "matmul")}
+
+
+def split_variant_all(name: str):
+  """``name`` -> (the network variant's name, {AgentConfig field: value}, {NetworkConfig field:
+  value}) of its suffixes, in any order."""
+  agent, net = {}, {}
+  while True:
+    suffix = next((x for x in (*SUFFIXES, *NET_SUFFIXES) if name.endswith(x)), None)
+    if suffix is None:
+      return name, agent, net
+    name = name[:-len(suffix)]
+    key, value = SUFFIXES.get(suffix) or NET_SUFFIXES[suffix]
+    (agent if suffix in SUFFIXES else net)[key] = value
 
 
 def split_variant(name: str):
-  """``name`` -> (the network variant's name, {AgentConfig field: value} of its suffixes)."""
-  changes = {}
-  while True:
-    suffix = next((x for x in SUFFIXES if name.endswith(x)), None)
-    if suffix is None:
-      return name, changes
-    name = name[:-len(suffix)]
-    key, value = SUFFIXES[suffix]
-    changes[key] = value
+  """``name`` -> (the network variant's name, {AgentConfig field: value} of its suffixes); the
+  network suffixes are stripped from the name (``split_variant_all`` returns them)."""
+  name, agent, _ = split_variant_all(name)
+  return name, agent
 
 
 def variant_name(dtype: str, impl: str, layout: str) -> str:
@@ -133,7 +144,8 @@ def _run(args, command, record, timeit, failed):
   bad = [v for v in chosen if split_variant(v)[0] not in names]
   if bad:
     raise SystemExit(f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all "
-                     "(each may end in " + ", ".join(f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items())
+                     "(each may end in " + ", ".join([f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items()]
+                                                     + [f"{x}: network.{k}={v}" for x, (k, v) in NET_SUFFIXES.items()])
                      + ")")
   from sfjax.agent.config import ADAM_IMPLS
   bad = [a for a in (getattr(args, "adam", None) or "").split(",") if a and a not in ADAM_IMPLS]
@@ -160,17 +172,18 @@ def _run(args, command, record, timeit, failed):
   def variant(name):
     """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
     where it is the default network, else None."""
-    net_name, changes = split_variant(name)
+    net_name, changes, net_changes = split_variant_all(name)
     dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == net_name)
-    net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
+    net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout, **net_changes)
     agent_v = dataclasses.replace(agent, **changes)
     learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
-    is_base = (dtype, impl, layout) == base and agent_v == agent
+    is_base = (dtype, impl, layout) == base and agent_v == agent and net == default
     tags = ["." + name] + ([""] if is_base else [])
     extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
     if layout != "hwio":
       extra["kernel_layout"] = layout
     extra.update({k: v for k, v in changes.items() if getattr(agent, k) != v})
+    extra.update({k: v for k, v in net_changes.items() if getattr(default, k) != v})
     vts = (learner.kept(ts) if layout == default.kernel_layout
            else _with_own_params(learner, ts, stage._dummy_obs))
     if one_seed:
