@@ -232,13 +232,14 @@ def main(argv=None):
     p.add_argument("--variants", default="all", help="train: comma list of DTYPE-IMPL[-gemm] update variants "
                    "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks, "
                    "bfloat16-implicit; -gemm: network.kernel_layout=gemm, matmul and implicit; suffixes +cast: "
-                   "agent.weight_copy=false, the weights cast inside the update, and +mu16: "
-                   "agent.adam_mu_dtype=bfloat16) or 'all'")
+                   "agent.weight_copy=false, the weights cast inside the update, +mu16: "
+                   "agent.adam_mu_dtype=bfloat16, and +encmm: network.encoder_impl=matmul) or 'all'")
     p.add_argument("--net", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="train: NetworkConfig overrides (default: the paper's network)")
     p.add_argument("--kernel", nargs="+", action="extend", default=[], metavar="NAME=INT",
                    help="train: implicit_gemm launch constants set before anything is traced, for "
-                        "the implicit variants (e.g. DW_SHIFTS_TOGETHER=4 NUM_WARPS=8); valid: "
+                        "the implicit variants (e.g. DW_SHIFTS_TOGETHER=4 NUM_WARPS=8), the records "
+                        "named NAME@KNOB=V,...; valid: "
                         + ", ".join(KERNEL_KNOBS))
     p.add_argument("--out", default=None, help="merge the records into this JSON file")
     p.add_argument("--env", nargs="+", action="extend", default=[], metavar="KEY=VALUE", help="make_env overrides")
@@ -261,8 +262,9 @@ def main(argv=None):
     for name, r in benches[args.what]():
         if args.env:
             r["env_overrides"] = args.env
-        if args.kernel:
+        if args.kernel:  # a tuning run: its own names, so merged into bench.json it replaces no default's record
             r["kernel_overrides"] = args.kernel
+            name += "@" + ",".join(f"{k}={v}" for k, v in sorted(args.kernel.items()))
         if args.net:
             r["net_overrides"] = {k: list(v) if isinstance(v, tuple) else v for k, v in args.net.items()}
         recs.append((name, r))

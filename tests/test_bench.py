@@ -89,6 +89,10 @@ def test_variant_suffixes_are_agent_changes_in_any_order():
   assert split_variant("bfloat16-implicit-gemm+cast+mu16") == want
   assert split_variant("bfloat16-implicit-gemm+mu16+cast") == want
   assert split_variant("bfloat16-matmul") == ("bfloat16-matmul", {})
+  from sfjax.agent.train_bench import split_variant_all  # +encmm: a NetworkConfig change
+  assert split_variant_all("bfloat16-chain-gemm+encmm+mu16") == (
+      "bfloat16-chain-gemm", {"adam_mu_dtype": "bfloat16"}, {"encoder_impl": "matmul"})
+  assert split_variant("bfloat16-chain-gemm+mu16+encmm") == ("bfloat16-chain-gemm", {"adam_mu_dtype": "bfloat16"})
   with pytest.raises(SystemExit, match=r"unknown --variants bfloat16-matmul\+fast; valid: .*\+mu16"):
     bench.main(["train", "--maze", "map1", "--variants", "bfloat16-matmul+fast"])
 
@@ -121,6 +125,9 @@ def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeyp
   assert ig.DW_SHIFTS_TOGETHER == 4
   recs = _load(out)
   assert all(r["kernel_overrides"] == {"DW_SHIFTS_TOGETHER": 4} for r in recs.values())
+  # a tuning run's records carry its constants in their names, so they replace no default record
+  assert all(n.endswith("@DW_SHIFTS_TOGETHER=4") for n in recs), list(recs)
+  recs = {n.split("@")[0]: r for n, r in recs.items()}
   assert recs["train.sf.updates_per_s"]["seeds"] == 2
   assert recs["train.sf.updates_per_s.bfloat16-matmul"]["value"] > 0
   assert "adam_mu_dtype" not in recs["train.sf.updates_per_s.bfloat16-matmul"]
