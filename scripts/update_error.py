@@ -7,12 +7,12 @@
 From one TrainState -- a replay filled by the trainer's own env steps on the maze (``--fill``
 steps, ``python -m sfjax.bench train``'s state), the network's initial weights from one key (every
 kernel layout draws the same values), one RNG, so that every form samples the same batches --
-each form (``bench train``'s variant names, any dtype with any impl: dtype-impl[-gemm][+mu16][+cast]) runs ``SFLearner.update``
+each form (``bench train``'s variant names, any dtype with any impl: dtype-impl[-gemm][+mu16][+cast][+encmm]) runs ``SFLearner.update``
 n times, and so does the reference, ``float32-xla`` at full matmul precision. Printed and written,
 per form and per n of ``--at``: ``||Δθ - Δθ_ref|| / ||Δθ_ref||``, Δθ the parameters' change since
 the start, per group (φ, the decoder, ω, ψ, B; the gemm layouts' kernels put back in
-[kh, kw, cin, cout]), and each update's losses against the reference's (the largest relative
-difference up to n).
+[kh, kw, cin, cout]; written per leaf too, ``delta_rel_leaf``), and each update's losses against
+the reference's (the largest relative difference up to n).
 
 This is grad_error.py's question asked of the update itself, with the real losses (Eq. 6, Eq. 7),
 batches and Adam: whether a form's bf16 steps go where float32's go as well as the default
@@ -41,19 +41,6 @@ from sfjax.agent.config import CONV_IMPLS, GEMM_LAYOUT_IMPLS, AgentConfig, Netwo
 REFERENCE = "float32-xla"
 
 
-def hwio(tree):
-  """A parameter tree with the decoder's GEMM-layout kernels put back in [kh, kw, cin, cout], float32."""
-  def one(path, k):
-    k = jnp.asarray(k, jnp.float32)
-    if "decoder" in jax.tree_util.keystr(path):
-      if k.ndim == 6:  # taps order (matmul-gemm; implicit's layers under 8x8)
-        return layers.taps_to_hwio(k)
-      if k.ndim == 4 and k.shape[0] == 2:  # block order of a 4x4 / stride-2 kernel (implicit, chain)
-        return layers.blocks_to_hwio(k, (2, 2))
-    return k
-  return jax.tree_util.tree_map_with_path(one, tree)
-
-
 def group_errors(delta, ref) -> dict:
   """{group: ||delta - ref|| / ||ref||} over each top-level parameter collection."""
   out = {}
@@ -65,25 +52,37 @@ def group_errors(delta, ref) -> dict:
   return out
 
 
+def leaf_errors(delta, ref) -> dict:
+  """{parameter path: ||delta - ref|| / ||ref||}, leaf by leaf (which layer a group's error is in)."""
+  flat = jax.tree_util.tree_flatten_with_path(ref)[0]
+  return {jax.tree_util.keystr(path): (float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
+                                       if float(jnp.linalg.norm(b)) > 0 else None)
+          for (path, b), a in zip(flat, jax.tree_util.tree_leaves(delta))}
+
+
 def parse_form(name):
-  """'bfloat16-chain-gemm+mu16' -> (dtype, conv_impl, kernel_layout, {AgentConfig changes}); None
-  if it names no dtype, conv_impl or valid layout (any dtype with any impl, unlike bench's list)."""
-  net_name, changes = train_bench.split_variant(name)
+  """'bfloat16-chain-gemm+mu16' -> (dtype, conv_impl, kernel_layout, {AgentConfig changes},
+  {NetworkConfig changes}); None if it names no dtype, conv_impl or valid layout (any dtype with
+  any impl, unlike bench's list)."""
+  net_name, changes, net_changes = train_bench.split_variant_all(name)
   dtype, _, impl = net_name.partition("-")
   layout = "gemm" if impl.endswith("-gemm") else "hwio"
   impl = impl[:-len("-gemm")] if layout == "gemm" else impl
   ok = (dtype in ("float32", "bfloat16") and impl in CONV_IMPLS
         and (layout == "hwio" or impl in GEMM_LAYOUT_IMPLS))
-  return (dtype, impl, layout, changes) if ok else None
+  return (dtype, impl, layout, changes, net_changes) if ok else None
 
 
-def trajectory(name, base_agent, base_net, env, ts0, obs, at):
-  """Form ``name``'s parameter changes at every n of ``at`` (hwio, float32) and its losses per update."""
-  dtype, impl, layout, changes = parse_form(name)
-  net = dataclasses.replace(base_net, dtype=dtype, conv_impl=impl, kernel_layout=layout)
+def trajectory(name, base_agent, base_net, env, ts0, obs, at, like=None):
+  """Form ``name``'s parameter changes at every n of ``at`` (hwio, float32: ``like``, the hwio
+  parameters' shapes; None for a form of that layout) and its losses per update."""
+  dtype, impl, layout, changes, net_changes = parse_form(name)
+  net = dataclasses.replace(base_net, dtype=dtype, conv_impl=impl, kernel_layout=layout, **net_changes)
   agent = dataclasses.replace(base_agent, **changes)
   learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
   ts = train_bench._with_own_params(learner, ts0, obs)
+  like = ts.params if like is None else like
+  hwio = lambda p: layers.tree_to_hwio(jax.tree_util.tree_map(lambda k: jnp.asarray(k, jnp.float32), p), like)
   start = hwio(ts.params)
   step = jax.jit(learner.update)
   deltas, losses = {}, []
@@ -110,7 +109,7 @@ def main(argv=None) -> int:
   forms = args.forms.split(",")
   bad = [f for f in forms if parse_form(f) is None]
   if bad:
-    p.error(f"--forms: unknown {', '.join(bad)}; a form is DTYPE-IMPL[-gemm][+mu16][+cast], DTYPE float32 "
+    p.error(f"--forms: unknown {', '.join(bad)}; a form is DTYPE-IMPL[-gemm][+mu16][+cast][+encmm], DTYPE float32 "
             f"or bfloat16, IMPL one of {', '.join(CONV_IMPLS)}, -gemm with {', '.join(GEMM_LAYOUT_IMPLS)}")
   try:
     at = sorted({int(x) for x in args.at.split(",")})
@@ -143,7 +142,7 @@ def main(argv=None) -> int:
   for form in forms:
     saved, implicit_gemm.AUTO_IMPL = implicit_gemm.AUTO_IMPL, None if args.impl == "auto" else args.impl
     try:
-      deltas, losses = trajectory(form, agent, base_net, env, ts0, obs, at)
+      deltas, losses = trajectory(form, agent, base_net, env, ts0, obs, at, like=ref[at[0]])
     finally:
       implicit_gemm.AUTO_IMPL = saved
     loss_rel = {}
@@ -155,6 +154,7 @@ def main(argv=None) -> int:
             worst[k] = max(worst.get(k, 0.0), abs(a[k] - v) / abs(v))
       loss_rel[n] = worst
     report["forms"][form] = dict(delta_rel={n: group_errors(deltas[n], ref[n]) for n in at},
+                                 delta_rel_leaf={n: leaf_errors(deltas[n], ref[n]) for n in at},
                                  loss_rel=loss_rel, losses=losses)
   groups = list(ref[at[0]])
   print(f"||Δθ - Δθ_ref|| / ||Δθ_ref|| against {REFERENCE} (full precision), impl {args.impl}")

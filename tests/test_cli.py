@@ -197,6 +197,7 @@ def test_every_task_and_agent_composes_and_validates():
     (["preset=gpu"], ["unknown preset 'gpu'; valid presets: cpu"]),
     (["env.image_size=48"], ["not divisible by 2^5"]),
     (["network.kernel_layout=ohwi"], ["network.kernel_layout='ohwi' is not one of hwio, gemm"]),
+    (["network.encoder_impl=fast"], ["network.encoder_impl='fast' is not one of xla, matmul", "null"]),
     (["network.kernel_layout=gemm", "network.conv_impl=xla"], ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"]),
 ])
 def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):
@@ -359,6 +360,36 @@ def test_report_compare_tables_runs_against_the_first(tmp_path, stub_env, capsys
     assert report.welch_t([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]) == 0.0
     assert report.welch_t([0.6, 0.7], [0.2, 0.3]) == pytest.approx(0.4 / math.sqrt(0.005 / 2 + 0.005 / 2))
     assert report.welch_t([1.0], [0.0, 1.0]) is None
+
+
+def test_report_compare_pools_runs_of_other_seeds(tmp_path, stub_env, capsys):
+    """`--compare A + A2 B`: runs of one config on other seeds as one row (their seeds' finals
+    together, Welch's t over all of them); pooling runs that differ in more than the seeds, or a
+    '+' without a run on both sides, is refused."""
+    a, a2, b = tmp_path / "a", tmp_path / "a2", tmp_path / "b"
+    ra = fake_run(a, ["task=map1", "run.num_seeds=2"] + TINY)
+    ra2 = fake_run(a2, ["task=map1", "run.num_seeds=3", "seed=5"] + TINY)
+    rb = fake_run(b, ["task=map1", "run.num_seeds=2", "network.conv_impl=implicit"] + TINY)
+    assert report.main(["--compare", str(a), "+", str(a2), str(b), "--at", "2000"]) == 0
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| ")]
+    row_a, row_b = lines[1], lines[2]
+    fin = lambda res: [(r["successes"], r["episodes"]) for r in res if r["method"] == "sf_rl"]
+    assert f"{a} + {a2}" in row_a and "(reference)" in row_a
+    pooled = fin(ra) + fin(ra2)
+    assert len(pooled) == 5
+    assert (f"| {sum(n for n, _ in pooled)}/{sum(e for _, e in pooled)} "
+            f"({', '.join(str(n) for n, _ in pooled)}) |") in row_a
+    assert "| network.conv_impl=implicit |" in row_b  # the seed keys are left out against a pool
+    t = report.welch_t([n / e for n, e in fin(rb)], [n / e for n, e in pooled])
+    assert (f"| {t:+.1f} |" if t is not None else "| - |") in row_b
+    ev = lambda d: [r for r in runlog.read_rows(d / "metrics.jsonl") if r["event"] == "eval" and r["env_steps"] == 2000][0]
+    mean = (2 * np.mean(ev(a)["success_rate"]) + 3 * np.mean(ev(a2)["success_rate"])) / 5  # seed-weighted
+    assert f"| {mean:.2f} |" in row_a
+    assert report.main(["--compare", str(a), "+", str(b)]) == 2
+    assert "differ in network.conv_impl" in capsys.readouterr().err
+    for bad in (["+", str(a)], [str(a), "+"], [str(a), "+", "+", str(b)]):
+        assert report.main(["--compare"] + bad) == 2
+        assert "'+' must stand between" in capsys.readouterr().err
 
 
 def test_reward_axis_leaves_out_only_early_outliers():

@@ -30,8 +30,18 @@ def test_float32_kernels_follow_the_reference_and_bf16_does_not(tmp_path, capsys
       assert f32["delta_rel"][n][g] < 1e-3, (n, g, f32["delta_rel"][n])  # the same steps, to f32 rounding
       assert 1e-3 < bf16["delta_rel"][n][g] < 1.0, (n, g, bf16["delta_rel"][n])  # bf16's own, not garbage
     assert f32["loss_rel"][n] and max(f32["loss_rel"][n].values()) < 1e-4
+    leaf = f32["delta_rel_leaf"][n]  # per leaf: the decoder's chained kernels back in hwio, each as f32's
+    assert "['decoder']['up_2']['kernel']" in leaf and "['phi']['conv_0']['kernel']" in leaf
+    assert max(v for v in leaf.values() if v is not None) < 1e-3, leaf
   assert len(f32["losses"]) == 3 and set(f32["losses"][0]) == set(r["reference_losses"][0])
   assert "float32-chain-gemm" in capsys.readouterr().out
+
+
+def test_a_form_names_its_network_and_agent_changes():
+  assert update_error.parse_form("bfloat16-chain-gemm+mu16+encmm") == (
+      "bfloat16", "chain", "gemm", {"adam_mu_dtype": "bfloat16"}, {"encoder_impl": "matmul"})
+  assert update_error.parse_form("float32-xla") == ("float32", "xla", "hwio", {}, {})
+  assert update_error.parse_form("bfloat16-xla-gemm") is None
 
 
 def test_bad_input_is_refused(capsys):
