@@ -2,11 +2,11 @@
 
   python scripts/update_error.py [--maze map3] [--forms bfloat16-matmul,bfloat16-chain-gemm+mu16,...]
                                  [--at 1,10,50] [--impl auto|interpret] [--fill 2048] [--num-envs 16]
-                                 [--net KEY=VALUE ...] [--env KEY=VALUE ...] [--out FILE.json]
+                                 [--seed 0] [--net KEY=VALUE ...] [--env KEY=VALUE ...] [--out FILE.json]
 
 From one TrainState -- a replay filled by the trainer's own env steps on the maze (``--fill``
 steps, ``python -m sfjax.bench train``'s state), the network's initial weights from one key (every
-kernel layout draws the same values), one RNG, so that every form samples the same batches --
+kernel layout draws the same values; ``--seed`` picks the state and the weights), one RNG, so that every form samples the same batches --
 each form (``bench train``'s variant names, any dtype with any impl: dtype-impl[-gemm][+mu16][+cast][+encmm]) runs ``SFLearner.update``
 n times, and so does the reference, ``float32-xla`` at full matmul precision. Printed and written,
 per form and per n of ``--at``: ``||Δθ - Δθ_ref|| / ||Δθ_ref||``, Δθ the parameters' change since
@@ -73,14 +73,14 @@ def parse_form(name):
   return (dtype, impl, layout, changes, net_changes) if ok else None
 
 
-def trajectory(name, base_agent, base_net, env, ts0, obs, at, like=None):
+def trajectory(name, base_agent, base_net, env, ts0, obs, at, like=None, seed=0):
   """Form ``name``'s parameter changes at every n of ``at`` (hwio, float32: ``like``, the hwio
   parameters' shapes; None for a form of that layout) and its losses per update."""
   dtype, impl, layout, changes, net_changes = parse_form(name)
   net = dataclasses.replace(base_net, dtype=dtype, conv_impl=impl, kernel_layout=layout, **net_changes)
   agent = dataclasses.replace(base_agent, **changes)
   learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
-  ts = train_bench._with_own_params(learner, ts0, obs)
+  ts = train_bench._with_own_params(learner, ts0, obs, jax.random.PRNGKey(seed))
   like = ts.params if like is None else like
   hwio = lambda p: layers.tree_to_hwio(jax.tree_util.tree_map(lambda k: jnp.asarray(k, jnp.float32), p), like)
   start = hwio(ts.params)
@@ -102,6 +102,8 @@ def main(argv=None) -> int:
   p.add_argument("--impl", default="auto", choices=("auto", "interpret"))
   p.add_argument("--fill", type=int, default=train_bench.FILL, help="env steps of random play in the replay")
   p.add_argument("--num-envs", type=int, default=16)
+  p.add_argument("--seed", type=int, default=0, help="the state's key: the replay's play, the batches, the "
+                 "network's initial weights (one state is one trajectory: other seeds give the spread)")
   p.add_argument("--net", nargs="+", action="extend", default=[], metavar="KEY=VALUE", help="NetworkConfig overrides")
   p.add_argument("--env", nargs="+", action="extend", default=[], metavar="KEY=VALUE", help="make_env overrides")
   p.add_argument("--out", default=None)
@@ -127,22 +129,22 @@ def main(argv=None) -> int:
   agent = AgentConfig(kind="sf_rl", learning_starts=args.fill, max_tasks=2, replay_capacity=8 * args.fill)
   stage = trainer.make_stage(agent, base_net, RunConfig(num_envs=args.num_envs, chunk_steps=args.fill,
                                                         num_seeds=1), env, 0)
-  ts0, _ = stage.run_chunk(stage.init(jax.random.PRNGKey(0)))
+  ts0, _ = stage.run_chunk(stage.init(jax.random.PRNGKey(args.seed)))
   obs = stage._dummy_obs
 
   with jax.default_matmul_precision("highest"):  # a GPU's float32 default is TF32
     saved, implicit_gemm.AUTO_IMPL = implicit_gemm.AUTO_IMPL, "xla"
     try:
-      ref, ref_losses = trajectory(REFERENCE, agent, base_net, env, ts0, obs, at)
+      ref, ref_losses = trajectory(REFERENCE, agent, base_net, env, ts0, obs, at, seed=args.seed)
     finally:
       implicit_gemm.AUTO_IMPL = saved
   report = dict(command="python scripts/update_error.py " + " ".join(sys.argv[1:] if argv is None else argv),
-                device=jax.devices()[0].device_kind, maze=args.maze, impl=args.impl, at=at,
+                device=jax.devices()[0].device_kind, maze=args.maze, impl=args.impl, at=at, seed=args.seed,
                 reference=REFERENCE, reference_losses=ref_losses, forms={})
   for form in forms:
     saved, implicit_gemm.AUTO_IMPL = implicit_gemm.AUTO_IMPL, None if args.impl == "auto" else args.impl
     try:
-      deltas, losses = trajectory(form, agent, base_net, env, ts0, obs, at, like=ref[at[0]])
+      deltas, losses = trajectory(form, agent, base_net, env, ts0, obs, at, like=ref[at[0]], seed=args.seed)
     finally:
       implicit_gemm.AUTO_IMPL = saved
     loss_rel = {}

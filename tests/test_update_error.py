@@ -23,7 +23,7 @@ def test_float32_kernels_follow_the_reference_and_bf16_does_not(tmp_path, capsys
   assert update_error.main(SMALL + ["--at", "1,3", "--forms", "float32-chain-gemm,bfloat16-matmul",
                                     "--out", str(out)]) == 0
   r = json.loads(out.read_text())
-  assert r["at"] == [1, 3] and len(r["reference_losses"]) == 3
+  assert r["at"] == [1, 3] and len(r["reference_losses"]) == 3 and r["seed"] == 0
   f32, bf16 = r["forms"]["float32-chain-gemm"], r["forms"]["bfloat16-matmul"]
   for n in ("1", "3"):
     for g in ("phi", "decoder", "psi"):
@@ -35,6 +35,11 @@ def test_float32_kernels_follow_the_reference_and_bf16_does_not(tmp_path, capsys
     assert max(v for v in leaf.values() if v is not None) < 1e-3, leaf
   assert len(f32["losses"]) == 3 and set(f32["losses"][0]) == set(r["reference_losses"][0])
   assert "float32-chain-gemm" in capsys.readouterr().out
+  # --seed: another state (replay, batches, initial weights), so other losses from the first update
+  out1 = tmp_path / "u1.json"
+  assert update_error.main(SMALL + ["--at", "1", "--forms", "bfloat16-matmul", "--seed", "1", "--out", str(out1)]) == 0
+  r1 = json.loads(out1.read_text())
+  assert r1["seed"] == 1 and r1["reference_losses"][0] != r["reference_losses"][0]
 
 
 def test_a_form_names_its_network_and_agent_changes():

@@ -84,10 +84,11 @@ def variant_name(dtype: str, impl: str, layout: str) -> str:
   return f"{dtype}-{impl}" + ("" if layout == "hwio" else f"-{layout}")
 
 
-def _with_own_params(learner, ts, obs):
+def _with_own_params(learner, ts, obs, key=None):
   """``ts`` with the parameters, ψ⁻ and Adam states of ``learner``'s network (another kernel
-  layout has other shapes); the replay and everything else as they were."""
-  params = learner.init_params(jax.random.PRNGKey(0), obs)
+  layout has other shapes; drawn from ``key``, default PRNGKey(0)); the replay and everything
+  else as they were."""
+  params = learner.init_params(jax.random.PRNGKey(0) if key is None else key, obs)
   return ts.replace(params=params, target_params=learner.init_target(params),
                     opt_state=learner.init_opt(params), compute_params=learner.working_copy(params))
 
