@@ -57,24 +57,22 @@ def grads(form: str, dtype, impl: str, obs, cot, key):
     implicit_gemm.AUTO_IMPL = saved
 
 
+def _per_leaf(f, tree, ref) -> dict:
+  """{leaf path: f(a, b)} over two trees of one structure (b the reference, a cast to float32)."""
+  return {jax.tree_util.keystr(path): float(f(a.astype(jnp.float32), b))
+          for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(tree)[0], jax.tree_util.tree_leaves(ref))}
+
+
 def along(tree, ref) -> dict:
   """{leaf path: <a - b, b> / <b, b>}: the part of the error along the reference itself. Rounding
   to nearest leaves it about 0 (its errors are as often with as against b); a consistent bias,
   e.g. rounding toward zero or a lost term, shows here though it hides in the norm of a - b."""
-  out = {}
-  for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(tree)[0], jax.tree_util.tree_leaves(ref)):
-    a = a.astype(jnp.float32)
-    out[jax.tree_util.keystr(path)] = float(jnp.vdot(a - b, b) / jnp.maximum(jnp.vdot(b, b), 1e-30))
-  return out
+  return _per_leaf(lambda a, b: jnp.vdot(a - b, b) / jnp.maximum(jnp.vdot(b, b), 1e-30), tree, ref)
 
 
 def rel_errors(tree, ref) -> dict:
   """{leaf path: ||a - b|| / ||b||} of two trees of one structure (b the reference)."""
-  out = {}
-  for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(tree)[0], jax.tree_util.tree_leaves(ref)):
-    a = a.astype(jnp.float32)
-    out[jax.tree_util.keystr(path)] = float(jnp.linalg.norm(a - b) / jnp.maximum(jnp.linalg.norm(b), 1e-30))
-  return out
+  return _per_leaf(lambda a, b: jnp.linalg.norm(a - b) / jnp.maximum(jnp.linalg.norm(b), 1e-30), tree, ref)
 
 
 def main(argv=None) -> int:
@@ -104,6 +102,8 @@ def main(argv=None) -> int:
   cot = jax.tree_util.tree_unflatten(tree, [jax.random.normal(kk, lead + s.shape) for kk, s in
                                             zip(jax.random.split(k_cot, len(leaves)), leaves)])
   seed = lambda t, i: jax.tree_util.tree_map(lambda a: a[i], t)
+  worst = lambda errs: {n: max(e[n] for e in errs) for n in errs[0]}  # the worst seed's
+  mean = lambda errs: {n: sum(e[n] for e in errs) / len(errs) for n in errs[0]}  # a bias adds up over seeds
   report = dict(device=jax.devices()[0].device_kind, batch=args.batch, seeds=k, impl=args.impl,
                 command="python scripts/grad_error.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                 forms={}, outputs={}, along={})
@@ -117,10 +117,8 @@ def main(argv=None) -> int:
             grads(ref_form, jnp.float32, "xla", obs[i], seed(cot, i), keys[i]) for i in range(k)]
     g, out = grads(form, jnp.bfloat16, args.impl, obs, cot, keys)
     mine = [(g, out)] if k == 1 else [(seed(g, i), seed(out, i)) for i in range(k)]
-    worst = lambda errs: {n: max(e[n] for e in errs) for n in errs[0]}  # the worst seed's
     report["forms"][form] = worst([rel_errors(a, r[0]) for (a, _), r in zip(mine, refs[layout])])
     report["outputs"][form] = worst([rel_errors(o, r[1]) for (_, o), r in zip(mine, refs[layout])])
-    mean = lambda errs: {n: sum(e[n] for e in errs) / len(errs) for n in errs[0]}  # a bias adds up over seeds
     report["along"][form] = mean([along(a, r[0]) for (a, _), r in zip(mine, refs[layout])])
     print(f"grad_error: {form} done", flush=True)
     if args.out:  # after every form, so that a run cut short keeps the forms it finished
