@@ -12,7 +12,8 @@ n times, and so does the reference, ``float32-xla`` at full matmul precision. Pr
 per form and per n of ``--at``: ``||Δθ - Δθ_ref|| / ||Δθ_ref||``, Δθ the parameters' change since
 the start, per group (φ, the decoder, ω, ψ, B; the gemm layouts' kernels put back in
 [kh, kw, cin, cout]; written per leaf too, ``delta_rel_leaf``), and each update's losses against
-the reference's (the largest relative difference up to n).
+the reference's (the largest relative difference up to n). And per pair of forms, ``pairs``:
+``||Δθ_A - Δθ_B|| / ||Δθ_ref||``, the forms' distance from each other on the same scale.
 
 This is grad_error.py's question asked of the update itself, with the real losses (Eq. 6, Eq. 7),
 batches and Adam: whether a form's bf16 steps go where float32's go as well as the default
@@ -41,13 +42,16 @@ from sfjax.agent.config import CONV_IMPLS, GEMM_LAYOUT_IMPLS, AgentConfig, Netwo
 REFERENCE = "float32-xla"
 
 
-def group_errors(delta, ref) -> dict:
-  """{group: ||delta - ref|| / ||ref||} over each top-level parameter collection."""
+def group_errors(delta, ref, scale=None) -> dict:
+  """{group: ||delta - ref|| / ||scale||} over each top-level parameter collection (``scale``
+  defaults to ``ref``; the pairwise table passes the float32 reference's change, so that two
+  forms' distance from each other reads on the same scale as each one's from float32)."""
+  scale = ref if scale is None else scale
   out = {}
   for g in ref:
     num = sum(float(jnp.sum((a - b) ** 2)) for a, b in zip(jax.tree_util.tree_leaves(delta[g]),
                                                             jax.tree_util.tree_leaves(ref[g])))
-    den = sum(float(jnp.sum(b ** 2)) for b in jax.tree_util.tree_leaves(ref[g]))
+    den = sum(float(jnp.sum(b ** 2)) for b in jax.tree_util.tree_leaves(scale[g]))
     out[g] = float(np.sqrt(num / den)) if den > 0 else None
   return out
 
@@ -140,7 +144,14 @@ def main(argv=None) -> int:
       implicit_gemm.AUTO_IMPL = saved
   report = dict(command="python scripts/update_error.py " + " ".join(sys.argv[1:] if argv is None else argv),
                 device=jax.devices()[0].device_kind, maze=args.maze, impl=args.impl, at=at, seed=args.seed,
-                reference=REFERENCE, reference_losses=ref_losses, forms={})
+                reference=REFERENCE, reference_losses=ref_losses, forms={}, pairs={})
+  done = {}  # form -> its deltas, for the pairwise table
+
+  def write():  # after every form: a run cut off by its timeout keeps the forms it finished
+    if args.out:
+      with open(args.out, "w", encoding="utf-8") as f:
+        json.dump(report, f, indent=1)
+
   for form in forms:
     saved, implicit_gemm.AUTO_IMPL = implicit_gemm.AUTO_IMPL, None if args.impl == "auto" else args.impl
     try:
@@ -158,6 +169,12 @@ def main(argv=None) -> int:
     report["forms"][form] = dict(delta_rel={n: group_errors(deltas[n], ref[n]) for n in at},
                                  delta_rel_leaf={n: leaf_errors(deltas[n], ref[n]) for n in at},
                                  loss_rel=loss_rel, losses=losses)
+    # two forms' distance from each other, on float32's scale: where it is as large as each
+    # one's distance from float32, the forms are two roundings, neither nearer float32's path
+    for other, d in done.items():
+      report["pairs"][f"{other} vs {form}"] = {n: group_errors(deltas[n], d[n], scale=ref[n]) for n in at}
+    done[form] = deltas
+    write()
   groups = list(ref[at[0]])
   print(f"||Δθ - Δθ_ref|| / ||Δθ_ref|| against {REFERENCE} (full precision), impl {args.impl}")
   print(f"{'form':34s} {'n':>4s} " + " ".join(f"{g:>9s}" for g in groups) + "  worst loss rel")
@@ -167,9 +184,13 @@ def main(argv=None) -> int:
       worst = max(r["loss_rel"][n].values(), default=float("nan"))
       print(f"{form:34s} {n:4d} " + " ".join(f"{e[g]:9.2e}" if e[g] is not None else f"{'-':>9s}" for g in groups)
             + f"  {worst:9.2e}")
-  if args.out:
-    with open(args.out, "w", encoding="utf-8") as f:
-      json.dump(report, f, indent=1)
+  if report["pairs"]:
+    print(f"||Δθ_A - Δθ_B|| / ||Δθ_ref||, form against form")
+    for pair, r in report["pairs"].items():
+      for n in at:
+        print(f"{pair:60s} {n:4d} " + " ".join(f"{r[n][g]:9.2e}" if r[n][g] is not None else f"{'-':>9s}"
+                                               for g in groups))
+  write()
   return 0
 
 

@@ -34,6 +34,12 @@ def test_float32_kernels_follow_the_reference_and_bf16_does_not(tmp_path, capsys
     assert "['decoder']['up_2']['kernel']" in leaf and "['phi']['conv_0']['kernel']" in leaf
     assert max(v for v in leaf.values() if v is not None) < 1e-3, leaf
   assert len(f32["losses"]) == 3 and set(f32["losses"][0]) == set(r["reference_losses"][0])
+  # pairwise, on float32's scale: the f32 form is the reference to f32 rounding, so its distance
+  # from bf16 is bf16's distance from float32
+  pair = r["pairs"]["float32-chain-gemm vs bfloat16-matmul"]
+  for n in ("1", "3"):
+    for g in ("phi", "decoder", "psi"):
+      assert pair[n][g] == pytest.approx(bf16["delta_rel"][n][g], rel=5e-2), (n, g)
   assert "float32-chain-gemm" in capsys.readouterr().out
   # --seed: another state (replay, batches, initial weights), so other losses from the first update
   out1 = tmp_path / "u1.json"
