@@ -17,7 +17,7 @@ collision_reward: null      # -0.96
 start_noise_xy: null        # 0.05
 start_noise_yaw: null       # 0.05
 solver_iterations: null     # 4
-solver_ls_iterations: null  # 8
+solver_ls_iterations: null  # 4 (was 8 until 2026-12-23; the same dynamics, tests/test_env.py)
 image_bank: null            # 0 (live rendering; > 0: frames per (cell, heading) of a recorded bank)
 bank_noise_xy: null         # 0.05
 bank_noise_yaw: null        # 0.05

@@ -50,7 +50,12 @@ class EnvConfig:
     start_noise_xy: float = 0.05  # m, start pose jitter around a cell centre
     start_noise_yaw: float = 0.05  # rad
     solver_iterations: int = 4
-    solver_ls_iterations: int = 8
+    # MJX's line search is a scan whose every step runs for every env under vmap (its early exit
+    # is a select), so unused steps cost. It converged within 3 in every step measured (maps 1-5
+    # and 7, 64 envs x 300 random steps on the CPU: poses equal to 8 steps' within 2e-6, the same
+    # collisions); 4 keeps one spare and steps 80 envs 1.17x as fast as 8 on an H100
+    # (docs/results/gpu_2026-12-23). Newton's iterations stay 4: 3 changes collision steps.
+    solver_ls_iterations: int = 4
     # The real-robot protocol (Sec. VI-B; sfjax/mazes/image_bank.py): > 0 makes make_env return an
     # ImageBankEnv on the (cell, heading) lattice that observes image_bank frames per reachable
     # (cell, heading), recorded on construction from this live env at poses perturbed by
