@@ -182,50 +182,36 @@ def test_layout_header_sets_step_limit_and_override_wins():
     assert env.config.world.wall_height == 2.0 and env.config.robot.substeps == 5
 
 
+def _random_walk(**overrides):
+    """(poses, collided, rewards) of 8 envs on Map1 for 40 random actions from one key."""
+    venv = wrappers.batched(sfjax.make_env("map1", image_size=8, **overrides))
+
+    @jax.jit
+    def roll(key):
+        s = venv.reset(jax.random.split(key, 8))
+
+        def body(s, k):
+            s = venv.step(s, jax.random.randint(k, (8,), 0, 4))
+            return s, (s.info["pose"], s.info["collided"], s.reward)
+        return jax.lax.scan(body, s, jax.random.split(key, 40))[1]
+    return jax.device_get(roll(jax.random.PRNGKey(3)))
+
+
+def _same_dynamics(a, b, pose_atol):
+    assert b[1].sum() > 5  # the random walk does bump into walls
+    np.testing.assert_allclose(a[0], b[0], atol=pose_atol)
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_allclose(a[2], b[2], atol=1e-6)
+
+
 def test_four_line_search_steps_keep_the_dynamics():
     """The default line search (4 steps, env.EnvConfig.solver_ls_iterations) moves the robot as
     8 steps do: same poses, collisions and rewards on a random walk that bumps into walls."""
     assert env_lib.EnvConfig().solver_ls_iterations == 4
-    out = {}
-    for ls in (None, 8):
-        env = sfjax.make_env("map1", image_size=8, **({} if ls is None else dict(solver_ls_iterations=ls)))
-        venv = wrappers.batched(env)
-
-        @jax.jit
-        def roll(key):
-            s = venv.reset(jax.random.split(key, 8))
-
-            def body(s, k):
-                s = venv.step(s, jax.random.randint(k, (8,), 0, 4))
-                return s, (s.info["pose"], s.info["collided"], s.reward)
-            return jax.lax.scan(body, s, jax.random.split(key, 40))[1]
-        out[ls] = jax.device_get(roll(jax.random.PRNGKey(3)))
-    assert out[8][1].sum() > 5  # the random walk does bump into walls
-    np.testing.assert_allclose(out[None][0], out[8][0], atol=1e-5)
-    np.testing.assert_array_equal(out[None][1], out[8][1])
-    np.testing.assert_allclose(out[None][2], out[8][2], atol=1e-6)
+    _same_dynamics(_random_walk(), _random_walk(solver_ls_iterations=8), pose_atol=1e-5)
 
 
 def test_max_contacts_keeps_the_dynamics():
     """Solving only the nearest contacts (world.max_contacts, MJX's max_contact_points) changes
     nothing: same poses, collisions and rewards as solving every robot-box pair."""
-    from sfjax.mazes import wrappers
-
-    out = {}
-    for mc in (0, 4):
-        env = sfjax.make_env("map1", max_contacts=mc, image_size=8)
-        venv = wrappers.batched(env)
-
-        @jax.jit
-        def roll(key):
-            s = venv.reset(jax.random.split(key, 8))
-
-            def body(s, k):
-                s = venv.step(s, jax.random.randint(k, (8,), 0, 4))
-                return s, (s.info["pose"], s.info["collided"], s.reward)
-            return jax.lax.scan(body, s, jax.random.split(key, 40))[1]
-        out[mc] = jax.device_get(roll(jax.random.PRNGKey(3)))
-    assert out[0][1].sum() > 5  # the random walk does bump into walls
-    np.testing.assert_allclose(out[4][0], out[0][0], atol=1e-4)
-    np.testing.assert_array_equal(out[4][1], out[0][1])
-    np.testing.assert_allclose(out[4][2], out[0][2], atol=1e-6)
+    _same_dynamics(_random_walk(max_contacts=4), _random_walk(max_contacts=0), pose_atol=1e-4)
