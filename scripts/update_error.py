@@ -176,20 +176,19 @@ def main(argv=None) -> int:
     done[form] = deltas
     write()
   groups = list(ref[at[0]])
+  cells = lambda e: " ".join(f"{e[g]:9.2e}" if e[g] is not None else f"{'-':>9s}" for g in groups)
   print(f"||Δθ - Δθ_ref|| / ||Δθ_ref|| against {REFERENCE} (full precision), impl {args.impl}")
   print(f"{'form':34s} {'n':>4s} " + " ".join(f"{g:>9s}" for g in groups) + "  worst loss rel")
   for form, r in report["forms"].items():
     for n in at:
       e = r["delta_rel"][n]
       worst = max(r["loss_rel"][n].values(), default=float("nan"))
-      print(f"{form:34s} {n:4d} " + " ".join(f"{e[g]:9.2e}" if e[g] is not None else f"{'-':>9s}" for g in groups)
-            + f"  {worst:9.2e}")
+      print(f"{form:34s} {n:4d} " + cells(e) + f"  {worst:9.2e}")
   if report["pairs"]:
-    print(f"||Δθ_A - Δθ_B|| / ||Δθ_ref||, form against form")
+    print("||Δθ_A - Δθ_B|| / ||Δθ_ref||, form against form")
     for pair, r in report["pairs"].items():
       for n in at:
-        print(f"{pair:60s} {n:4d} " + " ".join(f"{r[n][g]:9.2e}" if r[n][g] is not None else f"{'-':>9s}"
-                                               for g in groups))
+        print(f"{pair:60s} {n:4d} " + cells(r[n]))
   write()
   return 0
 
