@@ -219,6 +219,8 @@ def _coerce(where: str, value, default, annotation=""):
         if not isinstance(value, (list, tuple)):
             raise bad(f"a list like {list(default)}")
         return tuple(_coerce(f"{where}[{i}]", v, default[0]) if default else v for i, v in enumerate(value))
+    if default is None and "tuple" in str(annotation) and isinstance(value, (list, tuple)):  # Union[None, str, tuple]
+        return tuple(_coerce(f"{where}[{i}]", v, "", str) for i, v in enumerate(value))
     if default is None and "str" in str(annotation):  # Optional[str]
         if value is not None and not isinstance(value, str):
             raise bad("a string or null")

@@ -170,6 +170,9 @@ def test_every_task_and_agent_composes_and_validates():
     assert s.agent.lr == 5e-5 and s.agent.learning_starts == 10000
     assert train.build(train.compose(["task=map5", "agent=supervised"])).agent.lr == 2.5e-4
     assert train.build(train.compose(["agent=supervised"])).agent.lr == 2.5e-4
+    # one conv_impl per encoder layer, a tuple as the NetworkConfig's other lists are
+    assert train.build(train.compose(["network.encoder_impl=[chain,chain,matmul]"])).net.encoder_impl == (
+        "chain", "chain", "matmul")
     s = train.build(train.compose(["preset=cpu", "env.obs=rgb", "run.steps_per_stage=1e4"]))
     assert s.env_overrides[0] == {"image_size": 32, "obs": "rgb"} and s.net.dtype == "float32"
     assert s.run.steps_per_stage == 10000 and isinstance(s.run.steps_per_stage, int)
@@ -198,6 +201,9 @@ def test_every_task_and_agent_composes_and_validates():
     (["env.image_size=48"], ["not divisible by 2^5"]),
     (["network.kernel_layout=ohwi"], ["network.kernel_layout='ohwi' is not one of hwio, gemm"]),
     (["network.encoder_impl=fast"], ["network.encoder_impl='fast' is not one of xla, matmul", "null"]),
+    (["network.encoder_impl=[chain,matmul]"], ["network.encoder_impl=['chain', 'matmul'] names 2 layers",
+                                               "network.conv_features has 3"]),
+    (["network.encoder_impl=[chain,chain,fast]"], ["network.encoder_impl[2]='fast' is not one of xla, matmul"]),
     (["network.kernel_layout=gemm", "network.conv_impl=xla"], ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"]),
 ])
 def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):

@@ -8,7 +8,7 @@ Hydra's ``configs/`` mirror these dataclasses field for field (`sfjax/train.py` 
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
+from typing import Optional, Union
 
 AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
@@ -62,7 +62,11 @@ class NetworkConfig:
     # as XLA's GEMMs. Why: on an H100 the kernels' forms learned less on Map3 (docs/RESULTS.md,
     # "The chain in learning, twelve seeds a side"), and φ's updates were where they strayed
     # from float32 further than the default form's; this splits the question by half-network.
-    encoder_impl: Optional[str] = None
+    # Or one name per conv layer, e.g. [chain, chain, matmul] (on the command line
+    # network.encoder_impl=[chain,chain,matmul]): φ's conv_2 alone as XLA's GEMM. On an H100 that
+    # keeps the chain's rate (3,041 updates/s at 32 seeds) and learned Map3 as little as the chain
+    # (docs/RESULTS.md, "φ's conv_2 alone, and what the chain forms share").
+    encoder_impl: Union[None, str, tuple] = None
     # How the decoder's deconvolution kernels are stored: "hwio" ([kh, kw, cin, cout], as
     # nn.ConvTranspose) or "gemm" (in the order their GEMM reads them, layers.taps_order /
     # blocks_order: the same initial values, re-ordered, so the same network and the same
@@ -202,9 +206,16 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
     if net.conv_impl not in CONV_IMPLS:
         raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of {', '.join(CONV_IMPLS)}")
-    if net.encoder_impl is not None and net.encoder_impl not in CONV_IMPLS:
+    if isinstance(net.encoder_impl, (tuple, list)):
+        if len(net.encoder_impl) != len(net.conv_features):
+            raise ValueError(f"network.encoder_impl={list(net.encoder_impl)} names {len(net.encoder_impl)} layers; "
+                             f"network.conv_features has {len(net.conv_features)}: give one name, or one per layer")
+        for i, impl in enumerate(net.encoder_impl):
+            if impl not in CONV_IMPLS:
+                raise ValueError(f"network.encoder_impl[{i}]={impl!r} is not one of {', '.join(CONV_IMPLS)}")
+    elif net.encoder_impl is not None and net.encoder_impl not in CONV_IMPLS:
         raise ValueError(f"network.encoder_impl={net.encoder_impl!r} is not one of {', '.join(CONV_IMPLS)} "
-                         f"(or null: network.conv_impl's)")
+                         f"(or null: network.conv_impl's; or a list, one per conv layer)")
     if net.kernel_layout not in KERNEL_LAYOUTS:
         raise ValueError(f"network.kernel_layout={net.kernel_layout!r} is not one of {', '.join(KERNEL_LAYOUTS)}")
     if net.kernel_layout == "gemm" and net.conv_impl not in GEMM_LAYOUT_IMPLS:

@@ -53,6 +53,15 @@ def preprocess_obs(obs: jax.Array, depth_scale: float = DEFAULT_DEPTH_SCALE,
   return x.astype(dtype)
 
 
+def layer_impls(conv_impl: Union[str, Sequence[str]], n: int) -> Tuple[str, ...]:
+  """The conv_impl of each of ``n`` layers: one name for all, or a sequence of ``n`` names."""
+  if isinstance(conv_impl, str):
+    return (conv_impl,) * n
+  if len(conv_impl) != n:
+    raise ValueError(f"conv_impl {tuple(conv_impl)} names {len(conv_impl)} layers; the encoder has {n}")
+  return tuple(conv_impl)
+
+
 def _pair(v: IntOrPair) -> Tuple[int, int]:
   return (v, v) if isinstance(v, int) else tuple(v)
 
@@ -81,16 +90,16 @@ class Encoder(nn.Module):
   depth_scale: float = DEFAULT_DEPTH_SCALE
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
-  conv_impl: str = "xla"
+  conv_impl: Union[str, Tuple[str, ...]] = "xla"  # one for every layer, or one per layer
 
   @nn.compact
   def __call__(self, obs: jax.Array) -> jax.Array:
     chex.assert_rank(obs, 4)
     x = preprocess_obs(obs, self.depth_scale, self.dtype)
-    conv = layers.conv_layer(self.conv_impl)
+    impls = layer_impls(self.conv_impl, len(self.features))
     for i, (f, k, s) in enumerate(zip(self.features, self.kernels, self.strides)):
-      x = conv(f, _pair(k), _pair(s), padding=self.padding, dtype=self.dtype,
-                  param_dtype=self.param_dtype, name=f"conv_{i}")(x)
+      x = layers.conv_layer(impls[i])(f, _pair(k), _pair(s), padding=self.padding, dtype=self.dtype,
+                                      param_dtype=self.param_dtype, name=f"conv_{i}")(x)
       x = nn.relu(x)
     x = x.reshape((x.shape[0], -1))
     x = nn.Dense(self.fc_width, dtype=self.dtype, param_dtype=self.param_dtype, name="fc")(x)
@@ -290,7 +299,8 @@ class SFNetwork(nn.Module):
   param_dtype: Dtype = jnp.float32
   conv_impl: str = "xla"
   kernel_layout: str = "hwio"
-  encoder_impl: Optional[str] = None  # φ's conv_impl where it differs from the decoder's (None: conv_impl)
+  # φ's conv_impl where it differs from the decoder's (None: conv_impl): one name, or one per conv layer
+  encoder_impl: Optional[Union[str, Tuple[str, ...]]] = None
 
   def setup(self):
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
@@ -358,7 +368,7 @@ class _EncoderLinearHead(nn.Module):
   depth_scale: float = DEFAULT_DEPTH_SCALE
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
-  conv_impl: str = "xla"
+  conv_impl: Union[str, Tuple[str, ...]] = "xla"  # the encoder's: one name, or one per conv layer
 
   @nn.compact
   def __call__(self, obs):

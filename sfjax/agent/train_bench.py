@@ -57,7 +57,8 @@ MU16 = "+mu16"  # agent.adam_mu_dtype=bfloat16 (Adam's μ stored in bf16)
 SUFFIXES = {CAST: ("weight_copy", False), MU16: ("adam_mu_dtype", "bfloat16")}
 # ... and those that are NetworkConfig changes
 ENC_MATMUL = "+encmm"  # network.encoder_impl=matmul: φ as XLA's GEMMs, the decoder as the variant says
-NET_SUFFIXES = {ENC_MATMUL: ("encoder_impl", "matmul")}
+CONV2_MATMUL = "+conv2mm"  # network.encoder_impl=[chain,chain,matmul]: φ's conv_2 alone as XLA's GEMM
+NET_SUFFIXES = {ENC_MATMUL: ("encoder_impl", "matmul"), CONV2_MATMUL: ("encoder_impl", ("chain", "chain", "matmul"))}
 
 
 def split_variant_all(name: str):
