@@ -120,7 +120,8 @@ def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeyp
   monkeypatch.setattr(ig, "DW_SHIFTS_TOGETHER", ig.DW_SHIFTS_TOGETHER)  # put back after
   _small_fill(monkeypatch)
   out = tmp_path / "bench.json"
-  bench.main(["train", "--maze", "map1", "--seeds", "2", "--reps", "1", "--updates", "1", "--num-envs", "4",
+  # K = 1 is one seed's state vmapped, as every K's (it failed on a state without the seeds' axis)
+  bench.main(["train", "--maze", "map1", "--seeds", "1,2", "--reps", "1", "--updates", "1", "--num-envs", "4",
               "--variants", "bfloat16-matmul,bfloat16-matmul+mu16+cast", "--no-chunks", "--no-1seed",
               "--kernel", "DW_SHIFTS_TOGETHER=4", "--env", "image_size=16"] + TINY_NET + ["--out", str(out)])
   assert ig.DW_SHIFTS_TOGETHER == 4
@@ -129,7 +130,7 @@ def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeyp
   # a tuning run's records carry its constants in their names, so they replace no default record
   assert all(n.endswith("@DW_SHIFTS_TOGETHER=4") for n in recs), list(recs)
   recs = {n.split("@")[0]: r for n, r in recs.items()}
-  assert recs["train.sf.updates_per_s"]["seeds"] == 2
+  assert recs["train.sf.updates_per_s"]["seeds"] == 1 and recs["train.sf.updates_per_s.k2"]["seeds"] == 2
   assert recs["train.sf.updates_per_s.bfloat16-matmul"]["value"] > 0
   assert "adam_mu_dtype" not in recs["train.sf.updates_per_s.bfloat16-matmul"]
   suffixed = recs["train.sf.updates_per_s.bfloat16-matmul+mu16+cast"]  # both suffixes, any order

@@ -162,8 +162,10 @@ def _run(args, command, record, timeit, failed):
   print(f"filled replay with {FILL} env steps (compile included) in {time.perf_counter() - t0:.1f} s",
         flush=True)
 
-  def updates(learner, k):
-    upd = learner.update if k == 1 else jax.vmap(learner.update)
+  def updates(learner, vmapped):
+    """``n_upd`` updates of one seed's state, or (``vmapped``) of states stacked over seeds: a K
+    of 1 is one seed vmapped, as the K-seed records' states are stacked whatever K is."""
+    upd = jax.vmap(learner.update) if vmapped else learner.update
 
     def many(t):
       return jax.lax.fori_loop(0, n_upd, lambda i, t: upd(t)[0], t)
@@ -189,14 +191,14 @@ def _run(args, command, record, timeit, failed):
     vts = (learner.kept(ts) if layout == default.kernel_layout
            else _with_own_params(learner, ts, stage._dummy_obs))
     if one_seed:
-      t1 = timeit(updates(learner, 1), vts, reps=reps)
+      t1 = timeit(updates(learner, False), vts, reps=reps)
       for tag in tags:
         yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
                           command, **extra))
       print(f"  {name}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
     got = None
     for i, k in enumerate(seeds):
-      tk = timeit(updates(learner, k), _tree_broadcast(vts, k), reps=reps)
+      tk = timeit(updates(learner, True), _tree_broadcast(vts, k), reps=reps)
       if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default) and time
         got = (k * n_upd / tk, tk)
       for tag in tags:
@@ -225,9 +227,9 @@ def _run(args, command, record, timeit, failed):
     learner = U.SFLearner(agent_u, trainer.build_model(agent_u, default, env), 0)
     extra = dict(batch=agent.batch_size, dtype=default.dtype, conv_impl=default.conv_impl, fused_update=False)
     if one_seed:
-      t1 = timeit(updates(learner, 1), ts, reps=reps)
+      t1 = timeit(updates(learner, False), ts, reps=reps)
       yield record("train.sf.updates_per_s.1seed.unfused", n_upd / t1, "updates/s", 1, maze, command, **extra)
-    tk = timeit(updates(learner, K), _tree_broadcast(ts, K), reps=reps)
+    tk = timeit(updates(learner, True), _tree_broadcast(ts, K), reps=reps)
     yield record("train.sf.updates_per_s.unfused", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
     if fused_k is not None:
       yield record("train.sf.fused_over_unfused", fused_k / (K * n_upd / tk), "x", K, maze, command, seeds=K)
@@ -242,7 +244,7 @@ def _run(args, command, record, timeit, failed):
     import gzip
 
     learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
-    text = updates(learner, K).lower(_tree_broadcast(ts, K)).compile().as_text()
+    text = updates(learner, True).lower(_tree_broadcast(ts, K)).compile().as_text()
     os.makedirs(args.hlo, exist_ok=True)
     path = os.path.join(args.hlo, f"update_k{K}.hlo.txt.gz")
     with gzip.open(path, "wt", encoding="utf-8") as f:
@@ -253,7 +255,7 @@ def _run(args, command, record, timeit, failed):
     from sfjax import profiling
 
     learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
-    fn, tk_state = updates(learner, K), _tree_broadcast(ts, K)
+    fn, tk_state = updates(learner, True), _tree_broadcast(ts, K)
     jax.block_until_ready(fn(tk_state))  # compiled and warm outside the trace
     with profiling.trace(args.profile):
       jax.block_until_ready(fn(tk_state))
@@ -311,10 +313,10 @@ def _adam_variant(impl, agent, net, env, ts, K, n_upd, reps, updates, timeit, re
   extra = dict(batch=agent.batch_size, dtype=net.dtype, conv_impl=net.conv_impl, adam_impl=impl,
                max_abs_diff_vs_optax=diff)
   if one_seed:
-    t1 = timeit(updates(new, 1), ts, reps=reps)
+    t1 = timeit(updates(new, False), ts, reps=reps)
     yield record(f"train.sf.updates_per_s.1seed.adam_{impl}", n_upd / t1, "updates/s", 1, maze, command, **extra)
-  tk = timeit(updates(new, K), _tree_broadcast(ts, K), reps=reps)
-  tr = ref_tk if ref_tk is not None else timeit(updates(ref, K), _tree_broadcast(ts, K), reps=reps)
+  tk = timeit(updates(new, True), _tree_broadcast(ts, K), reps=reps)
+  tr = ref_tk if ref_tk is not None else timeit(updates(ref, True), _tree_broadcast(ts, K), reps=reps)
   yield record(f"train.sf.updates_per_s.adam_{impl}", K * n_upd / tk, "updates/s", K, maze, command,
                seeds=K, **extra)
   yield record(f"train.sf.adam_{impl}_over_optax", tr / tk, "x", K, maze, command, seeds=K,
