@@ -46,6 +46,7 @@ agent:                    # sfjax.agent.config.AgentConfig
   fused_update: true          # SF-RL: Eq. 6 and Eq. 7 steps from one pass on one shared batch (config.py)
   adam_impl: optax            # optax | fused | pallas: how the clipped Adam step runs (agent/adam.py)
   adam_mu_dtype: float32      # float32 | bfloat16: the dtype Adam's μ is stored in (agent/config.py)
+  adam_mu_rounding: nearest   # nearest | stochastic: how a bf16 μ is rounded when stored (agent/config.py)
   weight_copy: true          # bf16 copy of the weights (and ψ⁻) kept for the forward passes (agent/update.py)
 
 network:                  # sfjax.agent.config.NetworkConfig

@@ -7,7 +7,7 @@
 From one TrainState -- a replay filled by the trainer's own env steps on the maze (``--fill``
 steps, ``python -m sfjax.bench train``'s state), the network's initial weights from one key (every
 kernel layout draws the same values; ``--seed`` picks the state and the weights), one RNG, so that every form samples the same batches --
-each form (``bench train``'s variant names, any dtype with any impl: dtype-impl[-gemm][+mu16][+cast][+encmm|+conv2mm]) runs ``SFLearner.update``
+each form (``bench train``'s variant names, any dtype with any impl: dtype-impl[-gemm][+mu16[+sr]][+cast][+encmm|+conv2mm]) runs ``SFLearner.update``
 n times, and so does the reference, ``float32-xla`` at full matmul precision. Printed and written,
 per form and per n of ``--at``: ``||Δθ - Δθ_ref|| / ||Δθ_ref||``, Δθ the parameters' change since
 the start, per group (φ, the decoder, ω, ψ, B; the gemm layouts' kernels put back in
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
   forms = args.forms.split(",")
   bad = [f for f in forms if parse_form(f) is None]
   if bad:
-    p.error(f"--forms: unknown {', '.join(bad)}; a form is DTYPE-IMPL[-gemm][+mu16][+cast][+encmm|+conv2mm], DTYPE float32 "
+    p.error(f"--forms: unknown {', '.join(bad)}; a form is DTYPE-IMPL[-gemm][+mu16[+sr]][+cast][+encmm|+conv2mm], DTYPE float32 "
             f"or bfloat16, IMPL one of {', '.join(CONV_IMPLS)}, -gemm with {', '.join(GEMM_LAYOUT_IMPLS)}")
   try:
     at = sorted({int(x) for x in args.at.split(",")})

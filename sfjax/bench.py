@@ -233,7 +233,8 @@ def main(argv=None):
                    "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks, "
                    "bfloat16-implicit; -gemm: network.kernel_layout=gemm, matmul and implicit; suffixes +cast: "
                    "agent.weight_copy=false, the weights cast inside the update, +mu16: "
-                   "agent.adam_mu_dtype=bfloat16, +encmm: network.encoder_impl=matmul, and +conv2mm: "
+                   "agent.adam_mu_dtype=bfloat16, +sr (with +mu16): agent.adam_mu_rounding=stochastic, "
+                   "+encmm: network.encoder_impl=matmul, and +conv2mm: "
                    "network.encoder_impl=[chain,chain,matmul], phi's conv_2 alone as XLA's GEMM) or 'all'")
     p.add_argument("--net", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="train: NetworkConfig overrides (default: the paper's network)")

@@ -130,3 +130,85 @@ def test_bf16_mu_is_stored_rounded_and_every_impl_agrees(monkeypatch):
 def test_unknown_mu_dtype_is_refused():
   with pytest.raises(ValueError, match="float32, bfloat16"):
     A.Adam(1.0, "optax", mu_dtype="float16")
+
+
+def test_stochastic_rounding_is_unbiased_and_picks_a_neighbour():
+  """stochastic_round_bf16: each value goes to one of its two bf16 neighbours, up with probability
+  (remainder / ulp), so the mean of many draws is the value; round-to-nearest is off by the
+  remainder every time. A new draw at every count and salt; inf and NaN pass through."""
+  x = jnp.full((100_000,), 1.0 + 3 * 2 ** -10, jnp.float32)  # 3/8 of an ulp (2^-7) above 1
+  y = np.asarray(A.stochastic_round_bf16(x, 5, 0), np.float32)
+  assert set(np.unique(y)) == {1.0, 1.0 + 2 ** -7}
+  assert abs(y.mean() - float(x[0])) < 2e-5 and abs((y > 1).mean() - 3 / 8) < 0.01
+  assert float(x.astype(jnp.bfloat16)[0]) == 1.0  # to nearest: 3/8 ulp lost, always
+  neg = np.asarray(A.stochastic_round_bf16(-x, 5, 0), np.float32)  # the magnitude, sign kept
+  np.testing.assert_array_equal(neg, -y)
+  draws = [np.asarray(A.stochastic_round_bf16(x[:64], c, s), np.float32) for c, s in ((5, 0), (6, 0), (5, 1))]
+  assert not np.array_equal(draws[0], draws[1]) and not np.array_equal(draws[0], draws[2])
+  exact = jnp.asarray([0.0, -2.0, 1.5, jnp.inf, -jnp.inf], jnp.float32)
+  np.testing.assert_array_equal(np.asarray(A.stochastic_round_bf16(exact, 1), np.float32), np.asarray(exact))
+  assert np.isnan(np.asarray(A.stochastic_round_bf16(jnp.asarray([jnp.nan]), 1), np.float32)).all()
+
+
+def test_stochastic_mu_follows_a_slow_mean_that_nearest_loses():
+  """Why agent.adam_mu_rounding=stochastic: a gradient whose mean sits just off μ. Rounded to
+  nearest, a bf16 μ never moves from its start (each step is under half an ulp); rounded
+  stochastically it reaches the mean, as the fp32 μ does."""
+  params = {"w": jnp.zeros((4096,), jnp.float32)}
+  g = {"w": jnp.full((4096,), 1.0 + 2 ** -9, jnp.float32)}  # a quarter ulp above 1.0 in bf16
+  runs = {}
+  for name, kw in (("fp32", {}), ("nearest", dict(mu_dtype="bfloat16")),
+                   ("stochastic", dict(mu_dtype="bfloat16", mu_rounding="stochastic"))):
+    o = A.Adam(0.0, "optax", **kw)
+    s = o.init(params)
+    s = s[:-1] + (s[-1]._replace(mu={"w": jnp.ones((4096,), s[-1].mu["w"].dtype)}),)  # μ starts at 1
+    step = jax.jit(o.step)
+    p = params
+    for _ in range(60):
+      p, s = step(g, s, p, 1e-3)
+    runs[name] = np.asarray(s[-1].mu["w"], np.float32)
+  want = 1.0 + 2 ** -9 * (1 - 0.9 ** 60)  # fp32: geometric approach to the mean
+  np.testing.assert_allclose(runs["fp32"], want, rtol=1e-6)
+  assert (runs["nearest"] == 1.0).all()  # stuck
+  assert abs(runs["stochastic"].mean() - want) < 2e-4 < abs(1.0 - want)
+
+
+def test_stochastic_mu_keeps_the_state_and_every_impl_agrees(monkeypatch):
+  """The same optax state as μ in bf16 to nearest (checkpoints do not depend on the rounding);
+  the step's direction is optax's (the first step's update is fp32 μ's, exactly); fused draws
+  the same bits as optax for the same leaf and step, live rows or not; bad settings refused."""
+  params = _tree(jax.random.PRNGKey(0), 0.1)
+  sr = A.Adam(1.0, "optax", mu_dtype="bfloat16", mu_rounding="stochastic")
+  near = A.Adam(1.0, "optax", mu_dtype="bfloat16")
+  fused = A.Adam(1.0, "fused", mu_dtype="bfloat16", mu_rounding="stochastic")
+  s0 = sr.init(params)
+  assert jax.tree_util.tree_structure(s0) == jax.tree_util.tree_structure(near.init(params))
+  assert [x.dtype for x in jax.tree_util.tree_leaves(s0)] == [x.dtype for x in jax.tree_util.tree_leaves(near.init(params))]
+  g = _tree(jax.random.PRNGKey(1), 3.0)
+  p_sr, s_sr = jax.jit(sr.step)(g, s0, params, 1e-2)
+  p_near, s_near = jax.jit(near.step)(g, near.init(params), params, 1e-2)
+  for a, b in zip(jax.tree_util.tree_leaves(p_sr), jax.tree_util.tree_leaves(p_near)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # μ's store comes after the step
+  assert any(not np.array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
+             for a, b in zip(jax.tree_util.tree_leaves(s_sr[-1].mu), jax.tree_util.tree_leaves(s_near[-1].mu)))
+  # three steps: fused as optax; and with live rows (slot 1 of ψ never moves: zero gradient,
+  # zero moments) the same again, its first rows drawing the same bits as the whole leaf's
+  state = {"optax": (params, s0), "fused": (params, fused.init(params)), "live": (params, fused.init(params))}
+  rows = jax.tree_util.tree_map(lambda x: -1, params)
+  rows["psi"]["w"] = 1
+  for t in range(3):
+    g = _tree(jax.random.PRNGKey(10 + t), 3.0)
+    g["psi"]["w"] = g["psi"]["w"].at[1].set(0.0)
+    for name, (o, live) in (("optax", (sr, None)), ("fused", (fused, None)), ("live", (fused, rows))):
+      p, s = state[name]
+      state[name] = jax.jit(lambda g, s, p, o=o, live=live: o.step(g, s, p, 1e-2, live_rows=live))(g, s, p)
+  for a, b in zip(jax.tree_util.tree_leaves(state["fused"]), jax.tree_util.tree_leaves(state["optax"])):
+    assert a.dtype == b.dtype
+    np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32), rtol=1e-2, atol=1e-6)
+  for a, b in zip(jax.tree_util.tree_leaves(state["live"]), jax.tree_util.tree_leaves(state["fused"])):
+    np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
+  for bad, says in ((dict(mu_rounding="up"), "nearest, stochastic"),
+                    (dict(mu_rounding="stochastic"), "needs agent.adam_mu_dtype=bfloat16"),
+                    (dict(mu_rounding="stochastic", mu_dtype="bfloat16", impl="pallas"), "optax or fused")):
+    with pytest.raises(ValueError, match=says):
+      A.Adam(1.0, bad.pop("impl", "optax"), **bad)

@@ -94,6 +94,8 @@ def test_variant_suffixes_are_agent_changes_in_any_order():
       "bfloat16-chain-gemm", {"adam_mu_dtype": "bfloat16"}, {"encoder_impl": "matmul"})
   assert split_variant("bfloat16-chain-gemm+mu16+encmm") == ("bfloat16-chain-gemm", {"adam_mu_dtype": "bfloat16"})
   assert split_variant_all("bfloat16-chain-gemm+mu16+conv2mm")[2] == {"encoder_impl": ("chain", "chain", "matmul")}
+  assert split_variant("bfloat16-matmul+mu16+sr") == (
+      "bfloat16-matmul", {"adam_mu_dtype": "bfloat16", "adam_mu_rounding": "stochastic"})
   with pytest.raises(SystemExit, match=r"unknown --variants bfloat16-matmul\+fast; valid: .*\+mu16"):
     bench.main(["train", "--maze", "map1", "--variants", "bfloat16-matmul+fast"])
 

@@ -200,6 +200,8 @@ def test_every_task_and_agent_composes_and_validates():
     (["preset=gpu"], ["unknown preset 'gpu'; valid presets: cpu"]),
     (["env.image_size=48"], ["not divisible by 2^5"]),
     (["network.kernel_layout=ohwi"], ["network.kernel_layout='ohwi' is not one of hwio, gemm"]),
+    (["agent.adam_mu_rounding=stochastic"], ["agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16"]),
+    (["agent.adam_mu_rounding=up"], ["agent.adam_mu_rounding='up' is not one of nearest, stochastic"]),
     (["network.encoder_impl=fast"], ["network.encoder_impl='fast' is not one of xla, matmul", "null"]),
     (["network.encoder_impl=[chain,matmul]"], ["network.encoder_impl=['chain', 'matmul'] names 2 layers",
                                                "network.conv_features has 3"]),

@@ -675,8 +675,10 @@ NET_FAST = dataclasses.replace(NET, dtype="bfloat16", conv_impl="matmul", decode
 
 
 @pytest.mark.parametrize("kind,net,mu", [("sf_rl", NET, "float32"), ("dqn", NET, "float32"),
-                                         ("sf_rl", NET_FAST, "float32"), ("sf_rl", NET_FAST, "bfloat16")],
-                         ids=["sf_rl", "dqn", "sf_rl-bf16-matmul", "sf_rl-bf16-matmul-mu16"])
+                                         ("sf_rl", NET_FAST, "float32"), ("sf_rl", NET_FAST, "bfloat16"),
+                                         ("sf_rl", NET_FAST, "bfloat16-sr")],
+                         ids=["sf_rl", "dqn", "sf_rl-bf16-matmul", "sf_rl-bf16-matmul-mu16",
+                              "sf_rl-bf16-matmul-mu16-sr"])
 def test_learns_tiny_maze_close_to_astar(env, kind, net, mu):
   """The greedy policy reaches the A* return within 0.1 (the paper's Table 1: SF-RL 0.765 and
   DQN 0.791 vs A* 0.814 on Map1) within 6000 env steps.
@@ -684,10 +686,13 @@ def test_learns_tiny_maze_close_to_astar(env, kind, net, mu):
   Tested after every chunk from 2560 env steps on: SF-RL's greedy return still swings between
   chunks this early (measured over seeds 3, 5, 6: 0.19-0.90 between 2560 and 5120 steps, every
   seed above A* - 0.1 at some chunk by 3584), DQN's much less; the test stops at the first pass.
-  ``mu``: agent.adam_mu_dtype (bfloat16: Adam's μ stored in bf16, the +mu16 bench variant).
+  ``mu``: agent.adam_mu_dtype (bfloat16: Adam's μ stored in bf16, the +mu16 bench variant; -sr:
+  rounded stochastically, agent.adam_mu_rounding, the +sr one).
   """
   opt = astar.mean_optimal_steps(env.layout)  # exact A* expectation over the starts: 0.92
-  stage = trainer.make_stage(AgentConfig(kind=kind, adam_mu_dtype=mu, **LEARN), net, LEARN_RUN, env, 0)
+  dtype, _, sr = mu.partition("-")
+  agent = AgentConfig(kind=kind, adam_mu_dtype=dtype, adam_mu_rounding="stochastic" if sr else "nearest", **LEARN)
+  stage = trainer.make_stage(agent, net, LEARN_RUN, env, 0)
   ts = stage.init(jax.random.PRNGKey(0))
   rows = []
   while stage.env_steps(ts) < 6000:

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sfjax.agent.config import ADAM_IMPLS, MU_DTYPES
+from sfjax.agent.config import ADAM_IMPLS, MU_DTYPES, MU_ROUNDINGS, check_mu_rounding
 
 PyTree = Any
 f32 = jnp.float32
@@ -46,11 +46,73 @@ PALLAS_MIN_SIZE = 1 << 16  # smaller leaves: the fused expression (a kernel laun
 PALLAS_BLOCK = 4096  # elements per kernel program
 
 
-def make_adam(grad_clip: float, mu_dtype: str = "float32") -> optax.GradientTransformation:
+def make_adam(grad_clip: float, mu_dtype: str = "float32",
+              mu_rounding: str = "nearest") -> optax.GradientTransformation:
   """Adam's direction (no learning rate) after global-norm clipping (none if grad_clip <= 0);
-  μ stored in ``mu_dtype`` (optax's ``mu_dtype``: computed in fp32, rounded when stored)."""
+  μ stored in ``mu_dtype`` (optax's ``mu_dtype``: computed in fp32, rounded when stored), to
+  nearest or (``mu_rounding='stochastic'``, bf16 only) stochastically (``scale_by_adam_sr``)."""
   parts = [optax.clip_by_global_norm(grad_clip)] if grad_clip and grad_clip > 0 else []
+  if mu_rounding == "stochastic":
+    return optax.chain(*parts, scale_by_adam_sr())
   return optax.chain(*parts, optax.scale_by_adam(b1=B1, b2=B2, eps=EPS, mu_dtype=jnp.dtype(mu_dtype)))
+
+
+# ---- μ in bf16, rounded stochastically ------------------------------------------------------
+# Why. Rounded to nearest, a bf16 μ keeps its value whenever the step (1 - β1)(g - μ) is under
+# half a bf16 ulp of μ (8 bits: 0.4% of |μ|), so where the gradient's mean moves slowly μ sticks
+# and the rounding errors of successive steps add up with one sign. Measured: 50 SF-RL updates
+# with μ in bf16 put ω 1.1-1.65x further from float32's than μ in fp32 on five states, the gap
+# growing with the updates (docs/RESULTS.md, "φ's conv_2 alone, and what the chain forms share").
+# Stochastic rounding (round up with probability the remainder / ulp) is unbiased: E[stored] = μ,
+# so the errors are zero-mean and independent between steps, and add up as a random walk. On the
+# CPU it brings ω's error after 50 updates back to fp32 μ's (docs/results/update_error/cpu_mu_s*).
+
+def _mix32(h):
+  """murmur3's 32-bit finaliser: a cheap bijective hash, elementwise (XLA fuses it into the step)."""
+  h = h ^ (h >> 16)
+  h = h * jnp.uint32(0x85EBCA6B)
+  h = h ^ (h >> 13)
+  h = h * jnp.uint32(0xC2B2AE35)
+  return h ^ (h >> 16)
+
+
+def stochastic_round_bf16(x: jax.Array, count, salt: int = 0) -> jax.Array:
+  """fp32 ``x`` to bf16, rounded up or down at random with the probabilities that make it
+  unbiased. The random bits are a hash of (element index, ``count``, ``salt``): no key to carry,
+  the same in every implementation, and a different draw at every step (``count``) and leaf
+  (``salt``). bf16 is fp32's top 16 bits: adding 16 uniform random bits to the magnitude and
+  dropping the low 16 rounds the magnitude up with probability (low bits) / 2^16."""
+  x = jnp.asarray(x, f32)
+  idx = jax.lax.iota(jnp.uint32, x.size).reshape(x.shape)
+  step = _mix32(jnp.asarray(count).astype(jnp.uint32) * jnp.uint32(0x9E3779B1) + jnp.uint32(salt & 0xFFFFFFFF))
+  r = _mix32(idx * jnp.uint32(0x27D4EB2F) ^ step) & jnp.uint32(0xFFFF)
+  bits = jax.lax.bitcast_convert_type(x, jnp.uint32)
+  rounded = jax.lax.bitcast_convert_type((bits + r) & jnp.uint32(0xFFFF0000), f32)
+  # inf and NaN keep their bits (a NaN's payload could carry into the exponent otherwise)
+  rounded = jnp.where(jnp.isfinite(x), rounded, x)
+  return rounded.astype(jnp.bfloat16)  # exact: the low 16 bits are zero
+
+
+def scale_by_adam_sr() -> optax.GradientTransformation:
+  """``optax.scale_by_adam`` with μ stored in bf16, rounded stochastically. The same state
+  (``ScaleByAdamState``, μ bf16) as ``scale_by_adam(mu_dtype=bfloat16)``, so checkpoints and
+  ``init_opt`` do not depend on the rounding. The step is optax's own in fp32: μ is read into
+  fp32 exactly first, where optax with a bf16 μ computes β1·μ in bf16 (one more rounding a step,
+  to nearest); only the store of the new μ is stochastic."""
+  inner = optax.scale_by_adam(b1=B1, b2=B2, eps=EPS)  # fp32 μ
+
+  def init_fn(params):
+    state = inner.init(params)
+    return state._replace(mu=jax.tree_util.tree_map(lambda m: m.astype(jnp.bfloat16), state.mu))
+
+  def update_fn(updates, state, params=None):
+    wide = state._replace(mu=jax.tree_util.tree_map(lambda m: m.astype(f32), state.mu))
+    updates, new = inner.update(updates, wide, params)
+    leaves, treedef = jax.tree_util.tree_flatten(new.mu)
+    mu = [stochastic_round_bf16(m, new.count, salt=i) for i, m in enumerate(leaves)]
+    return updates, new._replace(mu=jax.tree_util.tree_unflatten(treedef, mu))
+
+  return optax.GradientTransformation(init_fn, update_fn)
 
 
 def apply_updates(params: PyTree, updates: PyTree, lr, mask: Optional[PyTree] = None) -> PyTree:
@@ -61,21 +123,23 @@ def apply_updates(params: PyTree, updates: PyTree, lr, mask: Optional[PyTree] = 
       lambda p, u, m: (p - lr * u.astype(f32) * m).astype(p.dtype), params, updates, mask)
 
 
-def _adam_math(p, g, mu, nu, clip, lr_m, bc1, bc2):
+def _adam_math(p, g, mu, nu, clip, lr_m, bc1, bc2, store_mu=None):
   """One leaf's step, optax's operations in optax's order.
 
   clip = (keep, g_norm, max_norm): g is kept where ``keep`` else scaled to max_norm
   (``clip_by_global_norm``); lr_m = lr x the slot mask; bc1, bc2 = 1 - b^t (bias corrections).
   Returns (p', μ', ν'); μ' in μ's dtype, rounded after the step used it in fp32 (optax's
-  ``mu_dtype``)."""
+  ``mu_dtype``), or by ``store_mu`` (fp32 μ -> stored μ) where given."""
   keep, g_norm, max_norm = clip
   g = g.astype(f32)
   g = jnp.where(keep, g, (g / g_norm) * max_norm)
   mu_dtype = mu.dtype
+  if store_mu is not None:  # as scale_by_adam_sr: μ read into fp32 first (optax's bf16 μ has β1μ rounded to bf16)
+    mu = mu.astype(f32)
   mu = (1 - B1) * g + B1 * mu
   nu = (1 - B2) * (g * g) + B2 * nu
   u = (mu / bc1) / (jnp.sqrt(nu / bc2) + EPS)
-  return (p - lr_m * u).astype(p.dtype), mu.astype(mu_dtype), nu
+  return (p - lr_m * u).astype(p.dtype), (store_mu(mu) if store_mu else mu.astype(mu_dtype)), nu
 
 
 def _pallas_leaf(p, g, mu, nu, scal, rows: int):
@@ -124,13 +188,15 @@ class Adam:
   ``mu_dtype`` (``agent.adam_mu_dtype``): the dtype μ is stored in, under every impl."""
 
   def __init__(self, grad_clip: float, impl: str = "optax", use_pallas_off_gpu: bool = False,
-               mu_dtype: str = "float32"):
+               mu_dtype: str = "float32", mu_rounding: str = "nearest"):
     if impl not in ADAM_IMPLS:
       raise ValueError(f"agent.adam_impl={impl!r} is not one of {', '.join(ADAM_IMPLS)}")
     if mu_dtype not in MU_DTYPES:
       raise ValueError(f"agent.adam_mu_dtype={mu_dtype!r} is not one of {', '.join(MU_DTYPES)}")
+    check_mu_rounding(mu_rounding, mu_dtype, impl)
     self.grad_clip, self.impl, self.pallas_off_gpu = grad_clip, impl, use_pallas_off_gpu
-    self.tx = make_adam(grad_clip, mu_dtype)
+    self.stochastic = mu_rounding == "stochastic"
+    self.tx = make_adam(grad_clip, mu_dtype, mu_rounding)
 
   def init(self, params: PyTree):
     return self.tx.init(params)
@@ -165,10 +231,13 @@ class Adam:
                  treedef.flatten_up_to(adam.mu), treedef.flatten_up_to(adam.nu),
                  treedef.flatten_up_to(mask))
     new_p, new_mu, new_nu = [], [], []
-    for p, g, mu, nu, m in leaves:
+    for i, (p, g, mu, nu, m) in enumerate(leaves):
       lr_m = (lr * jnp.asarray(m, f32)).astype(f32)
       rows = int(lr_m.size)
-      if pallas and _pallas_fits(p, rows):
+      if self.stochastic:  # as scale_by_adam_sr: the same draw for the same (leaf, step)
+        out = _adam_math(p, g, mu, nu, (keep, g_norm, max_norm), lr_m, bc1, bc2,
+                         store_mu=lambda x, i=i: stochastic_round_bf16(x, count, salt=i))
+      elif pallas and _pallas_fits(p, rows):
         shared = jnp.stack([keep.astype(f32), g_norm, max_norm, bc1, bc2])
         scal = jnp.concatenate([jnp.broadcast_to(shared, (rows, 5)), lr_m.reshape(rows, 1),
                                 jnp.zeros((rows, 2), f32)], axis=1)

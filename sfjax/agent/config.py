@@ -13,6 +13,7 @@ from typing import Optional, Union
 AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
 MU_DTYPES = ("float32", "bfloat16")  # agent.adam_mu_dtype (agent/adam.py)
+MU_ROUNDINGS = ("nearest", "stochastic")  # agent.adam_mu_rounding (agent/adam.py)
 CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks", "implicit", "chain")  # network.conv_impl (agent/layers.py)
 KERNEL_LAYOUTS = ("hwio", "gemm")  # network.kernel_layout (agent/layers.py)
 GEMM_LAYOUT_IMPLS = ("matmul", "implicit", "chain")  # the conv_impls whose deconvs have a GEMM-order kernel
@@ -150,6 +151,12 @@ class AgentConfig:
     # optimiser is the largest part of the multi-seed update's traffic, docs/RESULTS.md); off by
     # default until learning with it is shown to match on the GPU.
     adam_mu_dtype: str = "float32"
+    # How a bf16 μ is rounded when stored: "nearest" (optax's cast) or "stochastic" (unbiased:
+    # up or down at random, E[stored] = μ; adam.py says why). With μ in bf16 rounded to nearest,
+    # 50 SF-RL updates put ω 1.1-1.65x further from float32's than μ in fp32 did, on five states
+    # (docs/RESULTS.md); stochastic rounding is the usual remedy for a drifting low-precision
+    # accumulator. bfloat16 μ only, adam_impl optax or fused; untimed and unlearned on a GPU yet.
+    adam_mu_rounding: str = "nearest"
     # Keep the weights in the compute dtype beside the fp32 master weights (TrainState.
     # compute_params, written by the optimiser step) and ψ⁻ in that dtype, so no update re-casts
     # them; only where network.dtype is not float32 (update.py, "Working copy"). Same values
@@ -193,6 +200,17 @@ class TaskConfig:
     name: str = "map1"
     stages: tuple = ("map1",)  # a task is a sequence of stages, one map (or layout path) each
     env_overrides: Optional[dict] = None  # make_env keyword overrides for every stage
+
+
+def check_mu_rounding(rounding: str, mu_dtype: str, impl: str) -> None:
+    """agent.adam_mu_rounding against the μ dtype and Adam impl it needs."""
+    if rounding not in MU_ROUNDINGS:
+        raise ValueError(f"agent.adam_mu_rounding={rounding!r} is not one of {', '.join(MU_ROUNDINGS)}")
+    if rounding == "stochastic" and mu_dtype != "bfloat16":
+        raise ValueError(f"agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16, got {mu_dtype!r} "
+                         "(a float32 μ is stored exactly)")
+    if rounding == "stochastic" and impl == "pallas":
+        raise ValueError("agent.adam_mu_rounding=stochastic needs agent.adam_impl optax or fused, got 'pallas'")
 
 
 def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskConfig) -> None:
@@ -242,5 +260,6 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"agent.adam_impl={agent.adam_impl!r} is not one of {', '.join(ADAM_IMPLS)}")
     if agent.adam_mu_dtype not in MU_DTYPES:
         raise ValueError(f"agent.adam_mu_dtype={agent.adam_mu_dtype!r} is not one of {', '.join(MU_DTYPES)}")
+    check_mu_rounding(agent.adam_mu_rounding, agent.adam_mu_dtype, agent.adam_impl)
     if agent.update_every < 1:
         raise ValueError(f"agent.update_every must be >= 1, got {agent.update_every}")

@@ -54,7 +54,8 @@ VARIANTS = (("float32", "xla", "hwio"), ("bfloat16", "xla", "hwio"), ("bfloat16"
 # A variant name's suffixes, each an AgentConfig change, in any order (bfloat16-implicit-gemm+cast+mu16)
 CAST = "+cast"  # agent.weight_copy=False (the weights cast inside the update)
 MU16 = "+mu16"  # agent.adam_mu_dtype=bfloat16 (Adam's μ stored in bf16)
-SUFFIXES = {CAST: ("weight_copy", False), MU16: ("adam_mu_dtype", "bfloat16")}
+SR = "+sr"  # agent.adam_mu_rounding=stochastic (with +mu16: μ in bf16, rounded stochastically)
+SUFFIXES = {CAST: ("weight_copy", False), MU16: ("adam_mu_dtype", "bfloat16"), SR: ("adam_mu_rounding", "stochastic")}
 # ... and those that are NetworkConfig changes
 ENC_MATMUL = "+encmm"  # network.encoder_impl=matmul: φ as XLA's GEMMs, the decoder as the variant says
 CONV2_MATMUL = "+conv2mm"  # network.encoder_impl=[chain,chain,matmul]: φ's conv_2 alone as XLA's GEMM

@@ -157,9 +157,10 @@ def _as_dtypes(grads: PyTree, like: PyTree) -> PyTree:
 
 
 def _adam_of(agent) -> Adam:
-  """The learner's optimiser step from ``agent.adam_impl`` and ``agent.adam_mu_dtype``."""
+  """The learner's optimiser step from ``agent.adam_impl``, ``adam_mu_dtype`` and ``adam_mu_rounding``."""
   return Adam(agent.grad_clip, getattr(agent, "adam_impl", "optax"),
-              mu_dtype=getattr(agent, "adam_mu_dtype", "float32"))
+              mu_dtype=getattr(agent, "adam_mu_dtype", "float32"),
+              mu_rounding=getattr(agent, "adam_mu_rounding", "nearest"))
 
 
 class _WeightCopy:
