@@ -80,8 +80,9 @@ def stochastic_round_bf16(x: jax.Array, count, salt: int = 0) -> jax.Array:
   """fp32 ``x`` to bf16, rounded up or down at random with the probabilities that make it
   unbiased. The random bits are a hash of (element index, ``count``, ``salt``): no key to carry,
   the same in every implementation, and a different draw at every step (``count``) and leaf
-  (``salt``). bf16 is fp32's top 16 bits: adding 16 uniform random bits to the magnitude and
-  dropping the low 16 rounds the magnitude up with probability (low bits) / 2^16."""
+  (``salt``); seeds vmapped together share the draws, which leaves each run's rounding unbiased.
+  bf16 is fp32's top 16 bits: adding 16 uniform random bits to the magnitude and dropping the
+  low 16 rounds the magnitude up with probability (low bits) / 2^16."""
   x = jnp.asarray(x, f32)
   idx = jax.lax.iota(jnp.uint32, x.size).reshape(x.shape)
   step = _mix32(jnp.asarray(count).astype(jnp.uint32) * jnp.uint32(0x9E3779B1) + jnp.uint32(salt & 0xFFFFFFFF))
