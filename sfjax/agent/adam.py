@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from sfjax.agent.config import ADAM_IMPLS, MU_DTYPES, MU_ROUNDINGS, check_mu_rounding
+from sfjax.agent.config import ADAM_IMPLS, MU_DTYPES, check_mu_rounding
 
 PyTree = Any
 f32 = jnp.float32
