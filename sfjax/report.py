@@ -438,9 +438,32 @@ def _flat(d, prefix=""):
 _COMPARE_IGNORE = ("hydra.", "log.", "resume", "out_dir")
 
 
+def code_defaults() -> dict:
+    """{agent.* / network.* / run.*: default} of ``sfjax.agent.config``'s dataclasses, lists for
+    tuples (as a run's config.yaml writes them)."""
+    import dataclasses
+
+    from sfjax.agent import config as c
+
+    out = {}
+    for section, cls in (("agent", c.AgentConfig), ("network", c.NetworkConfig), ("run", c.RunConfig)):
+        for f in dataclasses.fields(cls):
+            if f.default is not dataclasses.MISSING:
+                v = f.default
+                out[f"{section}.{f.name}"] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
 def config_diff(cfg: dict, ref: dict) -> dict:
-    """{key: value} of ``cfg``'s training keys whose values differ from (or are missing in) ``ref``."""
+    """{key: value} of ``cfg``'s training keys whose values differ from (or are missing in) ``ref``.
+    A key that one config lacks and the code has a default for (a setting added after that run,
+    e.g. agent.adam_mu_rounding) counts as that default: the run ran with what the default does."""
     a, b = _flat(cfg), _flat(ref)
+    defaults = code_defaults()
+    for d in (a, b):
+        for k in (set(a) | set(b)) - set(d):
+            if k in defaults:
+                d[k] = defaults[k]
     return {k: a.get(k) for k in sorted(set(a) | set(b))
             if a.get(k) != b.get(k) and not k.startswith(_COMPARE_IGNORE)}
 

@@ -400,6 +400,19 @@ def test_report_compare_pools_runs_of_other_seeds(tmp_path, stub_env, capsys):
         assert "'+' must stand between" in capsys.readouterr().err
 
 
+def test_report_config_diff_takes_a_missing_key_as_the_code_default():
+    """A run written before a setting existed lacks its key: against a run with the default value
+    it is no difference (so the two pool), against another value it is one."""
+    old = {"agent": {"lr": 2.5e-5}, "network": {"conv_impl": "matmul"}, "seed": 0}
+    new = {"agent": {"lr": 2.5e-5, "adam_mu_rounding": "nearest"}, "network": {"conv_impl": "matmul",
+           "conv_features": [32, 64, 64]}, "seed": 0}
+    assert report.config_diff(new, old) == {} and report.config_diff(old, new) == {}
+    sr = {"agent": {"lr": 2.5e-5, "adam_mu_rounding": "stochastic"}, "network": {"conv_impl": "matmul"}, "seed": 0}
+    assert report.config_diff(sr, old) == {"agent.adam_mu_rounding": "stochastic"}
+    assert report.config_diff(old, sr) == {"agent.adam_mu_rounding": "nearest"}
+    assert report.config_diff({"x": 1}, {}) == {"x": 1}  # no code default: missing stays a difference
+
+
 def test_reward_axis_leaves_out_only_early_outliers():
     # Random play at -130 before learning starts, curves between -8 and 0.6 after it.
     bottom, top = report._reward_ylim(late_lows=[-6.0, -5.0], lows=[-130.0, -8.0], highs=[0.5, 0.6])
