@@ -173,6 +173,12 @@ def test_every_task_and_agent_composes_and_validates():
     # one conv_impl per encoder layer, a tuple as the NetworkConfig's other lists are
     assert train.build(train.compose(["network.encoder_impl=[chain,chain,matmul]"])).net.encoder_impl == (
         "chain", "chain", "matmul")
+    # preset=gpu_fast: the update's fast form (configs/preset/gpu_fast.yaml), the paper network kept
+    s = train.build(train.compose(["task=map3_to_map4", "agent=sf_rl_transfer", "preset=gpu_fast"]))
+    assert (s.net.conv_impl, s.net.kernel_layout, s.agent.adam_mu_dtype, s.agent.adam_mu_rounding) == (
+        "chain", "gemm", "bfloat16", "stochastic")
+    assert s.net == dataclasses.replace(train.build(train.compose(["task=map3_to_map4"])).net,
+                                        conv_impl="chain", kernel_layout="gemm")
     s = train.build(train.compose(["preset=cpu", "env.obs=rgb", "run.steps_per_stage=1e4"]))
     assert s.env_overrides[0] == {"image_size": 32, "obs": "rgb"} and s.net.dtype == "float32"
     assert s.run.steps_per_stage == 10000 and isinstance(s.run.steps_per_stage, int)
@@ -197,7 +203,7 @@ def test_every_task_and_agent_composes_and_validates():
     (["run.chunk_steps=3000"], ["multiple of run.chunk_steps"]),
     (["seed=0,1"], ["is a sweep: add -m"]),
     (["shard=3/2"], ["shard='3/2'"]),
-    (["preset=gpu"], ["unknown preset 'gpu'; valid presets: cpu"]),
+    (["preset=gpu"], ["unknown preset 'gpu'; valid presets: cpu, gpu_fast"]),
     (["env.image_size=48"], ["not divisible by 2^5"]),
     (["network.kernel_layout=ohwi"], ["network.kernel_layout='ohwi' is not one of hwio, gemm"]),
     (["agent.adam_mu_rounding=stochastic"], ["agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16"]),

@@ -60,20 +60,19 @@ class NetworkConfig:
     conv_impl: str = "matmul"
     # The encoder φ's conv_impl where it should differ from the decoder's (None: conv_impl's),
     # e.g. encoder_impl=matmul with conv_impl=chain: the decoder's chain of kernels, the encoder
-    # as XLA's GEMMs. Why: on an H100 the kernels' forms learned less on Map3 (docs/RESULTS.md,
-    # "The chain in learning, twelve seeds a side"), and φ's updates were where they strayed
-    # from float32 further than the default form's; this splits the question by half-network.
-    # Or one name per conv layer, e.g. [chain, chain, matmul] (on the command line
-    # network.encoder_impl=[chain,chain,matmul]): φ's conv_2 alone as XLA's GEMM. On an H100 that
-    # keeps the chain's rate (3,041 updates/s at 32 seeds) and learned Map3 as little as the chain
-    # (docs/RESULTS.md, "φ's conv_2 alone, and what the chain forms share").
+    # as XLA's GEMMs (2,834 updates/s at 32 seeds on an H100 against the chain's 3,034). Or one
+    # name per conv layer, e.g. [chain, chain, matmul] (on the command line
+    # network.encoder_impl=[chain,chain,matmul]): φ's conv_2 alone as XLA's GEMM, which keeps the
+    # chain's rate (3,041). Built to split by layer a learning gap that 24 reference seeds later
+    # showed was the reference's draw (docs/RESULTS.md, "The chain with μ rounded stochastically,
+    # twenty-four seeds a side"); preset=gpu_fast is the form to use.
     encoder_impl: Union[None, str, tuple] = None
     # How the decoder's deconvolution kernels are stored: "hwio" ([kh, kw, cin, cout], as
     # nn.ConvTranspose) or "gemm" (in the order their GEMM reads them, layers.taps_order /
     # blocks_order: the same initial values, re-ordered, so the same network and the same
-    # training; conv_impl matmul or implicit only). "gemm" removes the kernels' re-layouts from
-    # every forward and backward pass (scripts/aot_gpu.py counts about 1 GB a 16-seed update);
-    # untimed on a GPU, so not yet the default. A checkpoint holds the layout it was trained with.
+    # training; conv_impl matmul, implicit or chain). "gemm" removes the kernels' re-layouts from
+    # every forward and backward pass (scripts/aot_gpu.py counts about 1 GB a 16-seed update); on
+    # in preset=gpu_fast, off by default. A checkpoint holds the layout it was trained with.
     kernel_layout: str = "hwio"
 
 
@@ -149,13 +148,15 @@ class AgentConfig:
     # bf16's 8-bit mantissa would lose ν's (1 - β2) = 0.001 increments). The paper names ADAM
     # only; float32 is plain Adam. bfloat16 moves 4 bytes less per parameter and step (the
     # optimiser is the largest part of the multi-seed update's traffic, docs/RESULTS.md); off by
-    # default until learning with it is shown to match on the GPU.
+    # default, on in preset=gpu_fast with adam_mu_rounding=stochastic (see there).
     adam_mu_dtype: str = "float32"
     # How a bf16 μ is rounded when stored: "nearest" (optax's cast) or "stochastic" (unbiased:
     # up or down at random, E[stored] = μ; adam.py says why). With μ in bf16 rounded to nearest,
     # 50 SF-RL updates put ω 1.1-1.65x further from float32's than μ in fp32 did, on five states
     # (docs/RESULTS.md); stochastic rounding is the usual remedy for a drifting low-precision
-    # accumulator. bfloat16 μ only, adam_impl optax or fused; untimed and unlearned on a GPU yet.
+    # accumulator, and on an H100 it keeps ω as close as fp32 μ's. bfloat16 μ only, adam_impl
+    # optax or fused. With the chain (preset=gpu_fast): 3,033 updates/s at 32 seeds, 0.2% below
+    # nearest's, and Map3 learned as the default over 24 seeds a side (docs/RESULTS.md).
     adam_mu_rounding: str = "nearest"
     # Keep the weights in the compute dtype beside the fp32 master weights (TrainState.
     # compute_params, written by the optimiser step) and ψ⁻ in that dtype, so no update re-casts
