@@ -29,6 +29,7 @@ for stage k is "Map_k / -" and tests only Map_k.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -438,9 +439,10 @@ def _flat(d, prefix=""):
 _COMPARE_IGNORE = ("hydra.", "log.", "resume", "out_dir")
 
 
+@functools.lru_cache(maxsize=1)
 def code_defaults() -> dict:
     """{agent.* / network.* / run.*: default} of ``sfjax.agent.config``'s dataclasses, lists for
-    tuples (as a run's config.yaml writes them)."""
+    tuples (as a run's config.yaml writes them). Made once; read only."""
     import dataclasses
 
     from sfjax.agent import config as c
@@ -459,12 +461,10 @@ def config_diff(cfg: dict, ref: dict) -> dict:
     A key that one config lacks and the code has a default for (a setting added after that run,
     e.g. agent.adam_mu_rounding) counts as that default: the run ran with what the default does."""
     a, b = _flat(cfg), _flat(ref)
-    defaults = code_defaults()
+    keys, defaults = set(a) | set(b), code_defaults()
     for d in (a, b):
-        for k in (set(a) | set(b)) - set(d):
-            if k in defaults:
-                d[k] = defaults[k]
-    return {k: a.get(k) for k in sorted(set(a) | set(b))
+        d.update({k: defaults[k] for k in keys - set(d) if k in defaults})
+    return {k: a.get(k) for k in sorted(keys)
             if a.get(k) != b.get(k) and not k.startswith(_COMPARE_IGNORE)}
 
 
