@@ -41,6 +41,8 @@ agent:                    # sfjax.agent.config.AgentConfig
   goal_ring_fraction: 0.25    # goal-arrival frames kept per env, as a fraction of the replay's steps (config.py)
   max_tasks: 4
   sf_reward_pairing: arrival  # arrival | leaving (which state a reward belongs to; see config.py)
+  goal_samples: 0             # SF-RL: goal arrivals added to every D_R batch (0: uniform D_R; config.py)
+  goal_transitions: 0         # SF-RL: goal-arrival transitions added to every D_T batch (0: uniform D_T)
   old_head_data: current      # current | own (Eq. 10 data of the old heads)
   old_task_eq: 0              # 0 (auto) | 8 | 9 (old-task Q at test time)
   fused_update: true          # SF-RL: Eq. 6 and Eq. 7 steps from one pass on one shared batch (config.py)

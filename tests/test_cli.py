@@ -213,6 +213,11 @@ def test_every_task_and_agent_composes_and_validates():
                                                "network.conv_features has 3"]),
     (["network.encoder_impl=[chain,chain,fast]"], ["network.encoder_impl[2]='fast' is not one of xla, matmul"]),
     (["network.kernel_layout=gemm", "network.conv_impl=xla"], ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"]),
+    (["agent.goal_samples=-1"], ["agent.goal_samples must be >= 0, got -1"]),
+    (["agent=dqn", "agent.goal_samples=16"], ["agent.goal_samples=16 adds goal arrivals to SF-RL's reward data",
+                                              "kind='dqn'"]),
+    (["agent.goal_transitions=8", "agent.old_head_data=own"], ["agent.goal_transitions adds to the current task's D_T",
+                                                               "old_head_data=current"]),
 ])
 def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):
     with pytest.raises(train.ConfigError) as e:

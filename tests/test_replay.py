@@ -395,3 +395,49 @@ def test_goal_frames_give_the_true_arrival_stack(ring, loses):
     assert terminal > 0 and (lost > 0) == loses
     # a new task slot starts empty
     assert (np.asarray(replay.goal_start_task(goal, 0).time[0]) == -1).all()
+
+
+@pytest.mark.parametrize("ring", [CAP, 2])
+def test_goal_arrivals_are_uniform_over_the_retained_goal_steps(ring):
+    """replay.sample_goal_arrivals (agent.goal_samples): every goal step whose stack the replay
+    still holds and whose arrival frame the ring still keeps, and no other, comes up; each as
+    (s_t's last three frames + its arrival frame, r_t); an empty slot gives only invalid rows."""
+    steps = 50  # > CAP: the window has moved past the first goal steps
+    s = make_stream(steps)
+    arrival = (200 + s["frame"] % 50).astype(np.uint8)
+    buf = replay.init(CAP, N, (H, W, C))
+    goal = replay.goal_init(buf, ring)
+    draw = jax.jit(replay.sample_goal_arrivals, static_argnums=3)
+    empty = jax.tree_util.tree_map(np.asarray, draw(buf, goal, jax.random.PRNGKey(0), 8))
+    assert not empty.valid.any()
+    for t in range(steps):
+        goal = replay.goal_add(goal, buf, jnp.asarray(arrival[t]), jnp.asarray(s["terminal"][t]))
+        buf = replay.add(buf, *(jnp.asarray(s[k][t]) for k in
+                                ("frame", "action", "reward", "terminal", "truncated", "first")))
+    lo = steps - CAP + 3
+    expected = set()
+    for n in range(N):
+        goal_steps = [t for t in range(steps) if s["terminal"][t, n]][-ring:]  # the ring's newest
+        expected |= {(t, n) for t in goal_steps if t >= lo}
+    assert len(expected) >= 3
+    b = jax.tree_util.tree_map(np.asarray, draw(buf, goal, jax.random.PRNGKey(1), 1024))
+    assert b.valid.all() and (b.task == 0).all()
+    got = list(zip(b.time.tolist(), b.env.tolist()))
+    assert set(got) == expected  # 1024 draws over a handful: all of them, nothing else
+    counts = np.array([got.count(tn) for tn in sorted(expected)])
+    assert counts.min() > 0.5 * 1024 / len(expected)  # roughly uniform (a loose bound: no flake)
+    for i in range(0, 1024, 37):
+        t, n = got[i]
+        want = np.concatenate([ref_stack(s, t, n)[..., C:], arrival[t, n]], axis=-1)
+        np.testing.assert_array_equal(b.obs[i], want)
+        assert b.reward[i] == s["reward"][t, n]
+    # the same draw as whole transitions (agent.goal_transitions): s_t, a_t, terminal, the arrival
+    tr = jax.tree_util.tree_map(np.asarray, jax.jit(replay.sample_goal_transitions, static_argnums=3)(
+        buf, goal, jax.random.PRNGKey(1), 1024))
+    np.testing.assert_array_equal(tr.time, b.time)
+    np.testing.assert_array_equal(tr.next_obs, b.obs)
+    assert tr.terminal.all() and (tr.discount == 0).all() and tr.valid.all()
+    for i in range(0, 1024, 37):
+        t, n = got[i]
+        np.testing.assert_array_equal(tr.obs[i], ref_stack(s, t, n))
+        assert tr.action[i] == s["action"][t, n] and tr.reward[i] == s["reward"][t, n]

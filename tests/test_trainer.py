@@ -417,6 +417,11 @@ def test_omega_transfer_trains_only_omega(env, sf0_history):
     dict(old_head_data="own"),
     dict(sf_reward_pairing="leaving", old_head_data="own", train_old_heads=False, double_dqn=True),
     dict(transfer="omega_psi"),
+    dict(goal_samples=4),
+    dict(goal_samples=4, fused_update=False),
+    dict(goal_samples=4, transfer="omega"),
+    dict(goal_samples=4, goal_transitions=4),
+    dict(goal_transitions=4, fused_update=False),
 ])
 def test_sf_update_variants_trace(env, overrides):
   """Every option combination traces to an update that keeps the TrainState's avals."""
@@ -431,10 +436,11 @@ def test_sf_update_variants_trace(env, overrides):
   assert (abstract.next_frames is None) == (agent.sf_reward_pairing == "leaving")
 
 
-@pytest.mark.parametrize("which", ["stage0", "sf_transfer"])
-def test_fused_update_equals_two_passes(request, which):
+@pytest.mark.parametrize("which,goal_samples", [("stage0", 0), ("sf_transfer", 0), ("stage0", 8)])
+def test_fused_update_equals_two_passes(request, which, goal_samples):
   """agent.fused_update (the default): one pass gives exactly the gradients and losses of the
-  Eq. 6 / 10 step and the Eq. 7 / 11 step computed apart on the same batch."""
+  Eq. 6 / 10 step and the Eq. 7 / 11 step computed apart on the same batch; with goal arrivals
+  in D_R (agent.goal_samples), on the batch's arrival states and those."""
   from sfjax.agent import replay as replay_lib, update as U
 
   if which == "stage0":
@@ -449,12 +455,32 @@ def test_fused_update_equals_two_passes(request, which):
   batch = U.with_arrival(replay_lib.sample(s.replay, k1, B), s.next_frames)
   ob = (U.arrival_reward_data(replay_lib.sample_all_tasks(s.replay, k2, B), s.next_frames)
         if L.b_term else None)
-  l_sf, g_psi, terms, g_feat = jax.jit(L.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
+  goal = None
+  rb = U.reward_data_of(batch)
+  if goal_samples:
+    goal = replay_lib.sample_goal_arrivals(s.replay, s.next_frames, jax.random.PRNGKey(8), goal_samples)
+    assert bool(goal.valid.all()) and bool((goal.reward > 0).all())  # the history has reached the goal
+    rb = U.concat_reward_data(rb, goal)
+  l_sf, g_psi, terms, g_feat = jax.jit(L.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp,
+                                                      goal)
   l_sf2, g_psi2 = jax.value_and_grad(L._sf_loss)(s.params["psi"], s.params, s.target_params, s.memory,
                                                  batch, s.hp["gamma"])
   train_p = {key: s.params[key] for key in L.feat_keys}
   (_, terms2), g_feat2 = jax.value_and_grad(L._feat_loss, has_aux=True)(
-      train_p, s.params, s.memory, U.reward_data_of(batch), ob, s.hp)
+      train_p, s.params, s.memory, rb, ob, s.hp)
+  if goal_samples:  # the goal states are in the Eq. 7 step: its loss differs from the batch's alone
+    (_, terms3), _ = jax.value_and_grad(L._feat_loss, has_aux=True)(
+        train_p, s.params, s.memory, U.reward_data_of(batch), ob, s.hp)
+    assert abs(float(terms3["reward_loss"]) - float(terms2["reward_loss"])) > 1e-6
+    # the learner's own update draws them (its batch as without: the goal key is folded from it)
+    L2 = U.SFLearner(dataclasses.replace(L.agent, goal_samples=goal_samples), L.model, L.k)
+    (_, la), (_, lb) = jax.jit(L.update)(s), jax.jit(L2.update)(s)
+    assert float(la["sf_td"]) == float(lb["sf_td"])
+    assert float(la["reward_loss"]) != float(lb["reward_loss"])
+    # agent.goal_transitions: goal transitions join the Eq. 6 batch (and, fused, D_R)
+    L3 = U.SFLearner(dataclasses.replace(L.agent, goal_transitions=goal_samples), L.model, L.k)
+    _, lc = jax.jit(L3.update)(s)
+    assert float(lc["sf_td"]) != float(la["sf_td"]) and float(lc["reward_loss"]) != float(la["reward_loss"])
   assert float(l_sf2) > 0 and max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(g_psi2)) > 0
   close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-7)
   close(l_sf, l_sf2)

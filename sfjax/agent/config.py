@@ -122,6 +122,23 @@ class AgentConfig:
     #              seeds 0 and 3, greedy test after every chunk up to 5120 env steps): 0-19 of 50
     #              starts reach the goal, vs 48-50 of 50 by 3584 steps with arrival.
     sf_reward_pairing: str = "arrival"
+    # Goal arrivals added to every D_R batch of Eq. 7 / 11 (SF-RL, reward-on-arrival): this many
+    # states drawn uniformly from the current task's retained goal arrivals (replay.
+    # sample_goal_arrivals, the frames GoalFrames keeps), beside the batch's own. 0 = D_R a uniform
+    # draw from the replay, as every published run; the paper says only that D_R is "collected
+    # experience data for rewards". Why one would: on Map4 a random walk reaches the goal about
+    # once per 2,000 env steps, so a uniform 64-state D_R holds a goal state once per ~30
+    # updates, and SF-RL's greedy policy there stood still from 40,000 steps to 600,000
+    # (docs/RESULTS.md, "Map4 from scratch at 600,000 steps"). Measured on a sparse CPU maze
+    # (scripts/goal_samples.py): 8 goal states a batch make φᵀω fit the goal (+1.0 on every seed,
+    # against -0.06 to 1.09 with uniform D_R) but do not make SF-RL learn the maze (61 against
+    # 48 of 400 final successes, 8 seeds a side): the goal's value does not reach ψ.
+    goal_samples: int = 0
+    # Goal-arrival transitions (terminal, s_{t+1} the goal) added to every D_T batch of Eq. 6 /
+    # 10, the current task's (replay.sample_goal_transitions); under the fused update they are in
+    # D_R too. 0 = D_T uniform, as every published run. Why: ψ learns the goal's value only from
+    # terminal transitions, as rare in D_T as goal states in D_R.
+    goal_transitions: int = 0
     # Eq. 10 data for the old heads ψ^i, i < k: "current" = the current task's D^k_T for every
     # head (what the paper did, its footnote); "own" = head i on its own task's D^i_T (literal).
     old_head_data: str = "current"
@@ -249,6 +266,18 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
             raise ValueError(f"run.{key} must be >= 1, got {getattr(run, key)}")
     if agent.sf_reward_pairing not in ("arrival", "leaving"):
         raise ValueError(f"agent.sf_reward_pairing={agent.sf_reward_pairing!r} is not one of arrival, leaving")
+    for key, what in (("goal_samples", "SF-RL's reward data D_R"), ("goal_transitions", "SF-RL's transitions D_T")):
+        n = getattr(agent, key)
+        if n < 0:
+            raise ValueError(f"agent.{key} must be >= 0, got {n}")
+        if n and (agent.kind != "sf_rl" or agent.sf_reward_pairing != "arrival"):
+            raise ValueError(f"agent.{key}={n} adds goal arrivals to {what}: it needs agent.kind=sf_rl and "
+                             f"agent.sf_reward_pairing=arrival (got kind={agent.kind!r}, "
+                             f"sf_reward_pairing={agent.sf_reward_pairing!r})")
+    if agent.goal_transitions and agent.old_head_data == "own":
+        raise ValueError("agent.goal_transitions adds to the current task's D_T; with agent.old_head_data=own "
+                         "every head has its own task's batch: set one of them back (goal_transitions=0 or "
+                         "old_head_data=current)")
     if agent.old_head_data not in ("current", "own"):
         raise ValueError(f"agent.old_head_data={agent.old_head_data!r} is not one of current, own")
     if not 0.0 < agent.goal_ring_fraction <= 1.0:

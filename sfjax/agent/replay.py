@@ -527,9 +527,15 @@ def sample(buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None) -> 
     t, env = lo + idx // n_envs, idx % n_envs
     ok = (span > 0) & _flags_ok(buffer, task, t, env)
     keep = jnp.argsort(~ok, stable=True)[:batch_size]  # the first batch_size valid proposals
-    t, env, ok = t[keep], env[keep], ok[keep]
-    slot = jnp.mod(t, cap)
+    return transitions_at(buffer, task, t[keep], env[keep], ok[keep])
 
+
+def transitions_at(buffer: ReplayBuffer, task, t: jax.Array, env: jax.Array, valid: jax.Array) -> Transition:
+    """The transitions (s_t, a_t, r_t, s_{t+1}) of steps t [B] of envs env [B] in slot ``task``
+    (``sample``'s gather; the caller vouches for t: retained, s_{t+1} written, ``valid``)."""
+    cap = buffer.capacity
+    batch_size = t.shape[0]
+    slot = jnp.mod(t, cap)
     firsts_k = buffer.firsts[task]
     times = jnp.concatenate(
         [_stack_times(firsts_k, t, env, cap), _stack_times(firsts_k, t + 1, env, cap)], axis=1
@@ -544,7 +550,7 @@ def sample(buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None) -> 
         discount=1.0 - terminal.astype(jnp.float32),
         next_obs=next_obs,
         terminal=terminal,
-        valid=ok,
+        valid=valid,
         task=jnp.broadcast_to(task, (batch_size,)),
         time=t,
         env=env,
@@ -575,6 +581,53 @@ def sample_reward_data(
         time=t,
         env=env,
     )
+
+
+def _goal_draw(buffer: ReplayBuffer, goal: GoalFrames, rng: jax.Array, batch_size: int, task):
+    """(task, ring index g [B], env [B], step t [B], any [B]) of a uniform draw over the retained
+    goal arrivals of slot ``task`` (``sample_goal_arrivals``)."""
+    task = _task_index(buffer, task)
+    n_envs = buffer.num_envs
+    count = buffer.counts[task]
+    times = goal.time[task]  # [G, N], -1 where empty
+    kept = (times >= _lowest_time(count, buffer.capacity)) & (times >= 0) & (times <= count - 1)
+    cum = jnp.cumsum(kept.reshape(-1).astype(jnp.int32))
+    total = cum[-1]
+    u = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(total, 1))
+    idx = jnp.minimum(jnp.searchsorted(cum, u, side="right"), cum.shape[0] - 1)  # the (u+1)-th kept entry
+    g, env = idx // n_envs, idx % n_envs
+    return task, g, env, times[g, env], jnp.broadcast_to(total > 0, (batch_size,))
+
+
+def sample_goal_arrivals(
+    buffer: ReplayBuffer, goal: GoalFrames, rng: jax.Array, batch_size: int, task=None
+) -> RewardBatch:
+    """Uniform batch of the retained goal arrivals (s_{t+1}, r_t) of one task slot (default:
+    current): the steps t that ended an episode at the goal, s_{t+1} as the env rendered it
+    (s_t's last three frames + the goal frame kept in ``goal``), r_t their reward (+1, or
+    +0.04 where the goal step also collided). ``agent.goal_samples`` adds such a batch to SF-RL's
+    D_R (update.py): uniform D_R holds a goal state about once per 2,000 steps on Map4.
+
+    Exact: every ring entry of ``goal`` whose step the replay still retains (t >= the lowest
+    intact stack) is equally likely, found through a cumulative count over the ring's G x N
+    entries (no rejection: entries are few, so proposals would mostly miss). ``valid`` is False
+    throughout while the slot holds none.
+    """
+    tr = sample_goal_transitions(buffer, goal, rng, batch_size, task)
+    return RewardBatch(obs=tr.next_obs, reward=tr.reward, valid=tr.valid, task=tr.task, time=tr.time, env=tr.env)
+
+
+def sample_goal_transitions(
+    buffer: ReplayBuffer, goal: GoalFrames, rng: jax.Array, batch_size: int, task=None
+) -> Transition:
+    """The transitions (s_t, a_t, r_t, s_{t+1}) of ``sample_goal_arrivals``' draw: terminal
+    (discount 0), s_{t+1} the arrival stack. ``agent.goal_transitions`` adds such a batch to
+    SF-RL's D_T (Eq. 6's TD targets at the goal)."""
+    task, g, env, t, ok = _goal_draw(buffer, goal, rng, batch_size, task)
+    tr = transitions_at(buffer, task, t, env, ok)
+    frame = goal.frames[task, g, env].astype(tr.obs.dtype)
+    c = frame.shape[-1]
+    return tr.replace(next_obs=jnp.concatenate([tr.obs[..., c:], frame], axis=-1))
 
 
 def sample_all_tasks(buffer: ReplayBuffer, rng: jax.Array, batch_size: int) -> Transition:
@@ -611,7 +664,10 @@ __all__ = [
     "num_transitions",
     "sample",
     "sample_all_tasks",
+    "sample_goal_arrivals",
+    "sample_goal_transitions",
     "sample_reward_data",
     "sample_reward_data_all_tasks",
     "start_task",
+    "transitions_at",
 ]

@@ -43,6 +43,10 @@ in this order:
   its arrival states) and one forward / backward pass (``SFLearner.fused_grads``), then each
   objective takes its own clipped Adam step as above; the gradients equal the two separate
   steps' on that batch. Only the sampling differs: the unfused update draws D_R independently.
+  Goal arrivals (``agent.goal_samples`` / ``agent.goal_transitions``, 0 by default): that many
+  goal-arrival states joined to D_R / terminal transitions joined to D_T, drawn from the current
+  task's retained goal steps (``replay.sample_goal_arrivals`` / ``sample_goal_transitions``), with
+  keys folded from the batch's so the uniform draws stay those of an update without them.
   Per-slot masks (``tasks.slot_update_mask``) multiply the updates after Adam: heads i > k (and
   i < k with ``train_old_heads=False``) and B^k, B^{>k} never move.
   transfer 'omega': step 1 is skipped (ψ fixed) and step 2 trains ω^k only (reward regression
@@ -150,6 +154,11 @@ def reward_data_of(tr: replay_lib.Transition) -> replay_lib.RewardBatch:
                                 task=tr.task, time=tr.time, env=tr.env)
 
 
+def concat_reward_data(a: replay_lib.RewardBatch, b: replay_lib.RewardBatch) -> replay_lib.RewardBatch:
+  """D_R batches a and b as one (a's states first)."""
+  return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y.astype(x.dtype)], axis=0), a, b)
+
+
 def _as_dtypes(grads: PyTree, like: PyTree) -> PyTree:
   """``grads`` cast leaf by leaf to the dtypes of ``like`` (gradients w.r.t. the working copy ->
   those of the fp32 master weights, before clipping sums their squares)."""
@@ -224,6 +233,10 @@ class SFLearner(_WeightCopy):
     self.old_head_data = getattr(agent, "old_head_data", "current")
     self.arrival = getattr(agent, "sf_reward_pairing", "arrival") == "arrival"
     self.cumulant = "phi_t" if self.arrival else "phi_tm1"
+    # goal arrivals added to every D_R batch (agent.goal_samples; only reward-on-arrival keeps them)
+    self.goal_samples = getattr(agent, "goal_samples", 0) if self.arrival else 0
+    # ... and to every D_T batch of Eq. 6 / 10 (agent.goal_transitions; current-task batches only)
+    self.goal_transitions = getattr(agent, "goal_transitions", 0) if self.arrival else 0
     keys = (["sf_td"] if self.train_psi else []) + ["reward_loss"]
     keys += (["recon"] if self.recon else []) + (["b_reg"] if self.b_term else [])
     self.loss_keys = tuple(keys)
@@ -376,7 +389,7 @@ class SFLearner(_WeightCopy):
       else:
         batch = replay_lib.sample(ts.replay, k_t, agent.batch_size)
       if self.arrival:
-        batch = with_arrival(batch, ts.next_frames)
+        batch = self.with_goal_transitions(ts, with_arrival(batch, ts.next_frames), k_t)
       loss, g = jax.value_and_grad(self._sf_loss)(fwd["psi"], fwd, ts.target_params, memory,
                                                   batch, hp["gamma"])
       g = _as_dtypes(g, params["psi"])
@@ -387,6 +400,9 @@ class SFLearner(_WeightCopy):
     B = agent.batch_size
     if self.arrival:
       rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames)
+      goal = self.goal_batch(ts, k_r)
+      if goal is not None:
+        rb = concat_reward_data(rb, goal)
       ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
             if self.b_term else None)
     else:
@@ -404,6 +420,24 @@ class SFLearner(_WeightCopy):
     losses.update(terms)
     return self._finish(ts, params, opt, rng, losses, live)
 
+  def goal_batch(self, ts, key) -> Optional[replay_lib.RewardBatch]:
+    """``agent.goal_samples`` goal arrivals of the current task for D_R (None when 0). Its key
+    is folded from the batch's, so the other draws stay those of an update without it."""
+    if not self.goal_samples:
+      return None
+    return replay_lib.sample_goal_arrivals(ts.replay, ts.next_frames, jax.random.fold_in(key, 1),
+                                           self.goal_samples)
+
+  def with_goal_transitions(self, ts, batch, key) -> replay_lib.Transition:
+    """``batch`` and ``agent.goal_transitions`` goal-arrival transitions of the current task
+    after it (``batch`` itself when 0; under the fused update they join D_R too, as its
+    arrival states). A [K, B] batch (old_head_data='own') is refused by config validation."""
+    if not self.goal_transitions:
+      return batch
+    goal = replay_lib.sample_goal_transitions(ts.replay, ts.next_frames, jax.random.fold_in(key, 2),
+                                              self.goal_transitions)
+    return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y.astype(x.dtype)], axis=0), batch, goal)
+
   def _finish(self, ts, params, opt, rng, losses, live):
     updates = ts.updates + 1
     copy = self.working_copy(params)
@@ -413,23 +447,28 @@ class SFLearner(_WeightCopy):
                     compute_params=copy)
     return ts, {key: losses[key].astype(f32) for key in self.loss_keys}
 
-  def fused_grads(self, params, target_psi, memory, batch, ob, hp):
+  def fused_grads(self, params, target_psi, memory, batch, ob, hp, goal=None):
     """(Eq. 6 / 10 loss, its gradient w.r.t. θ_ψ, Eq. 7 / 11 terms, their gradient w.r.t. the
     feature parameters) from ONE forward / backward pass on one batch.
 
-    The two objectives share the batch: D_R is its arrival states (s_{t+1}, r_t). φ(s_{t+1}) is
+    The two objectives share the batch: D_R is its arrival states (s_{t+1}, r_t), plus ``goal``
+    (a ``RewardBatch`` of goal arrivals, ``agent.goal_samples``) where given. φ(s_{t+1}) is
     computed once, with gradient for Eq. 7 and stopped for Eq. 6; φ(s_t) once, stopped. The
     gradients are exactly those of the two separate steps on that batch: Eq. 6 reads θ_φ and ω
     only without gradient (``params``, not the differentiated ``train_p``), and Eq. 7 does not
     read θ_ψ (tests/test_trainer.py checks the equality)."""
     train_p = {key: params[key] for key in self.feat_keys}
     rb = reward_data_of(batch)
+    if goal is not None:
+      rb = concat_reward_data(rb, goal)
     phi_s = self._phi(params, batch.obs)  # not differentiated: Eq. 6 stops it, Eq. 7 never reads it
 
     def total(psi_p, train_p):
-      phi_s2 = self._phi({**params, **train_p}, batch.next_obs)
+      p = {**params, **train_p}
+      phi_s2 = self._phi(p, batch.next_obs)
       l_sf = self._sf_loss(psi_p, params, target_psi, memory, batch, hp["gamma"], phis=(phi_s, phi_s2))
-      l_feat, terms = self._feat_loss(train_p, params, memory, rb, ob, hp, phi=phi_s2)
+      phi_r = phi_s2 if goal is None else jnp.concatenate([phi_s2, self._phi(p, goal.obs)], axis=0)
+      l_feat, terms = self._feat_loss(train_p, params, memory, rb, ob, hp, phi=phi_r)
       return l_sf + l_feat, (l_sf, terms)
 
     (_, (l_sf, terms)), (g_psi, g_feat) = jax.value_and_grad(total, argnums=(0, 1), has_aux=True)(
@@ -441,11 +480,11 @@ class SFLearner(_WeightCopy):
     each with its own clipped Adam state, as the unfused update."""
     params, opt = ts.params, dict(ts.opt_state)
     B = self.agent.batch_size
-    batch = with_arrival(replay_lib.sample(ts.replay, k_t, B), ts.next_frames)
+    batch = self.with_goal_transitions(ts, with_arrival(replay_lib.sample(ts.replay, k_t, B), ts.next_frames), k_t)
     ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
           if self.b_term else None)
     l_sf, g_psi, terms, g_feat = self.fused_grads(self.forward_params(ts), ts.target_params, ts.memory,
-                                                  batch, ob, ts.hp)
+                                                  batch, ob, ts.hp, goal=self.goal_batch(ts, k_t))
     train_p = {key: params[key] for key in self.feat_keys}
     g_psi, g_feat = _as_dtypes(g_psi, params["psi"]), _as_dtypes(g_feat, train_p)
     new_psi, opt["sf"] = self.opt.step(g_psi, opt["sf"], params["psi"], ts.hp["lr"], slot_mask["psi"],
