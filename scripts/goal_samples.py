@@ -1,7 +1,8 @@
-"""SF-RL with and without goal arrivals in D_R (agent.goal_samples) on a small sparse maze, CPU.
+"""SF-RL's goal options (agent.goal_samples, agent.goal_transitions) against uniform draws, and
+DQN, on a small sparse maze, CPU.
 
     PYTHONPATH=. JAX_PLATFORMS=cpu python scripts/goal_samples.py --steps 40000 --seeds 4 \
-        --variants uniform,goal_samples=8 --out docs/results/cpu_2026-12-24/goal_samples.json
+        --variants uniform,goal_samples=8 --window 8000 --seed 0 --out docs/results/cpu_2026-12-24/goal_samples_s0.json
 
 The maze (LAYOUT below: 3 x 5 cells, episodes start in the left column, the goal behind a
 wall, A* return 0.627) is reached by a random walk 0.81 times per 1,000 env steps with the
@@ -12,9 +13,8 @@ one program; prints and writes, per setting and seed, the training episodes that
 goal per window of env steps and the final greedy test (50 starts from run.test_seed).
 """
 import argparse
-import dataclasses
 import json
-import math
+import pathlib
 import sys
 import time
 
@@ -55,7 +55,7 @@ def main():
     p.add_argument("--seed", type=int, default=0, help="the PRNGKey that stage.init draws every seed from")
     p.add_argument("--out", default=None)
     a = p.parse_args()
-    layout = parse(LAYOUT, name="sparse6x9")
+    layout = parse(LAYOUT, name="sparse3x5")
     env = sfjax.make_env(layout, image_size=16, obs="rgb", step_limit=STEP_LIMIT)
     opt = astar.mean_optimal_steps(layout)
     run = RunConfig(num_envs=16, chunk_steps=512, num_seeds=a.seeds)
@@ -70,7 +70,7 @@ def main():
         while stage.env_steps(ts) < a.steps:
             ts, met = stage.run_chunk(ts)
             w = (stage.env_steps(ts) - 1) // a.window
-            n, sr = np.asarray(met["episodes"]), np.asarray(met["success_rate"])
+            n, sr = np.atleast_1d(met["episodes"]), np.atleast_1d(met["success_rate"])
             got = np.where(n > 0, np.round(n * np.nan_to_num(sr)), 0).astype(int)
             arrivals[w] = arrivals.get(w, 0) + got
         rows = stage.final_test(ts, 0)
@@ -89,7 +89,6 @@ def main():
         for i, d in enumerate(diag):
             print(f"  seed {i}: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
     if a.out:
-        import pathlib
         pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         with open(a.out, "w") as f:
             json.dump(out, f, indent=1)
@@ -101,7 +100,7 @@ def diagnose(stage, ts, env, i, n=256):
     where R̂ > 0 there, "stand" there collects R̂ / (1 - γ)), and the greedy action at the test
     starts (0 = stand)."""
     from sfjax.agent import replay as replay_lib, update as U
-    one = lambda tree: jax.tree_util.tree_map(lambda x: x[i], tree)
+    one = (lambda tree: tree) if stage.num_seeds == 1 else (lambda tree: jax.tree_util.tree_map(lambda x: x[i], tree))
     params, memory, buf, goal = one(ts.params), one(ts.memory), one(ts.replay), one(ts.next_frames)
     model = stage.learner.model
     r_hat = lambda obs: np.asarray(model.apply({"params": params}, obs, method=model.phi) @ params["omega"]["w"])
@@ -111,8 +110,9 @@ def diagnose(stage, ts, env, i, n=256):
     r_other = r_hat(tr.next_obs)[other]
     starts = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(stage.run.test_seed), 50))
     q = np.asarray(stage.learner.q_act(params, memory, starts.obs))
-    out = dict(goal_states=int(np.asarray(g.valid).any() and len(set(zip(np.asarray(g.time).tolist(), np.asarray(g.env).tolist())))),
-               r_hat_goal=round(float(r_hat(g.obs).mean()), 3) if bool(np.asarray(g.valid).any()) else None,
+    found = bool(np.asarray(g.valid).any())
+    out = dict(goal_states=len(set(zip(np.asarray(g.time).tolist(), np.asarray(g.env).tolist()))) if found else 0,
+               r_hat_goal=round(float(r_hat(g.obs).mean()), 3) if found else None,
                r_hat_other_mean=round(float(r_other.mean()), 4), r_hat_other_max=round(float(r_other.max()), 3),
                r_hat_other_pos=round(float((r_other > 0).mean()), 3),
                start_greedy_stand=round(float((q.argmax(1) == 0).mean()), 2),

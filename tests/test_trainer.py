@@ -460,7 +460,7 @@ def test_fused_update_equals_two_passes(request, which, goal_samples):
   if goal_samples:
     goal = replay_lib.sample_goal_arrivals(s.replay, s.next_frames, jax.random.PRNGKey(8), goal_samples)
     assert bool(goal.valid.all()) and bool((goal.reward > 0).all())  # the history has reached the goal
-    rb = U.concat_reward_data(rb, goal)
+    rb = U.concat_batches(rb, goal)
   l_sf, g_psi, terms, g_feat = jax.jit(L.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp,
                                                       goal)
   l_sf2, g_psi2 = jax.value_and_grad(L._sf_loss)(s.params["psi"], s.params, s.target_params, s.memory,

@@ -154,8 +154,8 @@ def reward_data_of(tr: replay_lib.Transition) -> replay_lib.RewardBatch:
                                 task=tr.task, time=tr.time, env=tr.env)
 
 
-def concat_reward_data(a: replay_lib.RewardBatch, b: replay_lib.RewardBatch) -> replay_lib.RewardBatch:
-  """D_R batches a and b as one (a's states first)."""
+def concat_batches(a: PyTree, b: PyTree) -> PyTree:
+  """Two batches of one kind (``RewardBatch`` or ``Transition``) as one, a's entries first."""
   return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y.astype(x.dtype)], axis=0), a, b)
 
 
@@ -402,7 +402,7 @@ class SFLearner(_WeightCopy):
       rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames)
       goal = self.goal_batch(ts, k_r)
       if goal is not None:
-        rb = concat_reward_data(rb, goal)
+        rb = concat_batches(rb, goal)
       ob = (arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
             if self.b_term else None)
     else:
@@ -436,7 +436,7 @@ class SFLearner(_WeightCopy):
       return batch
     goal = replay_lib.sample_goal_transitions(ts.replay, ts.next_frames, jax.random.fold_in(key, 2),
                                               self.goal_transitions)
-    return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y.astype(x.dtype)], axis=0), batch, goal)
+    return concat_batches(batch, goal)
 
   def _finish(self, ts, params, opt, rng, losses, live):
     updates = ts.updates + 1
@@ -460,7 +460,7 @@ class SFLearner(_WeightCopy):
     train_p = {key: params[key] for key in self.feat_keys}
     rb = reward_data_of(batch)
     if goal is not None:
-      rb = concat_reward_data(rb, goal)
+      rb = concat_batches(rb, goal)
     phi_s = self._phi(params, batch.obs)  # not differentiated: Eq. 6 stops it, Eq. 7 never reads it
 
     def total(psi_p, train_p):
