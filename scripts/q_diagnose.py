@@ -1,0 +1,206 @@
+"""A trained run's values against the true model's, at every lattice pose of its map.
+
+    python scripts/q_diagnose.py RUN_DIR [--stage K] [--out FILE.json]
+
+This script asks why a greedy policy stands still where the goal is worth going to.
+
+It takes the latest checkpoint of stage K (default: the latest stage) and every seed of the run.
+The observation is the one an episode starts with, or that standing keeps: the 4 stacked frames
+of one pose, a "stationary" state. It is rendered at every reachable non-goal cell and heading,
+at the cell's centre without noise. Each is compared with the true lattice model
+(`sfjax.mazes.astar`), under the run's γ and rewards:
+- V*(s) is the optimal return: -0.04 per step and +1 on the arrival, discounted by γ.
+- Q*(s, a) is r(s, a) + γ V*(s').
+- Standing for ever is worth -0.04 / (1 - γ).
+
+Per seed it reports:
+- `greedy_share`: the greedy actions' shares (stand, left, right, forward).
+- `greedy_optimal`: the share of poses where the greedy action is one of Q*'s best.
+- `regret`: the mean of V*(s) - Q*(s, greedy).
+- `q_bias` and `q_rms`: max_a Q(s, a) - V*(s), mean and RMS.
+- For SF-RL, the reward model R̂ = φᵀω on these states (the truth is -0.04), with:
+  - `false_goal_share`: where R̂(s) > (1 - γ) V*(s). There, standing for ever on R̂ is worth more
+    than the way to the goal. This is the trap of RESULTS' candidate (c).
+  - `stand_greedy_false_goal_share`: the same share among the poses where standing is greedy.
+  - `q_stand_fixed_point_rms`: the RMS of Q(s, stand) - R̂(s) / (1 - γ) where standing is greedy.
+    This is near 0 when ψ(s, stand) has reached its self-loop's fixed point.
+
+With `--horizon T` (default: the map's step limit; 0 skips it), the greedy policy also runs
+from every such pose in the real env (noisy physics, T steps, stopping at the goal). It sums:
+- G, the discounted true return of the rollout;
+- Ĝ = Σ γᵗ R̂(s_t+1), the same sum on the reward model (SF-RL).
+Then Q(s0, a0) - G splits into two parts:
+- `psi_error` = Q - Ĝ, where ψ is not the successor feature of its own greedy policy;
+- `reward_model_error` = Ĝ - G, where φᵀω is off along the way.
+Each part is given as its mean and RMS over the poses. One rollout per pose is one noisy
+sample of the expectation Q stands for, so the means say more than the RMS.
+
+DQN runs get the same table without R̂. Loading uses `sfjax.pose.load_run` (params alone), and
+the env is the run's own map and settings.
+
+    python scripts/q_diagnose.py RUN_DIR --horizon 0        # the stationary states only (fast on a CPU)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+
+def true_values(lay, gamma: float, step_reward: float, goal_reward: float, collision_reward: float):
+    """V* [H, W, 4] and Q* [H, W, 4, A] of the lattice model (deterministic, no noise)."""
+    from sfjax.mazes import astar
+
+    n = astar.bfs_cost_to_go(lay).astype(np.float64)
+    reach = n < astar.UNREACHABLE
+    # n steps to the goal: n - 1 steps of step_reward, then goal_reward on the arrival
+    v = np.where(reach, step_reward * (1 - gamma ** (n - 1)) / (1 - gamma) + gamma ** (n - 1) * goal_reward, -np.inf)
+    v[tuple(lay.goal)] = 0.0
+    H, W = lay.blocked.shape
+    q = np.full((H, W, 4, len(astar.ACTIONS)), -np.inf)
+    for r in range(H):
+        for c in range(W):
+            for h in range(4):
+                if not reach[r, c, h] or (r, c) == tuple(lay.goal):
+                    continue
+                for a in astar.ACTIONS:
+                    (r2, c2, h2), hit = astar.transition(lay, (r, c, h), a)
+                    at_goal = (r2, c2) == tuple(lay.goal)
+                    rew = (goal_reward if at_goal else step_reward) + (collision_reward if hit else 0.0)
+                    q[r, c, h, a] = rew + (0.0 if at_goal else gamma * v[r2, c2, h2])
+    return v, q
+
+
+def greedy_returns(env, q_and_r_hat, params, poses, horizon: int, gamma: float, key):
+    """From every pose, the greedy policy for ``horizon`` steps without auto-reset, stopping at
+    the goal or the step limit. Returns (G, Ĝ, Q(s0, a0), reached) per pose."""
+    import jax
+    import jax.numpy as jnp
+
+    keys = jax.random.split(key, poses.shape[0])
+    s0 = jax.vmap(lambda k, p: env.reset(k, pose=p))(keys, poses)
+    q0, _ = q_and_r_hat(params, s0.obs)
+
+    def body(carry, t):
+        st, alive, g, g_hat = carry
+        q, _ = q_and_r_hat(params, st.obs)
+        nxt = jax.vmap(env.step)(st, q.argmax(1))
+        _, r_hat = q_and_r_hat(params, nxt.obs)
+        w = jnp.where(alive, gamma ** t, 0.0)
+        g, g_hat = g + w * nxt.reward, g_hat + w * r_hat
+        return (nxt, alive & ~nxt.done, g, g_hat), nxt.info["success"] & alive
+
+    zero = jnp.zeros(poses.shape[0])
+    (_, _, g, g_hat), arrived = jax.lax.scan(body, (s0, jnp.ones(poses.shape[0], bool), zero, zero),
+                                             jnp.arange(horizon, dtype=jnp.float32))
+    return g, g_hat, q0.max(1), arrived.any(0)
+
+
+def diagnose(run_dir: str, stage: int | None = None, horizon: int | None = None) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from sfjax import pose as pose_lib
+    from sfjax.mazes import image_bank
+
+    first = pose_lib.load_run(run_dir, stage, 0, restore="params")
+    setup, k, st = first.setup, first.k, first.stage
+    env = st.env
+    lay, cfg = env.layout, env.config
+    gamma = float(setup.agent.gamma)
+    v_star, q_star = true_values(lay, gamma, cfg.step_reward, cfg.goal_reward, cfg.collision_reward)
+    cells = np.argwhere(image_bank.reachable_cells(lay))
+    cells = cells[~np.all(cells == np.asarray(lay.goal), axis=1)]
+    poses = image_bank.lattice_poses(lay, cells).reshape(-1, 3)
+    rch = np.repeat(cells, 4, axis=0)
+    hh = np.tile(np.arange(4), len(cells))
+    v = v_star[rch[:, 0], rch[:, 1], hh]
+    qs = q_star[rch[:, 0], rch[:, 1], hh]
+    keep = np.isfinite(v)
+    poses, v, qs = poses[keep], v[keep], qs[keep]
+    obs = jax.jit(jax.vmap(lambda p: env.reset(jax.random.PRNGKey(0), pose=p).obs))(jnp.asarray(poses))
+    model = st.model
+    sf = hasattr(model, "reward")
+    head = int(k) if sf and getattr(st.learner, "uses_slots", False) else 0
+
+    @jax.jit
+    def values(params, obs):
+        if sf:
+            phi = model.apply({"params": params}, obs, method=model.phi)
+            r_hat = model.apply({"params": params}, phi, method=model.reward)
+            q = model.apply({"params": params}, obs, head, method=model.q)
+            return q, r_hat
+        return model.apply({"params": params}, obs), jnp.zeros(obs.shape[0])
+
+    stand_value = cfg.step_reward / (1 - gamma)
+    horizon = env.step_limit if horizon is None else int(horizon)
+    rollouts = jax.jit(lambda params, key: greedy_returns(env, values, params, jnp.asarray(poses), horizon, gamma, key)) \
+        if horizon > 0 else None
+    seeds = []
+    for i in range(setup.run.num_seeds):
+        run = first if i == 0 else pose_lib.load_run(run_dir, k, i, restore="params")
+        q, r_hat = (np.asarray(x, np.float64) for x in values(run.params, obs))
+        g = q.argmax(1)
+        best = qs.max(1)
+        q_g = qs[np.arange(len(g)), g]
+        qmax = q.max(1)
+        out = dict(seed=setup.run.seed + i, poses=int(len(v)),
+                   greedy_share=[round(float((g == a).mean()), 3) for a in range(q.shape[1])],
+                   greedy_optimal=round(float((q_g >= best - 1e-9).mean()), 3),
+                   regret=round(float((v - q_g).mean()), 3),
+                   q_bias=round(float((qmax - v).mean()), 3), q_rms=round(float(np.sqrt(((qmax - v) ** 2).mean())), 3),
+                   q_mean_per_action=[round(float(x), 3) for x in q.mean(0)])
+        if sf:
+            false_goal = r_hat > (1 - gamma) * v
+            stand = g == 0
+            out.update(r_hat_mean=round(float(r_hat.mean()), 4), r_hat_std=round(float(r_hat.std()), 4),
+                       r_hat_max=round(float(r_hat.max()), 4),
+                       false_goal_share=round(float(false_goal.mean()), 3),
+                       stand_greedy_false_goal_share=(round(float(false_goal[stand].mean()), 3) if stand.any() else None),
+                       q_stand_fixed_point_rms=(round(float(np.sqrt(((q[stand, 0] - r_hat[stand] / (1 - gamma)) ** 2).mean())), 3)
+                                                if stand.any() else None))
+        if rollouts is not None:
+            g, g_hat, q0, reached = (np.asarray(x, np.float64) for x in rollouts(run.params, jax.random.PRNGKey(1)))
+            rms = lambda x: round(float(np.sqrt((x ** 2).mean())), 3)
+            out.update(rollout_reached=round(float(reached.mean()), 3), rollout_return_mean=round(float(g.mean()), 3),
+                       q0_mean=round(float(q0.mean()), 3),
+                       q_error_mean=round(float((q0 - g).mean()), 3), q_error_rms=rms(q0 - g))
+            if sf:
+                out.update(psi_error_mean=round(float((q0 - g_hat).mean()), 3), psi_error_rms=rms(q0 - g_hat),
+                           reward_model_error_mean=round(float((g_hat - g).mean()), 3),
+                           reward_model_error_rms=rms(g_hat - g))
+        seeds.append(out)
+    return dict(run_dir=os.path.abspath(run_dir), stage=int(k), map=setup.maps[k], method=setup.method,
+                env_steps=int(first.meta.get("env_steps", 0)), checkpoint=first.position, gamma=gamma,
+                horizon=horizon,
+                v_star_mean=round(float(v.mean()), 3), stand_forever_value=round(stand_value, 3),
+                seeds=seeds)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run_dir")
+    p.add_argument("--stage", type=int, default=None)
+    p.add_argument("--horizon", type=int, default=None,
+                   help="greedy rollout steps from every pose (default: the map's step limit; 0: none)")
+    p.add_argument("--out", default=None, help="write the JSON here as well")
+    a = p.parse_args(argv)
+    from sfjax.pose import PoseError
+
+    try:
+        res = diagnose(a.run_dir, a.stage, a.horizon)
+    except PoseError as e:  # a bad run dir or stage: the message names it and the choices
+        print(f"q_diagnose: {e}", file=sys.stderr)
+        return 2
+    text = json.dumps(res, indent=1)
+    print(text)
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
