@@ -1,4 +1,4 @@
-"""The sparse-maze runs of scripts/goal_samples.py, per setting over both seed batches.
+"""The sparse-maze runs of scripts/goal_samples.py, per setting over all its seed batches (--seed 0-3).
 
     python docs/results/cpu_2026-12-24/summary.py > docs/results/cpu_2026-12-24/summary.md
 
@@ -12,7 +12,8 @@ import math
 import pathlib
 
 HERE = pathlib.Path(__file__).resolve().parent
-FILES = ["goal_samples_s0.json", "goal_samples_s1.json", "goal_transitions_s0.json", "goal_transitions_s1.json"]
+FILES = ["goal_samples_s0.json", "goal_samples_s1.json", "goal_transitions_s0.json", "goal_transitions_s1.json",
+         "more_s2.json", "more_s3.json"]  # the last two: uniform and both options from --seed 2 and 3
 NAMES = {"goal_samples=0": "uniform", "goal_samples=8": "goal_samples=8"}  # the script's first CLI named them so
 
 rows = {}

@@ -2,6 +2,7 @@
 metrics.jsonl (stage 0): whether the behaviour policy still reaches the goal as ε falls.
 
     python docs/results/gpu_2026-12-24/goal_arrivals.py > docs/results/gpu_2026-12-24/goal_arrivals.txt
+    python docs/results/gpu_2026-12-24/goal_arrivals.py RUN_DIR ...   # other runs (relative to docs/results)
 
 A chunk's ``episodes`` counts the episodes that ended in it and ``success_rate`` the fraction
 of them that ended at the goal, per seed; their product summed over a window is its arrivals.
@@ -9,6 +10,7 @@ of them that ended at the goal, per seed; their product summed over a window is 
 import json
 import math
 import pathlib
+import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent  # docs/results
 RUNS = ["gpu_2026-12-24/map4_600k/sf_rl", "gpu_2026-12-24/map4_600k/dqn",
@@ -31,7 +33,7 @@ def arrivals(path):
     return acc
 
 
-for run in RUNS:
+for run in sys.argv[1:] or RUNS:
     acc = arrivals(ROOT / run / "metrics.jsonl")
     print(f"{run} (epsilon 1.0 -> 0.1 over 30k-130k steps)")
     for b, s in sorted(acc.items()):
