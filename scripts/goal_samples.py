@@ -10,7 +10,9 @@ wall, A* return 0.627) is reached by a random walk 0.81 times per 1,000 env step
 training episodes, docs/results/gpu_2026-12-24/goal_arrivals.txt): sparse, at a size a 2-core
 CPU trains in minutes. The network is the tests' tiny one (16 x 16 RGB frames). Per setting, seeds vmapped in
 one program; prints and writes, per setting and seed, the training episodes that ended at the
-goal per window of env steps and the final greedy test (50 starts from run.test_seed).
+goal per window of env steps and the final greedy test (50 starts from run.test_seed), and
+(``poses``) scripts/q_diagnose.py's table at every lattice pose: greedy actions and Q against
+the true model, and for SF-RL R̂'s false goals and Q's error split into ψ's part and R̂'s.
 """
 import argparse
 import json
@@ -25,6 +27,8 @@ import sfjax
 from sfjax.agent import trainer
 from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar, parse
+
+from q_diagnose import PoseDiagnosis  # scripts/, beside this file
 
 LAYOUT = """#######
 #SS...#
@@ -76,9 +80,12 @@ def main():
         rows = stage.final_test(ts, 0)
         rows = rows if isinstance(rows, list) else [rows]
         succ, rew = [r["successes"] for r in rows], [r["reward_mean"] for r in rows]
+        table = PoseDiagnosis(env, stage.learner.model, stage.agent.gamma)  # q_diagnose.py's, every lattice pose
+        poses = [table(ts.params if a.seeds == 1 else jax.tree_util.tree_map(lambda x: x[i], ts.params))
+                 for i in range(a.seeds)]
         diag = [diagnose(stage, ts, env, i) for i in range(a.seeds)] if stage.agent.kind == "sf_rl" else []
         res = dict(successes=[int(s) for s in succ], reward_mean=[round(float(r), 3) for r in rew],
-                   diagnosis=diag,
+                   diagnosis=diag, poses=poses,
                    arrivals={f"{w * a.window}-{(w + 1) * a.window}": [int(x) for x in v] for w, v in sorted(arrivals.items())},
                    seconds=round(time.time() - t0, 1))
         out["results"][variant] = res
@@ -88,6 +95,8 @@ def main():
             print(f"  training arrivals {k}: {v}", flush=True)
         for i, d in enumerate(diag):
             print(f"  seed {i}: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
+        for i, d in enumerate(poses):
+            print(f"  seed {i} at every pose: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
     if a.out:
         pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         with open(a.out, "w") as f:

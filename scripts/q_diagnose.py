@@ -99,85 +99,91 @@ def greedy_returns(env, q_and_r_hat, params, poses, horizon: int, gamma: float, 
     return g, g_hat, q0.max(1), arrived.any(0)
 
 
-def diagnose(run_dir: str, stage: int | None = None, horizon: int | None = None) -> dict:
-    import jax
-    import jax.numpy as jnp
+class PoseDiagnosis:
+    """The table above for one env and network: ``PoseDiagnosis(env, model, gamma)(params)`` is
+    one seed's dict (params without a seed axis). ``meta`` holds what every seed shares."""
 
+    def __init__(self, env, model, gamma: float, head: int = 0, horizon: int | None = None):
+        import jax
+        import jax.numpy as jnp
+
+        from sfjax.mazes import image_bank
+
+        lay, cfg = env.layout, env.config
+        self.gamma = gamma = float(gamma)
+        v_star, q_star = true_values(lay, gamma, cfg.step_reward, cfg.goal_reward, cfg.collision_reward)
+        cells = np.argwhere(image_bank.reachable_cells(lay))
+        cells = cells[~np.all(cells == np.asarray(lay.goal), axis=1)]
+        poses = image_bank.lattice_poses(lay, cells).reshape(-1, 3)
+        rc, h = np.repeat(cells, 4, axis=0), np.tile(np.arange(4), len(cells))
+        v, qs = v_star[rc[:, 0], rc[:, 1], h], q_star[rc[:, 0], rc[:, 1], h]
+        keep = np.isfinite(v)
+        self.v, self.q_star = v[keep], qs[keep]
+        poses = jnp.asarray(poses[keep])
+        self.obs = jax.jit(jax.vmap(lambda p: env.reset(jax.random.PRNGKey(0), pose=p).obs))(poses)
+        self.sf = sf = hasattr(model, "reward")
+
+        def values(params, obs):
+            if sf:
+                phi = model.apply({"params": params}, obs, method=model.phi)
+                r_hat = model.apply({"params": params}, phi, method=model.reward)
+                return model.apply({"params": params}, obs, head, method=model.q), r_hat
+            return model.apply({"params": params}, obs), jnp.zeros(obs.shape[0])
+
+        self.values = jax.jit(values)
+        self.horizon = env.step_limit if horizon is None else int(horizon)
+        self.rollouts = (jax.jit(lambda params, key: greedy_returns(env, values, params, poses, self.horizon, gamma, key))
+                         if self.horizon > 0 else None)
+        self.meta = dict(gamma=gamma, horizon=self.horizon, poses=int(len(self.v)),
+                         v_star_mean=round(float(self.v.mean()), 3),
+                         stand_forever_value=round(cfg.step_reward / (1 - gamma), 3))
+
+    def __call__(self, params, key=None) -> dict:
+        import jax
+
+        gamma, v, qs = self.gamma, self.v, self.q_star
+        rnd = lambda x, n=3: round(float(x), n)
+        rms = lambda x: rnd(np.sqrt((x ** 2).mean()))
+        q, r_hat = (np.asarray(x, np.float64) for x in self.values(params, self.obs))
+        greedy = q.argmax(1)
+        q_greedy = qs[np.arange(len(greedy)), greedy]
+        qmax = q.max(1)
+        out = dict(greedy_share=[rnd((greedy == a).mean()) for a in range(q.shape[1])],
+                   greedy_optimal=rnd((q_greedy >= qs.max(1) - 1e-9).mean()),
+                   regret=rnd((v - q_greedy).mean()), q_bias=rnd((qmax - v).mean()), q_rms=rms(qmax - v),
+                   q_mean_per_action=[rnd(x) for x in q.mean(0)])
+        if self.sf:
+            false_goal, stand = r_hat > (1 - gamma) * v, greedy == 0
+            out.update(r_hat_mean=rnd(r_hat.mean(), 4), r_hat_std=rnd(r_hat.std(), 4), r_hat_max=rnd(r_hat.max(), 4),
+                       false_goal_share=rnd(false_goal.mean()),
+                       stand_greedy_false_goal_share=rnd(false_goal[stand].mean()) if stand.any() else None,
+                       q_stand_fixed_point_rms=rms(q[stand, 0] - r_hat[stand] / (1 - gamma)) if stand.any() else None)
+        if self.rollouts is not None:
+            key = jax.random.PRNGKey(1) if key is None else key
+            ret, ret_hat, q0, reached = (np.asarray(x, np.float64) for x in self.rollouts(params, key))
+            out.update(rollout_reached=rnd(reached.mean()), rollout_return_mean=rnd(ret.mean()), q0_mean=rnd(q0.mean()),
+                       q_error_mean=rnd((q0 - ret).mean()), q_error_rms=rms(q0 - ret))
+            if self.sf:
+                out.update(psi_error_mean=rnd((q0 - ret_hat).mean()), psi_error_rms=rms(q0 - ret_hat),
+                           reward_model_error_mean=rnd((ret_hat - ret).mean()), reward_model_error_rms=rms(ret_hat - ret))
+        return out
+
+
+def diagnose(run_dir: str, stage: int | None = None, horizon: int | None = None) -> dict:
+    """Every seed of stage ``stage`` (default: the latest) of the run in ``run_dir``."""
     from sfjax import pose as pose_lib
-    from sfjax.mazes import image_bank
 
     first = pose_lib.load_run(run_dir, stage, 0, restore="params")
     setup, k, st = first.setup, first.k, first.stage
-    env = st.env
-    lay, cfg = env.layout, env.config
-    gamma = float(setup.agent.gamma)
-    v_star, q_star = true_values(lay, gamma, cfg.step_reward, cfg.goal_reward, cfg.collision_reward)
-    cells = np.argwhere(image_bank.reachable_cells(lay))
-    cells = cells[~np.all(cells == np.asarray(lay.goal), axis=1)]
-    poses = image_bank.lattice_poses(lay, cells).reshape(-1, 3)
-    rch = np.repeat(cells, 4, axis=0)
-    hh = np.tile(np.arange(4), len(cells))
-    v = v_star[rch[:, 0], rch[:, 1], hh]
-    qs = q_star[rch[:, 0], rch[:, 1], hh]
-    keep = np.isfinite(v)
-    poses, v, qs = poses[keep], v[keep], qs[keep]
-    obs = jax.jit(jax.vmap(lambda p: env.reset(jax.random.PRNGKey(0), pose=p).obs))(jnp.asarray(poses))
-    model = st.model
-    sf = hasattr(model, "reward")
+    sf = hasattr(st.model, "reward")
     head = int(k) if sf and getattr(st.learner, "uses_slots", False) else 0
-
-    @jax.jit
-    def values(params, obs):
-        if sf:
-            phi = model.apply({"params": params}, obs, method=model.phi)
-            r_hat = model.apply({"params": params}, phi, method=model.reward)
-            q = model.apply({"params": params}, obs, head, method=model.q)
-            return q, r_hat
-        return model.apply({"params": params}, obs), jnp.zeros(obs.shape[0])
-
-    stand_value = cfg.step_reward / (1 - gamma)
-    horizon = env.step_limit if horizon is None else int(horizon)
-    rollouts = jax.jit(lambda params, key: greedy_returns(env, values, params, jnp.asarray(poses), horizon, gamma, key)) \
-        if horizon > 0 else None
+    table = PoseDiagnosis(st.env, st.model, setup.agent.gamma, head, horizon)
     seeds = []
     for i in range(setup.run.num_seeds):
         run = first if i == 0 else pose_lib.load_run(run_dir, k, i, restore="params")
-        q, r_hat = (np.asarray(x, np.float64) for x in values(run.params, obs))
-        g = q.argmax(1)
-        best = qs.max(1)
-        q_g = qs[np.arange(len(g)), g]
-        qmax = q.max(1)
-        out = dict(seed=setup.run.seed + i, poses=int(len(v)),
-                   greedy_share=[round(float((g == a).mean()), 3) for a in range(q.shape[1])],
-                   greedy_optimal=round(float((q_g >= best - 1e-9).mean()), 3),
-                   regret=round(float((v - q_g).mean()), 3),
-                   q_bias=round(float((qmax - v).mean()), 3), q_rms=round(float(np.sqrt(((qmax - v) ** 2).mean())), 3),
-                   q_mean_per_action=[round(float(x), 3) for x in q.mean(0)])
-        if sf:
-            false_goal = r_hat > (1 - gamma) * v
-            stand = g == 0
-            out.update(r_hat_mean=round(float(r_hat.mean()), 4), r_hat_std=round(float(r_hat.std()), 4),
-                       r_hat_max=round(float(r_hat.max()), 4),
-                       false_goal_share=round(float(false_goal.mean()), 3),
-                       stand_greedy_false_goal_share=(round(float(false_goal[stand].mean()), 3) if stand.any() else None),
-                       q_stand_fixed_point_rms=(round(float(np.sqrt(((q[stand, 0] - r_hat[stand] / (1 - gamma)) ** 2).mean())), 3)
-                                                if stand.any() else None))
-        if rollouts is not None:
-            g, g_hat, q0, reached = (np.asarray(x, np.float64) for x in rollouts(run.params, jax.random.PRNGKey(1)))
-            rms = lambda x: round(float(np.sqrt((x ** 2).mean())), 3)
-            out.update(rollout_reached=round(float(reached.mean()), 3), rollout_return_mean=round(float(g.mean()), 3),
-                       q0_mean=round(float(q0.mean()), 3),
-                       q_error_mean=round(float((q0 - g).mean()), 3), q_error_rms=rms(q0 - g))
-            if sf:
-                out.update(psi_error_mean=round(float((q0 - g_hat).mean()), 3), psi_error_rms=rms(q0 - g_hat),
-                           reward_model_error_mean=round(float((g_hat - g).mean()), 3),
-                           reward_model_error_rms=rms(g_hat - g))
-        seeds.append(out)
+        seeds.append(dict(seed=setup.run.seed + i, **table(run.params)))
     return dict(run_dir=os.path.abspath(run_dir), stage=int(k), map=setup.maps[k], method=setup.method,
-                env_steps=int(first.meta.get("env_steps", 0)), checkpoint=first.position, gamma=gamma,
-                horizon=horizon,
-                v_star_mean=round(float(v.mean()), 3), stand_forever_value=round(stand_value, 3),
-                seeds=seeds)
+                env_steps=int(first.meta.get("env_steps", 0)), checkpoint=first.position, **table.meta, seeds=seeds)
 
 
 def main(argv=None):
