@@ -43,3 +43,25 @@ for name, r in rows.items():
     t = "" if name == "uniform" else f"{welch(base, r['succ']):+.1f}"
     print(f"| {name} | {', '.join(map(str, r['succ']))} | {sum(r['succ'])}/{50 * len(r['succ'])} | {t} | {r['last']} "
           f"| {fmt(r['r_goal'])} | {fmt(r['q'])} |")
+
+# The same runs' tables at every lattice pose (scripts/q_diagnose.py's PoseDiagnosis, in the
+# poses_s*.json of goal_samples.py runs that wrote them): per setting, each value's mean over
+# seeds, and its range.
+POSE_FILES = sorted(HERE.glob("poses_s*.json"))
+KEYS = ["rollout_reached", "false_goal_share", "q_bias", "q_error_mean", "psi_error_mean", "reward_model_error_mean"]
+if POSE_FILES:
+    per = {}
+    for f in POSE_FILES:
+        for key, res in json.load(open(f))["results"].items():
+            per.setdefault(key, []).extend(res["poses"])
+    print()
+    print(f"At every lattice pose ({', '.join(f.name for f in POSE_FILES)}): mean over seeds [min, max]")
+    print()
+    print("| setting | seeds | " + " | ".join(KEYS) + " |")
+    print("|---|---|" + "---|" * len(KEYS))
+    for key, seeds in per.items():
+        cells = []
+        for k in KEYS:
+            xs = [s[k] for s in seeds if s.get(k) is not None]
+            cells.append(f"{sum(xs) / len(xs):+.3f} [{min(xs):+.2f}, {max(xs):+.2f}]" if xs else "")
+        print(f"| {key} | {len(seeds)} | " + " | ".join(cells) + " |")
