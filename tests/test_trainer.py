@@ -422,6 +422,8 @@ def test_omega_transfer_trains_only_omega(env, sf0_history):
     dict(goal_samples=4, transfer="omega"),
     dict(goal_samples=4, goal_transitions=4),
     dict(goal_transitions=4, fused_update=False),
+    dict(sf_omega_weight=32.0, old_head_data="own"),
+    dict(sf_q_weight=1.0, double_dqn=True, goal_transitions=4),
 ])
 def test_sf_update_variants_trace(env, overrides):
   """Every option combination traces to an update that keeps the TrainState's avals."""
@@ -436,6 +438,14 @@ def test_sf_update_variants_trace(env, overrides):
   assert (abstract.next_frames is None) == (agent.sf_reward_pairing == "leaving")
 
 
+def _sf_stage_and_last_state(request, which):
+  """("stage0" | "sf_transfer") -> (its Stage, its last history state on the device)."""
+  if which == "stage0":
+    return request.getfixturevalue("sf0"), _dev(request.getfixturevalue("sf0_history")[-1][0])
+  stage, _, states, _ = request.getfixturevalue("sf_transfer")
+  return stage, _dev(states[-1])
+
+
 @pytest.mark.parametrize("which,goal_samples", [("stage0", 0), ("sf_transfer", 0), ("stage0", 8)])
 def test_fused_update_equals_two_passes(request, which, goal_samples):
   """agent.fused_update (the default): one pass gives exactly the gradients and losses of the
@@ -443,12 +453,8 @@ def test_fused_update_equals_two_passes(request, which, goal_samples):
   in D_R (agent.goal_samples), on the batch's arrival states and those."""
   from sfjax.agent import replay as replay_lib, update as U
 
-  if which == "stage0":
-    stage, s = request.getfixturevalue("sf0"), request.getfixturevalue("sf0_history")[-1][0]
-  else:
-    stage, _, states, _ = request.getfixturevalue("sf_transfer")
-    s = states[-1]
-  s, L = _dev(s), stage.learner
+  stage, s = _sf_stage_and_last_state(request, which)
+  L = stage.learner
   assert L.fused and set(L.loss_keys) >= {"sf_td", "reward_loss", "recon"}
   k1, k2 = jax.random.split(jax.random.PRNGKey(7))
   B = UNIT.batch_size
@@ -489,6 +495,44 @@ def test_fused_update_equals_two_passes(request, which, goal_samples):
   jax.tree_util.tree_map(close, g_feat, g_feat2)
   if L.b_term:
     assert float(jnp.abs(g_feat["B"]["w"][0]).max()) > 0  # Eq. 11's B^0 term is in the pass
+
+
+@pytest.mark.parametrize("which", ["stage0", "sf_transfer"])
+def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
+  """agent.sf_q_weight: the fused pass adds λ·DQN's loss on Q = ψ(φ_s, a)ᵀω (true r_t, target
+  ψ⁻ᵀω) of head k. Its value is DQN's loss computed apart on the network's own Q; its gradient
+  reaches θ_ψ and θ_φ (and the decoder not, ω not), and λ = 0 leaves the paper's gradients."""
+  from sfjax.agent import losses as Ls, replay as replay_lib, update as U
+
+  stage, s = _sf_stage_and_last_state(request, which)
+  L0 = stage.learner
+  L1 = U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=2.0), L0.model, L0.k)
+  assert L1.loss_keys == L0.loss_keys + ("sf_q",)
+  batch = U.with_arrival(replay_lib.sample(s.replay, jax.random.PRNGKey(7), UNIT.batch_size), s.next_frames)
+  ob = (U.arrival_reward_data(replay_lib.sample_all_tasks(s.replay, jax.random.PRNGKey(8), UNIT.batch_size),
+                              s.next_frames) if L0.b_term else None)
+  _, g_psi0, terms0, g_feat0 = jax.jit(L0.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
+  _, g_psi1, terms1, g_feat1 = jax.jit(L1.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
+  # the term, apart: head k's Q from the network's own q method, the target from ψ⁻ on φ(s')
+  m, k = L0.model, L0.k
+  q_on = m.apply({"params": s.params}, batch.obs, k, method=m.q)
+  phi2 = m.apply({"params": s.params}, batch.next_obs, method=m.phi)
+  q_tg = jnp.einsum("bad,d->ba", m.apply({"params": {**s.params, "psi": s.target_params}}, phi2, k, method=m.psi),
+                    s.params["omega"]["w"])
+  per = jax.vmap(Ls.dqn_loss, (0, 0, 0, 0, 0, None, None))(q_on, batch.action, batch.reward,
+                                                            s.hp["gamma"] * batch.discount, q_tg, None, 1.0)
+  want = float(jnp.sum(per * batch.valid) / jnp.maximum(jnp.sum(batch.valid), 1))
+  assert want > 0
+  np.testing.assert_allclose(float(terms1["sf_q"]), want, rtol=1e-5)
+  for key in terms0:
+    np.testing.assert_allclose(np.asarray(terms1[key]), np.asarray(terms0[key]), rtol=1e-6)
+  moved = lambda a, b: max(float(jnp.abs(x - y).max()) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+  assert moved(g_feat1["phi"], g_feat0["phi"]) > 0 and moved(g_psi1, g_psi0) > 0
+  jax.tree_util.tree_map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)),
+                         {key: g_feat1[key] for key in ("omega", "decoder")}, {key: g_feat0[key] for key in ("omega", "decoder")})
+  # a setting it cannot join is refused before any compile
+  with pytest.raises(ValueError, match="sf_q_weight is a term of the fused update"):
+    U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=1.0, fused_update=False), L0.model, L0.k)
 
 
 @pytest.mark.parametrize("impl", ["fused", "pallas"])

@@ -96,7 +96,16 @@ class AgentConfig:
     b_weight: float = 1.0  # weight of Σ_i ||φ^i - B^i φ^k||² in Eq. 11
     train_old_heads: bool = True  # Eq. 10 over all ψ^i (True) or only ψ^k (paper's footnote)
     huber_delta: float = 1.0  # DQN loss
-    double_dqn: bool = False  # (silent) plain DQN as in Mnih et al. 2015
+    double_dqn: bool = False  # (silent) plain DQN as in Mnih et al. 2015; SF-RL: a* from the online ψ
+    # (not in the paper) λ of losses.sf_td_loss: Eq. 6's TD error counted once more along ω, the
+    # one direction of ψ that Q = ψᵀω sees (λ = |φ| weights Q's error as all of ψ's dimensions
+    # together). 0 = the paper's Eq. 6, where Q's error is 1 of |φ| directions of the loss.
+    sf_omega_weight: float = 0.0
+    # (not in the paper) weight of a DQN loss (Huber, the true r_t, target ψ⁻ᵀω) on SF-RL's
+    # Q = ψ(φ_s, a)ᵀω, added to the update, whose gradient reaches θ_ψ AND θ_φ (ω only scores):
+    # φ is then shaped by control as DQN's features are, not by Eq. 7 alone. 0 = the paper.
+    # Needs the fused update (agent.fused_update, sf_reward_pairing=arrival, old_head_data=current).
+    sf_q_weight: float = 0.0
     supervised_samples: int = 160000  # (paper) 1.6e5 A*-labelled samples
     # Storage of float (depth) frames in the replay (and SF-RL's goal frames): float16 halves the
     # biggest array of a depth run (slots x capacity x 64x64 x 4 B = 3.3 GB per seed in float32
@@ -278,6 +287,16 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError("agent.goal_transitions adds to the current task's D_T; with agent.old_head_data=own "
                          "every head has its own task's batch: set one of them back (goal_transitions=0 or "
                          "old_head_data=current)")
+    for key in ("sf_omega_weight", "sf_q_weight"):
+        if getattr(agent, key) < 0:
+            raise ValueError(f"agent.{key} must be >= 0, got {getattr(agent, key)}")
+    if agent.sf_q_weight and not (agent.kind == "sf_rl" and agent.fused_update and agent.sf_reward_pairing == "arrival"
+                                  and agent.old_head_data == "current" and agent.transfer != "omega"):
+        raise ValueError(f"agent.sf_q_weight={agent.sf_q_weight} is a term of SF-RL's fused update: it needs "
+                         f"agent.kind=sf_rl, agent.fused_update=true, agent.sf_reward_pairing=arrival, "
+                         f"agent.old_head_data=current and a transfer that trains ψ (got kind={agent.kind!r}, "
+                         f"fused_update={agent.fused_update}, sf_reward_pairing={agent.sf_reward_pairing!r}, "
+                         f"old_head_data={agent.old_head_data!r}, transfer={agent.transfer!r})")
     if agent.old_head_data not in ("current", "own"):
         raise ValueError(f"agent.old_head_data={agent.old_head_data!r} is not one of current, own")
     if not 0.0 < agent.goal_ring_fraction <= 1.0:

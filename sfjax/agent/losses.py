@@ -63,10 +63,19 @@ def q_old_task(psi_i: Array, B_i: Optional[Array], omega_i: Array) -> Array:
 
 def sf_td_loss(phi_tm1: Array, a_tm1: Array, discount_t: Array, phi_t: Array, psi_tm1: Array,
                psi_target_t: Array, omega: Array, psi_select_t: Optional[Array] = None, *,
-               cumulant: str = "phi_t", reduction: str = "sum") -> Array:
+               cumulant: str = "phi_t", reduction: str = "sum", omega_weight: float = 0.0) -> Array:
   """Eq. 6, the successor-feature TD loss for one transition (optimises θ_ψ only).
 
       L(θ_ψ) = E[(φ_s + γ ψ(φ_s', a*; θ⁻_ψ) − ψ(φ_s, a; θ_ψ))²],  a* = argmax_a' ψ(φ_s', a')ᵀω
+
+  With ``omega_weight`` λ > 0 (not in the paper; default 0) the TD error δ (the vector inside
+  the square) also counts along ω's direction, the one part of ψ that Q = ψᵀω sees:
+
+      ||δ||² + λ (δᵀω / ||ω||)²         (each term / d under reduction="mean")
+
+  δᵀω is Q's own TD error on the reward model R̂ = φᵀω, so λ = d weights Q's error as much as
+  all of ψ's d dimensions together; ω only scores (stop_gradient), so the loss still moves θ_ψ
+  alone, and its minimum, δ = 0, is Eq. 6's.
 
   Args:
     phi_tm1: φ(s_tm1) [d].  phi_t: φ(s_t) [d].  (One of them is the cumulant, see module doc.)
@@ -83,6 +92,7 @@ def sf_td_loss(phi_tm1: Array, a_tm1: Array, discount_t: Array, phi_t: Array, ps
     reduction: "sum" (default: the squared norm over the d features, as the paper's (·)² of a
       vector) or "mean" (1/d of it). Eq. 6 is minimised by its own optimiser step, and Adam is
       invariant to a constant loss scale, so this mainly matters for plain SGD.
+    omega_weight: λ above, >= 0.
 
   Returns: scalar loss. The target (cumulant and ψ⁻ term) is under stop_gradient.
   """
@@ -103,13 +113,18 @@ def sf_td_loss(phi_tm1: Array, a_tm1: Array, discount_t: Array, phi_t: Array, ps
   target = _f32(c) + _f32(discount_t) * _f32(psi_target_t)[a_star]
   target = jax.lax.stop_gradient(target)
   td = target - _f32(psi_tm1)[a_tm1]
-  return _reduce(jnp.square(td), reduction)
+  loss = _reduce(jnp.square(td), reduction)
+  if omega_weight:
+    w = jax.lax.stop_gradient(_f32(omega))
+    along = td @ w / jnp.maximum(jnp.linalg.norm(w), 1e-8)
+    loss = loss + omega_weight * jnp.square(along) / (td.shape[-1] if reduction == "mean" else 1)
+  return loss
 
 
 def sf_transfer_td_loss(phi_tm1: Array, a_tm1: Array, discount_t: Array, phi_t: Array,
                         psi_tm1: Array, psi_target_t: Array, omegas: Array, head_mask: Array,
                         psi_select_t: Optional[Array] = None, *, cumulant: str = "phi_t",
-                        reduction: str = "sum") -> Array:
+                        reduction: str = "sum", omega_weight: float = 0.0) -> Array:
   """Eq. 10, the SF TD loss of stage k over the heads ψ^1..ψ^k, all on the current features φ^k.
 
       L^k({θ_ψ^i}) = Σ_{i≤k} E_{D^i_T}[(φ^k_s + γ ψ^i(φ^k_s', a^{i*}; θ⁻_ψ^i) − ψ^i(φ^k_s, a; θ_ψ^i))²]
@@ -129,7 +144,8 @@ def sf_transfer_td_loss(phi_tm1: Array, a_tm1: Array, discount_t: Array, phi_t: 
   chex.assert_shape(omegas, (psi_tm1.shape[0], psi_tm1.shape[-1]))
   chex.assert_shape(head_mask, (psi_tm1.shape[0],))
   one = lambda p, pt, w, ps: sf_td_loss(phi_tm1, a_tm1, discount_t, phi_t, p, pt, w, ps,
-                                         cumulant=cumulant, reduction=reduction)
+                                         cumulant=cumulant, reduction=reduction,
+                                         omega_weight=omega_weight)
   if psi_select_t is None:
     per_head = jax.vmap(lambda p, pt, w: one(p, pt, w, None))(psi_tm1, psi_target_t, omegas)
   else:

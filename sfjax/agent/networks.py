@@ -332,6 +332,11 @@ class SFNetwork(nn.Module):
   def psi_all(self, phi):
     return self.sf_head(self._psi_in(phi), None)
 
+  def psi_grad_to_phi(self, phi, head=0):
+    """ψ(φ, ·) with the gradient reaching φ: only for ``agent.sf_q_weight``'s Q loss (update.py),
+    which a true reward anchors, so it offers no trivial φ ≡ 0."""
+    return self.sf_head(phi, head)
+
   def map_features(self, phi):
     return self.feature_maps(phi)
 

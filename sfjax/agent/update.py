@@ -237,13 +237,19 @@ class SFLearner(_WeightCopy):
     self.goal_samples = getattr(agent, "goal_samples", 0) if self.arrival else 0
     # ... and to every D_T batch of Eq. 6 / 10 (agent.goal_transitions; current-task batches only)
     self.goal_transitions = getattr(agent, "goal_transitions", 0) if self.arrival else 0
-    keys = (["sf_td"] if self.train_psi else []) + ["reward_loss"]
-    keys += (["recon"] if self.recon else []) + (["b_reg"] if self.b_term else [])
-    self.loss_keys = tuple(keys)
     # One pass for both objectives (see fused_grads); the literal-Eq. 10 data ("own": old heads
     # on their own tasks' batches), reward-on-leaving and ω-only transfer keep two passes.
     self.fused = (agent.fused_update and self.arrival and self.train_psi
                   and not (self.multihead and self.old_head_data == "own"))
+    # agent.sf_q_weight: a DQN loss on ψᵀω into θ_ψ and θ_φ, a term of the fused pass only
+    self.q_weight = float(getattr(agent, "sf_q_weight", 0.0))
+    if self.q_weight and not self.fused:
+      raise ValueError("agent.sf_q_weight is a term of the fused update: set agent.fused_update=true, "
+                       "sf_reward_pairing=arrival, old_head_data=current, and a transfer that trains ψ")
+    keys = (["sf_td"] if self.train_psi else []) + ["reward_loss"]
+    keys += (["recon"] if self.recon else []) + (["b_reg"] if self.b_term else [])
+    keys += ["sf_q"] if self.q_weight else []
+    self.loss_keys = tuple(keys)
 
   # ---- construction ---------------------------------------------------------------------
   def init_params(self, rng, obs):
@@ -284,7 +290,7 @@ class SFLearner(_WeightCopy):
     """Eq. 6 / 10 w.r.t. θ_ψ. ``phis``: (φ_s, φ_s') already computed (the fused update), else
     both from ``params``' θ_φ here, without gradient either way."""
     agent, model = self.agent, self.model
-    td = dict(cumulant=self.cumulant)
+    td = dict(cumulant=self.cumulant, omega_weight=float(agent.sf_omega_weight))
     if self.multihead and self.old_head_data == "own":
       # Literal Eq. 10: head i on its own task's transitions D^i_T. batch fields [K, B, ...].
       K, B = batch.action.shape
@@ -469,11 +475,35 @@ class SFLearner(_WeightCopy):
       l_sf = self._sf_loss(psi_p, params, target_psi, memory, batch, hp["gamma"], phis=(phi_s, phi_s2))
       phi_r = phi_s2 if goal is None else jnp.concatenate([phi_s2, self._phi(p, goal.obs)], axis=0)
       l_feat, terms = self._feat_loss(train_p, params, memory, rb, ob, hp, phi=phi_r)
-      return l_sf + l_feat, (l_sf, terms)
+      out = l_sf + l_feat
+      if self.q_weight:
+        terms = {**terms, "sf_q": self._q_loss(psi_p, p, params, target_psi, batch, hp["gamma"], phi_s2)}
+        out = out + self.q_weight * terms["sf_q"]
+      return out, (l_sf, terms)
 
     (_, (l_sf, terms)), (g_psi, g_feat) = jax.value_and_grad(total, argnums=(0, 1), has_aux=True)(
         params["psi"], train_p)
     return l_sf, g_psi, terms, g_feat
+
+  def _q_loss(self, psi_p, p, params, target_psi, batch, gamma, phi_s2):
+    """``agent.sf_q_weight``'s term: DQN's loss (``losses.dqn_loss``, the true r_t) on head k's
+    Q = ψ(φ_s, a)ᵀω, with φ_s = φ(s_tm1) from ``p`` and ψ through ``psi_grad_to_phi``, so the
+    gradient reaches θ_ψ and θ_φ; the target ψ⁻(φ_s', ·)ᵀω with φ_s' stopped; ω is ``params``'
+    (no gradient: it stays Eq. 7's reward regressor); a* as Eq. 6's (``double_dqn``)."""
+    _q_batch = jax.vmap(L.q_from_sf, in_axes=(0, None))  # [B, A, d], [d] -> [B, A]
+    model, head, agent = self.model, self.k, self.agent
+    omega = jax.lax.stop_gradient(params["omega"]["w"])
+    phi_s = self._phi(p, batch.obs)
+    psi_on = model.apply({"params": {**p, "psi": psi_p}}, phi_s, head, method=model.psi_grad_to_phi)
+    phi_s2 = jax.lax.stop_gradient(phi_s2)
+    q_tg = _q_batch(self._psi(params, target_psi, phi_s2, head), omega)
+    q_sel = (jax.lax.stop_gradient(_q_batch(self._psi(params, psi_p, phi_s2, head), omega))
+             if agent.double_dqn else None)
+    q_on = _q_batch(psi_on, omega)
+    per = jax.vmap(lambda q, a, r, d, t, s: L.dqn_loss(q, a, r, d, t, s, agent.huber_delta),
+                   in_axes=(0, 0, 0, 0, 0, 0 if q_sel is not None else None))(
+        q_on, batch.action, batch.reward, gamma * batch.discount, q_tg, q_sel)
+    return _masked_mean(per, batch.valid)
 
   def _fused_update(self, ts, rng, k_t, k_o, slot_mask, live):
     """``update`` with ``agent.fused_update``: both SGD steps from one pass (``fused_grads``),
