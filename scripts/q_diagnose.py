@@ -18,6 +18,9 @@ Per seed it reports:
 - `greedy_optimal`: the share of poses where the greedy action is one of Q*'s best.
 - `regret`: the mean of V*(s) - Q*(s, greedy).
 - `q_bias` and `q_rms`: max_a Q(s, a) - V*(s), mean and RMS.
+- `by_steps_to_goal`: per band of optimal steps to the goal (1, 2-3, 4-7, 8+), the poses, the
+  share whose greedy action is optimal, and the mean max Q against the mean V*: whether Q knows
+  the goal where it is near.
 - For SF-RL, the reward model R̂ = φᵀω on these states (the truth is -0.04), with:
   - `false_goal_share`: where R̂(s) > (1 - γ) V*(s). There, standing for ever on R̂ is worth more
     than the way to the goal. This is the trap of RESULTS' candidate (c).
@@ -119,6 +122,8 @@ class PoseDiagnosis:
         v, qs = v_star[rc[:, 0], rc[:, 1], h], q_star[rc[:, 0], rc[:, 1], h]
         keep = np.isfinite(v)
         self.v, self.q_star = v[keep], qs[keep]
+        from sfjax.mazes import astar
+        self.steps_to_goal = astar.bfs_cost_to_go(lay)[rc[:, 0], rc[:, 1], h][keep]
         poses = jnp.asarray(poses[keep])
         self.obs = jax.jit(jax.vmap(lambda p: env.reset(jax.random.PRNGKey(0), pose=p).obs))(poses)
         self.sf = sf = hasattr(model, "reward")
@@ -152,6 +157,12 @@ class PoseDiagnosis:
                    greedy_optimal=rnd((q_greedy >= qs.max(1) - 1e-9).mean()),
                    regret=rnd((v - q_greedy).mean()), q_bias=rnd((qmax - v).mean()), q_rms=rms(qmax - v),
                    q_mean_per_action=[rnd(x) for x in q.mean(0)])
+        # does Q know the goal where it is near? per band of optimal steps to the goal
+        out["by_steps_to_goal"] = {
+            f"{lo}-{hi}": dict(poses=int(m.sum()), greedy_optimal=rnd((q_greedy[m] >= qs[m].max(1) - 1e-9).mean()),
+                               q_max_mean=rnd(qmax[m].mean()), v_star_mean=rnd(v[m].mean()))
+            for lo, hi in ((1, 1), (2, 3), (4, 7), (8, 10 ** 6))
+            for m in [(self.steps_to_goal >= lo) & (self.steps_to_goal <= hi)] if m.any()}
         if self.sf:
             false_goal, stand = r_hat > (1 - gamma) * v, greedy == 0
             out.update(r_hat_mean=rnd(r_hat.mean(), 4), r_hat_std=rnd(r_hat.std(), 4), r_hat_max=rnd(r_hat.max(), 4),

@@ -86,6 +86,13 @@ def test_a_network_of_known_values_gives_the_defined_table(lay):
   assert out["reward_model_error_mean"] == pytest.approx((0.5 + 0.04) * disc, abs=1e-3)
   assert out["q_error_mean"] == pytest.approx(1.0 + 0.04 * disc, abs=1e-3)
   assert out["regret"] > 0 and out["greedy_optimal"] == 0.0  # standing is never optimal off the goal
+  # per band of steps to the goal: every pose counted once, Q = 1 against that band's V*
+  bands = out["by_steps_to_goal"]
+  assert sum(b["poses"] for b in bands.values()) == len(want_v)
+  steps = n[(n < astar.UNREACHABLE) & (n > 0)]
+  assert bands["1-1"]["poses"] == int((steps == 1).sum()) > 0
+  assert bands["1-1"]["v_star_mean"] == pytest.approx(1.0, abs=1e-3)  # one step: the +1 itself
+  assert all(b["q_max_mean"] == 1.0 and b["greedy_optimal"] == 0.0 for b in bands.values())
 
   out = table({"r": jnp.float32(-0.04), "q": stand_first})
   assert out["false_goal_share"] == 0.0  # -0.04 < (1-γ)V* wherever the goal is reachable
