@@ -24,8 +24,9 @@ map, the same schedule and the same agents' losses at a size a 2-core CPU trains
 
 Per variant (AgentConfig overrides joined by '+'), seeds vmapped in one program, it prints and
 writes: the training episodes that ended at the goal per window of env steps, the periodic greedy
-test's success rate (``--eval-every``), the final test (50 starts from run.test_seed), and
-scripts/q_diagnose.py's table at every lattice pose (``poses``).
+test's success rate (``--eval-every``), the final test (50 starts from run.test_seed),
+scripts/q_diagnose.py's table at every lattice pose (``poses``), and for SF-RL its reward model
+on the goal arrivals it retains (``diagnosis``, as scripts/goal_samples.py's).
 """
 import argparse
 import json
@@ -41,7 +42,8 @@ from sfjax.agent import trainer
 from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar
 
-from q_diagnose import PoseDiagnosis  # scripts/, beside this file
+from goal_samples import diagnose as reward_model_at_goal  # scripts/, beside this file
+from q_diagnose import PoseDiagnosis
 
 NET = NetworkConfig(conv_features=(16, 16, 16), conv_kernels=(4, 3, 3), conv_strides=(2, 1, 1),
                     feature_dim=32, decoder_features=(32, 16, 16), decoder_upsample="resize_conv",
@@ -66,7 +68,8 @@ def parse_variant(text: str) -> dict:
     return out
 
 
-def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_every: int, seed: int) -> dict:
+def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_every: int, seed: int,
+                pose_horizon=None) -> dict:
     t0 = time.time()
     stage = trainer.make_stage(AgentConfig(**{**AGENT, **over}), NET, run, env, 0)
     ts = stage.init(jax.random.PRNGKey(seed))
@@ -87,10 +90,13 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
     rows = stage.final_test(ts, 0)
     rows = rows if isinstance(rows, list) else [rows]
     one = (lambda i: ts.params) if run.num_seeds == 1 else (lambda i: jax.tree_util.tree_map(lambda x: x[i], ts.params))
-    table = PoseDiagnosis(env, stage.learner.model, stage.agent.gamma)
+    table = PoseDiagnosis(env, stage.learner.model, stage.agent.gamma, horizon=pose_horizon)
     poses = [table(one(i)) for i in range(run.num_seeds)]
+    # SF-RL: R̂ = φᵀω on the retained goal arrivals (target +1) and on other arrival states
+    diag = ([reward_model_at_goal(stage, ts, env, i) for i in range(run.num_seeds)]
+            if stage.agent.kind == "sf_rl" else [])
     return dict(successes=[int(r["successes"]) for r in rows], reward_mean=[round(float(r["reward_mean"]), 3) for r in rows],
-                curve=curve, poses=poses,
+                curve=curve, poses=poses, diagnosis=diag,
                 arrivals={f"{w * window}-{(w + 1) * window}": [int(x) for x in v] for w, v in sorted(arrivals.items())},
                 seconds=round(time.time() - t0, 1))
 
@@ -98,7 +104,8 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--map", default="map4", help=f"one of {', '.join(sfjax.registered())}")
-    p.add_argument("--image-bank", type=int, default=4, help="views per (cell, heading)")
+    p.add_argument("--image-bank", type=int, default=4,
+                   help="views per (cell, heading); 0: the live MJX env (its physics, collisions seen in the frames)")
     p.add_argument("--image-size", type=int, default=16)
     p.add_argument("--env", default="", help="EnvConfig overrides joined by '+', e.g. collision_reward=0.0")
     p.add_argument("--steps", type=int, default=150000)
@@ -108,6 +115,8 @@ def main():
     p.add_argument("--window", type=int, default=20000)
     p.add_argument("--eval-every", type=int, default=10000)
     p.add_argument("--seed", type=int, default=0, help="the PRNGKey that stage.init draws every seed from")
+    p.add_argument("--pose-horizon", type=int, default=None,
+                   help="steps of q_diagnose's greedy rollouts from every pose (default: the step limit; 0: none)")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     if a.map not in sfjax.registered():
@@ -122,12 +131,14 @@ def main():
                astar_reward=float(opt.reward_mean), agent=AGENT, steps=a.steps, results={})
     for name, over in variants:
         print(f"{name}:", flush=True)
-        res = run_variant(env, over, run, a.steps, a.window, a.eval_every, a.seed)
+        res = run_variant(env, over, run, a.steps, a.window, a.eval_every, a.seed, a.pose_horizon)
         out["results"][name] = res
         print(f"{name}: final test successes {res['successes']} of 50, reward {res['reward_mean']} "
               f"(A* {opt.reward_mean:.3f}); {res['seconds']} s", flush=True)
         for k, v in res["arrivals"].items():
             print(f"  training arrivals {k}: {v}", flush=True)
+        for i, d in enumerate(res["diagnosis"]):
+            print(f"  seed {i}: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
         for i, d in enumerate(res["poses"]):
             print(f"  seed {i} at every pose: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
         if a.out:  # after every variant: a cut-off run keeps what it finished

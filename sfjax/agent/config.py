@@ -105,6 +105,9 @@ class AgentConfig:
     # Q = ψ(φ_s, a)ᵀω, added to the update, whose gradient reaches θ_ψ AND θ_φ (ω only scores):
     # φ is then shaped by control as DQN's features are, not by Eq. 7 alone. 0 = the paper.
     # Needs the fused update (agent.fused_update, sf_reward_pairing=arrival, old_head_data=current).
+    # It DIVERGED in every run tried (Map4 at 16x16 on the CPU, λ = 1.0 and 0.1: Q reached ±1e3-3e4,
+    # docs/results/cpu_2026-12-24b): its target reads the online φ that it moves. Kept as the record
+    # of that experiment and as the place for a target copy of φ, not as a working option.
     sf_q_weight: float = 0.0
     supervised_samples: int = 160000  # (paper) 1.6e5 A*-labelled samples
     # Storage of float (depth) frames in the replay (and SF-RL's goal frames): float16 halves the
