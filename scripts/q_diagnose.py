@@ -21,6 +21,8 @@ Per seed it reports:
 - `by_steps_to_goal`: per band of optimal steps to the goal (1, 2-3, 4-7, 8+), the poses, the
   share whose greedy action is optimal, and the mean max Q against the mean V*: whether Q knows
   the goal where it is near.
+- `phi_probe_r2`: the held-out R² of a ridge readout of V* and of the steps to the goal from φ
+  (SF-RL's φ; DQN's last hidden layer), half of the cells fitted, the other half scored.
 - For SF-RL, the reward model R̂ = φᵀω on these states (the truth is -0.04), with:
   - `false_goal_share`: where R̂(s) > (1 - γ) V*(s). There, standing for ever on R̂ is worth more
     than the way to the goal. This is the trap of RESULTS' candidate (c).
@@ -77,6 +79,25 @@ def true_values(lay, gamma: float, step_reward: float, goal_reward: float, colli
     return v, q
 
 
+def value_probe(x: np.ndarray, y: np.ndarray, groups: np.ndarray, ridge: float = 1e-2, seed: int = 0) -> float:
+    """Held-out R² of a ridge readout y ≈ w·x + b: the poses split in two by ``groups`` (a cell's
+    four headings on one side), fitted on one half, scored on the other. 1 = x holds y linearly;
+    <= 0 = no better than the mean. ``ridge`` is λ per sample on standardised features."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    cells = np.unique(groups)
+    held = np.isin(groups, np.random.default_rng(seed).permutation(cells)[: len(cells) // 2])
+    xt, yt = x[~held], y[~held]
+    mu, sd = xt.mean(0), xt.std(0) + 1e-8
+    z = lambda a: (a - mu) / sd
+    a = np.c_[z(xt), np.ones(len(xt))]
+    reg = ridge * len(xt) * np.eye(a.shape[1])
+    reg[-1, -1] = 0.0  # no penalty on the bias
+    w = np.linalg.solve(a.T @ a + reg, a.T @ yt)
+    pred = np.c_[z(x[held]), np.ones(int(held.sum()))] @ w
+    resid, total = ((y[held] - pred) ** 2).sum(), ((y[held] - y[held].mean()) ** 2).sum()
+    return float(1.0 - resid / max(total, 1e-12))
+
+
 def greedy_returns(env, q_and_r_hat, params, poses, horizon: int, gamma: float, key):
     """From every pose, the greedy policy for ``horizon`` steps without auto-reset, stopping at
     the goal or the step limit. Returns (G, Ĝ, Q(s0, a0), reached) per pose."""
@@ -124,6 +145,7 @@ class PoseDiagnosis:
         self.v, self.q_star = v[keep], qs[keep]
         from sfjax.mazes import astar
         self.steps_to_goal = astar.bfs_cost_to_go(lay)[rc[:, 0], rc[:, 1], h][keep]
+        self.cell_id = (rc[:, 0] * lay.blocked.shape[1] + rc[:, 1])[keep]
         poses = jnp.asarray(poses[keep])
         self.obs = jax.jit(jax.vmap(lambda p: env.reset(jax.random.PRNGKey(0), pose=p).obs))(poses)
         self.sf = sf = hasattr(model, "reward")
@@ -136,6 +158,12 @@ class PoseDiagnosis:
             return model.apply({"params": params}, obs), jnp.zeros(obs.shape[0])
 
         self.values = jax.jit(values)
+        if sf:  # φ, ψ's input; a DQN / supervised network's φ is params['phi'] (its last hidden layer)
+            self.features = jax.jit(lambda params, obs: model.apply({"params": params}, obs, method=model.phi))
+        else:
+            from sfjax import pose as pose_lib
+            enc = pose_lib.feature_fn(model)
+            self.features = lambda params, obs: enc(params["phi"], obs)
         self.horizon = env.step_limit if horizon is None else int(horizon)
         self.rollouts = (jax.jit(lambda params, key: greedy_returns(env, values, params, poses, self.horizon, gamma, key))
                          if self.horizon > 0 else None)
@@ -163,6 +191,10 @@ class PoseDiagnosis:
                                q_max_mean=rnd(qmax[m].mean()), v_star_mean=rnd(v[m].mean()))
             for lo, hi in ((1, 1), (2, 3), (4, 7), (8, 10 ** 6))
             for m in [(self.steps_to_goal >= lo) & (self.steps_to_goal <= hi)] if m.any()}
+        # does φ hold the value / the distance to the goal? a linear readout, held-out cells
+        phi = np.asarray(self.features(params, self.obs), np.float64)
+        out["phi_probe_r2"] = dict(v_star=rnd(value_probe(phi, v, self.cell_id)),
+                                   steps_to_goal=rnd(value_probe(phi, self.steps_to_goal, self.cell_id)))
         if self.sf:
             false_goal, stand = r_hat > (1 - gamma) * v, greedy == 0
             out.update(r_hat_mean=rnd(r_hat.mean(), 4), r_hat_std=rnd(r_hat.std(), 4), r_hat_max=rnd(r_hat.max(), 4),

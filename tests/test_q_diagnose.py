@@ -93,10 +93,21 @@ def test_a_network_of_known_values_gives_the_defined_table(lay):
   assert bands["1-1"]["poses"] == int((steps == 1).sum()) > 0
   assert bands["1-1"]["v_star_mean"] == pytest.approx(1.0, abs=1e-3)  # one step: the +1 itself
   assert all(b["q_max_mean"] == 1.0 and b["greedy_optimal"] == 0.0 for b in bands.values())
+  assert out["phi_probe_r2"]["v_star"] <= 0.0  # a constant φ holds no value
 
   out = table({"r": jnp.float32(-0.04), "q": stand_first})
   assert out["false_goal_share"] == 0.0  # -0.04 < (1-γ)V* wherever the goal is reachable
   assert out["reward_model_error_mean"] == pytest.approx(0.0, abs=1e-4)
+
+
+def test_value_probe_scores_held_out_cells():
+  rng = np.random.default_rng(0)
+  groups = np.repeat(np.arange(40), 4)  # 40 cells x 4 headings
+  y = rng.normal(size=groups.size)
+  informative = np.c_[y + 0.01 * rng.normal(size=y.size), rng.normal(size=(y.size, 5))]
+  assert qd.value_probe(informative, y, groups) > 0.95
+  assert qd.value_probe(rng.normal(size=(y.size, 6)), y, groups) < 0.2  # features that know nothing
+  assert qd.value_probe(np.ones((y.size, 1)), y, groups) <= 0.0  # the constant: the train half's mean
 
 
 def test_a_bad_run_dir_is_refused(tmp_path, capsys):
