@@ -9,8 +9,8 @@ import pathlib
 import numpy as np
 
 HERE = pathlib.Path(__file__).parent
-WINDOWS = ((30000, 60000), (60000, 100000))
-ARRIVALS = ((0, 40000), (40000, 80000), (80000, 100000))
+WINDOWS = ((30000, 60000), (60000, 100000), (100000, 150000))
+ARRIVALS = ((0, 40000), (40000, 80000), (80000, 100000), (100000, 140000))
 BANDS = ("1-1", "2-3", "4-7", "8-1000000")
 POSE_KEYS = ("q_bias", "r_hat_mean", "false_goal_share", "q_stand_fixed_point_rms",
              "q_error_mean", "psi_error_mean", "reward_model_error_mean")
@@ -22,25 +22,32 @@ def fmt(xs, spec="+.3f"):
 
 
 def main():
-    groups = {}
+    groups, steps_of = {}, {}
     for f in sorted(HERE.glob("*.json")):
         d = json.loads(f.read_text())
         env = "live MJX" if d["image_bank"] == 0 else f"bank of {d['image_bank']}"
+        env += f", {d['steps'] // 1000}k steps"
         env += "".join(f", {k}={v}" for k, v in d.get("env", {}).items())
         for name, r in d["results"].items():
             groups.setdefault((env, name), []).append((f.name, r))
+            steps_of[(env, name)] = d["steps"]
     head = ("| env | setting | seeds | final successes (of 50 a seed) | mean periodic success "
             + " / ".join(f"{a // 1000}k-{b // 1000}k" for a, b in WINDOWS)
             + " | training arrivals a seed " + " / ".join(f"{a // 1000}k-{b // 1000}k" for a, b in ARRIVALS)
             + " | max Q at 1 / 2-3 / 4-7 / 8+ steps from the goal (V* 1.00 / 0.92 / 0.77 / 0.36) | R̂ on goal arrivals | "
             + " | ".join(POSE_KEYS) + " | files |")
-    rows = [head, "|" + "---|" * (10 + len(POSE_KEYS))]
+    rows = [head, "|" + "---|" * (9 + len(POSE_KEYS))]  # the windows past a run's steps stay empty
     for (env, name), runs in groups.items():
         succ = [s for _, r in runs for s in r["successes"]]
         curve = [c for _, r in runs for c in r["curve"]]
-        per = lambda lo, hi: fmt([np.mean(c["success_rate"]) for c in curve if lo < c["env_steps"] <= hi], ".3f")
+        steps = steps_of[(env, name)]
+        per = lambda lo, hi: (fmt([np.mean(c["success_rate"]) for c in curve if lo < c["env_steps"] <= hi], ".3f")
+                              if lo < steps else "")
         arr = []
         for lo, hi in ARRIVALS:
+            if lo >= steps:
+                arr.append("")
+                continue
             tot = sum(sum(v) for _, r in runs for k, v in r["arrivals"].items()
                       if lo <= int(k.split("-")[0]) and int(k.split("-")[1]) <= hi)
             arr.append(f"{tot / len(succ):.1f}")
