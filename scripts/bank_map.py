@@ -39,15 +39,13 @@ import numpy as np
 
 import sfjax
 from sfjax.agent import trainer
-from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
+from sfjax.agent.config import AgentConfig, RunConfig
 from sfjax.mazes import astar
 
-from goal_samples import diagnose as reward_model_at_goal  # scripts/, beside this file
+from goal_samples import NET  # scripts/, beside this file: the tests' tiny network
+from goal_samples import diagnose as reward_model_at_goal
 from q_diagnose import PoseDiagnosis
 
-NET = NetworkConfig(conv_features=(16, 16, 16), conv_kernels=(4, 3, 3), conv_strides=(2, 1, 1),
-                    feature_dim=32, decoder_features=(32, 16, 16), decoder_upsample="resize_conv",
-                    psi_hidden=64, dtype="float32")
 AGENT = dict(lr=2.5e-4, batch_size=64, gamma=0.99, target_update_every=1000, update_every=4,
              learning_starts=30000, replay_capacity=100000, eps_decay_steps=100000, eps_end=0.1,
              max_tasks=1)

@@ -467,17 +467,20 @@ class SFLearner(_WeightCopy):
     rb = reward_data_of(batch)
     if goal is not None:
       rb = concat_batches(rb, goal)
-    phi_s = self._phi(params, batch.obs)  # not differentiated: Eq. 6 stops it, Eq. 7 never reads it
+    # φ(s_t): not differentiated (Eq. 6 stops it, Eq. 7 never reads it), except by sf_q_weight's
+    # term, which then computes it once inside the pass, with gradient
+    phi_s = None if self.q_weight else self._phi(params, batch.obs)
 
     def total(psi_p, train_p):
       p = {**params, **train_p}
       phi_s2 = self._phi(p, batch.next_obs)
-      l_sf = self._sf_loss(psi_p, params, target_psi, memory, batch, hp["gamma"], phis=(phi_s, phi_s2))
+      phi_s_g = self._phi(p, batch.obs) if self.q_weight else phi_s
+      l_sf = self._sf_loss(psi_p, params, target_psi, memory, batch, hp["gamma"], phis=(phi_s_g, phi_s2))
       phi_r = phi_s2 if goal is None else jnp.concatenate([phi_s2, self._phi(p, goal.obs)], axis=0)
       l_feat, terms = self._feat_loss(train_p, params, memory, rb, ob, hp, phi=phi_r)
       out = l_sf + l_feat
       if self.q_weight:
-        terms = {**terms, "sf_q": self._q_loss(psi_p, p, params, target_psi, batch, hp["gamma"], phi_s2)}
+        terms = {**terms, "sf_q": self._q_loss(psi_p, params, target_psi, batch, hp["gamma"], phi_s_g, phi_s2)}
         out = out + self.q_weight * terms["sf_q"]
       return out, (l_sf, terms)
 
@@ -485,16 +488,15 @@ class SFLearner(_WeightCopy):
         params["psi"], train_p)
     return l_sf, g_psi, terms, g_feat
 
-  def _q_loss(self, psi_p, p, params, target_psi, batch, gamma, phi_s2):
+  def _q_loss(self, psi_p, params, target_psi, batch, gamma, phi_s, phi_s2):
     """``agent.sf_q_weight``'s term: DQN's loss (``losses.dqn_loss``, the true r_t) on head k's
-    Q = ψ(φ_s, a)ᵀω, with φ_s = φ(s_tm1) from ``p`` and ψ through ``psi_grad_to_phi``, so the
+    Q = ψ(φ_s, a)ᵀω, with φ_s = φ(s_tm1) differentiated and ψ through ``psi_grad_to_phi``, so the
     gradient reaches θ_ψ and θ_φ; the target ψ⁻(φ_s', ·)ᵀω with φ_s' stopped; ω is ``params``'
     (no gradient: it stays Eq. 7's reward regressor); a* as Eq. 6's (``double_dqn``)."""
     _q_batch = jax.vmap(L.q_from_sf, in_axes=(0, None))  # [B, A, d], [d] -> [B, A]
     model, head, agent = self.model, self.k, self.agent
     omega = jax.lax.stop_gradient(params["omega"]["w"])
-    phi_s = self._phi(p, batch.obs)
-    psi_on = model.apply({"params": {**p, "psi": psi_p}}, phi_s, head, method=model.psi_grad_to_phi)
+    psi_on = model.apply({"params": {**params, "psi": psi_p}}, phi_s, head, method=model.psi_grad_to_phi)
     phi_s2 = jax.lax.stop_gradient(phi_s2)
     q_tg = _q_batch(self._psi(params, target_psi, phi_s2, head), omega)
     q_sel = (jax.lax.stop_gradient(_q_batch(self._psi(params, psi_p, phi_s2, head), omega))
