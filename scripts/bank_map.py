@@ -17,7 +17,9 @@ map, the same schedule and the same agents' losses at a size a 2-core CPU trains
   0.25 m nearer the wall, which its newest frame shows. ``--env collision_reward=0.0`` removes
   that aliasing (and the penalty) as a control;
 * the network is the tests' tiny one on 16 x 16 frames (``NET``), so its learning rate is higher
-  than the paper's (``AGENT['lr']``);
+  than the paper's (``AGENT['lr']``); ``--net paper`` is the paper's network (NetworkConfig's
+  defaults: bf16 compute, for the GPU) at the paper's 2.5e-5, with ``--image-size 64`` the GPU
+  runs' setting, so a refit (below) can run where the published runs did;
 * the schedule is the GPU runs' (``AGENT``): learning from 30,000 env steps, ε from 1.0 to 0.1 over
   100,000 more, one batch of 64 per 4 env steps, a replay of 100,000, the target copied every
   1,000 updates, γ = 0.99. Only the envs are fewer (16 a seed, the GPU runs 80).
@@ -27,6 +29,14 @@ writes: the training episodes that ended at the goal per window of env steps, th
 test's success rate (``--eval-every``), the final test (50 starts from run.test_seed),
 scripts/q_diagnose.py's table at every lattice pose (``poses``), and for SF-RL its reward model
 on the goal arrivals it retains (``diagnosis``, as scripts/goal_samples.py's).
+
+``--refit-psi N`` (SF-RL) then asks whether ψ or φ is what fails: it freezes the trained θ_φ
+and ω, trains ψ alone for N more Eq. 6 updates on the final replay (the run's batch, goal
+transitions, lr and target period; a fresh Adam state), and reports the pose table and the
+final test again under ``refit``. If Q then has a slope towards the goal, φ holds what ψ needs
+and ψ only failed to track it while φ moved; if it stays flat, either φ lacks it or Eq. 6's
+vector regression cannot bring it out. ``--refit-loss q`` refits ψ on DQN's scalar loss on
+ψᵀω instead (into θ_ψ alone, φ and ω frozen as before), which tells those two apart.
 """
 import argparse
 import json
@@ -35,11 +45,13 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 
 import sfjax
 from sfjax.agent import trainer
-from sfjax.agent.config import AgentConfig, RunConfig
+from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar
 
 from goal_samples import NET  # scripts/, beside this file: the tests' tiny network
@@ -66,10 +78,54 @@ def parse_variant(text: str) -> dict:
     return out
 
 
+def refit_psi(stage, ts, updates: int, loss_kind: str = "sf"):
+    """θ_ψ after ``updates`` Eq. 6 steps with θ_φ, ω and the replay frozen (every seed, vmapped):
+    the run's loss (``SFLearner._sf_loss``, goal transitions included), batch size, learning
+    rate, γ and target period, with a fresh Adam state (no clipping). Returns (params with the new ψ, the mean
+    loss over the first and the last 1,000 steps). ``loss_kind="q"``: DQN's loss on Q = ψᵀω
+    instead of Eq. 6 (the true r_t, target ψ⁻ᵀω, Huber), still into θ_ψ alone: whether a value
+    with a slope can be read from this φ through ψ's layers at all."""
+    from sfjax.agent import replay as replay_lib, update as U
+    learner, agent = stage.learner, stage.agent
+    tx = optax.adam(agent.lr)
+
+    def one(ts_i, key):
+        params = ts_i.params
+
+        def body(carry, k):
+            psi, tgt, opt, i = carry
+            batch = learner.with_goal_transitions(
+                ts_i, U.with_arrival(replay_lib.sample(ts_i.replay, k, agent.batch_size), ts_i.next_frames), k)
+            if loss_kind == "q":  # DQN's loss on ψᵀω (agent.sf_q_weight's term), here into θ_ψ alone
+                phi = jax.lax.stop_gradient(learner._phi(params, jnp.concatenate([batch.obs, batch.next_obs], 0)))
+                phi_s, phi_s2 = jnp.split(phi, 2)
+                loss, g = jax.value_and_grad(learner._q_loss)(psi, params, tgt, batch, agent.gamma, phi_s, phi_s2)
+            else:
+                loss, g = jax.value_and_grad(learner._sf_loss)(psi, params, tgt, ts_i.memory, batch, agent.gamma)
+            upd, opt = tx.update(g, opt, psi)
+            psi = optax.apply_updates(psi, upd)
+            i = i + 1
+            tgt = jax.tree_util.tree_map(lambda t, o: jnp.where(i % agent.target_update_every == 0, o, t), tgt, psi)
+            return (psi, tgt, opt, i), loss
+
+        psi0 = params["psi"]
+        (psi, _, _, _), losses = jax.lax.scan(body, (psi0, ts_i.target_params, tx.init(psi0), 0),
+                                              jax.random.split(key, updates))
+        return {**params, "psi": psi}, losses
+
+    keys = jax.random.split(jax.random.PRNGKey(7), stage.num_seeds)
+    f = jax.jit(jax.vmap(one) if stage.num_seeds > 1 else one)
+    params, losses = f(ts, keys if stage.num_seeds > 1 else keys[0])
+    losses = np.atleast_2d(np.asarray(losses))
+    n = min(1000, losses.shape[1])
+    return params, dict(first=[round(float(x), 3) for x in losses[:, :n].mean(1)],
+                        last=[round(float(x), 3) for x in losses[:, -n:].mean(1)])
+
+
 def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_every: int, seed: int,
-                pose_horizon=None) -> dict:
+                pose_horizon=None, refit: int = 0, net=NET, agent=AGENT, refit_loss: str = "sf") -> dict:
     t0 = time.time()
-    stage = trainer.make_stage(AgentConfig(**{**AGENT, **over}), NET, run, env, 0)
+    stage = trainer.make_stage(AgentConfig(**{**agent, **over}), net, run, env, 0)
     ts = stage.init(jax.random.PRNGKey(seed))
     arrivals, curve, next_eval = {}, [], eval_every
     while stage.env_steps(ts) < steps:
@@ -93,8 +149,19 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
     # SF-RL: R̂ = φᵀω on the retained goal arrivals (target +1) and on other arrival states
     diag = ([reward_model_at_goal(stage, ts, env, i) for i in range(run.num_seeds)]
             if stage.agent.kind == "sf_rl" else [])
+    out = {}
+    for loss_kind in (refit_loss.split(",") if refit and stage.agent.kind == "sf_rl" else []):
+        t1 = time.time()
+        params, losses = refit_psi(stage, ts, refit, loss_kind)
+        rows2 = stage.final_test(ts.replace(params=params), 0)
+        rows2 = rows2 if isinstance(rows2, list) else [rows2]
+        pick = (lambda i: params) if run.num_seeds == 1 else (lambda i: jax.tree_util.tree_map(lambda x: x[i], params))
+        out["refit" if loss_kind == "sf" else f"refit_{loss_kind}"] = dict(
+            updates=refit, loss=loss_kind, loss_values=losses, successes=[int(r["successes"]) for r in rows2],
+            reward_mean=[round(float(r["reward_mean"]), 3) for r in rows2],
+            poses=[table(pick(i)) for i in range(run.num_seeds)], seconds=round(time.time() - t1, 1))
     return dict(successes=[int(r["successes"]) for r in rows], reward_mean=[round(float(r["reward_mean"]), 3) for r in rows],
-                curve=curve, poses=poses, diagnosis=diag,
+                curve=curve, poses=poses, diagnosis=diag, **out,
                 arrivals={f"{w * window}-{(w + 1) * window}": [int(x) for x in v] for w, v in sorted(arrivals.items())},
                 seconds=round(time.time() - t0, 1))
 
@@ -105,6 +172,7 @@ def main():
     p.add_argument("--image-bank", type=int, default=4,
                    help="views per (cell, heading); 0: the live MJX env (its physics, collisions seen in the frames)")
     p.add_argument("--image-size", type=int, default=16)
+    p.add_argument("--obs", default="rgb", help="the env's obs: rgb (default) or gray (the GPU runs' default)")
     p.add_argument("--env", default="", help="EnvConfig overrides joined by '+', e.g. collision_reward=0.0")
     p.add_argument("--steps", type=int, default=150000)
     p.add_argument("--seeds", type=int, default=4)
@@ -115,21 +183,32 @@ def main():
     p.add_argument("--seed", type=int, default=0, help="the PRNGKey that stage.init draws every seed from")
     p.add_argument("--pose-horizon", type=int, default=None,
                    help="steps of q_diagnose's greedy rollouts from every pose (default: the step limit; 0: none)")
+    p.add_argument("--refit-psi", type=int, default=0,
+                   help="SF-RL: after training, this many Eq. 6 updates of ψ alone with φ, ω and the replay frozen")
+    p.add_argument("--refit-loss", default="sf",
+                   help="the refit's loss: sf (Eq. 6), q (DQN's loss on ψᵀω, into θ_ψ alone) or sf,q (both, "
+                        "each from the trained state; results 'refit' and 'refit_q')")
+    p.add_argument("--net", choices=("tiny", "paper"), default="tiny",
+                   help="tiny: the tests' network at lr 2.5e-4 (CPU); paper: NetworkConfig() at the paper's 2.5e-5 (GPU)")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     if a.map not in sfjax.registered():
         raise SystemExit(f"--map {a.map!r}: not a registered map; choose one of {', '.join(sfjax.registered())}")
+    bad = set(a.refit_loss.split(",")) - {"sf", "q"}
+    if bad:
+        raise SystemExit(f"--refit-loss {a.refit_loss!r}: {', '.join(sorted(bad))} not one of sf, q")
     variants = [(v, parse_variant(v)) for v in a.variants.split(",")]  # bad variants fail before any compile
     env_over = dict(kv.split("=", 1) for kv in a.env.split("+")) if a.env else {}
     env_over = {k: float(v) for k, v in env_over.items()}  # the reward and noise keys are floats
-    env = sfjax.make_env(a.map, image_size=a.image_size, obs="rgb", image_bank=a.image_bank, **env_over)
+    env = sfjax.make_env(a.map, image_size=a.image_size, obs=a.obs, image_bank=a.image_bank, **env_over)
     opt = astar.mean_optimal_steps(env.layout)
+    net, agent = (NET, AGENT) if a.net == "tiny" else (NetworkConfig(), {**AGENT, "lr": 2.5e-5})
     run = RunConfig(num_envs=a.num_envs, chunk_steps=2048, num_seeds=a.seeds, eval_envs=64, eval_steps=5000)
     out = dict(command=" ".join(sys.argv), map=a.map, image_bank=a.image_bank, image_size=a.image_size, env=env_over,
-               astar_reward=float(opt.reward_mean), agent=AGENT, steps=a.steps, results={})
+               astar_reward=float(opt.reward_mean), agent=agent, net=a.net, steps=a.steps, results={})
     for name, over in variants:
         print(f"{name}:", flush=True)
-        res = run_variant(env, over, run, a.steps, a.window, a.eval_every, a.seed, a.pose_horizon)
+        res = run_variant(env, over, run, a.steps, a.window, a.eval_every, a.seed, a.pose_horizon, a.refit_psi, net, agent, a.refit_loss)
         out["results"][name] = res
         print(f"{name}: final test successes {res['successes']} of 50, reward {res['reward_mean']} "
               f"(A* {opt.reward_mean:.3f}); {res['seconds']} s", flush=True)
@@ -139,6 +218,14 @@ def main():
             print(f"  seed {i}: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
         for i, d in enumerate(res["poses"]):
             print(f"  seed {i} at every pose: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
+        for key in ("refit", "refit_q"):
+            if key not in res:
+                continue
+            r = res[key]
+            print(f"  {key}: ψ after {r['updates']} updates of {r['loss']} ({r['seconds']} s): loss {r['loss_values']}, "
+                  f"final test {r['successes']} of 50, reward {r['reward_mean']}", flush=True)
+            for i, d in enumerate(r["poses"]):
+                print(f"  {key} seed {i} at every pose: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
         if a.out:  # after every variant: a cut-off run keeps what it finished
             pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)
             with open(a.out, "w") as f:
