@@ -36,7 +36,10 @@ transitions, lr and target period; a fresh Adam state), and reports the pose tab
 final test again under ``refit``. If Q then has a slope towards the goal, φ holds what ψ needs
 and ψ only failed to track it while φ moved; if it stays flat, either φ lacks it or Eq. 6's
 vector regression cannot bring it out. ``--refit-loss q`` refits ψ on DQN's scalar loss on
-ψᵀω instead (into θ_ψ alone, φ and ω frozen as before), which tells those two apart.
+ψᵀω instead (into θ_ψ alone, φ and ω frozen as before), which tells those two apart. On a DQN
+run ``--refit-psi N --refit-loss q`` refits its linear Q head the same way, on its frozen φ: the
+positive control. ``--refit-fresh`` starts the head (ψ, or DQN's Q) from a new initialisation
+instead of the trained one, so a slope it shows was found by the refit, not kept from training.
 """
 import argparse
 import json
@@ -78,40 +81,59 @@ def parse_variant(text: str) -> dict:
     return out
 
 
-def refit_psi(stage, ts, updates: int, loss_kind: str = "sf"):
-    """θ_ψ after ``updates`` Eq. 6 steps with θ_φ, ω and the replay frozen (every seed, vmapped):
-    the run's loss (``SFLearner._sf_loss``, goal transitions included), batch size, learning
-    rate, γ and target period, with a fresh Adam state (no clipping). Returns (params with the new ψ, the mean
-    loss over the first and the last 1,000 steps). ``loss_kind="q"``: DQN's loss on Q = ψᵀω
-    instead of Eq. 6 (the true r_t, target ψ⁻ᵀω, Huber), still into θ_ψ alone: whether a value
-    with a slope can be read from this φ through ψ's layers at all."""
+def refit_psi(stage, ts, updates: int, loss_kind: str = "sf", fresh: bool = False):
+    """The value head after ``updates`` more steps with θ_φ, ω and the replay frozen (every seed,
+    vmapped): SF-RL's θ_ψ by Eq. 6 (``loss_kind="sf"``: the run's ``SFLearner._sf_loss``, goal
+    transitions included) or by DQN's loss on Q = ψᵀω (``"q"``: the true r_t, target ψ⁻ᵀω, Huber,
+    still into θ_ψ alone: whether a value with a slope can be read from this φ through ψ's layers
+    at all); a DQN run's linear Q head by its own loss (``"q"``, the positive control: DQN's φ
+    holds the slope). The run's batch size, learning rate, γ and target period, a fresh Adam
+    state (no clipping). ``fresh``: the head starts from a new initialisation (key 11), not from
+    the trained one. Returns (params with the new head, the mean loss over the first and the
+    last 1,000 steps)."""
     from sfjax.agent import replay as replay_lib, update as U
     learner, agent = stage.learner, stage.agent
+    sf = agent.kind == "sf_rl"
+    if not sf and loss_kind != "q":
+        raise ValueError(f"a {agent.kind} run's head refits by its own loss only (--refit-loss q), not {loss_kind!r}")
+    name = "psi" if sf else "q"
     tx = optax.adam(agent.lr)
 
     def one(ts_i, key):
         params = ts_i.params
 
-        def body(carry, k):
-            psi, tgt, opt, i = carry
-            batch = learner.with_goal_transitions(
-                ts_i, U.with_arrival(replay_lib.sample(ts_i.replay, k, agent.batch_size), ts_i.next_frames), k)
+        def loss_of(head, tgt, batch):
+            if not sf:  # DQN's own update loss, gradient into the linear head alone
+                hp = {**ts_i.hp, "gamma": agent.gamma}
+                return learner._loss({**params, "q": head}, {**params, "q": tgt}, batch, hp)[0]
             if loss_kind == "q":  # DQN's loss on ψᵀω (agent.sf_q_weight's term), here into θ_ψ alone
                 phi = jax.lax.stop_gradient(learner._phi(params, jnp.concatenate([batch.obs, batch.next_obs], 0)))
                 phi_s, phi_s2 = jnp.split(phi, 2)
-                loss, g = jax.value_and_grad(learner._q_loss)(psi, params, tgt, batch, agent.gamma, phi_s, phi_s2)
-            else:
-                loss, g = jax.value_and_grad(learner._sf_loss)(psi, params, tgt, ts_i.memory, batch, agent.gamma)
-            upd, opt = tx.update(g, opt, psi)
-            psi = optax.apply_updates(psi, upd)
-            i = i + 1
-            tgt = jax.tree_util.tree_map(lambda t, o: jnp.where(i % agent.target_update_every == 0, o, t), tgt, psi)
-            return (psi, tgt, opt, i), loss
+                return learner._q_loss(head, params, tgt, batch, agent.gamma, phi_s, phi_s2)
+            return learner._sf_loss(head, params, tgt, ts_i.memory, batch, agent.gamma)
 
-        psi0 = params["psi"]
-        (psi, _, _, _), losses = jax.lax.scan(body, (psi0, ts_i.target_params, tx.init(psi0), 0),
-                                              jax.random.split(key, updates))
-        return {**params, "psi": psi}, losses
+        def body(carry, k):
+            head, tgt, opt, i = carry
+            batch = replay_lib.sample(ts_i.replay, k, agent.batch_size)
+            if sf:
+                batch = learner.with_goal_transitions(ts_i, U.with_arrival(batch, ts_i.next_frames), k)
+            loss, g = jax.value_and_grad(loss_of)(head, tgt, batch)
+            upd, opt = tx.update(g, opt, head)
+            head = optax.apply_updates(head, upd)
+            i = i + 1
+            tgt = jax.tree_util.tree_map(lambda t, o: jnp.where(i % agent.target_update_every == 0, o, t), tgt, head)
+            return (head, tgt, opt, i), loss
+
+        if fresh:
+            head0 = learner.init_params(jax.random.PRNGKey(11), ts_i.env_state.obs[:1])[name]
+            tgt0 = head0
+        else:
+            head0 = params[name]
+            tgt0 = ts_i.target_params if sf else ts_i.target_params["q"]
+        tgt0 = jax.tree_util.tree_map(lambda t, h: t.astype(h.dtype), tgt0, head0)
+        (head, _, _, _), losses = jax.lax.scan(body, (head0, tgt0, tx.init(head0), 0),
+                                               jax.random.split(key, updates))
+        return {**params, name: head}, losses
 
     keys = jax.random.split(jax.random.PRNGKey(7), stage.num_seeds)
     f = jax.jit(jax.vmap(one) if stage.num_seeds > 1 else one)
@@ -123,7 +145,8 @@ def refit_psi(stage, ts, updates: int, loss_kind: str = "sf"):
 
 
 def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_every: int, seed: int,
-                pose_horizon=None, refit: int = 0, net=NET, agent=AGENT, refit_loss: str = "sf") -> dict:
+                pose_horizon=None, refit: int = 0, net=NET, agent=AGENT, refit_loss: str = "sf",
+                fresh: bool = False) -> dict:
     t0 = time.time()
     stage = trainer.make_stage(AgentConfig(**{**agent, **over}), net, run, env, 0)
     ts = stage.init(jax.random.PRNGKey(seed))
@@ -150,14 +173,15 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
     diag = ([reward_model_at_goal(stage, ts, env, i) for i in range(run.num_seeds)]
             if stage.agent.kind == "sf_rl" else [])
     out = {}
-    for loss_kind in (refit_loss.split(",") if refit and stage.agent.kind == "sf_rl" else []):
+    kinds = refit_loss.split(",") if stage.agent.kind == "sf_rl" else ["q"] if "q" in refit_loss.split(",") else []
+    for loss_kind in (kinds if refit and stage.agent.kind != "supervised" else []):
         t1 = time.time()
-        params, losses = refit_psi(stage, ts, refit, loss_kind)
+        params, losses = refit_psi(stage, ts, refit, loss_kind, fresh)
         rows2 = stage.final_test(ts.replace(params=params), 0)
         rows2 = rows2 if isinstance(rows2, list) else [rows2]
         pick = (lambda i: params) if run.num_seeds == 1 else (lambda i: jax.tree_util.tree_map(lambda x: x[i], params))
         out["refit" if loss_kind == "sf" else f"refit_{loss_kind}"] = dict(
-            updates=refit, loss=loss_kind, loss_values=losses, successes=[int(r["successes"]) for r in rows2],
+            updates=refit, loss=loss_kind, fresh=fresh, loss_values=losses, successes=[int(r["successes"]) for r in rows2],
             reward_mean=[round(float(r["reward_mean"]), 3) for r in rows2],
             poses=[table(pick(i)) for i in range(run.num_seeds)], seconds=round(time.time() - t1, 1))
     return dict(successes=[int(r["successes"]) for r in rows], reward_mean=[round(float(r["reward_mean"]), 3) for r in rows],
@@ -188,6 +212,8 @@ def main():
     p.add_argument("--refit-loss", default="sf",
                    help="the refit's loss: sf (Eq. 6), q (DQN's loss on ψᵀω, into θ_ψ alone) or sf,q (both, "
                         "each from the trained state; results 'refit' and 'refit_q')")
+    p.add_argument("--refit-fresh", action="store_true",
+                   help="the refit starts the head (SF-RL's ψ, DQN's linear Q) from a new initialisation")
     p.add_argument("--net", choices=("tiny", "paper"), default="tiny",
                    help="tiny: the tests' network at lr 2.5e-4 (CPU); paper: NetworkConfig() at the paper's 2.5e-5 (GPU)")
     p.add_argument("--out", default=None)
@@ -208,7 +234,8 @@ def main():
                astar_reward=float(opt.reward_mean), agent=agent, net=a.net, steps=a.steps, results={})
     for name, over in variants:
         print(f"{name}:", flush=True)
-        res = run_variant(env, over, run, a.steps, a.window, a.eval_every, a.seed, a.pose_horizon, a.refit_psi, net, agent, a.refit_loss)
+        res = run_variant(env, over, run, a.steps, a.window, a.eval_every, a.seed, a.pose_horizon, a.refit_psi, net, agent, a.refit_loss,
+                          a.refit_fresh)
         out["results"][name] = res
         print(f"{name}: final test successes {res['successes']} of 50, reward {res['reward_mean']} "
               f"(A* {opt.reward_mean:.3f}); {res['seconds']} s", flush=True)
@@ -222,7 +249,7 @@ def main():
             if key not in res:
                 continue
             r = res[key]
-            print(f"  {key}: ψ after {r['updates']} updates of {r['loss']} ({r['seconds']} s): loss {r['loss_values']}, "
+            print(f"  {key}: the head after {r['updates']} updates of {r['loss']} ({r['seconds']} s): loss {r['loss_values']}, "
                   f"final test {r['successes']} of 50, reward {r['reward_mean']}", flush=True)
             for i, d in enumerate(r["poses"]):
                 print(f"  {key} seed {i} at every pose: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)

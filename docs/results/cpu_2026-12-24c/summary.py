@@ -1,0 +1,46 @@
+"""Tables of this directory's runs (python docs/results/cpu_2026-12-24c/summary.py -> summary.md beside it).
+
+Per run, setting and seed (this directory's CPU runs, then gpu_2026-12-24c's on one H100): the final
+test (successes of 50), the share of lattice poses whose greedy action is optimal, and max Q by optimal steps to the goal
+(the mean over the poses of each band, scripts/q_diagnose.py's by_steps_to_goal) against V*; for
+a run with --refit-psi, the same after ψ was refitted on the frozen φ and ω (refit: Eq. 6; refit_q:
+DQN's loss on ψᵀω, into θ_ψ alone).
+"""
+import json
+import pathlib
+
+HERE = pathlib.Path(__file__).parent
+BANDS = ("1-1", "2-3", "4-7", "8-1000000")
+
+
+def row(name, seed, res, i):
+    by = res["poses"][i]["by_steps_to_goal"]
+    q = " / ".join(f"{by[b]['q_max_mean']:+.2f}" for b in BANDS)
+    v = " / ".join(f"{by[b]['v_star_mean']:.2f}" for b in BANDS)
+    return f"| {name} | {seed} | {res['successes'][i]} | {res['poses'][i]['greedy_optimal']:.2f} | {q} | {v} |"
+
+
+def main():
+    lines = ["| run, setting | seed key, seed | final test (of 50) | greedy action optimal (share of poses) | max Q at 1 / 2-3 / 4-7 / 8+ steps from the goal | V* there |",
+             "|---|---|---|---|---|---|"]
+    gpu = HERE.parent / "gpu_2026-12-24c"  # the same script at the GPU runs' size (one H100)
+    for f in sorted(HERE.glob("*.json")) + sorted(gpu.glob("map4_*.json")):
+        d = json.load(open(f))
+        key = d["command"][0] if isinstance(d["command"], list) else d["command"]
+        seed_key = key.split("--seed ")[1].split()[0] if "--seed " in key else "0"
+        for name, res in d["results"].items():
+            for i in range(len(res["successes"])):
+                where = "H100 " if f.parent == gpu else ""
+                lines.append(row(f"{where}{f.stem}: {name}", f"{seed_key}, {i}", res, i))
+                for k in ("refit", "refit_q"):
+                    if k in res:
+                        how = ", fresh" if res[k].get("fresh") else ""
+                        lines.append(row(f"{where}{f.stem}: {name}, {k} ({res[k]['updates']} updates of {res[k]['loss']}{how})",
+                                         f"{seed_key}, {i}", res[k], i))
+    text = "\n".join(lines) + "\n"
+    (HERE / "summary.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
