@@ -20,6 +20,30 @@ def row(name, seed, res, i):
     return f"| {name} | {seed} | {res['successes'][i]} | {res['poses'][i]['greedy_optimal']:.2f} | {q} | {v} |"
 
 
+def random_share(map_name="map4", gamma=0.99):
+    """The share of poses a uniformly random action is optimal at: the mean over the lattice poses of
+    (Q*'s best actions) / (all actions), for comparison with ``greedy_optimal``."""
+    import sys
+
+    import numpy as np
+
+    sys.path.insert(0, str(HERE.parents[2] / "scripts"))
+    import sfjax
+    from q_diagnose import true_values
+    from sfjax.mazes import image_bank
+
+    env = sfjax.make_env(map_name, image_size=16, obs="rgb")
+    lay, cfg = env.layout, env.config
+    v, q = true_values(lay, gamma, cfg.step_reward, cfg.goal_reward, cfg.collision_reward)
+    cells = np.argwhere(image_bank.reachable_cells(lay))
+    cells = cells[~np.all(cells == np.asarray(lay.goal), axis=1)]
+    rc, h = np.repeat(cells, 4, axis=0), np.tile(np.arange(4), len(cells))
+    vv, qq = v[rc[:, 0], rc[:, 1], h], q[rc[:, 0], rc[:, 1], h]
+    qq = qq[np.isfinite(vv)]
+    best = np.isclose(qq, qq.max(1, keepdims=True), atol=1e-6)
+    return float(best.sum(1).mean() / qq.shape[1])
+
+
 def main():
     lines = ["| run, setting | seed key, seed | final test (of 50) | greedy action optimal (share of poses) | max Q at 1 / 2-3 / 4-7 / 8+ steps from the goal | V* there |",
              "|---|---|---|---|---|---|"]
@@ -37,6 +61,7 @@ def main():
                         how = ", fresh" if res[k].get("fresh") else ""
                         lines.append(row(f"{where}{f.stem}: {name}, {k} ({res[k]['updates']} updates of {res[k]['loss']}{how})",
                                          f"{seed_key}, {i}", res[k], i))
+    lines.append(f"\nA uniformly random action is optimal at {random_share():.2f} of Map4's poses (γ = 0.99).")
     text = "\n".join(lines) + "\n"
     (HERE / "summary.md").write_text(text)
     print(text)
