@@ -70,6 +70,7 @@ network:                  # sfjax.agent.config.NetworkConfig
 run:                      # sfjax.agent.config.RunConfig
   num_envs: 16
   steps_per_stage: 300000
+  stage_steps: null       # env steps of each stage, one per stage, e.g. [150000, 600000]; null: steps_per_stage for every stage
   eval_every: 10000
   eval_steps: 5000
   eval_envs: 64           # lock-step test envs; same statistic, fewer latency-bound iterations (config.py)

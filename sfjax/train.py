@@ -8,7 +8,7 @@ then runs the stages of the task through the trainer contract (docs/DESIGN.md)::
         stage = make_stage(agent, net, run, env_k, k, envs_before_k)
         ts = stage.init(key(seed, k), ts_of_stage_k-1)
         A* test of map k; a test on every task i <= k at env step 0
-        while stage.env_steps(ts) < run.steps_per_stage:
+        while stage.env_steps(ts) < steps_of_stage(run, k):   # run.stage_steps[k], else run.steps_per_stage
             ts, m = stage.run_chunk(ts)            # a row of metrics.jsonl per chunk
             every run.eval_every steps: the tests of tasks 0..k, by stage.eval_groups
             every checkpoint.every_chunks chunks: an orbax checkpoint
@@ -219,6 +219,12 @@ def _coerce(where: str, value, default, annotation=""):
         if not isinstance(value, (list, tuple)):
             raise bad(f"a list like {list(default)}")
         return tuple(_coerce(f"{where}[{i}]", v, default[0]) if default else v for i, v in enumerate(value))
+    if default is None and "Tuple[int" in str(annotation):  # Optional[Tuple[int, ...]]
+        if value is None:
+            return None
+        if not isinstance(value, (list, tuple)):
+            raise bad("a list of integers like [150000, 600000], or null")
+        return tuple(_coerce(f"{where}[{i}]", v, 0) for i, v in enumerate(value))
     if default is None and "tuple" in str(annotation) and isinstance(value, (list, tuple)):  # Union[None, str, tuple]
         return tuple(_coerce(f"{where}[{i}]", v, "", str) for i, v in enumerate(value))
     if default is None and "str" in str(annotation):  # Optional[str]
@@ -321,6 +327,10 @@ def build(cfg) -> Setup:
     for key in ("eval_every", "steps_per_stage"):
         if getattr(run, key) % run.chunk_steps:
             raise ConfigError(f"run.{key}={getattr(run, key)} must be a multiple of run.chunk_steps={run.chunk_steps} "
+                              "(the loop tests and stops between chunks)")
+    for i, n in enumerate(run.stage_steps or ()):
+        if n % run.chunk_steps:
+            raise ConfigError(f"run.stage_steps[{i}]={n} must be a multiple of run.chunk_steps={run.chunk_steps} "
                               "(the loop tests and stops between chunks)")
     for key in ("eval_steps", "eval_envs", "final_test_episodes"):
         if getattr(run, key) < 1:
@@ -820,7 +830,8 @@ class _Loop:
         total_done = meta["steps_before"] + meta["env_steps"]
         rlog = runlog.RunLog(self.dir, tensorboard=s.log.tensorboard,
                              purge_step=total_done + 1 if pos is not None else None)
-        bar = runlog.Progress(K * run.steps_per_stage, initial=total_done, enabled=s.log.progress)
+        bar = runlog.Progress(sum(C.steps_of_stage(run, i) for i in range(K)), initial=total_done,
+                              enabled=s.log.progress)
         self._rows, self._rlog, self._clock = rows, rlog, clock
         stop = _StopRequest()
         compiler = _BackgroundCompiler(run.background_compile)
@@ -847,7 +858,8 @@ class _Loop:
                     self._evaluate(stage, ts, k, meta)
                 steps = int(stage.env_steps(ts))
                 compiler.wait(k, "chunk")
-                while steps < run.steps_per_stage:
+                n_k = C.steps_of_stage(run, k)  # this stage's env steps (run.stage_steps)
+                while steps < n_k:
                     t0 = time.monotonic()
                     ts, m = stage.run_chunk(ts)
                     m = runlog.to_jsonable(dict(m))
@@ -866,7 +878,7 @@ class _Loop:
                         compiler.wait(k, "eval")
                         self._evaluate(stage, ts, k, meta)
                         meta["next_eval"] = (steps // run.eval_every + 1) * run.eval_every
-                    if steps < run.steps_per_stage:  # (the stage's end has its own checkpoint)
+                    if steps < n_k:  # (the stage's end has its own checkpoint)
                         if meta["chunk"] % s.checkpoint.every_chunks == 0 or stop.signum is not None:
                             self._save(ckpts, ts, meta)
                         self._check_stop(stop, k, steps)

@@ -12,8 +12,8 @@ import dataclasses
 import json
 import math
 import os
-import signal
 import re
+import signal
 import subprocess
 import sys
 import types
@@ -242,6 +242,28 @@ def test_cli_error_is_one_paragraph_and_exit_code_2():
     err = [line for line in p.stderr.splitlines() if "warp" not in line]  # mujoco's import notice
     assert err == [e for e in err if e.startswith("sfjax.train: error: unknown task 'mapx'; valid tasks: map1,")]
     assert len(err) == 1 and "Traceback" not in p.stderr
+
+
+def test_stage_steps_runs_each_stage_to_its_own_length(tmp_path, stub_env):
+    fake_run(tmp_path, ["task=map1_to_map2", "agent=sf_rl_transfer", "run.stage_steps=[1000,1500]"] + TINY)
+    train_rows = [r for r in runlog.read_rows(tmp_path / "metrics.jsonl") if r["event"] == "train"]
+    assert [r["env_steps"] for r in train_rows if r["stage"] == 0] == list(range(250, 1001, 250))
+    assert [r["env_steps"] for r in train_rows if r["stage"] == 1] == list(range(250, 1501, 250))
+    assert train_rows[-1]["total_env_steps"] == 2500
+    s = train.build(train.compose(["task=map1_to_map2", "run.stage_steps=[1e3,2000]"] + TINY))
+    assert s.run.stage_steps == (1000, 2000) and [C.steps_of_stage(s.run, k) for k in (0, 1)] == [1000, 2000]
+    assert C.steps_of_stage(train.build(train.compose(TINY)).run, 0) == 2000  # null: steps_per_stage
+
+
+@pytest.mark.parametrize("value, message", [
+    ("[1000]", "run.stage_steps=[1000] has 1 entries, but task 'map1_to_map2' has 2 stages (map1, map2)"),
+    ("[1000,1100]", "run.stage_steps[1]=1100 must be a multiple of run.chunk_steps=250"),
+    ("[1000,0]", "run.stage_steps[1] must be >= 1"),
+    ("1000", "run.stage_steps=1000: expected a list of integers"),
+])
+def test_stage_steps_refused_before_any_compile(value, message):
+    with pytest.raises(train.ConfigError, match=re.escape(message)):
+        train.build(train.compose(["task=map1_to_map2", f"run.stage_steps={value}"] + TINY))
 
 
 # ---- the run directory ------------------------------------------------------------------------

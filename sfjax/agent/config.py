@@ -8,7 +8,7 @@ Hydra's ``configs/`` mirror these dataclasses field for field (`sfjax/train.py` 
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional, Union
+from typing import Optional, Tuple, Union
 
 AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
@@ -199,6 +199,10 @@ class AgentConfig:
 class RunConfig:
     num_envs: int = 16  # batched envs acting in lock-step
     steps_per_stage: int = 300000  # env steps per stage (task)
+    # Env steps of each stage, one entry per stage of the task (on the command line
+    # 'run.stage_steps=[150000,600000]'); None: steps_per_stage for every stage. For protocols whose
+    # stages differ in length, e.g. Map3 -> Map4 with the Map4 stage 4x the base's (docs/RESULTS.md).
+    stage_steps: Optional[Tuple[int, ...]] = None
     eval_every: int = 10000  # (paper) env steps between tests
     eval_steps: int = 5000  # (paper) test steps per evaluation
     # Envs the periodic test runs in lock-step. The paper gives only the 5,000 test steps; the
@@ -230,6 +234,11 @@ class TaskConfig:
     name: str = "map1"
     stages: tuple = ("map1",)  # a task is a sequence of stages, one map (or layout path) each
     env_overrides: Optional[dict] = None  # make_env keyword overrides for every stage
+
+
+def steps_of_stage(run: RunConfig, k: int) -> int:
+    """Env steps of stage k: ``run.stage_steps[k]`` where given, else ``run.steps_per_stage``."""
+    return int(run.steps_per_stage if run.stage_steps is None else run.stage_steps[k])
 
 
 def check_mu_rounding(rounding: str, mu_dtype: str, impl: str) -> None:
@@ -276,6 +285,14 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
     for key in ("num_envs", "steps_per_stage", "eval_every", "chunk_steps", "num_seeds"):
         if getattr(run, key) < 1:
             raise ValueError(f"run.{key} must be >= 1, got {getattr(run, key)}")
+    if run.stage_steps is not None:
+        if len(run.stage_steps) != len(task.stages):
+            raise ValueError(f"run.stage_steps={list(run.stage_steps)} has {len(run.stage_steps)} entries, but task "
+                             f"{task.name!r} has {len(task.stages)} stages ({', '.join(map(str, task.stages))}): give one "
+                             "per stage, or null for run.steps_per_stage in every stage")
+        for i, n in enumerate(run.stage_steps):
+            if n < 1:
+                raise ValueError(f"run.stage_steps[{i}] must be >= 1, got {n}")
     if agent.sf_reward_pairing not in ("arrival", "leaving"):
         raise ValueError(f"agent.sf_reward_pairing={agent.sf_reward_pairing!r} is not one of arrival, leaving")
     for key, what in (("goal_samples", "SF-RL's reward data D_R"), ("goal_transitions", "SF-RL's transitions D_T")):
