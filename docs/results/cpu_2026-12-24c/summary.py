@@ -44,6 +44,46 @@ def random_share(map_name="map4", gamma=0.99):
     return float(best.sum(1).mean() / qq.shape[1])
 
 
+# RESULTS' table ("The value head refitted on frozen features"): its rows, each a mean over the seeds
+# of the files named, after training ("trained") or after a refit ("refit", "refit_q")
+GPU = "../gpu_2026-12-24c/"
+MEANS = [
+    ("one H100: DQN, trained", [GPU + "map4_dqn_refit"], "trained"),
+    ("one H100: DQN, a new linear head on its frozen φ", [GPU + "map4_dqn_refit"], "refit_q"),
+    ("one H100: SF-RL, both goal options, trained", [GPU + "map4_sf_gs_gt_refit"], "trained"),
+    ("one H100: SF-RL, a new ψ by Eq. 6", [GPU + "map4_sf_gs_gt_refit"], "refit"),
+    ("one H100: SF-RL, a new ψ by DQN's loss", [GPU + "map4_sf_gs_gt_refit"], "refit_q"),
+    ("CPU: DQN, trained", ["map4_live_fresh_dqn_s0"], "trained"),
+    ("CPU: DQN, a new linear head on its frozen φ", ["map4_live_fresh_dqn_s0"], "refit_q"),
+    ("CPU: SF-RL, both goal options, trained", ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"], "trained"),
+    ("CPU: SF-RL, its trained ψ refitted by Eq. 6", ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"], "refit"),
+    ("CPU: SF-RL, its trained ψ refitted by DQN's loss", ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"], "refit_q"),
+    ("CPU: SF-RL, a new ψ by Eq. 6", ["map4_live_fresh_gs_gt_s0"], "refit"),
+    ("CPU: SF-RL, a new ψ by DQN's loss", ["map4_live_fresh_gs_gt_s0"], "refit_q"),
+    ("CPU: SF-RL, uniform draws, trained", ["map4_live_refit_sf_rl_s0"], "trained"),
+    ("CPU: SF-RL, uniform draws, refitted by Eq. 6", ["map4_live_refit_sf_rl_s0"], "refit"),
+    ("CPU: SF-RL, uniform draws, refitted by DQN's loss", ["map4_live_refit_sf_rl_s0"], "refit_q"),
+]
+
+
+def mean_rows():
+    out = ["| setting | seeds | final test | greedy action optimal | max Q at 1 / 2-3 / 4-7 / 8+ | fall (2-3 less 8+) |",
+           "|---|---|---|---|---|---|"]
+    for name, files, key in MEANS:
+        vals, wins, n = [], 0, 0
+        for f in files:
+            (res,) = json.load(open(HERE / f"{f}.json"))["results"].values()
+            res = res if key == "trained" else res[key]
+            for i, p in enumerate(res["poses"]):
+                by = p["by_steps_to_goal"]
+                vals.append([p["greedy_optimal"]] + [by[b]["q_max_mean"] for b in BANDS])
+                wins, n = wins + res["successes"][i], n + 50
+        m = [sum(col) / len(col) for col in zip(*vals)]
+        q = " / ".join(f"{x:+.2f}" for x in m[1:])
+        out.append(f"| {name} | {len(vals)} | {wins}/{n} | {m[0]:.2f} | {q} | {m[2] - m[4]:+.2f} |")
+    return out
+
+
 def main():
     lines = ["| run, setting | seed key, seed | final test (of 50) | greedy action optimal (share of poses) | max Q at 1 / 2-3 / 4-7 / 8+ steps from the goal | V* there |",
              "|---|---|---|---|---|---|"]
@@ -61,6 +101,7 @@ def main():
                         how = ", fresh" if res[k].get("fresh") else ""
                         lines.append(row(f"{where}{f.stem}: {name}, {k} ({res[k]['updates']} updates of {res[k]['loss']}{how})",
                                          f"{seed_key}, {i}", res[k], i))
+    lines += [""] + mean_rows()
     lines.append(f"\nA uniformly random action is optimal at {random_share():.2f} of Map4's poses (γ = 0.99).")
     text = "\n".join(lines) + "\n"
     (HERE / "summary.md").write_text(text)
