@@ -173,8 +173,10 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
     diag = ([reward_model_at_goal(stage, ts, env, i) for i in range(run.num_seeds)]
             if stage.agent.kind == "sf_rl" else [])
     out = {}
-    kinds = refit_loss.split(",") if stage.agent.kind == "sf_rl" else ["q"] if "q" in refit_loss.split(",") else []
-    for loss_kind in (kinds if refit and stage.agent.kind != "supervised" else []):
+    kinds = refit_loss.split(",") if refit else []
+    if stage.agent.kind != "sf_rl":  # DQN's linear head refits by its own loss ("q") alone
+        kinds = ["q"] if "q" in kinds and stage.agent.kind == "dqn" else []
+    for loss_kind in kinds:
         t1 = time.time()
         params, losses = refit_psi(stage, ts, refit, loss_kind, fresh)
         rows2 = stage.final_test(ts.replace(params=params), 0)

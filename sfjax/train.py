@@ -324,13 +324,11 @@ def build(cfg) -> Setup:
         # Slots beyond the task's stages would stay empty but still cost a replay slot (GBs per
         # seed at 64x64) and ψ heads in every update: use exactly one slot per stage.
         agent = dataclasses.replace(agent, max_tasks=len(task.stages))
-    for key in ("eval_every", "steps_per_stage"):
-        if getattr(run, key) % run.chunk_steps:
-            raise ConfigError(f"run.{key}={getattr(run, key)} must be a multiple of run.chunk_steps={run.chunk_steps} "
-                              "(the loop tests and stops between chunks)")
-    for i, n in enumerate(run.stage_steps or ()):
+    counts = [(f"run.{key}", getattr(run, key)) for key in ("eval_every", "steps_per_stage")]
+    counts += [(f"run.stage_steps[{i}]", n) for i, n in enumerate(run.stage_steps or ())]
+    for where, n in counts:
         if n % run.chunk_steps:
-            raise ConfigError(f"run.stage_steps[{i}]={n} must be a multiple of run.chunk_steps={run.chunk_steps} "
+            raise ConfigError(f"{where}={n} must be a multiple of run.chunk_steps={run.chunk_steps} "
                               "(the loop tests and stops between chunks)")
     for key in ("eval_steps", "eval_envs", "final_test_episodes"):
         if getattr(run, key) < 1:
