@@ -9,6 +9,9 @@ rebuilt at any time::
                                                                       # steps_to_astar.{md,json}
     python -m sfjax.report --table1 docs/results/table1.json ROOT...    # only the rows of all the
                                                                       # ROOTs, in one file (+ .md)
+    python -m sfjax.report --fig4 OUT_DIR ROOT...                         # fig4_<map>.png and
+                                                                      # steps_to_astar.{md,json} of all
+                                                                      # the ROOTs' runs, in OUT_DIR
     python -m sfjax.report --compare RUN_DIR RUN_DIR... [--stage 0] [--at 60000,120000]
                                     # runs that differ in their config, against the first: a table
                                     # ('A + B': runs A and B, other seeds of one config, as one row)
@@ -614,6 +617,18 @@ def _compare_main(argv: list[str]) -> int:
     return 0
 
 
+def _write_fig4(out_dir: str, loaded: Sequence[tuple[dict, list[dict]]]) -> None:
+    """``fig4_<map>.png`` and ``steps_to_astar.{json,md}`` of these runs in ``out_dir``."""
+    for p in plot_sweep(out_dir, loaded):
+        print(p)
+    reach = steps_to_astar(loaded)
+    with open(os.path.join(out_dir, "steps_to_astar.json"), "w", encoding="utf-8") as f:
+        json.dump(reach, f, indent=1)
+    with open(os.path.join(out_dir, "steps_to_astar.md"), "w", encoding="utf-8") as f:
+        f.write(steps_to_astar_markdown(reach))
+    print(os.path.join(out_dir, "steps_to_astar.md"))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -621,12 +636,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0 if argv else 2
     if argv[0] == "--compare":
         return _compare_main(argv[1:])
-    table1_out = None
+    table1_out = fig4_out = None
     if argv[0] == "--table1":  # one Table 1 from several sweeps (e.g. runs of different sessions)
         if len(argv) < 3 or not argv[1].endswith(".json"):
             print("sfjax.report: error: --table1 needs an output PATH.json and at least one ROOT", file=sys.stderr)
             return 2
         table1_out, argv = argv[1], argv[2:]
+    elif argv[0] == "--fig4":  # one Fig. 4 from several sweeps: curves of one map from other sessions
+        if len(argv) < 3 or argv[1].endswith(".json"):
+            print("sfjax.report: error: --fig4 needs an output directory and at least one ROOT", file=sys.stderr)
+            return 2
+        fig4_out, argv = argv[1], argv[2:]
+    combine = table1_out is not None or fig4_out is not None  # write only the combined files
+    combined_runs = []
     combined, combined_other = [], []
     for root in argv:
         runs = find_runs(root)
@@ -636,7 +658,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         loaded, all_rows, other_eq = [], [], []
         for d in runs:
             cfg, rows = load_run(d)
-            if table1_out is None:
+            if not combine:
                 write_results(d, rows)
                 plot_run(d, rows, title=f"{(cfg.get('task') or {}).get('name', '')} {cfg.get('method', '')} "
                                         f"seed {cfg.get('seed', '')}")
@@ -648,7 +670,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         all_rows = one_astar_per_map(all_rows)
         combined += all_rows
         combined_other += other_eq
-        if table1_out is None and (len(runs) > 1 or os.path.abspath(runs[0]) != os.path.abspath(root)):
+        combined_runs += loaded
+        if not combine and (len(runs) > 1 or os.path.abspath(runs[0]) != os.path.abspath(root)):
             with open(os.path.join(root, "table1.md"), "w", encoding="utf-8") as f:
                 f.write(table1_markdown(all_rows))
                 if other_eq:
@@ -657,14 +680,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f.write(table1_markdown(other_eq))
             with open(os.path.join(root, RESULTS), "w", encoding="utf-8") as f:
                 json.dump(all_rows, f, indent=1)
-            for p in plot_sweep(root, loaded):
-                print(p)
-            reach = steps_to_astar(loaded)
-            with open(os.path.join(root, "steps_to_astar.json"), "w", encoding="utf-8") as f:
-                json.dump(reach, f, indent=1)
-            with open(os.path.join(root, "steps_to_astar.md"), "w", encoding="utf-8") as f:
-                f.write(steps_to_astar_markdown(reach))
+            _write_fig4(root, loaded)
             print(os.path.join(root, "table1.md"))
+    if fig4_out:
+        os.makedirs(fig4_out, exist_ok=True)
+        _write_fig4(fig4_out, combined_runs)
     if table1_out:
         combined = one_astar_per_map(combined)
         with open(table1_out, "w", encoding="utf-8") as f:

@@ -380,6 +380,25 @@ def test_report_table1_combines_roots_and_writes_nothing_else(tmp_path, stub_env
     assert report.main(["--table1", str(out), str(tmp_path / "none")]) == 2  # no run there
 
 
+def test_report_fig4_combines_roots_into_one_map_panel(tmp_path, stub_env):
+    """`--fig4 OUT ROOT...`: one Fig. 4 panel per map over the runs of every ROOT (a transfer
+    stage on Map2 beside a from-scratch run on Map2 of another ROOT), its steps_to_astar in OUT,
+    and no file under the ROOTs written."""
+    fake_run(tmp_path / "a" / "sft", ["task=map1_to_map2", "agent=sf_rl_transfer"] + TINY)
+    fake_run(tmp_path / "b" / "dqn", ["task=map2", "agent=dqn"] + TINY)
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    out = tmp_path / "fig"
+    assert report.main(["--fig4", str(out), str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file() and out not in p.parents} == before
+    assert sorted(p.name for p in out.iterdir()) == ["fig4_map1.png", "fig4_map2.png",
+                                                     "steps_to_astar.json", "steps_to_astar.md"]
+    reach = json.load(open(out / "steps_to_astar.json"))
+    assert sorted((r["map"], r["method"]) for r in reach) == [
+        ("map1", "sf_rl"), ("map2", "dqn"), ("map2", "sf_rl_transfer")]
+    assert report.main(["--fig4", str(out)]) == 2  # no ROOT
+    assert report.main(["--fig4", str(out), str(tmp_path / "none")]) == 2  # no run there
+
+
 def test_report_compare_tables_runs_against_the_first(tmp_path, stub_env, capsys):
     """`--compare RUN...`: one row a run, its config keys that differ from the first run's, its
     final test (from metrics.jsonl, as results.json has it) and its periodic tests; nothing written."""
