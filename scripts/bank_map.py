@@ -40,6 +40,15 @@ vector regression cannot bring it out. ``--refit-loss q`` refits ψ on DQN's sca
 run ``--refit-psi N --refit-loss q`` refits its linear Q head the same way, on its frozen φ: the
 positive control. ``--refit-fresh`` starts the head (ψ, or DQN's Q) from a new initialisation
 instead of the trained one, so a slope it shows was found by the refit, not kept from training.
+
+``--refit-loss sf`` on a DQN run asks the converse: can SF-RL's own heads read the slope out of
+features that hold it? With DQN's trained θ_φ frozen (its encoder, ReLU on the units as DQN has
+it), a new ω is fitted by Eq. 7's reward term and a new ψ by Eq. 6 (``sf_on_dqn_phi``), from a new
+initialisation, on DQN's final replay with both goal options (``--refit-goal N``: N goal arrivals
+in every D_R batch and N goal transitions in every D_T batch, as the SF-RL runs of the CPU
+table; 0: uniform draws). The DQN run then keeps the arrival frames an SF-RL run keeps
+(``Stage.keep_next_frames``), which changes nothing it learns from, but its auto-reset draws
+differ, so its own numbers are those of another draw than a run without ``sf``.
 """
 import argparse
 import json
@@ -55,7 +64,7 @@ import optax
 import sfjax
 from sfjax.agent import trainer
 from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
-from sfjax.mazes import astar
+from sfjax.mazes import astar, rollout
 
 from goal_samples import NET  # scripts/, beside this file: the tests' tiny network
 from goal_samples import diagnose as reward_model_at_goal
@@ -144,11 +153,90 @@ def refit_psi(stage, ts, updates: int, loss_kind: str = "sf", fresh: bool = Fals
                         last=[round(float(x), 3) for x in losses[:, -n:].mean(1)])
 
 
+def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
+    """SF-RL's heads on a trained DQN's frozen features (every seed, vmapped): an ``SFNetwork``
+    whose encoder is DQN's (its θ_φ, ReLU on the units), ω by Eq. 7's reward term on the arrival
+    states (D_R: the batch's (s_{t+1}, r_t) and ``goal`` goal arrivals) and ψ by Eq. 6
+    (``SFLearner._sf_loss``, ``goal`` goal transitions in every batch) in one loss, both from a new
+    initialisation (key 11), the decoder unused; the run's batch, lr, γ and target period, plain
+    Adam. Returns (the SF model, its params, {'sf_td', 'reward'}: each loss's mean over the first
+    and the last 1,000 steps). Eq. 6's loss may grow while ψ grows towards its scale, 1 / (1 - γ)
+    times φ's; the reward term is a regression on fixed features and falls."""
+    import dataclasses
+    from sfjax.agent import losses as L, replay as replay_lib, update as U
+    agent = dataclasses.replace(stage.agent, kind="sf_rl", goal_samples=goal, goal_transitions=goal,
+                                transfer="none", fused_update=True)
+    model = trainer.build_model(agent, net, stage.env).clone(phi_relu=True)
+    learner = U.SFLearner(agent, model, 0)
+    init = model.init(jax.random.PRNGKey(11), ts.env_state.obs[(0,) * (ts.env_state.obs.ndim - 3)][None])["params"]
+    tx = optax.adam(agent.lr)
+
+    def one(ts_i, key):
+        params = {**init, "phi": ts_i.params["phi"]}
+
+        def loss_of(head, tgt, batch, rb):
+            p = {**params, **head}
+            l_sf = learner._sf_loss(head["psi"], p, tgt, None, batch, agent.gamma)
+            phi = jax.lax.stop_gradient(learner._phi(p, rb.obs))
+            l_r = U._masked_mean(jax.vmap(L.reward_loss, in_axes=(0, 0, None))(rb.reward, phi, head["omega"]["w"]),
+                                 rb.valid)
+            return l_sf + l_r, jnp.stack([l_sf, l_r])
+
+        def body(carry, k):
+            head, tgt, opt, i = carry
+            batch = replay_lib.sample(ts_i.replay, k, agent.batch_size)
+            batch = learner.with_goal_transitions(ts_i, U.with_arrival(batch, ts_i.next_frames), k)
+            rb = U.reward_data_of(batch)
+            extra = learner.goal_batch(ts_i, k)
+            rb = rb if extra is None else U.concat_batches(rb, extra)
+            (_, parts), g = jax.value_and_grad(loss_of, has_aux=True)(head, tgt, batch, rb)
+            upd, opt = tx.update(g, opt, head)
+            head = optax.apply_updates(head, upd)
+            i = i + 1
+            tgt = jax.tree_util.tree_map(lambda t, o: jnp.where(i % agent.target_update_every == 0, o, t),
+                                         tgt, head["psi"])
+            return (head, tgt, opt, i), parts
+
+        head0 = {"psi": params["psi"], "omega": params["omega"]}
+        (head, _, _, _), losses = jax.lax.scan(body, (head0, head0["psi"], tx.init(head0), 0),
+                                               jax.random.split(key, updates))
+        return {**params, **head}, losses
+
+    keys = jax.random.split(jax.random.PRNGKey(7), stage.num_seeds)
+    f = jax.jit(jax.vmap(one) if stage.num_seeds > 1 else one)
+    params, parts = f(ts, keys if stage.num_seeds > 1 else keys[0])
+    parts = np.asarray(parts).reshape((stage.num_seeds, updates, 2))
+    n = min(1000, updates // 2)  # first and last windows apart, so a short refit still shows a trend
+    out = {}
+    for j, name in enumerate(("sf_td", "reward")):
+        out[name] = dict(first=[round(float(x), 4) for x in parts[:, :n, j].mean(1)],
+                         last=[round(float(x), 4) for x in parts[:, -n:, j].mean(1)])
+    return model, params, out
+
+
+def greedy_final_test(model, params, env, run: RunConfig) -> list:
+    """The stage's final test (run.final_test_episodes starts from run.test_seed, greedy) of an
+    SF model that no stage holds: Q = ψᵀω of head 0. One summary per seed."""
+    def one(p):
+        policy = lambda state, rng: jnp.argmax(model.apply({"params": p}, state.obs[None], 0, method=model.q)[0])
+        return rollout.evaluate(env, policy, jax.random.PRNGKey(run.test_seed), run.final_test_episodes)
+
+    stats = jax.device_get(jax.jit(jax.vmap(one) if run.num_seeds > 1 else one)(params))
+    if run.num_seeds == 1:
+        return [rollout.EpisodeStats(*stats).summary()]
+    return [rollout.EpisodeStats(*(x[s] for x in stats)).summary() for s in range(run.num_seeds)]
+
+
 def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_every: int, seed: int,
                 pose_horizon=None, refit: int = 0, net=NET, agent=AGENT, refit_loss: str = "sf",
-                fresh: bool = False) -> dict:
+                fresh: bool = False, refit_goal: int = 16) -> dict:
     t0 = time.time()
     stage = trainer.make_stage(AgentConfig(**{**agent, **over}), net, run, env, 0)
+    kinds = refit_loss.split(",") if refit else []
+    if stage.agent.kind != "sf_rl":  # DQN: its linear head by its own loss (q), SF-RL's heads on its φ (sf)
+        kinds = kinds if stage.agent.kind == "dqn" else []
+        if "sf" in kinds:
+            stage.keep_next_frames = True  # the goal arrival frames D_R needs (read at trace time)
     ts = stage.init(jax.random.PRNGKey(seed))
     arrivals, curve, next_eval = {}, [], eval_every
     while stage.env_steps(ts) < steps:
@@ -173,19 +261,24 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
     diag = ([reward_model_at_goal(stage, ts, env, i) for i in range(run.num_seeds)]
             if stage.agent.kind == "sf_rl" else [])
     out = {}
-    kinds = refit_loss.split(",") if refit else []
-    if stage.agent.kind != "sf_rl":  # DQN's linear head refits by its own loss ("q") alone
-        kinds = ["q"] if "q" in kinds and stage.agent.kind == "dqn" else []
     for loss_kind in kinds:
         t1 = time.time()
-        params, losses = refit_psi(stage, ts, refit, loss_kind, fresh)
-        rows2 = stage.final_test(ts.replace(params=params), 0)
-        rows2 = rows2 if isinstance(rows2, list) else [rows2]
+        extra = {}
+        if stage.agent.kind == "dqn" and loss_kind == "sf":  # SF-RL's ω and ψ, new, on DQN's frozen φ
+            model, params, losses = sf_on_dqn_phi(stage, ts, refit, net, refit_goal)
+            rows2 = greedy_final_test(model, params, stage.env, run)
+            table2 = PoseDiagnosis(env, model, stage.agent.gamma, horizon=pose_horizon)
+            extra = dict(goal=refit_goal)
+        else:
+            params, losses = refit_psi(stage, ts, refit, loss_kind, fresh)
+            rows2 = stage.final_test(ts.replace(params=params), 0)
+            rows2 = rows2 if isinstance(rows2, list) else [rows2]
+            table2 = table
         pick = (lambda i: params) if run.num_seeds == 1 else (lambda i: jax.tree_util.tree_map(lambda x: x[i], params))
         out["refit" if loss_kind == "sf" else f"refit_{loss_kind}"] = dict(
-            updates=refit, loss=loss_kind, fresh=fresh, loss_values=losses, successes=[int(r["successes"]) for r in rows2],
+            updates=refit, loss=loss_kind, fresh=fresh or bool(extra), loss_values=losses, successes=[int(r["successes"]) for r in rows2],
             reward_mean=[round(float(r["reward_mean"]), 3) for r in rows2],
-            poses=[table(pick(i)) for i in range(run.num_seeds)], seconds=round(time.time() - t1, 1))
+            poses=[table2(pick(i)) for i in range(run.num_seeds)], seconds=round(time.time() - t1, 1), **extra)
     return dict(successes=[int(r["successes"]) for r in rows], reward_mean=[round(float(r["reward_mean"]), 3) for r in rows],
                 curve=curve, poses=poses, diagnosis=diag, **out,
                 arrivals={f"{w * window}-{(w + 1) * window}": [int(x) for x in v] for w, v in sorted(arrivals.items())},
@@ -212,8 +305,11 @@ def main():
     p.add_argument("--refit-psi", type=int, default=0,
                    help="SF-RL: after training, this many Eq. 6 updates of ψ alone with φ, ω and the replay frozen")
     p.add_argument("--refit-loss", default="sf",
-                   help="the refit's loss: sf (Eq. 6), q (DQN's loss on ψᵀω, into θ_ψ alone) or sf,q (both, "
-                        "each from the trained state; results 'refit' and 'refit_q')")
+                   help="the refit's loss: sf (Eq. 6; a DQN run: SF-RL's ω and ψ, new, on its frozen φ), q (DQN's loss "
+                        "on ψᵀω, into θ_ψ alone; a DQN run: its linear head) or sf,q (both, each from the trained "
+                        "state; results 'refit' and 'refit_q')")
+    p.add_argument("--refit-goal", type=int, default=16,
+                   help="a DQN run's sf refit: goal arrivals in every D_R and goal transitions in every D_T batch (0: uniform)")
     p.add_argument("--refit-fresh", action="store_true",
                    help="the refit starts the head (SF-RL's ψ, DQN's linear Q) from a new initialisation")
     p.add_argument("--net", choices=("tiny", "paper"), default="tiny",
@@ -237,7 +333,7 @@ def main():
     for name, over in variants:
         print(f"{name}:", flush=True)
         res = run_variant(env, over, run, a.steps, a.window, a.eval_every, a.seed, a.pose_horizon, a.refit_psi, net, agent, a.refit_loss,
-                          a.refit_fresh)
+                          a.refit_fresh, a.refit_goal)
         out["results"][name] = res
         print(f"{name}: final test successes {res['successes']} of 50, reward {res['reward_mean']} "
               f"(A* {opt.reward_mean:.3f}); {res['seconds']} s", flush=True)
