@@ -303,7 +303,8 @@ def main():
     p.add_argument("--pose-horizon", type=int, default=None,
                    help="steps of q_diagnose's greedy rollouts from every pose (default: the step limit; 0: none)")
     p.add_argument("--refit-psi", type=int, default=0,
-                   help="SF-RL: after training, this many Eq. 6 updates of ψ alone with φ, ω and the replay frozen")
+                   help="after training, this many updates of a value head with θ_φ and the replay frozen "
+                        "(which head and loss: --refit-loss)")
     p.add_argument("--refit-loss", default="sf",
                    help="the refit's loss: sf (Eq. 6; a DQN run: SF-RL's ω and ψ, new, on its frozen φ), q (DQN's loss "
                         "on ψᵀω, into θ_ψ alone; a DQN run: its linear head) or sf,q (both, each from the trained "
