@@ -90,6 +90,33 @@ def parse_variant(text: str) -> dict:
     return out
 
 
+def _adam_fit(loss_of, draw, head0, tgt0, copy, updates: int, key, lr: float, period: int):
+    """``updates`` plain-Adam steps of ``head`` on ``loss_of(head, tgt, *draw(k))`` -> (loss, aux),
+    a key a step; the target ``tgt`` takes ``copy(head)`` every ``period`` steps (as a run's target
+    copy). Returns (the head, the aux of every step)."""
+    tx = optax.adam(lr)
+
+    def body(carry, k):
+        head, tgt, opt, i = carry
+        (_, aux), g = jax.value_and_grad(loss_of, has_aux=True)(head, tgt, *draw(k))
+        upd, opt = tx.update(g, opt, head)
+        head = optax.apply_updates(head, upd)
+        i = i + 1
+        tgt = jax.tree_util.tree_map(lambda t, o: jnp.where(i % period == 0, o, t), tgt, copy(head))
+        return (head, tgt, opt, i), aux
+
+    (head, _, _, _), aux = jax.lax.scan(body, (head0, tgt0, tx.init(head0), 0), jax.random.split(key, updates))
+    return head, aux
+
+
+def _over_seeds(stage, one, ts):
+    """``one(ts_i, key)`` for every seed of ``ts`` (vmapped where the stage has several), jitted,
+    each seed with its own key from PRNGKey(7)."""
+    keys = jax.random.split(jax.random.PRNGKey(7), stage.num_seeds)
+    f = jax.jit(jax.vmap(one) if stage.num_seeds > 1 else one)
+    return f(ts, keys if stage.num_seeds > 1 else keys[0])
+
+
 def refit_psi(stage, ts, updates: int, loss_kind: str = "sf", fresh: bool = False):
     """The value head after ``updates`` more steps with θ_φ, ω and the replay frozen (every seed,
     vmapped): SF-RL's θ_ψ by Eq. 6 (``loss_kind="sf"``: the run's ``SFLearner._sf_loss``, goal
@@ -106,12 +133,11 @@ def refit_psi(stage, ts, updates: int, loss_kind: str = "sf", fresh: bool = Fals
     if not sf and loss_kind != "q":
         raise ValueError(f"a {agent.kind} run's head refits by its own loss only (--refit-loss q), not {loss_kind!r}")
     name = "psi" if sf else "q"
-    tx = optax.adam(agent.lr)
 
     def one(ts_i, key):
         params = ts_i.params
 
-        def loss_of(head, tgt, batch):
+        def value_loss(head, tgt, batch):
             if not sf:  # DQN's own update loss, gradient into the linear head alone
                 hp = {**ts_i.hp, "gamma": agent.gamma}
                 return learner._loss({**params, "q": head}, {**params, "q": tgt}, batch, hp)[0]
@@ -121,17 +147,15 @@ def refit_psi(stage, ts, updates: int, loss_kind: str = "sf", fresh: bool = Fals
                 return learner._q_loss(head, params, tgt, batch, agent.gamma, phi_s, phi_s2)
             return learner._sf_loss(head, params, tgt, ts_i.memory, batch, agent.gamma)
 
-        def body(carry, k):
-            head, tgt, opt, i = carry
+        def loss_of(head, tgt, batch):
+            loss = value_loss(head, tgt, batch)
+            return loss, loss
+
+        def draw(k):
             batch = replay_lib.sample(ts_i.replay, k, agent.batch_size)
             if sf:
                 batch = learner.with_goal_transitions(ts_i, U.with_arrival(batch, ts_i.next_frames), k)
-            loss, g = jax.value_and_grad(loss_of)(head, tgt, batch)
-            upd, opt = tx.update(g, opt, head)
-            head = optax.apply_updates(head, upd)
-            i = i + 1
-            tgt = jax.tree_util.tree_map(lambda t, o: jnp.where(i % agent.target_update_every == 0, o, t), tgt, head)
-            return (head, tgt, opt, i), loss
+            return (batch,)
 
         if fresh:
             head0 = learner.init_params(jax.random.PRNGKey(11), ts_i.env_state.obs[:1])[name]
@@ -140,13 +164,11 @@ def refit_psi(stage, ts, updates: int, loss_kind: str = "sf", fresh: bool = Fals
             head0 = params[name]
             tgt0 = ts_i.target_params if sf else ts_i.target_params["q"]
         tgt0 = jax.tree_util.tree_map(lambda t, h: t.astype(h.dtype), tgt0, head0)
-        (head, _, _, _), losses = jax.lax.scan(body, (head0, tgt0, tx.init(head0), 0),
-                                               jax.random.split(key, updates))
+        head, losses = _adam_fit(loss_of, draw, head0, tgt0, lambda h: h, updates, key, agent.lr,
+                                 agent.target_update_every)
         return {**params, name: head}, losses
 
-    keys = jax.random.split(jax.random.PRNGKey(7), stage.num_seeds)
-    f = jax.jit(jax.vmap(one) if stage.num_seeds > 1 else one)
-    params, losses = f(ts, keys if stage.num_seeds > 1 else keys[0])
+    params, losses = _over_seeds(stage, one, ts)
     losses = np.atleast_2d(np.asarray(losses))
     n = min(1000, losses.shape[1])
     return params, dict(first=[round(float(x), 3) for x in losses[:, :n].mean(1)],
@@ -169,7 +191,6 @@ def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
     model = trainer.build_model(agent, net, stage.env).clone(phi_relu=True)
     learner = U.SFLearner(agent, model, 0)
     init = model.init(jax.random.PRNGKey(11), ts.env_state.obs[(0,) * (ts.env_state.obs.ndim - 3)][None])["params"]
-    tx = optax.adam(agent.lr)
 
     def one(ts_i, key):
         params = {**init, "phi": ts_i.params["phi"]}
@@ -182,29 +203,19 @@ def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
                                  rb.valid)
             return l_sf + l_r, jnp.stack([l_sf, l_r])
 
-        def body(carry, k):
-            head, tgt, opt, i = carry
+        def draw(k):
             batch = replay_lib.sample(ts_i.replay, k, agent.batch_size)
             batch = learner.with_goal_transitions(ts_i, U.with_arrival(batch, ts_i.next_frames), k)
             rb = U.reward_data_of(batch)
             extra = learner.goal_batch(ts_i, k)
-            rb = rb if extra is None else U.concat_batches(rb, extra)
-            (_, parts), g = jax.value_and_grad(loss_of, has_aux=True)(head, tgt, batch, rb)
-            upd, opt = tx.update(g, opt, head)
-            head = optax.apply_updates(head, upd)
-            i = i + 1
-            tgt = jax.tree_util.tree_map(lambda t, o: jnp.where(i % agent.target_update_every == 0, o, t),
-                                         tgt, head["psi"])
-            return (head, tgt, opt, i), parts
+            return batch, (rb if extra is None else U.concat_batches(rb, extra))
 
         head0 = {"psi": params["psi"], "omega": params["omega"]}
-        (head, _, _, _), losses = jax.lax.scan(body, (head0, head0["psi"], tx.init(head0), 0),
-                                               jax.random.split(key, updates))
-        return {**params, **head}, losses
+        head, parts = _adam_fit(loss_of, draw, head0, head0["psi"], lambda h: h["psi"], updates, key,
+                                agent.lr, agent.target_update_every)
+        return {**params, **head}, parts
 
-    keys = jax.random.split(jax.random.PRNGKey(7), stage.num_seeds)
-    f = jax.jit(jax.vmap(one) if stage.num_seeds > 1 else one)
-    params, parts = f(ts, keys if stage.num_seeds > 1 else keys[0])
+    params, parts = _over_seeds(stage, one, ts)
     parts = np.asarray(parts).reshape((stage.num_seeds, updates, 2))
     n = min(1000, updates // 2)  # first and last windows apart, so a short refit still shows a trend
     out = {}
@@ -263,20 +274,19 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
     out = {}
     for loss_kind in kinds:
         t1 = time.time()
-        extra = {}
         if stage.agent.kind == "dqn" and loss_kind == "sf":  # SF-RL's ω and ψ, new, on DQN's frozen φ
             model, params, losses = sf_on_dqn_phi(stage, ts, refit, net, refit_goal)
             rows2 = greedy_final_test(model, params, stage.env, run)
             table2 = PoseDiagnosis(env, model, stage.agent.gamma, horizon=pose_horizon)
-            extra = dict(goal=refit_goal)
+            new_head, extra = True, dict(goal=refit_goal)
         else:
             params, losses = refit_psi(stage, ts, refit, loss_kind, fresh)
             rows2 = stage.final_test(ts.replace(params=params), 0)
             rows2 = rows2 if isinstance(rows2, list) else [rows2]
-            table2 = table
+            table2, new_head, extra = table, fresh, {}
         pick = (lambda i: params) if run.num_seeds == 1 else (lambda i: jax.tree_util.tree_map(lambda x: x[i], params))
         out["refit" if loss_kind == "sf" else f"refit_{loss_kind}"] = dict(
-            updates=refit, loss=loss_kind, fresh=fresh or bool(extra), loss_values=losses, successes=[int(r["successes"]) for r in rows2],
+            updates=refit, loss=loss_kind, fresh=new_head, loss_values=losses, successes=[int(r["successes"]) for r in rows2],
             reward_mean=[round(float(r["reward_mean"]), 3) for r in rows2],
             poses=[table2(pick(i)) for i in range(run.num_seeds)], seconds=round(time.time() - t1, 1), **extra)
     return dict(successes=[int(r["successes"]) for r in rows], reward_mean=[round(float(r["reward_mean"]), 3) for r in rows],
