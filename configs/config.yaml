@@ -79,7 +79,7 @@ run:                      # sfjax.agent.config.RunConfig
   test_seed: 12345
   chunk_steps: 2000
   seed: ${seed}           # set it with the top-level `seed=`
-  num_seeds: 1
+  num_seeds: 1            # vmapped seeds seed..seed+num_seeds-1, each with the keys of that seed alone
   background_compile: true  # compile the stage's tests and chunk (and the next stage's) in worker threads
 
 task:                     # sfjax.agent.config.TaskConfig (task/ files set it)

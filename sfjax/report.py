@@ -373,6 +373,20 @@ def _first_at_least(curve: dict, threshold: float):
     return None
 
 
+def _per_seed_steps(seeds, threshold) -> dict:
+    """{"task/seed": first step at the threshold} of ``curves_by_map`` entries. Two runs with one
+    label (sweeps made before a seed's label named its keys: ``sfjax.train._Loop.key``) are both
+    kept, the second as "task/seed#2"."""
+    out = {}
+    for t, sd, c in seeds:
+        name, n = f"{t}/{sd}", 1
+        while name in out:
+            n += 1
+            name = f"{t}/{sd}#{n}"
+        out[name] = _first_at_least({st: v[0] for st, v in c.items()}, threshold)
+    return out
+
+
 def steps_to_astar(runs: Sequence[tuple[dict, list[dict]]], frac: float = 0.9) -> list[dict]:
     """Fig. 4's "how fast": per map and method (``curves_by_map``), the first env step of the stage
     at which the periodic test reward reaches ``frac`` of the A* return on that map (for a negative
@@ -393,8 +407,7 @@ def steps_to_astar(runs: Sequence[tuple[dict, list[dict]]], frac: float = 0.9) -
         out.append(dict(map=map_k, method=method, tasks=sorted({str(t) for t, _, _ in seeds}), astar_reward=a,
                         fraction=frac, threshold=threshold,
                         steps_mean_curve=_first_at_least(_mean_over_seeds(seeds, steps, 0), threshold),
-                        per_seed={f"{t}/{sd}": _first_at_least({st: v[0] for st, v in c.items()}, threshold)
-                                  for t, sd, c in seeds},
+                        per_seed=_per_seed_steps(seeds, threshold),
                         success_threshold=frac,
                         steps_success_mean_curve=_first_at_least(_mean_over_seeds(seeds, steps, 2), frac),
                         last_test_step=steps[-1] if steps else None))

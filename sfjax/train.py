@@ -745,12 +745,28 @@ class _Loop:
         return stage
 
     def key(self, *path: int):
-        import jax
+        """The key of ``path`` (0, k: stage k's init; 1, k, env_steps, task: a periodic test).
 
-        key = jax.random.PRNGKey(self.s.run.seed)
-        for p in path:
-            key = jax.random.fold_in(key, p)
-        return key
+        With ``run.num_seeds = S > 1`` it is [S] keys, one per vmapped seed, and seed i's is the
+        key a ``seed=run.seed+i run.num_seeds=1`` run makes: a seed's label in ``results.json``
+        names one run, whichever sweep it was vmapped in (seed=0 with 3 seeds and seed=1 with 3
+        share seeds 1 and 2; seed 4 of seed=3 with 3 is ``seed=4`` alone, up to vmap's rounding).
+        Runs before 2026-12-24 (43rd session) split one key into the seeds', so their labels did
+        not: a seed's run there is reproduced by its sweep's own command at its commit. The
+        supervised learner's labelled set is one for all vmapped seeds (made from run.seed).
+        """
+        import jax
+        import jax.numpy as jnp
+
+        def one(seed):
+            key = jax.random.PRNGKey(seed)
+            for p in path:
+                key = jax.random.fold_in(key, p)
+            return key
+
+        if self.s.run.num_seeds == 1:
+            return one(self.s.run.seed)
+        return jnp.stack([one(seed) for seed in self.seeds()])
 
     def tasks(self, k: int) -> list[int]:
         """Tasks tested in stage k: all i <= k, or only k for agents that restart every stage."""

@@ -61,6 +61,7 @@ class FakeStage:
         if self.transfer != "none" and prev is None:  # as the real trainer: transfer needs prev
             raise ValueError("transfer stage needs prev")
         rng = jnp.asarray(rng)
+        rng = rng[0] if rng.ndim == 2 else rng  # [S] keys with vmapped seeds: the fake is one state
         w = jax.random.normal(rng, (4,)) if self.transfer == "none" else prev["w"] + 0.5
         return {"w": w, "rng": rng, "steps": jnp.zeros((), jnp.int32), "empty": jnp.zeros((2, 0))}
 
@@ -76,7 +77,8 @@ class FakeStage:
         return self._chunk(ts)
 
     def evaluate(self, ts, rng, task):
-        x = jax.random.normal(jnp.asarray(rng), (8,)) * 0.2 + jnp.tanh(ts["w"].sum()) - 0.1 * task
+        rng = jnp.asarray(rng)
+        x = jax.random.normal(rng[0] if rng.ndim == 2 else rng, (8,)) * 0.2 + jnp.tanh(ts["w"].sum()) - 0.1 * task
         out = {"reward_mean": float(x.mean()), "reward_std": float(x.std()), "episodes": 8,
                "success_rate": float((x > 0).mean())}
         if self.run.num_seeds > 1:  # the real trainer's form: numpy arrays [S]
@@ -497,6 +499,26 @@ def test_vmapped_seeds_give_one_row_per_seed(tmp_path, stub_env):
         train.build(train.compose(["seed=12343", "run.num_seeds=3"]))
 
 
+def test_a_vmapped_seed_gets_the_keys_of_its_one_seed_run():
+    """Seed label s names one run: in any sweep its keys (stage init, periodic tests) are those of
+    ``seed=s run.num_seeds=1``, so overlapping sweeps share runs and disjoint ones share none."""
+    def keys(*overrides):
+        loop = train._Loop(train.build(train.compose(["task=map1_to_map2", *overrides])), None, "/nonexistent")
+        return [np.asarray(loop.key(*path)) for path in ((0, 0), (0, 1), (1, 1, 20000, 0))]
+
+    sweep = keys("seed=2", "run.num_seeds=3")
+    assert all(k.shape == (3, 2) for k in sweep)
+    for i in range(3):
+        alone = keys(f"seed={2 + i}")
+        for k_sweep, k_alone in zip(sweep, alone):
+            assert k_alone.shape == (2,)
+            np.testing.assert_array_equal(k_sweep[i], k_alone)
+    other = keys("seed=3", "run.num_seeds=2")  # seeds 3, 4: the sweep's last two
+    for k_sweep, k_other in zip(sweep, other):
+        np.testing.assert_array_equal(k_sweep[1:], k_other)
+        assert len({tuple(x) for x in k_sweep}) == 3  # and the seeds' keys differ
+
+
 # ---- resume ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("agent, crash_after", [
@@ -648,6 +670,8 @@ def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
     assert out["per_seed"] == {"map1/4": 10, "map1/5": 20, "map1/6": None}  # seed 6 never gets there
     # mean of the three seeds: 0.75+0.5-2 < 0, (0.9+0.8-2)/3 < 0.72 ... never
     assert out["steps_mean_curve"] is None and out["last_test_step"] == 30
+    (same,) = report.steps_to_astar([(cfg, rows), (cfg, rows)])  # one label twice: both kept
+    assert same["per_seed"] == {"map1/4": 10, "map1/5": 20, "map1/4#2": 10, "map1/5#2": 20}
     (two,) = report.steps_to_astar([(cfg, rows)])
     assert two["steps_mean_curve"] == 20  # (0.75+0.5)/2 = 0.625 < 0.72 <= (0.9+0.8)/2
     assert "| map1 | dqn | 0.720 | 20 | map1/4: 10, map1/5: 20 | not by 30 |" in report.steps_to_astar_markdown([two])

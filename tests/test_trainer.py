@@ -706,6 +706,38 @@ def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
   _assert_same_tests(stage.evaluate_tasks(_dev(last), keys, [0, 1]), alone)
 
 
+def test_per_seed_keys_give_each_vmapped_seed_its_one_seed_stage(env, sf0):
+  """[S] keys (the CLI's, sfjax.train._Loop.key) make vmapped seed i the one-seed stage of key i:
+  the same init, the same chunks up to vmap's rounding, the same periodic test."""
+  stage2 = trainer.make_stage(UNIT, NET, dataclasses.replace(UNIT_RUN, num_seeds=2), env, 0)
+  keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(8)]
+  ts2 = stage2.init(jnp.stack(keys))
+  ts1 = [sf0.init(k) for k in keys]
+  for i in (0, 1):
+    _assert_equal(_slot(_host(ts2.params), i), _host(ts1[i].params))  # the init draws: bit for bit
+    for a, b in zip(jax.tree_util.tree_leaves(_slot(_host(ts2), i)), jax.tree_util.tree_leaves(_host(ts1[i]))):
+      np.testing.assert_allclose(a, b, rtol=1e-6)  # the env's reset: two programs, 1-ulp apart
+  for _ in range(4):  # learning starts at 8 env steps: two chunks with updates
+    ts2, _ = stage2.run_chunk(ts2)
+    ts1 = [sf0.run_chunk(t)[0] for t in ts1]
+  assert int(_host(ts2.updates)[0]) == 2
+  for i in (0, 1):
+    for a, b in zip(jax.tree_util.tree_leaves(_slot(_host(ts2.params), i)),
+                    jax.tree_util.tree_leaves(_host(ts1[i].params))):
+      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+  ev_keys = [jax.random.PRNGKey(11), jax.random.PRNGKey(12)]
+  together = stage2.evaluate(ts2, jnp.stack(ev_keys), 0)
+  alone = [sf0.evaluate(ts1[i], ev_keys[i], 0) for i in (0, 1)]
+  np.testing.assert_array_equal(together["episodes"], [a["episodes"] for a in alone])
+  np.testing.assert_allclose(together["reward_mean"], [a["reward_mean"] for a in alone], rtol=1e-5)
+  with pytest.raises(ValueError, match=r"one key per seed \(\[2, 2\]\)"):
+    stage2.init(jnp.stack(keys + keys[:1]))
+  with pytest.raises(ValueError, match="num_seeds=1"):
+    sf0.init(jnp.stack(keys))
+  with pytest.raises(ValueError, match="not a mix"):
+    stage2.evaluate_tasks(ts2, [jnp.stack(ev_keys), ev_keys[0]], [0, 0])
+
+
 # ---------------------------------------------------------------------------------- supervised
 def test_supervised_matched_updates(env):
   agent = AgentConfig(kind="supervised", lr=3e-3, batch_size=16, learning_starts=8,

@@ -45,7 +45,9 @@ pieces (acting + env step + replay write, and one update) are ``jax.vmap``ped in
 scan. Numeric hyperparameters live in ``ts.hp`` (float32 per seed): lr, gamma, eps_start,
 eps_end, eps_decay_steps, eps_eval, recon_weight, b_weight, huber_delta; ``stage.init(...,
 hparams={'lr': [1e-4, 3e-4]})`` sweeps them inside one program. Structural ones (batch size,
-learning_starts, update_every, target_update_every, replay capacity) are static.
+learning_starts, update_every, target_update_every, replay capacity) are static. ``init`` and
+``evaluate`` take one key (split into the seeds') or [S] keys, seed i's own: the CLI gives each
+seed the keys a one-seed run of that seed makes (``sfjax.train._Loop.key``).
 
 Stages. Stage k > 0 starts from ``prev`` according to ``agent.transfer``:
   none          ``prev`` is ignored: the stage is a fresh stage 0 on this map (task slot 0).
@@ -311,8 +313,21 @@ class Stage:
   def _init_all(self, rng, prev, hp):
     if self.num_seeds == 1:
       return self._init_one(rng, prev, hp)
+    if rng.ndim == 2:
+      # [S] keys (the CLI's, sfjax.train._Loop.key), seed i's own: lax.map, not vmap, since the
+      # params' 'rbg' init key (update.init_key) draws other bits when batched and seed i must be
+      # the one-seed init of its key. Once a stage, so the loop costs nothing that matters.
+      return jax.lax.map(lambda x: self._init_one(*x), (rng, prev, hp))
+    # one key, split into the seeds' (vmapped as before, so scripts' published runs stay bit-exact)
     rngs = jax.random.split(rng, self.num_seeds)
     return jax.vmap(self._init_one, in_axes=(0, None if prev is None else 0, 0))(rngs, prev, hp)
+
+  def _check_seed_keys(self, rng, where: str):
+    """A key is one raw key [2], or with vmapped seeds one per seed [num_seeds, 2]."""
+    if rng.ndim == 1 or (rng.ndim == 2 and self.num_seeds > 1 and rng.shape[0] == self.num_seeds):
+      return
+    raise ValueError(f"{where}: a key of shape {tuple(rng.shape)}; give one key, or with run.num_seeds="
+                     f"{self.num_seeds} > 1 one key per seed ([{self.num_seeds}, 2])")
 
   def _hparams(self, hparams):
     hp = default_hparams(self.agent)
@@ -330,6 +345,7 @@ class Stage:
     hparams: optional overrides of HP_KEYS, each a scalar or one value per seed.
     """
     rng = _raw_key(rng)
+    self._check_seed_keys(rng, "init")
     if not self.from_prev:
       prev = None
     elif prev is None:
@@ -570,7 +586,12 @@ class Stage:
     tasks = tuple(int(t) for t in tasks)
     if len(rngs) != len(tasks) or not tasks:
       raise ValueError(f"evaluate_tasks: {len(rngs)} keys for tasks {tasks} (one key per task, at least one)")
-    keys = jnp.stack([_raw_key(r) for r in rngs])
+    keys = [_raw_key(r) for r in rngs]
+    for r in keys:
+      self._check_seed_keys(r, "evaluate_tasks")
+    if len({r.ndim for r in keys}) > 1:
+      raise ValueError("evaluate_tasks: give every task one key, or every task [num_seeds] keys, not a mix")
+    keys = jnp.stack(keys)
     out = jax.device_get(self._eval_fn(tasks)(ts.params, ts.memory, ts.hp, keys))
     if self.num_seeds == 1:
       return [{key: (int(v) if key == "episodes" else float(v)) for key, v in o.items()} for o in out]
@@ -584,8 +605,9 @@ class Stage:
       fn = lambda p, m, h, keys: self._eval_loops(p, m, h, keys, tasks)
       if self.num_seeds > 1:
         inner = jax.vmap(fn)
-        # each task's key split into one per seed, as a test of its own splits it
-        fn = lambda p, m, h, keys: inner(p, m, h, jnp.stack(
+        # keys [T, S, 2]: each seed's own (_Loop.key); [T, 2]: each task's key split into one
+        # per seed, as a test of its own splits it
+        fn = lambda p, m, h, keys: inner(p, m, h, jnp.swapaxes(keys, 0, 1) if keys.ndim == 3 else jnp.stack(
             [jax.random.split(keys[j], self.num_seeds) for j in range(len(tasks))], axis=1))
       self._eval_fns[tasks] = jax.jit(fn)
     return self._eval_fns[tasks]

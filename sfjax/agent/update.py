@@ -95,7 +95,9 @@ def init_key(rng) -> jax.Array:
   """A typed 'rbg' key for parameter init, drawn from a raw threefry key.
 
   XLA:CPU compiles the many threefry calls of a Flax ``init`` slowly (18 s vs 4 s with 'rbg' for
-  the test-sized SF network on the 2-core CPU); the init is still a pure function of ``rng``.
+  the test-sized SF network on the 2-core CPU); the init is still a pure function of ``rng``,
+  but not under ``vmap`` (a batched 'rbg' key draws other bits), so seeds given their own keys
+  are initialised one after another (``trainer.Stage._init_all``).
   """
   return jax.random.wrap_key_data(jax.random.bits(rng, (4,), jnp.uint32), impl="rbg")
 
