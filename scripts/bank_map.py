@@ -51,6 +51,7 @@ table; 0: uniform draws). The DQN run then keeps the arrival frames an SF-RL run
 differ, so its own numbers are those of another draw than a run without ``sf``.
 """
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -62,7 +63,7 @@ import numpy as np
 import optax
 
 import sfjax
-from sfjax.agent import trainer
+from sfjax.agent import losses as L, replay as replay_lib, trainer, update as U
 from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar, rollout
 
@@ -127,7 +128,6 @@ def refit_psi(stage, ts, updates: int, loss_kind: str = "sf", fresh: bool = Fals
     state (no clipping). ``fresh``: the head starts from a new initialisation (key 11), not from
     the trained one. Returns (params with the new head, the mean loss over the first and the
     last 1,000 steps)."""
-    from sfjax.agent import replay as replay_lib, update as U
     learner, agent = stage.learner, stage.agent
     sf = agent.kind == "sf_rl"
     if not sf and loss_kind != "q":
@@ -184,8 +184,6 @@ def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
     Adam. Returns (the SF model, its params, {'sf_td', 'reward'}: each loss's mean over the first
     and the last 1,000 steps). Eq. 6's loss may grow while ψ grows towards its scale, 1 / (1 - γ)
     times φ's; the reward term is a regression on fixed features and falls."""
-    import dataclasses
-    from sfjax.agent import losses as L, replay as replay_lib, update as U
     agent = dataclasses.replace(stage.agent, kind="sf_rl", goal_samples=goal, goal_transitions=goal,
                                 transfer="none", fused_update=True)
     model = trainer.build_model(agent, net, stage.env).clone(phi_relu=True)

@@ -19,7 +19,6 @@ SHOW = (0, 20000, 40000, 60000, 80000, 100000, 150000, 200000, 250000, 300000)
 def curves(run, stage):
     """{label: {env_steps: success_rate}} per vmapped seed of the run's stage, on its own map."""
     rows = [json.loads(l) for l in open(os.path.join(HERE, run, "metrics.jsonl"))]
-    cfg_seed = next(r["seed"] for r in rows if r["event"] == "final_test")  # the run's first seed
     ev = [r for r in rows if r["event"] == "eval" and r["stage"] == stage and r["task"] == stage]
     out = {}
     for r in ev:
