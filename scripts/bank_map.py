@@ -50,6 +50,7 @@ table; 0: uniform draws). The DQN run then keeps the arrival frames an SF-RL run
 (``Stage.keep_next_frames``), which changes nothing it learns from, but its auto-reset draws
 differ, so its own numbers are those of another draw than a run without ``sf``.
 """
+
 import argparse
 import dataclasses
 import json
@@ -71,9 +72,18 @@ from goal_samples import NET  # scripts/, beside this file: the tests' tiny netw
 from goal_samples import diagnose as reward_model_at_goal
 from q_diagnose import PoseDiagnosis
 
-AGENT = dict(lr=2.5e-4, batch_size=64, gamma=0.99, target_update_every=1000, update_every=4,
-             learning_starts=30000, replay_capacity=100000, eps_decay_steps=100000, eps_end=0.1,
-             max_tasks=1)
+AGENT = dict(
+    lr=2.5e-4,
+    batch_size=64,
+    gamma=0.99,
+    target_update_every=1000,
+    update_every=4,
+    learning_starts=30000,
+    replay_capacity=100000,
+    eps_decay_steps=100000,
+    eps_end=0.1,
+    max_tasks=1,
+)
 
 
 def parse_variant(text: str) -> dict:
@@ -164,15 +174,18 @@ def refit_psi(stage, ts, updates: int, loss_kind: str = "sf", fresh: bool = Fals
             head0 = params[name]
             tgt0 = ts_i.target_params if sf else ts_i.target_params["q"]
         tgt0 = jax.tree_util.tree_map(lambda t, h: t.astype(h.dtype), tgt0, head0)
-        head, losses = _adam_fit(loss_of, draw, head0, tgt0, lambda h: h, updates, key, agent.lr,
-                                 agent.target_update_every)
+        head, losses = _adam_fit(
+            loss_of, draw, head0, tgt0, lambda h: h, updates, key, agent.lr, agent.target_update_every
+        )
         return {**params, name: head}, losses
 
     params, losses = _over_seeds(stage, one, ts)
     losses = np.atleast_2d(np.asarray(losses))
     n = min(1000, losses.shape[1])
-    return params, dict(first=[round(float(x), 3) for x in losses[:, :n].mean(1)],
-                        last=[round(float(x), 3) for x in losses[:, -n:].mean(1)])
+    return params, dict(
+        first=[round(float(x), 3) for x in losses[:, :n].mean(1)],
+        last=[round(float(x), 3) for x in losses[:, -n:].mean(1)],
+    )
 
 
 def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
@@ -184,8 +197,9 @@ def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
     Adam. Returns (the SF model, its params, {'sf_td', 'reward'}: each loss's mean over the first
     and the last 1,000 steps). Eq. 6's loss may grow while ψ grows towards its scale, 1 / (1 - γ)
     times φ's; the reward term is a regression on fixed features and falls."""
-    agent = dataclasses.replace(stage.agent, kind="sf_rl", goal_samples=goal, goal_transitions=goal,
-                                transfer="none", fused_update=True)
+    agent = dataclasses.replace(
+        stage.agent, kind="sf_rl", goal_samples=goal, goal_transitions=goal, transfer="none", fused_update=True
+    )
     model = trainer.build_model(agent, net, stage.env).clone(phi_relu=True)
     learner = U.SFLearner(agent, model, 0)
     init = model.init(jax.random.PRNGKey(11), ts.env_state.obs[(0,) * (ts.env_state.obs.ndim - 3)][None])["params"]
@@ -197,8 +211,9 @@ def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
             p = {**params, **head}
             l_sf = learner._sf_loss(head["psi"], p, tgt, None, batch, agent.gamma)
             phi = jax.lax.stop_gradient(learner._phi(p, rb.obs))
-            l_r = U._masked_mean(jax.vmap(L.reward_loss, in_axes=(0, 0, None))(rb.reward, phi, head["omega"]["w"]),
-                                 rb.valid)
+            l_r = U._masked_mean(
+                jax.vmap(L.reward_loss, in_axes=(0, 0, None))(rb.reward, phi, head["omega"]["w"]), rb.valid
+            )
             return l_sf + l_r, jnp.stack([l_sf, l_r])
 
         def draw(k):
@@ -209,8 +224,9 @@ def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
             return batch, (rb if extra is None else U.concat_batches(rb, extra))
 
         head0 = {"psi": params["psi"], "omega": params["omega"]}
-        head, parts = _adam_fit(loss_of, draw, head0, head0["psi"], lambda h: h["psi"], updates, key,
-                                agent.lr, agent.target_update_every)
+        head, parts = _adam_fit(
+            loss_of, draw, head0, head0["psi"], lambda h: h["psi"], updates, key, agent.lr, agent.target_update_every
+        )
         return {**params, **head}, parts
 
     params, parts = _over_seeds(stage, one, ts)
@@ -218,14 +234,17 @@ def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
     n = min(1000, updates // 2)  # first and last windows apart, so a short refit still shows a trend
     out = {}
     for j, name in enumerate(("sf_td", "reward")):
-        out[name] = dict(first=[round(float(x), 4) for x in parts[:, :n, j].mean(1)],
-                         last=[round(float(x), 4) for x in parts[:, -n:, j].mean(1)])
+        out[name] = dict(
+            first=[round(float(x), 4) for x in parts[:, :n, j].mean(1)],
+            last=[round(float(x), 4) for x in parts[:, -n:, j].mean(1)],
+        )
     return model, params, out
 
 
 def greedy_final_test(model, params, env, run: RunConfig) -> list:
     """The stage's final test (run.final_test_episodes starts from run.test_seed, greedy) of an
     SF model that no stage holds: Q = ψᵀω of head 0. One summary per seed."""
+
     def one(p):
         policy = lambda state, rng: jnp.argmax(model.apply({"params": p}, state.obs[None], 0, method=model.q)[0])
         return rollout.evaluate(env, policy, jax.random.PRNGKey(run.test_seed), run.final_test_episodes)
@@ -236,9 +255,22 @@ def greedy_final_test(model, params, env, run: RunConfig) -> list:
     return [rollout.EpisodeStats(*(x[s] for x in stats)).summary() for s in range(run.num_seeds)]
 
 
-def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_every: int, seed: int,
-                pose_horizon=None, refit: int = 0, net=NET, agent=AGENT, refit_loss: str = "sf",
-                fresh: bool = False, refit_goal: int = 16) -> dict:
+def run_variant(
+    env,
+    over: dict,
+    run: RunConfig,
+    steps: int,
+    window: int,
+    eval_every: int,
+    seed: int,
+    pose_horizon=None,
+    refit: int = 0,
+    net=NET,
+    agent=AGENT,
+    refit_loss: str = "sf",
+    fresh: bool = False,
+    refit_goal: int = 16,
+) -> dict:
     t0 = time.time()
     stage = trainer.make_stage(AgentConfig(**{**agent, **over}), net, run, env, 0)
     kinds = refit_loss.split(",") if refit else []
@@ -257,8 +289,13 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
         arrivals[w] = arrivals.get(w, 0) + got
         if now >= next_eval:
             ev = stage.evaluate(ts, jax.random.PRNGKey(10_000 + now), 0)
-            curve.append(dict(env_steps=now, success_rate=[round(float(x), 3) for x in np.atleast_1d(ev["success_rate"])],
-                              reward_mean=[round(float(x), 3) for x in np.atleast_1d(ev["reward_mean"])]))
+            curve.append(
+                dict(
+                    env_steps=now,
+                    success_rate=[round(float(x), 3) for x in np.atleast_1d(ev["success_rate"])],
+                    reward_mean=[round(float(x), 3) for x in np.atleast_1d(ev["reward_mean"])],
+                )
+            )
             print(f"  {now}: test success {curve[-1]['success_rate']}, {time.time() - t0:.0f} s", flush=True)
             next_eval += eval_every
     rows = stage.final_test(ts, 0)
@@ -267,8 +304,9 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
     table = PoseDiagnosis(env, stage.learner.model, stage.agent.gamma, horizon=pose_horizon)
     poses = [table(one(i)) for i in range(run.num_seeds)]
     # SF-RL: R̂ = φᵀω on the retained goal arrivals (target +1) and on other arrival states
-    diag = ([reward_model_at_goal(stage, ts, env, i) for i in range(run.num_seeds)]
-            if stage.agent.kind == "sf_rl" else [])
+    diag = (
+        [reward_model_at_goal(stage, ts, env, i) for i in range(run.num_seeds)] if stage.agent.kind == "sf_rl" else []
+    )
     out = {}
     for loss_kind in kinds:
         t1 = time.time()
@@ -284,45 +322,86 @@ def run_variant(env, over: dict, run: RunConfig, steps: int, window: int, eval_e
             table2, new_head, extra = table, fresh, {}
         pick = (lambda i: params) if run.num_seeds == 1 else (lambda i: jax.tree_util.tree_map(lambda x: x[i], params))
         out["refit" if loss_kind == "sf" else f"refit_{loss_kind}"] = dict(
-            updates=refit, loss=loss_kind, fresh=new_head, loss_values=losses, successes=[int(r["successes"]) for r in rows2],
+            updates=refit,
+            loss=loss_kind,
+            fresh=new_head,
+            loss_values=losses,
+            successes=[int(r["successes"]) for r in rows2],
             reward_mean=[round(float(r["reward_mean"]), 3) for r in rows2],
-            poses=[table2(pick(i)) for i in range(run.num_seeds)], seconds=round(time.time() - t1, 1), **extra)
-    return dict(successes=[int(r["successes"]) for r in rows], reward_mean=[round(float(r["reward_mean"]), 3) for r in rows],
-                curve=curve, poses=poses, diagnosis=diag, **out,
-                arrivals={f"{w * window}-{(w + 1) * window}": [int(x) for x in v] for w, v in sorted(arrivals.items())},
-                seconds=round(time.time() - t0, 1))
+            poses=[table2(pick(i)) for i in range(run.num_seeds)],
+            seconds=round(time.time() - t1, 1),
+            **extra,
+        )
+    return dict(
+        successes=[int(r["successes"]) for r in rows],
+        reward_mean=[round(float(r["reward_mean"]), 3) for r in rows],
+        curve=curve,
+        poses=poses,
+        diagnosis=diag,
+        **out,
+        arrivals={f"{w * window}-{(w + 1) * window}": [int(x) for x in v] for w, v in sorted(arrivals.items())},
+        seconds=round(time.time() - t0, 1),
+    )
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--map", default="map4", help=f"one of {', '.join(sfjax.registered())}")
-    p.add_argument("--image-bank", type=int, default=4,
-                   help="views per (cell, heading); 0: the live MJX env (its physics, collisions seen in the frames)")
+    p.add_argument(
+        "--image-bank",
+        type=int,
+        default=4,
+        help="views per (cell, heading); 0: the live MJX env (its physics, collisions seen in the frames)",
+    )
     p.add_argument("--image-size", type=int, default=16)
     p.add_argument("--obs", default="rgb", help="the env's obs: rgb (default) or gray (the GPU runs' default)")
     p.add_argument("--env", default="", help="EnvConfig overrides joined by '+', e.g. collision_reward=0.0")
     p.add_argument("--steps", type=int, default=150000)
     p.add_argument("--seeds", type=int, default=4)
     p.add_argument("--num-envs", type=int, default=16)
-    p.add_argument("--variants", default="kind=dqn,kind=sf_rl", help="comma-separated AgentConfig overrides joined by '+'")
+    p.add_argument(
+        "--variants", default="kind=dqn,kind=sf_rl", help="comma-separated AgentConfig overrides joined by '+'"
+    )
     p.add_argument("--window", type=int, default=20000)
     p.add_argument("--eval-every", type=int, default=10000)
     p.add_argument("--seed", type=int, default=0, help="the PRNGKey that stage.init draws every seed from")
-    p.add_argument("--pose-horizon", type=int, default=None,
-                   help="steps of q_diagnose's greedy rollouts from every pose (default: the step limit; 0: none)")
-    p.add_argument("--refit-psi", type=int, default=0,
-                   help="after training, this many updates of a value head with θ_φ and the replay frozen "
-                        "(which head and loss: --refit-loss)")
-    p.add_argument("--refit-loss", default="sf",
-                   help="the refit's loss: sf (Eq. 6; a DQN run: SF-RL's ω and ψ, new, on its frozen φ), q (DQN's loss "
-                        "on ψᵀω, into θ_ψ alone; a DQN run: its linear head) or sf,q (both, each from the trained "
-                        "state; results 'refit' and 'refit_q')")
-    p.add_argument("--refit-goal", type=int, default=16,
-                   help="a DQN run's sf refit: goal arrivals in every D_R and goal transitions in every D_T batch (0: uniform)")
-    p.add_argument("--refit-fresh", action="store_true",
-                   help="the refit starts the head (SF-RL's ψ, DQN's linear Q) from a new initialisation")
-    p.add_argument("--net", choices=("tiny", "paper"), default="tiny",
-                   help="tiny: the tests' network at lr 2.5e-4 (CPU); paper: NetworkConfig() at the paper's 2.5e-5 (GPU)")
+    p.add_argument(
+        "--pose-horizon",
+        type=int,
+        default=None,
+        help="steps of q_diagnose's greedy rollouts from every pose (default: the step limit; 0: none)",
+    )
+    p.add_argument(
+        "--refit-psi",
+        type=int,
+        default=0,
+        help="after training, this many updates of a value head with θ_φ and the replay frozen "
+        "(which head and loss: --refit-loss)",
+    )
+    p.add_argument(
+        "--refit-loss",
+        default="sf",
+        help="the refit's loss: sf (Eq. 6; a DQN run: SF-RL's ω and ψ, new, on its frozen φ), q (DQN's loss "
+        "on ψᵀω, into θ_ψ alone; a DQN run: its linear head) or sf,q (both, each from the trained "
+        "state; results 'refit' and 'refit_q')",
+    )
+    p.add_argument(
+        "--refit-goal",
+        type=int,
+        default=16,
+        help="a DQN run's sf refit: goal arrivals in every D_R and goal transitions in every D_T batch (0: uniform)",
+    )
+    p.add_argument(
+        "--refit-fresh",
+        action="store_true",
+        help="the refit starts the head (SF-RL's ψ, DQN's linear Q) from a new initialisation",
+    )
+    p.add_argument(
+        "--net",
+        choices=("tiny", "paper"),
+        default="tiny",
+        help="tiny: the tests' network at lr 2.5e-4 (CPU); paper: NetworkConfig() at the paper's 2.5e-5 (GPU)",
+    )
     p.add_argument("--out", default=None)
     a = p.parse_args()
     if a.map not in sfjax.registered():
@@ -337,15 +416,42 @@ def main():
     opt = astar.mean_optimal_steps(env.layout)
     net, agent = (NET, AGENT) if a.net == "tiny" else (NetworkConfig(), {**AGENT, "lr": 2.5e-5})
     run = RunConfig(num_envs=a.num_envs, chunk_steps=2048, num_seeds=a.seeds, eval_envs=64, eval_steps=5000)
-    out = dict(command=" ".join(sys.argv), map=a.map, image_bank=a.image_bank, image_size=a.image_size, env=env_over,
-               astar_reward=float(opt.reward_mean), agent=agent, net=a.net, steps=a.steps, results={})
+    out = dict(
+        command=" ".join(sys.argv),
+        map=a.map,
+        image_bank=a.image_bank,
+        image_size=a.image_size,
+        env=env_over,
+        astar_reward=float(opt.reward_mean),
+        agent=agent,
+        net=a.net,
+        steps=a.steps,
+        results={},
+    )
     for name, over in variants:
         print(f"{name}:", flush=True)
-        res = run_variant(env, over, run, a.steps, a.window, a.eval_every, a.seed, a.pose_horizon, a.refit_psi, net, agent, a.refit_loss,
-                          a.refit_fresh, a.refit_goal)
+        res = run_variant(
+            env,
+            over,
+            run,
+            a.steps,
+            a.window,
+            a.eval_every,
+            a.seed,
+            a.pose_horizon,
+            a.refit_psi,
+            net,
+            agent,
+            a.refit_loss,
+            a.refit_fresh,
+            a.refit_goal,
+        )
         out["results"][name] = res
-        print(f"{name}: final test successes {res['successes']} of 50, reward {res['reward_mean']} "
-              f"(A* {opt.reward_mean:.3f}); {res['seconds']} s", flush=True)
+        print(
+            f"{name}: final test successes {res['successes']} of 50, reward {res['reward_mean']} "
+            f"(A* {opt.reward_mean:.3f}); {res['seconds']} s",
+            flush=True,
+        )
         for k, v in res["arrivals"].items():
             print(f"  training arrivals {k}: {v}", flush=True)
         for i, d in enumerate(res["diagnosis"]):
@@ -356,8 +462,11 @@ def main():
             if key not in res:
                 continue
             r = res[key]
-            print(f"  {key}: the head after {r['updates']} updates of {r['loss']} ({r['seconds']} s): loss {r['loss_values']}, "
-                  f"final test {r['successes']} of 50, reward {r['reward_mean']}", flush=True)
+            print(
+                f"  {key}: the head after {r['updates']} updates of {r['loss']} ({r['seconds']} s): loss {r['loss_values']}, "
+                f"final test {r['successes']} of 50, reward {r['reward_mean']}",
+                flush=True,
+            )
             for i, d in enumerate(r["poses"]):
                 print(f"  {key} seed {i} at every pose: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
         if a.out:  # after every variant: a cut-off run keeps what it finished

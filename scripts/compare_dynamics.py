@@ -30,7 +30,9 @@ def rollout(env, n: int, steps: int, seed: int):
         def body(s, k):
             s = venv.step(s, jax.random.randint(k, (n,), 0, env.num_actions))
             return s, (s.info["pose"], s.info["collided"], s.reward)
+
         return jax.lax.scan(body, s, jax.random.split(key, steps))[1]
+
     return jax.device_get(roll(jax.random.PRNGKey(seed)))
 
 
@@ -45,14 +47,20 @@ def main(argv=None):
     args = p.parse_args(argv)
     parse = lambda kvs: {k: _literal(v) for k, v in (kv.split("=", 1) for kv in kvs)}
     base = {"image_size": 8, **parse(args.base)}  # the camera does not move the robot
-    (p0, c0, r0), (p1, c1, r1) = (rollout(sfjax.make_env(args.maze, **kw), args.envs, args.steps, args.seed)
-                                  for kw in (base, {**base, **parse(args.overrides)}))
+    (p0, c0, r0), (p1, c1, r1) = (
+        rollout(sfjax.make_env(args.maze, **kw), args.envs, args.steps, args.seed)
+        for kw in (base, {**base, **parse(args.overrides)})
+    )
     d = np.abs(p1 - p0)
-    print(f"collisions {int(c0.sum())} vs {int(c1.sum())}; env-steps whose collision flag differs: "
-          f"{int((c0 != c1).sum())} of {c0.size}")
-    print(f"max |d pose|: xy {d[..., :2].max():.6f} m, yaw {d[..., 2].max():.6f} rad; "
-          f"env-steps more than 1 mm apart: {(d[..., :2].max(-1) > 1e-3).mean():.1%}; "
-          f"max |d reward| {np.abs(r1 - r0).max():.4f}")
+    print(
+        f"collisions {int(c0.sum())} vs {int(c1.sum())}; env-steps whose collision flag differs: "
+        f"{int((c0 != c1).sum())} of {c0.size}"
+    )
+    print(
+        f"max |d pose|: xy {d[..., :2].max():.6f} m, yaw {d[..., 2].max():.6f} rad; "
+        f"env-steps more than 1 mm apart: {(d[..., :2].max(-1) > 1e-3).mean():.1%}; "
+        f"max |d reward| {np.abs(r1 - r0).max():.4f}"
+    )
 
 
 if __name__ == "__main__":

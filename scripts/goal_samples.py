@@ -14,6 +14,7 @@ goal per window of env steps and the final greedy test (50 starts from run.test_
 (``poses``) scripts/q_diagnose.py's table at every lattice pose: greedy actions and Q against
 the true model, and for SF-RL R̂'s false goals and Q's error split into ψ's part and R̂'s.
 """
+
 import argparse
 import json
 import pathlib
@@ -37,24 +38,45 @@ LAYOUT = """#######
 #######"""
 STEP_LIMIT = 100
 
-NET = NetworkConfig(conv_features=(16, 16, 16), conv_kernels=(4, 3, 3), conv_strides=(2, 1, 1),
-                    feature_dim=32, decoder_features=(32, 16, 16), decoder_upsample="resize_conv",
-                    psi_hidden=64, dtype="float32")
+NET = NetworkConfig(
+    conv_features=(16, 16, 16),
+    conv_kernels=(4, 3, 3),
+    conv_strides=(2, 1, 1),
+    feature_dim=32,
+    decoder_features=(32, 16, 16),
+    decoder_upsample="resize_conv",
+    psi_hidden=64,
+    dtype="float32",
+)
 # Map4's schedule scaled down: ~13 arrivals before learning starts (Map4: ~15 in 30,000 steps),
 # ε to 0.1 over as many steps again, and a replay that forgets the random phase's arrivals by
 # the end (Map4: 100,000 transitions, 600,000 steps).
-AGENT = dict(kind="sf_rl", lr=1e-3, batch_size=16, gamma=0.95, target_update_every=250, update_every=2,
-             learning_starts=16000, replay_capacity=20000, eps_decay_steps=16000, eps_end=0.1,
-             double_dqn=True, max_tasks=1)
+AGENT = dict(
+    kind="sf_rl",
+    lr=1e-3,
+    batch_size=16,
+    gamma=0.95,
+    target_update_every=250,
+    update_every=2,
+    learning_starts=16000,
+    replay_capacity=20000,
+    eps_decay_steps=16000,
+    eps_end=0.1,
+    double_dqn=True,
+    max_tasks=1,
+)
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=40000)
     p.add_argument("--seeds", type=int, default=4)
-    p.add_argument("--variants", default="uniform,goal_samples=8",
-                   help="comma-separated; each 'uniform' or AgentConfig overrides joined by '+', e.g. "
-                        "goal_samples=8+goal_transitions=8 or kind=dqn")
+    p.add_argument(
+        "--variants",
+        default="uniform,goal_samples=8",
+        help="comma-separated; each 'uniform' or AgentConfig overrides joined by '+', e.g. "
+        "goal_samples=8+goal_transitions=8 or kind=dqn",
+    )
     p.add_argument("--window", type=int, default=4000)
     p.add_argument("--seed", type=int, default=0, help="the PRNGKey that stage.init draws every seed from")
     p.add_argument("--out", default=None)
@@ -63,7 +85,15 @@ def main():
     env = sfjax.make_env(layout, image_size=16, obs="rgb", step_limit=STEP_LIMIT)
     opt = astar.mean_optimal_steps(layout)
     run = RunConfig(num_envs=16, chunk_steps=512, num_seeds=a.seeds)
-    out = dict(command=" ".join(sys.argv), seed=a.seed, layout=LAYOUT, astar_reward=float(opt.reward_mean), agent=AGENT, steps=a.steps, results={})
+    out = dict(
+        command=" ".join(sys.argv),
+        seed=a.seed,
+        layout=LAYOUT,
+        astar_reward=float(opt.reward_mean),
+        agent=AGENT,
+        steps=a.steps,
+        results={},
+    )
     for variant in a.variants.split(","):
         over = {} if variant == "uniform" else dict(kv.split("=") for kv in variant.split("+"))
         over = {k: (v if k == "kind" else int(v)) for k, v in over.items()}
@@ -81,16 +111,25 @@ def main():
         rows = rows if isinstance(rows, list) else [rows]
         succ, rew = [r["successes"] for r in rows], [r["reward_mean"] for r in rows]
         table = PoseDiagnosis(env, stage.learner.model, stage.agent.gamma)  # q_diagnose.py's, every lattice pose
-        poses = [table(ts.params if a.seeds == 1 else jax.tree_util.tree_map(lambda x: x[i], ts.params))
-                 for i in range(a.seeds)]
+        poses = [
+            table(ts.params if a.seeds == 1 else jax.tree_util.tree_map(lambda x: x[i], ts.params))
+            for i in range(a.seeds)
+        ]
         diag = [diagnose(stage, ts, env, i) for i in range(a.seeds)] if stage.agent.kind == "sf_rl" else []
-        res = dict(successes=[int(s) for s in succ], reward_mean=[round(float(r), 3) for r in rew],
-                   diagnosis=diag, poses=poses,
-                   arrivals={f"{w * a.window}-{(w + 1) * a.window}": [int(x) for x in v] for w, v in sorted(arrivals.items())},
-                   seconds=round(time.time() - t0, 1))
+        res = dict(
+            successes=[int(s) for s in succ],
+            reward_mean=[round(float(r), 3) for r in rew],
+            diagnosis=diag,
+            poses=poses,
+            arrivals={f"{w * a.window}-{(w + 1) * a.window}": [int(x) for x in v] for w, v in sorted(arrivals.items())},
+            seconds=round(time.time() - t0, 1),
+        )
         out["results"][variant] = res
-        print(f"{variant}: final test successes {res['successes']} of 50, reward {res['reward_mean']} "
-              f"(A* {opt.reward_mean:.3f}); {res['seconds']} s", flush=True)
+        print(
+            f"{variant}: final test successes {res['successes']} of 50, reward {res['reward_mean']} "
+            f"(A* {opt.reward_mean:.3f}); {res['seconds']} s",
+            flush=True,
+        )
         for k, v in res["arrivals"].items():
             print(f"  training arrivals {k}: {v}", flush=True)
         for i, d in enumerate(diag):
@@ -109,6 +148,7 @@ def diagnose(stage, ts, env, i, n=256):
     where R̂ > 0 there, "stand" there collects R̂ / (1 - γ)), and the greedy action at the test
     starts (0 = stand)."""
     from sfjax.agent import replay as replay_lib, update as U
+
     one = (lambda tree: tree) if stage.num_seeds == 1 else (lambda tree: jax.tree_util.tree_map(lambda x: x[i], tree))
     params, memory, buf, goal = one(ts.params), one(ts.memory), one(ts.replay), one(ts.next_frames)
     model = stage.learner.model
@@ -120,12 +160,15 @@ def diagnose(stage, ts, env, i, n=256):
     starts = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(stage.run.test_seed), 50))
     q = np.asarray(stage.learner.q_act(params, memory, starts.obs))
     found = bool(np.asarray(g.valid).any())
-    out = dict(goal_states=len(set(zip(np.asarray(g.time).tolist(), np.asarray(g.env).tolist()))) if found else 0,
-               r_hat_goal=round(float(r_hat(g.obs).mean()), 3) if found else None,
-               r_hat_other_mean=round(float(r_other.mean()), 4), r_hat_other_max=round(float(r_other.max()), 3),
-               r_hat_other_pos=round(float((r_other > 0).mean()), 3),
-               start_greedy_stand=round(float((q.argmax(1) == 0).mean()), 2),
-               start_q=[round(float(x), 2) for x in q.mean(0)])
+    out = dict(
+        goal_states=len(set(zip(np.asarray(g.time).tolist(), np.asarray(g.env).tolist()))) if found else 0,
+        r_hat_goal=round(float(r_hat(g.obs).mean()), 3) if found else None,
+        r_hat_other_mean=round(float(r_other.mean()), 4),
+        r_hat_other_max=round(float(r_other.max()), 3),
+        r_hat_other_pos=round(float((r_other > 0).mean()), 3),
+        start_greedy_stand=round(float((q.argmax(1) == 0).mean()), 2),
+        start_q=[round(float(x), 2) for x in q.mean(0)],
+    )
     return out
 
 

@@ -45,6 +45,7 @@ the env is the run's own map and settings.
 
     python scripts/q_diagnose.py RUN_DIR --horizon 0        # the stationary states only (fast on a CPU)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -113,13 +114,14 @@ def greedy_returns(env, q_and_r_hat, params, poses, horizon: int, gamma: float, 
         q, _ = q_and_r_hat(params, st.obs)
         nxt = jax.vmap(env.step)(st, q.argmax(1))
         _, r_hat = q_and_r_hat(params, nxt.obs)
-        w = jnp.where(alive, gamma ** t, 0.0)
+        w = jnp.where(alive, gamma**t, 0.0)
         g, g_hat = g + w * nxt.reward, g_hat + w * r_hat
         return (nxt, alive & ~nxt.done, g, g_hat), nxt.info["success"] & alive
 
     zero = jnp.zeros(poses.shape[0])
-    (_, _, g, g_hat), arrived = jax.lax.scan(body, (s0, jnp.ones(poses.shape[0], bool), zero, zero),
-                                             jnp.arange(horizon, dtype=jnp.float32))
+    (_, _, g, g_hat), arrived = jax.lax.scan(
+        body, (s0, jnp.ones(poses.shape[0], bool), zero, zero), jnp.arange(horizon, dtype=jnp.float32)
+    )
     return g, g_hat, q0.max(1), arrived.any(0)
 
 
@@ -144,6 +146,7 @@ class PoseDiagnosis:
         keep = np.isfinite(v)
         self.v, self.q_star = v[keep], qs[keep]
         from sfjax.mazes import astar
+
         self.steps_to_goal = astar.bfs_cost_to_go(lay)[rc[:, 0], rc[:, 1], h][keep]
         self.cell_id = (rc[:, 0] * lay.blocked.shape[1] + rc[:, 1])[keep]
         poses = jnp.asarray(poses[keep])
@@ -162,53 +165,86 @@ class PoseDiagnosis:
             self.features = jax.jit(lambda params, obs: model.apply({"params": params}, obs, method=model.phi))
         else:
             from sfjax import pose as pose_lib
+
             enc = pose_lib.feature_fn(model)
             self.features = lambda params, obs: enc(params["phi"], obs)
         self.horizon = env.step_limit if horizon is None else int(horizon)
-        self.rollouts = (jax.jit(lambda params, key: greedy_returns(env, values, params, poses, self.horizon, gamma, key))
-                         if self.horizon > 0 else None)
-        self.meta = dict(gamma=gamma, horizon=self.horizon, poses=int(len(self.v)),
-                         v_star_mean=round(float(self.v.mean()), 3),
-                         stand_forever_value=round(cfg.step_reward / (1 - gamma), 3))
+        self.rollouts = (
+            jax.jit(lambda params, key: greedy_returns(env, values, params, poses, self.horizon, gamma, key))
+            if self.horizon > 0
+            else None
+        )
+        self.meta = dict(
+            gamma=gamma,
+            horizon=self.horizon,
+            poses=int(len(self.v)),
+            v_star_mean=round(float(self.v.mean()), 3),
+            stand_forever_value=round(cfg.step_reward / (1 - gamma), 3),
+        )
 
     def __call__(self, params, key=None) -> dict:
         import jax
 
         gamma, v, qs = self.gamma, self.v, self.q_star
         rnd = lambda x, n=3: round(float(x), n)
-        rms = lambda x: rnd(np.sqrt((x ** 2).mean()))
+        rms = lambda x: rnd(np.sqrt((x**2).mean()))
         q, r_hat = (np.asarray(x, np.float64) for x in self.values(params, self.obs))
         greedy = q.argmax(1)
         q_greedy = qs[np.arange(len(greedy)), greedy]
         qmax = q.max(1)
-        out = dict(greedy_share=[rnd((greedy == a).mean()) for a in range(q.shape[1])],
-                   greedy_optimal=rnd((q_greedy >= qs.max(1) - 1e-9).mean()),
-                   regret=rnd((v - q_greedy).mean()), q_bias=rnd((qmax - v).mean()), q_rms=rms(qmax - v),
-                   q_mean_per_action=[rnd(x) for x in q.mean(0)])
+        out = dict(
+            greedy_share=[rnd((greedy == a).mean()) for a in range(q.shape[1])],
+            greedy_optimal=rnd((q_greedy >= qs.max(1) - 1e-9).mean()),
+            regret=rnd((v - q_greedy).mean()),
+            q_bias=rnd((qmax - v).mean()),
+            q_rms=rms(qmax - v),
+            q_mean_per_action=[rnd(x) for x in q.mean(0)],
+        )
         # does Q know the goal where it is near? per band of optimal steps to the goal
         out["by_steps_to_goal"] = {
-            f"{lo}-{hi}": dict(poses=int(m.sum()), greedy_optimal=rnd((q_greedy[m] >= qs[m].max(1) - 1e-9).mean()),
-                               q_max_mean=rnd(qmax[m].mean()), v_star_mean=rnd(v[m].mean()))
-            for lo, hi in ((1, 1), (2, 3), (4, 7), (8, 10 ** 6))
-            for m in [(self.steps_to_goal >= lo) & (self.steps_to_goal <= hi)] if m.any()}
+            f"{lo}-{hi}": dict(
+                poses=int(m.sum()),
+                greedy_optimal=rnd((q_greedy[m] >= qs[m].max(1) - 1e-9).mean()),
+                q_max_mean=rnd(qmax[m].mean()),
+                v_star_mean=rnd(v[m].mean()),
+            )
+            for lo, hi in ((1, 1), (2, 3), (4, 7), (8, 10**6))
+            for m in [(self.steps_to_goal >= lo) & (self.steps_to_goal <= hi)]
+            if m.any()
+        }
         # does φ hold the value / the distance to the goal? a linear readout, held-out cells
         phi = np.asarray(self.features(params, self.obs), np.float64)
-        out["phi_probe_r2"] = dict(v_star=rnd(value_probe(phi, v, self.cell_id)),
-                                   steps_to_goal=rnd(value_probe(phi, self.steps_to_goal, self.cell_id)))
+        out["phi_probe_r2"] = dict(
+            v_star=rnd(value_probe(phi, v, self.cell_id)),
+            steps_to_goal=rnd(value_probe(phi, self.steps_to_goal, self.cell_id)),
+        )
         if self.sf:
             false_goal, stand = r_hat > (1 - gamma) * v, greedy == 0
-            out.update(r_hat_mean=rnd(r_hat.mean(), 4), r_hat_std=rnd(r_hat.std(), 4), r_hat_max=rnd(r_hat.max(), 4),
-                       false_goal_share=rnd(false_goal.mean()),
-                       stand_greedy_false_goal_share=rnd(false_goal[stand].mean()) if stand.any() else None,
-                       q_stand_fixed_point_rms=rms(q[stand, 0] - r_hat[stand] / (1 - gamma)) if stand.any() else None)
+            out.update(
+                r_hat_mean=rnd(r_hat.mean(), 4),
+                r_hat_std=rnd(r_hat.std(), 4),
+                r_hat_max=rnd(r_hat.max(), 4),
+                false_goal_share=rnd(false_goal.mean()),
+                stand_greedy_false_goal_share=rnd(false_goal[stand].mean()) if stand.any() else None,
+                q_stand_fixed_point_rms=rms(q[stand, 0] - r_hat[stand] / (1 - gamma)) if stand.any() else None,
+            )
         if self.rollouts is not None:
             key = jax.random.PRNGKey(1) if key is None else key
             ret, ret_hat, q0, reached = (np.asarray(x, np.float64) for x in self.rollouts(params, key))
-            out.update(rollout_reached=rnd(reached.mean()), rollout_return_mean=rnd(ret.mean()), q0_mean=rnd(q0.mean()),
-                       q_error_mean=rnd((q0 - ret).mean()), q_error_rms=rms(q0 - ret))
+            out.update(
+                rollout_reached=rnd(reached.mean()),
+                rollout_return_mean=rnd(ret.mean()),
+                q0_mean=rnd(q0.mean()),
+                q_error_mean=rnd((q0 - ret).mean()),
+                q_error_rms=rms(q0 - ret),
+            )
             if self.sf:
-                out.update(psi_error_mean=rnd((q0 - ret_hat).mean()), psi_error_rms=rms(q0 - ret_hat),
-                           reward_model_error_mean=rnd((ret_hat - ret).mean()), reward_model_error_rms=rms(ret_hat - ret))
+                out.update(
+                    psi_error_mean=rnd((q0 - ret_hat).mean()),
+                    psi_error_rms=rms(q0 - ret_hat),
+                    reward_model_error_mean=rnd((ret_hat - ret).mean()),
+                    reward_model_error_rms=rms(ret_hat - ret),
+                )
         return out
 
 
@@ -225,16 +261,28 @@ def diagnose(run_dir: str, stage: int | None = None, horizon: int | None = None)
     for i in range(setup.run.num_seeds):
         run = first if i == 0 else pose_lib.load_run(run_dir, k, i, restore="params")
         seeds.append(dict(seed=setup.run.seed + i, **table(run.params)))
-    return dict(run_dir=os.path.abspath(run_dir), stage=int(k), map=setup.maps[k], method=setup.method,
-                env_steps=int(first.meta.get("env_steps", 0)), checkpoint=first.position, **table.meta, seeds=seeds)
+    return dict(
+        run_dir=os.path.abspath(run_dir),
+        stage=int(k),
+        map=setup.maps[k],
+        method=setup.method,
+        env_steps=int(first.meta.get("env_steps", 0)),
+        checkpoint=first.position,
+        **table.meta,
+        seeds=seeds,
+    )
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run_dir")
     p.add_argument("--stage", type=int, default=None)
-    p.add_argument("--horizon", type=int, default=None,
-                   help="greedy rollout steps from every pose (default: the map's step limit; 0: none)")
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="greedy rollout steps from every pose (default: the map's step limit; 0: none)",
+    )
     p.add_argument("--out", default=None, help="write the JSON here as well")
     a = p.parse_args(argv)
     from sfjax.pose import PoseError

@@ -46,8 +46,16 @@ def timeit(fn, *args, reps: int = 5) -> float:
 
 
 def record(name, value, unit, n, maze, command, **extra):
-    rec = dict(value=float(value), unit=unit, device=device_name(), jax=jax.__version__, n=int(n), maze=maze,
-               command=command, date=datetime.date.today().isoformat())
+    rec = dict(
+        value=float(value),
+        unit=unit,
+        device=device_name(),
+        jax=jax.__version__,
+        n=int(n),
+        maze=maze,
+        command=command,
+        date=datetime.date.today().isoformat(),
+    )
     rec.update(extra)
     return name, rec
 
@@ -85,18 +93,49 @@ def _bench_render(args, command, env_f, env_r, env_c, data, render_fn):
     n, maze = args.n, args.maze
     n_ref = min(n, args.n_ref) if args.n_ref else n
     t_col = timeit(render_fn(env_c), data, reps=args.reps)
-    yield (record("env.render.fused", n / t_col, "frames/s", n, maze, command, renderer="columns",
-                  image=env_c.config.image_size, boxes=int(env_c.scene.box_lo.shape[0])))
+    yield (
+        record(
+            "env.render.fused",
+            n / t_col,
+            "frames/s",
+            n,
+            maze,
+            command,
+            renderer="columns",
+            image=env_c.config.image_size,
+            boxes=int(env_c.scene.box_lo.shape[0]),
+        )
+    )
     t_pix = timeit(render_fn(env_f), data, reps=args.reps)
-    yield (record("env.render.fused_pixels", n / t_pix, "frames/s", n, maze, command, renderer="fused",
-                  image=env_f.config.image_size, boxes=int(env_f.scene.box_lo.shape[0])))
+    yield (
+        record(
+            "env.render.fused_pixels",
+            n / t_pix,
+            "frames/s",
+            n,
+            maze,
+            command,
+            renderer="fused",
+            image=env_f.config.image_size,
+            boxes=int(env_f.scene.box_lo.shape[0]),
+        )
+    )
     t_ref = timeit(render_fn(env_r), jax.tree.map(lambda x: x[:n_ref], data), reps=max(1, args.reps // 2))
-    yield (record("env.render.mjx_ray", n_ref / t_ref, "frames/s", n_ref, maze, command, renderer="mjx_ray",
-                  image=env_r.config.image_size))
+    yield (
+        record(
+            "env.render.mjx_ray",
+            n_ref / t_ref,
+            "frames/s",
+            n_ref,
+            maze,
+            command,
+            renderer="mjx_ray",
+            image=env_r.config.image_size,
+        )
+    )
     ref = n_ref / t_ref
     yield (record("env.render.fused_over_mjx_ray", (n / t_col) / ref, "x", n, maze, command, renderer="columns"))
-    yield (record("env.render.fused_pixels_over_mjx_ray", (n / t_pix) / ref, "x", n, maze, command,
-                  renderer="fused"))
+    yield (record("env.render.fused_pixels_over_mjx_ray", (n / t_pix) / ref, "x", n, maze, command, renderer="fused"))
     yield (record("env.render.fused_over_fused_pixels", t_pix / t_col, "x", n, maze, command))
 
 
@@ -114,11 +153,23 @@ def _bench_step(args, command, env_f, rng, data, name="env.step", physics=True):
         def body(s, k):
             a = jax.random.randint(k, (n,), 0, env_f.num_actions)
             return venv.step(s, a), s.reward
+
         return jax.lax.scan(body, s, jax.random.split(key, t_steps))
 
     t_step = timeit(rollout, states, rng, reps=args.reps)
-    yield (record(name, n * t_steps / t_step, "env-steps/s", n, maze, command,
-                  substeps=env_f.config.robot.substeps, obs=env_f.config.obs, renderer=env_f.config.renderer))
+    yield (
+        record(
+            name,
+            n * t_steps / t_step,
+            "env-steps/s",
+            n,
+            maze,
+            command,
+            substeps=env_f.config.robot.substeps,
+            obs=env_f.config.obs,
+            renderer=env_f.config.renderer,
+        )
+    )
     if not physics:
         return
 
@@ -129,14 +180,19 @@ def _bench_step(args, command, env_f, rng, data, name="env.step", physics=True):
     def physics(d, key):
         def body(d, k):
             a = jax.random.randint(k, (n,), 0, env_f.num_actions)
-            d, _ = jax.vmap(lambda dd, aa, kk: robot.execute(env_f.mjx_model, dd, aa, kk, env_f.config.robot,
-                                                             env_f.robot_geom))(d, a, jax.random.split(k, n))
+            d, _ = jax.vmap(
+                lambda dd, aa, kk: robot.execute(env_f.mjx_model, dd, aa, kk, env_f.config.robot, env_f.robot_geom)
+            )(d, a, jax.random.split(k, n))
             return d, None
+
         return jax.lax.scan(body, d, jax.random.split(key, t_steps))[0]
 
     t_phys = timeit(physics, data, rng, reps=args.reps)
-    yield (record("env.physics", n * t_steps / t_phys, "env-steps/s", n, maze, command,
-                      substeps=env_f.config.robot.substeps))
+    yield (
+        record(
+            "env.physics", n * t_steps / t_phys, "env-steps/s", n, maze, command, substeps=env_f.config.robot.substeps
+        )
+    )
 
 
 def _env_all(args, command, ns):
@@ -170,14 +226,27 @@ def _literal(v: str):
 
 
 # implicit_gemm's launch constants that --kernel may set (read when a kernel is traced)
-KERNEL_KNOBS = ("BLOCK_M", "BLOCK_N", "BLOCK_K", "NUM_WARPS", "NUM_STAGES", "DW_NUM_STAGES",
-                "DW_BLOCK_K", "DW_BLOCK_N", "DW_NUM_WARPS", "DW_SHIFTS_TOGETHER", "DW_ROWS_PER_SPLIT",
-                "DW_MIN_PROGRAMS", "DW_MAX_SPLITS")
+KERNEL_KNOBS = (
+    "BLOCK_M",
+    "BLOCK_N",
+    "BLOCK_K",
+    "NUM_WARPS",
+    "NUM_STAGES",
+    "DW_NUM_STAGES",
+    "DW_BLOCK_K",
+    "DW_BLOCK_N",
+    "DW_NUM_WARPS",
+    "DW_SHIFTS_TOGETHER",
+    "DW_ROWS_PER_SPLIT",
+    "DW_MIN_PROGRAMS",
+    "DW_MAX_SPLITS",
+)
 
 
 def _kernel_knobs(items) -> dict:
     """--kernel NAME=INT pairs, checked, and set on implicit_gemm (before any trace)."""
     from sfjax.agent import implicit_gemm
+
     out = {}
     for kv in items:
         name, _, value = kv.partition("=")
@@ -199,50 +268,101 @@ def _net_value(v: str):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m sfjax.bench", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m sfjax.bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("what", choices=["env", "train", "eval"])
     p.add_argument("--maze", default="map3")
-    p.add_argument("--n", default=None, help="batched envs (default 16384,4096 on GPU, 64 on CPU); a comma "
-                   "list (16384,4096) times everything at the first and env.step and env.physics at the others, "
-                   "named env.step.n4096 ...")
+    p.add_argument(
+        "--n",
+        default=None,
+        help="batched envs (default 16384,4096 on GPU, 64 on CPU); a comma "
+        "list (16384,4096) times everything at the first and env.step and env.physics at the others, "
+        "named env.step.n4096 ...",
+    )
     p.add_argument("--n-ref", type=int, default=0, help="envs for the slow mjx_ray reference (default: --n)")
     p.add_argument("--steps", type=int, default=10, help="env steps per timed rollout")
     p.add_argument("--reps", type=int, default=5)
-    p.add_argument("--seeds", default="8", help="train: vmapped seeds K; a comma list (8,32) also times the "
-                   "update at the other K, named train.sf.updates_per_s.k32 ...")
+    p.add_argument(
+        "--seeds",
+        default="8",
+        help="train: vmapped seeds K; a comma list (8,32) also times the "
+        "update at the other K, named train.sf.updates_per_s.k32 ...",
+    )
     p.add_argument("--updates", type=int, default=50, help="train: updates per timed call")
     p.add_argument("--breakdown", action="store_true", help="train: also time the parts of an update")
-    p.add_argument("--profile", default=None, metavar="DIR",
-                   help="train: write a profiler trace of the K-seed update to DIR and print its top kernels")
-    p.add_argument("--unfused", action="store_true", help="train: also time the default network with "
-                   "agent.fused_update=false (two passes) and record the fused / unfused ratio")
-    p.add_argument("--adam", default=None, help="train: comma list of agent.adam_impl values (optax, fused, "
-                   "pallas) to time with the default network, each against optax in the same run")
-    p.add_argument("--hlo", default=None, metavar="DIR", help="train: write the compiled HLO of the K-seed update to DIR")
+    p.add_argument(
+        "--profile",
+        default=None,
+        metavar="DIR",
+        help="train: write a profiler trace of the K-seed update to DIR and print its top kernels",
+    )
+    p.add_argument(
+        "--unfused",
+        action="store_true",
+        help="train: also time the default network with "
+        "agent.fused_update=false (two passes) and record the fused / unfused ratio",
+    )
+    p.add_argument(
+        "--adam",
+        default=None,
+        help="train: comma list of agent.adam_impl values (optax, fused, "
+        "pallas) to time with the default network, each against optax in the same run",
+    )
+    p.add_argument(
+        "--hlo", default=None, metavar="DIR", help="train: write the compiled HLO of the K-seed update to DIR"
+    )
     p.add_argument("--no-chunks", action="store_true", help="train: skip the trainer-chunk env-steps/s records")
-    p.add_argument("--no-1seed", action="store_true", help="train: skip the one-seed update timings (the K-seed "
-                   "records alone: one compile less per variant, for a short device command)")
-    p.add_argument("--num-envs", type=int, default=16, help="train: envs per seed of the trainer-chunk records; "
-                   "eval: the stage's acting envs")
-    p.add_argument("--eval-envs", type=int, default=None, help="eval: the periodic test's envs (default: "
-                   "RunConfig().eval_envs)")
-    p.add_argument("--eval-steps", type=int, default=None, help="eval: the periodic test's env steps (default: "
-                   "RunConfig().eval_steps, the paper's 5,000)")
-    p.add_argument("--variants", default="all", help="train: comma list of DTYPE-IMPL[-gemm] update variants "
-                   "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks, "
-                   "bfloat16-implicit; -gemm: network.kernel_layout=gemm, matmul and implicit; suffixes +cast: "
-                   "agent.weight_copy=false, the weights cast inside the update, +mu16: "
-                   "agent.adam_mu_dtype=bfloat16, +sr (with +mu16): agent.adam_mu_rounding=stochastic, "
-                   "+encmm: network.encoder_impl=matmul, and +conv2mm: "
-                   "network.encoder_impl=[chain,chain,matmul], phi's conv_2 alone as XLA's GEMM) or 'all'")
-    p.add_argument("--net", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                   help="train: NetworkConfig overrides (default: the paper's network)")
-    p.add_argument("--kernel", nargs="+", action="extend", default=[], metavar="NAME=INT",
-                   help="train: implicit_gemm launch constants set before anything is traced, for "
-                        "the implicit variants (e.g. DW_SHIFTS_TOGETHER=4 NUM_WARPS=8), the records "
-                        "named NAME@KNOB=V,...; valid: "
-                        + ", ".join(KERNEL_KNOBS))
+    p.add_argument(
+        "--no-1seed",
+        action="store_true",
+        help="train: skip the one-seed update timings (the K-seed "
+        "records alone: one compile less per variant, for a short device command)",
+    )
+    p.add_argument(
+        "--num-envs",
+        type=int,
+        default=16,
+        help="train: envs per seed of the trainer-chunk records; eval: the stage's acting envs",
+    )
+    p.add_argument(
+        "--eval-envs", type=int, default=None, help="eval: the periodic test's envs (default: RunConfig().eval_envs)"
+    )
+    p.add_argument(
+        "--eval-steps",
+        type=int,
+        default=None,
+        help="eval: the periodic test's env steps (default: RunConfig().eval_steps, the paper's 5,000)",
+    )
+    p.add_argument(
+        "--variants",
+        default="all",
+        help="train: comma list of DTYPE-IMPL[-gemm] update variants "
+        "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks, "
+        "bfloat16-implicit; -gemm: network.kernel_layout=gemm, matmul and implicit; suffixes +cast: "
+        "agent.weight_copy=false, the weights cast inside the update, +mu16: "
+        "agent.adam_mu_dtype=bfloat16, +sr (with +mu16): agent.adam_mu_rounding=stochastic, "
+        "+encmm: network.encoder_impl=matmul, and +conv2mm: "
+        "network.encoder_impl=[chain,chain,matmul], phi's conv_2 alone as XLA's GEMM) or 'all'",
+    )
+    p.add_argument(
+        "--net",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="KEY=VALUE",
+        help="train: NetworkConfig overrides (default: the paper's network)",
+    )
+    p.add_argument(
+        "--kernel",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="NAME=INT",
+        help="train: implicit_gemm launch constants set before anything is traced, for "
+        "the implicit variants (e.g. DW_SHIFTS_TOGETHER=4 NUM_WARPS=8), the records "
+        "named NAME@KNOB=V,...; valid: " + ", ".join(KERNEL_KNOBS),
+    )
     p.add_argument("--out", default=None, help="merge the records into this JSON file")
     p.add_argument("--env", nargs="+", action="extend", default=[], metavar="KEY=VALUE", help="make_env overrides")
     p.add_argument("--only", default=None, help="env: run only benchmarks whose name contains this")
@@ -251,16 +371,22 @@ def main(argv=None):
     args.net = {k: _net_value(v) for k, v in (kv.split("=", 1) for kv in args.net)}
     args.kernel = _kernel_knobs(args.kernel)
     # GPU default: the env step at 16,384 envs (the issue's target is for N >= 4096) and at 4,096
-    ns = [int(x) for x in str(args.n).split(",")] if args.n is not None else (
-        [16384, 4096] if jax.default_backend() == "gpu" else [64])
+    ns = (
+        [int(x) for x in str(args.n).split(",")]
+        if args.n is not None
+        else ([16384, 4096] if jax.default_backend() == "gpu" else [64])
+    )
     args.n = ns[0]
     command = "python -m sfjax.bench " + " ".join(sys.argv[1:] if argv is None else argv)
     recs = []
     print(f"{'benchmark':34s} {'value':>14s}  unit          n  device", flush=True)
     # Records arrive one by one and each is merged into --out at once: a run stopped half-way
     # (a device time limit) keeps every figure it had measured.
-    benches = dict(env=lambda: _env_all(args, command, ns), train=lambda: bench_train(args, command),
-                   eval=lambda: bench_eval(args, command))
+    benches = dict(
+        env=lambda: _env_all(args, command, ns),
+        train=lambda: bench_train(args, command),
+        eval=lambda: bench_eval(args, command),
+    )
     for name, r in benches[args.what]():
         if args.env:
             r["env_overrides"] = args.env

@@ -48,10 +48,12 @@ _EMPTY = np.zeros((), np.int8)
 
 def _encode(tree):
     """What is saved: raw key data for typed keys, a marker for zero-size arrays."""
+
     def one(x):
         if _is_empty(x):
             return _EMPTY
         return jax.random.key_data(x) if _is_key(x) else x
+
     return jax.tree.map(one, tree)
 
 
@@ -68,12 +70,14 @@ def _abstract(template):
         if isinstance(x, (jax.Array, jax.ShapeDtypeStruct)):
             return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None) or default)
         return x
+
     return jax.tree.map(one, template)
 
 
 def _host_target(template):
     """The restore target of ``_encode(template)`` as numpy arrays (orbax then reads into host
     memory; ``np.empty`` reserves pages without touching them)."""
+
     def one(x):
         if _is_empty(x):
             return np.empty((), _EMPTY.dtype)
@@ -82,11 +86,13 @@ def _host_target(template):
         if isinstance(x, (jax.Array, jax.ShapeDtypeStruct)):
             return np.empty(x.shape, x.dtype)
         return x
+
     return jax.tree.map(one, template)
 
 
 def _decode(tree, template):
     """Restored leaves -> the template's kinds, on the default device, uncommitted."""
+
     def one(x, t):
         if _is_empty(t):
             return jnp.zeros(t.shape, t.dtype)
@@ -94,6 +100,7 @@ def _decode(tree, template):
             impl = jax.random.key_impl(t) if isinstance(t, jax.Array) else t.dtype._impl
             return jax.random.wrap_key_data(jnp.asarray(x), impl=impl)
         return jnp.asarray(x) if isinstance(x, np.ndarray) else x
+
     return jax.tree.map(one, tree, template)
 
 
@@ -114,8 +121,11 @@ class Checkpoints:
 
     def save(self, position: int, state: Any, meta: dict) -> None:
         ocp = self._ocp
-        self._manager.save(position, args=ocp.args.Composite(state=ocp.args.StandardSave(_encode(state)),
-                                                             meta=ocp.args.JsonSave(meta)), force=True)
+        self._manager.save(
+            position,
+            args=ocp.args.Composite(state=ocp.args.StandardSave(_encode(state)), meta=ocp.args.JsonSave(meta)),
+            force=True,
+        )
         self._manager.wait_until_finished()
 
     def meta(self, position: int) -> dict:

@@ -62,6 +62,7 @@ class PoseError(ValueError):
 
 # ---- the run ----------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass
 class LoadedRun:
     """Stage ``k`` of a run with the parameters of one seed."""
@@ -115,19 +116,25 @@ def _restore_params_only(run_dir: str, position: int, stage) -> Any:
     target = {"params": ck._abstract(abstract)}
     path = os.path.join(run_dir, "checkpoints", str(position), "state")
     if not os.path.isdir(path):
-        raise PoseError(f"--restore params: no {path} (a checkpoint layout this module does not know; "
-                        "use --restore full)")
+        raise PoseError(
+            f"--restore params: no {path} (a checkpoint layout this module does not know; use --restore full)"
+        )
     out = ocp.PyTreeCheckpointer().restore(
-        path, args=ocp.args.PyTreeRestore(item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
-                                          partial_restore=True))["params"]
+        path,
+        args=ocp.args.PyTreeRestore(
+            item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target), partial_restore=True
+        ),
+    )["params"]
     flat_a, tree_a = jax.tree_util.tree_flatten_with_path(abstract)
     flat_o, tree_o = jax.tree_util.tree_flatten_with_path(out)
     if tree_a != tree_o:
         raise PoseError(f"checkpoint {position}: its params tree differs from the stage's")
     for (p, a), (_, x) in zip(flat_a, flat_o):
         if x.shape != a.shape or x.dtype != a.dtype:
-            raise PoseError(f"checkpoint {position}: params{jax.tree_util.keystr(p)} is {x.shape} {x.dtype}, "
-                            f"the stage needs {a.shape} {a.dtype}")
+            raise PoseError(
+                f"checkpoint {position}: params{jax.tree_util.keystr(p)} is {x.shape} {x.dtype}, "
+                f"the stage needs {a.shape} {a.dtype}"
+            )
     return jax.tree_util.tree_map(lambda x: jax.numpy.asarray(np.asarray(x)), out)
 
 
@@ -150,31 +157,39 @@ def load_run(run_dir: str, stage: int | None = None, seed_index: int = 0, restor
     setup = read_setup(run_dir)
     cdir = os.path.join(run_dir, "checkpoints")
     if not os.path.isdir(cdir) or not os.listdir(cdir):
-        raise PoseError(f"{run_dir}: no checkpoints yet (they are written every checkpoint.every_chunks chunks "
-                        "and at every stage end)")
+        raise PoseError(
+            f"{run_dir}: no checkpoints yet (they are written every checkpoint.every_chunks chunks "
+            "and at every stage end)"
+        )
     n = setup.run.num_seeds
     if not 0 <= seed_index < n:
-        raise PoseError(f"--seed-index {seed_index}: the run has run.num_seeds={n} (seeds "
-                        f"{setup.run.seed}..{setup.run.seed + n - 1}, indices 0..{n - 1})")
-    ckpts = Checkpoints(cdir, keep=10 ** 6)  # read only: never let the manager's retention touch the run
+        raise PoseError(
+            f"--seed-index {seed_index}: the run has run.num_seeds={n} (seeds "
+            f"{setup.run.seed}..{setup.run.seed + n - 1}, indices 0..{n - 1})"
+        )
+    ckpts = Checkpoints(cdir, keep=10**6)  # read only: never let the manager's retention touch the run
     try:
         have = checkpoints_by_stage(ckpts)
         if not have:
             raise PoseError(f"{run_dir}: no checkpoints yet")
         k = max(have) if stage is None else int(stage)
         if k not in have:
-            raise PoseError(f"--stage {k}: the run has checkpoints of stage(s) "
-                            f"{', '.join(f'{s} ({setup.maps[s]}, position {p})' for s, (p, _) in sorted(have.items()))}"
-                            f"; stages of the task: {', '.join(f'{i} {m}' for i, m in enumerate(setup.maps))}"
-                            " (checkpoint.keep limits how many are kept)")
+            raise PoseError(
+                f"--stage {k}: the run has checkpoints of stage(s) "
+                f"{', '.join(f'{s} ({setup.maps[s]}, position {p})' for s, (p, _) in sorted(have.items()))}"
+                f"; stages of the task: {', '.join(f'{i} {m}' for i, m in enumerate(setup.maps))}"
+                " (checkpoint.keep limits how many are kept)"
+            )
         position, meta = have[k]
         make_stage = train._import(setup.trainer)
         loop = train._Loop(setup, make_stage, run_dir)
         st = loop.stage(k)
         for attr in ("model", "learner", "abstract_state", "restore_checkpoint"):
             if not hasattr(st, attr):
-                raise PoseError(f"the run's trainer {setup.trainer!r} makes stages without .{attr}; "
-                                "sfjax.pose needs sfjax.agent.trainer's Stage")
+                raise PoseError(
+                    f"the run's trainer {setup.trainer!r} makes stages without .{attr}; "
+                    "sfjax.pose needs sfjax.agent.trainer's Stage"
+                )
         if restore == "full":
             from sfjax.agent.trainer import checkpoint_tree
 
@@ -187,20 +202,38 @@ def load_run(run_dir: str, stage: int | None = None, seed_index: int = 0, restor
         ckpts.close()
     if n > 1:
         params = jax.tree_util.tree_map(lambda x: x[seed_index], params)
-    return LoadedRun(run_dir=run_dir, setup=setup, k=k, stage=st, params=params, position=int(position),
-                     meta=dict(meta), seed_index=seed_index, restore=restore)
+    return LoadedRun(
+        run_dir=run_dir,
+        setup=setup,
+        k=k,
+        stage=st,
+        params=params,
+        position=int(position),
+        meta=dict(meta),
+        seed_index=seed_index,
+        restore=restore,
+    )
 
 
 # ---- features ---------------------------------------------------------------------------------
+
 
 def encoder_of(model):
     """The ``params['phi']`` module of an SFNetwork / DQNNetwork / SupervisedNetwork."""
     from sfjax.agent import networks as nets
 
-    return nets.Encoder(tuple(model.conv_features), tuple(model.conv_kernels), tuple(model.conv_strides),
-                        model.conv_padding, model.feature_dim, model.phi_relu, model.depth_scale,
-                        dtype=model.dtype, param_dtype=model.param_dtype,
-                        conv_impl=getattr(model, "encoder_impl", None) or model.conv_impl)
+    return nets.Encoder(
+        tuple(model.conv_features),
+        tuple(model.conv_kernels),
+        tuple(model.conv_strides),
+        model.conv_padding,
+        model.feature_dim,
+        model.phi_relu,
+        model.depth_scale,
+        dtype=model.dtype,
+        param_dtype=model.param_dtype,
+        conv_impl=getattr(model, "encoder_impl", None) or model.conv_impl,
+    )
 
 
 def feature_fn(model) -> Callable:
@@ -213,6 +246,7 @@ def feature_fn(model) -> Callable:
 
 
 # ---- trajectories -----------------------------------------------------------------------------
+
 
 def default_max_steps(env) -> int:
     """Twice the longest optimal episode from any start state plus 10, at most the step limit."""
@@ -271,8 +305,9 @@ def collect(env, rng, episodes: int, max_steps: int, on_obs: Callable, batch: in
         order = np.lexsort((t_idx, e_idx))
         t_idx, e_idx = t_idx[order], e_idx[order]
         feats = on_obs(obs[t_idx, e_idx])
-        for key, v in dict(pose=pose[t_idx, e_idx], episode=e_idx + i * b, step=t_idx,
-                           terminal=success[t_idx, e_idx], **feats).items():
+        for key, v in dict(
+            pose=pose[t_idx, e_idx], episode=e_idx + i * b, step=t_idx, terminal=success[t_idx, e_idx], **feats
+        ).items():
             parts.setdefault(key, []).append(np.asarray(v))
         succ.append((valid & success).any(0))
         length.append(valid.sum(0) - 1)
@@ -291,6 +326,7 @@ def split_episodes(num_episodes: int, heldout: float, seed: int) -> tuple[np.nda
 
 
 # ---- the regressor ----------------------------------------------------------------------------
+
 
 def pose_targets(pose: np.ndarray) -> np.ndarray:
     """(x, y, cos yaw, sin yaw) [N, 4] from poses [N, 3]."""
@@ -388,9 +424,14 @@ def errors(pred: np.ndarray, pose: np.ndarray) -> dict:
     """Position (m) and heading (degrees) errors of predictions [N, 4] against poses [N, 3]."""
     pos = np.linalg.norm(np.asarray(pred[:, :2], np.float64) - pose[:, :2], axis=-1)
     head = np.degrees(np.abs(_wrap(pred_yaw(pred) - pose[:, 2])))
-    return dict(position_rmse_m=float(np.sqrt(np.mean(pos ** 2))), position_median_m=float(np.median(pos)),
-                position_mean_m=float(np.mean(pos)), heading_median_deg=float(np.median(head)),
-                heading_mean_deg=float(np.mean(head)), samples=int(len(pose)))
+    return dict(
+        position_rmse_m=float(np.sqrt(np.mean(pos**2))),
+        position_median_m=float(np.median(pos)),
+        position_mean_m=float(np.mean(pos)),
+        heading_median_deg=float(np.median(head)),
+        heading_mean_deg=float(np.mean(head)),
+        samples=int(len(pose)),
+    )
 
 
 def mean_pose_prediction(train_pose: np.ndarray, n: int) -> np.ndarray:
@@ -401,17 +442,23 @@ def mean_pose_prediction(train_pose: np.ndarray, n: int) -> np.ndarray:
     return np.broadcast_to(row, (n, 4)).copy()
 
 
-def regress(feats: np.ndarray, pose: np.ndarray, train_idx: np.ndarray, test_idx: np.ndarray,
-            cfg: MLPConfig = MLPConfig()) -> dict:
+def regress(
+    feats: np.ndarray, pose: np.ndarray, train_idx: np.ndarray, test_idx: np.ndarray, cfg: MLPConfig = MLPConfig()
+) -> dict:
     """Fit on ``train_idx`` samples, report train and held-out errors and the held-out predictions."""
     t0 = time.perf_counter()
     predict, info = fit_mlp(feats[train_idx], pose_targets(pose[train_idx]), cfg)
     p_train, p_test = predict(feats[train_idx]), predict(feats[test_idx])
-    return dict(heldout=errors(p_test, pose[test_idx]), train=errors(p_train, pose[train_idx]),
-                fit=dict(info, wall_s=round(time.perf_counter() - t0, 2)), pred=p_test)
+    return dict(
+        heldout=errors(p_test, pose[test_idx]),
+        train=errors(p_train, pose[train_idx]),
+        fit=dict(info, wall_s=round(time.perf_counter() - t0, 2)),
+        pred=p_test,
+    )
 
 
 # ---- the picture ------------------------------------------------------------------------------
+
 
 def _draw_maze(ax, layout):
     from sfjax.mazes.world import OBJECT_COLORS
@@ -442,11 +489,31 @@ def _draw_poses(ax, pose, pred, title):
     ax.add_collection(mc.LineCollection(segs, colors="0.35", linewidths=0.6, alpha=0.5, zorder=2))
     L = 0.25
     yaw_p = pred_yaw(pred)
-    ax.quiver(pose[:, 0], pose[:, 1], np.cos(pose[:, 2]) * L, np.sin(pose[:, 2]) * L, angles="xy",
-              scale_units="xy", scale=1, color="goldenrod", width=0.004, zorder=3)
+    ax.quiver(
+        pose[:, 0],
+        pose[:, 1],
+        np.cos(pose[:, 2]) * L,
+        np.sin(pose[:, 2]) * L,
+        angles="xy",
+        scale_units="xy",
+        scale=1,
+        color="goldenrod",
+        width=0.004,
+        zorder=3,
+    )
     ax.scatter(pose[:, 0], pose[:, 1], s=22, c="gold", edgecolors="k", linewidths=0.4, zorder=4, label="true")
-    ax.quiver(pred[:, 0], pred[:, 1], np.cos(yaw_p) * L, np.sin(yaw_p) * L, angles="xy", scale_units="xy",
-              scale=1, color="royalblue", width=0.004, zorder=3)
+    ax.quiver(
+        pred[:, 0],
+        pred[:, 1],
+        np.cos(yaw_p) * L,
+        np.sin(yaw_p) * L,
+        angles="xy",
+        scale_units="xy",
+        scale=1,
+        color="royalblue",
+        width=0.004,
+        zorder=3,
+    )
     ax.scatter(pred[:, 0], pred[:, 1], s=14, c="royalblue", edgecolors="none", zorder=5, label="predicted")
     ax.set_title(title, fontsize=9)
     ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
@@ -465,8 +532,17 @@ def _shown(episode: np.ndarray, max_points: int, seed: int) -> np.ndarray:
     return np.nonzero(np.isin(episode, keep))[0]
 
 
-def plot(path: str, layout, pose: np.ndarray, preds: dict, titles: dict, suptitle: str = "",
-         episode: np.ndarray | None = None, max_points: int = 200, seed: int = 0) -> str:
+def plot(
+    path: str,
+    layout,
+    pose: np.ndarray,
+    preds: dict,
+    titles: dict,
+    suptitle: str = "",
+    episode: np.ndarray | None = None,
+    max_points: int = 200,
+    seed: int = 0,
+) -> str:
     """pose.png: the maze with true vs predicted held-out positions for each entry of ``preds``
     ({'phi': [N, 4], 'random_phi': [N, 4]}; whole episodes, about ``max_points`` samples, their true
     paths dotted), and predicted vs true yaw of all held-out samples."""
@@ -485,15 +561,29 @@ def plot(path: str, layout, pose: np.ndarray, preds: dict, titles: dict, suptitl
             sel = idx[episode[idx] == e]
             ax.plot(pose[sel, 0], pose[sel, 1], ":", color="darkgoldenrod", lw=0.8, zorder=2)
         _draw_poses(ax, pose[idx], preds[name][idx], titles.get(name, name))
-        ax.text(0.01, 0.01, f"{len(idx)} of {len(pose)} held-out samples ({len(np.unique(episode[idx]))} episodes)",
-                transform=ax.transAxes, fontsize=7, color="w", va="bottom")
+        ax.text(
+            0.01,
+            0.01,
+            f"{len(idx)} of {len(pose)} held-out samples ({len(np.unique(episode[idx]))} episodes)",
+            transform=ax.transAxes,
+            fontsize=7,
+            color="w",
+            va="bottom",
+        )
     ax = axes[-1]
     true_deg = np.degrees(_wrap(pose[:, 2]))
     colors = {"phi": "royalblue", "random_phi": "0.55"}
     for name in reversed(names):  # the learned φ on top
         err = _wrap(pred_yaw(preds[name]) - pose[:, 2])
-        ax.scatter(true_deg, true_deg + np.degrees(err), s=8, alpha=0.5, color=colors.get(name),
-                   edgecolors="none", label=titles.get(name, name).split("\n")[0])
+        ax.scatter(
+            true_deg,
+            true_deg + np.degrees(err),
+            s=8,
+            alpha=0.5,
+            color=colors.get(name),
+            edgecolors="none",
+            label=titles.get(name, name).split("\n")[0],
+        )
     ax.plot([-180, 180], [-180, 180], "k--", lw=0.8)
     ax.set_xlim(-200, 200)
     ax.set_ylim(-380, 380)
@@ -511,14 +601,24 @@ def plot(path: str, layout, pose: np.ndarray, preds: dict, titles: dict, suptitl
 
 # ---- the analysis -----------------------------------------------------------------------------
 
+
 def default_seed(run) -> int:
     """A data seed that is no training seed and not the test seed."""
     return max(run.test_seed, run.seed + run.num_seeds - 1) + 1
 
 
-def analyse(loaded: LoadedRun, map_name: str | None = None, episodes: int = 400, seed: int | None = None,
-            heldout: float = 0.2, max_steps: int | None = None, mlp: MLPConfig = MLPConfig(),
-            out: str | None = None, command: str | None = None, batch: int = 64) -> dict:
+def analyse(
+    loaded: LoadedRun,
+    map_name: str | None = None,
+    episodes: int = 400,
+    seed: int | None = None,
+    heldout: float = 0.2,
+    max_steps: int | None = None,
+    mlp: MLPConfig = MLPConfig(),
+    out: str | None = None,
+    command: str | None = None,
+    batch: int = 64,
+) -> dict:
     """The whole analysis of one loaded stage; writes pose.json and pose.png into ``out``."""
     import jax
 
@@ -530,8 +630,10 @@ def analyse(loaded: LoadedRun, map_name: str | None = None, episodes: int = 400,
     train_seeds = list(range(run.seed, run.seed + run.num_seeds))
     seed = default_seed(run) if seed is None else int(seed)
     if seed in train_seeds or seed == run.test_seed:
-        raise PoseError(f"--seed {seed}: the run trains with seed(s) {train_seeds} and tests with run.test_seed="
-                        f"{run.test_seed}; choose another (default {default_seed(run)})")
+        raise PoseError(
+            f"--seed {seed}: the run trains with seed(s) {train_seeds} and tests with run.test_seed="
+            f"{run.test_seed}; choose another (default {default_seed(run)})"
+        )
     if not 0.0 < heldout < 1.0:
         raise PoseError(f"--heldout {heldout}: expected a fraction in (0, 1)")
     if map_name is None:
@@ -546,8 +648,10 @@ def analyse(loaded: LoadedRun, map_name: str | None = None, episodes: int = 400,
         source = map_name if map_name.lower() in layout_lib.registered() else os.path.abspath(map_name)
         env = train.make_env(source, s.env_overrides[k])
         if tuple(env.observation_shape) != tuple(st.env.observation_shape) or env.obs_dtype != st.env.obs_dtype:
-            raise PoseError(f"--map {map_name}: observations {env.observation_shape} {env.obs_dtype}, the network "
-                            f"takes {st.env.observation_shape} {st.env.obs_dtype}")
+            raise PoseError(
+                f"--map {map_name}: observations {env.observation_shape} {env.obs_dtype}, the network "
+                f"takes {st.env.observation_shape} {st.env.obs_dtype}"
+            )
     max_steps = default_max_steps(env) if max_steps is None else int(max_steps)
     if max_steps < 1:
         raise PoseError(f"--max-steps {max_steps}: expected >= 1")
@@ -562,7 +666,7 @@ def analyse(loaded: LoadedRun, map_name: str | None = None, episodes: int = 400,
     def on_obs(obs):
         f, r = [], []
         for i in range(0, len(obs), fb):
-            o = jax.numpy.asarray(obs[i:i + fb])
+            o = jax.numpy.asarray(obs[i : i + fb])
             f.append(np.asarray(phi_fn(p_phi, o)))
             r.append(np.asarray(phi_fn(p_rand, o)))
         return dict(phi=np.concatenate(f), random_phi=np.concatenate(r))
@@ -583,8 +687,9 @@ def analyse(loaded: LoadedRun, map_name: str | None = None, episodes: int = 400,
         results[name]["feature_std_mean"] = float(np.mean(np.std(data[name][tr], 0)))
         results[name]["dead_features"] = int(np.sum(np.std(data[name][tr], 0) <= 1e-6))
     mp_test = mean_pose_prediction(pose[tr], len(te))
-    results["mean_pose"] = dict(heldout=errors(mp_test, pose[te]),
-                                train=errors(mean_pose_prediction(pose[tr], len(tr)), pose[tr]))
+    results["mean_pose"] = dict(
+        heldout=errors(mp_test, pose[te]), train=errors(mean_pose_prediction(pose[tr], len(tr)), pose[tr])
+    )
 
     from sfjax.mazes import astar
 
@@ -597,44 +702,91 @@ def analyse(loaded: LoadedRun, map_name: str | None = None, episodes: int = 400,
     report = dict(
         command=command,
         run_dir=loaded.run_dir,
-        task=s.task.name, method=s.method, kind=s.agent.kind, transfer=s.agent.transfer,
-        stage=k, stage_map=s.maps[k], map=env.layout.name, map_source=source, map_shape=[H, W],
-        checkpoint=dict(position=loaded.position, restore=loaded.restore,
-                        **{key: meta.get(key) for key in ("env_steps", "steps_before", "updates", "stage_done",
-                                                          "finished", "chunk")}),
-        run_seed=run.seed, num_seeds=run.num_seeds, seed_index=loaded.seed_index,
+        task=s.task.name,
+        method=s.method,
+        kind=s.agent.kind,
+        transfer=s.agent.transfer,
+        stage=k,
+        stage_map=s.maps[k],
+        map=env.layout.name,
+        map_source=source,
+        map_shape=[H, W],
+        checkpoint=dict(
+            position=loaded.position,
+            restore=loaded.restore,
+            **{
+                key: meta.get(key)
+                for key in ("env_steps", "steps_before", "updates", "stage_done", "finished", "chunk")
+            },
+        ),
+        run_seed=run.seed,
+        num_seeds=run.num_seeds,
+        seed_index=loaded.seed_index,
         trained_seed=run.seed + loaded.seed_index,
-        features=dict(module="params['phi'] (networks.Encoder)", dim=int(data["phi"].shape[1]),
-                      relu=bool(st.model.phi_relu), dtype=str(np.dtype(st.model.dtype))),
-        data=dict(seed=seed, policy="astar (rollout.astar_policy, true pose)", episodes=episodes,
-                  train_episodes=int(len(ep_train)), heldout_episodes=int(len(ep_test)), heldout_fraction=heldout,
-                  max_steps=max_steps, samples=int(len(pose)), train_samples=int(len(tr)),
-                  heldout_samples=int(len(te)), episodes_reaching_goal=int(np.sum(data["success"])),
-                  episode_length_mean=float(np.mean(data["length"])),
-                  heldout_lattice_seen=lattice_seen, collect_wall_s=round(t_collect, 2)),
-        mlp=dict(hidden=list(mlp.hidden), activation="relu", optimizer="adam", lr=mlp.lr, steps=mlp.steps,
-                 batch=mlp.batch, seed=mlp.seed, targets=list(TARGETS),
-                 standardise="inputs (train mean/std); x, y targets (train mean/std)", loss="mse"),
+        features=dict(
+            module="params['phi'] (networks.Encoder)",
+            dim=int(data["phi"].shape[1]),
+            relu=bool(st.model.phi_relu),
+            dtype=str(np.dtype(st.model.dtype)),
+        ),
+        data=dict(
+            seed=seed,
+            policy="astar (rollout.astar_policy, true pose)",
+            episodes=episodes,
+            train_episodes=int(len(ep_train)),
+            heldout_episodes=int(len(ep_test)),
+            heldout_fraction=heldout,
+            max_steps=max_steps,
+            samples=int(len(pose)),
+            train_samples=int(len(tr)),
+            heldout_samples=int(len(te)),
+            episodes_reaching_goal=int(np.sum(data["success"])),
+            episode_length_mean=float(np.mean(data["length"])),
+            heldout_lattice_seen=lattice_seen,
+            collect_wall_s=round(t_collect, 2),
+        ),
+        mlp=dict(
+            hidden=list(mlp.hidden),
+            activation="relu",
+            optimizer="adam",
+            lr=mlp.lr,
+            steps=mlp.steps,
+            batch=mlp.batch,
+            seed=mlp.seed,
+            targets=list(TARGETS),
+            standardise="inputs (train mean/std); x, y targets (train mean/std)",
+            loss="mse",
+        ),
         results=results,
-        heldout=dict(position_rmse_m=results["phi"]["heldout"]["position_rmse_m"],
-                     position_median_m=results["phi"]["heldout"]["position_median_m"],
-                     heading_median_deg=results["phi"]["heldout"]["heading_median_deg"]),
-        device=str(jax.devices()[0]), jax=jax.__version__,
+        heldout=dict(
+            position_rmse_m=results["phi"]["heldout"]["position_rmse_m"],
+            position_median_m=results["phi"]["heldout"]["position_median_m"],
+            heading_median_deg=results["phi"]["heldout"]["heading_median_deg"],
+        ),
+        device=str(jax.devices()[0]),
+        jax=jax.__version__,
     )
     out = loaded.run_dir if out is None else os.path.abspath(out)
     os.makedirs(out, exist_ok=True)
     titles = {}
-    for name, label in (("phi", f"learned φ ({s.method}, stage {k}, env step {meta.get('env_steps')})"),
-                        ("random_phi", "random-init φ (control)")):
+    for name, label in (
+        ("phi", f"learned φ ({s.method}, stage {k}, env step {meta.get('env_steps')})"),
+        ("random_phi", "random-init φ (control)"),
+    ):
         h = results[name]["heldout"]
-        titles[name] = (f"{label}\nheld-out: pos RMSE {h['position_rmse_m']:.2f} m, median {h['position_median_m']:.2f} m,"
-                        f" heading median {h['heading_median_deg']:.0f}°")
+        titles[name] = (
+            f"{label}\nheld-out: pos RMSE {h['position_rmse_m']:.2f} m, median {h['position_median_m']:.2f} m,"
+            f" heading median {h['heading_median_deg']:.0f}°"
+        )
     mh = results["mean_pose"]["heldout"]
-    sup = (f"{s.task.name} / {env.layout.name}: MLP(128,128) pose regression from φ, {len(te)} held-out samples of "
-           f"{len(ep_test)} A* episodes (mean-pose control: RMSE {mh['position_rmse_m']:.2f} m, heading median "
-           f"{mh['heading_median_deg']:.0f}°)")
-    png = plot(os.path.join(out, OUT_PNG), env.layout, pose[te], preds, titles, sup, episode=data["episode"][te],
-               seed=seed)
+    sup = (
+        f"{s.task.name} / {env.layout.name}: MLP(128,128) pose regression from φ, {len(te)} held-out samples of "
+        f"{len(ep_test)} A* episodes (mean-pose control: RMSE {mh['position_rmse_m']:.2f} m, heading median "
+        f"{mh['heading_median_deg']:.0f}°)"
+    )
+    png = plot(
+        os.path.join(out, OUT_PNG), env.layout, pose[te], preds, titles, sup, episode=data["episode"][te], seed=seed
+    )
     report["png"] = png
     report["wall_s"] = round(time.perf_counter() - t_start, 2)
     path = os.path.join(out, OUT_JSON)
@@ -659,25 +811,42 @@ def _jsonable(x):
 
 # ---- CLI --------------------------------------------------------------------------------------
 
+
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m sfjax.pose",
-                                description="Regress the true pose from the learned features φ along A* trajectories "
-                                            "(the paper's Fig. 7 analysis); writes pose.json and pose.png.")
+    p = argparse.ArgumentParser(
+        prog="python -m sfjax.pose",
+        description="Regress the true pose from the learned features φ along A* trajectories "
+        "(the paper's Fig. 7 analysis); writes pose.json and pose.png.",
+    )
     p.add_argument("run_dir", help="a run directory of python -m sfjax.train (config.yaml, checkpoints/)")
     p.add_argument("--stage", type=int, default=None, help="stage index (default: that of the latest checkpoint)")
     p.add_argument("--map", default=None, help="map to collect trajectories on (default: the stage's own)")
     p.add_argument("--episodes", type=int, default=400, help="A* episodes (default 400)")
     p.add_argument("--heldout", type=float, default=0.2, help="fraction of episodes held out (default 0.2)")
-    p.add_argument("--seed", type=int, default=None,
-                   help="data seed: starts, split, control init (default: max(test_seed, last training seed) + 1)")
-    p.add_argument("--seed-index", type=int, default=0, help="which vmapped seed of a run.num_seeds > 1 run (default 0)")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="steps per episode (default: 2 x the longest optimal episode + 10, at most the step limit)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="data seed: starts, split, control init (default: max(test_seed, last training seed) + 1)",
+    )
+    p.add_argument(
+        "--seed-index", type=int, default=0, help="which vmapped seed of a run.num_seeds > 1 run (default 0)"
+    )
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="steps per episode (default: 2 x the longest optimal episode + 10, at most the step limit)",
+    )
     p.add_argument("--mlp-steps", type=int, default=MLPConfig.steps)
     p.add_argument("--mlp-lr", type=float, default=MLPConfig.lr)
     p.add_argument("--mlp-batch", type=int, default=MLPConfig.batch)
-    p.add_argument("--restore", choices=("full", "params"), default="full",
-                   help="full: the TrainState as resume restores it (default); params: params alone (less memory)")
+    p.add_argument(
+        "--restore",
+        choices=("full", "params"),
+        default="full",
+        help="full: the TrainState as resume restores it (default); params: params alone (less memory)",
+    )
     p.add_argument("--out", default=None, help="output directory (default: the run dir)")
     return p
 
@@ -692,15 +861,26 @@ def main(argv: Sequence[str] | None = None) -> dict:
         if args.mlp_steps < 1 or args.mlp_batch < 1 or args.mlp_lr <= 0:
             raise PoseError("--mlp-steps, --mlp-batch and --mlp-lr must be positive")
         loaded = load_run(args.run_dir, args.stage, args.seed_index, args.restore)
-        rep = analyse(loaded, args.map, args.episodes, args.seed, args.heldout, args.max_steps,
-                      MLPConfig(steps=args.mlp_steps, lr=args.mlp_lr, batch=args.mlp_batch), args.out, command)
+        rep = analyse(
+            loaded,
+            args.map,
+            args.episodes,
+            args.seed,
+            args.heldout,
+            args.max_steps,
+            MLPConfig(steps=args.mlp_steps, lr=args.mlp_lr, batch=args.mlp_batch),
+            args.out,
+            command,
+        )
     except PoseError as e:
         print(f"sfjax.pose: error: {e}", file=sys.stderr)
         sys.exit(2)
     r = rep["results"]
-    print(f"{rep['task']} {rep['method']} stage {rep['stage']} ({rep['stage_map']}) on {rep['map']}, checkpoint "
-          f"{rep['checkpoint']['position']} (env step {rep['checkpoint']['env_steps']}); "
-          f"{rep['data']['train_samples']} train / {rep['data']['heldout_samples']} held-out samples")
+    print(
+        f"{rep['task']} {rep['method']} stage {rep['stage']} ({rep['stage_map']}) on {rep['map']}, checkpoint "
+        f"{rep['checkpoint']['position']} (env step {rep['checkpoint']['env_steps']}); "
+        f"{rep['data']['train_samples']} train / {rep['data']['heldout_samples']} held-out samples"
+    )
     print(f"{'held-out':14s} {'pos RMSE m':>10s} {'pos med m':>10s} {'head med deg':>13s}")
     for name in ("phi", "random_phi", "mean_pose"):
         h = r[name]["heldout"]

@@ -36,11 +36,14 @@ def trace(out_dir: str | os.PathLike):
 
 
 def _latest_trace(out_dir) -> str:
-    found = sorted(glob.glob(os.path.join(str(out_dir), "**", "perfetto_trace.json.gz"), recursive=True),
-                   key=os.path.getmtime)
+    found = sorted(
+        glob.glob(os.path.join(str(out_dir), "**", "perfetto_trace.json.gz"), recursive=True), key=os.path.getmtime
+    )
     if not found:
-        raise FileNotFoundError(f"no perfetto_trace.json.gz under {out_dir} (was it traced with "
-                                "profiling.trace / create_perfetto_trace=True?)")
+        raise FileNotFoundError(
+            f"no perfetto_trace.json.gz under {out_dir} (was it traced with "
+            "profiling.trace / create_perfetto_trace=True?)"
+        )
     return found[-1]
 
 
@@ -51,8 +54,11 @@ def summarise(out_dir: str | os.PathLike, device_only: bool = True) -> list[dict
     with gzip.open(_latest_trace(out_dir), "rt", encoding="utf-8") as f:
         data = json.load(f)
     events = data["traceEvents"] if isinstance(data, dict) else data
-    procs = {e["pid"]: e.get("args", {}).get("name", "") for e in events
-             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    procs = {
+        e["pid"]: e.get("args", {}).get("name", "")
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "process_name"
+    }
     device = {pid for pid, name in procs.items() if any(m in name for m in DEVICE_MARKERS)}
     keep = device if (device_only and device) else set(procs) | {e.get("pid") for e in events}
     total, calls = defaultdict(float), defaultdict(int)
@@ -68,6 +74,6 @@ def summarise(out_dir: str | os.PathLike, device_only: bool = True) -> list[dict
 def table(rows: Iterable[dict], width: int = 70) -> str:
     lines = [f"{'kernel / event':<{width}} {'ms':>10} {'calls':>7} {'share':>6}"]
     for r in rows:
-        name = r["name"] if len(r["name"]) <= width else r["name"][:width - 3] + "..."
+        name = r["name"] if len(r["name"]) <= width else r["name"][: width - 3] + "..."
         lines.append(f"{name:<{width}} {r['total_ms']:>10.2f} {r['calls']:>7d} {100 * r['share']:>5.1f}%")
     return "\n".join(lines)

@@ -44,8 +44,19 @@ import numpy as np
 
 from sfjax import runlog
 
-TABLE1_KEYS = ("test_map", "pretrain_map", "transfer_map", "method", "seed", "successes", "episodes",
-               "reward_mean", "reward_std", "steps_mean", "steps_std")
+TABLE1_KEYS = (
+    "test_map",
+    "pretrain_map",
+    "transfer_map",
+    "method",
+    "seed",
+    "successes",
+    "episodes",
+    "reward_mean",
+    "reward_std",
+    "steps_mean",
+    "steps_std",
+)
 METHODS = ("astar", "supervised", "dqn", "dqn_finetune", "dqn_fixfeature", "sf_rl", "sf_rl_transfer")
 _METHOD = {
     ("sf_rl", "none"): "sf_rl",
@@ -88,8 +99,11 @@ def results(rows: Iterable[dict]) -> list[dict]:
 def other_eq_results(rows: Iterable[dict]) -> list[dict]:
     """SF-RL old-task tests with the other test-time equation (event 'final_test_other_eq'):
     Table 1 rows with the method named ``<method> (Eq. 8)`` / ``(Eq. 9)``."""
-    return [{**table1(r), "method": f"{r['method']} (Eq. {r['old_task_eq']})"} for r in rows
-            if r.get("event") == "final_test_other_eq"]
+    return [
+        {**table1(r), "method": f"{r['method']} (Eq. {r['old_task_eq']})"}
+        for r in rows
+        if r.get("event") == "final_test_other_eq"
+    ]
 
 
 def write_results(run_dir: str | os.PathLike, rows: Sequence[dict]) -> str:
@@ -104,12 +118,13 @@ def write_results(run_dir: str | os.PathLike, rows: Sequence[dict]) -> str:
 
 # ---- learning curves ------------------------------------------------------------------------
 
+
 def pooled(means, stds) -> tuple[float, float]:
     """Mean and std over all episodes of several equal-size groups (vmapped seeds, runs)."""
     m = np.atleast_1d(np.asarray(means, float))
     s = np.atleast_1d(np.asarray(stds if stds is not None else np.zeros_like(m), float))
     mu = float(m.mean())
-    return mu, float(math.sqrt(max(0.0, float(np.mean(s ** 2 + (m - mu) ** 2)))))
+    return mu, float(math.sqrt(max(0.0, float(np.mean(s**2 + (m - mu) ** 2)))))
 
 
 def _num(v):
@@ -182,6 +197,7 @@ def plot_run(run_dir: str | os.PathLike, rows: Sequence[dict], title: str = "") 
 
 # ---- runs and sweeps ------------------------------------------------------------------------
 
+
 def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
     """(the run's resolved config.yaml as a dict, its metrics rows)."""
     import yaml
@@ -217,8 +233,11 @@ def table1_markdown(rows: Sequence[dict]) -> str:
         groups[key].append(r)
     rank = {m: i for i, m in enumerate(METHODS)}
     keys = sorted(groups, key=lambda k: (k[0], rank.get(k[1], len(rank)), k[1], str(k[2]), str(k[3])))
-    lines = ["| test on | method | pre-train on / transfer to | success | per seed | reward | reward over seeds "
-             "| steps | seeds |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| test on | method | pre-train on / transfer to | success | per seed | reward | reward over seeds "
+        "| steps | seeds |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for key in keys:
         g = groups[key]
         test_map, method, pre, tr = key
@@ -229,8 +248,10 @@ def table1_markdown(rows: Sequence[dict]) -> str:
         per_seed = ", ".join(str(x["successes"]) for x in sorted(g, key=lambda x: x["seed"]))
         seed_means = np.array([x["reward_mean"] for x in g], float)
         spread = f"{seed_means.mean():.3f} ± {seed_means.std():.3f}" if len(g) > 1 else ""
-        lines.append(f"| {test_map} | {method} | {where} | {succ} | {per_seed} | {rm:.3f} ± {rs:.3f} | {spread} "
-                     f"| {sm:.2f} ± {ss:.2f} | {len(g)} |")
+        lines.append(
+            f"| {test_map} | {method} | {where} | {succ} | {per_seed} | {rm:.3f} ± {rs:.3f} | {spread} "
+            f"| {sm:.2f} ± {ss:.2f} | {len(g)} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -279,8 +300,7 @@ def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
             curve = dict(sorted(curve.items()))
             n = len(next(iter(curve.values())))
             for i in range(n):
-                out[(map_of[k], stage_method(cfg, k))].append(
-                    (task, seed0 + i, {st: v[i] for st, v in curve.items()}))
+                out[(map_of[k], stage_method(cfg, k))].append((task, seed0 + i, {st: v[i] for st, v in curve.items()}))
     return dict(out)
 
 
@@ -331,14 +351,16 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
         for method in sorted((m for mk, m in groups if mk == map_k), key=lambda m: (rank.get(m, 99), m)):
             seeds = groups[(map_k, method)]
             steps = sorted(set().union(*(c.keys() for _, _, c in seeds)))
-            ms = [pooled([c[st][0] for _, _, c in seeds if st in c], [c[st][1] for _, _, c in seeds if st in c])
-                  for st in steps]
+            ms = [
+                pooled([c[st][0] for _, _, c in seeds if st in c], [c[st][1] for _, _, c in seeds if st in c])
+                for st in steps
+            ]
             x = np.array(steps)
             y, sd = np.array([a for a, _ in ms]), np.array([b for _, b in ms])
             c = colors[rank.get(method, len(rank)) % len(colors)]
             ax.plot(x, y, color=c, label=f"{method} ({len(seeds)} seeds)")
             ax.fill_between(x, y - sd, y + sd, color=c, alpha=0.15, linewidth=0)
-            late_lows.append(float(np.nanmin(y[len(y) // 2:])))
+            late_lows.append(float(np.nanmin(y[len(y) // 2 :])))
             lows.append(float(np.nanmin(y)))
             highs.append(float(np.nanmax(y)))
             ax_s.plot(x, list(_mean_over_seeds(seeds, steps, 2).values()), color=c, label=method)
@@ -348,8 +370,14 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
         ylim = _reward_ylim(late_lows, lows, highs)
         if ylim is not None:
             ax.set_ylim(*ylim)
-            ax.text(0.01, 0.01, "earlier tests (before learning starts) lie below the axis",
-                    transform=ax.transAxes, fontsize=7, color="0.4")
+            ax.text(
+                0.01,
+                0.01,
+                "earlier tests (before learning starts) lie below the axis",
+                transform=ax.transAxes,
+                fontsize=7,
+                color="0.4",
+            )
         ax.set_title(f"test reward on {map_k} (mean ± std)", fontsize=9)
         ax_s.set_title(f"test success rate on {map_k} (mean over seeds)", fontsize=9)
         ax_s.set_ylim(-0.02, 1.02)
@@ -397,34 +425,45 @@ def steps_to_astar(runs: Sequence[tuple[dict, list[dict]]], frac: float = 0.9) -
     astar = _astar_all(runs)
     rank = {m: i for i, m in enumerate(METHODS)}
     out = []
-    for (map_k, method) in sorted(groups, key=lambda g: (g[0], rank.get(g[1], 99), g[1])):
+    for map_k, method in sorted(groups, key=lambda g: (g[0], rank.get(g[1], 99), g[1])):
         if map_k not in astar:
             continue
         a = astar[map_k]
         threshold = frac * a if a >= 0 else a - (1 - frac) * abs(a)
         seeds = groups[(map_k, method)]
         steps = sorted(set().union(*(c.keys() for _, _, c in seeds)))
-        out.append(dict(map=map_k, method=method, tasks=sorted({str(t) for t, _, _ in seeds}), astar_reward=a,
-                        fraction=frac, threshold=threshold,
-                        steps_mean_curve=_first_at_least(_mean_over_seeds(seeds, steps, 0), threshold),
-                        per_seed=_per_seed_steps(seeds, threshold),
-                        success_threshold=frac,
-                        steps_success_mean_curve=_first_at_least(_mean_over_seeds(seeds, steps, 2), frac),
-                        last_test_step=steps[-1] if steps else None))
+        out.append(
+            dict(
+                map=map_k,
+                method=method,
+                tasks=sorted({str(t) for t, _, _ in seeds}),
+                astar_reward=a,
+                fraction=frac,
+                threshold=threshold,
+                steps_mean_curve=_first_at_least(_mean_over_seeds(seeds, steps, 0), threshold),
+                per_seed=_per_seed_steps(seeds, threshold),
+                success_threshold=frac,
+                steps_success_mean_curve=_first_at_least(_mean_over_seeds(seeds, steps, 2), frac),
+                last_test_step=steps[-1] if steps else None,
+            )
+        )
     return out
 
 
 def steps_to_astar_markdown(rows: Sequence[dict]) -> str:
-    lines = ["| map | method | reward threshold | mean curve reaches it at | per task/seed "
-             "| mean success rate >= 0.9 at |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| map | method | reward threshold | mean curve reaches it at | per task/seed | mean success rate >= 0.9 at |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in rows:
         never = f"not by {r['last_test_step']}"
         per = ", ".join(f"{sd}: {st if st is not None else '-'}" for sd, st in r["per_seed"].items())
         succ = r.get("steps_success_mean_curve")
-        lines.append(f"| {r['map']} | {r['method']} | {r['threshold']:.3f} "
-                     f"| {r['steps_mean_curve'] if r['steps_mean_curve'] is not None else never} | {per} "
-                     f"| {succ if succ is not None else never} |")
+        lines.append(
+            f"| {r['map']} | {r['method']} | {r['threshold']:.3f} "
+            f"| {r['steps_mean_curve'] if r['steps_mean_curve'] is not None else never} | {per} "
+            f"| {succ if succ is not None else never} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -480,8 +519,7 @@ def config_diff(cfg: dict, ref: dict) -> dict:
     keys, defaults = set(a) | set(b), code_defaults()
     for d in (a, b):
         d.update({k: defaults[k] for k in keys - set(d) if k in defaults})
-    return {k: a.get(k) for k in sorted(keys)
-            if a.get(k) != b.get(k) and not k.startswith(_COMPARE_IGNORE)}
+    return {k: a.get(k) for k in sorted(keys) if a.get(k) != b.get(k) and not k.startswith(_COMPARE_IGNORE)}
 
 
 def welch_t(x, y) -> float | None:
@@ -507,12 +545,16 @@ def stage_summary(rows: Sequence[dict], stage: int = 0) -> dict | None:
             sr = r.get("success_rate")
             vals = [v for v in (sr if isinstance(sr, list) else [sr]) if v is not None]
             curve[r["env_steps"]] = float(np.mean(vals)) if vals else float("nan")
-    fin = [r for r in rows if r.get("event") == "final_test" and r.get("stage") == stage
-           and r.get("test_map") == map_k]
+    fin = [r for r in rows if r.get("event") == "final_test" and r.get("stage") == stage and r.get("test_map") == map_k]
     train = [r for r in rows if r.get("event") == "train" and r.get("stage") == stage]
-    return dict(map=map_k, successes=[r["successes"] for r in fin], episodes=[r["episodes"] for r in fin],
-                seeds=[r.get("seed") for r in fin], curve=dict(sorted(curve.items())),
-                wall_time=train[-1]["wall_time"] if train else None)
+    return dict(
+        map=map_k,
+        successes=[r["successes"] for r in fin],
+        episodes=[r["episodes"] for r in fin],
+        seeds=[r.get("seed") for r in fin],
+        curve=dict(sorted(curve.items())),
+        wall_time=train[-1]["wall_time"] if train else None,
+    )
 
 
 # keys in which the runs pooled into one row of --compare may differ: which seeds each ran
@@ -529,14 +571,19 @@ def pool_summaries(sums: Sequence[dict]) -> dict:
     steps = set.intersection(*(set(s["curve"]) for s in sums))
     w = [max(len(s["successes"]), 1) for s in sums]
     walls = [s["wall_time"] for s in sums if s["wall_time"] is not None]
-    return dict(map=maps[0], successes=[n for s in sums for n in s["successes"]],
-                episodes=[e for s in sums for e in s["episodes"]], seeds=[x for s in sums for x in s["seeds"]],
-                curve={a: float(np.average([s["curve"][a] for s in sums], weights=w)) for a in sorted(steps)},
-                wall_time=max(walls) if walls else None)
+    return dict(
+        map=maps[0],
+        successes=[n for s in sums for n in s["successes"]],
+        episodes=[e for s in sums for e in s["episodes"]],
+        seeds=[x for s in sums for x in s["seeds"]],
+        curve={a: float(np.average([s["curve"][a] for s in sums], weights=w)) for a in sorted(steps)},
+        wall_time=max(walls) if walls else None,
+    )
 
 
-def compare_markdown(runs: Sequence[tuple[str, Sequence[tuple[dict, list[dict]]]]], stage: int = 0,
-                     at: Sequence[int] | None = None) -> str:
+def compare_markdown(
+    runs: Sequence[tuple[str, Sequence[tuple[dict, list[dict]]]]], stage: int = 0, at: Sequence[int] | None = None
+) -> str:
     """A table of runs that differ in their config (e.g. a conv_impl or a dtype against the
     default), the first row the reference: each row's config keys that differ from it, the final
     test's successes (total and per seed), Welch's t of the per-seed final success rates against
@@ -553,8 +600,7 @@ def compare_markdown(runs: Sequence[tuple[str, Sequence[tuple[dict, list[dict]]]
         for cfg, _ in members[1:]:
             bad = [k for k in config_diff(cfg, members[0][0]) if k not in _SEED_KEYS]
             if bad:
-                raise ValueError(f"pooled runs of {name} differ in {', '.join(bad)} (only "
-                                 f"{', '.join(_SEED_KEYS)} may)")
+                raise ValueError(f"pooled runs of {name} differ in {', '.join(bad)} (only {', '.join(_SEED_KEYS)} may)")
         sums.append((name, len(members) > 1, ss[0] if len(ss) == 1 else pool_summaries(ss)))
         cfgs.append(members[0][0])
     ref_name, _, ref = sums[0]
@@ -562,22 +608,33 @@ def compare_markdown(runs: Sequence[tuple[str, Sequence[tuple[dict, list[dict]]]
         steps = [a for a in ref["curve"] if a > 0] or list(ref["curve"])
         at = [steps[i] for i in sorted(set(np.linspace(0, len(steps) - 1, min(5, len(steps))).round().astype(int)))]
     rate = lambda s: [n / e for n, e in zip(s["successes"], s["episodes"]) if e]
-    head = ("| run | config (against the first) | final | t vs first | "
-            + " | ".join(f"{a // 1000}k" if a % 1000 == 0 else str(a) for a in at) + " | wall at end |")
-    lines = [f"Stage {stage} ({ref['map']}): final test successes (per seed), mean test success rate "
-             f"by env step.", "", head, "|" + "---|" * (5 + len(at))]
+    head = (
+        "| run | config (against the first) | final | t vs first | "
+        + " | ".join(f"{a // 1000}k" if a % 1000 == 0 else str(a) for a in at)
+        + " | wall at end |"
+    )
+    lines = [
+        f"Stage {stage} ({ref['map']}): final test successes (per seed), mean test success rate by env step.",
+        "",
+        head,
+        "|" + "---|" * (5 + len(at)),
+    ]
     for i, (name, pooled, s) in enumerate(sums):
         d = config_diff(cfgs[i], cfgs[0])
         if pooled or sums[0][1]:  # pools hold other seeds by design
             d = {k: v for k, v in d.items() if k not in _SEED_KEYS}
         diff = "(reference)" if i == 0 else ", ".join(f"{k}={v}" for k, v in d.items()) or "(same config)"
         t = None if i == 0 else welch_t(rate(s), rate(ref))
-        fin = (f"{sum(s['successes'])}/{sum(s['episodes'])} ({', '.join(map(str, s['successes']))})"
-               if s["successes"] else "-")
+        fin = (
+            f"{sum(s['successes'])}/{sum(s['episodes'])} ({', '.join(map(str, s['successes']))})"
+            if s["successes"]
+            else "-"
+        )
         cells = [f"{s['curve'][a]:.2f}" if a in s["curve"] else "-" for a in at]
         wall = f"{s['wall_time']:.0f} s" if s["wall_time"] is not None else "-"
-        lines.append(f"| {name} | {diff} | {fin} | {'-' if t is None else f'{t:+.1f}'} | "
-                     + " | ".join(cells) + f" | {wall} |")
+        lines.append(
+            f"| {name} | {diff} | {fin} | {'-' if t is None else f'{t:+.1f}'} | " + " | ".join(cells) + f" | {wall} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -601,11 +658,17 @@ def _pools(tokens: Sequence[str]) -> list[list[str]]:
 
 def _compare_main(argv: list[str]) -> int:
     import argparse
-    p = argparse.ArgumentParser(prog="python -m sfjax.report --compare",
-                                description="Compare runs (one table, printed; nothing written): "
-                                            + compare_markdown.__doc__.split(":")[0])
-    p.add_argument("runs", nargs="+", help="run directories (each with a metrics.jsonl); the first row is the "
-                                           "reference; 'A + B' pools runs A and B (other seeds) into one row")
+
+    p = argparse.ArgumentParser(
+        prog="python -m sfjax.report --compare",
+        description="Compare runs (one table, printed; nothing written): " + compare_markdown.__doc__.split(":")[0],
+    )
+    p.add_argument(
+        "runs",
+        nargs="+",
+        help="run directories (each with a metrics.jsonl); the first row is the "
+        "reference; 'A + B' pools runs A and B (other seeds) into one row",
+    )
     p.add_argument("--stage", type=int, default=0)
     p.add_argument("--at", default=None, help="comma list of env steps (default: about five test steps)")
     a = p.parse_args(argv)
@@ -673,8 +736,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg, rows = load_run(d)
             if not combine:
                 write_results(d, rows)
-                plot_run(d, rows, title=f"{(cfg.get('task') or {}).get('name', '')} {cfg.get('method', '')} "
-                                        f"seed {cfg.get('seed', '')}")
+                plot_run(
+                    d,
+                    rows,
+                    title=f"{(cfg.get('task') or {}).get('name', '')} {cfg.get('method', '')} "
+                    f"seed {cfg.get('seed', '')}",
+                )
             loaded.append((cfg, rows))
             other_eq += other_eq_results(rows)
             rows_d = results(rows)
@@ -688,8 +755,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             with open(os.path.join(root, "table1.md"), "w", encoding="utf-8") as f:
                 f.write(table1_markdown(all_rows))
                 if other_eq:
-                    f.write("\nSF-RL old tasks with the other test-time equation (the table above uses "
-                            "agent.old_task_eq; Eq. 8: live heads, Eq. 9: preserved heads):\n\n")
+                    f.write(
+                        "\nSF-RL old tasks with the other test-time equation (the table above uses "
+                        "agent.old_task_eq; Eq. 8: live heads, Eq. 9: preserved heads):\n\n"
+                    )
                     f.write(table1_markdown(other_eq))
             with open(os.path.join(root, RESULTS), "w", encoding="utf-8") as f:
                 json.dump(all_rows, f, indent=1)
@@ -702,11 +771,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         combined = one_astar_per_map(combined)
         with open(table1_out, "w", encoding="utf-8") as f:
             json.dump(combined, f, indent=1)
-        with open(table1_out[:-len(".json")] + ".md", "w", encoding="utf-8") as f:
+        with open(table1_out[: -len(".json")] + ".md", "w", encoding="utf-8") as f:
             f.write(table1_markdown(combined))
             if combined_other:
-                f.write("\nSF-RL old tasks with the other test-time equation (Eq. 8: live heads, "
-                        "Eq. 9: preserved heads):\n\n")
+                f.write(
+                    "\nSF-RL old tasks with the other test-time equation (Eq. 8: live heads, "
+                    "Eq. 9: preserved heads):\n\n"
+                )
                 f.write(table1_markdown(combined_other))
         print(table1_out)
     return 0

@@ -32,8 +32,23 @@ import numpy as np
 METRICS = "metrics.jsonl"
 TIMING_KEYS = ("time", "wall_time", "steps_per_sec", "seconds")
 # Keys that describe a row rather than measure something (not sent to TensorBoard).
-ROW_KEYS = ("event", "stage", "map", "chunk", "env_steps", "total_env_steps", "updates", "task",
-            "task_map", "test_map", "pretrain_map", "transfer_map", "method", "seed", "eval_group") + TIMING_KEYS
+ROW_KEYS = (
+    "event",
+    "stage",
+    "map",
+    "chunk",
+    "env_steps",
+    "total_env_steps",
+    "updates",
+    "task",
+    "task_map",
+    "test_map",
+    "pretrain_map",
+    "transfer_map",
+    "method",
+    "seed",
+    "eval_group",
+) + TIMING_KEYS
 
 
 def to_jsonable(x: Any) -> Any:
@@ -87,8 +102,10 @@ def truncate(path: str | os.PathLike, nbytes: int) -> str | None:
     """Cut ``path`` to ``nbytes``; the cut rows go to ``metrics.orphaned-N.jsonl`` (returned)."""
     size = os.path.getsize(path) if os.path.exists(path) else 0
     if size < nbytes:
-        raise RuntimeError(f"{path} has {size} bytes but its checkpoint recorded {nbytes}: the log was cut or "
-                           "replaced after the checkpoint; refusing to resume over it")
+        raise RuntimeError(
+            f"{path} has {size} bytes but its checkpoint recorded {nbytes}: the log was cut or "
+            "replaced after the checkpoint; refusing to resume over it"
+        )
     if size == nbytes:
         return None
     d = os.path.dirname(os.path.abspath(path))
@@ -133,8 +150,12 @@ class RunLog:
 
     def _scalars(self, row: dict) -> None:
         event, step = row.get("event"), int(row.get("total_env_steps") or 0)
-        where = {"train": "train", "eval": f"eval/{row.get('task_map')}", "final_test": f"test/{row.get('test_map')}",
-                 "astar": f"astar/{row.get('test_map')}"}.get(event)
+        where = {
+            "train": "train",
+            "eval": f"eval/{row.get('task_map')}",
+            "final_test": f"test/{row.get('test_map')}",
+            "astar": f"astar/{row.get('test_map')}",
+        }.get(event)
         if where is None:
             return
         for k, v in row.items():
@@ -180,8 +201,15 @@ class Progress:
         except ImportError:
             print("sfjax: tqdm is not installed; no progress bar", file=sys.stderr)
             return
-        self._bar = tqdm(total=total, initial=initial, unit="step", unit_scale=True, dynamic_ncols=True,
-                         smoothing=0.1, file=sys.stderr)
+        self._bar = tqdm(
+            total=total,
+            initial=initial,
+            unit="step",
+            unit_scale=True,
+            dynamic_ncols=True,
+            smoothing=0.1,
+            file=sys.stderr,
+        )
 
     def update(self, n: int, desc: str | None = None, **postfix) -> None:
         if self._bar is None:
@@ -189,8 +217,9 @@ class Progress:
         if desc is not None:
             self._bar.set_description(desc, refresh=False)
         if postfix:
-            self._bar.set_postfix({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in postfix.items()},
-                                  refresh=False)
+            self._bar.set_postfix(
+                {k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in postfix.items()}, refresh=False
+            )
         self._bar.update(n)
 
     def write(self, msg: str) -> None:

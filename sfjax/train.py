@@ -123,6 +123,7 @@ class Setup:
 
 # ---- Hydra resolvers (used by configs/config.yaml's hydra: section and depth tasks) ------------
 
+
 def _run_dir(resume, default):
     """hydra.run.dir: ``resume=/path`` continues that run in place."""
     if isinstance(resume, str) and resume not in ("auto", "true", "false"):
@@ -176,12 +177,18 @@ def _depth_lr(kind):
     return 2.5e-4 if kind == "supervised" else 5.0e-5
 
 
-for _name, _fn in (("sfjax_run_dir", _run_dir), ("sfjax_suffix", _suffix), ("sfjax_job_subdir", _job_subdir),
-                   ("sfjax_output_subdir", _output_subdir), ("sfjax_depth_lr", _depth_lr)):
+for _name, _fn in (
+    ("sfjax_run_dir", _run_dir),
+    ("sfjax_suffix", _suffix),
+    ("sfjax_job_subdir", _job_subdir),
+    ("sfjax_output_subdir", _output_subdir),
+    ("sfjax_depth_lr", _depth_lr),
+):
     OmegaConf.register_new_resolver(_name, _fn, replace=True)
 
 
 # ---- config -> dataclasses ------------------------------------------------------------------
+
 
 def _plain(node):
     if isinstance(node, (DictConfig, ListConfig)):
@@ -192,6 +199,7 @@ def _plain(node):
 def _coerce(where: str, value, default, annotation=""):
     """``value`` as the type of the dataclass field whose default is ``default`` (and whose type
     annotation, a string under ``from __future__ import annotations``, tells a None default's)."""
+
     def bad(expected):
         return ConfigError(f"{where}={value!r}: expected {expected}")
 
@@ -248,7 +256,9 @@ def _section(cls, name: str, node, extra: Sequence[str] = ()) -> tuple[Any, dict
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in d:
         if key not in fields and key not in extra:
-            raise ConfigError(f"unknown key {name}.{key}; valid keys of {name}: {', '.join(list(fields) + list(extra))}")
+            raise ConfigError(
+                f"unknown key {name}.{key}; valid keys of {name}: {', '.join(list(fields) + list(extra))}"
+            )
     kwargs = {k: _coerce(f"{name}.{k}", v, fields[k].default, fields[k].type) for k, v in d.items() if k in fields}
     return cls(**kwargs), {k: d[k] for k in extra if k in d}
 
@@ -269,7 +279,9 @@ def _env_dict(where: str, d) -> dict:
     out = {}
     for k, v in d.items():
         if str(k).split(".")[-1] not in keys:
-            raise ConfigError(f"unknown env key {where}.{k}; valid keys (sfjax.mazes.env.config_keys()): {', '.join(keys)}")
+            raise ConfigError(
+                f"unknown env key {where}.{k}; valid keys (sfjax.mazes.env.config_keys()): {', '.join(keys)}"
+            )
         out[k] = tuple(v) if isinstance(v, list) else v
     return out
 
@@ -280,8 +292,10 @@ def _import(path: str) -> Callable:
         return getattr(importlib.import_module(mod), attr)
     except ModuleNotFoundError as e:
         if e.name and mod.startswith(e.name):
-            raise ConfigError(f"trainer={path!r}: module {mod!r} not found"
-                              + (" (sfjax.agent.trainer is not written yet?)" if "sfjax.agent.trainer" in mod else "")) from None
+            raise ConfigError(
+                f"trainer={path!r}: module {mod!r} not found"
+                + (" (sfjax.agent.trainer is not written yet?)" if "sfjax.agent.trainer" in mod else "")
+            ) from None
         raise
     except AttributeError:
         raise ConfigError(f"trainer={path!r}: {mod} has no {attr!r}") from None
@@ -293,8 +307,9 @@ def build(cfg) -> Setup:
         cfg = OmegaConf.create(cfg)
     for key in cfg:
         if key not in TOP_KEYS and key != "hydra":
-            raise ConfigError(f"unknown key {key!r}; valid top-level keys: {', '.join(TOP_KEYS)} "
-                              f"(config groups: {', '.join(GROUPS)})")
+            raise ConfigError(
+                f"unknown key {key!r}; valid top-level keys: {', '.join(TOP_KEYS)} (config groups: {', '.join(GROUPS)})"
+            )
     try:
         agent, _ = _section(C.AgentConfig, "agent", cfg.get("agent"))
         net, _ = _section(C.NetworkConfig, "network", cfg.get("network"))
@@ -302,8 +317,10 @@ def build(cfg) -> Setup:
         seed = _coerce("seed", _plain(cfg.get("seed", 0)), 0)
         if isinstance(run_node, dict):
             if run_node.get("seed", seed) != seed:
-                raise ConfigError(f"run.seed={run_node['seed']} differs from seed={seed}: set the seed with seed=N "
-                                  "(run.seed follows it)")
+                raise ConfigError(
+                    f"run.seed={run_node['seed']} differs from seed={seed}: set the seed with seed=N "
+                    "(run.seed follows it)"
+                )
             run_node = {**run_node, "seed": seed}
         run, _ = _section(C.RunConfig, "run", run_node)
         task, extra = _section(C.TaskConfig, "task", cfg.get("task"), extra=TASK_EXTRA)
@@ -314,8 +331,9 @@ def build(cfg) -> Setup:
             raise
         raise ConfigError(f"{type(e).__name__}: {e}") from None
     if not task.stages:
-        raise ConfigError(f"task {task.name!r} has no stages; task.stages is a list of maps ({', '.join(_maps())}) "
-                          "or layout files")
+        raise ConfigError(
+            f"task {task.name!r} has no stages; task.stages is a list of maps ({', '.join(_maps())}) or layout files"
+        )
     try:
         C.validate(agent, net, run, task)
     except ValueError as e:
@@ -328,14 +346,18 @@ def build(cfg) -> Setup:
     counts += [(f"run.stage_steps[{i}]", n) for i, n in enumerate(run.stage_steps or ())]
     for where, n in counts:
         if n % run.chunk_steps:
-            raise ConfigError(f"{where}={n} must be a multiple of run.chunk_steps={run.chunk_steps} "
-                              "(the loop tests and stops between chunks)")
+            raise ConfigError(
+                f"{where}={n} must be a multiple of run.chunk_steps={run.chunk_steps} "
+                "(the loop tests and stops between chunks)"
+            )
     for key in ("eval_steps", "eval_envs", "final_test_episodes"):
         if getattr(run, key) < 1:
             raise ConfigError(f"run.{key} must be >= 1, got {getattr(run, key)}")
     if run.test_seed in range(run.seed, run.seed + run.num_seeds):
-        raise ConfigError(f"seed={run.seed} (with run.num_seeds={run.num_seeds}) includes run.test_seed={run.test_seed}: "
-                          "the final test's seed is never used in training; choose another seed or run.test_seed")
+        raise ConfigError(
+            f"seed={run.seed} (with run.num_seeds={run.num_seeds}) includes run.test_seed={run.test_seed}: "
+            "the final test's seed is never used in training; choose another seed or run.test_seed"
+        )
     for key in ("every_chunks", "keep"):
         if getattr(ckpt, key) < 1:
             raise ConfigError(f"checkpoint.{key} must be >= 1, got {getattr(ckpt, key)}")
@@ -344,10 +366,14 @@ def build(cfg) -> Setup:
     base = _env_dict("task.env_overrides", task.env_overrides)
     per_stage = extra.get("stage_env_overrides")
     if per_stage is not None and (not isinstance(per_stage, list) or len(per_stage) != len(task.stages)):
-        raise ConfigError(f"task.stage_env_overrides must be a list of {len(task.stages)} mappings (or nulls), "
-                          f"one per stage of {list(task.stages)}; got {per_stage!r}")
+        raise ConfigError(
+            f"task.stage_env_overrides must be a list of {len(task.stages)} mappings (or nulls), "
+            f"one per stage of {list(task.stages)}; got {per_stage!r}"
+        )
     env_node = _plain(cfg.get("env")) or {}
-    top = _env_dict("env", {k: v for k, v in env_node.items() if v is not None} if isinstance(env_node, dict) else env_node)
+    top = _env_dict(
+        "env", {k: v for k, v in env_node.items() if v is not None} if isinstance(env_node, dict) else env_node
+    )
     from sfjax.mazes import env as env_lib, layout as layout_lib
 
     maps, sources, overrides, shapes = [], [], [], []
@@ -368,13 +394,17 @@ def build(cfg) -> Setup:
         overrides.append(ov)
         shapes.append((ec.image_size, ec.obs, ec.frame_stack))
     if len(set(shapes)) > 1:
-        raise ConfigError("the stages of a task share one network, so one observation: (image_size, obs, frame_stack) = "
-                          + ", ".join(f"{m}: {s}" for m, s in zip(maps, shapes)))
+        raise ConfigError(
+            "the stages of a task share one network, so one observation: (image_size, obs, frame_stack) = "
+            + ", ".join(f"{m}: {s}" for m, s in zip(maps, shapes))
+        )
     n_up = len(net.decoder_features) + 1
-    if agent.kind == "sf_rl" and shapes[0][0] % 2 ** n_up:
-        raise ConfigError(f"image_size={shapes[0][0]} is not divisible by 2^{n_up}: the decoder has {n_up} "
-                          f"up-sampling layers (network.decoder_features={list(net.decoder_features)}); use fewer widths "
-                          "or another image size")
+    if agent.kind == "sf_rl" and shapes[0][0] % 2**n_up:
+        raise ConfigError(
+            f"image_size={shapes[0][0]} is not divisible by 2^{n_up}: the decoder has {n_up} "
+            f"up-sampling layers (network.decoder_features={list(net.decoder_features)}); use fewer widths "
+            "or another image size"
+        )
 
     resume = _plain(cfg.get("resume", False))
     if resume is None:
@@ -385,9 +415,21 @@ def build(cfg) -> Setup:
     trainer = _plain(cfg.get("trainer")) or "sfjax.agent.trainer:make_stage"
     if not isinstance(trainer, str):
         raise ConfigError(f"trainer={trainer!r}: expected an import path like 'package.module:make_stage'")
-    return Setup(agent=agent, net=net, run=run, task=task, checkpoint=ckpt, log=logc, maps=tuple(maps),
-                 sources=tuple(sources), env_overrides=tuple(overrides),
-                 method=report.method_name(agent.kind, agent.transfer), trainer=trainer, resume=resume, shard=shard)
+    return Setup(
+        agent=agent,
+        net=net,
+        run=run,
+        task=task,
+        checkpoint=ckpt,
+        log=logc,
+        maps=tuple(maps),
+        sources=tuple(sources),
+        env_overrides=tuple(overrides),
+        method=report.method_name(agent.kind, agent.transfer),
+        trainer=trainer,
+        resume=resume,
+        shard=shard,
+    )
 
 
 def _maps() -> list[str]:
@@ -410,10 +452,35 @@ def train_config(cfg) -> dict:
 
 # ---- command-line checks (before Hydra composes) --------------------------------------------
 
-_VALUE_FLAGS = {"--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--cfg", "-c", "--package", "-p",
-                "--experimental-rerun"}
-_PASS_FLAGS = {"-h", "--help", "--hydra-help", "--info", "-i", "--shell-completion", "-sc", "--version",
-               "--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd"}  # own configs: Hydra checks
+_VALUE_FLAGS = {
+    "--config-path",
+    "-cp",
+    "--config-name",
+    "-cn",
+    "--config-dir",
+    "-cd",
+    "--cfg",
+    "-c",
+    "--package",
+    "-p",
+    "--experimental-rerun",
+}
+_PASS_FLAGS = {
+    "-h",
+    "--help",
+    "--hydra-help",
+    "--info",
+    "-i",
+    "--shell-completion",
+    "-sc",
+    "--version",
+    "--config-path",
+    "-cp",
+    "--config-name",
+    "-cn",
+    "--config-dir",
+    "-cd",
+}  # own configs: Hydra checks
 
 
 def split_argv(argv: Sequence[str]) -> tuple[list[str], bool, bool]:
@@ -435,13 +502,15 @@ def split_argv(argv: Sequence[str]) -> tuple[list[str], bool, bool]:
 
 
 def _section_keys() -> dict:
-    return {"agent": [f.name for f in dataclasses.fields(C.AgentConfig)],
-            "network": [f.name for f in dataclasses.fields(C.NetworkConfig)],
-            "run": [f.name for f in dataclasses.fields(C.RunConfig)],
-            "task": [f.name for f in dataclasses.fields(C.TaskConfig)] + list(TASK_EXTRA),
-            "checkpoint": [f.name for f in dataclasses.fields(CheckpointConfig)],
-            "log": [f.name for f in dataclasses.fields(LogConfig)],
-            "env": _env_keys()}
+    return {
+        "agent": [f.name for f in dataclasses.fields(C.AgentConfig)],
+        "network": [f.name for f in dataclasses.fields(C.NetworkConfig)],
+        "run": [f.name for f in dataclasses.fields(C.RunConfig)],
+        "task": [f.name for f in dataclasses.fields(C.TaskConfig)] + list(TASK_EXTRA),
+        "checkpoint": [f.name for f in dataclasses.fields(CheckpointConfig)],
+        "log": [f.name for f in dataclasses.fields(LogConfig)],
+        "env": _env_keys(),
+    }
 
 
 def check_overrides(overrides: Sequence[str], multirun: bool = False) -> None:
@@ -467,19 +536,27 @@ def check_overrides(overrides: Sequence[str], multirun: bool = False) -> None:
             values = list(o.sweep_string_iterator()) if o.is_sweep_override() else [o.get_value_element_as_str()]
             for v in values:
                 if v not in valid and not (head == "preset" and str(v) in ("null", "None")):
-                    raise ConfigError(f"unknown {head} {v!r}; valid {head}s: {', '.join(valid)}"
-                                      + ("" if head != "task" else
-                                         " (or make a task file in configs/task/ listing maps or layout files)"))
+                    raise ConfigError(
+                        f"unknown {head} {v!r}; valid {head}s: {', '.join(valid)}"
+                        + (
+                            ""
+                            if head != "task"
+                            else " (or make a task file in configs/task/ listing maps or layout files)"
+                        )
+                    )
             continue
         if head not in TOP_KEYS:
-            raise ConfigError(f"unknown key {key!r}; valid top-level keys: {', '.join(TOP_KEYS)} "
-                              f"(config groups: {', '.join(GROUPS)})")
+            raise ConfigError(
+                f"unknown key {key!r}; valid top-level keys: {', '.join(TOP_KEYS)} (config groups: {', '.join(GROUPS)})"
+            )
         if rest and head in sections:
             sub = rest.split(".")
             if head == "task" and sub[0] in ("env_overrides", "stage_env_overrides"):
                 if sub[0] == "env_overrides" and len(sub) > 1 and sub[-1] not in sections["env"]:
-                    raise ConfigError(f"unknown env key {key!r}; valid keys (sfjax.mazes.env.config_keys()): "
-                                      f"{', '.join(sections['env'])}")
+                    raise ConfigError(
+                        f"unknown env key {key!r}; valid keys (sfjax.mazes.env.config_keys()): "
+                        f"{', '.join(sections['env'])}"
+                    )
                 continue
             if sub[0] not in sections[head]:
                 what = "env key" if head == "env" else "key"
@@ -518,12 +595,15 @@ def compose(overrides: Sequence[str] = ()) -> DictConfig:
 
 # ---- the run --------------------------------------------------------------------------------
 
+
 def _has_run(run_dir: str) -> bool:
     """Whether ``run_dir`` holds a run's data (a config.yaml alone, from a run that failed before
     its first row, does not count)."""
     metrics = os.path.join(run_dir, runlog.METRICS)
     ckpts = os.path.join(run_dir, "checkpoints")
-    return (os.path.exists(metrics) and os.path.getsize(metrics) > 0) or (os.path.isdir(ckpts) and bool(os.listdir(ckpts)))
+    return (os.path.exists(metrics) and os.path.getsize(metrics) > 0) or (
+        os.path.isdir(ckpts) and bool(os.listdir(ckpts))
+    )
 
 
 def _hydra_output_dir() -> str | None:
@@ -569,9 +649,11 @@ def _resume_setup(cfg, run_dir: str) -> DictConfig:
     explicit = _explicit_train_overrides()
     if now != saved and explicit != []:
         diffs = _diff(saved, now)
-        raise ConfigError(f"resume: the config differs from the run's {path}: {'; '.join(diffs[:8])}"
-                          + (f"; and {len(diffs) - 8} more" if len(diffs) > 8 else "")
-                          + ". Resume with no training overrides (the saved config is used) or with the run's own ones")
+        raise ConfigError(
+            f"resume: the config differs from the run's {path}: {'; '.join(diffs[:8])}"
+            + (f"; and {len(diffs) - 8} more" if len(diffs) > 8 else "")
+            + ". Resume with no training overrides (the saved config is used) or with the run's own ones"
+        )
     merged = OmegaConf.create({k: v for k, v in _plain(cfg).items() if k != "hydra"})
     for k in TRAIN_KEYS:
         merged[k] = saved[k]
@@ -594,11 +676,15 @@ def run(cfg, make_stage: Callable | None = None, run_dir: str | os.PathLike | No
     os.makedirs(run_dir, exist_ok=True)
     existing = _has_run(run_dir)
     if existing and setup.resume is False:
-        raise ConfigError(f"{run_dir} already holds a run: pass resume=true to continue it, resume=auto (sweeps) to "
-                          "continue or start, or hydra.run.dir=<another dir> for a new run")
+        raise ConfigError(
+            f"{run_dir} already holds a run: pass resume=true to continue it, resume=auto (sweeps) to "
+            "continue or start, or hydra.run.dir=<another dir> for a new run"
+        )
     if not existing and (setup.resume is True or (isinstance(setup.resume, str) and setup.resume != "auto")):
-        raise ConfigError(f"resume={setup.resume}: {run_dir} holds no run to continue (no {CONFIG} / {runlog.METRICS}); "
-                          "pass hydra.run.dir=<the run's directory> or resume=<path>, or resume=auto to start it")
+        raise ConfigError(
+            f"resume={setup.resume}: {run_dir} holds no run to continue (no {CONFIG} / {runlog.METRICS}); "
+            "pass hydra.run.dir=<the run's directory> or resume=<path>, or resume=auto to start it"
+        )
     if existing:
         cfg = _resume_setup(cfg, run_dir)
         setup = build(cfg)
@@ -640,21 +726,31 @@ def check_state_memory(stage, k: int, setup) -> None:
     except Exception as e:  # a stage that cannot describe its state: nothing to check
         log.debug("stage %d: no abstract state (%s)", k, e)
         return
-    size = lambda t: sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
-                         for x in jax.tree_util.tree_leaves(t) if hasattr(x, "shape") and hasattr(x, "dtype"))
+    size = lambda t: sum(
+        int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
+        for x in jax.tree_util.tree_leaves(t)
+        if hasattr(x, "shape") and hasattr(x, "dtype")
+    )
     total = size(tree)
     frames = size([getattr(tree, "replay", None), getattr(tree, "next_frames", None)])
     limit = device_memory_limit()
     gb = lambda b: f"{b / 1e9:.3g} GB"
-    log.info("stage %d: TrainState %s for %d seed(s), of which replay and next frames %s%s", k, gb(total),
-             setup.run.num_seeds, gb(frames), f"; the device allows {gb(limit)}" if limit else "")
+    log.info(
+        "stage %d: TrainState %s for %d seed(s), of which replay and next frames %s%s",
+        k,
+        gb(total),
+        setup.run.num_seeds,
+        gb(frames),
+        f"; the device allows {gb(limit)}" if limit else "",
+    )
     if limit and total > limit:
         raise ConfigError(
             f"stage {k} ({setup.maps[k]}): the TrainState needs {gb(total)} "
             f"({gb(frames)} of replay and next frames) but the device allows {gb(limit)}; "
             f"lower run.num_seeds={setup.run.num_seeds} or agent.replay_capacity={setup.agent.replay_capacity}, "
             f"store depth as agent.replay_float_dtype=float16 (now {setup.agent.replay_float_dtype}), "
-            "or raise XLA_PYTHON_CLIENT_MEM_FRACTION")
+            "or raise XLA_PYTHON_CLIENT_MEM_FRACTION"
+        )
 
 
 class _BackgroundCompiler:
@@ -715,8 +811,13 @@ class _BackgroundCompiler:
                 try:
                     future.result()
                 except Exception as e:  # noqa: BLE001 - the program compiles inline instead
-                    log.warning("stage %d: background compile of a %s program failed (%s: %s); compiling "
-                                "it inline", k, p, type(e).__name__, e)
+                    log.warning(
+                        "stage %d: background compile of a %s program failed (%s: %s); compiling it inline",
+                        k,
+                        p,
+                        type(e).__name__,
+                        e,
+                    )
 
     def close(self) -> None:
         if self.pool is not None:
@@ -813,15 +914,32 @@ class _Loop:
         metrics = os.path.join(self.dir, runlog.METRICS)
         ckpts = Checkpoints(os.path.join(self.dir, "checkpoints"), keep=s.checkpoint.keep)
         pos = ckpts.latest() if resume else None
-        meta = dict(position=0, stage=0, chunk=0, stage_done=False, steps_before=0, env_steps=0, next_eval=0,
-                    updates=0, metrics_bytes=0, wall_time=0.0, finished=False)
+        meta = dict(
+            position=0,
+            stage=0,
+            chunk=0,
+            stage_done=False,
+            steps_before=0,
+            env_steps=0,
+            next_eval=0,
+            updates=0,
+            metrics_bytes=0,
+            wall_time=0.0,
+            finished=False,
+        )
         k, ts, prev, stage = 0, None, None, None
         if resume:
             if pos is not None:
                 meta.update(ckpts.meta(pos))
-                log.info("resuming %s from checkpoint %d: stage %d (%s), env step %d%s", self.dir, pos, meta["stage"],
-                         s.maps[meta["stage"]], meta["env_steps"],
-                         " (run finished)" if meta["finished"] else " (stage finished)" if meta["stage_done"] else "")
+                log.info(
+                    "resuming %s from checkpoint %d: stage %d (%s), env step %d%s",
+                    self.dir,
+                    pos,
+                    meta["stage"],
+                    s.maps[meta["stage"]],
+                    meta["env_steps"],
+                    " (run finished)" if meta["finished"] else " (stage finished)" if meta["stage_done"] else "",
+                )
                 if meta["stage_done"]:
                     meta["steps_before"] += meta["env_steps"]
                     meta["env_steps"] = 0
@@ -842,10 +960,12 @@ class _Loop:
         rows = runlog.read_rows(metrics)
         clock = runlog.Clock(meta["wall_time"])
         total_done = meta["steps_before"] + meta["env_steps"]
-        rlog = runlog.RunLog(self.dir, tensorboard=s.log.tensorboard,
-                             purge_step=total_done + 1 if pos is not None else None)
-        bar = runlog.Progress(sum(C.steps_of_stage(run, i) for i in range(K)), initial=total_done,
-                              enabled=s.log.progress)
+        rlog = runlog.RunLog(
+            self.dir, tensorboard=s.log.tensorboard, purge_step=total_done + 1 if pos is not None else None
+        )
+        bar = runlog.Progress(
+            sum(C.steps_of_stage(run, i) for i in range(K)), initial=total_done, enabled=s.log.progress
+        )
         self._rows, self._rlog, self._clock = rows, rlog, clock
         stop = _StopRequest()
         compiler = _BackgroundCompiler(run.background_compile)
@@ -860,8 +980,7 @@ class _Loop:
                 if new_stage:
                     ts = stage.init(self.key(0, k), prev)
                     prev = None
-                    meta.update(stage=k, chunk=0, stage_done=False, env_steps=0, updates=0,
-                                next_eval=run.eval_every)
+                    meta.update(stage=k, chunk=0, stage_done=False, env_steps=0, updates=0, next_eval=run.eval_every)
                 compiler.submit(stage, ts, self.tasks(k), k)
                 if compiler.enabled and k + 1 < K and k + 1 not in prefetched:
                     prefetched[k + 1] = self._prefetch(compiler, k + 1)
@@ -884,8 +1003,17 @@ class _Loop:
                     meta["env_steps"] = new
                     if "updates" in m:
                         meta["updates"] = m.pop("updates")
-                    self._write(dict(event="train", stage=k, map=s.maps[k], chunk=meta["chunk"], **self._at(meta),
-                                     steps_per_sec=(new - steps) / dt if dt > 0 else None), m)
+                    self._write(
+                        dict(
+                            event="train",
+                            stage=k,
+                            map=s.maps[k],
+                            chunk=meta["chunk"],
+                            **self._at(meta),
+                            steps_per_sec=(new - steps) / dt if dt > 0 else None,
+                        ),
+                        m,
+                    )
                     bar.update(new - steps, desc=f"{k + 1}/{K} {s.maps[k]}", **_postfix(m, self._last_eval(k)))
                     steps = new
                     if steps >= meta["next_eval"]:
@@ -903,8 +1031,11 @@ class _Loop:
                 meta["stage_done"] = True
                 meta["finished"] = k == K - 1
                 self._save(ckpts, ts, meta)
-                summary = "; ".join(f"{r['test_map']} {r.get('successes')}/{r.get('episodes')} reward {r.get('reward_mean')}"
-                                    for r in self._rows if r.get("event") == "final_test" and r.get("stage") == k)
+                summary = "; ".join(
+                    f"{r['test_map']} {r.get('successes')}/{r.get('episodes')} reward {r.get('reward_mean')}"
+                    for r in self._rows
+                    if r.get("event") == "final_test" and r.get("stage") == k
+                )
                 log.info("stage %d/%d (%s) done: %s", k + 1, K, s.maps[k], summary)
                 if s.log.plots and k < K - 1:  # the last stage's come with the results
                     report.plot_run(self.dir, self._rows, title=self._title())
@@ -927,10 +1058,15 @@ class _Loop:
         """Raise Stopped if a stop signal came (the caller has saved what there was to save)."""
         if stop.signum is None:
             return
-        where = (f"stage {k + 1}/{self.K} ({self.s.maps[k]}) at env step {steps}" if steps is not None
-                 else f"before stage {k + 1}/{self.K} ({self.s.maps[k]})")
-        raise Stopped(f"{signal.Signals(stop.signum).name}: {self.dir} stopped {where} with its checkpoint "
-                      "written; continue it with resume=true (resume=auto in a -m sweep)")
+        where = (
+            f"stage {k + 1}/{self.K} ({self.s.maps[k]}) at env step {steps}"
+            if steps is not None
+            else f"before stage {k + 1}/{self.K} ({self.s.maps[k]})"
+        )
+        raise Stopped(
+            f"{signal.Signals(stop.signum).name}: {self.dir} stopped {where} with its checkpoint "
+            "written; continue it with resume=true (resume=auto in a -m sweep)"
+        )
 
     def _restore(self, ckpts, pos, stage, k):
         errors = []
@@ -947,15 +1083,21 @@ class _Loop:
                 return ckpts.restore(pos, template)
             except Exception as e:  # a template of another structure: try the next
                 errors.append(f"{how}: {type(e).__name__}: {e}")
-        raise RuntimeError(f"cannot restore checkpoint {pos} of {self.dir} into stage {k}'s TrainState: "
-                           + " | ".join(errors))
+        raise RuntimeError(
+            f"cannot restore checkpoint {pos} of {self.dir} into stage {k}'s TrainState: " + " | ".join(errors)
+        )
 
     def _title(self):
         return f"{self.s.task.name}  {self.s.method}  seed {self.s.run.seed}"
 
     def _at(self, meta) -> dict:
-        return dict(env_steps=meta["env_steps"], total_env_steps=meta["steps_before"] + meta["env_steps"],
-                    updates=meta["updates"], wall_time=self._clock(), time=time.time())
+        return dict(
+            env_steps=meta["env_steps"],
+            total_env_steps=meta["steps_before"] + meta["env_steps"],
+            updates=meta["updates"],
+            wall_time=self._clock(),
+            time=time.time(),
+        )
 
     def _write(self, row: dict, extra: dict | None = None) -> dict:
         """Log ``row`` plus the keys of ``extra`` (the trainer's numbers) that it does not have."""
@@ -988,13 +1130,23 @@ class _Loop:
         for group in groups:
             keys = [self.key(1, k, meta["env_steps"], i) for i in group]
             t0 = time.monotonic()
-            evs = (stage.evaluate_tasks(ts, keys, group) if len(group) > 1
-                   else [stage.evaluate(ts, keys[0], group[0])])
+            evs = stage.evaluate_tasks(ts, keys, group) if len(group) > 1 else [stage.evaluate(ts, keys[0], group[0])]
             seconds = (time.monotonic() - t0) / len(group)  # (host values: the tests have run)
             extra = dict(eval_group=list(group)) if len(group) > 1 else {}
             for i, ev in zip(group, evs):
-                row = self._write(dict(event="eval", stage=k, map=self.s.maps[k], task=i, task_map=self.s.maps[i],
-                                       **self._at(meta), seconds=seconds, **extra), runlog.to_jsonable(dict(ev)))
+                row = self._write(
+                    dict(
+                        event="eval",
+                        stage=k,
+                        map=self.s.maps[k],
+                        task=i,
+                        task_map=self.s.maps[i],
+                        **self._at(meta),
+                        seconds=seconds,
+                        **extra,
+                    ),
+                    runlog.to_jsonable(dict(ev)),
+                )
                 said.append(f"{self.s.maps[i]} reward {_fmt(row.get('reward_mean'))} ± {_fmt(row.get('reward_std'))}")
         log.info("stage %d (%s) env step %d: test %s", k, self.s.maps[k], meta["env_steps"], "; ".join(said))
 
@@ -1010,9 +1162,22 @@ class _Loop:
             event = "final_test" if n == 0 else "final_test_other_eq"
             extra = {} if eq is None else {"old_task_eq": eq}
             for seed, r in zip(self.seeds(), self.per_seed(out)):
-                self._write(dict(event=event, stage=k, map=self.s.maps[k], task=i, **self._at(meta),
-                                 test_map=self.s.maps[i], pretrain_map=pre, transfer_map=tr, method=self.s.method,
-                                 seed=seed, **extra), r)
+                self._write(
+                    dict(
+                        event=event,
+                        stage=k,
+                        map=self.s.maps[k],
+                        task=i,
+                        **self._at(meta),
+                        test_map=self.s.maps[i],
+                        pretrain_map=pre,
+                        transfer_map=tr,
+                        method=self.s.method,
+                        seed=seed,
+                        **extra,
+                    ),
+                    r,
+                )
 
     def _prefetch(self, compiler, k: int):
         """Stage k, made now, its programs (for ``abstract_state()``, the shapes its TrainState
@@ -1030,8 +1195,20 @@ class _Loop:
     def _astar(self, k, meta):
         run = self.s.run
         stats = astar_test(self.env(k), run.test_seed, run.final_test_episodes)
-        self._write(dict(event="astar", stage=k, map=self.s.maps[k], **self._at(meta), test_map=self.s.maps[k],
-                         pretrain_map=None, transfer_map=None, method="astar", seed=run.seed), stats)
+        self._write(
+            dict(
+                event="astar",
+                stage=k,
+                map=self.s.maps[k],
+                **self._at(meta),
+                test_map=self.s.maps[k],
+                pretrain_map=None,
+                transfer_map=None,
+                method="astar",
+                seed=run.seed,
+            ),
+            stats,
+        )
 
 
 _ENVS: dict = {}
@@ -1086,6 +1263,7 @@ def _postfix(m: dict, last_eval) -> dict:
 
 # ---- the Hydra app --------------------------------------------------------------------------
 
+
 def _fail(msg: str) -> None:
     print(f"sfjax.train: error: {msg}", file=sys.stderr)
     sys.exit(2)
@@ -1105,7 +1283,9 @@ def _task_function(cfg: DictConfig):
                 log.info("job %d: not in shard %d/%d, skipped", hc.job.num, *shard)
                 return None
         if hc.mode == RunMode.MULTIRUN and isinstance(_plain(cfg.get("resume")), str) and cfg.resume != "auto":
-            raise ConfigError("resume=<path> continues one run; in a sweep use resume=auto (each job continues its own)")
+            raise ConfigError(
+                "resume=<path> continues one run; in a sweep use resume=auto (each job continues its own)"
+            )
         return run(cfg)
     except ConfigError as e:
         _fail(str(e))

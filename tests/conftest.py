@@ -14,8 +14,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # turns the cache off.
 _RUN = os.environ.setdefault("SFJAX_TEST_RUN", str(os.getpid()))  # xdist workers inherit the controller's
 _OWN_CACHE = "SFJAX_TEST_JAXCACHE" not in os.environ
-_CACHE = os.environ.get("SFJAX_TEST_JAXCACHE") or os.path.join(
-    tempfile.gettempdir(), f"sfjax-test-jaxcache-{_RUN}")
+_CACHE = os.environ.get("SFJAX_TEST_JAXCACHE") or os.path.join(tempfile.gettempdir(), f"sfjax-test-jaxcache-{_RUN}")
 if _CACHE != "off":
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")

@@ -103,8 +103,7 @@ def mj_reference(env, pose):
         r[k] = mujoco.mj_ray(m, d, pos, unit, None, 1, robot, g1, nrm)  # metric distance along the ray
         assert g1[0] == gid[k]
         normal[k] = nrm
-    return dict(pos=pos, mat=mat, vecs=vecs, x=x, r=r, gid=gid, normal=normal,
-                depth=np.where(gid < 0, 0.0, x))
+    return dict(pos=pos, mat=mat, vecs=vecs, x=x, r=r, gid=gid, normal=normal, depth=np.where(gid < 0, 0.0, x))
 
 
 @functools.lru_cache(maxsize=None)
@@ -127,6 +126,7 @@ MAPS = ["map1", "map3"]
 
 # ---- the camera in the model ----------------------------------------------------------------
 
+
 def test_pixel_rays_are_pixel_centres_row0_top():
     rays = camera.pixel_rays(4, 6, 60.0)
     np.testing.assert_allclose(rays, pixel_dirs_cam(4, 6, 60.0), atol=1e-6)
@@ -144,7 +144,9 @@ def test_egocentric_camera_exists_with_configured_fovy():
     cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "egocentric")
     assert cid >= 0 and cid == env.camera_id
     assert m.cam_bodyid[cid] == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot")
-    assert m.cam_fovy[cid] == pytest.approx(env.config.world.camera_fovy) == pytest.approx(world.WorldConfig.camera_fovy)
+    assert (
+        m.cam_fovy[cid] == pytest.approx(env.config.world.camera_fovy) == pytest.approx(world.WorldConfig.camera_fovy)
+    )
     np.testing.assert_allclose(env.rays, camera.pixel_rays(N, N, world.WorldConfig.camera_fovy))
 
 
@@ -166,6 +168,7 @@ def test_camera_pose_equals_mujoco_cam_xpos_xmat(name):
 
 
 # ---- geometry against MuJoCo's C ray caster -------------------------------------------------
+
 
 @pytest.mark.parametrize("name", MAPS)
 def test_depth_is_z_depth_along_the_camera_axis(name):
@@ -236,6 +239,7 @@ def test_incidence_cosine_matches_mj_ray_normals(name):
 
 # ---- fused caster against the mjx.ray reference ---------------------------------------------
 
+
 def test_fused_matches_mjx_ray_renderer_on_a_batch():
     fused = get_env("map1", image_size=32)
     ref = get_env("map1", image_size=32, renderer="mjx_ray")
@@ -259,14 +263,14 @@ def test_fused_matches_cast_mjx_at_64():
     k = labels.index("goal")
     data = env._place(jnp.asarray(poses[k]))
     pos, mat = env.camera_pose(data)
-    depth, gid = jax.jit(camera.cast_mjx, static_argnums=5)(env.mjx_model, data, pos, mat, env.rays,
-                                                             env.robot_body)
+    depth, gid = jax.jit(camera.cast_mjx, static_argnums=5)(env.mjx_model, data, pos, mat, env.rays, env.robot_body)
     np.testing.assert_array_equal(np.asarray(gid) >= 0, out["gid"][k] >= 0)
     np.testing.assert_allclose(np.asarray(depth), out["depth"][k], atol=1e-4)
     assert (np.asarray(gid) == out["gid"][k]).mean() >= 0.999
 
 
 # ---- models the fused caster cannot draw ----------------------------------------------------
+
 
 def _model(body):
     return mujoco.MjModel.from_xml_string(f"""<mujoco><compiler angle="radian"/><worldbody>
@@ -277,13 +281,18 @@ def _model(body):
     </worldbody></mujoco>""")
 
 
-@pytest.mark.parametrize("body, what", [
-    ('<geom name="tilted" type="box" pos="0 -2 0.5" size="0.5 0.2 0.5" euler="0 0 0.3"/>', "rotated"),
-    ('<geom name="can" type="cylinder" pos="0 -2 0.5" size="0.3 0.5"/>', "CYLINDER"),
-    ('<body name="cart" pos="0 -2 0.5"><freejoint/><geom name="crate" type="box" size="0.2 0.2 0.2"/></body>',
-     "moves"),
-    ('<geom name="ramp" type="plane" pos="0 -2 0" size="1 1 0.1" euler="0.2 0 0"/>', "not horizontal"),
-])
+@pytest.mark.parametrize(
+    "body, what",
+    [
+        ('<geom name="tilted" type="box" pos="0 -2 0.5" size="0.5 0.2 0.5" euler="0 0 0.3"/>', "rotated"),
+        ('<geom name="can" type="cylinder" pos="0 -2 0.5" size="0.3 0.5"/>', "CYLINDER"),
+        (
+            '<body name="cart" pos="0 -2 0.5"><freejoint/><geom name="crate" type="box" size="0.2 0.2 0.2"/></body>',
+            "moves",
+        ),
+        ('<geom name="ramp" type="plane" pos="0 -2 0" size="1 1 0.1" euler="0.2 0 0"/>', "not horizontal"),
+    ],
+)
 def test_scene_refuses_unsupported_models(body, what):
     m = _model(body)
     name = {"rotated": "tilted", "CYLINDER": "can", "moves": "crate", "not horizontal": "ramp"}[what]
@@ -293,8 +302,10 @@ def test_scene_refuses_unsupported_models(body, what):
 
 
 def test_scene_accepts_supported_models_and_skips_excluded_and_invisible():
-    m = _model('<body name="me"><geom name="mine" type="capsule" size="0.1 0.2"/></body>'
-               '<geom name="ghost" type="cylinder" pos="0 -2 0" size="0.3 0.5" rgba="1 1 1 0"/>')
+    m = _model(
+        '<body name="me"><geom name="mine" type="capsule" size="0.1 0.2"/></body>'
+        '<geom name="ghost" type="cylinder" pos="0 -2 0" size="0.3 0.5" rgba="1 1 1 0"/>'
+    )
     me = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "me")
     s = camera.Scene.from_model(m, exclude_body=me)  # the capsule is the camera's own body
     assert list(s.box_id) == [1] and list(s.sphere_id) == [2] and list(s.plane_id) == [0]
@@ -303,8 +314,10 @@ def test_scene_accepts_supported_models_and_skips_excluded_and_invisible():
 
 
 def test_scene_lenient_for_mjx_ray_keeps_unsupported_geoms_for_shading_only():
-    m = _model('<geom name="can" type="cylinder" pos="0 -2 0.5" size="0.3 0.5"/>'
-               '<geom name="tilted" type="box" pos="0 -3 0.5" size="0.5 0.2 0.5" euler="0 0 0.3"/>')
+    m = _model(
+        '<geom name="can" type="cylinder" pos="0 -2 0.5" size="0.3 0.5"/>'
+        '<geom name="tilted" type="box" pos="0 -3 0.5" size="0.5 0.2 0.5" euler="0 0 0.3"/>'
+    )
     s = camera.Scene.from_model(m, exclude_body=-1, strict=False)
     assert list(s.box_id) == [1] and list(s.sphere_id) == [2] and list(s.plane_id) == [0]
     tilted = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "tilted")
@@ -347,6 +360,7 @@ def test_mjx_ray_renderer_takes_a_model_the_fused_caster_refuses():
 
 
 # ---- colours --------------------------------------------------------------------------------
+
 
 def _classes(env):
     """Geom id -> (class name, base colour): wall, floor, goal, obj_<letter>."""
@@ -438,9 +452,15 @@ def test_objects_of_hand_picked_poses_have_their_letters_colour():
     env, labels, _, out, _ = case("map1")
     for label, letter in (("cube_a", "a"), ("cube_c", "c")):
         k = labels.index(label)
-        g = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM,
-                              next(env.mj_model.geom(i).name for i in range(env.mj_model.ngeom)
-                                   if env.mj_model.geom(i).name.startswith(f"obj_{letter}_")))
+        g = mujoco.mj_name2id(
+            env.mj_model,
+            mujoco.mjtObj.mjOBJ_GEOM,
+            next(
+                env.mj_model.geom(i).name
+                for i in range(env.mj_model.ngeom)
+                if env.mj_model.geom(i).name.startswith(f"obj_{letter}_")
+            ),
+        )
         mask = out["gid"][k] == g
         assert mask.mean() > 0.3, label  # the cube fills a good part of the view
         col = _defog(out["rgb"][k].reshape(-1, 3)[mask], out["depth"][k][mask])
@@ -487,6 +507,7 @@ def test_gray_is_the_luma_of_rgb(name):
 
 # ---- field of view --------------------------------------------------------------------------
 
+
 def test_camera_fovy_changes_the_image():
     env90 = get_env("map1", camera_fovy=90.0)
     m = env90.mj_model
@@ -495,7 +516,7 @@ def test_camera_fovy_changes_the_image():
     env0, labels, poses, out60, _ = case("map1")
     fovy0 = env0.config.world.camera_fovy
     k = labels.index("goal")
-    out90 = render_batch(env90, poses[k:k + 1])
+    out90 = render_batch(env90, poses[k : k + 1])
     ref90 = mj_reference(env90, poses[k].astype(np.float64))
     hit = ref90["gid"] >= 0
     np.testing.assert_array_equal(out90["gid"][0] >= 0, hit)

@@ -56,8 +56,16 @@ def poses_of(env, n_random=40, seed=0):
     h = lay.shape[0]
     free = np.argwhere(~lay.blocked)
     cells = free[rng.integers(0, len(free), n_random)]
-    out = [np.stack([cells[:, 1] + rng.uniform(0.02, 0.98, n_random),
-                     h - 1 - cells[:, 0] + rng.uniform(0.02, 0.98, n_random), rng.uniform(-PI, PI, n_random)], -1)]
+    out = [
+        np.stack(
+            [
+                cells[:, 1] + rng.uniform(0.02, 0.98, n_random),
+                h - 1 - cells[:, 0] + rng.uniform(0.02, 0.98, n_random),
+                rng.uniform(-PI, PI, n_random),
+            ],
+            -1,
+        )
+    ]
     for r, c, _ in lay.objects:
         x, y = lay.cell_center(r, c)
         for dr, dc, yaw in ((0, 1, PI), (0, -1, 0.0), (1, 0, PI / 2), (-1, 0, -PI / 2)):  # from E, W, S, N
@@ -74,6 +82,7 @@ def cast_batch(env, poses):
         depth, gid = env.cast(d)
         pos, mat = env.camera_pose(d)
         return depth, gid, pos, mat
+
     return [np.asarray(x) for x in jax.jit(jax.vmap(one))(jnp.asarray(poses))]
 
 

@@ -29,11 +29,18 @@ from sfjax.agent import config as C
 from sfjax.mazes import env as env_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = ["preset=cpu", "run.steps_per_stage=2000", "run.chunk_steps=250", "run.eval_every=500",
-        "checkpoint.every_chunks=2", "log.progress=false"]
+TINY = [
+    "preset=cpu",
+    "run.steps_per_stage=2000",
+    "run.chunk_steps=250",
+    "run.eval_every=500",
+    "checkpoint.every_chunks=2",
+    "log.progress=false",
+]
 
 
 # ---- the fake trainer -----------------------------------------------------------------------
+
 
 class Crash(RuntimeError):
     """Raised by FakeStage.run_chunk after CRASH['after'] chunks: a killed job."""
@@ -69,8 +76,11 @@ class FakeStage:
         rng, k = jax.random.split(ts["rng"])
         w = 0.8 * ts["w"] + 0.2 * jax.random.normal(k, (4,))
         steps = ts["steps"] + self.run.chunk_steps
-        return {**ts, "w": w, "rng": rng, "steps": steps}, {"loss": jnp.sum(w ** 2), "updates": steps // 4,
-                                                             "q_mean": jnp.mean(w)}
+        return {**ts, "w": w, "rng": rng, "steps": steps}, {
+            "loss": jnp.sum(w**2),
+            "updates": steps // 4,
+            "q_mean": jnp.mean(w),
+        }
 
     def run_chunk(self, ts):
         crash_check()
@@ -79,8 +89,12 @@ class FakeStage:
     def evaluate(self, ts, rng, task):
         rng = jnp.asarray(rng)
         x = jax.random.normal(rng[0] if rng.ndim == 2 else rng, (8,)) * 0.2 + jnp.tanh(ts["w"].sum()) - 0.1 * task
-        out = {"reward_mean": float(x.mean()), "reward_std": float(x.std()), "episodes": 8,
-               "success_rate": float((x > 0).mean())}
+        out = {
+            "reward_mean": float(x.mean()),
+            "reward_std": float(x.std()),
+            "episodes": 8,
+            "success_rate": float((x > 0).mean()),
+        }
         if self.run.num_seeds > 1:  # the real trainer's form: numpy arrays [S]
             out = {k: np.asarray([v + 0.01 * i for i in range(self.run.num_seeds)]) for k, v in out.items()}
         return out
@@ -89,11 +103,23 @@ class FakeStage:
         rows = []
         for s in range(self.run.num_seeds):  # with seeds: a list, one summary per seed
             n = self.run.final_test_episodes
-            x = jax.random.normal(jax.random.PRNGKey(self.run.test_seed), (n,)) * 0.1 + jnp.tanh(ts["w"].sum()) - 0.1 * task
+            x = (
+                jax.random.normal(jax.random.PRNGKey(self.run.test_seed), (n,)) * 0.1
+                + jnp.tanh(ts["w"].sum())
+                - 0.1 * task
+            )
             steps = np.round(10 + 5 * np.abs(np.asarray(x))) + s
-            rows.append(dict(successes=int((x > -0.5).sum()), episodes=n, reward_mean=float(x.mean()),
-                             reward_std=float(x.std()), steps_mean=float(steps.mean()), steps_std=float(steps.std()),
-                             collisions_mean=0.0))
+            rows.append(
+                dict(
+                    successes=int((x > -0.5).sum()),
+                    episodes=n,
+                    reward_mean=float(x.mean()),
+                    reward_std=float(x.std()),
+                    steps_mean=float(steps.mean()),
+                    steps_std=float(steps.std()),
+                    collisions_mean=0.0,
+                )
+            )
         return rows[0] if self.run.num_seeds == 1 else rows
 
     def env_steps(self, ts):
@@ -104,7 +130,9 @@ def make_fake_stage(agent, net, run, env, k, old_envs):
     return FakeStage(agent, net, run, env, k, old_envs)
 
 
-ASTAR = dict(successes=4, episodes=4, reward_mean=0.8, reward_std=0.1, steps_mean=6.0, steps_std=2.0, collisions_mean=0.0)
+ASTAR = dict(
+    successes=4, episodes=4, reward_mean=0.8, reward_std=0.1, steps_mean=6.0, steps_std=2.0, collisions_mean=0.0
+)
 
 
 def _stub_env(source, overrides):
@@ -136,10 +164,16 @@ def fake_run(run_dir, overrides, crash_after=None, signal_at=None, **kw):
 
 # ---- configs ----------------------------------------------------------------------------------
 
+
 def test_yaml_mirrors_the_dataclasses():
     cfg = train.compose([])
-    for section, cls in (("agent", C.AgentConfig), ("network", C.NetworkConfig), ("run", C.RunConfig),
-                         ("checkpoint", train.CheckpointConfig), ("log", train.LogConfig)):
+    for section, cls in (
+        ("agent", C.AgentConfig),
+        ("network", C.NetworkConfig),
+        ("run", C.RunConfig),
+        ("checkpoint", train.CheckpointConfig),
+        ("log", train.LogConfig),
+    ):
         node = train._plain(cfg[section])
         fields = {f.name: f.default for f in dataclasses.fields(cls)}
         assert list(node) == list(fields), section  # same keys, same order
@@ -156,10 +190,30 @@ def test_yaml_mirrors_the_dataclasses():
 
 def test_every_task_and_agent_composes_and_validates():
     tasks, agents = train.group_options("task"), train.group_options("agent")
-    assert {"map1", "map2", "map3", "map4", "map5", "map6", "map7", "map1_to_map2", "map3_to_map4", "map5_to_map6",
-            "map1_new_goal", "tiny"} <= set(tasks)
-    assert set(agents) == {"sf_rl", "sf_rl_transfer", "sf_rl_omega", "sf_rl_omega_psi", "dqn", "dqn_finetune",
-                           "dqn_fixfeature", "supervised"}
+    assert {
+        "map1",
+        "map2",
+        "map3",
+        "map4",
+        "map5",
+        "map6",
+        "map7",
+        "map1_to_map2",
+        "map3_to_map4",
+        "map5_to_map6",
+        "map1_new_goal",
+        "tiny",
+    } <= set(tasks)
+    assert set(agents) == {
+        "sf_rl",
+        "sf_rl_transfer",
+        "sf_rl_omega",
+        "sf_rl_omega_psi",
+        "dqn",
+        "dqn_finetune",
+        "dqn_fixfeature",
+        "supervised",
+    }
     for task in tasks:
         for agent in agents:
             s = train.build(train.compose([f"task={task}", f"agent={agent}"]))
@@ -174,56 +228,81 @@ def test_every_task_and_agent_composes_and_validates():
     assert train.build(train.compose(["agent=supervised"])).agent.lr == 2.5e-4
     # one conv_impl per encoder layer, a tuple as the NetworkConfig's other lists are
     assert train.build(train.compose(["network.encoder_impl=[chain,chain,matmul]"])).net.encoder_impl == (
-        "chain", "chain", "matmul")
+        "chain",
+        "chain",
+        "matmul",
+    )
     # preset=gpu_fast: the update's fast form (configs/preset/gpu_fast.yaml), the paper network kept
     s = train.build(train.compose(["task=map3_to_map4", "agent=sf_rl_transfer", "preset=gpu_fast"]))
     assert (s.net.conv_impl, s.net.kernel_layout, s.agent.adam_mu_dtype, s.agent.adam_mu_rounding) == (
-        "chain", "gemm", "bfloat16", "stochastic")
-    assert s.net == dataclasses.replace(train.build(train.compose(["task=map3_to_map4"])).net,
-                                        conv_impl="chain", kernel_layout="gemm")
+        "chain",
+        "gemm",
+        "bfloat16",
+        "stochastic",
+    )
+    assert s.net == dataclasses.replace(
+        train.build(train.compose(["task=map3_to_map4"])).net, conv_impl="chain", kernel_layout="gemm"
+    )
     s = train.build(train.compose(["preset=cpu", "env.obs=rgb", "run.steps_per_stage=1e4"]))
     assert s.env_overrides[0] == {"image_size": 32, "obs": "rgb"} and s.net.dtype == "float32"
     assert s.run.steps_per_stage == 10000 and isinstance(s.run.steps_per_stage, int)
 
 
-@pytest.mark.parametrize("overrides, says", [
-    (["task=mapx"], ["unknown task 'mapx'", "valid tasks: map1, map1_new_goal, map1_to_map2"]),
-    (["agent=dqn_fancy"], ["unknown agent 'dqn_fancy'", "sf_rl_transfer"]),
-    (["agent.lrr=1e-4"], ["unknown key 'agent.lrr'", "valid keys of agent: kind, transfer, lr,"]),
-    (["+agent.lrr=1e-4"], ["unknown key 'agent.lrr'"]),
-    (["network.widths=[1]"], ["unknown key 'network.widths'", "conv_features"]),
-    (["sed=3"], ["unknown key 'sed'", "valid top-level keys: seed,"]),
-    (["agent.kind=foo"], ["agent.kind='foo' is not one of sf_rl, dqn, supervised"]),
-    (["agent=dqn", "agent.transfer=sf_transfer"], ["not valid for agent 'dqn'", "finetune, fix_features"]),
-    (["agent.lr=fast"], ["agent.lr='fast': expected a number"]),
-    (["run.num_envs=0"], ["run.num_envs must be >= 1"]),
-    (["env.obss=rgb"], ["unknown env key 'env.obss'", "image_size, obs,"]),
-    (["env.obs=sonar"], ["obs='sonar' is not one of gray, rgb, depth"]),
-    (["task.env_overrides={fov: 3}"], ["unknown env key task.env_overrides.fov"]),
-    (["task.stages=[map1,map9]"], ["unknown layout 'map9'", "map1, map1_goal2, map2"]),
-    (["seed=12345"], ["run.test_seed=12345"]),
-    (["run.chunk_steps=3000"], ["multiple of run.chunk_steps"]),
-    (["seed=0,1"], ["is a sweep: add -m"]),
-    (["shard=3/2"], ["shard='3/2'"]),
-    (["preset=gpu"], ["unknown preset 'gpu'; valid presets: cpu, gpu_fast"]),
-    (["env.image_size=48"], ["not divisible by 2^5"]),
-    (["network.kernel_layout=ohwi"], ["network.kernel_layout='ohwi' is not one of hwio, gemm"]),
-    (["agent.adam_mu_rounding=stochastic"], ["agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16"]),
-    (["agent.adam_mu_rounding=up"], ["agent.adam_mu_rounding='up' is not one of nearest, stochastic"]),
-    (["network.encoder_impl=fast"], ["network.encoder_impl='fast' is not one of xla, matmul", "null"]),
-    (["network.encoder_impl=[chain,matmul]"], ["network.encoder_impl=['chain', 'matmul'] names 2 layers",
-                                               "network.conv_features has 3"]),
-    (["network.encoder_impl=[chain,chain,fast]"], ["network.encoder_impl[2]='fast' is not one of xla, matmul"]),
-    (["network.kernel_layout=gemm", "network.conv_impl=xla"], ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"]),
-    (["agent.goal_samples=-1"], ["agent.goal_samples must be >= 0, got -1"]),
-    (["agent.sf_omega_weight=-1"], ["agent.sf_omega_weight must be >= 0, got -1"]),
-    (["agent.sf_q_weight=1", "agent.fused_update=false"], ["agent.sf_q_weight=1.0 is a term of SF-RL's fused update",
-                                                           "fused_update=False"]),
-    (["agent=dqn", "agent.goal_samples=16"], ["agent.goal_samples=16 adds goal arrivals to SF-RL's reward data",
-                                              "kind='dqn'"]),
-    (["agent.goal_transitions=8", "agent.old_head_data=own"], ["agent.goal_transitions adds to the current task's D_T",
-                                                               "old_head_data=current"]),
-])
+@pytest.mark.parametrize(
+    "overrides, says",
+    [
+        (["task=mapx"], ["unknown task 'mapx'", "valid tasks: map1, map1_new_goal, map1_to_map2"]),
+        (["agent=dqn_fancy"], ["unknown agent 'dqn_fancy'", "sf_rl_transfer"]),
+        (["agent.lrr=1e-4"], ["unknown key 'agent.lrr'", "valid keys of agent: kind, transfer, lr,"]),
+        (["+agent.lrr=1e-4"], ["unknown key 'agent.lrr'"]),
+        (["network.widths=[1]"], ["unknown key 'network.widths'", "conv_features"]),
+        (["sed=3"], ["unknown key 'sed'", "valid top-level keys: seed,"]),
+        (["agent.kind=foo"], ["agent.kind='foo' is not one of sf_rl, dqn, supervised"]),
+        (["agent=dqn", "agent.transfer=sf_transfer"], ["not valid for agent 'dqn'", "finetune, fix_features"]),
+        (["agent.lr=fast"], ["agent.lr='fast': expected a number"]),
+        (["run.num_envs=0"], ["run.num_envs must be >= 1"]),
+        (["env.obss=rgb"], ["unknown env key 'env.obss'", "image_size, obs,"]),
+        (["env.obs=sonar"], ["obs='sonar' is not one of gray, rgb, depth"]),
+        (["task.env_overrides={fov: 3}"], ["unknown env key task.env_overrides.fov"]),
+        (["task.stages=[map1,map9]"], ["unknown layout 'map9'", "map1, map1_goal2, map2"]),
+        (["seed=12345"], ["run.test_seed=12345"]),
+        (["run.chunk_steps=3000"], ["multiple of run.chunk_steps"]),
+        (["seed=0,1"], ["is a sweep: add -m"]),
+        (["shard=3/2"], ["shard='3/2'"]),
+        (["preset=gpu"], ["unknown preset 'gpu'; valid presets: cpu, gpu_fast"]),
+        (["env.image_size=48"], ["not divisible by 2^5"]),
+        (["network.kernel_layout=ohwi"], ["network.kernel_layout='ohwi' is not one of hwio, gemm"]),
+        (
+            ["agent.adam_mu_rounding=stochastic"],
+            ["agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16"],
+        ),
+        (["agent.adam_mu_rounding=up"], ["agent.adam_mu_rounding='up' is not one of nearest, stochastic"]),
+        (["network.encoder_impl=fast"], ["network.encoder_impl='fast' is not one of xla, matmul", "null"]),
+        (
+            ["network.encoder_impl=[chain,matmul]"],
+            ["network.encoder_impl=['chain', 'matmul'] names 2 layers", "network.conv_features has 3"],
+        ),
+        (["network.encoder_impl=[chain,chain,fast]"], ["network.encoder_impl[2]='fast' is not one of xla, matmul"]),
+        (
+            ["network.kernel_layout=gemm", "network.conv_impl=xla"],
+            ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"],
+        ),
+        (["agent.goal_samples=-1"], ["agent.goal_samples must be >= 0, got -1"]),
+        (["agent.sf_omega_weight=-1"], ["agent.sf_omega_weight must be >= 0, got -1"]),
+        (
+            ["agent.sf_q_weight=1", "agent.fused_update=false"],
+            ["agent.sf_q_weight=1.0 is a term of SF-RL's fused update", "fused_update=False"],
+        ),
+        (
+            ["agent=dqn", "agent.goal_samples=16"],
+            ["agent.goal_samples=16 adds goal arrivals to SF-RL's reward data", "kind='dqn'"],
+        ),
+        (
+            ["agent.goal_transitions=8", "agent.old_head_data=own"],
+            ["agent.goal_transitions adds to the current task's D_T", "old_head_data=current"],
+        ),
+    ],
+)
 def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):
     with pytest.raises(train.ConfigError) as e:
         train.check_overrides(overrides)
@@ -238,8 +317,13 @@ def test_a_bad_sweep_value_fails_before_the_first_job():
 
 
 def test_cli_error_is_one_paragraph_and_exit_code_2():
-    p = subprocess.run([sys.executable, "-m", "sfjax.train", "task=mapx", "agent=sf_rl"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=300)
+    p = subprocess.run(
+        [sys.executable, "-m", "sfjax.train", "task=mapx", "agent=sf_rl"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert p.returncode == 2
     err = [line for line in p.stderr.splitlines() if "warp" not in line]  # mujoco's import notice
     assert err == [e for e in err if e.startswith("sfjax.train: error: unknown task 'mapx'; valid tasks: map1,")]
@@ -257,12 +341,15 @@ def test_stage_steps_runs_each_stage_to_its_own_length(tmp_path, stub_env):
     assert C.steps_of_stage(train.build(train.compose(TINY)).run, 0) == 2000  # null: steps_per_stage
 
 
-@pytest.mark.parametrize("value, message", [
-    ("[1000]", "run.stage_steps=[1000] has 1 entries, but task 'map1_to_map2' has 2 stages (map1, map2)"),
-    ("[1000,1100]", "run.stage_steps[1]=1100 must be a multiple of run.chunk_steps=250"),
-    ("[1000,0]", "run.stage_steps[1] must be >= 1"),
-    ("1000", "run.stage_steps=1000: expected a list of integers"),
-])
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        ("[1000]", "run.stage_steps=[1000] has 1 entries, but task 'map1_to_map2' has 2 stages (map1, map2)"),
+        ("[1000,1100]", "run.stage_steps[1]=1100 must be a multiple of run.chunk_steps=250"),
+        ("[1000,0]", "run.stage_steps[1] must be >= 1"),
+        ("1000", "run.stage_steps=1000: expected a list of integers"),
+    ],
+)
 def test_stage_steps_refused_before_any_compile(value, message):
     with pytest.raises(train.ConfigError, match=re.escape(message)):
         train.build(train.compose(["task=map1_to_map2", f"run.stage_steps={value}"] + TINY))
@@ -270,11 +357,19 @@ def test_stage_steps_refused_before_any_compile(value, message):
 
 # ---- the run directory ------------------------------------------------------------------------
 
+
 def test_run_directory_contents(tmp_path, stub_env):
     rows = fake_run(tmp_path, ["task=map1_to_map2", "agent=sf_rl_transfer", "seed=3"] + TINY)
     files = set(os.listdir(tmp_path))
-    assert {"config.yaml", "metrics.jsonl", "results.json", "checkpoints", "tb",
-            "curves_stage0_map1.png", "curves_stage1_map2.png"} <= files
+    assert {
+        "config.yaml",
+        "metrics.jsonl",
+        "results.json",
+        "checkpoints",
+        "tb",
+        "curves_stage0_map1.png",
+        "curves_stage1_map2.png",
+    } <= files
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "tb"))
     saved = yaml.safe_load(open(tmp_path / "config.yaml"))
     assert saved["task"]["name"] == "map1_to_map2" and saved["seed"] == 3 and saved["method"] == "sf_rl_transfer"
@@ -287,7 +382,9 @@ def test_run_directory_contents(tmp_path, stub_env):
         assert {"stage", "map", "env_steps", "total_env_steps", "updates", "wall_time", "loss", "q_mean"} <= set(r)
     evals = [r for r in metrics if r["event"] == "eval"]
     # stage 0 tests map1 at 0, 500, ..., 2000; stage 1 tests map1 and map2
-    assert [(r["stage"], r["task_map"], r["env_steps"]) for r in evals][:5] == [(0, "map1", s) for s in range(0, 2001, 500)]
+    assert [(r["stage"], r["task_map"], r["env_steps"]) for r in evals][:5] == [
+        (0, "map1", s) for s in range(0, 2001, 500)
+    ]
     assert len(evals) == 5 + 2 * 5 and {r["task_map"] for r in evals if r["stage"] == 1} == {"map1", "map2"}
 
     results = json.load(open(tmp_path / "results.json"))
@@ -296,9 +393,12 @@ def test_run_directory_contents(tmp_path, stub_env):
         assert list(r) == list(report.TABLE1_KEYS)
         assert r["method"] in report.METHODS and r["seed"] == 3
     assert [(r["method"], r["test_map"], r["pretrain_map"], r["transfer_map"]) for r in results] == [
-        ("astar", "map1", None, None), ("sf_rl_transfer", "map1", "map1", None),
-        ("astar", "map2", None, None), ("sf_rl_transfer", "map1", "map1", "map2"),
-        ("sf_rl_transfer", "map2", "map1", "map2")]
+        ("astar", "map1", None, None),
+        ("sf_rl_transfer", "map1", "map1", None),
+        ("astar", "map2", None, None),
+        ("sf_rl_transfer", "map1", "map1", "map2"),
+        ("sf_rl_transfer", "map2", "map1", "map2"),
+    ]
     assert all(r["episodes"] == 50 for r in results)  # preset=cpu keeps the paper's 50 test starts
 
     ckpts = sorted(int(d) for d in os.listdir(tmp_path / "checkpoints") if d.isdigit())
@@ -308,6 +408,7 @@ def test_run_directory_contents(tmp_path, stub_env):
 
 class FakeSFStage(FakeStage):
     """As FakeStage, with the SF-RL old-task equations: Eq. 9 solves one episode less."""
+
     learner = types.SimpleNamespace(eq=8)
 
     def old_task_eqs(self, task):
@@ -320,8 +421,9 @@ class FakeSFStage(FakeStage):
 
 def test_old_tasks_are_also_tested_with_the_other_equation(tmp_path, stub_env):
     run_dir = tmp_path / "sweep" / "run"
-    results = fake_run(run_dir, ["task=map1_to_map2", "agent=sf_rl_transfer"] + TINY,
-                       make_stage=lambda *a: FakeSFStage(*a))
+    results = fake_run(
+        run_dir, ["task=map1_to_map2", "agent=sf_rl_transfer"] + TINY, make_stage=lambda *a: FakeSFStage(*a)
+    )
     assert len(results) == 5  # Table 1 rows as without it
     rows = runlog.read_rows(run_dir / "metrics.jsonl")
     main = [r for r in rows if r["event"] == "final_test" and r["stage"] == 1]
@@ -337,6 +439,7 @@ def test_old_tasks_are_also_tested_with_the_other_equation(tmp_path, stub_env):
 class FakeGroupedStage(FakeStage):
     """As FakeStage, testing a stage's tasks in one program (the real Stage.eval_groups with
     run.eval_tasks_together): evaluate_tasks counts its calls."""
+
     calls: list = []
 
     def eval_groups(self, tasks):
@@ -355,8 +458,10 @@ def test_a_stage_s_tests_run_by_its_eval_groups(tmp_path, stub_env):
     FakeGroupedStage.calls.clear()
     fake_run(tmp_path / "grouped", overrides, make_stage=lambda *a: FakeGroupedStage(*a))
     assert FakeGroupedStage.calls == [(0, 1)] * 5  # stage 1's test points: 0, 500, ..., 2000
-    one, grouped = ([r for r in runlog.read_rows(tmp_path / d / "metrics.jsonl") if r["event"] == "eval"]
-                    for d in ("one", "grouped"))
+    one, grouped = (
+        [r for r in runlog.read_rows(tmp_path / d / "metrics.jsonl") if r["event"] == "eval"]
+        for d in ("one", "grouped")
+    )
     assert [r.get("eval_group") for r in grouped] == [None] * 5 + [[0, 1]] * 10
     strip = lambda rows: [{k: v for k, v in r.items() if k not in runlog.TIMING_KEYS + ("eval_group",)} for r in rows]
     assert strip(grouped) == strip(one)
@@ -375,7 +480,12 @@ def test_report_table1_combines_roots_and_writes_nothing_else(tmp_path, stub_env
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file() and p.name[:3] != "t1."} == before
     rows = json.load(open(out))
     assert [(r["method"], r["test_map"]) for r in rows] == [
-        ("astar", "map1"), ("dqn", "map1"), ("astar", "map2"), ("dqn", "map2"), ("sf_rl", "map1")]
+        ("astar", "map1"),
+        ("dqn", "map1"),
+        ("astar", "map2"),
+        ("dqn", "map2"),
+        ("sf_rl", "map1"),
+    ]
     assert all(list(r) == list(report.TABLE1_KEYS) for r in rows)
     assert "| map1 | sf_rl | map1 / - |" in open(tmp_path / "t1.md").read()
     assert report.main(["--table1", str(tmp_path / "t1.txt"), str(tmp_path / "a")]) == 2  # not .json
@@ -392,11 +502,18 @@ def test_report_fig4_combines_roots_into_one_map_panel(tmp_path, stub_env):
     out = tmp_path / "fig"
     assert report.main(["--fig4", str(out), str(tmp_path / "a"), str(tmp_path / "b")]) == 0
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file() and out not in p.parents} == before
-    assert sorted(p.name for p in out.iterdir()) == ["fig4_map1.png", "fig4_map2.png",
-                                                     "steps_to_astar.json", "steps_to_astar.md"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "fig4_map1.png",
+        "fig4_map2.png",
+        "steps_to_astar.json",
+        "steps_to_astar.md",
+    ]
     reach = json.load(open(out / "steps_to_astar.json"))
     assert sorted((r["map"], r["method"]) for r in reach) == [
-        ("map1", "sf_rl"), ("map2", "dqn"), ("map2", "sf_rl_transfer")]
+        ("map1", "sf_rl"),
+        ("map2", "dqn"),
+        ("map2", "sf_rl_transfer"),
+    ]
     assert report.main(["--fig4", str(out)]) == 2  # no ROOT
     assert report.main(["--fig4", str(out), str(tmp_path / "none")]) == 2  # no run there
 
@@ -442,12 +559,15 @@ def test_report_compare_pools_runs_of_other_seeds(tmp_path, stub_env, capsys):
     assert f"{a} + {a2}" in row_a and "(reference)" in row_a
     pooled = fin(ra) + fin(ra2)
     assert len(pooled) == 5
-    assert (f"| {sum(n for n, _ in pooled)}/{sum(e for _, e in pooled)} "
-            f"({', '.join(str(n) for n, _ in pooled)}) |") in row_a
+    assert (
+        f"| {sum(n for n, _ in pooled)}/{sum(e for _, e in pooled)} ({', '.join(str(n) for n, _ in pooled)}) |"
+    ) in row_a
     assert "| network.conv_impl=implicit |" in row_b  # the seed keys are left out against a pool
     t = report.welch_t([n / e for n, e in fin(rb)], [n / e for n, e in pooled])
     assert (f"| {t:+.1f} |" if t is not None else "| - |") in row_b
-    ev = lambda d: [r for r in runlog.read_rows(d / "metrics.jsonl") if r["event"] == "eval" and r["env_steps"] == 2000][0]
+    ev = lambda d: [
+        r for r in runlog.read_rows(d / "metrics.jsonl") if r["event"] == "eval" and r["env_steps"] == 2000
+    ][0]
     mean = (2 * np.mean(ev(a)["success_rate"]) + 3 * np.mean(ev(a2)["success_rate"])) / 5  # seed-weighted
     assert f"| {mean:.2f} |" in row_a
     assert report.main(["--compare", str(a), "+", str(b)]) == 2
@@ -461,8 +581,11 @@ def test_report_config_diff_takes_a_missing_key_as_the_code_default():
     """A run written before a setting existed lacks its key: against a run with the default value
     it is no difference (so the two pool), against another value it is one."""
     old = {"agent": {"lr": 2.5e-5}, "network": {"conv_impl": "matmul"}, "seed": 0}
-    new = {"agent": {"lr": 2.5e-5, "adam_mu_rounding": "nearest"}, "network": {"conv_impl": "matmul",
-           "conv_features": [32, 64, 64]}, "seed": 0}
+    new = {
+        "agent": {"lr": 2.5e-5, "adam_mu_rounding": "nearest"},
+        "network": {"conv_impl": "matmul", "conv_features": [32, 64, 64]},
+        "seed": 0,
+    }
     assert report.config_diff(new, old) == {} and report.config_diff(old, new) == {}
     sr = {"agent": {"lr": 2.5e-5, "adam_mu_rounding": "stochastic"}, "network": {"conv_impl": "matmul"}, "seed": 0}
     assert report.config_diff(sr, old) == {"agent.adam_mu_rounding": "stochastic"}
@@ -481,8 +604,11 @@ def test_reward_axis_leaves_out_only_early_outliers():
 def test_agents_without_transfer_restart_every_stage(tmp_path, stub_env):
     results = fake_run(tmp_path, ["task=map1_to_map2", "agent=dqn"] + TINY)
     assert [(r["method"], r["test_map"], r["pretrain_map"], r["transfer_map"]) for r in results] == [
-        ("astar", "map1", None, None), ("dqn", "map1", "map1", None),
-        ("astar", "map2", None, None), ("dqn", "map2", "map2", None)]
+        ("astar", "map1", None, None),
+        ("dqn", "map1", "map1", None),
+        ("astar", "map2", None, None),
+        ("dqn", "map2", "map2", None),
+    ]
     evals = [r for r in runlog.read_rows(tmp_path / "metrics.jsonl") if r["event"] == "eval"]
     assert {(r["stage"], r["task_map"]) for r in evals} == {(0, "map1"), (1, "map2")}
 
@@ -502,6 +628,7 @@ def test_vmapped_seeds_give_one_row_per_seed(tmp_path, stub_env):
 def test_a_vmapped_seed_gets_the_keys_of_its_one_seed_run():
     """Seed label s names one run: in any sweep its keys (stage init, periodic tests) are those of
     ``seed=s run.num_seeds=1``, so overlapping sweeps share runs and disjoint ones share none."""
+
     def keys(*overrides):
         loop = train._Loop(train.build(train.compose(["task=map1_to_map2", *overrides])), None, "/nonexistent")
         return [np.asarray(loop.key(*path)) for path in ((0, 0), (0, 1), (1, 1, 20000, 0))]
@@ -521,12 +648,16 @@ def test_a_vmapped_seed_gets_the_keys_of_its_one_seed_run():
 
 # ---- resume ---------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("agent, crash_after", [
-    ("sf_rl_transfer", 5),  # mid stage 0, one orphaned chunk after the checkpoint at chunk 4
-    ("sf_rl_transfer", 8),  # stage 0 done (checkpoint at its end), crash in stage 1's first chunk
-    ("sf_rl_transfer", 11),  # mid stage 1: restore needs stage 1's TrainState structure
-    ("dqn", 13),
-])
+
+@pytest.mark.parametrize(
+    "agent, crash_after",
+    [
+        ("sf_rl_transfer", 5),  # mid stage 0, one orphaned chunk after the checkpoint at chunk 4
+        ("sf_rl_transfer", 8),  # stage 0 done (checkpoint at its end), crash in stage 1's first chunk
+        ("sf_rl_transfer", 11),  # mid stage 1: restore needs stage 1's TrainState structure
+        ("dqn", 13),
+    ],
+)
 def test_resume_gives_the_rows_of_an_uninterrupted_run(tmp_path, stub_env, agent, crash_after):
     overrides = ["task=map1_to_map2", f"agent={agent}", "seed=1"] + TINY
     straight = fake_run(tmp_path / "a", overrides)
@@ -546,7 +677,7 @@ def test_resume_gives_the_rows_of_an_uninterrupted_run(tmp_path, stub_env, agent
     orphans = [f for f in os.listdir(tmp_path / "b") if f.startswith("metrics.orphaned-")]
     assert len(orphans) == 1  # every crash point here leaves rows after its last checkpoint
     cut = runlog.read_rows(tmp_path / "b" / orphans[0])
-    assert cut and runlog.strip_timing(cut) == runlog.strip_timing(b[len(before) - len(cut):len(before)])
+    assert cut and runlog.strip_timing(cut) == runlog.strip_timing(b[len(before) - len(cut) : len(before)])
     # a finished run resumes to nothing new
     again = fake_run(tmp_path / "b", overrides + ["resume=true"])
     assert again == straight and len(runlog.read_rows(tmp_path / "b" / "metrics.jsonl")) == len(b)
@@ -586,11 +717,23 @@ def test_resume_refusals(tmp_path, stub_env):
 
 # ---- Hydra app: runs and sweeps ---------------------------------------------------------------
 
+
 def _cli(args, cwd, **env):
-    e = {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
-         "SFJAX_TEST_STUB_ENV": "1", "JAX_PLATFORMS": "cpu", **env}
-    return subprocess.run([sys.executable, "-m", "sfjax.train", *args, "trainer=test_cli:make_fake_stage"],
-                          cwd=cwd, capture_output=True, text=True, timeout=600, env=e)
+    e = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
+        "SFJAX_TEST_STUB_ENV": "1",
+        "JAX_PLATFORMS": "cpu",
+        **env,
+    }
+    return subprocess.run(
+        [sys.executable, "-m", "sfjax.train", *args, "trainer=test_cli:make_fake_stage"],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=e,
+    )
 
 
 def test_multirun_sweep_with_shards(tmp_path):
@@ -600,14 +743,17 @@ def test_multirun_sweep_with_shards(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     runs = report.find_runs(sweep)
     names = [os.path.relpath(r, sweep) for r in runs]
-    assert len(names) == 1 and names[0].startswith("map1/sf_rl/seed1,agent.lr=0.0001,preset=cpu,"), names  # job 1 of seeds 0, 1, 2
+    assert len(names) == 1 and names[0].startswith("map1/sf_rl/seed1,agent.lr=0.0001,preset=cpu,"), (
+        names
+    )  # job 1 of seeds 0, 1, 2
     assert not [f for f in os.listdir(sweep) if f.startswith("seed")]
     assert os.path.exists(os.path.join(runs[0], ".hydra", "config.yaml"))
     assert json.load(open(os.path.join(runs[0], "results.json")))[1]["seed"] == 1
     p = _cli(args + ["shard=0/2", "resume=auto"], cwd=tmp_path)  # the other machine's half
     assert p.returncode == 0, p.stderr[-3000:]
     assert [os.path.relpath(r, sweep) for r in report.find_runs(sweep)] == [
-        names[0].replace("seed1", f"seed{i}") for i in range(3)]
+        names[0].replace("seed1", f"seed{i}") for i in range(3)
+    ]
     assert report.main([str(sweep)]) == 0
     assert os.path.exists(sweep / "table1.md") and os.path.exists(sweep / "fig4_map1.png")
     table = open(sweep / "table1.md").read()
@@ -617,7 +763,10 @@ def test_multirun_sweep_with_shards(tmp_path):
 
 # ---- the real trainer ---------------------------------------------------------------------------
 
-@pytest.mark.skipif(bool(os.environ.get("SFJAX_SKIP_SLOW")), reason="SFJAX_SKIP_SLOW: compiles the real trainer (minutes)")
+
+@pytest.mark.skipif(
+    bool(os.environ.get("SFJAX_SKIP_SLOW")), reason="SFJAX_SKIP_SLOW: compiles the real trainer (minutes)"
+)
 def test_real_trainer_end_to_end_and_resume(tmp_path):
     """A tiny real run, then the same run killed after 2 chunks and resumed: identical rows."""
     trainer = pytest.importorskip("sfjax.agent.trainer")
@@ -628,15 +777,35 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
             stages[k] = trainer.make_stage(agent, net, run, env, k, old_envs)
         st = stages[k]
         return types.SimpleNamespace(
-            init=st.init, evaluate=st.evaluate, final_test=st.final_test, env_steps=st.env_steps,
-            abstract_state=st.abstract_state, compile_jobs=st.compile_jobs,
-            run_chunk=lambda ts: (crash_check(), st.run_chunk(ts))[1])
+            init=st.init,
+            evaluate=st.evaluate,
+            final_test=st.final_test,
+            env_steps=st.env_steps,
+            abstract_state=st.abstract_state,
+            compile_jobs=st.compile_jobs,
+            run_chunk=lambda ts: (crash_check(), st.run_chunk(ts))[1],
+        )
 
-    overrides = ["task=map1", "agent=sf_rl", "preset=cpu", "env.image_size=16", "env.step_limit=20",
-                 "run.num_envs=2", "run.chunk_steps=20", "run.steps_per_stage=60", "run.eval_every=60",
-                 "run.eval_steps=20", "run.eval_envs=2", "run.final_test_episodes=3", "agent.learning_starts=20",
-                 "agent.update_every=4", "agent.batch_size=8", "agent.replay_capacity=64",
-                 "checkpoint.every_chunks=1", "log.progress=false"]
+    overrides = [
+        "task=map1",
+        "agent=sf_rl",
+        "preset=cpu",
+        "env.image_size=16",
+        "env.step_limit=20",
+        "run.num_envs=2",
+        "run.chunk_steps=20",
+        "run.steps_per_stage=60",
+        "run.eval_every=60",
+        "run.eval_steps=20",
+        "run.eval_envs=2",
+        "run.final_test_episodes=3",
+        "agent.learning_starts=20",
+        "agent.update_every=4",
+        "agent.batch_size=8",
+        "agent.replay_capacity=64",
+        "checkpoint.every_chunks=1",
+        "log.progress=false",
+    ]
     straight = fake_run(tmp_path / "a", overrides, make_stage=cached_stage)
     assert [r["method"] for r in straight] == ["astar", "sf_rl"]
     with pytest.raises(Crash):
@@ -652,17 +821,20 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
     env = train.make_env("map1", {"image_size": 16, "step_limit": 20})
     want = rollout.evaluate(env, rollout.astar_policy(env), jax.random.PRNGKey(12345), 3).summary()
     assert {k: straight[0][k] for k in want if k in straight[0]} == pytest.approx(
-        {k: v for k, v in want.items() if k in straight[0]})
+        {k: v for k, v in want.items() if k in straight[0]}
+    )
     assert straight[0]["successes"] == 3
-
 
 
 def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
     cfg = {"task": {"name": "map1", "stages": ["map1"]}, "method": "dqn", "seed": 4}
     rows = [dict(event="astar", stage=0, test_map="map1", reward_mean=0.8)]
     for step, rm in ((0, [-1.0, -1.0]), (10, [0.75, 0.5]), (20, [0.9, 0.8]), (30, [0.1, 0.9])):
-        rows.append(dict(event="eval", stage=0, task=0, task_map="map1", env_steps=step, reward_mean=rm,
-                         success_rate=[0.5, 0.5]))
+        rows.append(
+            dict(
+                event="eval", stage=0, task=0, task_map="map1", env_steps=step, reward_mean=rm, success_rate=[0.5, 0.5]
+            )
+        )
     late = {**cfg, "seed": 6}
     late_rows = rows[:1] + [dict(r, reward_mean=[-2.0]) for r in rows[1:]]
     (out,) = report.steps_to_astar([(cfg, rows), (late, late_rows)])
@@ -676,13 +848,19 @@ def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
     assert two["steps_mean_curve"] == 20  # (0.75+0.5)/2 = 0.625 < 0.72 <= (0.9+0.8)/2
     assert "| map1 | dqn | 0.720 | 20 | map1/4: 10, map1/5: 20 | not by 30 |" in report.steps_to_astar_markdown([two])
     # a transfer agent's stage 0 is the from-scratch method; its stage 1 meets runs of task=map2
-    ft = {"task": {"name": "map1_to_map2", "stages": ["map1", "map2"]}, "method": "dqn_finetune", "seed": 0,
-          "agent": {"kind": "dqn", "transfer": "finetune"}}
-    ft_rows = [dict(event="astar", stage=0, test_map="map1", reward_mean=0.8),
-               dict(event="astar", stage=1, test_map="map2", reward_mean=0.6),
-               dict(event="eval", stage=0, task=0, task_map="map1", env_steps=10, reward_mean=0.9),
-               dict(event="eval", stage=1, task=0, task_map="map1", env_steps=10, reward_mean=0.1),
-               dict(event="eval", stage=1, task=1, task_map="map2", env_steps=10, reward_mean=0.7)]
+    ft = {
+        "task": {"name": "map1_to_map2", "stages": ["map1", "map2"]},
+        "method": "dqn_finetune",
+        "seed": 0,
+        "agent": {"kind": "dqn", "transfer": "finetune"},
+    }
+    ft_rows = [
+        dict(event="astar", stage=0, test_map="map1", reward_mean=0.8),
+        dict(event="astar", stage=1, test_map="map2", reward_mean=0.6),
+        dict(event="eval", stage=0, task=0, task_map="map1", env_steps=10, reward_mean=0.9),
+        dict(event="eval", stage=1, task=0, task_map="map1", env_steps=10, reward_mean=0.1),
+        dict(event="eval", stage=1, task=1, task_map="map2", env_steps=10, reward_mean=0.7),
+    ]
     got = {(r["map"], r["method"]): r for r in report.steps_to_astar([(cfg, rows), (ft, ft_rows)])}
     assert set(got) == {("map1", "dqn"), ("map2", "dqn_finetune")}
     assert got[("map1", "dqn")]["per_seed"] == {"map1/4": 10, "map1/5": 20, "map1_to_map2/0": 10}
@@ -718,7 +896,9 @@ def test_a_state_too_big_for_the_device_is_refused_before_training(tmp_path, stu
 
     monkeypatch.setattr(train, "device_memory_limit", lambda: 10_000_000)  # 10 MB
     overrides = ["task=map1", "agent=sf_rl", "run.num_seeds=3", "log.progress=false", "log.tensorboard=false"]
-    with pytest.raises(train.ConfigError, match=r"needs 0\.012 GB \(0\.012 GB of replay.* allows 0\.01 GB; lower run\.num_seeds=3"):
+    with pytest.raises(
+        train.ConfigError, match=r"needs 0\.012 GB \(0\.012 GB of replay.* allows 0\.01 GB; lower run\.num_seeds=3"
+    ):
         fake_run(tmp_path / "big", overrides, make_stage=big_stage)
     # two seeds fit: the run goes on (and trains)
     rows = fake_run(tmp_path / "fits", overrides[:2] + ["run.num_seeds=2"] + overrides[3:], make_stage=big_stage)
@@ -727,8 +907,14 @@ def test_a_state_too_big_for_the_device_is_refused_before_training(tmp_path, stu
 
 def _gpu_script_env(out):
     """The environment scripts/gpu_*.sh run under in the tests: the stub env, the CPU, $OUT."""
-    return {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
-            "SFJAX_TEST_STUB_ENV": "1", "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, "OUT": str(out)}
+    return {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
+        "SFJAX_TEST_STUB_ENV": "1",
+        "JAX_PLATFORMS": "cpu",
+        "PYTHON": sys.executable,
+        "OUT": str(out),
+    }
 
 
 def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
@@ -740,9 +926,23 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     e = _gpu_script_env(out)
-    p = subprocess.run(["bash", os.path.join(ROOT, "scripts", "gpu_runs.sh"), "map1", "300", "sf_rl,map2:dqn@0.3",
-                        *TINY, "log.tensorboard=false", "trainer=test_cli:make_fake_stage"],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=600, env=e)
+    p = subprocess.run(
+        [
+            "bash",
+            os.path.join(ROOT, "scripts", "gpu_runs.sh"),
+            "map1",
+            "300",
+            "sf_rl,map2:dqn@0.3",
+            *TINY,
+            "log.tensorboard=false",
+            "trainer=test_cli:make_fake_stage",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=e,
+    )
     assert p.returncode == 0, p.stdout + p.stderr
     assert "map1/sf_rl: exit status 0" in p.stdout and "map2/dqn: exit status 0" in p.stdout, p.stdout
     for task, agent in (("map1", "sf_rl"), ("map2", "dqn")):
@@ -754,10 +954,24 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
     assert "mem_fraction=0.45 " in open(tmp_path / "multirun" / "gpu" / "map1" / "sf_rl.log").read()
     assert "mem_fraction=0.3 " in open(tmp_path / "multirun" / "gpu" / "map2" / "dqn.log").read()
     # GPU_RUNS_TAG: the same task and agent again, with other overrides, in a directory of its own
-    p = subprocess.run(["bash", os.path.join(ROOT, "scripts", "gpu_runs.sh"), "map2", "300", "dqn@0.3",
-                        *TINY, "log.tensorboard=false", "trainer=test_cli:make_fake_stage", "agent.gamma=0.9"],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=600,
-                       env={**e, "GPU_RUNS_TAG": "g09"})
+    p = subprocess.run(
+        [
+            "bash",
+            os.path.join(ROOT, "scripts", "gpu_runs.sh"),
+            "map2",
+            "300",
+            "dqn@0.3",
+            *TINY,
+            "log.tensorboard=false",
+            "trainer=test_cli:make_fake_stage",
+            "agent.gamma=0.9",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**e, "GPU_RUNS_TAG": "g09"},
+    )
     assert p.returncode == 0 and "map2_g09/dqn: exit status 0" in p.stdout, p.stdout + p.stderr
     tagged = tmp_path / "multirun" / "gpu" / "map2_g09" / "dqn"
     assert json.load(open(tagged / "results.json"))[-1]["test_map"] == "map2"
@@ -776,15 +990,32 @@ def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
     out.mkdir()
     e = _gpu_script_env(out)
     script = lambda name: os.path.join(ROOT, "scripts", name)
-    p = subprocess.run(["bash", script("gpu_runs.sh"), "--detach", "map1", "300", "sf_rl", *TINY,
-                        "log.tensorboard=false", "trainer=test_cli:make_fake_stage"],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=60, env=e)
+    p = subprocess.run(
+        [
+            "bash",
+            script("gpu_runs.sh"),
+            "--detach",
+            "map1",
+            "300",
+            "sf_rl",
+            *TINY,
+            "log.tensorboard=false",
+            "trainer=test_cli:make_fake_stage",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=e,
+    )
     assert p.returncode == 0 and "detached" in p.stdout, p.stdout + p.stderr
-    now = subprocess.run(["bash", script("gpu_wait.sh"), "0", "early"], cwd=tmp_path,
-                         capture_output=True, text=True, timeout=60, env=e)
+    now = subprocess.run(
+        ["bash", script("gpu_wait.sh"), "0", "early"], cwd=tmp_path, capture_output=True, text=True, timeout=60, env=e
+    )
     assert now.returncode == 1 and "1 runner(s) still going" in now.stdout, now.stdout + now.stderr
-    done = subprocess.run(["bash", script("gpu_wait.sh"), "500", "late"], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=600, env=e)
+    done = subprocess.run(
+        ["bash", script("gpu_wait.sh"), "500", "late"], cwd=tmp_path, capture_output=True, text=True, timeout=600, env=e
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "0 runner(s) still going" in done.stdout and "map1/sf_rl: exit status 0" in done.stdout, done.stdout
     with tarfile.open(out / "late.tgz") as tar:
@@ -794,6 +1025,7 @@ def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
     assert not (out / "map1.tgz").exists()  # the detached runner packs nothing itself
     fresh = tmp_path / "fresh"
     fresh.mkdir()
-    lost = subprocess.run(["bash", script("gpu_wait.sh"), "5"], cwd=fresh, capture_output=True, text=True,
-                          timeout=60, env=e)
+    lost = subprocess.run(
+        ["bash", script("gpu_wait.sh"), "5"], cwd=fresh, capture_output=True, text=True, timeout=60, env=e
+    )
     assert lost.returncode == 2 and "no multirun/gpu" in lost.stderr, lost.stdout + lost.stderr

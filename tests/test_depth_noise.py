@@ -54,13 +54,14 @@ def quantised_moments(z, cfg=CFG):
 
 # ---- range ----------------------------------------------------------------------------------
 
+
 def test_out_of_range_depths_become_missing():
     cfg = dataclasses.replace(CFG, edge_drop=0.0)  # blocks of different depth: no edge dropout here
     depths = [0.0, 0.3, 0.45, 0.55, 2.0, 4.4, 4.6, 6.0, 12.0]
     img = np.repeat(np.array(depths, np.float32), 8)[:, None] * np.ones((1, 16), np.float32)
     out = kinect(img, cfg=cfg)
     for i, z in enumerate(depths):
-        block = out[8 * i:8 * (i + 1)]
+        block = out[8 * i : 8 * (i + 1)]
         if cfg.min_range <= z <= cfg.max_range:
             assert (block > 0).all(), z
             assert np.abs(block - z).max() < 6 * sigma(z) + z * z * cfg.disparity_step / FB, z
@@ -70,6 +71,7 @@ def test_out_of_range_depths_become_missing():
 
 
 # ---- axial noise ----------------------------------------------------------------------------
+
 
 def test_noise_std_follows_the_sigma_formula_before_quantisation():
     """With a negligible disparity step the output is the Gaussian itself: std = sigma(z)."""
@@ -121,13 +123,14 @@ def test_quantisation_levels_are_disparity_steps():
 
 # ---- dropout --------------------------------------------------------------------------------
 
+
 def test_grazing_angle_pixels_are_dropped():
     limit = CFG.grazing_deg
     angles = np.array([0.0, 45.0, limit - 2, limit + 2, 85.0, 89.9])
     cos = np.repeat(np.cos(np.radians(angles)), 8)[:, None] * np.ones((1, 16))
     out = kinect(np.full(cos.shape, 2.0), cos)
     for i, a in enumerate(angles):
-        block = out[8 * i:8 * (i + 1)]
+        block = out[8 * i : 8 * (i + 1)]
         assert (block > 0).all() if a < limit else (block == 0).all(), a
 
 
@@ -150,6 +153,7 @@ def test_edges_are_dropped_with_the_configured_probability(drop):
 
 # ---- randomness -----------------------------------------------------------------------------
 
+
 def test_deterministic_for_a_key_different_across_keys():
     img = np.full((64, 64), 2.5, np.float32)
     img[:, 40:] = 1.2
@@ -160,6 +164,7 @@ def test_deterministic_for_a_key_different_across_keys():
 
 
 # ---- through the env ------------------------------------------------------------------------
+
 
 def test_depth_noise_needs_depth_obs():
     with pytest.raises(ValueError, match="depth_noise"):

@@ -107,7 +107,7 @@ def test_auto_reset_on_the_next_step(env):
     assert bool(s.info["reset"][0]) and not bool(s.done[0]) and float(s.reward[0]) == 0.0
     assert int(s.info["steps"][0]) == 0 and int(s.info["steps"][1]) == 2 and not bool(s.info["reset"][1])
     c = env.channels
-    frames = [s.obs[0][..., i * c:(i + 1) * c] for i in range(4)]
+    frames = [s.obs[0][..., i * c : (i + 1) * c] for i in range(4)]
     assert all(bool(jnp.all(f == frames[0])) for f in frames)  # 4 copies of the first frame
     r, col = env.layout.world_to_cell(*np.asarray(s.info["pose"][0][:2]))
     assert env.layout.starts[int(np.floor(r)), int(np.floor(col))]
@@ -129,6 +129,7 @@ def test_determinism_per_seed(env):
         for a in ([3, 1, 2, 3], [3, 3, 3, 3], [2, 2, 0, 3]):
             s = venv.step(s, jnp.array(a))
         return s
+
     f = jax.jit(episode, static_argnums=0)
     a, b, c = f(7), f(7), f(8)
     chex.assert_trees_all_equal(a.obs, b.obs)
@@ -141,19 +142,23 @@ def test_no_retracing(env):
     @chex.assert_max_traces(n=1)
     def step(s, a):
         return env.step(s, a)
+
     s = jax.jit(env.reset)(jax.random.PRNGKey(0))
     for a in (3, 1, 0, 2, 3):
         s = step(s, jnp.asarray(a))
     assert int(s.info["steps"]) == 5
 
 
-@pytest.mark.parametrize("overrides, shape, dtype", [
-    (dict(obs="gray"), (16, 16, 4), jnp.uint8),
-    (dict(obs="rgb"), (16, 16, 12), jnp.uint8),
-    (dict(obs="depth"), (16, 16, 4), jnp.float32),
-    (dict(obs="depth", depth_noise="kinect"), (16, 16, 4), jnp.float32),
-    (dict(obs="gray", frame_stack=2), (16, 16, 2), jnp.uint8),
-])
+@pytest.mark.parametrize(
+    "overrides, shape, dtype",
+    [
+        (dict(obs="gray"), (16, 16, 4), jnp.uint8),
+        (dict(obs="rgb"), (16, 16, 12), jnp.uint8),
+        (dict(obs="depth"), (16, 16, 4), jnp.float32),
+        (dict(obs="depth", depth_noise="kinect"), (16, 16, 4), jnp.float32),
+        (dict(obs="gray", frame_stack=2), (16, 16, 2), jnp.uint8),
+    ],
+)
 def test_observation_kinds(overrides, shape, dtype):
     env = sfjax.make_env(layout.parse(TINY, name="tiny"), image_size=16, **overrides)
     s = jax.jit(env.reset)(jax.random.PRNGKey(0))
@@ -193,7 +198,9 @@ def _random_walk(**overrides):
         def body(s, k):
             s = venv.step(s, jax.random.randint(k, (8,), 0, 4))
             return s, (s.info["pose"], s.info["collided"], s.reward)
+
         return jax.lax.scan(body, s, jax.random.split(key, 40))[1]
+
     return jax.device_get(roll(jax.random.PRNGKey(3)))
 
 

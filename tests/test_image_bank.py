@@ -33,8 +33,7 @@ def pose_of(r, c, h):
 
 @pytest.fixture(scope="module")
 def env():
-    return sfjax.make_env("map6", obs="depth", depth_noise="kinect", image_size=16, image_bank=M,
-                          step_limit=STEP_LIMIT)
+    return sfjax.make_env("map6", obs="depth", depth_noise="kinect", image_size=16, image_bank=M, step_limit=STEP_LIMIT)
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +56,7 @@ def cell_of(env, state):
 
 
 # ---- the bank --------------------------------------------------------------------------------
+
 
 def test_bank_shape_index_arrays_and_memory(env):
     bank = env.bank
@@ -95,14 +95,17 @@ def clean_live():
 
 
 def test_unperturbed_bank_equals_the_live_frame_at_the_lattice_pose(clean_live):
-    bank = image_bank.record_bank(clean_live, images_per_pose=1, noise_xy=0.0, noise_yaw=0.0, dtype="float32",
-                                  batch_size=64)
+    bank = image_bank.record_bank(
+        clean_live, images_per_pose=1, noise_xy=0.0, noise_yaw=0.0, dtype="float32", batch_size=64
+    )
     lattice = image_bank.lattice_poses(clean_live.layout, bank.cell_rc)  # [35, 4, 3]
     np.testing.assert_array_equal(np.asarray(bank.poses)[:, :, 0], lattice)
     want = jax.jit(jax.vmap(lambda p: clean_live.frame(clean_live._place(p), jax.random.PRNGKey(0))))(
-        jnp.asarray(lattice.reshape(-1, 3)))
-    np.testing.assert_allclose(np.asarray(bank.frames)[:, :, 0].reshape(want.shape), np.asarray(want),
-                               rtol=1e-5, atol=1e-5)
+        jnp.asarray(lattice.reshape(-1, 3))
+    )
+    np.testing.assert_allclose(
+        np.asarray(bank.frames)[:, :, 0].reshape(want.shape), np.asarray(want), rtol=1e-5, atol=1e-5
+    )
     # ... and the eager, unbatched MazeEnv.frame of one lattice pose
     r, c = bank.cell_rc[5]
     one = clean_live.frame(clean_live._place(jnp.asarray(pose_of(r, c, WEST))), jax.random.PRNGKey(1))
@@ -122,10 +125,19 @@ def test_bank_depends_on_the_seed_only(clean_live):
 
 # ---- lattice dynamics and rewards ------------------------------------------------------------
 
+
 def test_turns_forward_and_info_pose(env, fns):
     s = run(fns, pose_of(1, 1, EAST), [1, 2, 2, 1, 3, 3, 0])
-    assert [cell_of(env, x) for x in s] == [((1, 1), EAST), ((1, 1), NORTH), ((1, 1), EAST), ((1, 1), SOUTH),
-                                            ((1, 1), EAST), ((1, 2), EAST), ((1, 3), EAST), ((1, 3), EAST)]
+    assert [cell_of(env, x) for x in s] == [
+        ((1, 1), EAST),
+        ((1, 1), NORTH),
+        ((1, 1), EAST),
+        ((1, 1), SOUTH),
+        ((1, 1), EAST),
+        ((1, 2), EAST),
+        ((1, 3), EAST),
+        ((1, 3), EAST),
+    ]
     np.testing.assert_allclose(np.asarray(s[3].info["pose"]), pose_of(1, 1, SOUTH), atol=1e-6)
     np.testing.assert_allclose(np.asarray(s[6].info["pose"]), pose_of(1, 3, EAST), atol=1e-6)
     for x in s[1:]:
@@ -134,8 +146,15 @@ def test_turns_forward_and_info_pose(env, fns):
     assert float(s[-1].metrics["episode_return"]) == pytest.approx(-0.04 * 7)
 
 
-@pytest.mark.parametrize("start, what", [((1, 1, WEST), "outer wall"), ((1, 3, EAST), "inner wall"),
-                                         ((4, 1, EAST), "cube b"), ((7, 3, SOUTH), "bottom wall")])
+@pytest.mark.parametrize(
+    "start, what",
+    [
+        ((1, 1, WEST), "outer wall"),
+        ((1, 3, EAST), "inner wall"),
+        ((4, 1, EAST), "cube b"),
+        ((7, 3, SOUTH), "bottom wall"),
+    ],
+)
 def test_forward_into_a_wall_or_object_collides_and_stays(env, fns, start, what):
     s0, s1, s2 = run(fns, pose_of(*start), [3, 0])
     assert bool(s1.info["collided"]) and float(s1.reward) == pytest.approx(-1.0), what
@@ -184,6 +203,7 @@ def test_reset_at_a_blocked_pose_is_refused(env):
 
 # ---- wrappers, retracing, A* -----------------------------------------------------------------
 
+
 def test_auto_reset_on_the_next_step(env):
     venv = wrappers.batched(env)
     reset, step = jax.jit(venv.reset), jax.jit(venv.step)
@@ -196,7 +216,7 @@ def test_auto_reset_on_the_next_step(env):
     assert bool(s.info["reset"][0]) and not bool(s.done[0]) and float(s.reward[0]) == 0.0
     assert not bool(s.info["success"][0]) and not bool(s.info["collided"][0])
     assert int(s.info["steps"][0]) == 0 and int(s.info["steps"][1]) == 2 and not bool(s.info["reset"][1])
-    frames = [s.obs[0][..., i:i + 1] for i in range(4)]
+    frames = [s.obs[0][..., i : i + 1] for i in range(4)]
     assert all(bool(jnp.all(f == frames[0])) for f in frames)  # 4 copies of the first frame
     r, c = env.bank.cell_rc[int(s.data.cell[0])]
     assert env.layout.starts[r, c]
@@ -268,6 +288,7 @@ def test_rollout_evaluate_scores_the_paper_formula(env):
 
 # ---- config ----------------------------------------------------------------------------------
 
+
 def test_config_keys_and_defaults():
     keys = env_lib.config_keys()
     for k in ("image_bank", "bank_noise_xy", "bank_noise_yaw", "bank_seed", "bank_dtype"):
@@ -277,16 +298,19 @@ def test_config_keys_and_defaults():
     assert cfg.bank_seed == 0 and cfg.bank_dtype == "float16"
 
 
-@pytest.mark.parametrize("overrides, says", [
-    (dict(image_bank=-1), "image_bank must be >= 0"),
-    (dict(image_bank=1.5), "image_bank must be an integer"),
-    (dict(image_bank=True), "image_bank must be an integer"),
-    (dict(image_bank=2, bank_noise_xy=-0.1), "bank_noise_xy must be a number >= 0"),
-    (dict(image_bank=2, bank_noise_yaw="big"), "bank_noise_yaw must be a number >= 0"),
-    (dict(image_bank=2, bank_seed="zero"), "bank_seed must be an integer"),
-    (dict(image_bank=2, bank_dtype="int8"), "bank_dtype='int8' is not one of float16, float32"),
-    (dict(image_banks=2), "unknown key 'image_banks'"),
-])
+@pytest.mark.parametrize(
+    "overrides, says",
+    [
+        (dict(image_bank=-1), "image_bank must be >= 0"),
+        (dict(image_bank=1.5), "image_bank must be an integer"),
+        (dict(image_bank=True), "image_bank must be an integer"),
+        (dict(image_bank=2, bank_noise_xy=-0.1), "bank_noise_xy must be a number >= 0"),
+        (dict(image_bank=2, bank_noise_yaw="big"), "bank_noise_yaw must be a number >= 0"),
+        (dict(image_bank=2, bank_seed="zero"), "bank_seed must be an integer"),
+        (dict(image_bank=2, bank_dtype="int8"), "bank_dtype='int8' is not one of float16, float32"),
+        (dict(image_banks=2), "unknown key 'image_banks'"),
+    ],
+)
 def test_bad_config_is_refused_naming_the_key(overrides, says):
     with pytest.raises(ValueError, match=says.replace("(", r"\(").replace(")", r"\)")):
         sfjax.make_env("map6", obs="depth", **overrides)
@@ -305,10 +329,27 @@ def test_trainer_runs_on_the_bank_env(env):
     from sfjax.agent import trainer
     from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 
-    net = NetworkConfig(conv_features=(8, 8, 8), conv_kernels=(4, 3, 3), conv_strides=(2, 2, 1), feature_dim=16,
-                        decoder_features=(16, 8, 8), decoder_upsample="resize_conv", psi_hidden=16, dtype="float32")
-    agent = AgentConfig(kind="sf_rl", lr=1e-3, batch_size=8, target_update_every=3, update_every=4,
-                        learning_starts=8, replay_capacity=64, eps_decay_steps=100, max_tasks=2)
+    net = NetworkConfig(
+        conv_features=(8, 8, 8),
+        conv_kernels=(4, 3, 3),
+        conv_strides=(2, 2, 1),
+        feature_dim=16,
+        decoder_features=(16, 8, 8),
+        decoder_upsample="resize_conv",
+        psi_hidden=16,
+        dtype="float32",
+    )
+    agent = AgentConfig(
+        kind="sf_rl",
+        lr=1e-3,
+        batch_size=8,
+        target_update_every=3,
+        update_every=4,
+        learning_starts=8,
+        replay_capacity=64,
+        eps_decay_steps=100,
+        max_tasks=2,
+    )
     run_cfg = RunConfig(num_envs=4, chunk_steps=16, eval_steps=32, eval_envs=4, final_test_episodes=4)
     stage = trainer.make_stage(agent, net, run_cfg, env, 0)
     ts = stage.init(jax.random.PRNGKey(0))

@@ -29,18 +29,21 @@ def test_starts_default_to_free_cells_but_goal():
     assert lay.starts.sum() == 3 and not lay.starts[lay.goal]
 
 
-@pytest.mark.parametrize("text, where, what", [
-    ("####\n#.G#\n#..\n####", "t.txt:3:4", "ragged row"),
-    ("####\n#.G#\n#.x#\n####", None, None),  # 'x' is an object letter: valid
-    ("####\n#.G#\n#.*#\n####", "t.txt:3:3", "unknown character '*'"),
-    ("####\n#..#\n####", "t.txt:1:1", "no goal"),
-    ("#####\n#G.G#\n#####", "t.txt:2:4", "second goal"),
-    ("######\n#.G#.#\n######", "t.txt:2:5", "cannot reach the goal"),
-    ("###\n#G#\n###", "t.txt:1:1", "no free cell to start from"),
-    (";@ colour: red\n###\n#G.\n###", "t.txt:1:3", "unknown header key 'colour'"),
-    (";@ step_limit: many\n####\n#G.#\n####", "t.txt:1:3", "expects int"),
-    ("", "t.txt:1:1", "found none"),
-])
+@pytest.mark.parametrize(
+    "text, where, what",
+    [
+        ("####\n#.G#\n#..\n####", "t.txt:3:4", "ragged row"),
+        ("####\n#.G#\n#.x#\n####", None, None),  # 'x' is an object letter: valid
+        ("####\n#.G#\n#.*#\n####", "t.txt:3:3", "unknown character '*'"),
+        ("####\n#..#\n####", "t.txt:1:1", "no goal"),
+        ("#####\n#G.G#\n#####", "t.txt:2:4", "second goal"),
+        ("######\n#.G#.#\n######", "t.txt:2:5", "cannot reach the goal"),
+        ("###\n#G#\n###", "t.txt:1:1", "no free cell to start from"),
+        (";@ colour: red\n###\n#G.\n###", "t.txt:1:3", "unknown header key 'colour'"),
+        (";@ step_limit: many\n####\n#G.#\n####", "t.txt:1:3", "expects int"),
+        ("", "t.txt:1:1", "found none"),
+    ],
+)
 def test_errors_name_file_line_column(text, where, what):
     if where is None:
         layout.parse(text, source="t.txt")

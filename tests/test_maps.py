@@ -82,7 +82,7 @@ def test_map4_keeps_map3_walls_moves_goal_and_objects():
     # Map3: goal in the centre of an open area (no wall within one cell);
     # Map4: goal in a corner (walls on two perpendicular sides).
     gr, gc = m3.goal
-    assert not m3.walls[gr - 1:gr + 2, gc - 1:gc + 2].any()
+    assert not m3.walls[gr - 1 : gr + 2, gc - 1 : gc + 2].any()
     gr, gc = m4.goal
     vertical = m4.walls[gr - 1, gc] or m4.walls[gr + 1, gc]
     horizontal = m4.walls[gr, gc - 1] or m4.walls[gr, gc + 1]

@@ -27,13 +27,28 @@ from sfjax import train
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # A tiny real config (the one of test_cli's real-trainer test): map1, 16x16 gray frames, 20-step episodes.
-TINY = ["task=map1", "agent=sf_rl", "preset=cpu", "env.image_size=16", "env.step_limit=20", "run.num_envs=2",
-        "run.chunk_steps=20", "run.steps_per_stage=60", "run.eval_every=60", "run.eval_steps=20", "run.eval_envs=2",
-        "run.final_test_episodes=3", "agent.learning_starts=20", "agent.batch_size=8", "agent.replay_capacity=64",
-        "log.progress=false"]
+TINY = [
+    "task=map1",
+    "agent=sf_rl",
+    "preset=cpu",
+    "env.image_size=16",
+    "env.step_limit=20",
+    "run.num_envs=2",
+    "run.chunk_steps=20",
+    "run.steps_per_stage=60",
+    "run.eval_every=60",
+    "run.eval_steps=20",
+    "run.eval_envs=2",
+    "run.final_test_episodes=3",
+    "agent.learning_starts=20",
+    "agent.batch_size=8",
+    "agent.replay_capacity=64",
+    "log.progress=false",
+]
 
 
 # ---- the regressor ----------------------------------------------------------------------------
+
 
 def _synthetic(episodes=80, per=12, dim=48, noise=0.01, seed=0):
     """Poses uniform on an 8 x 8 m square with any heading; features a fixed random linear
@@ -98,6 +113,7 @@ def test_encoder_is_the_networks_phi():
 
 # ---- a run directory --------------------------------------------------------------------------
 
+
 def _make_run(run_dir, overrides, chunks=(1,)):
     """A run directory as sfjax.train writes one: config.yaml (train.run's), then checkpoints
     (the loop's Checkpoints.save with its meta) of stage 0's initial TrainState, with params['phi']
@@ -119,8 +135,19 @@ def _make_run(run_dir, overrides, chunks=(1,)):
     for pos in chunks:
         params = dict(ts.params, phi=jax.tree_util.tree_map(lambda x: x * (1.0 + 0.1 * pos), ts.params["phi"]))
         ts = ts.replace(params=params)
-        meta = dict(position=pos, stage=0, chunk=pos, stage_done=False, steps_before=0, env_steps=20 * pos,
-                    next_eval=60, updates=0, metrics_bytes=0, wall_time=0.0, finished=False)
+        meta = dict(
+            position=pos,
+            stage=0,
+            chunk=pos,
+            stage_done=False,
+            steps_before=0,
+            env_steps=20 * pos,
+            next_eval=60,
+            updates=0,
+            metrics_bytes=0,
+            wall_time=0.0,
+            finished=False,
+        )
         ckpts.save(pos, ts, meta)
         states.append(jax.device_get(ts))
     ckpts.close()
@@ -184,8 +211,13 @@ def test_cli_end_to_end(tiny_run, tmp_path):
     for name in ("phi", "random_phi", "mean_pose"):
         for split in ("heldout", "train"):
             r = js["results"][name][split]
-            for key in ("position_rmse_m", "position_median_m", "position_mean_m", "heading_median_deg",
-                        "heading_mean_deg"):
+            for key in (
+                "position_rmse_m",
+                "position_median_m",
+                "position_mean_m",
+                "heading_median_deg",
+                "heading_mean_deg",
+            ):
                 assert math.isfinite(r[key]) and r[key] >= 0, (name, split, key)
     assert js["heldout"]["position_rmse_m"] == js["results"]["phi"]["heldout"]["position_rmse_m"]
     assert rep["results"]["phi"]["heldout"] == js["results"]["phi"]["heldout"]
@@ -200,6 +232,11 @@ def test_cli_end_to_end(tiny_run, tmp_path):
 
 
 def test_cli_errors_exit_2(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "sfjax.pose", str(tmp_path / "nothing")], cwd=ROOT,
-                       capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    p = subprocess.run(
+        [sys.executable, "-m", "sfjax.pose", str(tmp_path / "nothing")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )
     assert p.returncode == 2 and "sfjax.pose: error:" in p.stderr and "no such run directory" in p.stderr

@@ -47,8 +47,7 @@ def make_stream(num_steps=T, task_id=0, dtype=np.uint8):
     frames = frames[..., None].astype(dtype)  # [T, N, H, W, 1]
     action = ((3 * nn + tt) % 4).astype(np.int32)
     reward = (1000.0 * nn + tt + 10000.0 * task_id).astype(np.float32)
-    return dict(frame=frames, action=action, reward=reward, terminal=term, truncated=trunc,
-                first=first)
+    return dict(frame=frames, action=action, reward=reward, terminal=term, truncated=trunc, first=first)
 
 
 def ref_stack_times(s, t, n):
@@ -108,8 +107,9 @@ def fns():
 
 def feed(fns, buf, s, t0, t1):
     for t in range(t0, t1):
-        buf = fns["add"](buf, *(jnp.asarray(s[k][t]) for k in
-                                ("frame", "action", "reward", "terminal", "truncated", "first")))
+        buf = fns["add"](
+            buf, *(jnp.asarray(s[k][t]) for k in ("frame", "action", "reward", "terminal", "truncated", "first"))
+        )
     return buf
 
 
@@ -287,8 +287,9 @@ def test_float32_frames_and_vmap_over_buffers():
     s_u8 = make_stream(8)
     add_v = jax.jit(jax.vmap(replay.add, in_axes=(0,) + (None,) * 6))
     for t in range(8):
-        bufs = add_v(bufs, *(jnp.asarray(s_u8[k][t]) for k in
-                             ("frame", "action", "reward", "terminal", "truncated", "first")))
+        bufs = add_v(
+            bufs, *(jnp.asarray(s_u8[k][t]) for k in ("frame", "action", "reward", "terminal", "truncated", "first"))
+        )
     keys = jax.random.split(jax.random.PRNGKey(6), 2)
     bv = jax.jit(jax.vmap(lambda bb, kk: replay.sample(bb, kk, 32)))(bufs, keys)
     assert bv.obs.shape == (2, 32, H, W, 4 * C)
@@ -374,11 +375,11 @@ def test_goal_frames_give_the_true_arrival_stack(ring, loses):
     goal = replay.goal_init(buf, ring)
     for t in range(steps):
         goal = replay.goal_add(goal, buf, jnp.asarray(arrival[t]), jnp.asarray(s["terminal"][t]))
-        buf = replay.add(buf, *(jnp.asarray(s[k][t]) for k in
-                                ("frame", "action", "reward", "terminal", "truncated", "first")))
+        buf = replay.add(
+            buf, *(jnp.asarray(s[k][t]) for k in ("frame", "action", "reward", "terminal", "truncated", "first"))
+        )
     assert goal.frames.shape == (1, ring, N, H, W, C)
-    out = jax.tree_util.tree_map(np.asarray, U.with_arrival(replay.sample(buf, jax.random.PRNGKey(3), 512),
-                                                            goal))
+    out = jax.tree_util.tree_map(np.asarray, U.with_arrival(replay.sample(buf, jax.random.PRNGKey(3), 512), goal))
     lost = terminal = 0
     for i in range(512):
         t, n = int(out.time[i]), int(out.env[i])
@@ -412,8 +413,9 @@ def test_goal_arrivals_are_uniform_over_the_retained_goal_steps(ring):
     assert not empty.valid.any()
     for t in range(steps):
         goal = replay.goal_add(goal, buf, jnp.asarray(arrival[t]), jnp.asarray(s["terminal"][t]))
-        buf = replay.add(buf, *(jnp.asarray(s[k][t]) for k in
-                                ("frame", "action", "reward", "terminal", "truncated", "first")))
+        buf = replay.add(
+            buf, *(jnp.asarray(s[k][t]) for k in ("frame", "action", "reward", "terminal", "truncated", "first"))
+        )
     lo = steps - CAP + 3
     expected = set()
     for n in range(N):
@@ -432,8 +434,9 @@ def test_goal_arrivals_are_uniform_over_the_retained_goal_steps(ring):
         np.testing.assert_array_equal(b.obs[i], want)
         assert b.reward[i] == s["reward"][t, n]
     # the same draw as whole transitions (agent.goal_transitions): s_t, a_t, terminal, the arrival
-    tr = jax.tree_util.tree_map(np.asarray, jax.jit(replay.sample_goal_transitions, static_argnums=3)(
-        buf, goal, jax.random.PRNGKey(1), 1024))
+    tr = jax.tree_util.tree_map(
+        np.asarray, jax.jit(replay.sample_goal_transitions, static_argnums=3)(buf, goal, jax.random.PRNGKey(1), 1024)
+    )
     np.testing.assert_array_equal(tr.time, b.time)
     np.testing.assert_array_equal(tr.next_obs, b.obs)
     assert tr.terminal.all() and (tr.discount == 0).all() and tr.valid.all()

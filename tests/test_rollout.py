@@ -28,8 +28,12 @@ def test_labelled_samples_are_astar_decisions_at_real_states():
 
 
 def test_summary_has_the_table1_columns():
-    stats = rollout.EpisodeStats(success=np.array([True, False]), reward=np.array([0.8, -8.0]),
-                                 steps=np.array([6, 200]), collisions=np.array([0, 3]))
+    stats = rollout.EpisodeStats(
+        success=np.array([True, False]),
+        reward=np.array([0.8, -8.0]),
+        steps=np.array([6, 200]),
+        collisions=np.array([0, 3]),
+    )
     s = stats.summary()
     assert s["successes"] == 1 and s["episodes"] == 2
     assert s["reward_mean"] == np.mean([0.8, -8.0]) and s["steps_std"] == np.std([6, 200])

@@ -28,736 +28,783 @@ TINY = """#####
 
 # Tiny widths, but a 3x3x16 conv output: with strides (2, 2, 1) the encoder squeezes a frame stack
 # into 8 numbers, reconstruction cannot keep the goal in view and SF-RL fails on most seeds.
-NET = NetworkConfig(conv_features=(16, 16, 16), conv_kernels=(4, 3, 3), conv_strides=(2, 1, 1),
-                    feature_dim=32, decoder_features=(32, 16, 16), decoder_upsample="resize_conv",
-                    psi_hidden=64, dtype="float32")
+NET = NetworkConfig(
+    conv_features=(16, 16, 16),
+    conv_kernels=(4, 3, 3),
+    conv_strides=(2, 1, 1),
+    feature_dim=32,
+    decoder_features=(32, 16, 16),
+    decoder_upsample="resize_conv",
+    psi_hidden=64,
+    dtype="float32",
+)
 # Unit stages: 4 envs and update_every 4 -> one update per iteration, one iteration per chunk.
-UNIT = AgentConfig(kind="sf_rl", lr=1e-3, batch_size=8, target_update_every=3, update_every=4,
-                   learning_starts=8, replay_capacity=64, eps_decay_steps=100, max_tasks=3)
+UNIT = AgentConfig(
+    kind="sf_rl",
+    lr=1e-3,
+    batch_size=8,
+    target_update_every=3,
+    update_every=4,
+    learning_starts=8,
+    replay_capacity=64,
+    eps_decay_steps=100,
+    max_tasks=3,
+)
 UNIT_RUN = RunConfig(num_envs=4, chunk_steps=4, eval_steps=96, eval_envs=4)
 
 
 def _host(tree):
-  return jax.device_get(tree)
+    return jax.device_get(tree)
 
 
 def _dev(tree):
-  return jax.tree_util.tree_map(jnp.asarray, tree)
+    return jax.tree_util.tree_map(jnp.asarray, tree)
 
 
 def _slot(tree, i):
-  return jax.tree_util.tree_map(lambda x: x[i], tree)
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
 def _equal(a, b):
-  la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-  return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb))
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb))
 
 
 def _assert_equal(a, b):
-  assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
-  for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-    np.testing.assert_array_equal(x, y)
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
 
 
 @pytest.fixture(scope="module")
 def env():
-  return sfjax.make_env(parse(TINY, name="tiny4x5"), image_size=16, obs="rgb", step_limit=20)
+    return sfjax.make_env(parse(TINY, name="tiny4x5"), image_size=16, obs="rgb", step_limit=20)
 
 
 # ------------------------------------------------------------------------------ stage 0, SF-RL
 @pytest.fixture(scope="module")
 def sf0(env):
-  return trainer.make_stage(UNIT, NET, UNIT_RUN, env, 0, max_traces=1)
+    return trainer.make_stage(UNIT, NET, UNIT_RUN, env, 0, max_traces=1)
 
 
 @pytest.fixture(scope="module")
 def sf0_history(sf0):
-  """[(state, metrics)] after init and after each of 9 chunks (host copies)."""
-  ts = sf0.init(jax.random.PRNGKey(0))
-  hist = [(_host(ts), None)]
-  for _ in range(9):
-    ts, m = sf0.run_chunk(ts)
-    hist.append((_host(ts), _host(m)))
-  return hist
+    """[(state, metrics)] after init and after each of 9 chunks (host copies)."""
+    ts = sf0.init(jax.random.PRNGKey(0))
+    hist = [(_host(ts), None)]
+    for _ in range(9):
+        ts, m = sf0.run_chunk(ts)
+        hist.append((_host(ts), _host(m)))
+    return hist
 
 
 def test_counters_and_learning_starts_gate(sf0_history):
-  init = sf0_history[0][0]
-  for i, (s, m) in enumerate(sf0_history[1:], start=1):
-    env_steps = i * UNIT_RUN.num_envs
-    assert int(m["env_steps"]) == env_steps == int(s.env_steps)
-    assert int(m["updates"]) == max(0, env_steps - UNIT.learning_starts) // UNIT.update_every
-    if env_steps <= UNIT.learning_starts:  # nothing may move before learning starts
-      assert int(m["chunk_updates"]) == 0 and np.isnan(m["sf_td"])
-      assert float(m["epsilon"]) == UNIT.eps_start
-      _assert_equal(s.params, init.params)
-      _assert_equal(s.target_params, init.target_params)
-      _assert_equal(s.opt_state, init.opt_state)
-  s, m = sf0_history[3]  # 12 env steps: the first update
-  assert int(m["chunk_updates"]) == 1 and np.isfinite(m["sf_td"]) and np.isfinite(m["recon"])
-  for key in ("phi", "decoder", "omega", "psi"):
-    assert not _equal(s.params[key], init.params[key]), key
-  _assert_equal(s.params["B"], init.params["B"])  # stage 0: B^0 = I is never trained
-  assert float(sf0_history[-1][1]["epsilon"]) < UNIT.eps_start
+    init = sf0_history[0][0]
+    for i, (s, m) in enumerate(sf0_history[1:], start=1):
+        env_steps = i * UNIT_RUN.num_envs
+        assert int(m["env_steps"]) == env_steps == int(s.env_steps)
+        assert int(m["updates"]) == max(0, env_steps - UNIT.learning_starts) // UNIT.update_every
+        if env_steps <= UNIT.learning_starts:  # nothing may move before learning starts
+            assert int(m["chunk_updates"]) == 0 and np.isnan(m["sf_td"])
+            assert float(m["epsilon"]) == UNIT.eps_start
+            _assert_equal(s.params, init.params)
+            _assert_equal(s.target_params, init.target_params)
+            _assert_equal(s.opt_state, init.opt_state)
+    s, m = sf0_history[3]  # 12 env steps: the first update
+    assert int(m["chunk_updates"]) == 1 and np.isfinite(m["sf_td"]) and np.isfinite(m["recon"])
+    for key in ("phi", "decoder", "omega", "psi"):
+        assert not _equal(s.params[key], init.params[key]), key
+    _assert_equal(s.params["B"], init.params["B"])  # stage 0: B^0 = I is never trained
+    assert float(sf0_history[-1][1]["epsilon"]) < UNIT.eps_start
 
 
 def test_target_copied_exactly_every_n_updates(sf0_history):
-  n = UNIT.target_update_every
-  s0 = sf0_history[0][0]
-  _assert_equal(s0.target_params, s0.params["psi"])  # ψ⁻ starts as a copy of ψ
-  prev_target, copies = s0.target_params, []
-  for s, m in sf0_history[1:]:
-    u = int(m["updates"])
-    if u % n == 0 and int(m["chunk_updates"]) == 1:
-      _assert_equal(s.target_params, s.params["psi"])
-      copies.append(u)
-    else:
-      _assert_equal(s.target_params, prev_target)
-      if u > 0:
-        assert not _equal(s.target_params, s.params["psi"])
-    prev_target = s.target_params
-  assert copies == [3, 6]
+    n = UNIT.target_update_every
+    s0 = sf0_history[0][0]
+    _assert_equal(s0.target_params, s0.params["psi"])  # ψ⁻ starts as a copy of ψ
+    prev_target, copies = s0.target_params, []
+    for s, m in sf0_history[1:]:
+        u = int(m["updates"])
+        if u % n == 0 and int(m["chunk_updates"]) == 1:
+            _assert_equal(s.target_params, s.params["psi"])
+            copies.append(u)
+        else:
+            _assert_equal(s.target_params, prev_target)
+            if u > 0:
+                assert not _equal(s.target_params, s.params["psi"])
+        prev_target = s.target_params
+    assert copies == [3, 6]
 
 
 def test_run_chunk_is_traced_once(sf0, sf0_history):
-  # chex.assert_max_traces(n=1) (make_stage's max_traces) would have raised on a retrace.
-  assert sf0._chunk_fn._cache_size() == 1
+    # chex.assert_max_traces(n=1) (make_stage's max_traces) would have raised on a retrace.
+    assert sf0._chunk_fn._cache_size() == 1
 
 
 def test_resume_from_checkpoint_is_bit_identical(sf0, sf0_history, tmp_path):
-  import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp
 
-  start = sf0_history[-1][0]
-  ts, _ = sf0.run_chunk(_dev(start))
-  ts, m_straight = sf0.run_chunk(ts)
-  straight = _host(ts)
+    start = sf0_history[-1][0]
+    ts, _ = sf0.run_chunk(_dev(start))
+    ts, m_straight = sf0.run_chunk(ts)
+    straight = _host(ts)
 
-  ts, _ = sf0.run_chunk(_dev(start))
-  ckpt = ocp.StandardCheckpointer()
-  ckpt.save(tmp_path / "ts", trainer.checkpoint_tree(ts))
-  ckpt.wait_until_finished()
-  del ts
-  restored = sf0.restore_checkpoint(ckpt.restore(tmp_path / "ts", sf0.abstract_checkpoint()))
-  ts, m_resumed = sf0.run_chunk(restored)
+    ts, _ = sf0.run_chunk(_dev(start))
+    ckpt = ocp.StandardCheckpointer()
+    ckpt.save(tmp_path / "ts", trainer.checkpoint_tree(ts))
+    ckpt.wait_until_finished()
+    del ts
+    restored = sf0.restore_checkpoint(ckpt.restore(tmp_path / "ts", sf0.abstract_checkpoint()))
+    ts, m_resumed = sf0.run_chunk(restored)
 
-  assert set(m_straight) == set(m_resumed)
-  for key in m_straight:
-    np.testing.assert_array_equal(m_straight[key], m_resumed[key], err_msg=key)
-  _assert_equal(_host(ts), straight)
-  assert sf0._chunk_fn._cache_size() == 1  # a restored state has the same avals
+    assert set(m_straight) == set(m_resumed)
+    for key in m_straight:
+        np.testing.assert_array_equal(m_straight[key], m_resumed[key], err_msg=key)
+    _assert_equal(_host(ts), straight)
+    assert sf0._chunk_fn._cache_size() == 1  # a restored state has the same avals
 
 
 def test_loop_checkpoints_restore_runs_the_same_executable(sf0, sf0_history, tmp_path):
-  """The training loop's own path (``sfjax.checkpoints.Checkpoints``, restore into
-  ``abstract_state()``): the state comes back exact and uncommitted, so ``run_chunk`` reuses its
-  executable -- a committed state compiled it twice more, and on the GPU a recompile autotunes
-  again and can change the numerics of a resumed run."""
-  from sfjax.checkpoints import Checkpoints
+    """The training loop's own path (``sfjax.checkpoints.Checkpoints``, restore into
+    ``abstract_state()``): the state comes back exact and uncommitted, so ``run_chunk`` reuses its
+    executable -- a committed state compiled it twice more, and on the GPU a recompile autotunes
+    again and can change the numerics of a resumed run."""
+    from sfjax.checkpoints import Checkpoints
 
-  start = sf0_history[-1][0]
-  ts, _ = sf0.run_chunk(_dev(start))
-  saved = _host(ts)
-  ckpts = Checkpoints(tmp_path / "ckpt")
-  ckpts.save(7, ts, dict(stage=0))
-  ts, m_straight = sf0.run_chunk(ts)
-  restored = ckpts.restore(7, sf0.abstract_state())
-  ckpts.close()
-  _assert_equal(_host(restored), saved)
-  assert not any(x.committed for x in jax.tree_util.tree_leaves(restored) if isinstance(x, jax.Array))
-  n = sf0._chunk_fn._cache_size()
-  ts2, m_resumed = sf0.run_chunk(restored)
-  ts3, _ = sf0.run_chunk(ts2)
-  assert sf0._chunk_fn._cache_size() == n == 1
-  for key in m_straight:
-    np.testing.assert_array_equal(m_straight[key], m_resumed[key], err_msg=key)
+    start = sf0_history[-1][0]
+    ts, _ = sf0.run_chunk(_dev(start))
+    saved = _host(ts)
+    ckpts = Checkpoints(tmp_path / "ckpt")
+    ckpts.save(7, ts, dict(stage=0))
+    ts, m_straight = sf0.run_chunk(ts)
+    restored = ckpts.restore(7, sf0.abstract_state())
+    ckpts.close()
+    _assert_equal(_host(restored), saved)
+    assert not any(x.committed for x in jax.tree_util.tree_leaves(restored) if isinstance(x, jax.Array))
+    n = sf0._chunk_fn._cache_size()
+    ts2, m_resumed = sf0.run_chunk(restored)
+    ts3, _ = sf0.run_chunk(ts2)
+    assert sf0._chunk_fn._cache_size() == n == 1
+    for key in m_straight:
+        np.testing.assert_array_equal(m_straight[key], m_resumed[key], err_msg=key)
 
 
 def test_checkpoint_without_weight_copy_resumes_a_stage_that_keeps_one(env, sf0_history, tmp_path):
-  """A checkpoint saved without the weights' working copy (agent.weight_copy=false, or before the
-  copy existed) resumes a bf16 stage that keeps one: the loop's restore makes the copy from the
-  saved weights and casts ψ⁻, as the updates would have written them, and compiles nothing."""
-  from types import SimpleNamespace
-  from sfjax import train
-  from sfjax.checkpoints import Checkpoints
+    """A checkpoint saved without the weights' working copy (agent.weight_copy=false, or before the
+    copy existed) resumes a bf16 stage that keeps one: the loop's restore makes the copy from the
+    saved weights and casts ψ⁻, as the updates would have written them, and compiles nothing."""
+    from types import SimpleNamespace
+    from sfjax import train
+    from sfjax.checkpoints import Checkpoints
 
-  net = dataclasses.replace(NET, dtype="bfloat16")
-  off = trainer.make_stage(dataclasses.replace(UNIT, weight_copy=False), net, UNIT_RUN, env, 0)
-  on = trainer.make_stage(UNIT, net, UNIT_RUN, env, 0)
-  saved = sf0_history[-1][0]  # fp32 network: the tree of a bf16 one without the copy
-  assert jax.tree_util.tree_structure(saved) == jax.tree_util.tree_structure(off.abstract_state())
-  ckpts = Checkpoints(tmp_path / "ckpt")
-  ckpts.save(3, _dev(saved), dict(stage=0))
-  loop = SimpleNamespace(dir=str(tmp_path), template=lambda st, k, how: train._Loop.template(None, st, k, how))
-  ts = train._Loop._restore(loop, ckpts, 3, on, 0)
-  ckpts.close()
-  want = on.abstract_state()
-  assert jax.tree_util.tree_structure(ts) == jax.tree_util.tree_structure(want)
-  for a, b in zip(jax.tree_util.tree_leaves(ts), jax.tree_util.tree_leaves(want)):
-    assert (a.shape, a.dtype) == (b.shape, b.dtype)
-  bf16 = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x).astype(jnp.bfloat16), tree)
-  _assert_equal(_host(ts.params), saved.params)
-  _assert_equal(_host(ts.compute_params), bf16({k: saved.params[k] for k in ("phi", "decoder", "psi")}))
-  _assert_equal(_host(ts.target_params), bf16(saved.target_params))
-  _assert_equal(_host(ts.replay), saved.replay)
+    net = dataclasses.replace(NET, dtype="bfloat16")
+    off = trainer.make_stage(dataclasses.replace(UNIT, weight_copy=False), net, UNIT_RUN, env, 0)
+    on = trainer.make_stage(UNIT, net, UNIT_RUN, env, 0)
+    saved = sf0_history[-1][0]  # fp32 network: the tree of a bf16 one without the copy
+    assert jax.tree_util.tree_structure(saved) == jax.tree_util.tree_structure(off.abstract_state())
+    ckpts = Checkpoints(tmp_path / "ckpt")
+    ckpts.save(3, _dev(saved), dict(stage=0))
+    loop = SimpleNamespace(dir=str(tmp_path), template=lambda st, k, how: train._Loop.template(None, st, k, how))
+    ts = train._Loop._restore(loop, ckpts, 3, on, 0)
+    ckpts.close()
+    want = on.abstract_state()
+    assert jax.tree_util.tree_structure(ts) == jax.tree_util.tree_structure(want)
+    for a, b in zip(jax.tree_util.tree_leaves(ts), jax.tree_util.tree_leaves(want)):
+        assert (a.shape, a.dtype) == (b.shape, b.dtype)
+    bf16 = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x).astype(jnp.bfloat16), tree)
+    _assert_equal(_host(ts.params), saved.params)
+    _assert_equal(_host(ts.compute_params), bf16({k: saved.params[k] for k in ("phi", "decoder", "psi")}))
+    _assert_equal(_host(ts.target_params), bf16(saved.target_params))
+    _assert_equal(_host(ts.replay), saved.replay)
 
 
 # ------------------------------------------------------------------------------ stage 1, SF-RL
 def _run_stage(stage, prev, rng, chunks, **init_kw):
-  ts = stage.init(jax.random.PRNGKey(rng), None if prev is None else _dev(prev), **init_kw)
-  states, metrics = [_host(ts)], []
-  for _ in range(chunks):
-    ts, m = stage.run_chunk(ts)
-    states.append(_host(ts))
-    metrics.append(_host(m))
-  return states, metrics
+    ts = stage.init(jax.random.PRNGKey(rng), None if prev is None else _dev(prev), **init_kw)
+    states, metrics = [_host(ts)], []
+    for _ in range(chunks):
+        ts, m = stage.run_chunk(ts)
+        states.append(_host(ts))
+        metrics.append(_host(m))
+    return states, metrics
 
 
 @pytest.fixture(scope="module")
 def sf_transfer(env, sf0_history):
-  agent = dataclasses.replace(UNIT, transfer="sf_transfer")
-  stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
-  prev = sf0_history[-1][0]
-  states, metrics = _run_stage(stage, prev, 1, chunks=5)  # 20 env steps: 3 updates
-  return stage, prev, states, metrics
+    agent = dataclasses.replace(UNIT, transfer="sf_transfer")
+    stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
+    prev = sf0_history[-1][0]
+    states, metrics = _run_stage(stage, prev, 1, chunks=5)  # 20 env steps: 3 updates
+    return stage, prev, states, metrics
 
 
 def test_sf_transfer_init_and_preserved_old_task(sf_transfer):
-  stage, prev, states, metrics = sf_transfer
-  init, last = states[0], states[-1]
-  mem = init.memory
-  assert int(mem.k) == 1 and mem.mask.tolist() == [True, False, False]
-  # The memory holds stage 0's final network: θφ^0, ψ^0, ω^0.
-  _assert_equal(_slot(mem.phi, 0), prev.params["phi"])
-  _assert_equal(_slot(mem.psi, 0), _slot(prev.params["psi"], 0))
-  np.testing.assert_array_equal(mem.omega[0], prev.params["omega"]["w"])
-  # Stage 1 starts from stage 0 (θφ, θd, ω copied; ψ^1 = ψ^0; B = I); fresh counters.
-  for key in ("phi", "decoder", "omega"):
-    _assert_equal(init.params[key], prev.params[key])
-  _assert_equal(_slot(init.params["psi"], 1), _slot(prev.params["psi"], 0))
-  eye = np.broadcast_to(np.eye(NET.feature_dim, dtype=np.float32), (3, NET.feature_dim, NET.feature_dim))
-  np.testing.assert_array_equal(init.params["B"]["w"], eye)
-  assert int(init.env_steps) == int(init.updates) == 0
-  # Training stage 1 leaves the memory and task 0's replay slot alone ...
-  _assert_equal(last.memory, init.memory)
-  np.testing.assert_array_equal(last.replay.frames[0], prev.replay.frames[0])
-  for field in ("frames", "time", "ptr", "counts"):  # ... and task 0's goal frames
-    np.testing.assert_array_equal(getattr(last.next_frames, field)[0], getattr(prev.next_frames, field)[0])
-  assert int(last.replay.counts[0]) == int(prev.replay.counts[0]) > 0
-  assert int(last.replay.task) == 1 and int(last.replay.counts[1]) == 5
-  # ... and trains heads ψ^0 (Eq. 10, train_old_heads) and ψ^1, and B^0 (Eq. 11), never the
-  # unused slot 2 nor B^1 = I.
-  assert int(metrics[-1]["updates"]) == 3
-  for i, trained in ((0, True), (1, True), (2, False)):
-    assert _equal(_slot(last.params["psi"], i), _slot(init.params["psi"], i)) != trained, i
-  assert not np.array_equal(last.params["B"]["w"][0], eye[0])
-  np.testing.assert_array_equal(last.params["B"]["w"][1:], eye[1:])
-  for key in ("sf_td", "reward_loss", "recon", "b_reg"):
-    assert np.isfinite(metrics[-1][key]), key
+    stage, prev, states, metrics = sf_transfer
+    init, last = states[0], states[-1]
+    mem = init.memory
+    assert int(mem.k) == 1 and mem.mask.tolist() == [True, False, False]
+    # The memory holds stage 0's final network: θφ^0, ψ^0, ω^0.
+    _assert_equal(_slot(mem.phi, 0), prev.params["phi"])
+    _assert_equal(_slot(mem.psi, 0), _slot(prev.params["psi"], 0))
+    np.testing.assert_array_equal(mem.omega[0], prev.params["omega"]["w"])
+    # Stage 1 starts from stage 0 (θφ, θd, ω copied; ψ^1 = ψ^0; B = I); fresh counters.
+    for key in ("phi", "decoder", "omega"):
+        _assert_equal(init.params[key], prev.params[key])
+    _assert_equal(_slot(init.params["psi"], 1), _slot(prev.params["psi"], 0))
+    eye = np.broadcast_to(np.eye(NET.feature_dim, dtype=np.float32), (3, NET.feature_dim, NET.feature_dim))
+    np.testing.assert_array_equal(init.params["B"]["w"], eye)
+    assert int(init.env_steps) == int(init.updates) == 0
+    # Training stage 1 leaves the memory and task 0's replay slot alone ...
+    _assert_equal(last.memory, init.memory)
+    np.testing.assert_array_equal(last.replay.frames[0], prev.replay.frames[0])
+    for field in ("frames", "time", "ptr", "counts"):  # ... and task 0's goal frames
+        np.testing.assert_array_equal(getattr(last.next_frames, field)[0], getattr(prev.next_frames, field)[0])
+    assert int(last.replay.counts[0]) == int(prev.replay.counts[0]) > 0
+    assert int(last.replay.task) == 1 and int(last.replay.counts[1]) == 5
+    # ... and trains heads ψ^0 (Eq. 10, train_old_heads) and ψ^1, and B^0 (Eq. 11), never the
+    # unused slot 2 nor B^1 = I.
+    assert int(metrics[-1]["updates"]) == 3
+    for i, trained in ((0, True), (1, True), (2, False)):
+        assert _equal(_slot(last.params["psi"], i), _slot(init.params["psi"], i)) != trained, i
+    assert not np.array_equal(last.params["B"]["w"][0], eye[0])
+    np.testing.assert_array_equal(last.params["B"]["w"][1:], eye[1:])
+    for key in ("sf_td", "reward_loss", "recon", "b_reg"):
+        assert np.isfinite(metrics[-1][key]), key
 
 
 def test_evaluate_old_task_with_its_head(sf_transfer):
-  stage, _, states, _ = sf_transfer
-  ev = stage.evaluate(_dev(states[-1]), jax.random.PRNGKey(3), 0)  # Eq. 8 on task 0's map
-  assert set(ev) == {"reward_mean", "reward_std", "episodes", "success_rate", "steps_mean"}
-  # 24 steps per env > the 20-step limit: every env finishes at least one episode.
-  assert ev["episodes"] >= UNIT_RUN.eval_envs
-  assert np.isfinite(ev["reward_mean"]) and 0.0 <= ev["success_rate"] <= 1.0
-  with pytest.raises(ValueError, match="task must be in"):
-    stage.evaluate(_dev(states[-1]), jax.random.PRNGKey(3), 2)
+    stage, _, states, _ = sf_transfer
+    ev = stage.evaluate(_dev(states[-1]), jax.random.PRNGKey(3), 0)  # Eq. 8 on task 0's map
+    assert set(ev) == {"reward_mean", "reward_std", "episodes", "success_rate", "steps_mean"}
+    # 24 steps per env > the 20-step limit: every env finishes at least one episode.
+    assert ev["episodes"] >= UNIT_RUN.eval_envs
+    assert np.isfinite(ev["reward_mean"]) and 0.0 <= ev["success_rate"] <= 1.0
+    with pytest.raises(ValueError, match="task must be in"):
+        stage.evaluate(_dev(states[-1]), jax.random.PRNGKey(3), 2)
 
 
 def _assert_same_tests(together, alone):
-  assert len(together) == len(alone)
-  for a, b in zip(together, alone):
-    assert set(a) == set(b)
-    np.testing.assert_array_equal(a["episodes"], b["episodes"])
-    for key in a:
-      np.testing.assert_allclose(a[key], b[key], rtol=1e-6, err_msg=key)
+    assert len(together) == len(alone)
+    for a, b in zip(together, alone):
+        assert set(a) == set(b)
+        np.testing.assert_array_equal(a["episodes"], b["episodes"])
+        for key in a:
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-6, err_msg=key)
 
 
 def test_evaluate_tasks_together_gives_each_task_s_own_test(sf_transfer):
-  """The tests of tasks 0 and 1 in one loop (what sfjax.train runs at every test point of a
-  transfer stage) give each the numbers of its own test: a task whose test ended steps on
-  while the other's goes on, and counts nothing more."""
-  stage, _, states, _ = sf_transfer
-  assert stage.eval_groups([0, 1]) == [(0,), (1,)]  # run.eval_tasks_together=false, the default
-  ts = _dev(states[-1])
-  keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(4)]
-  alone = [stage.evaluate(ts, keys[0], 0), stage.evaluate(ts, keys[1], 1)]
-  _assert_same_tests(stage.evaluate_tasks(ts, keys, [0, 1]), alone)
-  with pytest.raises(ValueError, match="one key per task"):
-    stage.evaluate_tasks(ts, keys[:1], [0, 1])
+    """The tests of tasks 0 and 1 in one loop (what sfjax.train runs at every test point of a
+    transfer stage) give each the numbers of its own test: a task whose test ended steps on
+    while the other's goes on, and counts nothing more."""
+    stage, _, states, _ = sf_transfer
+    assert stage.eval_groups([0, 1]) == [(0,), (1,)]  # run.eval_tasks_together=false, the default
+    ts = _dev(states[-1])
+    keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(4)]
+    alone = [stage.evaluate(ts, keys[0], 0), stage.evaluate(ts, keys[1], 1)]
+    _assert_same_tests(stage.evaluate_tasks(ts, keys, [0, 1]), alone)
+    with pytest.raises(ValueError, match="one key per task"):
+        stage.evaluate_tasks(ts, keys[:1], [0, 1])
 
 
 def test_evaluate_runs_the_window_s_episodes_to_their_end(env, sf0_history):
-  """A window of one step per env counts exactly each env's first episode, however long."""
-  run = dataclasses.replace(UNIT_RUN, eval_steps=UNIT_RUN.eval_envs)
-  stage = trainer.make_stage(UNIT, NET, run, env, 0)
-  ev = stage.evaluate(_dev(sf0_history[-1][0]), jax.random.PRNGKey(5), 0)
-  assert ev["episodes"] == run.eval_envs
-  assert 1 <= ev["steps_mean"] <= env.step_limit
-  # an untrained policy on the unit maze mostly runs to the step limit: those episodes count
-  assert ev["steps_mean"] > 1.5
+    """A window of one step per env counts exactly each env's first episode, however long."""
+    run = dataclasses.replace(UNIT_RUN, eval_steps=UNIT_RUN.eval_envs)
+    stage = trainer.make_stage(UNIT, NET, run, env, 0)
+    ev = stage.evaluate(_dev(sf0_history[-1][0]), jax.random.PRNGKey(5), 0)
+    assert ev["episodes"] == run.eval_envs
+    assert 1 <= ev["steps_mean"] <= env.step_limit
+    # an untrained policy on the unit maze mostly runs to the step limit: those episodes count
+    assert ev["steps_mean"] > 1.5
 
 
 def test_old_task_final_test_with_either_equation(sf_transfer):
-  """An old task can be tested with Eq. 8 (live heads) and Eq. 9 (preserved heads); with the
-  stage's initial state (B = I, live head 0 = preserved head 0) both give the same episodes."""
-  stage, _, states, _ = sf_transfer
-  assert stage.old_task_eqs(0) == (8, 9) and stage.old_task_eqs(1) == ()
-  init = _dev(states[0])
-  r8, r9 = stage.final_test(init, 0, eq=8), stage.final_test(init, 0, eq=9)
-  assert r8 == r9 and r8["episodes"] == UNIT_RUN.final_test_episodes
-  last = _dev(states[-1])
-  assert stage.final_test(last, 0) == stage.final_test(last, 0, eq=stage.learner.eq)
-  with pytest.raises(ValueError, match="eq=9 is not one of"):
-    stage.final_test(last, 1, eq=9)
+    """An old task can be tested with Eq. 8 (live heads) and Eq. 9 (preserved heads); with the
+    stage's initial state (B = I, live head 0 = preserved head 0) both give the same episodes."""
+    stage, _, states, _ = sf_transfer
+    assert stage.old_task_eqs(0) == (8, 9) and stage.old_task_eqs(1) == ()
+    init = _dev(states[0])
+    r8, r9 = stage.final_test(init, 0, eq=8), stage.final_test(init, 0, eq=9)
+    assert r8 == r9 and r8["episodes"] == UNIT_RUN.final_test_episodes
+    last = _dev(states[-1])
+    assert stage.final_test(last, 0) == stage.final_test(last, 0, eq=stage.learner.eq)
+    with pytest.raises(ValueError, match="eq=9 is not one of"):
+        stage.final_test(last, 1, eq=9)
 
 
 def test_precompiled_final_tests_are_the_programs_final_test_runs(env, sf_transfer):
-  """Stage.precompile_tests (what sfjax.train runs in a background thread) compiles every
-  (task, equation) program from shapes alone; final_test then neither traces nor compiles again
-  and gives what a fresh stage gives."""
-  stage, _, states, _ = sf_transfer
-  ts = _dev(states[-1])
-  fresh = trainer.make_stage(dataclasses.replace(UNIT, transfer="sf_transfer"), NET, UNIT_RUN, env, 1,
-                             old_envs=(env,))
-  traces = []
-  one = fresh._test_one
-  fresh._test_one = lambda *a, **kw: (traces.append(a[3:]), one(*a, **kw))[1]
-  abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts)
-  assert fresh.precompile_tests(abstract) == 3  # task 0 with Eq. 8 and Eq. 9, task 1
-  assert len(traces) == 3
-  for task, eq in ((0, None), (0, 9 if fresh.old_task_eqs(0)[0] == 8 else 8), (1, None)):
-    got = fresh.final_test(ts, task, eq=eq)
-    assert got == stage.final_test(ts, task, eq=eq), (task, eq)
-  assert len(traces) == 3  # no retrace (and so no recompile) at test time
+    """Stage.precompile_tests (what sfjax.train runs in a background thread) compiles every
+    (task, equation) program from shapes alone; final_test then neither traces nor compiles again
+    and gives what a fresh stage gives."""
+    stage, _, states, _ = sf_transfer
+    ts = _dev(states[-1])
+    fresh = trainer.make_stage(
+        dataclasses.replace(UNIT, transfer="sf_transfer"), NET, UNIT_RUN, env, 1, old_envs=(env,)
+    )
+    traces = []
+    one = fresh._test_one
+    fresh._test_one = lambda *a, **kw: (traces.append(a[3:]), one(*a, **kw))[1]
+    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts)
+    assert fresh.precompile_tests(abstract) == 3  # task 0 with Eq. 8 and Eq. 9, task 1
+    assert len(traces) == 3
+    for task, eq in ((0, None), (0, 9 if fresh.old_task_eqs(0)[0] == 8 else 8), (1, None)):
+        got = fresh.final_test(ts, task, eq=eq)
+        assert got == stage.final_test(ts, task, eq=eq), (task, eq)
+    assert len(traces) == 3  # no retrace (and so no recompile) at test time
 
 
 def test_compile_jobs_compile_the_programs_the_stage_then_runs(env):
-  """Stage.compile_jobs (what sfjax.train runs in worker threads from a stage's start): after its
-  jobs ran, in threads, from shapes alone, evaluate, run_chunk and final_test compile nothing;
-  without them each compiles. (Each stage has a ψ width no other test uses: JAX reuses an
-  executable compiled in the process for the same program, whichever jit object asked.)"""
-  import concurrent.futures
+    """Stage.compile_jobs (what sfjax.train runs in worker threads from a stage's start): after its
+    jobs ran, in threads, from shapes alone, evaluate, run_chunk and final_test compile nothing;
+    without them each compiles. (Each stage has a ψ width no other test uses: JAX reuses an
+    executable compiled in the process for the same program, whichever jit object asked.)"""
+    import concurrent.futures
 
-  def calls(stage, ts):
-    rng = jax.random.PRNGKey(5)
-    _COMPILES[:] = ["counting"]
-    stage.evaluate(ts, rng, 0)
-    stage.final_test(ts, 0)
-    jax.block_until_ready(stage.run_chunk(ts))
-    n = len(_COMPILES) - 1
-    _COMPILES.clear()
-    return n
+    def calls(stage, ts):
+        rng = jax.random.PRNGKey(5)
+        _COMPILES[:] = ["counting"]
+        stage.evaluate(ts, rng, 0)
+        stage.final_test(ts, 0)
+        jax.block_until_ready(stage.run_chunk(ts))
+        n = len(_COMPILES) - 1
+        _COMPILES.clear()
+        return n
 
-  with_jobs = trainer.make_stage(UNIT, dataclasses.replace(NET, psi_hidden=48), UNIT_RUN, env, 0)
-  ts = with_jobs.init(jax.random.PRNGKey(0))
-  jobs = with_jobs.compile_jobs(trainer.shapes_of(ts))
-  assert {part: len(j) for part, j in jobs.items()} == dict(eval=1, chunk=1, final=1)
-  with concurrent.futures.ThreadPoolExecutor(3) as pool:
-    for f in [pool.submit(job) for part_jobs in jobs.values() for job in part_jobs]:
-      f.result()
-  assert calls(with_jobs, ts) == 0
-  inline = trainer.make_stage(UNIT, dataclasses.replace(NET, psi_hidden=40), UNIT_RUN, env, 0)
-  assert calls(inline, inline.init(jax.random.PRNGKey(0))) >= 3
+    with_jobs = trainer.make_stage(UNIT, dataclasses.replace(NET, psi_hidden=48), UNIT_RUN, env, 0)
+    ts = with_jobs.init(jax.random.PRNGKey(0))
+    jobs = with_jobs.compile_jobs(trainer.shapes_of(ts))
+    assert {part: len(j) for part, j in jobs.items()} == dict(eval=1, chunk=1, final=1)
+    with concurrent.futures.ThreadPoolExecutor(3) as pool:
+        for f in [pool.submit(job) for part_jobs in jobs.values() for job in part_jobs]:
+            f.result()
+    assert calls(with_jobs, ts) == 0
+    inline = trainer.make_stage(UNIT, dataclasses.replace(NET, psi_hidden=40), UNIT_RUN, env, 0)
+    assert calls(inline, inline.init(jax.random.PRNGKey(0))) >= 3
 
 
 def test_next_stage_compiles_ahead_from_its_abstract_state(env):
-  """sfjax.train queues stage k+1's compile jobs for ``abstract_state()`` while stage k trains;
-  the TrainState stage k+1 then builds from stage k's has exactly those shapes: its periodic tests
-  (old task and new, as one program: run.eval_tasks_together), final test and chunk compile
-  nothing."""
-  import concurrent.futures
+    """sfjax.train queues stage k+1's compile jobs for ``abstract_state()`` while stage k trains;
+    the TrainState stage k+1 then builds from stage k's has exactly those shapes: its periodic tests
+    (old task and new, as one program: run.eval_tasks_together), final test and chunk compile
+    nothing."""
+    import concurrent.futures
 
-  net = dataclasses.replace(NET, psi_hidden=56)  # a width no other test compiles
-  agent = dataclasses.replace(UNIT, transfer="sf_transfer")
-  run = dataclasses.replace(UNIT_RUN, eval_tasks_together=True)
-  stage0 = trainer.make_stage(agent, net, run, env, 0)
-  stage1 = trainer.make_stage(agent, net, run, env, 1, old_envs=(env,))
-  jobs = stage1.compile_jobs(stage1.abstract_state(), [0, 1])
-  assert len(jobs["eval"]) == 1 and stage1.eval_groups([0, 1]) == [(0, 1)]
-  with concurrent.futures.ThreadPoolExecutor(3) as pool:
-    for f in [pool.submit(job) for part_jobs in jobs.values() for job in part_jobs]:
-      f.result()
-  ts = stage1.init(jax.random.PRNGKey(1), stage0.init(jax.random.PRNGKey(0)))
-  _COMPILES[:] = ["counting"]
-  rng = jax.random.PRNGKey(5)
-  for group in stage1.eval_groups([0, 1]):  # what sfjax.train tests with
-    stage1.evaluate_tasks(ts, [rng] * len(group), group)
-  stage1.final_test(ts, 1)
-  jax.block_until_ready(stage1.run_chunk(ts))
-  n = len(_COMPILES) - 1
-  _COMPILES.clear()
-  assert n == 0
+    net = dataclasses.replace(NET, psi_hidden=56)  # a width no other test compiles
+    agent = dataclasses.replace(UNIT, transfer="sf_transfer")
+    run = dataclasses.replace(UNIT_RUN, eval_tasks_together=True)
+    stage0 = trainer.make_stage(agent, net, run, env, 0)
+    stage1 = trainer.make_stage(agent, net, run, env, 1, old_envs=(env,))
+    jobs = stage1.compile_jobs(stage1.abstract_state(), [0, 1])
+    assert len(jobs["eval"]) == 1 and stage1.eval_groups([0, 1]) == [(0, 1)]
+    with concurrent.futures.ThreadPoolExecutor(3) as pool:
+        for f in [pool.submit(job) for part_jobs in jobs.values() for job in part_jobs]:
+            f.result()
+    ts = stage1.init(jax.random.PRNGKey(1), stage0.init(jax.random.PRNGKey(0)))
+    _COMPILES[:] = ["counting"]
+    rng = jax.random.PRNGKey(5)
+    for group in stage1.eval_groups([0, 1]):  # what sfjax.train tests with
+        stage1.evaluate_tasks(ts, [rng] * len(group), group)
+    stage1.final_test(ts, 1)
+    jax.block_until_ready(stage1.run_chunk(ts))
+    n = len(_COMPILES) - 1
+    _COMPILES.clear()
+    assert n == 0
 
 
 _COMPILES: list = []  # while it starts with "counting", every XLA compile appends to it
 jax.monitoring.register_event_duration_secs_listener(
-    lambda name, secs, **kw: _COMPILES.append(name)
-    if _COMPILES[:1] == ["counting"] and name == "/jax/core/compile/backend_compile_duration" else None)
+    lambda name, secs, **kw: (
+        _COMPILES.append(name)
+        if _COMPILES[:1] == ["counting"] and name == "/jax/core/compile/backend_compile_duration"
+        else None
+    )
+)
 
 
 def test_omega_transfer_trains_only_omega(env, sf0_history):
-  agent = dataclasses.replace(UNIT, transfer="omega")
-  stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
-  states, metrics = _run_stage(stage, sf0_history[-1][0], 2, chunks=4)  # 2 updates
-  init, last = states[0], states[-1]
-  assert int(metrics[-1]["updates"]) == 2
-  for key in ("phi", "decoder", "psi", "B"):
-    _assert_equal(last.params[key], init.params[key])
-  assert not np.array_equal(last.params["omega"]["w"], init.params["omega"]["w"])
-  _assert_equal(last.memory, init.memory)
-  assert set(stage.learner.loss_keys) == {"reward_loss"}  # no SF step, no decoder
+    agent = dataclasses.replace(UNIT, transfer="omega")
+    stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
+    states, metrics = _run_stage(stage, sf0_history[-1][0], 2, chunks=4)  # 2 updates
+    init, last = states[0], states[-1]
+    assert int(metrics[-1]["updates"]) == 2
+    for key in ("phi", "decoder", "psi", "B"):
+        _assert_equal(last.params[key], init.params[key])
+    assert not np.array_equal(last.params["omega"]["w"], init.params["omega"]["w"])
+    _assert_equal(last.memory, init.memory)
+    assert set(stage.learner.loss_keys) == {"reward_loss"}  # no SF step, no decoder
 
 
-@pytest.mark.parametrize("overrides", [
-    dict(sf_reward_pairing="leaving"),
-    dict(old_head_data="own"),
-    dict(sf_reward_pairing="leaving", old_head_data="own", train_old_heads=False, double_dqn=True),
-    dict(transfer="omega_psi"),
-    dict(goal_samples=4),
-    dict(goal_samples=4, fused_update=False),
-    dict(goal_samples=4, transfer="omega"),
-    dict(goal_samples=4, goal_transitions=4),
-    dict(goal_transitions=4, fused_update=False),
-    dict(sf_omega_weight=32.0, old_head_data="own"),
-    dict(sf_q_weight=1.0, double_dqn=True, goal_transitions=4),
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        dict(sf_reward_pairing="leaving"),
+        dict(old_head_data="own"),
+        dict(sf_reward_pairing="leaving", old_head_data="own", train_old_heads=False, double_dqn=True),
+        dict(transfer="omega_psi"),
+        dict(goal_samples=4),
+        dict(goal_samples=4, fused_update=False),
+        dict(goal_samples=4, transfer="omega"),
+        dict(goal_samples=4, goal_transitions=4),
+        dict(goal_transitions=4, fused_update=False),
+        dict(sf_omega_weight=32.0, old_head_data="own"),
+        dict(sf_q_weight=1.0, double_dqn=True, goal_transitions=4),
+    ],
+)
 def test_sf_update_variants_trace(env, overrides):
-  """Every option combination traces to an update that keeps the TrainState's avals."""
-  agent = dataclasses.replace(UNIT, **{"transfer": "sf_transfer", **overrides})
-  stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
-  abstract = stage.abstract_state()
-  out, losses = jax.eval_shape(stage.learner.update, abstract)
-  assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(abstract)
-  for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(abstract)):
-    assert (a.shape, a.dtype) == (b.shape, b.dtype)
-  assert set(losses) == set(stage.learner.loss_keys)
-  assert (abstract.next_frames is None) == (agent.sf_reward_pairing == "leaving")
+    """Every option combination traces to an update that keeps the TrainState's avals."""
+    agent = dataclasses.replace(UNIT, **{"transfer": "sf_transfer", **overrides})
+    stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
+    abstract = stage.abstract_state()
+    out, losses = jax.eval_shape(stage.learner.update, abstract)
+    assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(abstract)
+    for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(abstract)):
+        assert (a.shape, a.dtype) == (b.shape, b.dtype)
+    assert set(losses) == set(stage.learner.loss_keys)
+    assert (abstract.next_frames is None) == (agent.sf_reward_pairing == "leaving")
 
 
 def _sf_stage_and_last_state(request, which):
-  """("stage0" | "sf_transfer") -> (its Stage, its last history state on the device)."""
-  if which == "stage0":
-    return request.getfixturevalue("sf0"), _dev(request.getfixturevalue("sf0_history")[-1][0])
-  stage, _, states, _ = request.getfixturevalue("sf_transfer")
-  return stage, _dev(states[-1])
+    """("stage0" | "sf_transfer") -> (its Stage, its last history state on the device)."""
+    if which == "stage0":
+        return request.getfixturevalue("sf0"), _dev(request.getfixturevalue("sf0_history")[-1][0])
+    stage, _, states, _ = request.getfixturevalue("sf_transfer")
+    return stage, _dev(states[-1])
 
 
 @pytest.mark.parametrize("which,goal_samples", [("stage0", 0), ("sf_transfer", 0), ("stage0", 8)])
 def test_fused_update_equals_two_passes(request, which, goal_samples):
-  """agent.fused_update (the default): one pass gives exactly the gradients and losses of the
-  Eq. 6 / 10 step and the Eq. 7 / 11 step computed apart on the same batch; with goal arrivals
-  in D_R (agent.goal_samples), on the batch's arrival states and those."""
-  from sfjax.agent import replay as replay_lib, update as U
+    """agent.fused_update (the default): one pass gives exactly the gradients and losses of the
+    Eq. 6 / 10 step and the Eq. 7 / 11 step computed apart on the same batch; with goal arrivals
+    in D_R (agent.goal_samples), on the batch's arrival states and those."""
+    from sfjax.agent import replay as replay_lib, update as U
 
-  stage, s = _sf_stage_and_last_state(request, which)
-  L = stage.learner
-  assert L.fused and set(L.loss_keys) >= {"sf_td", "reward_loss", "recon"}
-  k1, k2 = jax.random.split(jax.random.PRNGKey(7))
-  B = UNIT.batch_size
-  batch = U.with_arrival(replay_lib.sample(s.replay, k1, B), s.next_frames)
-  ob = (U.arrival_reward_data(replay_lib.sample_all_tasks(s.replay, k2, B), s.next_frames)
-        if L.b_term else None)
-  goal = None
-  rb = U.reward_data_of(batch)
-  if goal_samples:
-    goal = replay_lib.sample_goal_arrivals(s.replay, s.next_frames, jax.random.PRNGKey(8), goal_samples)
-    assert bool(goal.valid.all()) and bool((goal.reward > 0).all())  # the history has reached the goal
-    rb = U.concat_batches(rb, goal)
-  l_sf, g_psi, terms, g_feat = jax.jit(L.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp,
-                                                      goal)
-  l_sf2, g_psi2 = jax.value_and_grad(L._sf_loss)(s.params["psi"], s.params, s.target_params, s.memory,
-                                                 batch, s.hp["gamma"])
-  train_p = {key: s.params[key] for key in L.feat_keys}
-  (_, terms2), g_feat2 = jax.value_and_grad(L._feat_loss, has_aux=True)(
-      train_p, s.params, s.memory, rb, ob, s.hp)
-  if goal_samples:  # the goal states are in the Eq. 7 step: its loss differs from the batch's alone
-    (_, terms3), _ = jax.value_and_grad(L._feat_loss, has_aux=True)(
-        train_p, s.params, s.memory, U.reward_data_of(batch), ob, s.hp)
-    assert abs(float(terms3["reward_loss"]) - float(terms2["reward_loss"])) > 1e-6
-    # the learner's own update draws them (its batch as without: the goal key is folded from it)
-    L2 = U.SFLearner(dataclasses.replace(L.agent, goal_samples=goal_samples), L.model, L.k)
-    (_, la), (_, lb) = jax.jit(L.update)(s), jax.jit(L2.update)(s)
-    assert float(la["sf_td"]) == float(lb["sf_td"])
-    assert float(la["reward_loss"]) != float(lb["reward_loss"])
-    # agent.goal_transitions: goal transitions join the Eq. 6 batch (and, fused, D_R)
-    L3 = U.SFLearner(dataclasses.replace(L.agent, goal_transitions=goal_samples), L.model, L.k)
-    _, lc = jax.jit(L3.update)(s)
-    assert float(lc["sf_td"]) != float(la["sf_td"]) and float(lc["reward_loss"]) != float(la["reward_loss"])
-  assert float(l_sf2) > 0 and max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(g_psi2)) > 0
-  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-7)
-  close(l_sf, l_sf2)
-  jax.tree_util.tree_map(close, terms, terms2)
-  jax.tree_util.tree_map(close, g_psi, g_psi2)
-  jax.tree_util.tree_map(close, g_feat, g_feat2)
-  if L.b_term:
-    assert float(jnp.abs(g_feat["B"]["w"][0]).max()) > 0  # Eq. 11's B^0 term is in the pass
+    stage, s = _sf_stage_and_last_state(request, which)
+    L = stage.learner
+    assert L.fused and set(L.loss_keys) >= {"sf_td", "reward_loss", "recon"}
+    k1, k2 = jax.random.split(jax.random.PRNGKey(7))
+    B = UNIT.batch_size
+    batch = U.with_arrival(replay_lib.sample(s.replay, k1, B), s.next_frames)
+    ob = U.arrival_reward_data(replay_lib.sample_all_tasks(s.replay, k2, B), s.next_frames) if L.b_term else None
+    goal = None
+    rb = U.reward_data_of(batch)
+    if goal_samples:
+        goal = replay_lib.sample_goal_arrivals(s.replay, s.next_frames, jax.random.PRNGKey(8), goal_samples)
+        assert bool(goal.valid.all()) and bool((goal.reward > 0).all())  # the history has reached the goal
+        rb = U.concat_batches(rb, goal)
+    l_sf, g_psi, terms, g_feat = jax.jit(L.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp, goal)
+    l_sf2, g_psi2 = jax.value_and_grad(L._sf_loss)(
+        s.params["psi"], s.params, s.target_params, s.memory, batch, s.hp["gamma"]
+    )
+    train_p = {key: s.params[key] for key in L.feat_keys}
+    (_, terms2), g_feat2 = jax.value_and_grad(L._feat_loss, has_aux=True)(train_p, s.params, s.memory, rb, ob, s.hp)
+    if goal_samples:  # the goal states are in the Eq. 7 step: its loss differs from the batch's alone
+        (_, terms3), _ = jax.value_and_grad(L._feat_loss, has_aux=True)(
+            train_p, s.params, s.memory, U.reward_data_of(batch), ob, s.hp
+        )
+        assert abs(float(terms3["reward_loss"]) - float(terms2["reward_loss"])) > 1e-6
+        # the learner's own update draws them (its batch as without: the goal key is folded from it)
+        L2 = U.SFLearner(dataclasses.replace(L.agent, goal_samples=goal_samples), L.model, L.k)
+        (_, la), (_, lb) = jax.jit(L.update)(s), jax.jit(L2.update)(s)
+        assert float(la["sf_td"]) == float(lb["sf_td"])
+        assert float(la["reward_loss"]) != float(lb["reward_loss"])
+        # agent.goal_transitions: goal transitions join the Eq. 6 batch (and, fused, D_R)
+        L3 = U.SFLearner(dataclasses.replace(L.agent, goal_transitions=goal_samples), L.model, L.k)
+        _, lc = jax.jit(L3.update)(s)
+        assert float(lc["sf_td"]) != float(la["sf_td"]) and float(lc["reward_loss"]) != float(la["reward_loss"])
+    assert float(l_sf2) > 0 and max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(g_psi2)) > 0
+    close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-7)
+    close(l_sf, l_sf2)
+    jax.tree_util.tree_map(close, terms, terms2)
+    jax.tree_util.tree_map(close, g_psi, g_psi2)
+    jax.tree_util.tree_map(close, g_feat, g_feat2)
+    if L.b_term:
+        assert float(jnp.abs(g_feat["B"]["w"][0]).max()) > 0  # Eq. 11's B^0 term is in the pass
 
 
 @pytest.mark.parametrize("which", ["stage0", "sf_transfer"])
 def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
-  """agent.sf_q_weight: the fused pass adds λ·DQN's loss on Q = ψ(φ_s, a)ᵀω (true r_t, target
-  ψ⁻ᵀω) of head k. Its value is DQN's loss computed apart on the network's own Q; its gradient
-  reaches θ_ψ and θ_φ (and the decoder not, ω not), and λ = 0 leaves the paper's gradients."""
-  from sfjax.agent import losses as Ls, replay as replay_lib, update as U
+    """agent.sf_q_weight: the fused pass adds λ·DQN's loss on Q = ψ(φ_s, a)ᵀω (true r_t, target
+    ψ⁻ᵀω) of head k. Its value is DQN's loss computed apart on the network's own Q; its gradient
+    reaches θ_ψ and θ_φ (and the decoder not, ω not), and λ = 0 leaves the paper's gradients."""
+    from sfjax.agent import losses as Ls, replay as replay_lib, update as U
 
-  stage, s = _sf_stage_and_last_state(request, which)
-  L0 = stage.learner
-  L1 = U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=2.0), L0.model, L0.k)
-  assert L1.loss_keys == L0.loss_keys + ("sf_q",)
-  batch = U.with_arrival(replay_lib.sample(s.replay, jax.random.PRNGKey(7), UNIT.batch_size), s.next_frames)
-  ob = (U.arrival_reward_data(replay_lib.sample_all_tasks(s.replay, jax.random.PRNGKey(8), UNIT.batch_size),
-                              s.next_frames) if L0.b_term else None)
-  _, g_psi0, terms0, g_feat0 = jax.jit(L0.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
-  _, g_psi1, terms1, g_feat1 = jax.jit(L1.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
-  # the term, apart: head k's Q from the network's own q method, the target from ψ⁻ on φ(s')
-  m, k = L0.model, L0.k
-  q_on = m.apply({"params": s.params}, batch.obs, k, method=m.q)
-  phi2 = m.apply({"params": s.params}, batch.next_obs, method=m.phi)
-  q_tg = jnp.einsum("bad,d->ba", m.apply({"params": {**s.params, "psi": s.target_params}}, phi2, k, method=m.psi),
-                    s.params["omega"]["w"])
-  per = jax.vmap(Ls.dqn_loss, (0, 0, 0, 0, 0, None, None))(q_on, batch.action, batch.reward,
-                                                            s.hp["gamma"] * batch.discount, q_tg, None, 1.0)
-  want = float(jnp.sum(per * batch.valid) / jnp.maximum(jnp.sum(batch.valid), 1))
-  assert want > 0
-  np.testing.assert_allclose(float(terms1["sf_q"]), want, rtol=1e-5)
-  for key in terms0:
-    np.testing.assert_allclose(np.asarray(terms1[key]), np.asarray(terms0[key]), rtol=1e-6)
-  moved = lambda a, b: max(float(jnp.abs(x - y).max()) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
-  assert moved(g_feat1["phi"], g_feat0["phi"]) > 0 and moved(g_psi1, g_psi0) > 0
-  jax.tree_util.tree_map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)),
-                         {key: g_feat1[key] for key in ("omega", "decoder")}, {key: g_feat0[key] for key in ("omega", "decoder")})
-  # a setting it cannot join is refused before any compile
-  with pytest.raises(ValueError, match="sf_q_weight is a term of the fused update"):
-    U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=1.0, fused_update=False), L0.model, L0.k)
+    stage, s = _sf_stage_and_last_state(request, which)
+    L0 = stage.learner
+    L1 = U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=2.0), L0.model, L0.k)
+    assert L1.loss_keys == L0.loss_keys + ("sf_q",)
+    batch = U.with_arrival(replay_lib.sample(s.replay, jax.random.PRNGKey(7), UNIT.batch_size), s.next_frames)
+    ob = (
+        U.arrival_reward_data(
+            replay_lib.sample_all_tasks(s.replay, jax.random.PRNGKey(8), UNIT.batch_size), s.next_frames
+        )
+        if L0.b_term
+        else None
+    )
+    _, g_psi0, terms0, g_feat0 = jax.jit(L0.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
+    _, g_psi1, terms1, g_feat1 = jax.jit(L1.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
+    # the term, apart: head k's Q from the network's own q method, the target from ψ⁻ on φ(s')
+    m, k = L0.model, L0.k
+    q_on = m.apply({"params": s.params}, batch.obs, k, method=m.q)
+    phi2 = m.apply({"params": s.params}, batch.next_obs, method=m.phi)
+    q_tg = jnp.einsum(
+        "bad,d->ba",
+        m.apply({"params": {**s.params, "psi": s.target_params}}, phi2, k, method=m.psi),
+        s.params["omega"]["w"],
+    )
+    per = jax.vmap(Ls.dqn_loss, (0, 0, 0, 0, 0, None, None))(
+        q_on, batch.action, batch.reward, s.hp["gamma"] * batch.discount, q_tg, None, 1.0
+    )
+    want = float(jnp.sum(per * batch.valid) / jnp.maximum(jnp.sum(batch.valid), 1))
+    assert want > 0
+    np.testing.assert_allclose(float(terms1["sf_q"]), want, rtol=1e-5)
+    for key in terms0:
+        np.testing.assert_allclose(np.asarray(terms1[key]), np.asarray(terms0[key]), rtol=1e-6)
+    moved = lambda a, b: max(
+        float(jnp.abs(x - y).max()) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
+    )
+    assert moved(g_feat1["phi"], g_feat0["phi"]) > 0 and moved(g_psi1, g_psi0) > 0
+    jax.tree_util.tree_map(
+        lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)),
+        {key: g_feat1[key] for key in ("omega", "decoder")},
+        {key: g_feat0[key] for key in ("omega", "decoder")},
+    )
+    # a setting it cannot join is refused before any compile
+    with pytest.raises(ValueError, match="sf_q_weight is a term of the fused update"):
+        U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=1.0, fused_update=False), L0.model, L0.k)
 
 
 @pytest.mark.parametrize("impl", ["fused", "pallas"])
 def test_adam_impls_give_the_update_of_optax(request, monkeypatch, impl):
-  """agent.adam_impl changes how the clipped Adam step runs, not what it computes: one
-  SF-RL-Transfer update (both SGD steps, the slot masks, B) with each implementation equals the
-  optax one from the same state (the Pallas kernel interpreted on the CPU, on every leaf)."""
-  from sfjax.agent import adam as A, update as U
+    """agent.adam_impl changes how the clipped Adam step runs, not what it computes: one
+    SF-RL-Transfer update (both SGD steps, the slot masks, B) with each implementation equals the
+    optax one from the same state (the Pallas kernel interpreted on the CPU, on every leaf)."""
+    from sfjax.agent import adam as A, update as U
 
-  monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 256)
-  monkeypatch.setattr(A, "PALLAS_BLOCK", 128)
-  stage, _, states, _ = request.getfixturevalue("sf_transfer")
-  L = stage.learner
-  new = U.SFLearner(dataclasses.replace(L.agent, adam_impl=impl), L.model, L.k)
-  new.opt.pallas_off_gpu = True
-  want, want_l = jax.jit(L.update)(_dev(states[-1]))
-  got, got_l = jax.jit(new.update)(_dev(states[-1]))
-  assert jax.tree_util.tree_structure(got.opt_state) == jax.tree_util.tree_structure(want.opt_state)
-  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-  jax.tree_util.tree_map(close, (got.params, got.opt_state, got_l), (want.params, want.opt_state, want_l))
-  assert not _equal(_host(want.params), _host(states[-1].params))  # the update moved something
+    monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 256)
+    monkeypatch.setattr(A, "PALLAS_BLOCK", 128)
+    stage, _, states, _ = request.getfixturevalue("sf_transfer")
+    L = stage.learner
+    new = U.SFLearner(dataclasses.replace(L.agent, adam_impl=impl), L.model, L.k)
+    new.opt.pallas_off_gpu = True
+    want, want_l = jax.jit(L.update)(_dev(states[-1]))
+    got, got_l = jax.jit(new.update)(_dev(states[-1]))
+    assert jax.tree_util.tree_structure(got.opt_state) == jax.tree_util.tree_structure(want.opt_state)
+    close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    jax.tree_util.tree_map(close, (got.params, got.opt_state, got_l), (want.params, want.opt_state, want_l))
+    assert not _equal(_host(want.params), _host(states[-1].params))  # the update moved something
 
 
 def test_gemm_kernel_layout_trains_the_same_network(env):
-  """network.kernel_layout=gemm stores the deconv kernels in their GEMM's order: the same draws
-  re-ordered, so from the same key the stage acts, learns and tests the same. Three chunks
-  (updates included) give the same losses, and the same parameters and Adam moments once the
-  kernels are put back in [kh, kw, cin, cout]."""
-  from sfjax.agent import layers
+    """network.kernel_layout=gemm stores the deconv kernels in their GEMM's order: the same draws
+    re-ordered, so from the same key the stage acts, learns and tests the same. Three chunks
+    (updates included) give the same losses, and the same parameters and Adam moments once the
+    kernels are put back in [kh, kw, cin, cout]."""
+    from sfjax.agent import layers
 
-  net_h = dataclasses.replace(NET, decoder_upsample="deconv", conv_impl="matmul")
-  net_g = dataclasses.replace(net_h, kernel_layout="gemm")
-  runs = []
-  for net in (net_h, net_g):
-    stage = trainer.make_stage(UNIT, net, UNIT_RUN, env, 0)
-    ts, ms = stage.init(jax.random.PRNGKey(0)), []
-    for _ in range(3):
-      ts, m = stage.run_chunk(ts)
-      ms.append(_host(m))
-    runs.append((_host(ts), ms))
-  (th, mh), (tg, mg) = runs
-  assert int(th.updates) > 0
-  assert any(k.ndim == 6 for k in jax.tree_util.tree_leaves(tg.params["decoder"]))
-  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-  jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.params, th.params), th.params)
-  jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.opt_state, th.opt_state), th.opt_state)
-  jax.tree_util.tree_map(close, mg, mh)
+    net_h = dataclasses.replace(NET, decoder_upsample="deconv", conv_impl="matmul")
+    net_g = dataclasses.replace(net_h, kernel_layout="gemm")
+    runs = []
+    for net in (net_h, net_g):
+        stage = trainer.make_stage(UNIT, net, UNIT_RUN, env, 0)
+        ts, ms = stage.init(jax.random.PRNGKey(0)), []
+        for _ in range(3):
+            ts, m = stage.run_chunk(ts)
+            ms.append(_host(m))
+        runs.append((_host(ts), ms))
+    (th, mh), (tg, mg) = runs
+    assert int(th.updates) > 0
+    assert any(k.ndim == 6 for k in jax.tree_util.tree_leaves(tg.params["decoder"]))
+    close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.params, th.params), th.params)
+    jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.opt_state, th.opt_state), th.opt_state)
+    jax.tree_util.tree_map(close, mg, mh)
 
 
 @pytest.mark.parametrize("impl", ["xla", "interpret"])
 def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
-  """network.conv_impl=implicit and =chain (kernel_layout=gemm) are the matmul form's network
-  computed by other kernels: from the same key, six chunks (acting, updates, the ψ⁻ copy) give
-  the same losses, parameters and Adam moments in float32, with the kernels' XLA reference
-  (``impl='auto'`` on a CPU) and with the Pallas kernels themselves in the interpreter. A 32x32
-  frame, so that the decoder's last two layers (from 8x8 up) do run as one chain."""
-  from sfjax.agent import implicit_chain, implicit_gemm
-  env32 = sfjax.make_env(parse(TINY, name="tiny4x5"), image_size=32, obs="rgb", step_limit=20)
-  monkeypatch.setattr(implicit_gemm, "AUTO_IMPL", impl)  # what the layers' impl='auto' calls take
-  dc, chained = implicit_chain.deconv_chain, []
-  monkeypatch.setattr(implicit_chain, "deconv_chain", lambda x, ks, *a, **k: chained.append(len(ks)) or dc(x, ks, *a, **k))
-  runs = {}
-  for form in ("matmul", "implicit", "chain"):
-    net = dataclasses.replace(NET, decoder_upsample="deconv", conv_impl=form, kernel_layout="gemm")
-    stage = trainer.make_stage(UNIT, net, UNIT_RUN, env32, 0)
-    ts, ms = stage.init(jax.random.PRNGKey(0)), []
-    for _ in range(6):
-      ts, m = stage.run_chunk(ts)
-      ms.append(_host(m))
-    runs[form] = (_host(ts), ms)
-  assert chained and set(chained) == {2}  # the chain ran, over up_2 and up_3
-  from sfjax.agent import layers
+    """network.conv_impl=implicit and =chain (kernel_layout=gemm) are the matmul form's network
+    computed by other kernels: from the same key, six chunks (acting, updates, the ψ⁻ copy) give
+    the same losses, parameters and Adam moments in float32, with the kernels' XLA reference
+    (``impl='auto'`` on a CPU) and with the Pallas kernels themselves in the interpreter. A 32x32
+    frame, so that the decoder's last two layers (from 8x8 up) do run as one chain."""
+    from sfjax.agent import implicit_chain, implicit_gemm
 
-  (tm, mm) = runs["matmul"]  # each form's GEMM layout of the decoder's kernels, back in hwio
-  assert int(tm.updates) >= 4  # past learning_starts and a ψ⁻ copy (every 3 updates)
-  hw_p, hw_o = layers.tree_to_hwio(tm.params), layers.tree_to_hwio(tm.opt_state)  # matmul's: taps order
-  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
-  for form in ("implicit", "chain"):
-    t, m = runs[form]
-    jax.tree_util.tree_map(close, layers.tree_to_hwio(t.params, hw_p), hw_p)
-    jax.tree_util.tree_map(close, layers.tree_to_hwio(t.opt_state, hw_o), hw_o)
-    jax.tree_util.tree_map(close, m, mm)
+    env32 = sfjax.make_env(parse(TINY, name="tiny4x5"), image_size=32, obs="rgb", step_limit=20)
+    monkeypatch.setattr(implicit_gemm, "AUTO_IMPL", impl)  # what the layers' impl='auto' calls take
+    dc, chained = implicit_chain.deconv_chain, []
+    monkeypatch.setattr(
+        implicit_chain, "deconv_chain", lambda x, ks, *a, **k: chained.append(len(ks)) or dc(x, ks, *a, **k)
+    )
+    runs = {}
+    for form in ("matmul", "implicit", "chain"):
+        net = dataclasses.replace(NET, decoder_upsample="deconv", conv_impl=form, kernel_layout="gemm")
+        stage = trainer.make_stage(UNIT, net, UNIT_RUN, env32, 0)
+        ts, ms = stage.init(jax.random.PRNGKey(0)), []
+        for _ in range(6):
+            ts, m = stage.run_chunk(ts)
+            ms.append(_host(m))
+        runs[form] = (_host(ts), ms)
+    assert chained and set(chained) == {2}  # the chain ran, over up_2 and up_3
+    from sfjax.agent import layers
+
+    (tm, mm) = runs["matmul"]  # each form's GEMM layout of the decoder's kernels, back in hwio
+    assert int(tm.updates) >= 4  # past learning_starts and a ψ⁻ copy (every 3 updates)
+    hw_p, hw_o = layers.tree_to_hwio(tm.params), layers.tree_to_hwio(tm.opt_state)  # matmul's: taps order
+    close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
+    for form in ("implicit", "chain"):
+        t, m = runs[form]
+        jax.tree_util.tree_map(close, layers.tree_to_hwio(t.params, hw_p), hw_p)
+        jax.tree_util.tree_map(close, layers.tree_to_hwio(t.opt_state, hw_o), hw_o)
+        jax.tree_util.tree_map(close, m, mm)
 
 
 def _with_copy(learner, s):
-  """State ``s`` (kept without a copy) as ``learner`` keeps it: the weights' working copy, ψ⁻
-  (SF-RL) / Q⁻ (DQN) in bf16."""
-  bf16 = lambda tree: jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), tree)
-  return s.replace(compute_params=learner.working_copy(s.params), target_params=bf16(s.target_params))
+    """State ``s`` (kept without a copy) as ``learner`` keeps it: the weights' working copy, ψ⁻
+    (SF-RL) / Q⁻ (DQN) in bf16."""
+    bf16 = lambda tree: jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), tree)
+    return s.replace(compute_params=learner.working_copy(s.params), target_params=bf16(s.target_params))
 
 
 @pytest.mark.parametrize("which", ["sf_transfer", "sf_transfer_unfused", "dqn"])
 def test_weight_copy_updates_as_the_casts_inside(request, env, which):
-  """agent.weight_copy (bf16 network): the update reads a bf16 copy of the weights kept in the
-  state instead of casting the fp32 weights inside; one update from the same state gives the same
-  losses, fp32 weights and Adam moments as the casts inside, and leaves the copy equal to the cast
-  of the new weights (ω and B, which SF-RL multiplies in fp32, are not in it) and ψ⁻ in bf16."""
-  from sfjax.agent import update as U
+    """agent.weight_copy (bf16 network): the update reads a bf16 copy of the weights kept in the
+    state instead of casting the fp32 weights inside; one update from the same state gives the same
+    losses, fp32 weights and Adam moments as the casts inside, and leaves the copy equal to the cast
+    of the new weights (ω and B, which SF-RL multiplies in fp32, are not in it) and ψ⁻ in bf16."""
+    from sfjax.agent import update as U
 
-  stage, _, states, _ = request.getfixturevalue("sf_transfer")
-  s = _dev(states[-1])
-  bf16 = stage.model.clone(dtype=jnp.bfloat16)
-  if which == "dqn":  # DQN's network and optimiser on the same replay
-    agent = dataclasses.replace(stage.agent, kind="dqn", transfer="none")
-    model = trainer.build_model(agent, dataclasses.replace(NET, dtype="bfloat16"), env)
-    make = lambda a: U.DQNLearner(a, model, 0, None)
-    params = make(agent).init_params(jax.random.PRNGKey(3), s.env_state.obs)
-    s = s.replace(params=params, target_params=params, opt_state=make(agent).init_opt(params),
-                  memory=None)
-  else:
-    agent = dataclasses.replace(stage.agent, fused_update=which == "sf_transfer")
-    make = lambda a: U.SFLearner(a, bf16, stage.k)
-  off, on = make(dataclasses.replace(agent, weight_copy=False)), make(agent)
-  assert agent.weight_copy and off.working_copy(s.params) is None
-  want, want_l = jax.jit(off.update)(s)
-  got, got_l = jax.jit(on.update)(_with_copy(on, s))
-  close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-8)
-  jax.tree_util.tree_map(close, (got.params, got.opt_state, got_l), (want.params, want.opt_state, want_l))
-  assert not _equal(_host(want.params), _host(s.params))  # the update moved something
-  copy = got.compute_params
-  assert set(copy) == set(s.params) - set(on.fp32_keys)
-  assert which == "dqn" or {"omega", "B"} <= set(s.params) - set(copy)
-  _assert_equal(copy, jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), {k: got.params[k] for k in copy}))
-  assert {x.dtype for x in jax.tree_util.tree_leaves(got.target_params)} == {jnp.dtype(jnp.bfloat16)}
+    stage, _, states, _ = request.getfixturevalue("sf_transfer")
+    s = _dev(states[-1])
+    bf16 = stage.model.clone(dtype=jnp.bfloat16)
+    if which == "dqn":  # DQN's network and optimiser on the same replay
+        agent = dataclasses.replace(stage.agent, kind="dqn", transfer="none")
+        model = trainer.build_model(agent, dataclasses.replace(NET, dtype="bfloat16"), env)
+        make = lambda a: U.DQNLearner(a, model, 0, None)
+        params = make(agent).init_params(jax.random.PRNGKey(3), s.env_state.obs)
+        s = s.replace(params=params, target_params=params, opt_state=make(agent).init_opt(params), memory=None)
+    else:
+        agent = dataclasses.replace(stage.agent, fused_update=which == "sf_transfer")
+        make = lambda a: U.SFLearner(a, bf16, stage.k)
+    off, on = make(dataclasses.replace(agent, weight_copy=False)), make(agent)
+    assert agent.weight_copy and off.working_copy(s.params) is None
+    want, want_l = jax.jit(off.update)(s)
+    got, got_l = jax.jit(on.update)(_with_copy(on, s))
+    close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-8)
+    jax.tree_util.tree_map(close, (got.params, got.opt_state, got_l), (want.params, want.opt_state, want_l))
+    assert not _equal(_host(want.params), _host(s.params))  # the update moved something
+    copy = got.compute_params
+    assert set(copy) == set(s.params) - set(on.fp32_keys)
+    assert which == "dqn" or {"omega", "B"} <= set(s.params) - set(copy)
+    _assert_equal(copy, jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), {k: got.params[k] for k in copy}))
+    assert {x.dtype for x in jax.tree_util.tree_leaves(got.target_params)} == {jnp.dtype(jnp.bfloat16)}
 
 
 def test_stage_argument_errors(env):
-  stage = trainer.make_stage(dataclasses.replace(UNIT, transfer="sf_transfer"), NET, UNIT_RUN,
-                             env, 1, old_envs=(env,))
-  with pytest.raises(ValueError, match="needs prev"):
-    stage.init(jax.random.PRNGKey(0))
-  with pytest.raises(ValueError, match="old_envs"):
-    trainer.make_stage(UNIT, NET, UNIT_RUN, env, 1)
-  with pytest.raises(ValueError, match="not valid for agent"):
-    trainer.make_stage(dataclasses.replace(UNIT, transfer="finetune"), NET, UNIT_RUN, env, 1,
-                       old_envs=(env,))
-  with pytest.raises(ValueError, match="unknown hyperparameter"):
-    trainer.make_stage(UNIT, NET, UNIT_RUN, env, 0).init(jax.random.PRNGKey(0),
-                                                         hparams={"learning_rate": 1.0})
+    stage = trainer.make_stage(
+        dataclasses.replace(UNIT, transfer="sf_transfer"), NET, UNIT_RUN, env, 1, old_envs=(env,)
+    )
+    with pytest.raises(ValueError, match="needs prev"):
+        stage.init(jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="old_envs"):
+        trainer.make_stage(UNIT, NET, UNIT_RUN, env, 1)
+    with pytest.raises(ValueError, match="not valid for agent"):
+        trainer.make_stage(dataclasses.replace(UNIT, transfer="finetune"), NET, UNIT_RUN, env, 1, old_envs=(env,))
+    with pytest.raises(ValueError, match="unknown hyperparameter"):
+        trainer.make_stage(UNIT, NET, UNIT_RUN, env, 0).init(jax.random.PRNGKey(0), hparams={"learning_rate": 1.0})
 
 
 # --------------------------------------------------------------------- DQN, seeds, fix_features
 def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
-  # 3 envs, an update every 2 env steps: 1.5 updates per iteration, alternating 1 and 2.
-  agent = AgentConfig(kind="dqn", lr=1e-3, batch_size=8, target_update_every=2, update_every=2,
-                      learning_starts=6, replay_capacity=60, eps_decay_steps=100)
-  run = RunConfig(num_envs=3, chunk_steps=3, num_seeds=2)
-  prev = trainer.make_stage(agent, NET, run, env, 0).init(jax.random.PRNGKey(4))
-  stage = trainer.make_stage(dataclasses.replace(agent, transfer="fix_features"), NET, run, env,
-                             1, old_envs=(env,))
-  states, metrics = _run_stage(stage, _host(prev), 5, chunks=5, hparams={"lr": [1e-3, 3e-3]})
-  init, last = states[0], states[-1]
-  assert all(x.shape[0] == 2 for x in jax.tree_util.tree_leaves(last))
-  np.testing.assert_allclose(last.hp["lr"], [1e-3, 3e-3])
-  for i, m in enumerate(metrics, start=1):
-    due = max(0, 3 * i - agent.learning_starts) // agent.update_every
-    np.testing.assert_array_equal(m["updates"], [due, due])
-    assert m["dqn"].shape == (2,)
-  assert [int(m["chunk_updates"][0]) for m in metrics] == [0, 0, 1, 2, 1]
-  _assert_equal(init.params, _host(prev.params))  # finetune / fix_features start from k-1
-  for name, p in last.params["phi"].items():
-    same = _equal(p, init.params["phi"][name])
-    assert same == name.startswith("conv_"), name  # conv frozen, the 512-unit layer trains
-  assert not _equal(last.params["q"], init.params["q"])
-  assert not _equal(_slot(last.params, 0), _slot(last.params, 1))  # seeds are independent
-  assert last.memory is None and last.next_frames is None
-  # vmapped seeds: both tasks' tests in one program give each seed each task's own numbers
-  keys = [jax.random.PRNGKey(6), jax.random.PRNGKey(7)]
-  alone = [stage.evaluate(_dev(last), keys[i], i) for i in (0, 1)]
-  assert alone[0]["episodes"].shape == (2,)
-  _assert_same_tests(stage.evaluate_tasks(_dev(last), keys, [0, 1]), alone)
+    # 3 envs, an update every 2 env steps: 1.5 updates per iteration, alternating 1 and 2.
+    agent = AgentConfig(
+        kind="dqn",
+        lr=1e-3,
+        batch_size=8,
+        target_update_every=2,
+        update_every=2,
+        learning_starts=6,
+        replay_capacity=60,
+        eps_decay_steps=100,
+    )
+    run = RunConfig(num_envs=3, chunk_steps=3, num_seeds=2)
+    prev = trainer.make_stage(agent, NET, run, env, 0).init(jax.random.PRNGKey(4))
+    stage = trainer.make_stage(dataclasses.replace(agent, transfer="fix_features"), NET, run, env, 1, old_envs=(env,))
+    states, metrics = _run_stage(stage, _host(prev), 5, chunks=5, hparams={"lr": [1e-3, 3e-3]})
+    init, last = states[0], states[-1]
+    assert all(x.shape[0] == 2 for x in jax.tree_util.tree_leaves(last))
+    np.testing.assert_allclose(last.hp["lr"], [1e-3, 3e-3])
+    for i, m in enumerate(metrics, start=1):
+        due = max(0, 3 * i - agent.learning_starts) // agent.update_every
+        np.testing.assert_array_equal(m["updates"], [due, due])
+        assert m["dqn"].shape == (2,)
+    assert [int(m["chunk_updates"][0]) for m in metrics] == [0, 0, 1, 2, 1]
+    _assert_equal(init.params, _host(prev.params))  # finetune / fix_features start from k-1
+    for name, p in last.params["phi"].items():
+        same = _equal(p, init.params["phi"][name])
+        assert same == name.startswith("conv_"), name  # conv frozen, the 512-unit layer trains
+    assert not _equal(last.params["q"], init.params["q"])
+    assert not _equal(_slot(last.params, 0), _slot(last.params, 1))  # seeds are independent
+    assert last.memory is None and last.next_frames is None
+    # vmapped seeds: both tasks' tests in one program give each seed each task's own numbers
+    keys = [jax.random.PRNGKey(6), jax.random.PRNGKey(7)]
+    alone = [stage.evaluate(_dev(last), keys[i], i) for i in (0, 1)]
+    assert alone[0]["episodes"].shape == (2,)
+    _assert_same_tests(stage.evaluate_tasks(_dev(last), keys, [0, 1]), alone)
 
 
 def test_per_seed_keys_give_each_vmapped_seed_its_one_seed_stage(env, sf0):
-  """[S] keys (the CLI's, sfjax.train._Loop.key) make vmapped seed i the one-seed stage of key i:
-  the same init, the same chunks up to vmap's rounding, the same periodic test."""
-  stage2 = trainer.make_stage(UNIT, NET, dataclasses.replace(UNIT_RUN, num_seeds=2), env, 0)
-  keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(8)]
-  ts2 = stage2.init(jnp.stack(keys))
-  ts1 = [sf0.init(k) for k in keys]
-  for i in (0, 1):
-    _assert_equal(_slot(_host(ts2.params), i), _host(ts1[i].params))  # the init draws: bit for bit
-    for a, b in zip(jax.tree_util.tree_leaves(_slot(_host(ts2), i)), jax.tree_util.tree_leaves(_host(ts1[i]))):
-      np.testing.assert_allclose(a, b, rtol=1e-6)  # the env's reset: two programs, 1-ulp apart
-  for _ in range(4):  # learning starts at 8 env steps: two chunks with updates
-    ts2, _ = stage2.run_chunk(ts2)
-    ts1 = [sf0.run_chunk(t)[0] for t in ts1]
-  assert int(_host(ts2.updates)[0]) == 2
-  for i in (0, 1):
-    for a, b in zip(jax.tree_util.tree_leaves(_slot(_host(ts2.params), i)),
-                    jax.tree_util.tree_leaves(_host(ts1[i].params))):
-      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
-  ev_keys = [jax.random.PRNGKey(11), jax.random.PRNGKey(12)]
-  together = stage2.evaluate(ts2, jnp.stack(ev_keys), 0)
-  alone = [sf0.evaluate(ts1[i], ev_keys[i], 0) for i in (0, 1)]
-  np.testing.assert_array_equal(together["episodes"], [a["episodes"] for a in alone])
-  np.testing.assert_allclose(together["reward_mean"], [a["reward_mean"] for a in alone], rtol=1e-5)
-  with pytest.raises(ValueError, match=r"one key per seed \(\[2, 2\]\)"):
-    stage2.init(jnp.stack(keys + keys[:1]))
-  with pytest.raises(ValueError, match="num_seeds=1"):
-    sf0.init(jnp.stack(keys))
-  with pytest.raises(ValueError, match="not a mix"):
-    stage2.evaluate_tasks(ts2, [jnp.stack(ev_keys), ev_keys[0]], [0, 0])
+    """[S] keys (the CLI's, sfjax.train._Loop.key) make vmapped seed i the one-seed stage of key i:
+    the same init, the same chunks up to vmap's rounding, the same periodic test."""
+    stage2 = trainer.make_stage(UNIT, NET, dataclasses.replace(UNIT_RUN, num_seeds=2), env, 0)
+    keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(8)]
+    ts2 = stage2.init(jnp.stack(keys))
+    ts1 = [sf0.init(k) for k in keys]
+    for i in (0, 1):
+        _assert_equal(_slot(_host(ts2.params), i), _host(ts1[i].params))  # the init draws: bit for bit
+        for a, b in zip(jax.tree_util.tree_leaves(_slot(_host(ts2), i)), jax.tree_util.tree_leaves(_host(ts1[i]))):
+            np.testing.assert_allclose(a, b, rtol=1e-6)  # the env's reset: two programs, 1-ulp apart
+    for _ in range(4):  # learning starts at 8 env steps: two chunks with updates
+        ts2, _ = stage2.run_chunk(ts2)
+        ts1 = [sf0.run_chunk(t)[0] for t in ts1]
+    assert int(_host(ts2.updates)[0]) == 2
+    for i in (0, 1):
+        for a, b in zip(
+            jax.tree_util.tree_leaves(_slot(_host(ts2.params), i)), jax.tree_util.tree_leaves(_host(ts1[i].params))
+        ):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    ev_keys = [jax.random.PRNGKey(11), jax.random.PRNGKey(12)]
+    together = stage2.evaluate(ts2, jnp.stack(ev_keys), 0)
+    alone = [sf0.evaluate(ts1[i], ev_keys[i], 0) for i in (0, 1)]
+    np.testing.assert_array_equal(together["episodes"], [a["episodes"] for a in alone])
+    np.testing.assert_allclose(together["reward_mean"], [a["reward_mean"] for a in alone], rtol=1e-5)
+    with pytest.raises(ValueError, match=r"one key per seed \(\[2, 2\]\)"):
+        stage2.init(jnp.stack(keys + keys[:1]))
+    with pytest.raises(ValueError, match="num_seeds=1"):
+        sf0.init(jnp.stack(keys))
+    with pytest.raises(ValueError, match="not a mix"):
+        stage2.evaluate_tasks(ts2, [jnp.stack(ev_keys), ev_keys[0]], [0, 0])
 
 
 # ---------------------------------------------------------------------------------- supervised
 def test_supervised_matched_updates(env):
-  agent = AgentConfig(kind="supervised", lr=3e-3, batch_size=16, learning_starts=8,
-                      update_every=4, supervised_samples=64)
-  run = RunConfig(num_envs=4, chunk_steps=16)
-  stage = trainer.make_stage(agent, NET, run, env, 0)
-  obs, labels = stage.dataset
-  assert obs.shape == (64,) + env.observation_shape and labels.shape == (64,)
-  assert set(np.unique(labels).tolist()) <= {0, 1, 2, 3}
-  ts = stage.init(jax.random.PRNGKey(6))
-  assert ts.replay is None and ts.env_state is None and ts.target_params is None
-  metrics = []
-  for i in range(1, 11):
-    ts, m = stage.run_chunk(ts)
-    metrics.append(_host(m))
-    # env-step equivalents: update u <-> env step learning_starts + update_every * u
-    assert int(m["env_steps"]) == 16 * i == stage.env_steps(ts)
-    assert int(m["updates"]) == (16 * i - agent.learning_starts) // agent.update_every
-  assert metrics[-1]["ce"] < metrics[0]["ce"]
-  assert 0.0 <= metrics[-1]["accuracy"] <= 1.0
+    agent = AgentConfig(
+        kind="supervised", lr=3e-3, batch_size=16, learning_starts=8, update_every=4, supervised_samples=64
+    )
+    run = RunConfig(num_envs=4, chunk_steps=16)
+    stage = trainer.make_stage(agent, NET, run, env, 0)
+    obs, labels = stage.dataset
+    assert obs.shape == (64,) + env.observation_shape and labels.shape == (64,)
+    assert set(np.unique(labels).tolist()) <= {0, 1, 2, 3}
+    ts = stage.init(jax.random.PRNGKey(6))
+    assert ts.replay is None and ts.env_state is None and ts.target_params is None
+    metrics = []
+    for i in range(1, 11):
+        ts, m = stage.run_chunk(ts)
+        metrics.append(_host(m))
+        # env-step equivalents: update u <-> env step learning_starts + update_every * u
+        assert int(m["env_steps"]) == 16 * i == stage.env_steps(ts)
+        assert int(m["updates"]) == (16 * i - agent.learning_starts) // agent.update_every
+    assert metrics[-1]["ce"] < metrics[0]["ce"]
+    assert 0.0 <= metrics[-1]["accuracy"] <= 1.0
 
 
 # ------------------------------------------------------------------------------------ learning
@@ -765,9 +812,19 @@ def test_supervised_matched_updates(env):
 # with an update every env step learns as fast per env step as 32 and halves the cost of the
 # conv gradients (slow inside XLA:CPU loops, see trainer.py). gamma 0.8 shortens the horizon of a
 # 1-4 step maze; double-DQN style a* selection for both learners.
-LEARN = dict(lr=1e-3, batch_size=16, gamma=0.8, target_update_every=50, update_every=1,
-             learning_starts=500, replay_capacity=10000, eps_decay_steps=2500, eps_end=0.1,
-             double_dqn=True, max_tasks=1)
+LEARN = dict(
+    lr=1e-3,
+    batch_size=16,
+    gamma=0.8,
+    target_update_every=50,
+    update_every=1,
+    learning_starts=500,
+    replay_capacity=10000,
+    eps_decay_steps=2500,
+    eps_end=0.1,
+    double_dqn=True,
+    max_tasks=1,
+)
 LEARN_RUN = RunConfig(num_envs=16, chunk_steps=512)
 
 
@@ -776,35 +833,40 @@ LEARN_RUN = RunConfig(num_envs=16, chunk_steps=512)
 NET_FAST = dataclasses.replace(NET, dtype="bfloat16", conv_impl="matmul", decoder_upsample="deconv")
 
 
-@pytest.mark.parametrize("kind,net,mu", [("sf_rl", NET, "float32"), ("dqn", NET, "float32"),
-                                         ("sf_rl", NET_FAST, "float32"), ("sf_rl", NET_FAST, "bfloat16"),
-                                         ("sf_rl", NET_FAST, "bfloat16-sr")],
-                         ids=["sf_rl", "dqn", "sf_rl-bf16-matmul", "sf_rl-bf16-matmul-mu16",
-                              "sf_rl-bf16-matmul-mu16-sr"])
+@pytest.mark.parametrize(
+    "kind,net,mu",
+    [
+        ("sf_rl", NET, "float32"),
+        ("dqn", NET, "float32"),
+        ("sf_rl", NET_FAST, "float32"),
+        ("sf_rl", NET_FAST, "bfloat16"),
+        ("sf_rl", NET_FAST, "bfloat16-sr"),
+    ],
+    ids=["sf_rl", "dqn", "sf_rl-bf16-matmul", "sf_rl-bf16-matmul-mu16", "sf_rl-bf16-matmul-mu16-sr"],
+)
 def test_learns_tiny_maze_close_to_astar(env, kind, net, mu):
-  """The greedy policy reaches the A* return within 0.1 (the paper's Table 1: SF-RL 0.765 and
-  DQN 0.791 vs A* 0.814 on Map1) within 6000 env steps.
+    """The greedy policy reaches the A* return within 0.1 (the paper's Table 1: SF-RL 0.765 and
+    DQN 0.791 vs A* 0.814 on Map1) within 6000 env steps.
 
-  Tested after every chunk from 2560 env steps on: SF-RL's greedy return still swings between
-  chunks this early (measured over seeds 3, 5, 6: 0.19-0.90 between 2560 and 5120 steps, every
-  seed above A* - 0.1 at some chunk by 3584), DQN's much less; the test stops at the first pass.
-  ``mu``: agent.adam_mu_dtype (bfloat16: Adam's μ stored in bf16, the +mu16 bench variant; -sr:
-  rounded stochastically, agent.adam_mu_rounding, the +sr one).
-  """
-  opt = astar.mean_optimal_steps(env.layout)  # exact A* expectation over the starts: 0.92
-  dtype, _, sr = mu.partition("-")
-  agent = AgentConfig(kind=kind, adam_mu_dtype=dtype, adam_mu_rounding="stochastic" if sr else "nearest", **LEARN)
-  stage = trainer.make_stage(agent, net, LEARN_RUN, env, 0)
-  ts = stage.init(jax.random.PRNGKey(0))
-  rows = []
-  while stage.env_steps(ts) < 6000:
-    ts, m = stage.run_chunk(ts)
-    if stage.env_steps(ts) < 2560:
-      continue
-    row = stage.final_test(ts, 0)  # greedy, 50 starts from run.test_seed
-    rows.append((stage.env_steps(ts), row["successes"], round(row["reward_mean"], 3)))
-    if row["successes"] >= 48 and row["reward_mean"] >= opt.reward_mean - 0.1:
-      break
-  else:
-    pytest.fail(f"{kind} did not reach A* {opt.reward_mean:.3f} - 0.1: (env steps, successes, "
-                f"return) = {rows}")
+    Tested after every chunk from 2560 env steps on: SF-RL's greedy return still swings between
+    chunks this early (measured over seeds 3, 5, 6: 0.19-0.90 between 2560 and 5120 steps, every
+    seed above A* - 0.1 at some chunk by 3584), DQN's much less; the test stops at the first pass.
+    ``mu``: agent.adam_mu_dtype (bfloat16: Adam's μ stored in bf16, the +mu16 bench variant; -sr:
+    rounded stochastically, agent.adam_mu_rounding, the +sr one).
+    """
+    opt = astar.mean_optimal_steps(env.layout)  # exact A* expectation over the starts: 0.92
+    dtype, _, sr = mu.partition("-")
+    agent = AgentConfig(kind=kind, adam_mu_dtype=dtype, adam_mu_rounding="stochastic" if sr else "nearest", **LEARN)
+    stage = trainer.make_stage(agent, net, LEARN_RUN, env, 0)
+    ts = stage.init(jax.random.PRNGKey(0))
+    rows = []
+    while stage.env_steps(ts) < 6000:
+        ts, m = stage.run_chunk(ts)
+        if stage.env_steps(ts) < 2560:
+            continue
+        row = stage.final_test(ts, 0)  # greedy, 50 starts from run.test_seed
+        rows.append((stage.env_steps(ts), row["successes"], round(row["reward_mean"], 3)))
+        if row["successes"] >= 48 and row["reward_mean"] >= opt.reward_mean - 0.1:
+            break
+    else:
+        pytest.fail(f"{kind} did not reach A* {opt.reward_mean:.3f} - 0.1: (env steps, successes, return) = {rows}")

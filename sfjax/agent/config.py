@@ -14,7 +14,15 @@ AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
 MU_DTYPES = ("float32", "bfloat16")  # agent.adam_mu_dtype (agent/adam.py)
 MU_ROUNDINGS = ("nearest", "stochastic")  # agent.adam_mu_rounding (agent/adam.py)
-CONV_IMPLS = ("xla", "matmul", "phase", "subpixel", "blocks", "implicit", "chain")  # network.conv_impl (agent/layers.py)
+CONV_IMPLS = (
+    "xla",
+    "matmul",
+    "phase",
+    "subpixel",
+    "blocks",
+    "implicit",
+    "chain",
+)  # network.conv_impl (agent/layers.py)
 KERNEL_LAYOUTS = ("hwio", "gemm")  # network.kernel_layout (agent/layers.py)
 GEMM_LAYOUT_IMPLS = ("matmul", "implicit", "chain")  # the conv_impls whose deconvs have a GEMM-order kernel
 # How stage k > 1 starts from stage k-1:
@@ -246,8 +254,10 @@ def check_mu_rounding(rounding: str, mu_dtype: str, impl: str) -> None:
     if rounding not in MU_ROUNDINGS:
         raise ValueError(f"agent.adam_mu_rounding={rounding!r} is not one of {', '.join(MU_ROUNDINGS)}")
     if rounding == "stochastic" and mu_dtype != "bfloat16":
-        raise ValueError(f"agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16, got {mu_dtype!r} "
-                         "(a float32 μ is stored exactly)")
+        raise ValueError(
+            f"agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16, got {mu_dtype!r} "
+            "(a float32 μ is stored exactly)"
+        )
     if rounding == "stochastic" and impl == "pallas":
         raise ValueError("agent.adam_mu_rounding=stochastic needs agent.adam_impl optax or fused, got 'pallas'")
 
@@ -257,27 +267,35 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
     if agent.kind not in AGENTS:
         raise ValueError(f"agent.kind={agent.kind!r} is not one of {', '.join(AGENTS)}")
     if agent.transfer not in VALID_TRANSFERS[agent.kind]:
-        raise ValueError(f"agent.transfer={agent.transfer!r} is not valid for agent {agent.kind!r}; "
-                         f"choose one of {', '.join(VALID_TRANSFERS[agent.kind])}")
+        raise ValueError(
+            f"agent.transfer={agent.transfer!r} is not valid for agent {agent.kind!r}; "
+            f"choose one of {', '.join(VALID_TRANSFERS[agent.kind])}"
+        )
     if net.decoder_upsample not in ("deconv", "resize_conv"):
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
     if net.conv_impl not in CONV_IMPLS:
         raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of {', '.join(CONV_IMPLS)}")
     if isinstance(net.encoder_impl, (tuple, list)):
         if len(net.encoder_impl) != len(net.conv_features):
-            raise ValueError(f"network.encoder_impl={list(net.encoder_impl)} names {len(net.encoder_impl)} layers; "
-                             f"network.conv_features has {len(net.conv_features)}: give one name, or one per layer")
+            raise ValueError(
+                f"network.encoder_impl={list(net.encoder_impl)} names {len(net.encoder_impl)} layers; "
+                f"network.conv_features has {len(net.conv_features)}: give one name, or one per layer"
+            )
         for i, impl in enumerate(net.encoder_impl):
             if impl not in CONV_IMPLS:
                 raise ValueError(f"network.encoder_impl[{i}]={impl!r} is not one of {', '.join(CONV_IMPLS)}")
     elif net.encoder_impl is not None and net.encoder_impl not in CONV_IMPLS:
-        raise ValueError(f"network.encoder_impl={net.encoder_impl!r} is not one of {', '.join(CONV_IMPLS)} "
-                         f"(or null: network.conv_impl's; or a list, one per conv layer)")
+        raise ValueError(
+            f"network.encoder_impl={net.encoder_impl!r} is not one of {', '.join(CONV_IMPLS)} "
+            f"(or null: network.conv_impl's; or a list, one per conv layer)"
+        )
     if net.kernel_layout not in KERNEL_LAYOUTS:
         raise ValueError(f"network.kernel_layout={net.kernel_layout!r} is not one of {', '.join(KERNEL_LAYOUTS)}")
     if net.kernel_layout == "gemm" and net.conv_impl not in GEMM_LAYOUT_IMPLS:
-        raise ValueError(f"network.kernel_layout=gemm needs network.conv_impl in {', '.join(GEMM_LAYOUT_IMPLS)}, "
-                         f"got {net.conv_impl!r}")
+        raise ValueError(
+            f"network.kernel_layout=gemm needs network.conv_impl in {', '.join(GEMM_LAYOUT_IMPLS)}, "
+            f"got {net.conv_impl!r}"
+        )
     if net.dtype not in ("float32", "bfloat16", "float16"):
         raise ValueError(f"network.dtype={net.dtype!r} is not one of float32, bfloat16, float16")
     if len(task.stages) > agent.max_tasks:
@@ -287,9 +305,11 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
             raise ValueError(f"run.{key} must be >= 1, got {getattr(run, key)}")
     if run.stage_steps is not None:
         if len(run.stage_steps) != len(task.stages):
-            raise ValueError(f"run.stage_steps={list(run.stage_steps)} has {len(run.stage_steps)} entries, but task "
-                             f"{task.name!r} has {len(task.stages)} stages ({', '.join(map(str, task.stages))}): give one "
-                             "per stage, or null for run.steps_per_stage in every stage")
+            raise ValueError(
+                f"run.stage_steps={list(run.stage_steps)} has {len(run.stage_steps)} entries, but task "
+                f"{task.name!r} has {len(task.stages)} stages ({', '.join(map(str, task.stages))}): give one "
+                "per stage, or null for run.steps_per_stage in every stage"
+            )
         for i, n in enumerate(run.stage_steps):
             if n < 1:
                 raise ValueError(f"run.stage_steps[{i}] must be >= 1, got {n}")
@@ -300,23 +320,34 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         if n < 0:
             raise ValueError(f"agent.{key} must be >= 0, got {n}")
         if n and (agent.kind != "sf_rl" or agent.sf_reward_pairing != "arrival"):
-            raise ValueError(f"agent.{key}={n} adds goal arrivals to {what}: it needs agent.kind=sf_rl and "
-                             f"agent.sf_reward_pairing=arrival (got kind={agent.kind!r}, "
-                             f"sf_reward_pairing={agent.sf_reward_pairing!r})")
+            raise ValueError(
+                f"agent.{key}={n} adds goal arrivals to {what}: it needs agent.kind=sf_rl and "
+                f"agent.sf_reward_pairing=arrival (got kind={agent.kind!r}, "
+                f"sf_reward_pairing={agent.sf_reward_pairing!r})"
+            )
     if agent.goal_transitions and agent.old_head_data == "own":
-        raise ValueError("agent.goal_transitions adds to the current task's D_T; with agent.old_head_data=own "
-                         "every head has its own task's batch: set one of them back (goal_transitions=0 or "
-                         "old_head_data=current)")
+        raise ValueError(
+            "agent.goal_transitions adds to the current task's D_T; with agent.old_head_data=own "
+            "every head has its own task's batch: set one of them back (goal_transitions=0 or "
+            "old_head_data=current)"
+        )
     for key in ("sf_omega_weight", "sf_q_weight"):
         if getattr(agent, key) < 0:
             raise ValueError(f"agent.{key} must be >= 0, got {getattr(agent, key)}")
-    if agent.sf_q_weight and not (agent.kind == "sf_rl" and agent.fused_update and agent.sf_reward_pairing == "arrival"
-                                  and agent.old_head_data == "current" and agent.transfer != "omega"):
-        raise ValueError(f"agent.sf_q_weight={agent.sf_q_weight} is a term of SF-RL's fused update: it needs "
-                         f"agent.kind=sf_rl, agent.fused_update=true, agent.sf_reward_pairing=arrival, "
-                         f"agent.old_head_data=current and a transfer that trains ψ (got kind={agent.kind!r}, "
-                         f"fused_update={agent.fused_update}, sf_reward_pairing={agent.sf_reward_pairing!r}, "
-                         f"old_head_data={agent.old_head_data!r}, transfer={agent.transfer!r})")
+    if agent.sf_q_weight and not (
+        agent.kind == "sf_rl"
+        and agent.fused_update
+        and agent.sf_reward_pairing == "arrival"
+        and agent.old_head_data == "current"
+        and agent.transfer != "omega"
+    ):
+        raise ValueError(
+            f"agent.sf_q_weight={agent.sf_q_weight} is a term of SF-RL's fused update: it needs "
+            f"agent.kind=sf_rl, agent.fused_update=true, agent.sf_reward_pairing=arrival, "
+            f"agent.old_head_data=current and a transfer that trains ψ (got kind={agent.kind!r}, "
+            f"fused_update={agent.fused_update}, sf_reward_pairing={agent.sf_reward_pairing!r}, "
+            f"old_head_data={agent.old_head_data!r}, transfer={agent.transfer!r})"
+        )
     if agent.old_head_data not in ("current", "own"):
         raise ValueError(f"agent.old_head_data={agent.old_head_data!r} is not one of current, own")
     if not 0.0 < agent.goal_ring_fraction <= 1.0:

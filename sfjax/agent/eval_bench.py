@@ -27,42 +27,53 @@ import numpy as np
 
 
 def run(args, command, record, timeit):
-  import sfjax
-  from sfjax.agent import trainer
-  from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
+    import sfjax
+    from sfjax.agent import trainer
+    from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 
-  maps = [m for m in str(args.maze).split(",") if m]
-  if len(maps) < 2:
-    raise SystemExit(f"bench eval: --maze needs the stages of a transfer task, at least two maps "
-                     f"(e.g. map1,map2), got {args.maze!r}")
-  envs = [sfjax.make_env(m, **args.env) for m in maps]
-  k = len(maps) - 1
-  net = NetworkConfig(**args.net)
-  agent = AgentConfig(kind="sf_rl", transfer="sf_transfer", max_tasks=max(2, k + 1),
-                      replay_capacity=16 * args.num_envs)
-  eval_envs = args.eval_envs or RunConfig().eval_envs
-  eval_steps = args.eval_steps or RunConfig().eval_steps
-  run_cfg = RunConfig(num_envs=args.num_envs, eval_envs=eval_envs, eval_steps=eval_steps, num_seeds=1)
-  ts = None
-  for i, env in enumerate(envs):  # stage i from stage i - 1, as sfjax.train chains them
-    stage = trainer.make_stage(agent, net, run_cfg, env, i, old_envs=envs[:i])
-    ts = stage.init(jax.random.PRNGKey(i), ts)
-  tasks = list(range(k + 1))
-  keys = [jax.random.PRNGKey(100 + i) for i in tasks]
+    maps = [m for m in str(args.maze).split(",") if m]
+    if len(maps) < 2:
+        raise SystemExit(
+            f"bench eval: --maze needs the stages of a transfer task, at least two maps "
+            f"(e.g. map1,map2), got {args.maze!r}"
+        )
+    envs = [sfjax.make_env(m, **args.env) for m in maps]
+    k = len(maps) - 1
+    net = NetworkConfig(**args.net)
+    agent = AgentConfig(
+        kind="sf_rl", transfer="sf_transfer", max_tasks=max(2, k + 1), replay_capacity=16 * args.num_envs
+    )
+    eval_envs = args.eval_envs or RunConfig().eval_envs
+    eval_steps = args.eval_steps or RunConfig().eval_steps
+    run_cfg = RunConfig(num_envs=args.num_envs, eval_envs=eval_envs, eval_steps=eval_steps, num_seeds=1)
+    ts = None
+    for i, env in enumerate(envs):  # stage i from stage i - 1, as sfjax.train chains them
+        stage = trainer.make_stage(agent, net, run_cfg, env, i, old_envs=envs[:i])
+        ts = stage.init(jax.random.PRNGKey(i), ts)
+    tasks = list(range(k + 1))
+    keys = [jax.random.PRNGKey(100 + i) for i in tasks]
 
-  alone = lambda: [stage.evaluate(ts, keys[i], i) for i in tasks]  # (host values: each has run)
-  together = lambda: stage.evaluate_tasks(ts, keys, tasks)
-  a, b = alone(), together()
-  for i in tasks:  # the two ways must agree before their times mean anything
-    for key in b[i]:
-      np.testing.assert_allclose(a[i][key], b[i][key], rtol=1e-6, err_msg=f"task {i} {key}")
-  episodes = [b[i]["episodes"] for i in tasks]
-  t_alone, t_together = timeit(alone, reps=args.reps), timeit(together, reps=args.reps)
-  maze = ",".join(maps)
-  extra = dict(tasks=len(tasks), eval_envs=eval_envs, eval_steps=eval_steps, episodes=episodes,
-               dtype=net.dtype, conv_impl=net.conv_impl)
-  print(f"  {len(tasks)} tests of {eval_envs} envs: one after another {t_alone:.3f} s, together "
-        f"{t_together:.3f} s", flush=True)
-  yield record("eval.alone", t_alone, "s", eval_envs, maze, command, **extra)
-  yield record("eval.together", t_together, "s", eval_envs, maze, command, **extra)
-  yield record("eval.alone_over_together", t_alone / t_together, "x", eval_envs, maze, command, **extra)
+    alone = lambda: [stage.evaluate(ts, keys[i], i) for i in tasks]  # (host values: each has run)
+    together = lambda: stage.evaluate_tasks(ts, keys, tasks)
+    a, b = alone(), together()
+    for i in tasks:  # the two ways must agree before their times mean anything
+        for key in b[i]:
+            np.testing.assert_allclose(a[i][key], b[i][key], rtol=1e-6, err_msg=f"task {i} {key}")
+    episodes = [b[i]["episodes"] for i in tasks]
+    t_alone, t_together = timeit(alone, reps=args.reps), timeit(together, reps=args.reps)
+    maze = ",".join(maps)
+    extra = dict(
+        tasks=len(tasks),
+        eval_envs=eval_envs,
+        eval_steps=eval_steps,
+        episodes=episodes,
+        dtype=net.dtype,
+        conv_impl=net.conv_impl,
+    )
+    print(
+        f"  {len(tasks)} tests of {eval_envs} envs: one after another {t_alone:.3f} s, together {t_together:.3f} s",
+        flush=True,
+    )
+    yield record("eval.alone", t_alone, "s", eval_envs, maze, command, **extra)
+    yield record("eval.together", t_together, "s", eval_envs, maze, command, **extra)
+    yield record("eval.alone_over_together", t_alone / t_together, "x", eval_envs, maze, command, **extra)

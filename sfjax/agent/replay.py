@@ -267,8 +267,7 @@ def check_budget(
         )
     if need > 0.9 * budget_bytes:
         warnings.warn(
-            f"replay uses {need / 2**20:.1f} MiB, over 90% of the {budget_bytes / 2**20:.1f} MiB "
-            f"budget ({cfg})"
+            f"replay uses {need / 2**20:.1f} MiB, over 90% of the {budget_bytes / 2**20:.1f} MiB budget ({cfg})"
         )
     return need
 
@@ -341,6 +340,7 @@ class GoalFrames:
     frames [K, G, N, H, W, C]; time [K, G, N] int32 (absolute step t written there, -1 empty);
     ptr [K, cap, N] int32 (ring index of the step at that replay slot); counts [K, N] int32.
     """
+
     frames: jax.Array
     time: jax.Array
     ptr: jax.Array
@@ -355,9 +355,12 @@ def goal_init(buffer: ReplayBuffer, ring: int) -> GoalFrames:
     """An empty goal-frame store beside ``buffer`` with ``ring`` frames per task and env."""
     k, cap, n = buffer.num_tasks, buffer.capacity, buffer.num_envs
     ring = max(1, int(ring))
-    return GoalFrames(frames=jnp.zeros((k, ring, n) + buffer.frame_shape, buffer.frames.dtype),
-                      time=jnp.full((k, ring, n), -1, jnp.int32), ptr=jnp.zeros((k, cap, n), jnp.int32),
-                      counts=jnp.zeros((k, n), jnp.int32))
+    return GoalFrames(
+        frames=jnp.zeros((k, ring, n) + buffer.frame_shape, buffer.frames.dtype),
+        time=jnp.full((k, ring, n), -1, jnp.int32),
+        ptr=jnp.zeros((k, cap, n), jnp.int32),
+        counts=jnp.zeros((k, n), jnp.int32),
+    )
 
 
 def goal_add(goal: GoalFrames, buffer: ReplayBuffer, frame: jax.Array, terminal: jax.Array) -> GoalFrames:
@@ -371,7 +374,8 @@ def goal_add(goal: GoalFrames, buffer: ReplayBuffer, frame: jax.Array, terminal:
     g = jnp.mod(goal.counts[k], goal.ring)  # [N] the ring index each env would write
     old = goal.frames[k, g, envs]
     frames = goal.frames.at[k, g, envs].set(
-        jnp.where(terminal.reshape((-1,) + (1,) * (frame.ndim - 1)), frame.astype(old.dtype), old))
+        jnp.where(terminal.reshape((-1,) + (1,) * (frame.ndim - 1)), frame.astype(old.dtype), old)
+    )
     time = goal.time.at[k, g, envs].set(jnp.where(terminal, t, goal.time[k, g, envs]))
     ptr = goal.ptr.at[k, slot].set(g)
     counts = goal.counts.at[k].add(terminal.astype(jnp.int32))
@@ -449,7 +453,8 @@ def _flags_ok(buffer: ReplayBuffer, task, t, env) -> jax.Array:
     cap = buffer.capacity
     slot = jnp.mod(t, cap)
     return buffer.terminals[task, slot, env] | (
-        ~buffer.truncations[task, slot, env] & ~buffer.firsts[task, jnp.mod(t + 1, cap), env])
+        ~buffer.truncations[task, slot, env] & ~buffer.firsts[task, jnp.mod(t + 1, cap), env]
+    )
 
 
 def _transition_mask(buffer: ReplayBuffer, task) -> jax.Array:
@@ -537,9 +542,7 @@ def transitions_at(buffer: ReplayBuffer, task, t: jax.Array, env: jax.Array, val
     batch_size = t.shape[0]
     slot = jnp.mod(t, cap)
     firsts_k = buffer.firsts[task]
-    times = jnp.concatenate(
-        [_stack_times(firsts_k, t, env, cap), _stack_times(firsts_k, t + 1, env, cap)], axis=1
-    )
+    times = jnp.concatenate([_stack_times(firsts_k, t, env, cap), _stack_times(firsts_k, t + 1, env, cap)], axis=1)
     stacks = _gather_stacks(buffer.frames, task, times, env, cap)
     obs, next_obs = jnp.split(stacks, 2, axis=-1)
     terminal = buffer.terminals[task, slot, env]
@@ -557,9 +560,7 @@ def transitions_at(buffer: ReplayBuffer, task, t: jax.Array, env: jax.Array, val
     )
 
 
-def sample_reward_data(
-    buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None
-) -> RewardBatch:
+def sample_reward_data(buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None) -> RewardBatch:
     """Uniform batch of (s_t, R(s_t) := r_t) pairs of one task slot (default: current).
 
     Any retained step with an intact stack qualifies (truncated / terminal / newest included).
@@ -637,9 +638,7 @@ def sample_all_tasks(buffer: ReplayBuffer, rng: jax.Array, batch_size: int) -> T
     return jax.vmap(lambda key, i: sample(buffer, key, batch_size, i))(keys, ids)
 
 
-def sample_reward_data_all_tasks(
-    buffer: ReplayBuffer, rng: jax.Array, batch_size: int
-) -> RewardBatch:
+def sample_reward_data_all_tasks(buffer: ReplayBuffer, rng: jax.Array, batch_size: int) -> RewardBatch:
     """``sample_reward_data`` from every task slot: fields [K, B, ...] with ``valid``."""
     keys = jax.random.split(rng, buffer.num_tasks)
     ids = jnp.arange(buffer.num_tasks, dtype=jnp.int32)

@@ -45,10 +45,18 @@ import numpy as np
 
 FILL = 2048  # env steps of random play that fill the replay before updates are timed
 # (dtype, conv_impl, kernel_layout): named dtype-impl, with -gemm for network.kernel_layout=gemm
-VARIANTS = (("float32", "xla", "hwio"), ("bfloat16", "xla", "hwio"), ("bfloat16", "matmul", "hwio"),
-            ("bfloat16", "phase", "hwio"), ("bfloat16", "subpixel", "hwio"), ("bfloat16", "blocks", "hwio"),
-            ("bfloat16", "implicit", "hwio"), ("bfloat16", "matmul", "gemm"), ("bfloat16", "implicit", "gemm"),
-            ("bfloat16", "chain", "gemm"))
+VARIANTS = (
+    ("float32", "xla", "hwio"),
+    ("bfloat16", "xla", "hwio"),
+    ("bfloat16", "matmul", "hwio"),
+    ("bfloat16", "phase", "hwio"),
+    ("bfloat16", "subpixel", "hwio"),
+    ("bfloat16", "blocks", "hwio"),
+    ("bfloat16", "implicit", "hwio"),
+    ("bfloat16", "matmul", "gemm"),
+    ("bfloat16", "implicit", "gemm"),
+    ("bfloat16", "chain", "gemm"),
+)
 
 
 # A variant name's suffixes, each an AgentConfig change, in any order (bfloat16-implicit-gemm+cast+mu16)
@@ -63,349 +71,416 @@ NET_SUFFIXES = {ENC_MATMUL: ("encoder_impl", "matmul"), CONV2_MATMUL: ("encoder_
 
 
 def split_variant_all(name: str):
-  """``name`` -> (the network variant's name, {AgentConfig field: value}, {NetworkConfig field:
-  value}) of its suffixes, in any order."""
-  agent, net = {}, {}
-  while True:
-    suffix = next((x for x in (*SUFFIXES, *NET_SUFFIXES) if name.endswith(x)), None)
-    if suffix is None:
-      return name, agent, net
-    name = name[:-len(suffix)]
-    key, value = SUFFIXES.get(suffix) or NET_SUFFIXES[suffix]
-    (agent if suffix in SUFFIXES else net)[key] = value
+    """``name`` -> (the network variant's name, {AgentConfig field: value}, {NetworkConfig field:
+    value}) of its suffixes, in any order."""
+    agent, net = {}, {}
+    while True:
+        suffix = next((x for x in (*SUFFIXES, *NET_SUFFIXES) if name.endswith(x)), None)
+        if suffix is None:
+            return name, agent, net
+        name = name[: -len(suffix)]
+        key, value = SUFFIXES.get(suffix) or NET_SUFFIXES[suffix]
+        (agent if suffix in SUFFIXES else net)[key] = value
 
 
 def split_variant(name: str):
-  """``name`` -> (the network variant's name, {AgentConfig field: value} of its suffixes); the
-  network suffixes are stripped from the name (``split_variant_all`` returns them)."""
-  name, agent, _ = split_variant_all(name)
-  return name, agent
+    """``name`` -> (the network variant's name, {AgentConfig field: value} of its suffixes); the
+    network suffixes are stripped from the name (``split_variant_all`` returns them)."""
+    name, agent, _ = split_variant_all(name)
+    return name, agent
 
 
 def variant_name(dtype: str, impl: str, layout: str) -> str:
-  return f"{dtype}-{impl}" + ("" if layout == "hwio" else f"-{layout}")
+    return f"{dtype}-{impl}" + ("" if layout == "hwio" else f"-{layout}")
 
 
 def _with_own_params(learner, ts, obs, key=None):
-  """``ts`` with the parameters, ψ⁻ and Adam states of ``learner``'s network (another kernel
-  layout has other shapes; drawn from ``key``, default PRNGKey(0)); the replay and everything
-  else as they were."""
-  params = learner.init_params(jax.random.PRNGKey(0) if key is None else key, obs)
-  return ts.replace(params=params, target_params=learner.init_target(params),
-                    opt_state=learner.init_opt(params), compute_params=learner.working_copy(params))
+    """``ts`` with the parameters, ψ⁻ and Adam states of ``learner``'s network (another kernel
+    layout has other shapes; drawn from ``key``, default PRNGKey(0)); the replay and everything
+    else as they were."""
+    params = learner.init_params(jax.random.PRNGKey(0) if key is None else key, obs)
+    return ts.replace(
+        params=params,
+        target_params=learner.init_target(params),
+        opt_state=learner.init_opt(params),
+        compute_params=learner.working_copy(params),
+    )
 
 
 def _tree_broadcast(tree, k):
-  return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), tree)
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), tree)
 
 
 def _chunks_per_s(stage, ts, reps):
-  """Median seconds of one ``run_chunk`` (it donates its input, so the state is threaded)."""
-  ts, _ = stage.run_chunk(ts)  # warm-up (compiled already)
-  jax.block_until_ready(ts)
-  times = []
-  for _ in range(reps):
-    t = time.perf_counter()
-    ts, m = stage.run_chunk(ts)
+    """Median seconds of one ``run_chunk`` (it donates its input, so the state is threaded)."""
+    ts, _ = stage.run_chunk(ts)  # warm-up (compiled already)
     jax.block_until_ready(ts)
-    times.append(time.perf_counter() - t)
-  return float(np.median(times)), ts
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        ts, m = stage.run_chunk(ts)
+        jax.block_until_ready(ts)
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), ts
 
 
 def run(args, command, record, timeit):
-  """The records of ``python -m sfjax.bench train``, one by one (the module docstring lists them).
-  A ``--variants`` entry that fails (its kernels' first compile or run on a GPU, out of memory) is
-  named with its error and skipped; the others and the later records still come, and the bench
-  then exits with status 1 naming what failed."""
-  failed = []
-  yield from _run(args, command, record, timeit, failed)
-  if failed:
-    raise SystemExit(f"bench train: variant(s) {', '.join(failed)} failed (their errors above); "
-                     "every other record was written")
+    """The records of ``python -m sfjax.bench train``, one by one (the module docstring lists them).
+    A ``--variants`` entry that fails (its kernels' first compile or run on a GPU, out of memory) is
+    named with its error and skipped; the others and the later records still come, and the bench
+    then exits with status 1 naming what failed."""
+    failed = []
+    yield from _run(args, command, record, timeit, failed)
+    if failed:
+        raise SystemExit(
+            f"bench train: variant(s) {', '.join(failed)} failed (their errors above); every other record was written"
+        )
 
 
 def _run(args, command, record, timeit, failed):
-  import sfjax
-  from sfjax.agent import trainer, update as U
-  from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
+    import sfjax
+    from sfjax.agent import trainer, update as U
+    from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
 
-  maze = args.maze
-  env = sfjax.make_env(maze, **args.env)
-  seeds = [int(x) for x in str(args.seeds).split(",")]  # K, and more K timed as ...updates_per_s.k<K>
-  K, reps, n_upd = seeds[0], args.reps, args.updates
-  one_seed = not getattr(args, "no_1seed", False)  # --no-1seed: the K-seed records alone (one compile less each)
-  default = NetworkConfig(**args.net)
-  # Paper values otherwise; two task slots (a transfer run's ψ heads and replay). The replay holds
-  # the FILL steps with room to spare: an update samples by index, so its cost does not depend on
-  # the capacity, and the K-seed copies of the state must fit (100k transitions x 2 slots x 2
-  # rings per seed ran out of memory at K=32 on an H100); 8 x FILL transitions of 64x64 frames
-  # are still 67 MB per slot, more than the GPU's L2 cache, so sampling is not flattered.
-  agent = AgentConfig(kind="sf_rl", learning_starts=FILL, max_tasks=2, replay_capacity=8 * FILL)
-  run1 = RunConfig(num_envs=args.num_envs, chunk_steps=FILL, num_seeds=1)
-  names = [variant_name(*v) for v in VARIANTS]
-  chosen = names if args.variants == "all" else args.variants.split(",")
-  bad = [v for v in chosen if split_variant(v)[0] not in names]
-  if bad:
-    raise SystemExit(f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all "
-                     "(each may end in " + ", ".join([f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items()]
-                                                     + [f"{x}: network.{k}={v}" for x, (k, v) in NET_SUFFIXES.items()])
-                     + ")")
-  from sfjax.agent.config import ADAM_IMPLS
-  bad = [a for a in (getattr(args, "adam", None) or "").split(",") if a and a not in ADAM_IMPLS]
-  if bad:
-    raise SystemExit(f"bench train: unknown --adam {', '.join(bad)}; valid: {', '.join(ADAM_IMPLS)}")
+    maze = args.maze
+    env = sfjax.make_env(maze, **args.env)
+    seeds = [int(x) for x in str(args.seeds).split(",")]  # K, and more K timed as ...updates_per_s.k<K>
+    K, reps, n_upd = seeds[0], args.reps, args.updates
+    one_seed = not getattr(args, "no_1seed", False)  # --no-1seed: the K-seed records alone (one compile less each)
+    default = NetworkConfig(**args.net)
+    # Paper values otherwise; two task slots (a transfer run's ψ heads and replay). The replay holds
+    # the FILL steps with room to spare: an update samples by index, so its cost does not depend on
+    # the capacity, and the K-seed copies of the state must fit (100k transitions x 2 slots x 2
+    # rings per seed ran out of memory at K=32 on an H100); 8 x FILL transitions of 64x64 frames
+    # are still 67 MB per slot, more than the GPU's L2 cache, so sampling is not flattered.
+    agent = AgentConfig(kind="sf_rl", learning_starts=FILL, max_tasks=2, replay_capacity=8 * FILL)
+    run1 = RunConfig(num_envs=args.num_envs, chunk_steps=FILL, num_seeds=1)
+    names = [variant_name(*v) for v in VARIANTS]
+    chosen = names if args.variants == "all" else args.variants.split(",")
+    bad = [v for v in chosen if split_variant(v)[0] not in names]
+    if bad:
+        raise SystemExit(
+            f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all "
+            "(each may end in "
+            + ", ".join(
+                [f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items()]
+                + [f"{x}: network.{k}={v}" for x, (k, v) in NET_SUFFIXES.items()]
+            )
+            + ")"
+        )
+    from sfjax.agent.config import ADAM_IMPLS
 
-  # A replay filled by the trainer itself: one chunk of FILL env steps, no update due yet.
-  stage = trainer.make_stage(agent, default, run1, env, 0)
-  t0 = time.perf_counter()
-  ts, _ = stage.run_chunk(stage.init(jax.random.PRNGKey(0)))
-  jax.block_until_ready(ts)
-  print(f"filled replay with {FILL} env steps (compile included) in {time.perf_counter() - t0:.1f} s",
-        flush=True)
+    bad = [a for a in (getattr(args, "adam", None) or "").split(",") if a and a not in ADAM_IMPLS]
+    if bad:
+        raise SystemExit(f"bench train: unknown --adam {', '.join(bad)}; valid: {', '.join(ADAM_IMPLS)}")
 
-  def updates(learner, vmapped):
-    """``n_upd`` updates of one seed's state, or (``vmapped``) of states stacked over seeds: a K
-    of 1 is one seed vmapped, as the K-seed records' states are stacked whatever K is."""
-    upd = jax.vmap(learner.update) if vmapped else learner.update
+    # A replay filled by the trainer itself: one chunk of FILL env steps, no update due yet.
+    stage = trainer.make_stage(agent, default, run1, env, 0)
+    t0 = time.perf_counter()
+    ts, _ = stage.run_chunk(stage.init(jax.random.PRNGKey(0)))
+    jax.block_until_ready(ts)
+    print(f"filled replay with {FILL} env steps (compile included) in {time.perf_counter() - t0:.1f} s", flush=True)
 
-    def many(t):
-      return jax.lax.fori_loop(0, n_upd, lambda i, t: upd(t)[0], t)
-    return jax.jit(many)
+    def updates(learner, vmapped):
+        """``n_upd`` updates of one seed's state, or (``vmapped``) of states stacked over seeds: a K
+        of 1 is one seed vmapped, as the K-seed records' states are stacked whatever K is."""
+        upd = jax.vmap(learner.update) if vmapped else learner.update
 
-  base = (default.dtype, default.conv_impl, default.kernel_layout)
+        def many(t):
+            return jax.lax.fori_loop(0, n_upd, lambda i, t: upd(t)[0], t)
 
-  def variant(name):
-    """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
-    where it is the default network, else None."""
-    net_name, changes, net_changes = split_variant_all(name)
-    dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == net_name)
-    net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout, **net_changes)
-    agent_v = dataclasses.replace(agent, **changes)
-    learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
-    is_base = (dtype, impl, layout) == base and agent_v == agent and net == default
-    tags = ["." + name] + ([""] if is_base else [])
-    extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
-    if layout != "hwio":
-      extra["kernel_layout"] = layout
-    extra.update({k: v for k, v in changes.items() if getattr(agent, k) != v})
-    extra.update({k: v for k, v in net_changes.items() if getattr(default, k) != v})
-    vts = (learner.kept(ts) if layout == default.kernel_layout
-           else _with_own_params(learner, ts, stage._dummy_obs))
+        return jax.jit(many)
+
+    base = (default.dtype, default.conv_impl, default.kernel_layout)
+
+    def variant(name):
+        """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
+        where it is the default network, else None."""
+        net_name, changes, net_changes = split_variant_all(name)
+        dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == net_name)
+        net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout, **net_changes)
+        agent_v = dataclasses.replace(agent, **changes)
+        learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
+        is_base = (dtype, impl, layout) == base and agent_v == agent and net == default
+        tags = ["." + name] + ([""] if is_base else [])
+        extra = dict(batch=agent.batch_size, dtype=dtype, conv_impl=impl, obs=list(env.observation_shape))
+        if layout != "hwio":
+            extra["kernel_layout"] = layout
+        extra.update({k: v for k, v in changes.items() if getattr(agent, k) != v})
+        extra.update({k: v for k, v in net_changes.items() if getattr(default, k) != v})
+        vts = learner.kept(ts) if layout == default.kernel_layout else _with_own_params(learner, ts, stage._dummy_obs)
+        if one_seed:
+            t1 = timeit(updates(learner, False), vts, reps=reps)
+            for tag in tags:
+                yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze, command, **extra))
+            print(f"  {name}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
+        got = None
+        for i, k in enumerate(seeds):
+            tk = timeit(updates(learner, True), _tree_broadcast(vts, k), reps=reps)
+            if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default) and time
+                got = (k * n_upd / tk, tk)
+            for tag in tags:
+                yield (
+                    record(
+                        f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""),
+                        k * n_upd / tk,
+                        "updates/s",
+                        k,
+                        maze,
+                        command,
+                        seeds=k,
+                        **extra,
+                    )
+                )
+            print(f"  {name}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
+        return got
+
+    fused_k = default_tk = None
+    # in the order asked for: where a device command may be cut short, the first ones come back
+    for name in chosen:
+        try:
+            got = yield from variant(name)
+        except Exception as e:  # noqa: BLE001 -- one variant's failure must not cost the others' times
+            # (a kernel's first compile or run on a GPU, an out-of-memory): say which and go on
+            failed.append(name)
+            traceback.print_exc()
+            first = (str(e).strip().splitlines() or [""])[0][:300]
+            print(f"  {name}: FAILED, no record: {type(e).__name__}: {first}", flush=True)
+            continue
+        if got is not None:
+            fused_k, default_tk = got
+
+    if getattr(args, "unfused", False):  # the reference: the two SGD steps as two passes
+        agent_u = dataclasses.replace(agent, fused_update=False)
+        learner = U.SFLearner(agent_u, trainer.build_model(agent_u, default, env), 0)
+        extra = dict(batch=agent.batch_size, dtype=default.dtype, conv_impl=default.conv_impl, fused_update=False)
+        if one_seed:
+            t1 = timeit(updates(learner, False), ts, reps=reps)
+            yield record("train.sf.updates_per_s.1seed.unfused", n_upd / t1, "updates/s", 1, maze, command, **extra)
+        tk = timeit(updates(learner, True), _tree_broadcast(ts, K), reps=reps)
+        yield record("train.sf.updates_per_s.unfused", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
+        if fused_k is not None:
+            yield record("train.sf.fused_over_unfused", fused_k / (K * n_upd / tk), "x", K, maze, command, seeds=K)
+        print(
+            "  unfused: "
+            + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
+            + f"{K} seeds {K * n_upd / tk:,.0f} updates/s",
+            flush=True,
+        )
+
+    for impl in [a for a in (getattr(args, "adam", None) or "").split(",") if a]:
+        yield from _adam_variant(
+            impl, agent, default, env, ts, K, n_upd, reps, updates, timeit, record, maze, command, default_tk, one_seed
+        )
+
+    if getattr(args, "hlo", None):  # the K-seed update as XLA compiled it (fusion names = the profile's)
+        import gzip
+
+        learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
+        text = updates(learner, True).lower(_tree_broadcast(ts, K)).compile().as_text()
+        os.makedirs(args.hlo, exist_ok=True)
+        path = os.path.join(args.hlo, f"update_k{K}.hlo.txt.gz")
+        with gzip.open(path, "wt", encoding="utf-8") as f:
+            f.write(text)
+        print(f"compiled HLO of the {K}-seed update: {path}", flush=True)
+
+    if getattr(args, "profile", None):  # a trace of the default variant's K-seed updates
+        from sfjax import profiling
+
+        learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
+        fn, tk_state = updates(learner, True), _tree_broadcast(ts, K)
+        jax.block_until_ready(fn(tk_state))  # compiled and warm outside the trace
+        with profiling.trace(args.profile):
+            jax.block_until_ready(fn(tk_state))
+        rows = profiling.summarise(args.profile)
+        with open(os.path.join(args.profile, "kernels.json"), "w", encoding="utf-8") as f:
+            json.dump(
+                dict(
+                    command=command,
+                    seeds=K,
+                    updates=n_upd,
+                    dtype=default.dtype,
+                    conv_impl=default.conv_impl,
+                    kernels=rows,
+                ),
+                f,
+                indent=1,
+            )
+        print(f"profile of {n_upd} updates x {K} seeds ({args.profile}/kernels.json):")
+        print(profiling.table(rows[:30]), flush=True)
+        del tk_state
+
+    if args.breakdown:
+        yield from _breakdown(args, command, record, timeit, agent, default, env, ts, K)
+        for dtype, impl, layout in VARIANTS:  # the decoder alone under every other variant asked for
+            if (
+                variant_name(dtype, impl, layout) in {split_variant(c)[0] for c in chosen}
+                and (dtype, impl, layout) != base
+            ):
+                net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
+                yield from _breakdown(
+                    args,
+                    command,
+                    record,
+                    timeit,
+                    agent,
+                    net,
+                    env,
+                    ts,
+                    K,
+                    only=("decoder",),
+                    tag="." + variant_name(dtype, impl, layout),
+                )
+
+    if getattr(args, "no_chunks", False):
+        return
+    # Whole chunks at the paper's ratio: the filled state continues with updates due from now on.
+    sec, ts = _chunks_per_s(stage, ts, reps)
+    extra = dict(
+        num_envs=args.num_envs, update_every=agent.update_every, dtype=default.dtype, conv_impl=default.conv_impl
+    )
+    chunk = stage.iterations * args.num_envs  # env steps per seed of one chunk
+    yield (record("train.sf.env_steps_per_s", chunk / sec, "env-steps/s", 1, maze, command, **extra))
+    del ts
+    runk = dataclasses.replace(run1, num_seeds=K)
+    stage_k = trainer.make_stage(agent, default, runk, env, 0)
+    tsk, _ = stage_k.run_chunk(stage_k.init(jax.random.PRNGKey(0)))
+    sec, tsk = _chunks_per_s(stage_k, tsk, reps)
+    yield (
+        record(f"train.sf.env_steps_per_s.{K}seeds", K * chunk / sec, "env-steps/s", K, maze, command, seeds=K, **extra)
+    )
+
+
+def _adam_variant(
+    impl, agent, net, env, ts, K, n_upd, reps, updates, timeit, record, maze, command, ref_tk=None, one_seed=True
+):
+    """``--adam IMPL``: the default network's update with ``agent.adam_impl=IMPL``, 1 and K seeds,
+    ``train.sf.updates_per_s[.1seed].adam_IMPL``, and ``train.sf.adam_IMPL_over_optax`` (K seeds,
+    against ``adam_impl=optax`` timed in the same run: ``ref_tk``, the default variant's K-seed time,
+    or timed here). Each record carries
+    ``max_abs_diff_vs_optax``: the largest difference of any parameter after one update from the
+    same state, so a kernel that compiles but computes something else shows here."""
+    from sfjax.agent import trainer, update as U
+
+    def learner_of(a):
+        cfg = dataclasses.replace(agent, adam_impl=a)
+        return U.SFLearner(cfg, trainer.build_model(cfg, net, env), 0)
+
+    ref, new = learner_of("optax"), learner_of(impl)
+    one = lambda learner: jax.jit(lambda t: learner.update(t)[0].params)
+    diff = max(
+        float(jnp.max(jnp.abs(a - b)))
+        for a, b in zip(jax.tree_util.tree_leaves(one(new)(ts)), jax.tree_util.tree_leaves(one(ref)(ts)))
+    )
+    extra = dict(
+        batch=agent.batch_size, dtype=net.dtype, conv_impl=net.conv_impl, adam_impl=impl, max_abs_diff_vs_optax=diff
+    )
     if one_seed:
-      t1 = timeit(updates(learner, False), vts, reps=reps)
-      for tag in tags:
-        yield (record(f"train.sf.updates_per_s.1seed{tag}", n_upd / t1, "updates/s", 1, maze,
-                          command, **extra))
-      print(f"  {name}: 1 seed {n_upd / t1:,.0f} updates/s", flush=True)
-    got = None
-    for i, k in enumerate(seeds):
-      tk = timeit(updates(learner, True), _tree_broadcast(vts, k), reps=reps)
-      if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default) and time
-        got = (k * n_upd / tk, tk)
-      for tag in tags:
-        yield (record(f"train.sf.updates_per_s{tag}" + (f".k{k}" if i else ""), k * n_upd / tk, "updates/s",
-                      k, maze, command, seeds=k, **extra))
-      print(f"  {name}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
-    return got
-
-  fused_k = default_tk = None
-  # in the order asked for: where a device command may be cut short, the first ones come back
-  for name in chosen:
-    try:
-      got = yield from variant(name)
-    except Exception as e:  # noqa: BLE001 -- one variant's failure must not cost the others' times
-      # (a kernel's first compile or run on a GPU, an out-of-memory): say which and go on
-      failed.append(name)
-      traceback.print_exc()
-      first = (str(e).strip().splitlines() or [""])[0][:300]
-      print(f"  {name}: FAILED, no record: {type(e).__name__}: {first}", flush=True)
-      continue
-    if got is not None:
-      fused_k, default_tk = got
-
-  if getattr(args, "unfused", False):  # the reference: the two SGD steps as two passes
-    agent_u = dataclasses.replace(agent, fused_update=False)
-    learner = U.SFLearner(agent_u, trainer.build_model(agent_u, default, env), 0)
-    extra = dict(batch=agent.batch_size, dtype=default.dtype, conv_impl=default.conv_impl, fused_update=False)
-    if one_seed:
-      t1 = timeit(updates(learner, False), ts, reps=reps)
-      yield record("train.sf.updates_per_s.1seed.unfused", n_upd / t1, "updates/s", 1, maze, command, **extra)
-    tk = timeit(updates(learner, True), _tree_broadcast(ts, K), reps=reps)
-    yield record("train.sf.updates_per_s.unfused", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
-    if fused_k is not None:
-      yield record("train.sf.fused_over_unfused", fused_k / (K * n_upd / tk), "x", K, maze, command, seeds=K)
-    print("  unfused: " + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
-          + f"{K} seeds {K * n_upd / tk:,.0f} updates/s", flush=True)
-
-  for impl in [a for a in (getattr(args, "adam", None) or "").split(",") if a]:
-    yield from _adam_variant(impl, agent, default, env, ts, K, n_upd, reps, updates, timeit, record,
-                             maze, command, default_tk, one_seed)
-
-  if getattr(args, "hlo", None):  # the K-seed update as XLA compiled it (fusion names = the profile's)
-    import gzip
-
-    learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
-    text = updates(learner, True).lower(_tree_broadcast(ts, K)).compile().as_text()
-    os.makedirs(args.hlo, exist_ok=True)
-    path = os.path.join(args.hlo, f"update_k{K}.hlo.txt.gz")
-    with gzip.open(path, "wt", encoding="utf-8") as f:
-      f.write(text)
-    print(f"compiled HLO of the {K}-seed update: {path}", flush=True)
-
-  if getattr(args, "profile", None):  # a trace of the default variant's K-seed updates
-    from sfjax import profiling
-
-    learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
-    fn, tk_state = updates(learner, True), _tree_broadcast(ts, K)
-    jax.block_until_ready(fn(tk_state))  # compiled and warm outside the trace
-    with profiling.trace(args.profile):
-      jax.block_until_ready(fn(tk_state))
-    rows = profiling.summarise(args.profile)
-    with open(os.path.join(args.profile, "kernels.json"), "w", encoding="utf-8") as f:
-      json.dump(dict(command=command, seeds=K, updates=n_upd, dtype=default.dtype, conv_impl=default.conv_impl,
-                     kernels=rows), f, indent=1)
-    print(f"profile of {n_upd} updates x {K} seeds ({args.profile}/kernels.json):")
-    print(profiling.table(rows[:30]), flush=True)
-    del tk_state
-
-  if args.breakdown:
-    yield from _breakdown(args, command, record, timeit, agent, default, env, ts, K)
-    for dtype, impl, layout in VARIANTS:  # the decoder alone under every other variant asked for
-      if variant_name(dtype, impl, layout) in {split_variant(c)[0] for c in chosen} and (dtype, impl, layout) != base:
-        net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
-        yield from _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=("decoder",),
-                              tag="." + variant_name(dtype, impl, layout))
-
-  if getattr(args, "no_chunks", False):
-    return
-  # Whole chunks at the paper's ratio: the filled state continues with updates due from now on.
-  sec, ts = _chunks_per_s(stage, ts, reps)
-  extra = dict(num_envs=args.num_envs, update_every=agent.update_every, dtype=default.dtype,
-               conv_impl=default.conv_impl)
-  chunk = stage.iterations * args.num_envs  # env steps per seed of one chunk
-  yield (record("train.sf.env_steps_per_s", chunk / sec, "env-steps/s", 1, maze, command, **extra))
-  del ts
-  runk = dataclasses.replace(run1, num_seeds=K)
-  stage_k = trainer.make_stage(agent, default, runk, env, 0)
-  tsk, _ = stage_k.run_chunk(stage_k.init(jax.random.PRNGKey(0)))
-  sec, tsk = _chunks_per_s(stage_k, tsk, reps)
-  yield (record(f"train.sf.env_steps_per_s.{K}seeds", K * chunk / sec, "env-steps/s", K, maze,
-                    command, seeds=K, **extra))
-
-
-def _adam_variant(impl, agent, net, env, ts, K, n_upd, reps, updates, timeit, record, maze, command,
-                  ref_tk=None, one_seed=True):
-  """``--adam IMPL``: the default network's update with ``agent.adam_impl=IMPL``, 1 and K seeds,
-  ``train.sf.updates_per_s[.1seed].adam_IMPL``, and ``train.sf.adam_IMPL_over_optax`` (K seeds,
-  against ``adam_impl=optax`` timed in the same run: ``ref_tk``, the default variant's K-seed time,
-  or timed here). Each record carries
-  ``max_abs_diff_vs_optax``: the largest difference of any parameter after one update from the
-  same state, so a kernel that compiles but computes something else shows here."""
-  from sfjax.agent import trainer, update as U
-
-  def learner_of(a):
-    cfg = dataclasses.replace(agent, adam_impl=a)
-    return U.SFLearner(cfg, trainer.build_model(cfg, net, env), 0)
-
-  ref, new = learner_of("optax"), learner_of(impl)
-  one = lambda learner: jax.jit(lambda t: learner.update(t)[0].params)
-  diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
-      jax.tree_util.tree_leaves(one(new)(ts)), jax.tree_util.tree_leaves(one(ref)(ts))))
-  extra = dict(batch=agent.batch_size, dtype=net.dtype, conv_impl=net.conv_impl, adam_impl=impl,
-               max_abs_diff_vs_optax=diff)
-  if one_seed:
-    t1 = timeit(updates(new, False), ts, reps=reps)
-    yield record(f"train.sf.updates_per_s.1seed.adam_{impl}", n_upd / t1, "updates/s", 1, maze, command, **extra)
-  tk = timeit(updates(new, True), _tree_broadcast(ts, K), reps=reps)
-  tr = ref_tk if ref_tk is not None else timeit(updates(ref, True), _tree_broadcast(ts, K), reps=reps)
-  yield record(f"train.sf.updates_per_s.adam_{impl}", K * n_upd / tk, "updates/s", K, maze, command,
-               seeds=K, **extra)
-  yield record(f"train.sf.adam_{impl}_over_optax", tr / tk, "x", K, maze, command, seeds=K,
-               adam_impl=impl)
-  print(f"  adam_impl={impl}: " + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
+        t1 = timeit(updates(new, False), ts, reps=reps)
+        yield record(f"train.sf.updates_per_s.1seed.adam_{impl}", n_upd / t1, "updates/s", 1, maze, command, **extra)
+    tk = timeit(updates(new, True), _tree_broadcast(ts, K), reps=reps)
+    tr = ref_tk if ref_tk is not None else timeit(updates(ref, True), _tree_broadcast(ts, K), reps=reps)
+    yield record(f"train.sf.updates_per_s.adam_{impl}", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
+    yield record(f"train.sf.adam_{impl}_over_optax", tr / tk, "x", K, maze, command, seeds=K, adam_impl=impl)
+    print(
+        f"  adam_impl={impl}: "
+        + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
         + f"{K} seeds {K * n_upd / tk:,.0f} updates/s (optax {K * n_upd / tr:,.0f}); "
-        f"max |param diff| vs optax after one update {diff:.2e}", flush=True)
+        f"max |param diff| vs optax after one update {diff:.2e}",
+        flush=True,
+    )
 
 
 def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None, tag=""):
-  """Where an update's time goes: its parts timed alone (same batches, same network), 1 seed and
-  K seeds. ``train.sf.part.<name>[.Kseeds]`` in calls/s (with K seeds, one call is the part of
-  all K seeds, vmapped). ``python -m sfjax.bench train --breakdown``:
+    """Where an update's time goes: its parts timed alone (same batches, same network), 1 seed and
+    K seeds. ``train.sf.part.<name>[.Kseeds]`` in calls/s (with K seeds, one call is the part of
+    all K seeds, vmapped). ``python -m sfjax.bench train --breakdown``:
 
-    sample    the three replay batches of an update (transitions, reward data, arrival frames)
-    eq6       value_and_grad of Eq. 6 w.r.t. θ_ψ (two encoder passes, ψ heads), no optimiser
-    eq7       value_and_grad of Eq. 7 w.r.t. θ_φ, θ_d, ω (encoder + decoder forward and backward)
-    fused     both gradients from one pass on one batch (``SFLearner.fused_grads``, the default)
-    decoder   forward + backward of the decoder alone on a batch of φ
-    adam      the two clipped Adam steps (moments read and written) on gradients shaped like the
-              parameters
-  """
-  import optax
-  from sfjax.agent import replay as replay_lib, trainer, update as U
+      sample    the three replay batches of an update (transitions, reward data, arrival frames)
+      eq6       value_and_grad of Eq. 6 w.r.t. θ_ψ (two encoder passes, ψ heads), no optimiser
+      eq7       value_and_grad of Eq. 7 w.r.t. θ_φ, θ_d, ω (encoder + decoder forward and backward)
+      fused     both gradients from one pass on one batch (``SFLearner.fused_grads``, the default)
+      decoder   forward + backward of the decoder alone on a batch of φ
+      adam      the two clipped Adam steps (moments read and written) on gradients shaped like the
+                parameters
+    """
+    import optax
+    from sfjax.agent import replay as replay_lib, trainer, update as U
 
-  learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
-  model, B, n = learner.model, agent.batch_size, args.updates
-  if net.kernel_layout != "hwio":  # ts holds the default network's (hwio) parameters
-    ts = _with_own_params(learner, ts, jnp.zeros((1,) + tuple(env.observation_shape), ts.replay.frames.dtype))
-  else:  # and its working copy (none for another dtype)
-    ts = learner.kept(ts)
+    learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
+    model, B, n = learner.model, agent.batch_size, args.updates
+    if net.kernel_layout != "hwio":  # ts holds the default network's (hwio) parameters
+        ts = _with_own_params(learner, ts, jnp.zeros((1,) + tuple(env.observation_shape), ts.replay.frames.dtype))
+    else:  # and its working copy (none for another dtype)
+        ts = learner.kept(ts)
 
-  def batches(t, key):
-    k1, k2 = jax.random.split(key)
-    tr = replay_lib.sample(t.replay, k1, B)
-    tr = U.with_arrival(tr, t.next_frames)
-    rb = U.arrival_reward_data(replay_lib.sample(t.replay, k2, B), t.next_frames)
-    return tr, rb
+    def batches(t, key):
+        k1, k2 = jax.random.split(key)
+        tr = replay_lib.sample(t.replay, k1, B)
+        tr = U.with_arrival(tr, t.next_frames)
+        rb = U.arrival_reward_data(replay_lib.sample(t.replay, k2, B), t.next_frames)
+        return tr, rb
 
-  def part_eq6(t, key):
-    tr, _ = batches(t, key)
-    fwd = learner.forward_params(t)
-    return jax.grad(learner._sf_loss)(fwd["psi"], fwd, t.target_params, t.memory, tr, t.hp["gamma"])
+    def part_eq6(t, key):
+        tr, _ = batches(t, key)
+        fwd = learner.forward_params(t)
+        return jax.grad(learner._sf_loss)(fwd["psi"], fwd, t.target_params, t.memory, tr, t.hp["gamma"])
 
-  def part_eq7(t, key):
-    _, rb = batches(t, key)
-    fwd = learner.forward_params(t)
-    train_p = {k: fwd[k] for k in learner.feat_keys}
-    return jax.grad(lambda p: learner._feat_loss(p, fwd, t.memory, rb, None, t.hp)[0])(train_p)
+    def part_eq7(t, key):
+        _, rb = batches(t, key)
+        fwd = learner.forward_params(t)
+        train_p = {k: fwd[k] for k in learner.feat_keys}
+        return jax.grad(lambda p: learner._feat_loss(p, fwd, t.memory, rb, None, t.hp)[0])(train_p)
 
-  def part_decoder(t, key):
-    phi = jax.random.normal(key, (B, net.feature_dim))
-    fwd = learner.forward_params(t)
-    f = lambda p: jnp.sum(model.apply({"params": {**fwd, "decoder": p}}, phi,
-                                      method=model.decode).astype(jnp.float32) ** 2)
-    return jax.grad(f)(fwd["decoder"])
+    def part_decoder(t, key):
+        phi = jax.random.normal(key, (B, net.feature_dim))
+        fwd = learner.forward_params(t)
+        f = lambda p: jnp.sum(
+            model.apply({"params": {**fwd, "decoder": p}}, phi, method=model.decode).astype(jnp.float32) ** 2
+        )
+        return jax.grad(f)(fwd["decoder"])
 
-  def part_adam(t, key):
-    # The two clipped Adam steps on the TrainState's own optimiser states (their moments are
-    # read and written, as in the update), gradients shaped like the parameters.
-    feat = {k: t.params[k] for k in learner.feat_keys}
-    out = []
-    for name, p in (("sf", t.params["psi"]), ("feat", feat)):
-      u, state = learner.tx.update(jax.tree_util.tree_map(lambda x: x * 1e-3, p), t.opt_state[name], p)
-      out.append((optax.apply_updates(p, u), state))
-    return out
+    def part_adam(t, key):
+        # The two clipped Adam steps on the TrainState's own optimiser states (their moments are
+        # read and written, as in the update), gradients shaped like the parameters.
+        feat = {k: t.params[k] for k in learner.feat_keys}
+        out = []
+        for name, p in (("sf", t.params["psi"]), ("feat", feat)):
+            u, state = learner.tx.update(jax.tree_util.tree_map(lambda x: x * 1e-3, p), t.opt_state[name], p)
+            out.append((optax.apply_updates(p, u), state))
+        return out
 
-  def part_fused(t, key):
-    tr, _ = batches(t, key)
-    return learner.fused_grads(learner.forward_params(t), t.target_params, t.memory, tr, None, t.hp)
+    def part_fused(t, key):
+        tr, _ = batches(t, key)
+        return learner.fused_grads(learner.forward_params(t), t.target_params, t.memory, tr, None, t.hp)
 
-  parts = dict(sample=batches, eq6=part_eq6, eq7=part_eq7, fused=part_fused, decoder=part_decoder,
-               adam=part_adam)
-  for name, fn in parts.items():
-    if only is not None and name not in only:
-      continue
-    for k in (1, K):
-      one = fn if k == 1 else jax.vmap(fn)
+    parts = dict(sample=batches, eq6=part_eq6, eq7=part_eq7, fused=part_fused, decoder=part_decoder, adam=part_adam)
+    for name, fn in parts.items():
+        if only is not None and name not in only:
+            continue
+        for k in (1, K):
+            one = fn if k == 1 else jax.vmap(fn)
 
-      def many(t, one=one, k=k):
-        keys = jax.random.split(jax.random.PRNGKey(0), n * k).reshape((n, k, 2) if k > 1 else (n, 2))
+            def many(t, one=one, k=k):
+                keys = jax.random.split(jax.random.PRNGKey(0), n * k).reshape((n, k, 2) if k > 1 else (n, 2))
 
-        def body(i, acc):
-          out = one(t, keys[i])
-          return acc + sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(out)) * 0.0
-        return jax.lax.fori_loop(0, n, body, jnp.zeros(()))
-      tsk = ts if k == 1 else _tree_broadcast(ts, k)
-      sec = timeit(jax.jit(many), tsk, reps=args.reps)
-      ktag = "" if k == 1 else f".{k}seeds"
-      yield record(f"train.sf.part.{name}{ktag}{tag}", n / sec, "calls/s", k, args.maze, command,
-                   dtype=net.dtype, conv_impl=net.conv_impl, batch=B)
+                def body(i, acc):
+                    out = one(t, keys[i])
+                    return acc + sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(out)) * 0.0
+
+                return jax.lax.fori_loop(0, n, body, jnp.zeros(()))
+
+            tsk = ts if k == 1 else _tree_broadcast(ts, k)
+            sec = timeit(jax.jit(many), tsk, reps=args.reps)
+            ktag = "" if k == 1 else f".{k}seeds"
+            yield record(
+                f"train.sf.part.{name}{ktag}{tag}",
+                n / sec,
+                "calls/s",
+                k,
+                args.maze,
+                command,
+                dtype=net.dtype,
+                conv_impl=net.conv_impl,
+                batch=B,
+            )

@@ -4,5 +4,19 @@ from sfjax.mazes.env import EnvConfig, MazeEnv, State, config_keys, make_config,
 from sfjax.mazes.layout import Layout, LayoutError, load, parse, registered
 from sfjax.mazes.wrappers import AutoReset, VmapEnv, batched
 
-__all__ = ["EnvConfig", "MazeEnv", "State", "config_keys", "make_config", "make_env", "Layout",
-           "LayoutError", "load", "parse", "registered", "AutoReset", "VmapEnv", "batched"]
+__all__ = [
+    "EnvConfig",
+    "MazeEnv",
+    "State",
+    "config_keys",
+    "make_config",
+    "make_env",
+    "Layout",
+    "LayoutError",
+    "load",
+    "parse",
+    "registered",
+    "AutoReset",
+    "VmapEnv",
+    "batched",
+]

@@ -267,8 +267,10 @@ class OptimalStats(NamedTuple):
     n_states: int  # start cells x 4 headings
 
     def __str__(self) -> str:
-        return (f"{self.steps_mean:.2f} +- {self.steps_std:.2f} steps, reward {self.reward_mean:.3f} "
-                f"+- {self.reward_std:.3f} over {self.n_states} start states")
+        return (
+            f"{self.steps_mean:.2f} +- {self.steps_std:.2f} steps, reward {self.reward_mean:.3f} "
+            f"+- {self.reward_std:.3f} over {self.n_states} start states"
+        )
 
 
 def mean_optimal_steps(layout: Layout) -> OptimalStats:

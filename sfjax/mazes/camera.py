@@ -94,15 +94,21 @@ class Scene:
                 planes.append((d.geom_xpos[g], m.geom_size[g, :2], g))
         f32 = lambda x, n: np.asarray(x, np.float32).reshape(-1, n) if n else np.asarray(x, np.float32)
         return Scene(
-            box_lo=f32([b[0] for b in boxes], 3), box_hi=f32([b[1] for b in boxes], 3),
+            box_lo=f32([b[0] for b in boxes], 3),
+            box_hi=f32([b[1] for b in boxes], 3),
             box_id=np.array([b[2] for b in boxes], np.int32),
-            plane_z=f32([p[0][2] for p in planes], 0), plane_half=f32([p[1] for p in planes], 2),
-            plane_xy=f32([p[0][:2] for p in planes], 2), plane_id=np.array([p[2] for p in planes], np.int32),
-            sphere_c=f32([s[0] for s in spheres], 3), sphere_r=f32([s[1] for s in spheres], 0),
+            plane_z=f32([p[0][2] for p in planes], 0),
+            plane_half=f32([p[1] for p in planes], 2),
+            plane_xy=f32([p[0][:2] for p in planes], 2),
+            plane_id=np.array([p[2] for p in planes], np.int32),
+            sphere_c=f32([s[0] for s in spheres], 3),
+            sphere_r=f32([s[1] for s in spheres], 0),
             sphere_id=np.array([s[2] for s in spheres], np.int32),
-            geom_type=np.asarray(m.geom_type, np.int32), geom_pos=np.asarray(d.geom_xpos, np.float32),
+            geom_type=np.asarray(m.geom_type, np.int32),
+            geom_pos=np.asarray(d.geom_xpos, np.float32),
             geom_mat=np.asarray(d.geom_xmat, np.float32).reshape(-1, 3, 3),
-            geom_size=np.asarray(m.geom_size, np.float32), geom_rgb=np.asarray(m.geom_rgba[:, :3], np.float32),
+            geom_size=np.asarray(m.geom_size, np.float32),
+            geom_rgb=np.asarray(m.geom_rgba[:, :3], np.float32),
             floor_ids=np.array([p[2] for p in planes], np.int32),
         )
 
@@ -113,12 +119,16 @@ def _check_traceable(typ, name, g, xmat, dynamic):
     if dynamic:
         raise ValueError(f"fused caster: geom {g} ({name!r}) moves; only static geoms are supported. {hint}")
     if typ == mujoco.mjtGeom.mjGEOM_BOX and not np.allclose(xmat, np.eye(3), atol=1e-6):
-        raise ValueError(f"fused caster: box geom {g} ({name!r}) is rotated; only axis-aligned boxes are supported. {hint}")
+        raise ValueError(
+            f"fused caster: box geom {g} ({name!r}) is rotated; only axis-aligned boxes are supported. {hint}"
+        )
     if typ == mujoco.mjtGeom.mjGEOM_PLANE and not np.allclose(xmat, np.eye(3), atol=1e-6):
         raise ValueError(f"fused caster: plane geom {g} ({name!r}) is not horizontal. {hint}")
     if typ not in (int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_SPHERE)):
-        raise ValueError(f"fused caster: geom {g} ({name!r}) has type {mujoco.mjtGeom(typ).name}; supported: "
-                         f"box, plane, sphere. {hint}")
+        raise ValueError(
+            f"fused caster: geom {g} ({name!r}) has type {mujoco.mjtGeom(typ).name}; supported: "
+            f"box, plane, sphere. {hint}"
+        )
 
 
 def cast_fused(scene: Scene, pos, mat, rays_cam):
@@ -189,8 +199,11 @@ def _surface(scene: Scene, pos, mat, rays_cam, depth, gid, normal=None):
     n_box = jnp.einsum("pij,pj->pi", rot, n_local)
     n_sphere = (q - c) / jnp.maximum(jnp.linalg.norm(q - c, axis=-1, keepdims=True), 1e-6)
     n_plane = rot[:, :, 2]  # a plane's normal is its local z
-    normal = jnp.where((typ == int(mujoco.mjtGeom.mjGEOM_BOX))[:, None], n_box,
-                       jnp.where((typ == int(mujoco.mjtGeom.mjGEOM_SPHERE))[:, None], n_sphere, n_plane))
+    normal = jnp.where(
+        (typ == int(mujoco.mjtGeom.mjGEOM_BOX))[:, None],
+        n_box,
+        jnp.where((typ == int(mujoco.mjtGeom.mjGEOM_SPHERE))[:, None], n_sphere, n_plane),
+    )
     return dirs, q, normal
 
 

@@ -52,8 +52,9 @@ TINY = 1e-12  # as cast_fused
 INF = np.float32(np.inf)
 NO_KEY = np.int32(2**30)
 # Face codes (the low 3 bits of a key): the outward normal of the surface hit.
-_FACE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1],
-                          [0, 0, 1], [0, 0, 1]], np.float32)  # 6: sphere (computed), 7: no hit
+_FACE_NORMALS = np.array(
+    [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 1], [0, 0, 1]], np.float32
+)  # 6: sphere (computed), 7: no hit
 SPHERE_CODE, NO_HIT_CODE = 6, 7
 HEIGHT_MARGIN = 1e-4  # m: a box whose top or bottom is this close to the lens takes the general path
 
@@ -73,20 +74,25 @@ class ColumnScene:
     rank_gid: np.ndarray  # geom id of key rank ngeom + j (planes, then spheres; a box's rank is its id)
 
     @staticmethod
-    def from_scene(scene: camera.Scene, rays_cam: np.ndarray, height: int, width: int, cam_z: float,
-                   cam_up_world: np.ndarray) -> "ColumnScene":
+    def from_scene(
+        scene: camera.Scene, rays_cam: np.ndarray, height: int, width: int, cam_z: float, cam_up_world: np.ndarray
+    ) -> "ColumnScene":
         """``rays_cam``: the env's pixel rays [H*W, 3] (``camera.pixel_rays``); ``cam_up_world``: the
         camera's y axis in world coordinates at every pose (must be +z: a level camera)."""
         hint = "Use renderer='fused' (or 'mjx_ray') for this model."
         up = np.asarray(cam_up_world, np.float64)
         if not np.allclose(up, [0, 0, 1], atol=1e-6):
-            raise ValueError(f"columns caster: the camera is not level (its up axis is {up.round(6).tolist()}, "
-                             f"not world +z); image columns then do not share a horizontal ray. {hint}")
+            raise ValueError(
+                f"columns caster: the camera is not level (its up axis is {up.round(6).tolist()}, "
+                f"not world +z); image columns then do not share a horizontal ray. {hint}"
+            )
         grid = np.asarray(rays_cam, np.float32).reshape(height, width, 3)
         u, v = grid[0, :, 0], grid[:, 0, 1]
-        if not (np.array_equal(grid[..., 0], np.broadcast_to(u, (height, width)))
-                and np.array_equal(grid[..., 1], np.broadcast_to(v[:, None], (height, width)))
-                and (grid[..., 2] == -1).all()):
+        if not (
+            np.array_equal(grid[..., 0], np.broadcast_to(u, (height, width)))
+            and np.array_equal(grid[..., 1], np.broadcast_to(v[:, None], (height, width)))
+            and (grid[..., 2] == -1).all()
+        ):
             raise ValueError(f"columns caster: the pixel rays are not a (column u, row v, -1) grid. {hint}")
         groups: dict = {}
         slow = []
@@ -97,10 +103,20 @@ class ColumnScene:
                 slow.append((lo, hi, g))
         ngeom = len(scene.geom_type)
         return ColumnScene(
-            scene=scene, cam_z=float(cam_z), u=u.copy(), v=v.copy(),
-            groups=tuple((lz, hz, np.array([b[0][:2] for b in bs], np.float32),
-                          np.array([b[1][:2] for b in bs], np.float32), np.array([b[2] for b in bs], np.int32))
-                         for (lz, hz), bs in sorted(groups.items())),
+            scene=scene,
+            cam_z=float(cam_z),
+            u=u.copy(),
+            v=v.copy(),
+            groups=tuple(
+                (
+                    lz,
+                    hz,
+                    np.array([b[0][:2] for b in bs], np.float32),
+                    np.array([b[1][:2] for b in bs], np.float32),
+                    np.array([b[2] for b in bs], np.int32),
+                )
+                for (lz, hz), bs in sorted(groups.items())
+            ),
             slow_lo=np.array([b[0] for b in slow], np.float32).reshape(-1, 3),
             slow_hi=np.array([b[1] for b in slow], np.float32).reshape(-1, 3),
             slow_id=np.array([b[2] for b in slow], np.int32),
@@ -232,8 +248,11 @@ def _hit_points(cs: ColumnScene, pos, mat, depth):
     dx, dy, dz = _dirs(cs, mat)
     H, W = cs.v.shape[0], cs.u.shape[0]
     d = depth.reshape(H, W)
-    return ((pos[0] + d * dx[None, :]).reshape(-1), (pos[1] + d * dy[None, :]).reshape(-1),
-            (pos[2] + d * dz[:, None]).reshape(-1))
+    return (
+        (pos[0] + d * dx[None, :]).reshape(-1),
+        (pos[1] + d * dy[None, :]).reshape(-1),
+        (pos[2] + d * dz[:, None]).reshape(-1),
+    )
 
 
 def _sphere_normal(cs: ColumnScene, q, gid):
@@ -241,8 +260,7 @@ def _sphere_normal(cs: ColumnScene, q, gid):
     cx, cy, cz = (float(x) for x in cs.scene.sphere_c[0])  # (off spheres the result is not used)
     for c, g in zip(cs.scene.sphere_c[1:], cs.scene.sphere_id[1:]):
         on = gid == int(g)
-        cx, cy, cz = (jnp.where(on, float(c[0]), cx), jnp.where(on, float(c[1]), cy),
-                      jnp.where(on, float(c[2]), cz))
+        cx, cy, cz = (jnp.where(on, float(c[0]), cx), jnp.where(on, float(c[1]), cy), jnp.where(on, float(c[2]), cz))
     ox, oy, oz = q[0] - cx, q[1] - cy, q[2] - cz
     norm = jnp.maximum(jnp.sqrt(ox * ox + oy * oy + oz * oz), 1e-6)
     return jnp.stack([ox, oy, oz]) / norm  # one division op: XLA:CPU fuses it (three would not)

@@ -40,8 +40,17 @@ def kinect(rng, depth, cos_incidence, cfg: KinectConfig = KinectConfig()):
     valid = (depth >= cfg.min_range) & (depth <= cfg.max_range)
     valid &= cos_incidence >= np.cos(np.deg2rad(cfg.grazing_deg))
     pad = jnp.pad(depth, 1, mode="edge")
-    jump = jnp.max(jnp.stack([jnp.abs(pad[1:-1, :-2] - depth), jnp.abs(pad[1:-1, 2:] - depth),
-                              jnp.abs(pad[:-2, 1:-1] - depth), jnp.abs(pad[2:, 1:-1] - depth)]), 0)
+    jump = jnp.max(
+        jnp.stack(
+            [
+                jnp.abs(pad[1:-1, :-2] - depth),
+                jnp.abs(pad[1:-1, 2:] - depth),
+                jnp.abs(pad[:-2, 1:-1] - depth),
+                jnp.abs(pad[2:, 1:-1] - depth),
+            ]
+        ),
+        0,
+    )
     edge = jump > cfg.edge_threshold
     valid &= ~(edge & (jax.random.uniform(k_edge, depth.shape) < cfg.edge_drop))
     sigma = cfg.sigma_a + cfg.sigma_b * (depth - cfg.sigma_z0) ** 2

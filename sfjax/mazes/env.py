@@ -71,8 +71,11 @@ class EnvConfig:
     kinect: noise_lib.KinectConfig = noise_lib.KinectConfig()
 
     def validate(self):
-        for key, value, valid in (("obs", self.obs, OBS_KINDS), ("renderer", self.renderer, RENDERERS),
-                                  ("depth_noise", self.depth_noise, DEPTH_NOISE)):
+        for key, value, valid in (
+            ("obs", self.obs, OBS_KINDS),
+            ("renderer", self.renderer, RENDERERS),
+            ("depth_noise", self.depth_noise, DEPTH_NOISE),
+        ):
             if value not in valid:
                 raise ValueError(f"env config: {key}={value!r} is not one of {', '.join(valid)}")
         if self.depth_noise != "none" and self.obs != "depth":
@@ -87,8 +90,10 @@ class EnvConfig:
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise ValueError(f"env config: {key} must be an integer, got {value!r}")
         if self.image_bank < 0:
-            raise ValueError(f"env config: image_bank must be >= 0 (images per cell and heading; 0 = live rendering), "
-                             f"got {self.image_bank}")
+            raise ValueError(
+                f"env config: image_bank must be >= 0 (images per cell and heading; 0 = live rendering), "
+                f"got {self.image_bank}"
+            )
         for key in ("bank_noise_xy", "bank_noise_yaw"):
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not value >= 0:
@@ -201,7 +206,8 @@ class MazeEnv(ObservationSpec):
         if self.config.renderer == "columns":  # camera_pose: yaw only, lens height fixed
             cam_z = np.float32(self._body_z) + self._cam_local_pos[2]
             self.column_scene = camera_columns.ColumnScene.from_scene(
-                self.scene, self.rays, n, n, float(cam_z), self._cam_local_mat[:, 1])
+                self.scene, self.rays, n, n, float(cam_z), self._cam_local_mat[:, 1]
+            )
         self._data0 = jax.jit(mjx.forward)(self.mjx_model, mjx.make_data(self.mjx_model))
 
     # ---- static descriptions -------------------------------------------------------------
@@ -274,7 +280,8 @@ class MazeEnv(ObservationSpec):
         i = jax.random.randint(k_cell, (), 0, self._start_xy.shape[0])
         yaw = jax.random.randint(k_head, (), 0, 4).astype(jnp.float32) * robot_lib.HALF_PI
         noise = jax.random.normal(k_noise, (3,)) * jnp.array(
-            [self.config.start_noise_xy, self.config.start_noise_xy, self.config.start_noise_yaw])
+            [self.config.start_noise_xy, self.config.start_noise_xy, self.config.start_noise_yaw]
+        )
         return jnp.concatenate([jnp.asarray(self._start_xy)[i], yaw[None]]) + noise
 
     def _place(self, pose):
@@ -295,8 +302,9 @@ class MazeEnv(ObservationSpec):
 
     def _step(self, state: State, action, auto_reset: bool) -> State:
         rng, k_act, k_frame, k_reset = jax.random.split(state.info["rng"], 4)
-        data, collided = robot_lib.execute(self.mjx_model, state.data, jnp.asarray(action, jnp.int32), k_act,
-                                           self.config.robot, self.robot_geom)
+        data, collided = robot_lib.execute(
+            self.mjx_model, state.data, jnp.asarray(action, jnp.int32), k_act, self.config.robot, self.robot_geom
+        )
         return finish_step(self, state, data, robot_lib.pose_of(data), collided, rng, k_frame, k_reset, auto_reset)
 
     def fresh_start(self, rng):
@@ -344,10 +352,11 @@ def finish_step(env, state: State, data, pose, collided, rng, k_frame, k_reset, 
     ep_return = jnp.where(state.done, 0.0, state.metrics["episode_return"]) + reward
     ep_steps = jnp.where(state.done, 0, state.metrics["episode_steps"]) + (~resetting).astype(jnp.int32)
     frame = env.frame(data, k_frame)
-    stacked = jnp.concatenate([state.obs[..., env.channels:], frame], axis=-1)
+    stacked = jnp.concatenate([state.obs[..., env.channels :], frame], axis=-1)
     stacked = jnp.where(resetting, jnp.concatenate([frame] * cfg.frame_stack, axis=-1), stacked)
-    info = dict(pose=pose, collided=collided, success=success, truncated=truncated, steps=steps, reset=resetting,
-                rng=rng)
+    info = dict(
+        pose=pose, collided=collided, success=success, truncated=truncated, steps=steps, reset=resetting, rng=rng
+    )
     metrics = dict(episode_return=ep_return, episode_steps=ep_steps.astype(jnp.int32))
     return State(data=data, obs=stacked, reward=reward, done=done, info=info, metrics=metrics)
 

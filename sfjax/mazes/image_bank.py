@@ -55,7 +55,15 @@ import numpy as np
 from flax import struct
 
 from sfjax.mazes import astar, robot as robot_lib
-from sfjax.mazes.env import BANK_DTYPES, EnvConfig, MazeEnv, ObservationSpec, State, finish_step, first_state  # BANK_DTYPES: storage of depth banks
+from sfjax.mazes.env import (
+    BANK_DTYPES,
+    EnvConfig,
+    MazeEnv,
+    ObservationSpec,
+    State,
+    finish_step,
+    first_state,
+)  # BANK_DTYPES: storage of depth banks
 from sfjax.mazes.layout import Layout
 
 RECORD_BATCH = 256  # frames rendered per vmapped chunk while recording
@@ -122,8 +130,15 @@ def lattice_poses(lay: Layout, cell_rc: np.ndarray) -> np.ndarray:
     return out
 
 
-def record_bank(env: MazeEnv, images_per_pose: int = 100, noise_xy: float = 0.05, noise_yaw: float = 0.05,
-                seed: int = 0, dtype: str = "float16", batch_size: int = RECORD_BATCH) -> ImageBank:
+def record_bank(
+    env: MazeEnv,
+    images_per_pose: int = 100,
+    noise_xy: float = 0.05,
+    noise_yaw: float = 0.05,
+    seed: int = 0,
+    dtype: str = "float16",
+    batch_size: int = RECORD_BATCH,
+) -> ImageBank:
     """Record ``images_per_pose`` frames per reachable (cell, heading) of ``env`` (see the module doc).
 
     ``env``: a live ``MazeEnv`` (any obs kind, renderer and depth noise); ``noise_xy`` (m) and
@@ -158,8 +173,12 @@ def record_bank(env: MazeEnv, images_per_pose: int = 100, noise_xy: float = 0.05
         return jax.lax.map(one, (keys, jnp.asarray(centre)), batch_size=max(1, min(int(batch_size), n)))
 
     frames, poses = run(jax.random.PRNGKey(int(seed)))
-    return ImageBank(frames=frames.reshape(n_cells, 4, m, *env.frame_shape), poses=poses.reshape(n_cells, 4, m, 3),
-                     cell_rc=cell_rc, rc_to_cell=rc_to_cell)
+    return ImageBank(
+        frames=frames.reshape(n_cells, 4, m, *env.frame_shape),
+        poses=poses.reshape(n_cells, 4, m, 3),
+        cell_rc=cell_rc,
+        rc_to_cell=rc_to_cell,
+    )
 
 
 class ImageBankEnv(ObservationSpec):
@@ -179,16 +198,21 @@ class ImageBankEnv(ObservationSpec):
     def __init__(self, lay: Layout, cfg: EnvConfig, bank: ImageBank | None = None, live: MazeEnv | None = None):
         cfg.validate()
         if bank is None and cfg.image_bank < 1:
-            raise ValueError(f"env config: image_bank must be >= 1 for an ImageBankEnv (images per cell and heading), "
-                             f"got {cfg.image_bank!r}")
+            raise ValueError(
+                f"env config: image_bank must be >= 1 for an ImageBankEnv (images per cell and heading), "
+                f"got {cfg.image_bank!r}"
+            )
         self.layout, self.config = lay, cfg
         self.live = MazeEnv(lay, cfg) if live is None else live
         self.channels = self.live.channels
         if bank is None:
-            bank = record_bank(self.live, cfg.image_bank, cfg.bank_noise_xy, cfg.bank_noise_yaw, cfg.bank_seed,
-                               cfg.bank_dtype)
+            bank = record_bank(
+                self.live, cfg.image_bank, cfg.bank_noise_xy, cfg.bank_noise_yaw, cfg.bank_seed, cfg.bank_dtype
+            )
         if tuple(bank.frames.shape[1:2]) != (4,) or tuple(bank.frames.shape[3:]) != self.frame_shape:
-            raise ValueError(f"image bank frames {tuple(bank.frames.shape)} do not fit [cells, 4, M, *{self.frame_shape}]")
+            raise ValueError(
+                f"image bank frames {tuple(bank.frames.shape)} do not fit [cells, 4, M, *{self.frame_shape}]"
+            )
         if tuple(bank.rc_to_cell.shape) != tuple(lay.shape):
             raise ValueError(f"image bank of a {bank.rc_to_cell.shape} grid, layout {lay.name!r} is {lay.shape}")
         self.bank = bank
@@ -203,7 +227,9 @@ class ImageBankEnv(ObservationSpec):
                 rr, cc = r + astar.DROW[hd], c + astar.DCOL[hd]
                 if 0 <= rr < h and 0 <= cc < w and not blocked[rr, cc]:
                     if rc_to_cell[rr, cc] < 0:
-                        raise ValueError(f"image bank lacks free cell ({rr}, {cc}), a neighbour of bank cell ({r}, {c})")
+                        raise ValueError(
+                            f"image bank lacks free cell ({rr}, {cc}), a neighbour of bank cell ({r}, {c})"
+                        )
                     nxt[i, hd] = rc_to_cell[rr, cc]
                 else:
                     coll[i, hd] = True

@@ -117,7 +117,9 @@ def parse(text: str, source: str = "<string>", name: str | None = None) -> Layou
             try:
                 meta[key] = HEADER_KEYS[key](value)
             except ValueError:
-                raise _err(source, lineno, 3, f"header {key!r} expects {HEADER_KEYS[key].__name__}, got {value!r}") from None
+                raise _err(
+                    source, lineno, 3, f"header {key!r} expects {HEADER_KEYS[key].__name__}, got {value!r}"
+                ) from None
             continue
         if line.startswith(";"):
             continue
@@ -135,12 +137,20 @@ def parse(text: str, source: str = "<string>", name: str | None = None) -> Layou
     goals, objects = [], []
     for lineno, row in grid:
         if len(row) != width:
-            raise _err(source, lineno, min(len(row), width) + 1,
-                       f"ragged row: expected {width} characters like the first grid row, got {len(row)}")
+            raise _err(
+                source,
+                lineno,
+                min(len(row), width) + 1,
+                f"ragged row: expected {width} characters like the first grid row, got {len(row)}",
+            )
         for c, ch in enumerate(row):
             if ch not in VALID:
-                raise _err(source, lineno, c + 1,
-                           f"unknown character {ch!r}; expected '#' wall, '.' free, 'G' goal, 'S' start or 'a'-'z' object")
+                raise _err(
+                    source,
+                    lineno,
+                    c + 1,
+                    f"unknown character {ch!r}; expected '#' wall, '.' free, 'G' goal, 'S' start or 'a'-'z' object",
+                )
     rows = tuple(r for _, r in grid)
     h = len(rows)
     walls = np.zeros((h, width), bool)
@@ -159,7 +169,9 @@ def parse(text: str, source: str = "<string>", name: str | None = None) -> Layou
         raise _err(source, grid[0][0], 1, "no goal: expected exactly one 'G' cell")
     if len(goals) > 1:
         (r1, c1, l1), (r2, c2, l2) = goals[:2]
-        raise _err(source, l2, c2 + 1, f"second goal: expected exactly one 'G', another is at line {l1}, column {c1 + 1}")
+        raise _err(
+            source, l2, c2 + 1, f"second goal: expected exactly one 'G', another is at line {l1}, column {c1 + 1}"
+        )
     gr, gc, _ = goals[0]
 
     blocked = walls.copy()
@@ -185,16 +197,25 @@ def parse(text: str, source: str = "<string>", name: str | None = None) -> Layou
     unreachable = np.argwhere(free & ~seen)
     if len(unreachable):
         r, c = unreachable[0]
-        raise _err(source, grid[r][0], int(c) + 1,
-                   f"free cell (row {r}, col {c}) cannot reach the goal; {len(unreachable)} such cell(s): "
-                   "wall them off or open a path")
+        raise _err(
+            source,
+            grid[r][0],
+            int(c) + 1,
+            f"free cell (row {r}, col {c}) cannot reach the goal; {len(unreachable)} such cell(s): "
+            "wall them off or open a path",
+        )
 
     for a in (walls, starts):
         a.setflags(write=False)
     return Layout(
         name=meta.get("name") or name or os.path.splitext(os.path.basename(source))[0],
-        source=source, rows=rows, walls=walls, objects=tuple(objects), goal=(gr, gc),
-        starts=starts, meta=dict(meta),
+        source=source,
+        rows=rows,
+        walls=walls,
+        objects=tuple(objects),
+        goal=(gr, gc),
+        starts=starts,
+        meta=dict(meta),
     )
 
 
@@ -214,6 +235,8 @@ def load(name_or_path: str | os.PathLike | Layout) -> Layout:
     elif os.path.isfile(s):
         path = s
     else:
-        raise LayoutError(f"unknown layout {s!r}: not a registered name ({', '.join(registered())}) nor an existing file")
+        raise LayoutError(
+            f"unknown layout {s!r}: not a registered name ({', '.join(registered())}) nor an existing file"
+        )
     with open(path, encoding="utf-8") as f:
         return parse(f.read(), source=path)

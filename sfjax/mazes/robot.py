@@ -58,11 +58,13 @@ def lattice_target(pose, action):
     ty = cy + fwd * jnp.sin(yaw)
     # Stand still keeps the current pose exactly: no re-centring, no motion.
     still = action == STAND
-    return jnp.stack([
-        jnp.where(still, pose[0], tx),
-        jnp.where(still, pose[1], ty),
-        jnp.where(still, pose[2], pose[2] + wrap_angle(yaw - pose[2])),
-    ])
+    return jnp.stack(
+        [
+            jnp.where(still, pose[0], tx),
+            jnp.where(still, pose[1], ty),
+            jnp.where(still, pose[2], pose[2] + wrap_angle(yaw - pose[2])),
+        ]
+    )
 
 
 def command(pose, target, steps_left, dt, cfg: RobotConfig):
@@ -118,7 +120,8 @@ def execute(model: mjx.Model, data: mjx.Data, action, rng, cfg: RobotConfig, rob
     target = lattice_target(pose0, action)
     moving = action != STAND
     noise = jax.random.normal(k_target, (3,)) * jnp.array(
-        [cfg.target_noise_xy, cfg.target_noise_xy, cfg.target_noise_yaw])
+        [cfg.target_noise_xy, cfg.target_noise_xy, cfg.target_noise_yaw]
+    )
     target = target + jnp.where(moving, noise, 0.0)
     cmd_noise = jax.random.normal(k_cmd, (cfg.substeps, 2)) * jnp.array([cfg.cmd_noise_v, cfg.cmd_noise_w])
     dt = model.opt.timestep
@@ -137,6 +140,5 @@ def execute(model: mjx.Model, data: mjx.Data, action, rng, cfg: RobotConfig, rob
         d = mjx.step(model, d.replace(ctrl=ctrl))
         return (d, hit), None
 
-    (data, hit), _ = jax.lax.scan(substep, (data, jnp.array(False)),
-                                  (jnp.arange(cfg.substeps), cmd_noise))
+    (data, hit), _ = jax.lax.scan(substep, (data, jnp.array(False)), (jnp.arange(cfg.substeps), cmd_noise))
     return data, hit

@@ -31,10 +31,15 @@ class EpisodeStats(NamedTuple):
     def summary(self) -> dict:
         """The paper's Table 1 columns (population std over episodes)."""
         r, s = np.asarray(self.reward), np.asarray(self.steps)
-        return dict(successes=int(np.sum(self.success)), episodes=int(r.size),
-                    reward_mean=float(r.mean()), reward_std=float(r.std()),
-                    steps_mean=float(s.mean()), steps_std=float(s.std()),
-                    collisions_mean=float(np.mean(self.collisions)))
+        return dict(
+            successes=int(np.sum(self.success)),
+            episodes=int(r.size),
+            reward_mean=float(r.mean()),
+            reward_std=float(r.std()),
+            steps_mean=float(s.mean()),
+            steps_std=float(s.std()),
+            collisions_mean=float(np.mean(self.collisions)),
+        )
 
 
 def evaluate(env: MazeEnv, policy: Policy, rng, num_episodes: int = 50, max_steps: int | None = None) -> EpisodeStats:
@@ -55,8 +60,13 @@ def evaluate(env: MazeEnv, policy: Policy, rng, num_episodes: int = 50, max_step
         alive = alive & ~s2.done
         return (s2, alive, ret, steps, coll), success
 
-    init = (states, jnp.ones(num_episodes, bool), jnp.zeros(num_episodes), jnp.zeros(num_episodes, jnp.int32),
-            jnp.zeros(num_episodes, jnp.int32))
+    init = (
+        states,
+        jnp.ones(num_episodes, bool),
+        jnp.zeros(num_episodes),
+        jnp.zeros(num_episodes, jnp.int32),
+        jnp.zeros(num_episodes, jnp.int32),
+    )
     (_, _, ret, steps, coll), succ = jax.lax.scan(body, init, jax.random.split(k_act, max_steps))
     return EpisodeStats(success=jnp.any(succ, 0), reward=ret, steps=steps, collisions=coll)
 
@@ -115,8 +125,9 @@ def main(argv=None):
 
     from sfjax.mazes.layout import registered
 
-    p = argparse.ArgumentParser(prog="python -m sfjax.mazes.rollout",
-                                description="A* with the true model on every map, Table 1 protocol.")
+    p = argparse.ArgumentParser(
+        prog="python -m sfjax.mazes.rollout", description="A* with the true model on every map, Table 1 protocol."
+    )
     p.add_argument("--maps", nargs="*", default=None, help="default: every registered map")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--test-seed", type=int, default=12345)
@@ -125,13 +136,23 @@ def main(argv=None):
     rows = astar_rows(args.maps or registered(), args.test_seed, args.episodes)
     print(f"{'map':6s} {'success':>8s} {'reward':>16s} {'steps':>16s}")
     for r in rows:
-        print(f"{r['test_map']:6s} {r['successes']:>3d}/{r['episodes']:<4d} {r['reward_mean']:7.3f} +- {r['reward_std']:5.3f}"
-              f" {r['steps_mean']:7.3f} +- {r['steps_std']:5.3f}")
+        print(
+            f"{r['test_map']:6s} {r['successes']:>3d}/{r['episodes']:<4d} {r['reward_mean']:7.3f} +- {r['reward_std']:5.3f}"
+            f" {r['steps_mean']:7.3f} +- {r['steps_std']:5.3f}"
+        )
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out + ".tmp", "w") as f:
-            json.dump(dict(command="python -m sfjax.mazes.rollout " + " ".join(argv or __import__("sys").argv[1:]),
-                           device=str(jax.devices()[0]), jax=jax.__version__, rows=rows), f, indent=2)
+            json.dump(
+                dict(
+                    command="python -m sfjax.mazes.rollout " + " ".join(argv or __import__("sys").argv[1:]),
+                    device=str(jax.devices()[0]),
+                    jax=jax.__version__,
+                    rows=rows,
+                ),
+                f,
+                indent=2,
+            )
         os.replace(args.out + ".tmp", args.out)
 
 

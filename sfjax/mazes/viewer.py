@@ -51,8 +51,9 @@ def top_down(layout: Layout | str, ax=None, path=None, *, title: str | None = No
         _, ax = plt.subplots(figsize=(0.5 * W + 1, 0.5 * H + 1))
     ax.add_patch(patches.Rectangle((0, 0), W, H, facecolor=FLOOR_COLOR, edgecolor="none", zorder=0))
     for r, c in np.argwhere(layout.walls):
-        ax.add_patch(patches.Rectangle((c, H - r - 1), 1, 1, facecolor=WALL_COLOR, edgecolor=WALL_COLOR,
-                                       linewidth=0.5, zorder=1))
+        ax.add_patch(
+            patches.Rectangle((c, H - r - 1), 1, 1, facecolor=WALL_COLOR, edgecolor=WALL_COLOR, linewidth=0.5, zorder=1)
+        )
     if grid:
         for x in range(W + 1):
             ax.plot([x, x], [0, H], color=(0.8, 0.8, 0.78), linewidth=0.4, zorder=0.5)
@@ -61,14 +62,24 @@ def top_down(layout: Layout | str, ax=None, path=None, *, title: str | None = No
     s = float(layout.meta.get("object_size", DEFAULT_OBJECT_SIZE))
     for r, c, letter in layout.objects:
         x, y = _cell_xy(layout, r, c)
-        ax.add_patch(patches.Rectangle((x - s / 2, y - s / 2), s, s, facecolor=OBJECT_COLORS[letter],
-                                       edgecolor="black", linewidth=0.8, zorder=2))
+        ax.add_patch(
+            patches.Rectangle(
+                (x - s / 2, y - s / 2),
+                s,
+                s,
+                facecolor=OBJECT_COLORS[letter],
+                edgecolor="black",
+                linewidth=0.8,
+                zorder=2,
+            )
+        )
         lum = float(np.dot(OBJECT_COLORS[letter], (0.299, 0.587, 0.114)))
-        ax.text(x, y, letter, ha="center", va="center", fontsize=8, zorder=3,
-                color="black" if lum > 0.5 else "white")
+        ax.text(x, y, letter, ha="center", va="center", fontsize=8, zorder=3, color="black" if lum > 0.5 else "white")
     gr, gc = layout.goal
     gx, gy = _cell_xy(layout, gr, gc)
-    ax.add_patch(patches.Circle((gx, gy), GOAL_DRAW_RADIUS, facecolor=GOAL_COLOR, edgecolor="black", linewidth=0.8, zorder=2))
+    ax.add_patch(
+        patches.Circle((gx, gy), GOAL_DRAW_RADIUS, facecolor=GOAL_COLOR, edgecolor="black", linewidth=0.8, zorder=2)
+    )
 
     if path is not None:
         _draw_path(layout, ax, path)
@@ -107,13 +118,18 @@ def _draw_path(layout: Layout, ax, path) -> None:
         if a == astar.FORWARD and not collided:
             x0, y0 = _cell_xy(layout, state[0], state[1])
             x1, y1 = _cell_xy(layout, nxt[0], nxt[1])
-            ax.annotate("", xy=(x1, y1), xytext=(x0, y0), zorder=4,
-                        arrowprops=dict(arrowstyle="-|>", color=PATH_COLOR, linewidth=1.4,
-                                        shrinkA=2, shrinkB=2, mutation_scale=10))
+            ax.annotate(
+                "",
+                xy=(x1, y1),
+                xytext=(x0, y0),
+                zorder=4,
+                arrowprops=dict(
+                    arrowstyle="-|>", color=PATH_COLOR, linewidth=1.4, shrinkA=2, shrinkB=2, mutation_scale=10
+                ),
+            )
         elif a in (astar.LEFT, astar.RIGHT):
             x0, y0 = _cell_xy(layout, state[0], state[1])
-            ax.plot([x0], [y0], marker="o", markersize=4, markerfacecolor="none", markeredgecolor=PATH_COLOR,
-                    zorder=4)
+            ax.plot([x0], [y0], marker="o", markersize=4, markerfacecolor="none", markeredgecolor=PATH_COLOR, zorder=4)
         state = nxt
 
 
@@ -141,8 +157,10 @@ def save_all(outdir: str, names: Sequence[str] | None = None, dpi: int = 120) ->
         st = astar.mean_optimal_steps(layout)
         H, W = layout.shape
         fig, ax = plt.subplots(figsize=(0.42 * W + 0.6, 0.42 * H + 0.9))
-        title = (f"{layout.name}: {H}x{W}, step limit {layout.meta.get('step_limit', '-')}\n"
-                 f"A* mean {st.steps_mean:.2f} steps; path shown: {len(actions)} from {start}")
+        title = (
+            f"{layout.name}: {H}x{W}, step limit {layout.meta.get('step_limit', '-')}\n"
+            f"A* mean {st.steps_mean:.2f} steps; path shown: {len(actions)} from {start}"
+        )
         top_down(layout, ax=ax, path=(start, actions), title=title)
         fig.tight_layout()
         out = os.path.join(outdir, f"{name}.png")
@@ -158,8 +176,10 @@ PAPER_ASTAR = {"map1": (5.640, 1.747, 0.814, 0.070), "map3": (10.120, 3.438, 0.6
 
 def maps_table(names: Sequence[str] | None = None) -> str:
     """A markdown table of the maps with their exact A* statistics (``astar.mean_optimal_steps``)."""
-    head = ("| map | size (H x W) | free cells | objects | step limit | obs | A* steps (ours) "
-            "| A* reward (ours) | A* steps (paper) | A* reward (paper) |")
+    head = (
+        "| map | size (H x W) | free cells | objects | step limit | obs | A* steps (ours) "
+        "| A* reward (ours) | A* steps (paper) | A* reward (paper) |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for name in names or registered():
         lay = load(name)
@@ -170,7 +190,8 @@ def maps_table(names: Sequence[str] | None = None) -> str:
         lines.append(
             f"| {name} | {lay.shape[0]} x {lay.shape[1]} | {int(lay.free.sum())} | {len(lay.objects)} ({letters}) "
             f"| {lay.meta.get('step_limit', '–')} | {lay.meta.get('obs', 'default')} "
-            f"| {st.steps_mean:.2f} ± {st.steps_std:.2f} | {st.reward_mean:.3f} ± {st.reward_std:.3f} | {ps} | {pr} |")
+            f"| {st.steps_mean:.2f} ± {st.steps_std:.2f} | {st.reward_mean:.3f} ± {st.reward_std:.3f} | {ps} | {pr} |"
+        )
     return "\n".join(lines)
 
 

@@ -156,8 +156,11 @@ def build_mjcf(layout: Layout, cfg: WorldConfig = WorldConfig()) -> str:
     )
     rr = cfg.robot_radius
     cam_z = cfg.camera_height - rr  # camera pos is relative to the body frame at height rr
-    custom = (f'<custom>\n    <numeric name="max_contact_points" data="{int(cfg.max_contacts)}"/>\n  </custom>\n  '
-              if cfg.max_contacts > 0 else "")
+    custom = (
+        f'<custom>\n    <numeric name="max_contact_points" data="{int(cfg.max_contacts)}"/>\n  </custom>\n  '
+        if cfg.max_contacts > 0
+        else ""
+    )
     return f"""<mujoco model="sfjax_{layout.name}">
   <compiler angle="radian"/>
   <option timestep="{_f(cfg.timestep)}" integrator="implicitfast" gravity="0 0 0">
@@ -174,7 +177,7 @@ def build_mjcf(layout: Layout, cfg: WorldConfig = WorldConfig()) -> str:
     <light directional="true" pos="0 0 10" dir="0.3 0.5 -1"/>
     <geom name="{FLOOR_GEOM}" type="plane" pos="{_f(w / 2, h / 2, 0)}" size="{_f(w / 2 + 1, h / 2 + 1, 0.1)}"
           rgba="{_f(*cfg.floor_rgba)}" contype="0" conaffinity="0"/>
-    {chr(10).join('    ' + g for g in geoms).strip()}
+    {chr(10).join("    " + g for g in geoms).strip()}
     <body name="{ROBOT_BODY}" pos="0 0 {_f(rr)}">
       <joint name="x" type="slide" axis="1 0 0" damping="1"/>
       <joint name="y" type="slide" axis="0 1 0" damping="1"/>

@@ -7,13 +7,20 @@ uniform D_R, training arrivals in the last full window (32,000-40,000 env steps)
 seeds, and, for SF-RL, R̂ = φᵀω on the retained goal states and the greedy Q at the test starts
 (the mean over starts of the best action's value) per seed.
 """
+
 import json
 import math
 import pathlib
 
 HERE = pathlib.Path(__file__).resolve().parent
-FILES = ["goal_samples_s0.json", "goal_samples_s1.json", "goal_transitions_s0.json", "goal_transitions_s1.json",
-         "more_s2.json", "more_s3.json"]  # the last two: uniform and both options from --seed 2 and 3
+FILES = [
+    "goal_samples_s0.json",
+    "goal_samples_s1.json",
+    "goal_transitions_s0.json",
+    "goal_transitions_s1.json",
+    "more_s2.json",
+    "more_s3.json",
+]  # the last two: uniform and both options from --seed 2 and 3
 NAMES = {"goal_samples=0": "uniform", "goal_samples=8": "goal_samples=8"}  # the script's first CLI named them so
 
 rows = {}
@@ -36,13 +43,17 @@ def welch(a, b):
 
 
 fmt = lambda xs: ", ".join("-" if x is None else f"{x:.2f}" for x in xs)
-print("| setting | successes per seed | total | t vs uniform | arrivals 32k-40k | R̂ on goal states | best Q at the starts |")
+print(
+    "| setting | successes per seed | total | t vs uniform | arrivals 32k-40k | R̂ on goal states | best Q at the starts |"
+)
 print("|---|---|---|---|---|---|---|")
 base = rows["uniform"]["succ"]
 for name, r in rows.items():
     t = "" if name == "uniform" else f"{welch(base, r['succ']):+.1f}"
-    print(f"| {name} | {', '.join(map(str, r['succ']))} | {sum(r['succ'])}/{50 * len(r['succ'])} | {t} | {r['last']} "
-          f"| {fmt(r['r_goal'])} | {fmt(r['q'])} |")
+    print(
+        f"| {name} | {', '.join(map(str, r['succ']))} | {sum(r['succ'])}/{50 * len(r['succ'])} | {t} | {r['last']} "
+        f"| {fmt(r['r_goal'])} | {fmt(r['q'])} |"
+    )
 
 # The same runs' tables at every lattice pose (scripts/q_diagnose.py's PoseDiagnosis, in the
 # poses_s*.json of goal_samples.py runs that wrote them): per setting, each value's mean over

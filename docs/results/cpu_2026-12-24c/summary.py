@@ -6,6 +6,7 @@ test (successes of 50), the share of lattice poses whose greedy action is optima
 a run with --refit-psi, the same after ψ was refitted on the frozen φ and ω (refit: Eq. 6; refit_q:
 DQN's loss on ψᵀω, into θ_ψ alone).
 """
+
 import json
 import pathlib
 
@@ -57,7 +58,11 @@ MEANS = [
     ("CPU: DQN, a new linear head on its frozen φ", ["map4_live_fresh_dqn_s0"], "refit_q"),
     ("CPU: SF-RL, both goal options, trained", ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"], "trained"),
     ("CPU: SF-RL, its trained ψ refitted by Eq. 6", ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"], "refit"),
-    ("CPU: SF-RL, its trained ψ refitted by DQN's loss", ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"], "refit_q"),
+    (
+        "CPU: SF-RL, its trained ψ refitted by DQN's loss",
+        ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"],
+        "refit_q",
+    ),
     ("CPU: SF-RL, a new ψ by Eq. 6", ["map4_live_fresh_gs_gt_s0"], "refit"),
     ("CPU: SF-RL, a new ψ by DQN's loss", ["map4_live_fresh_gs_gt_s0"], "refit_q"),
     ("CPU: SF-RL, uniform draws, trained", ["map4_live_refit_sf_rl_s0"], "trained"),
@@ -67,8 +72,10 @@ MEANS = [
 
 
 def mean_rows():
-    out = ["| setting | seeds | final test | greedy action optimal | max Q at 1 / 2-3 / 4-7 / 8+ | fall (2-3 less 8+) |",
-           "|---|---|---|---|---|---|"]
+    out = [
+        "| setting | seeds | final test | greedy action optimal | max Q at 1 / 2-3 / 4-7 / 8+ | fall (2-3 less 8+) |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, files, key in MEANS:
         vals, wins, n = [], 0, 0
         for f in files:
@@ -85,8 +92,10 @@ def mean_rows():
 
 
 def main():
-    lines = ["| run, setting | seed key, seed | final test (of 50) | greedy action optimal (share of poses) | max Q at 1 / 2-3 / 4-7 / 8+ steps from the goal | V* there |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| run, setting | seed key, seed | final test (of 50) | greedy action optimal (share of poses) | max Q at 1 / 2-3 / 4-7 / 8+ steps from the goal | V* there |",
+        "|---|---|---|---|---|---|",
+    ]
     gpu = HERE.parent / "gpu_2026-12-24c"  # the same script at the GPU runs' size (one H100)
     for f in sorted(HERE.glob("*.json")) + sorted(gpu.glob("map4_*.json")):
         d = json.load(open(f))
@@ -99,8 +108,14 @@ def main():
                 for k in ("refit", "refit_q"):
                     if k in res:
                         how = ", fresh" if res[k].get("fresh") else ""
-                        lines.append(row(f"{where}{f.stem}: {name}, {k} ({res[k]['updates']} updates of {res[k]['loss']}{how})",
-                                         f"{seed_key}, {i}", res[k], i))
+                        lines.append(
+                            row(
+                                f"{where}{f.stem}: {name}, {k} ({res[k]['updates']} updates of {res[k]['loss']}{how})",
+                                f"{seed_key}, {i}",
+                                res[k],
+                                i,
+                            )
+                        )
     lines += [""] + mean_rows()
     lines.append(f"\nA uniformly random action is optimal at {random_share():.2f} of Map4's poses (γ = 0.99).")
     text = "\n".join(lines) + "\n"

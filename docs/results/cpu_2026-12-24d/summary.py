@@ -6,19 +6,27 @@ Per seed: the final test (successes of 50), the share of lattice poses whose gre
 optimal, max Q by optimal steps to the goal against V*, and the fall (max Q at 2-3 steps less max Q
 at 8 or more); then the means over the seeds, beside the SF-RL refits of ../cpu_2026-12-24c/.
 """
+
 import json
 import pathlib
 
 HERE = pathlib.Path(__file__).parent
 BANDS = ("1-1", "2-3", "4-7", "8-1000000")
-RUNS = [("both goal options (16 + 16)", ["map4_live_sf_on_dqn_phi_s0", "map4_live_sf_on_dqn_phi_s1"]),
-        ("uniform draws", ["map4_live_sf_on_dqn_phi_uniform_s0"])]
-KEYS = [("DQN, trained", None), ("SF-RL's ω and ψ, new, on DQN's frozen φ", "refit"),
-        ("a new linear head on DQN's frozen φ (DQN's loss)", "refit_q")]
+RUNS = [
+    ("both goal options (16 + 16)", ["map4_live_sf_on_dqn_phi_s0", "map4_live_sf_on_dqn_phi_s1"]),
+    ("uniform draws", ["map4_live_sf_on_dqn_phi_uniform_s0"]),
+]
+KEYS = [
+    ("DQN, trained", None),
+    ("SF-RL's ω and ψ, new, on DQN's frozen φ", "refit"),
+    ("a new linear head on DQN's frozen φ (DQN's loss)", "refit_q"),
+]
 # the forty-first session's CPU rows (SF-RL's own φ), for the comparison
-EARLIER = [("SF-RL, both goal options, trained", ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"], None),
-           ("SF-RL, a new ψ by Eq. 6 on its own frozen φ", ["map4_live_fresh_gs_gt_s0"], "refit"),
-           ("SF-RL, a new ψ by DQN's loss on its own frozen φ", ["map4_live_fresh_gs_gt_s0"], "refit_q")]
+EARLIER = [
+    ("SF-RL, both goal options, trained", ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"], None),
+    ("SF-RL, a new ψ by Eq. 6 on its own frozen φ", ["map4_live_fresh_gs_gt_s0"], "refit"),
+    ("SF-RL, a new ψ by DQN's loss on its own frozen φ", ["map4_live_fresh_gs_gt_s0"], "refit_q"),
+]
 
 
 def load(path):
@@ -31,8 +39,14 @@ def values(res):
     out = []
     for i, p in enumerate(res["poses"]):
         by = p["by_steps_to_goal"]
-        out.append((res["successes"][i], p["greedy_optimal"], [by[b]["q_max_mean"] for b in BANDS],
-                    [by[b]["v_star_mean"] for b in BANDS]))
+        out.append(
+            (
+                res["successes"][i],
+                p["greedy_optimal"],
+                [by[b]["q_max_mean"] for b in BANDS],
+                [by[b]["v_star_mean"] for b in BANDS],
+            )
+        )
     return out
 
 
@@ -41,15 +55,22 @@ def mean_row(name, results):
     n = len(vals)
     q = [sum(v[2][j] for v in vals) / n for j in range(len(BANDS))]
     fall = sum(v[2][1] - v[2][3] for v in vals) / n
-    return (f"| {name} | {n} | {sum(v[0] for v in vals)}/{50 * n} | {sum(v[1] for v in vals) / n:.2f} | "
-            + " / ".join(f"{x:+.2f}" for x in q) + f" | {fall:+.2f} |")
+    return (
+        f"| {name} | {n} | {sum(v[0] for v in vals)}/{50 * n} | {sum(v[1] for v in vals) / n:.2f} | "
+        + " / ".join(f"{x:+.2f}" for x in q)
+        + f" | {fall:+.2f} |"
+    )
 
 
 def main():
-    lines = ["# Map4 on the CPU: SF-RL's heads on DQN's features (forty-second session)", "",
-             "Per seed (seed key 0's two seeds, then key 1's):", "",
-             "| draws | setting | seed | final test | greedy action optimal | max Q at 1 / 2-3 / 4-7 / 8+ | V* | fall |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Map4 on the CPU: SF-RL's heads on DQN's features (forty-second session)",
+        "",
+        "Per seed (seed key 0's two seeds, then key 1's):",
+        "",
+        "| draws | setting | seed | final test | greedy action optimal | max Q at 1 / 2-3 / 4-7 / 8+ | V* | fall |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for draws, files in RUNS:
         for f in files:
             if not (HERE / f"{f}.json").exists():
@@ -58,13 +79,20 @@ def main():
             for name, key in KEYS:
                 r = res if key is None else res[key]
                 for i, (succ, opt, q, v) in enumerate(values(r)):
-                    lines.append(f"| {draws} | {name} | {f[-2:]}/{i} | {succ} | {opt:.2f} | "
-                                 + " / ".join(f"{x:+.2f}" for x in q) + " | "
-                                 + " / ".join(f"{x:.2f}" for x in v) + f" | {q[1] - q[3]:+.2f} |")
-    lines += ["", "Means over the seeds (fall: max Q at 2-3 steps less max Q at 8 or more; V*'s is "
-              "0.92 - 0.36 = +0.56):", "",
-              "| setting | seeds | final test | greedy action optimal | max Q at 1 / 2-3 / 4-7 / 8+ | fall |",
-              "|---|---|---|---|---|---|"]
+                    lines.append(
+                        f"| {draws} | {name} | {f[-2:]}/{i} | {succ} | {opt:.2f} | "
+                        + " / ".join(f"{x:+.2f}" for x in q)
+                        + " | "
+                        + " / ".join(f"{x:.2f}" for x in v)
+                        + f" | {q[1] - q[3]:+.2f} |"
+                    )
+    lines += [
+        "",
+        "Means over the seeds (fall: max Q at 2-3 steps less max Q at 8 or more; V*'s is 0.92 - 0.36 = +0.56):",
+        "",
+        "| setting | seeds | final test | greedy action optimal | max Q at 1 / 2-3 / 4-7 / 8+ | fall |",
+        "|---|---|---|---|---|---|",
+    ]
     for draws, files in RUNS:
         have = [load(HERE / f"{f}.json") for f in files if (HERE / f"{f}.json").exists()]
         if not have:

@@ -8,15 +8,21 @@ metrics.jsonl (stage 0, or ``--stage K``): whether the behaviour policy still re
 A chunk's ``episodes`` counts the episodes that ended in it and ``success_rate`` the fraction
 of them that ended at the goal, per seed; their product summed over a window is its arrivals.
 """
+
 import json
 import math
 import pathlib
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent  # docs/results
-RUNS = ["gpu_2026-12-24/map4_600k/sf_rl", "gpu_2026-12-24/map4_600k/dqn",
-        "gpu_2026-12-21/map4/sf_rl", "gpu_2026-12-21/map4/dqn",
-        "gpu_2026-12-23c/map3_sr_s0/sf_rl", "gpu_2026-12-23c/map3_default_s12/sf_rl"]
+RUNS = [
+    "gpu_2026-12-24/map4_600k/sf_rl",
+    "gpu_2026-12-24/map4_600k/dqn",
+    "gpu_2026-12-21/map4/sf_rl",
+    "gpu_2026-12-21/map4/dqn",
+    "gpu_2026-12-23c/map3_sr_s0/sf_rl",
+    "gpu_2026-12-23c/map3_default_s12/sf_rl",
+]
 WINDOW = 40000
 
 

@@ -5,14 +5,17 @@ no number; see the RESULTS section). Run from the repository root:
 
     python docs/results/gpu_2026-12-24e/fig9_summary.py > docs/results/gpu_2026-12-24e/fig9_summary.md
 """
+
 import json
 import os
 
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-RUNS = {"SF-RL-Transfer": ["map5_to_map6_long/sf_rl_transfer", "map5_to_map6_long_s1/sf_rl_transfer"],
-        "SF-RL from scratch": ["map6_long/sf_rl", "map6_long_s1/sf_rl"]}
+RUNS = {
+    "SF-RL-Transfer": ["map5_to_map6_long/sf_rl_transfer", "map5_to_map6_long_s1/sf_rl_transfer"],
+    "SF-RL from scratch": ["map6_long/sf_rl", "map6_long_s1/sf_rl"],
+}
 SHOW = (0, 20000, 40000, 60000, 80000, 100000, 150000, 200000, 250000, 300000)
 
 
@@ -48,8 +51,11 @@ def table(name, stage):
     print("|---|" + "---|" * (len(cols) + 2))
     for label, c in list(seeds.items()) + [("mean of 6", mean)]:
         f8, f9 = first_held(c, 0.8), first_held(c, 0.9)
-        print(f"| {label} | " + " | ".join(f"{c[s]:.2f}" for s in cols) +
-              f" | {f8 if f8 is not None else '-'} | {f9 if f9 is not None else '-'} |")
+        print(
+            f"| {label} | "
+            + " | ".join(f"{c[s]:.2f}" for s in cols)
+            + f" | {f8 if f8 is not None else '-'} | {f9 if f9 is not None else '-'} |"
+        )
 
 
 table("SF-RL-Transfer", 0)
