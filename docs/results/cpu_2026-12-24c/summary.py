@@ -72,7 +72,7 @@ MEANS = [
 
 
 def mean_rows():
-    out = [
+    acc = [
         "| setting | seeds | final test | greedy action optimal | max Q at 1 / 2-3 / 4-7 / 8+ | fall (2-3 less 8+) |",
         "|---|---|---|---|---|---|",
     ]
@@ -87,8 +87,8 @@ def mean_rows():
                 wins, n = wins + res["successes"][i], n + 50
         m = [sum(col) / len(col) for col in zip(*vals)]
         q = " / ".join(f"{x:+.2f}" for x in m[1:])
-        out.append(f"| {name} | {len(vals)} | {wins}/{n} | {m[0]:.2f} | {q} | {m[2] - m[4]:+.2f} |")
-    return out
+        acc.append(f"| {name} | {len(vals)} | {wins}/{n} | {m[0]:.2f} | {q} | {m[2] - m[4]:+.2f} |")
+    return acc
 
 
 def main():

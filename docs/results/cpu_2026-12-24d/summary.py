@@ -21,7 +21,7 @@ KEYS = [
     ("SF-RL's ω and ψ, new, on DQN's frozen φ", "refit"),
     ("a new linear head on DQN's frozen φ (DQN's loss)", "refit_q"),
 ]
-# the forty-first session's CPU rows (SF-RL's own φ), for the comparison
+# the CPU rows of ../cpu_2026-12-24c (SF-RL's own φ), for the comparison
 EARLIER = [
     ("SF-RL, both goal options, trained", ["map4_live_refit_gs_gt_s0", "map4_live_refit_gs_gt_s1"], None),
     ("SF-RL, a new ψ by Eq. 6 on its own frozen φ", ["map4_live_fresh_gs_gt_s0"], "refit"),
@@ -36,10 +36,10 @@ def load(path):
 
 def values(res):
     """[(successes, greedy_optimal, [max Q per band], [V* per band])] per seed."""
-    out = []
+    acc = []
     for i, p in enumerate(res["poses"]):
         by = p["by_steps_to_goal"]
-        out.append(
+        acc.append(
             (
                 res["successes"][i],
                 p["greedy_optimal"],
@@ -47,7 +47,7 @@ def values(res):
                 [by[b]["v_star_mean"] for b in BANDS],
             )
         )
-    return out
+    return acc
 
 
 def mean_row(name, results):
@@ -64,7 +64,7 @@ def mean_row(name, results):
 
 def main():
     lines = [
-        "# Map4 on the CPU: SF-RL's heads on DQN's features (forty-second session)",
+        "# Map4 on the CPU: SF-RL's heads on DQN's features (2026-12-24, a 2-core CPU)",
         "",
         "Per seed (seed key 0's two seeds, then key 1's):",
         "",

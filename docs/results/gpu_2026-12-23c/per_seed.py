@@ -1,6 +1,8 @@
 """Per-seed final successes of the Map3 pools (mean ± std a seed) and gpu_fast against the default.
 
 cd docs/results && python gpu_2026-12-23c/per_seed.py > gpu_2026-12-23c/per_seed.txt
+
+(The run directories' metrics.jsonl are stored gzipped: gunzip them first, docs/RESULTS.md.)
 """
 
 import json
@@ -10,15 +12,15 @@ import numpy as np
 
 
 def finals(*dirs):
-    out = []
+    acc = []
     for d in dirs:
         rows = [json.loads(line) for line in open(f"{d}/metrics.jsonl")]
-        out += [
+        acc += [
             r["successes"]
             for r in rows
             if r.get("event") == "final_test" and r.get("stage") == 0 and r.get("test_map") == "map3"
         ]
-    return np.array(out, float)
+    return np.array(acc, float)
 
 
 A, B, C = "gpu_2026-12-22", "gpu_2026-12-22b", "gpu_2026-12-23c"
@@ -34,14 +36,6 @@ pools = {
     "default 12-23": D[12:],
     "default 0-23": D,
     "gpu_fast 0-23": S,
-    "chain mu16 0-11": finals(
-        f"{A}/map3_chain_mu16/map3/sf_rl",
-        f"{B}/map3_chain_mu16_s345/map3/sf_rl",
-        f"{B}/map3_chain_mu16_s6to11/map3/sf_rl",
-    ),
-    "chain mu32 0-2,6-11": finals(f"{A}/map3_chain_mu32/map3/sf_rl", f"{B}/map3_chain_mu32_s6to11/map3/sf_rl"),
-    "+encmm 0-11": finals("gpu_2026-12-23/map3_encmm_s0to5/sf_rl", "gpu_2026-12-23/map3_encmm_s6to11/sf_rl"),
-    "+conv2mm 0-11": finals("gpu_2026-12-23b/map3_conv2mm_s0/sf_rl", "gpu_2026-12-23b/map3_conv2mm_s6/sf_rl"),
 }
 for name, x in pools.items():
     print(f"{name}: {x.sum():.0f}/{50 * len(x)}, {x.mean():.1f} ± {x.std(ddof=1):.1f} a seed")

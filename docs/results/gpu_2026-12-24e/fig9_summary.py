@@ -1,4 +1,4 @@
-"""Fig. 9 (Map6) and its Map5 base from this session's four runs: the periodic test's success rate
+"""Fig. 9 (Map6) and its Map5 base from the four runs of this directory: the periodic test's success rate
 per seed, and the first env step at which each seed (and the mean over seeds) reaches a success
 rate of 0.8 and 0.9 and stays at or above it at every later test ("satisfactory": the paper gives
 no number; see the RESULTS section). Run from the repository root:
@@ -21,13 +21,13 @@ SHOW = (0, 20000, 40000, 60000, 80000, 100000, 150000, 200000, 250000, 300000)
 
 def curves(run, stage):
     """{label: {env_steps: success_rate}} per vmapped seed of the run's stage, on its own map."""
-    rows = [json.loads(l) for l in open(os.path.join(HERE, run, "metrics.jsonl"))]
+    rows = [json.loads(line) for line in open(os.path.join(HERE, run, "metrics.jsonl"))]
     ev = [r for r in rows if r["event"] == "eval" and r["stage"] == stage and r["task"] == stage]
-    out = {}
+    acc = {}
     for r in ev:
         for i, sr in enumerate(r["success_rate"]):
-            out.setdefault(f"{os.path.dirname(run)}[{i}]", {})[r["env_steps"]] = sr
-    return out
+            acc.setdefault(f"{os.path.dirname(run)}[{i}]", {})[r["env_steps"]] = sr
+    return acc
 
 
 def first_held(curve, level):

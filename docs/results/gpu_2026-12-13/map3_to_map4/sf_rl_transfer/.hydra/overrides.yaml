@@ -1,9 +1,0 @@
-- task=map3_to_map4
-- agent=sf_rl_transfer
-- resume=auto
-- log.progress=false
-- run.num_seeds=3
-- run.num_envs=80
-- run.steps_per_stage=150000
-- agent.target_update_every=1000
-- log.tensorboard=false

@@ -1,5 +1,0 @@
-- task=map1_to_map2
-- agent=sf_rl_transfer
-- run.num_envs=80
-- log.tensorboard=false
-- log.progress=false

@@ -1,9 +1,0 @@
-- task=map1_to_map2
-- agent=sf_rl_transfer
-- run.num_envs=80
-- log.tensorboard=false
-- log.progress=false
-- network.conv_impl=chain
-- network.kernel_layout=gemm
-- agent.adam_mu_dtype=bfloat16
-- network.encoder_impl=[chain,chain,matmul]

@@ -1,4 +1,0 @@
-# Command 2 (and 3), issued as soon as the one before returned: wait for the runs and pack them.
-. docs/results/gpu_2026-12-24/env.sh
-scripts/gpu_wait.sh 585 map4_600k
-echo "== end at $SECONDS s"
