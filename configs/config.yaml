@@ -31,13 +31,15 @@ agent:                    # sfjax.agent.config.AgentConfig
   eps_decay_steps: 100000
   eps_eval: 0.0
   grad_clip: 10.0
-  recon_weight: 1.0
+  recon_weight: 0.1         # 1.0 in agent=sf_rl_paper (config.py)
   b_weight: 1.0
   train_old_heads: true
   huber_delta: 1.0
   double_dqn: false         # SF-RL too: a* of Eq. 6 from the online ψ
   sf_omega_weight: 0.0      # SF-RL: Eq. 6's TD error counted once more along ω, weight λ (0: the paper; config.py)
-  sf_q_weight: 0.0          # SF-RL: a DQN loss on Q = ψᵀω whose gradient reaches φ too (0: the paper; config.py)
+  sf_target: full           # SF-RL: full | psi (the paper): what the target network copies (config.py)
+  phi_norm: l2              # SF-RL: l2 | none (the paper): φ divided by its norm (config.py)
+  sf_q_weight: 10.0         # SF-RL: a DQN loss on Q = ψᵀω whose gradient reaches φ too (0: the paper; config.py)
   supervised_samples: 160000
   replay_float_dtype: float16  # float16 | float32: how depth frames are stored in the replay (config.py)
   goal_ring_fraction: 0.25    # goal-arrival frames kept per env, as a fraction of the replay's steps (config.py)

@@ -65,7 +65,7 @@ import optax
 
 import sfjax
 from sfjax.agent import losses as L, replay as replay_lib, trainer, update as U
-from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
+from sfjax.agent.config import SF_RL_PAPER, AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar, rollout
 
 from goal_samples import NET  # scripts/, beside this file: the tests' tiny network
@@ -84,6 +84,9 @@ AGENT = dict(
     eps_end=0.1,
     max_tasks=1,
 )
+# The published CPU runs of this script are SF-RL in the paper's form; variants may set the
+# learning form's keys back (e.g. kind=sf_rl+sf_target=full+phi_norm=l2+sf_q_weight=10+recon_weight=0.1).
+AGENT.update(SF_RL_PAPER)
 
 
 def parse_variant(text: str) -> dict:

@@ -26,7 +26,7 @@ import numpy as np
 
 import sfjax
 from sfjax.agent import trainer
-from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
+from sfjax.agent.config import SF_RL_PAPER, AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar, parse
 
 from q_diagnose import PoseDiagnosis  # scripts/, beside this file
@@ -65,6 +65,9 @@ AGENT = dict(
     double_dqn=True,
     max_tasks=1,
 )
+# The published CPU runs of this script are SF-RL in the paper's form; variants may set the
+# learning form's keys back (e.g. kind=sf_rl+sf_target=full+phi_norm=l2+sf_q_weight=10+recon_weight=0.1).
+AGENT.update(SF_RL_PAPER)
 
 
 def main():

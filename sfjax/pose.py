@@ -230,6 +230,7 @@ def encoder_of(model):
         model.feature_dim,
         model.phi_relu,
         model.depth_scale,
+        normalize=getattr(model, "phi_norm", False),
         dtype=model.dtype,
         param_dtype=model.param_dtype,
         conv_impl=getattr(model, "encoder_impl", None) or model.conv_impl,

@@ -106,6 +106,23 @@ def test_psi_does_not_backprop_into_phi():
     assert float(jnp.abs(g["psi"]["w2"]).max()) > 0.0
 
 
+@pytest.mark.parametrize("dtype_name", ["float32", "bfloat16"])
+def test_phi_norm_gives_unit_features_in_fp32(dtype_name):
+    """agent.phi_norm=l2 (SFNetwork.phi_norm): φ = u / ||u|| of the encoder's output u, in fp32,
+    with the same parameters as without it; ψ, R̂ and the decoder then read that φ."""
+    model, params, obs = _init("resize_conv", dtype_name)
+    normed = model.clone(phi_norm=True)
+    u = model.apply({"params": params}, obs, method=model.phi).astype(jnp.float32)
+    phi = normed.apply({"params": params}, obs, method=normed.phi)
+    assert phi.dtype == jnp.float32
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(phi), axis=-1), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(phi, u / jnp.linalg.norm(u, axis=-1, keepdims=True), rtol=2e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        normed.apply({"params": params}, phi, method=normed.reward), phi @ params["omega"]["w"], rtol=1e-5
+    )
+    assert float(jnp.abs(nets.unit_norm(jnp.zeros((1, 4)))).max()) == 0.0  # no NaN at φ = 0
+
+
 @pytest.mark.parametrize("obs_shape,kind", [((16, 16, 12), "uint8"), ((16, 16, 4), "float32")])
 def test_rgb_and_depth_observations(obs_shape, kind):
     model, params, obs = _init("resize_conv", "float32", obs_shape, kind)

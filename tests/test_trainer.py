@@ -17,7 +17,7 @@ import pytest
 
 import sfjax
 from sfjax.agent import trainer
-from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
+from sfjax.agent.config import SF_RL_PAPER, AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar, parse
 
 # 4 x 5 cells: a 2 x 3 room, goal in the bottom-right corner; 5 start cells x 4 headings.
@@ -118,20 +118,26 @@ def test_counters_and_learning_starts_gate(sf0_history):
     assert float(sf0_history[-1][1]["epsilon"]) < UNIT.eps_start
 
 
+def _online_target(s):
+    """What the target network copies (agent.sf_target=full, UNIT's default): θ_φ, θ_ψ and ω."""
+    return {key: s.params[key] for key in ("phi", "psi", "omega")}
+
+
 def test_target_copied_exactly_every_n_updates(sf0_history):
     n = UNIT.target_update_every
     s0 = sf0_history[0][0]
-    _assert_equal(s0.target_params, s0.params["psi"])  # ψ⁻ starts as a copy of ψ
+    _assert_equal(s0.target_params, _online_target(s0))  # the target starts as a copy
     prev_target, copies = s0.target_params, []
     for s, m in sf0_history[1:]:
         u = int(m["updates"])
         if u % n == 0 and int(m["chunk_updates"]) == 1:
-            _assert_equal(s.target_params, s.params["psi"])
+            _assert_equal(s.target_params, _online_target(s))
             copies.append(u)
         else:
             _assert_equal(s.target_params, prev_target)
             if u > 0:
-                assert not _equal(s.target_params, s.params["psi"])
+                for key in ("phi", "psi", "omega"):  # every part moved since the copy
+                    assert not _equal(s.target_params[key], s.params[key]), key
         prev_target = s.target_params
     assert copies == [3, 6]
 
@@ -214,7 +220,8 @@ def test_checkpoint_without_weight_copy_resumes_a_stage_that_keeps_one(env, sf0_
     bf16 = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x).astype(jnp.bfloat16), tree)
     _assert_equal(_host(ts.params), saved.params)
     _assert_equal(_host(ts.compute_params), bf16({k: saved.params[k] for k in ("phi", "decoder", "psi")}))
-    _assert_equal(_host(ts.target_params), bf16(saved.target_params))
+    t = saved.target_params  # θ_φ⁻ and θ_ψ⁻ in the compute dtype; ω⁻ stays fp32, as ω
+    _assert_equal(_host(ts.target_params), {**bf16({k: t[k] for k in ("phi", "psi")}), "omega": t["omega"]})
     _assert_equal(_host(ts.replay), saved.replay)
 
 
@@ -478,8 +485,10 @@ def test_fused_update_equals_two_passes(request, which, goal_samples):
     from sfjax.agent import replay as replay_lib, update as U
 
     stage, s = _sf_stage_and_last_state(request, which)
-    L = stage.learner
-    assert L.fused and set(L.loss_keys) >= {"sf_td", "reward_loss", "recon"}
+    # the two steps of the paper's update (the Q loss, agent.sf_q_weight, is a term of the fused
+    # pass alone: test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi); the full target network
+    L = U.SFLearner(dataclasses.replace(stage.agent, sf_q_weight=0.0), stage.model, stage.k)
+    assert L.fused and L.full_target and set(L.loss_keys) >= {"sf_td", "reward_loss", "recon"}
     k1, k2 = jax.random.split(jax.random.PRNGKey(7))
     B = UNIT.batch_size
     batch = U.with_arrival(replay_lib.sample(s.replay, k1, B), s.next_frames)
@@ -521,6 +530,57 @@ def test_fused_update_equals_two_passes(request, which, goal_samples):
 
 
 @pytest.mark.parametrize("which", ["stage0", "sf_transfer"])
+def test_full_target_network_gives_eq6_its_cumulant_bootstrap_and_action(request, which):
+    """agent.sf_target=full: Eq. 6's cumulant is φ⁻(s'), its bootstrap ψ⁻(φ⁻(s'), a*) with a* greedy
+    on ψ⁻(φ⁻(s'))ᵀω⁻; the online ψ reads the online φ(s). Checked against losses.sf_td_loss on
+    inputs computed apart, and against sf_target=psi, which reads φ(s') and ω of the online net."""
+    from sfjax.agent import losses as Ls, replay as replay_lib, tasks as T, update as U
+
+    stage, s = _sf_stage_and_last_state(request, which)
+    L = stage.learner
+    P = U.SFLearner(dataclasses.replace(stage.agent, sf_target="psi"), stage.model, stage.k)
+    assert L.full_target and not P.full_target
+    batch = U.with_arrival(replay_lib.sample(s.replay, jax.random.PRNGKey(5), UNIT.batch_size), s.next_frames)
+    m, k, t = L.model, L.k, s.target_params
+    phi = lambda p, o: m.apply({"params": {**s.params, "phi": p}}, o, method=m.phi)
+    psi = lambda p, x: m.apply({"params": {**s.params, "psi": p}}, x, method=m.psi_all)  # [B, K, A, d]
+    phi_s, phi_t2 = phi(s.params["phi"], batch.obs), phi(t["phi"], batch.next_obs)
+    phi_s2 = phi(s.params["phi"], batch.next_obs)
+    assert float(jnp.abs(phi_t2 - phi_s2).max()) > 1e-4  # the copy lags the online encoder
+    mask = np.asarray(T.sf_head_mask(s.memory, only_current=not UNIT.train_old_heads))
+
+    def want(omega_k, psi_tg_params, phi_next):
+        omegas = T.all_omegas({"omega": {"w": omega_k}}, s.memory)
+        on, tg = psi(s.params["psi"], phi_s), psi(psi_tg_params, phi_next)
+        heads = range(omegas.shape[0]) if L.multihead else [k]
+        per = []
+        for b in range(batch.action.shape[0]):
+            per.append(
+                sum(
+                    (mask[i] if L.multihead else 1.0)
+                    * Ls.sf_td_loss(
+                        phi_s[b],
+                        batch.action[b],
+                        s.hp["gamma"] * batch.discount[b],
+                        phi_next[b],
+                        on[b, i],
+                        tg[b, i],
+                        omegas[i],
+                    )
+                    for i in heads
+                )
+            )
+        per = jnp.stack(per)
+        return float(jnp.sum(per * batch.valid) / jnp.maximum(jnp.sum(batch.valid), 1))
+
+    got = float(L._sf_loss(s.params["psi"], s.params, t, s.memory, batch, s.hp["gamma"]))
+    np.testing.assert_allclose(got, want(t["omega"]["w"], t["psi"], phi_t2), rtol=1e-5)
+    paper = float(P._sf_loss(s.params["psi"], s.params, t["psi"], s.memory, batch, s.hp["gamma"]))
+    np.testing.assert_allclose(paper, want(s.params["omega"]["w"], t["psi"], phi_s2), rtol=1e-5)
+    assert abs(got - paper) > 1e-4
+
+
+@pytest.mark.parametrize("which", ["stage0", "sf_transfer"])
 def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
     """agent.sf_q_weight: the fused pass adds λ·DQN's loss on Q = ψ(φ_s, a)ᵀω (true r_t, target
     ψ⁻ᵀω) of head k. Its value is DQN's loss computed apart on the network's own Q; its gradient
@@ -528,7 +588,7 @@ def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
     from sfjax.agent import losses as Ls, replay as replay_lib, update as U
 
     stage, s = _sf_stage_and_last_state(request, which)
-    L0 = stage.learner
+    L0 = U.SFLearner(dataclasses.replace(stage.agent, sf_q_weight=0.0), stage.model, stage.k)
     L1 = U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=2.0), L0.model, L0.k)
     assert L1.loss_keys == L0.loss_keys + ("sf_q",)
     batch = U.with_arrival(replay_lib.sample(s.replay, jax.random.PRNGKey(7), UNIT.batch_size), s.next_frames)
@@ -541,15 +601,12 @@ def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
     )
     _, g_psi0, terms0, g_feat0 = jax.jit(L0.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
     _, g_psi1, terms1, g_feat1 = jax.jit(L1.fused_grads)(s.params, s.target_params, s.memory, batch, ob, s.hp)
-    # the term, apart: head k's Q from the network's own q method, the target from ψ⁻ on φ(s')
+    # the term, apart: head k's Q from the network's own q method, the target from the target
+    # network's own q: ψ⁻(φ⁻(s'))ᵀω⁻ (agent.sf_target=full), none of it from the online weights
     m, k = L0.model, L0.k
+    assert L0.full_target and not _equal(_host(s.target_params["phi"]), _host(s.params["phi"]))
     q_on = m.apply({"params": s.params}, batch.obs, k, method=m.q)
-    phi2 = m.apply({"params": s.params}, batch.next_obs, method=m.phi)
-    q_tg = jnp.einsum(
-        "bad,d->ba",
-        m.apply({"params": {**s.params, "psi": s.target_params}}, phi2, k, method=m.psi),
-        s.params["omega"]["w"],
-    )
+    q_tg = m.apply({"params": {**s.params, **s.target_params}}, batch.next_obs, k, method=m.q)
     per = jax.vmap(Ls.dqn_loss, (0, 0, 0, 0, 0, None, None))(
         q_on, batch.action, batch.reward, s.hp["gamma"] * batch.discount, q_tg, None, 1.0
     )
@@ -681,8 +738,9 @@ def test_weight_copy_updates_as_the_casts_inside(request, env, which):
         make = lambda a: U.DQNLearner(a, model, 0, None)
         params = make(agent).init_params(jax.random.PRNGKey(3), s.env_state.obs)
         s = s.replace(params=params, target_params=params, opt_state=make(agent).init_opt(params), memory=None)
-    else:
+    else:  # the Q loss is a term of the fused pass alone: the two-pass update goes without it
         agent = dataclasses.replace(stage.agent, fused_update=which == "sf_transfer")
+        agent = agent if agent.fused_update else dataclasses.replace(agent, sf_q_weight=0.0)
         make = lambda a: U.SFLearner(a, bf16, stage.k)
     off, on = make(dataclasses.replace(agent, weight_copy=False)), make(agent)
     assert agent.weight_copy and off.working_copy(s.params) is None
@@ -695,7 +753,9 @@ def test_weight_copy_updates_as_the_casts_inside(request, env, which):
     assert set(copy) == set(s.params) - set(on.fp32_keys)
     assert which == "dqn" or {"omega", "B"} <= set(s.params) - set(copy)
     _assert_equal(copy, jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), {k: got.params[k] for k in copy}))
-    assert {x.dtype for x in jax.tree_util.tree_leaves(got.target_params)} == {jnp.dtype(jnp.bfloat16)}
+    target = got.target_params if which == "dqn" else {k: got.target_params[k] for k in ("phi", "psi")}
+    assert {x.dtype for x in jax.tree_util.tree_leaves(target)} == {jnp.dtype(jnp.bfloat16)}
+    assert which == "dqn" or got.target_params["omega"]["w"].dtype == jnp.float32  # ω⁻ scores a* in fp32
 
 
 def test_stage_argument_errors(env):
@@ -837,12 +897,13 @@ NET_FAST = dataclasses.replace(NET, dtype="bfloat16", conv_impl="matmul", decode
     "kind,net,mu",
     [
         ("sf_rl", NET, "float32"),
+        ("sf_rl_paper", NET, "float32"),
         ("dqn", NET, "float32"),
         ("sf_rl", NET_FAST, "float32"),
         ("sf_rl", NET_FAST, "bfloat16"),
         ("sf_rl", NET_FAST, "bfloat16-sr"),
     ],
-    ids=["sf_rl", "dqn", "sf_rl-bf16-matmul", "sf_rl-bf16-matmul-mu16", "sf_rl-bf16-matmul-mu16-sr"],
+    ids=["sf_rl", "sf_rl_paper", "dqn", "sf_rl-bf16-matmul", "sf_rl-bf16-matmul-mu16", "sf_rl-bf16-matmul-mu16-sr"],
 )
 def test_learns_tiny_maze_close_to_astar(env, kind, net, mu):
     """The greedy policy reaches the A* return within 0.1 (the paper's Table 1: SF-RL 0.765 and
@@ -856,7 +917,10 @@ def test_learns_tiny_maze_close_to_astar(env, kind, net, mu):
     """
     opt = astar.mean_optimal_steps(env.layout)  # exact A* expectation over the starts: 0.92
     dtype, _, sr = mu.partition("-")
-    agent = AgentConfig(kind=kind, adam_mu_dtype=dtype, adam_mu_rounding="stochastic" if sr else "nearest", **LEARN)
+    form = SF_RL_PAPER if kind == "sf_rl_paper" else {}  # agent=sf_rl_paper: the paper's text
+    kind = kind.removesuffix("_paper")
+    mu_rounding = "stochastic" if sr else "nearest"
+    agent = AgentConfig(kind=kind, adam_mu_dtype=dtype, adam_mu_rounding=mu_rounding, **LEARN, **form)
     stage = trainer.make_stage(agent, net, LEARN_RUN, env, 0)
     ts = stage.init(jax.random.PRNGKey(0))
     rows = []

@@ -40,6 +40,18 @@ VALID_TRANSFERS = {
 }
 
 
+# SF-RL as the paper's text: the four AgentConfig fields whose defaults are SF-RL's learning form
+# (agent=sf_rl_paper / sf_rl_transfer_paper set these; docs/RESULTS.md, "SF-RL that learns").
+SF_RL_PAPER = dict(sf_target="psi", phi_norm="none", sf_q_weight=0.0, recon_weight=1.0)
+
+
+def is_sf_rl_paper(agent) -> bool:
+    """Whether an agent (an AgentConfig or a run's config dict) is SF-RL in the paper's form. A key
+    a config lacks counts as the paper's: runs from before the learning form have none of them."""
+    get = agent.get if isinstance(agent, dict) else lambda k, d: getattr(agent, k, d)
+    return all(get(k, v) == v for k, v in SF_RL_PAPER.items())
+
+
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
     conv_features: tuple = (32, 64, 64)  # (paper) Fig. 3
@@ -100,7 +112,9 @@ class AgentConfig:
     eps_decay_steps: int = 100000  # ...over 1e5 env steps after learning starts
     eps_eval: float = 0.0  # greedy evaluation (the paper evaluates "the current policy")
     grad_clip: float = 10.0  # (silent) global-norm clipping, a common DQN safeguard
-    recon_weight: float = 1.0  # weight of the reconstruction term of Eq. 7 (mean over pixels)
+    # Weight of the reconstruction term of Eq. 7 (mean over pixels); 1 = the paper. 0.1 with the Q
+    # loss above, which then carries most of φ's gradient (docs/RESULTS.md, "SF-RL that learns").
+    recon_weight: float = 0.1
     b_weight: float = 1.0  # weight of Σ_i ||φ^i - B^i φ^k||² in Eq. 11
     train_old_heads: bool = True  # Eq. 10 over all ψ^i (True) or only ψ^k (paper's footnote)
     huber_delta: float = 1.0  # DQN loss
@@ -109,14 +123,22 @@ class AgentConfig:
     # one direction of ψ that Q = ψᵀω sees (λ = |φ| weights Q's error as all of ψ's dimensions
     # together). 0 = the paper's Eq. 6, where Q's error is 1 of |φ| directions of the loss.
     sf_omega_weight: float = 0.0
-    # (not in the paper) weight of a DQN loss (Huber, the true r_t, target ψ⁻ᵀω) on SF-RL's
-    # Q = ψ(φ_s, a)ᵀω, added to the update, whose gradient reaches θ_ψ AND θ_φ (ω only scores):
-    # φ is then shaped by control as DQN's features are, not by Eq. 7 alone. 0 = the paper.
-    # Needs the fused update (agent.fused_update, sf_reward_pairing=arrival, old_head_data=current).
-    # It DIVERGED in every run tried (Map4 at 16x16 on the CPU, λ = 1.0 and 0.1: Q reached ±1e3-3e4,
-    # docs/results/cpu_2026-12-24b): its target reads the online φ that it moves. Kept as the record
-    # of that experiment and as the place for a target copy of φ, not as a working option.
-    sf_q_weight: float = 0.0
+    # --- SF-RL's learning form. The paper's text is agent=sf_rl_paper: sf_target=psi, phi_norm=none,
+    # sf_q_weight=0, recon_weight=1. The paper is silent on all four; the choices and their ablation
+    # are in docs/RESULTS.md ("SF-RL that learns").
+    # Target network: "full" copies θ_φ, θ_ψ and ω together every target_update_every updates; Eq. 6's
+    # cumulant is φ⁻(s'), its bootstrap ψ⁻(φ⁻(s'), a*) with a* greedy on ψ⁻ᵀω⁻ (the DQN reading, as
+    # DSR and Machado et al. 2020). "psi": only θ_ψ has a copy and φ(s') comes from the online θ_φ,
+    # which every Eq. 7 step moves (the paper's text).
+    sf_target: str = "full"
+    # φ's scale: "l2" divides the encoder's output by its norm (||φ|| = 1, as Machado et al. 2020), so
+    # ψ ≈ Σγ^t φ stays below 1/(1-γ) per state; "none" leaves the linear 512-unit layer unbounded.
+    phi_norm: str = "l2"
+    # Weight λ of a DQN loss (Huber, the true r_t) on Q = ψ(φ_s, a)ᵀω of the current head, whose
+    # gradient reaches θ_ψ AND θ_φ (ω only scores), so control shapes φ as it shapes DQN's features,
+    # not Eq. 7 alone. Target r + γ ψ⁻(φ⁻(s'), a*)ᵀω⁻ (with sf_target=full; with "psi" it reads the
+    # online φ it moves and diverged on the CPU surrogate). Fused update only. 0 = the paper.
+    sf_q_weight: float = 10.0
     supervised_samples: int = 160000  # (paper) 1.6e5 A*-labelled samples
     # Storage of float (depth) frames in the replay (and SF-RL's goal frames): float16 halves the
     # biggest array of a depth run (slots x capacity x 64x64 x 4 B = 3.3 GB per seed in float32
@@ -334,19 +356,25 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
     for key in ("sf_omega_weight", "sf_q_weight"):
         if getattr(agent, key) < 0:
             raise ValueError(f"agent.{key} must be >= 0, got {getattr(agent, key)}")
-    if agent.sf_q_weight and not (
+    if (
         agent.kind == "sf_rl"
-        and agent.fused_update
-        and agent.sf_reward_pairing == "arrival"
-        and agent.old_head_data == "current"
-        and agent.transfer != "omega"
+        and agent.sf_q_weight
+        and not (agent.fused_update and agent.sf_reward_pairing == "arrival" and agent.old_head_data == "current")
     ):
         raise ValueError(
             f"agent.sf_q_weight={agent.sf_q_weight} is a term of SF-RL's fused update: it needs "
-            f"agent.kind=sf_rl, agent.fused_update=true, agent.sf_reward_pairing=arrival, "
-            f"agent.old_head_data=current and a transfer that trains ψ (got kind={agent.kind!r}, "
-            f"fused_update={agent.fused_update}, sf_reward_pairing={agent.sf_reward_pairing!r}, "
-            f"old_head_data={agent.old_head_data!r}, transfer={agent.transfer!r})"
+            f"agent.fused_update=true, agent.sf_reward_pairing=arrival and agent.old_head_data=current "
+            f"(got fused_update={agent.fused_update}, sf_reward_pairing={agent.sf_reward_pairing!r}, "
+            f"old_head_data={agent.old_head_data!r}); or set agent.sf_q_weight=0"
+        )
+    if agent.sf_target not in ("psi", "full"):
+        raise ValueError(f"agent.sf_target={agent.sf_target!r} is not one of psi, full")
+    if agent.phi_norm not in ("none", "l2"):
+        raise ValueError(f"agent.phi_norm={agent.phi_norm!r} is not one of none, l2")
+    if agent.kind == "sf_rl" and agent.sf_target == "full" and agent.sf_reward_pairing != "arrival":
+        raise ValueError(
+            "agent.sf_target=full takes Eq. 6's cumulant φ⁻(s') from the target network: it needs "
+            f"agent.sf_reward_pairing=arrival (got {agent.sf_reward_pairing!r})"
         )
     if agent.old_head_data not in ("current", "own"):
         raise ValueError(f"agent.old_head_data={agent.old_head_data!r} is not one of current, own")

@@ -52,6 +52,12 @@ def preprocess_obs(obs: jax.Array, depth_scale: float = DEFAULT_DEPTH_SCALE, dty
     return x.astype(dtype)
 
 
+def unit_norm(x: jax.Array, eps: float = 1e-6) -> jax.Array:
+    """x / ||x|| over the last axis, in fp32 (a bf16 sum of 512 squares loses digits)."""
+    x = x.astype(jnp.float32)
+    return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(jnp.square(x), axis=-1, keepdims=True), eps * eps))
+
+
 def layer_impls(conv_impl: Union[str, Sequence[str]], n: int) -> Tuple[str, ...]:
     """The conv_impl of each of ``n`` layers: one name for all, or a sequence of ``n`` names."""
     if isinstance(conv_impl, str):
@@ -88,6 +94,7 @@ class Encoder(nn.Module):
     fc_width: int = 512
     fc_relu: bool = False
     depth_scale: float = DEFAULT_DEPTH_SCALE
+    normalize: bool = False  # φ / ||φ|| (fp32): SF-RL's agent.phi_norm="l2"
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
     conv_impl: Union[str, Tuple[str, ...]] = "xla"  # one for every layer, or one per layer
@@ -110,7 +117,10 @@ class Encoder(nn.Module):
             x = nn.relu(x)
         x = x.reshape((x.shape[0], -1))
         x = nn.Dense(self.fc_width, dtype=self.dtype, param_dtype=self.param_dtype, name="fc")(x)
-        return nn.relu(x) if self.fc_relu else x
+        x = nn.relu(x) if self.fc_relu else x
+        if self.normalize:
+            return unit_norm(x)
+        return x
 
 
 class Decoder(nn.Module):
@@ -298,6 +308,10 @@ class SFNetwork(nn.Module):
     ``stop_phi_grad_in_psi`` (default True): ψ sees stop_gradient(φ), because Eq. 6 / 10 optimise
     θ_ψ only and φ is shaped by Eq. 7 / 11 alone. Letting the SF TD error into θ_φ would also offer
     it the trivial minimiser φ ≡ 0.
+
+    ``phi_norm`` (default False, the paper): φ divided by its norm (``unit_norm``), so ||φ|| = 1
+    and ψ's TD target φ + γψ is bounded by 1/(1-γ) whatever the encoder's scale (agent.phi_norm;
+    docs/RESULTS.md, "SF-RL that learns").
     """
 
     # the collections this model multiplies in fp32 whatever ``dtype`` (RewardWeights, FeatureMaps):
@@ -317,6 +331,7 @@ class SFNetwork(nn.Module):
     num_tasks: int = 1
     depth_scale: float = DEFAULT_DEPTH_SCALE
     stop_phi_grad_in_psi: bool = True
+    phi_norm: bool = False
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
     conv_impl: str = "xla"
@@ -334,6 +349,7 @@ class SFNetwork(nn.Module):
             self.feature_dim,
             self.phi_relu,
             self.depth_scale,
+            normalize=self.phi_norm,
             name="phi",
             conv_impl=self.encoder_impl or self.conv_impl,
             **kw,

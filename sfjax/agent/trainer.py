@@ -195,6 +195,7 @@ def build_model(agent: AgentConfig, net: NetworkConfig, env):
             upsample=net.decoder_upsample,
             sf_hidden=net.psi_hidden,
             num_tasks=agent.max_tasks,
+            phi_norm=agent.phi_norm == "l2",
             kernel_layout=getattr(net, "kernel_layout", "hwio"),
             encoder_impl=encoder_impl,
             **common,

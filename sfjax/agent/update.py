@@ -78,7 +78,6 @@ from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from sfjax.agent import losses as L
 from sfjax.agent.adam import Adam, apply_updates, make_adam  # noqa: F401 (re-exported)
@@ -208,12 +207,11 @@ class _WeightCopy:
         learner (the bench's variants); ψ⁻'s values as they were, in the copy's dtype (what every
         update would have written) or, without a copy, in fp32; μ in ``agent.adam_mu_dtype``."""
         copy = self.working_copy(ts.params)
-        cast = lambda x: x.astype(f32 if copy is None else self.copy_dtype)
-        like = jax.eval_shape(self.init_opt, ts.params)  # the dtypes this learner's step keeps
-        opt = jax.tree_util.tree_map(lambda x, t: x.astype(t.dtype), ts.opt_state, like)
-        return ts.replace(
-            compute_params=copy, target_params=jax.tree_util.tree_map(cast, ts.target_params), opt_state=opt
-        )
+        as_like = lambda tree, like: jax.tree_util.tree_map(lambda x, t: x.astype(t.dtype), tree, like)
+        # the dtypes this learner keeps: its optimiser's, and its target's (a target ω stays fp32)
+        opt = as_like(ts.opt_state, jax.eval_shape(self.init_opt, ts.params))
+        target = as_like(ts.target_params, jax.eval_shape(self.init_target, ts.params))
+        return ts.replace(compute_params=copy, target_params=target, opt_state=opt)
 
 
 class SFLearner(_WeightCopy):
@@ -251,8 +249,12 @@ class SFLearner(_WeightCopy):
             and self.train_psi
             and not (self.multihead and self.old_head_data == "own")
         )
-        # agent.sf_q_weight: a DQN loss on ψᵀω into θ_ψ and θ_φ, a term of the fused pass only
-        self.q_weight = float(getattr(agent, "sf_q_weight", 0.0))
+        # agent.sf_target=full: θ_φ, θ_ψ and ω have one target copy (ts.target_params {'phi', 'psi',
+        # 'omega'}); "psi": θ_ψ alone (ts.target_params is params['psi']'s layout)
+        self.full_target = getattr(agent, "sf_target", "psi") == "full"
+        # agent.sf_q_weight: a DQN loss on ψᵀω into θ_ψ and θ_φ, a term of the fused pass only; a
+        # transfer that keeps ψ fixed ('omega') trains ω alone, so it has none
+        self.q_weight = float(getattr(agent, "sf_q_weight", 0.0)) if self.train_psi else 0.0
         if self.q_weight and not self.fused:
             raise ValueError(
                 "agent.sf_q_weight is a term of the fused update: set agent.fused_update=true, "
@@ -268,7 +270,23 @@ class SFLearner(_WeightCopy):
         return self.model.init(init_key(rng), obs)["params"]
 
     def init_target(self, params):
-        return self.forward_of(params, self.working_copy(params))["psi"]
+        return self.target_of(self.forward_of(params, self.working_copy(params)))
+
+    def target_of(self, fwd):
+        """The target copy of the forward parameters ``fwd``: ψ alone, or (sf_target=full) φ, ψ, ω."""
+        return {key: fwd[key] for key in ("phi", "psi", "omega")} if self.full_target else fwd["psi"]
+
+    def _target_psi(self, target):
+        return target["psi"] if self.full_target else target
+
+    def _phi_target(self, params, target, obs):
+        """φ⁻(obs), no gradient: the target encoder under sf_target=full, else the online one."""
+        p = {**params, "phi": target["phi"]} if self.full_target else params
+        return jax.lax.stop_gradient(self._phi(p, obs))
+
+    def _omega_target(self, params, target):
+        """ω⁻ [d], the current head's a* scorer: ω's target copy, or the live ω without one."""
+        return (target if self.full_target else params)["omega"]["w"]
 
     def init_opt(self, params):
         opt = {"feat": self.tx.init({key: params[key] for key in self.feat_keys})}
@@ -298,10 +316,13 @@ class SFLearner(_WeightCopy):
             return self.model.apply(v, phi, method=self.model.psi_all)
         return self.model.apply(v, phi, head, method=self.model.psi)
 
-    def _sf_loss(self, psi_p, params, target_psi, memory, batch, gamma, phis=None):
+    def _sf_loss(self, psi_p, params, target, memory, batch, gamma, phis=None, phi_t2=None):
         """Eq. 6 / 10 w.r.t. θ_ψ. ``phis``: (φ_s, φ_s') already computed (the fused update), else
-        both from ``params``' θ_φ here, without gradient either way."""
-        agent, model = self.agent, self.model
+        both from ``params``' θ_φ here, without gradient either way. ``target``: ts.target_params;
+        under sf_target=full the cumulant and ψ⁻'s input are φ⁻(s') (``phi_t2`` where already
+        computed) and the current head's a* is scored by ω⁻."""
+        target_psi = self._target_psi(target)
+        agent = self.agent
         td = dict(cumulant=self.cumulant, omega_weight=float(agent.sf_omega_weight))
         if self.multihead and self.old_head_data == "own":
             # Literal Eq. 10: head i on its own task's transitions D^i_T. batch fields [K, B, ...].
@@ -310,10 +331,14 @@ class SFLearner(_WeightCopy):
             phi = self._phi(params, jnp.concatenate([flat(batch.obs), flat(batch.next_obs)], 0))
             phi = jax.lax.stop_gradient(phi).reshape(2, K, B, -1).swapaxes(1, 2)  # [2, B, K, d]
             phi_s, phi_s2 = phi[0], phi[1]
+            if self.full_target:
+                phi_t2 = self._phi_target(params, target, flat(batch.next_obs)).reshape(K, B, -1).swapaxes(0, 1)
+            else:
+                phi_t2 = phi_s2
             psi_on = self._psi(params, psi_p, phi_s, None)  # [B, K, A, d], head i on its own input
-            psi_tg = self._psi(params, target_psi, phi_s2, None)
+            psi_tg = self._psi(params, target_psi, phi_t2, None)
             sel = jax.lax.stop_gradient(self._psi(params, psi_p, phi_s2, None)) if agent.double_dqn else None
-            omegas = tasks.all_omegas(params, memory)
+            omegas = tasks.all_omegas({"omega": {"w": self._omega_target(params, target)}}, memory)
             mask = tasks.sf_head_mask(memory, only_current=not agent.train_old_heads)
             disc = (gamma * batch.discount).T  # [B, K]
 
@@ -322,7 +347,7 @@ class SFLearner(_WeightCopy):
 
             per_head = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, 0 if sel is not None else None))
             per = jax.vmap(per_head, in_axes=(0, 0, 0, 0, 0, 0, None, 0 if sel is not None else None))(
-                phi_s, batch.action.T, disc, phi_s2, psi_on, psi_tg, omegas, sel
+                phi_s, batch.action.T, disc, phi_t2, psi_on, psi_tg, omegas, sel
             )  # [B, K]
             w = mask[None, :] * batch.valid.T.astype(f32)
             return jnp.sum(per * w) / B
@@ -331,12 +356,15 @@ class SFLearner(_WeightCopy):
             phi = self._phi(params, jnp.concatenate([batch.obs, batch.next_obs], 0))
             phis = jnp.split(phi, 2)
         phi_s, phi_s2 = (jax.lax.stop_gradient(x) for x in phis)
+        if phi_t2 is None:  # φ(s') as the target reads it: the cumulant and ψ⁻'s input
+            phi_t2 = self._phi_target(params, target, batch.next_obs) if self.full_target else phi_s2
+        omega_sel = self._omega_target(params, target)
         disc = gamma * batch.discount
         if self.multihead:  # Eq. 10 with every head on the current task's samples (footnote)
             psi_on = self._psi(params, psi_p, phi_s, None)  # [B, K, A, d]
-            psi_tg = self._psi(params, target_psi, phi_s2, None)
+            psi_tg = self._psi(params, target_psi, phi_t2, None)
             sel = jax.lax.stop_gradient(self._psi(params, psi_p, phi_s2, None)) if agent.double_dqn else None
-            omegas = tasks.all_omegas(params, memory)
+            omegas = tasks.all_omegas({"omega": {"w": omega_sel}}, memory)
             mask = tasks.sf_head_mask(memory, only_current=not agent.train_old_heads)
 
             def one(p_s, a, d, p_s2, on, tg, s):
@@ -346,15 +374,15 @@ class SFLearner(_WeightCopy):
             # a pad, where a traced index made it a scatter into every slot (0.8 GB at 16 seeds)
             head = self.k
             psi_on = self._psi(params, psi_p, phi_s, head)  # [B, A, d]
-            psi_tg = self._psi(params, target_psi, phi_s2, head)
+            psi_tg = self._psi(params, target_psi, phi_t2, head)
             sel = jax.lax.stop_gradient(self._psi(params, psi_p, phi_s2, head)) if agent.double_dqn else None
-            omega = params["omega"]["w"]
 
             def one(p_s, a, d, p_s2, on, tg, s):
-                return L.sf_td_loss(p_s, a, d, p_s2, on, tg, omega, s, **td)
+                return L.sf_td_loss(p_s, a, d, p_s2, on, tg, omega_sel, s, **td)
 
+        # the cumulant (cumulant="phi_t") is the target's φ(s'): pass φ⁻(s') as losses' phi_t
         per = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0 if sel is not None else None))(
-            phi_s, batch.action, disc, phi_s2, psi_on, psi_tg, sel
+            phi_s, batch.action, disc, phi_t2, psi_on, psi_tg, sel
         )
         return _masked_mean(per, batch.valid)
 
@@ -465,15 +493,15 @@ class SFLearner(_WeightCopy):
     def _finish(self, ts, params, opt, rng, losses, live):
         updates = ts.updates + 1
         copy = self.working_copy(params)
-        target = copy_every(
-            updates, self.agent.target_update_every, ts.target_params, self.forward_of(params, copy)["psi"], live["psi"]
-        )
+        rows = {key: live[key] for key in ("phi", "psi", "omega")} if self.full_target else live["psi"]
+        online = self.target_of(self.forward_of(params, copy))
+        target = copy_every(updates, self.agent.target_update_every, ts.target_params, online, rows)
         ts = ts.replace(
             params=params, target_params=target, opt_state=opt, rng=rng, updates=updates, compute_params=copy
         )
         return ts, {key: losses[key].astype(f32) for key in self.loss_keys}
 
-    def fused_grads(self, params, target_psi, memory, batch, ob, hp, goal=None):
+    def fused_grads(self, params, target, memory, batch, ob, hp, goal=None):
         """(Eq. 6 / 10 loss, its gradient w.r.t. θ_ψ, Eq. 7 / 11 terms, their gradient w.r.t. the
         feature parameters) from ONE forward / backward pass on one batch.
 
@@ -490,17 +518,22 @@ class SFLearner(_WeightCopy):
         # φ(s_t): not differentiated (Eq. 6 stops it, Eq. 7 never reads it), except by sf_q_weight's
         # term, which then computes it once inside the pass, with gradient
         phi_s = None if self.q_weight else self._phi(params, batch.obs)
+        # φ⁻(s'): the target encoder's, once, without gradient (sf_target=full)
+        phi_t2 = self._phi_target(params, target, batch.next_obs) if self.full_target else None
 
         def total(psi_p, train_p):
             p = {**params, **train_p}
             phi_s2 = self._phi(p, batch.next_obs)
             phi_s_g = self._phi(p, batch.obs) if self.q_weight else phi_s
-            l_sf = self._sf_loss(psi_p, params, target_psi, memory, batch, hp["gamma"], phis=(phi_s_g, phi_s2))
+            l_sf = self._sf_loss(
+                psi_p, params, target, memory, batch, hp["gamma"], phis=(phi_s_g, phi_s2), phi_t2=phi_t2
+            )
             phi_r = phi_s2 if goal is None else jnp.concatenate([phi_s2, self._phi(p, goal.obs)], axis=0)
             l_feat, terms = self._feat_loss(train_p, params, memory, rb, ob, hp, phi=phi_r)
             out = l_sf + l_feat
             if self.q_weight:
-                terms = {**terms, "sf_q": self._q_loss(psi_p, params, target_psi, batch, hp["gamma"], phi_s_g, phi_s2)}
+                q = self._q_loss(psi_p, params, target, batch, hp["gamma"], phi_s_g, phi_s2, phi_t2)
+                terms = {**terms, "sf_q": q}
                 out = out + self.q_weight * terms["sf_q"]
             return out, (l_sf, terms)
 
@@ -509,17 +542,19 @@ class SFLearner(_WeightCopy):
         )
         return l_sf, g_psi, terms, g_feat
 
-    def _q_loss(self, psi_p, params, target_psi, batch, gamma, phi_s, phi_s2):
+    def _q_loss(self, psi_p, params, target, batch, gamma, phi_s, phi_s2, phi_t2=None):
         """``agent.sf_q_weight``'s term: DQN's loss (``losses.dqn_loss``, the true r_t) on head k's
         Q = ψ(φ_s, a)ᵀω, with φ_s = φ(s_tm1) differentiated and ψ through ``psi_grad_to_phi``, so the
-        gradient reaches θ_ψ and θ_φ; the target ψ⁻(φ_s', ·)ᵀω with φ_s' stopped; ω is ``params``'
-        (no gradient: it stays Eq. 7's reward regressor); a* as Eq. 6's (``double_dqn``)."""
+        gradient reaches θ_ψ and θ_φ; ω is ``params``' (no gradient: it stays Eq. 7's reward
+        regressor); a* as Eq. 6's (``double_dqn``). The target: ψ⁻(φ⁻(s'), ·)ᵀω⁻ under
+        sf_target=full (``phi_t2`` = φ⁻(s')), else ψ⁻(φ(s'), ·)ᵀω with the online φ(s') stopped."""
         _q_batch = jax.vmap(L.q_from_sf, in_axes=(0, None))  # [B, A, d], [d] -> [B, A]
         model, head, agent = self.model, self.k, self.agent
         omega = jax.lax.stop_gradient(params["omega"]["w"])
         psi_on = model.apply({"params": {**params, "psi": psi_p}}, phi_s, head, method=model.psi_grad_to_phi)
         phi_s2 = jax.lax.stop_gradient(phi_s2)
-        q_tg = _q_batch(self._psi(params, target_psi, phi_s2, head), omega)
+        x_tg = phi_s2 if phi_t2 is None else phi_t2
+        q_tg = _q_batch(self._psi(params, self._target_psi(target), x_tg, head), self._omega_target(params, target))
         q_sel = (
             jax.lax.stop_gradient(_q_batch(self._psi(params, psi_p, phi_s2, head), omega)) if agent.double_dqn else None
         )

@@ -1,0 +1,9 @@
+# @package agent
+# SF-RL-Transfer as the paper's text (Sec. IV, Eqs. 8-11), with agent=sf_rl_paper's SF-RL.
+kind: sf_rl
+transfer: sf_transfer
+lr: 2.5e-5
+sf_target: psi
+phi_norm: none
+sf_q_weight: 0.0
+recon_weight: 1.0
