@@ -43,6 +43,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from sfjax import runlog
+from sfjax.agent.config import is_sf_rl_paper
 
 TABLE1_KEYS = (
     "test_map",
@@ -57,7 +58,17 @@ TABLE1_KEYS = (
     "steps_mean",
     "steps_std",
 )
-METHODS = ("astar", "supervised", "dqn", "dqn_finetune", "dqn_fixfeature", "sf_rl", "sf_rl_transfer")
+METHODS = (
+    "astar",
+    "supervised",
+    "dqn",
+    "dqn_finetune",
+    "dqn_fixfeature",
+    "sf_rl",
+    "sf_rl_transfer",
+    "sf_rl_paper",
+    "sf_rl_transfer_paper",
+)
 _METHOD = {
     ("sf_rl", "none"): "sf_rl",
     ("sf_rl", "sf_transfer"): "sf_rl_transfer",
@@ -72,9 +83,13 @@ _METHOD = {
 RESULTS = "results.json"
 
 
-def method_name(kind: str, transfer: str) -> str:
-    """The Table 1 method of an agent (``AgentConfig.kind``, ``AgentConfig.transfer``)."""
-    return _METHOD.get((kind, transfer), f"{kind}_{transfer}")
+def method_name(kind: str, transfer: str, agent: dict | None = None) -> str:
+    """The Table 1 method of an agent (``AgentConfig.kind``, ``AgentConfig.transfer``); an SF-RL
+    agent in the paper's form (``agent``'s fields, ``config.is_sf_rl_paper``) gets ``_paper``."""
+    name = _METHOD.get((kind, transfer), f"{kind}_{transfer}")
+    if kind == "sf_rl" and agent is not None and is_sf_rl_paper(agent):
+        name += "_paper"
+    return name
 
 
 def table1(row: dict) -> dict:
@@ -207,7 +222,17 @@ def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
     if os.path.exists(p):
         with open(p, encoding="utf-8") as f:
             cfg = yaml.safe_load(f) or {}
-    return cfg, runlog.read_rows(os.path.join(run_dir, runlog.METRICS))
+    rows = runlog.read_rows(os.path.join(run_dir, runlog.METRICS))
+    agent = cfg.get("agent") or {}
+    if agent.get("kind") == "sf_rl" and is_sf_rl_paper(agent):  # e.g. a run from before the learning form
+        cfg = {**cfg, "method": _paper_name(cfg.get("method"))}
+        rows = [{**r, "method": _paper_name(r["method"])} if "method" in r else r for r in rows]
+    return cfg, rows
+
+
+def _paper_name(method):
+    """``sf_rl`` / ``sf_rl_transfer`` of an SF-RL run in the paper's form -> ``..._paper``."""
+    return method + "_paper" if method in ("sf_rl", "sf_rl_transfer") else method
 
 
 def find_runs(root: str | os.PathLike) -> list[str]:
@@ -261,7 +286,7 @@ def stage_method(cfg: dict, k: int) -> str:
     labelled with the from-scratch method; later stages keep the run's method."""
     agent = cfg.get("agent") or {}
     if k == 0 and agent.get("transfer", "none") != "none" and agent.get("kind"):
-        return method_name(agent["kind"], "none")
+        return method_name(agent["kind"], "none", agent)
     return cfg.get("method") or "?"
 
 

@@ -425,7 +425,7 @@ def build(cfg) -> Setup:
         maps=tuple(maps),
         sources=tuple(sources),
         env_overrides=tuple(overrides),
-        method=report.method_name(agent.kind, agent.transfer),
+        method=report.method_name(agent.kind, agent.transfer, dataclasses.asdict(agent)),
         trainer=trainer,
         resume=resume,
         shard=shard,
