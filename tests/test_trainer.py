@@ -541,7 +541,10 @@ def test_full_target_network_gives_eq6_its_cumulant_bootstrap_and_action(request
     P = U.SFLearner(dataclasses.replace(stage.agent, sf_target="psi"), stage.model, stage.k)
     assert L.full_target and not P.full_target
     batch = U.with_arrival(replay_lib.sample(s.replay, jax.random.PRNGKey(5), UNIT.batch_size), s.next_frames)
-    m, k, t = L.model, L.k, s.target_params
+    m, k = L.model, L.k
+    # a target that differs from the online weights in each part (the fixture's may have just copied)
+    t = s.target_params
+    t = {"phi": jax.tree_util.tree_map(lambda x: 1.1 * x, t["phi"]), "psi": t["psi"], "omega": {"w": -t["omega"]["w"]}}
     phi = lambda p, o: m.apply({"params": {**s.params, "phi": p}}, o, method=m.phi)
     psi = lambda p, x: m.apply({"params": {**s.params, "psi": p}}, x, method=m.psi_all)  # [B, K, A, d]
     phi_s, phi_t2 = phi(s.params["phi"], batch.obs), phi(t["phi"], batch.next_obs)
