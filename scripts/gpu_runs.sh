@@ -9,37 +9,30 @@
 # process (an entry TASK2:AGENT runs task TASK2 instead of TASK; AGENT@F gives that process the
 # fraction F of the GPU's memory, XLA_PYTHON_CLIENT_MEM_FRACTION, where runs need unequal shares:
 # a transfer run's replay holds one slot per task, the supervised learner's labelled set is one
-# 7.9 GB array), the GPU's memory split between
-# them (XLA compiles, which are CPU work, overlap the others' training), with its run dir
-# multirun/gpu/TASK/AGENT and log multirun/gpu/TASK/AGENT.log. At BUDGET seconds `timeout`
-# sends SIGTERM: the run writes a checkpoint after its current chunk and exits (status 3,
-# sfjax.train.STOPPED_RC; `timeout` reports 124). The same command again continues every run
-# from there (resume=auto), as long as the machine kept the files (a warm machine keeps
-# git-ignored paths). Compiled programs go to .jaxcache/ (JAX's persistent cache), so a continued
-# run does not compile again. What comes back: $OUT/TASK.tgz per task, the run dirs without
-# checkpoints/ and tb/. With SFJAX_POSE=1 every finished run also gets
-# `python -m sfjax.pose RUN_DIR $SFJAX_POSE_ARGS` (Fig. 7: pose.json and pose.png in the run dir,
-# so they come back in the tgz). XLA_PYTHON_CLIENT_MEM_FRACTION defaults to 0.9 / entries;
-# $PYTHON (default: python, else python3) runs them. GPU_RUNS_TAG=T puts this invocation's runs
-# under multirun/gpu/TASK_T/AGENT (and $OUT/TASK_T.tgz): two invocations of the same task and
-# agent with other overrides (e.g. the default form and conv_impl=chain) side by side, detached,
-# each with its own @F share.
+# 7.9 GB array; by default 0.9 / entries), all on the one GPU (XLA compiles, which are CPU work,
+# overlap the others' training), each with its run dir multirun/gpu/TASK/AGENT and log
+# multirun/gpu/TASK/AGENT.log. At BUDGET seconds `timeout` sends SIGTERM: the run writes a
+# checkpoint after its current chunk and exits (status 3); the same command again continues every
+# run from there (resume=auto). Compiled programs go to .jaxcache/ (JAX's persistent cache), so a
+# continued run does not compile again. GPU_RUNS_TAG=T puts this invocation's runs under
+# multirun/gpu/TASK_T/AGENT: two invocations of the same task and agent with other overrides side
+# by side. With SFJAX_POSE=1 every finished run also gets `python -m sfjax.pose RUN_DIR
+# $SFJAX_POSE_ARGS` (Fig. 7). $PYTHON (default: python, else python3) runs them.
 #
-# Detached: `scripts/gpu_runs.sh --detach TASK BUDGET_S ENTRIES [OVERRIDES...]` returns at once and
-# leaves the same runs going in a new process session (setsid), which a device command does not
-# kill when it returns (the machine keeps running it while it is held, warm 30 s after a call).
-# Then `scripts/gpu_wait.sh SECONDS [NAME]` in this command and the next ones (each issued at once)
-# waits for them and packs what has finished into $OUT/NAME.tgz. Runs longer than one 10-minute
-# command then need no SIGTERM, checkpoint and resume between commands (a resume cost each
-# process about 100 s of restore and compile on 2026-12-14); BUDGET_S still bounds every run.
+#   --out DIR      (first argument) at the end, pack each task's run dirs without checkpoints/
+#                  and tb/ into DIR/TASK.tgz
+#   --detach       (first argument, after --out) return at once and leave the runs going in a new
+#                  process session (setsid); scripts/gpu_wait.sh waits for them and packs them.
 set -u
+out=
+if [ "${1:-}" = "--out" ]; then out=$(realpath -m "$2"); shift 2; fi
 if [ "${1:-}" = "--detach" ]; then
   shift
   command -v setsid >/dev/null || { echo "gpu_runs: --detach needs setsid (util-linux)" >&2; exit 2; }
   mkdir -p multirun/gpu
   token=$(date +%s%N)
   : > "multirun/gpu/running.$token"  # made before the runner starts: gpu_wait.sh never misses it
-  OUT= GPU_RUNS_TOKEN=$token setsid -f bash "$0" "$@" > "multirun/gpu/detached.$token.log" 2>&1 < /dev/null
+  GPU_RUNS_TOKEN=$token setsid -f bash "$0" ${out:+--out "$out"} "$@" > "multirun/gpu/detached.$token.log" 2>&1 < /dev/null
   echo "gpu_runs: detached, log multirun/gpu/detached.$token.log; scripts/gpu_wait.sh waits for it"
   exit 0
 fi
@@ -82,8 +75,9 @@ if [ -n "${SFJAX_POSE:-}" ]; then  # Fig. 7 on every finished run, here where it
     fi
   done
 fi
-if [ -n "${OUT:-}" ]; then
+if [ -n "$out" ]; then
+  mkdir -p "$out"
   for task in "${tasks[@]}"; do
-    tar czf "$OUT/$task.tgz" --exclude=checkpoints --exclude=tb -C multirun/gpu "$task"
+    tar czf "$out/$task.tgz" --exclude=checkpoints --exclude=tb -C multirun/gpu "$task"
   done
 fi
