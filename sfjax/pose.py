@@ -7,9 +7,9 @@ regress[es] the ground truth poses of the robot ... using a neural network with 
 (128 units each)", and overlays true and predicted poses of a held-out example. This module does
 that for a run directory written by ``python -m sfjax.train``:
 
-1. the run's ``config.yaml`` through ``sfjax.train.build`` (the run's own Setup), stage K's
+1. the run's ``config.yaml`` through ``sfjax.cli.compose.build`` (the run's own Setup), stage K's
    ``Stage`` from the run's trainer, and the latest checkpoint of stage K restored the way the
-   training loop restores it (``train._Loop._restore``: orbax into ``Stage.abstract_state()``),
+   training loop restores it (``sfjax.cli.loop.Loop.restore``: orbax into ``Stage.abstract_state()``),
    then passed through ``Stage.restore_checkpoint`` (shape and dtype of every leaf checked);
    ``--restore params`` reads params alone (orbax partial restore, for runs whose replay buffer
    does not fit in host memory). With ``run.num_seeds > 1`` seed ``--seed-index`` (default 0).
@@ -68,7 +68,7 @@ class LoadedRun:
     """Stage ``k`` of a run with the parameters of one seed."""
 
     run_dir: str
-    setup: Any  # sfjax.train.Setup
+    setup: Any  # sfjax.cli.compose.Setup
     k: int
     stage: Any  # the trainer's Stage of stage k
     params: Any  # params of seed ``seed_index`` (no seed axis)
@@ -79,19 +79,19 @@ class LoadedRun:
 
 
 def read_setup(run_dir: str):
-    """The run's ``sfjax.train.Setup`` from its ``config.yaml`` (as ``resume`` reads it)."""
+    """The run's ``sfjax.cli.compose.Setup`` from its ``config.yaml`` (as ``resume`` reads it)."""
     from omegaconf import OmegaConf
 
-    from sfjax import train
+    from sfjax.cli import compose as cli
 
-    path = os.path.join(run_dir, train.CONFIG)
+    path = os.path.join(run_dir, cli.CONFIG)
     if not os.path.exists(path):
-        raise PoseError(f"{run_dir}: no {train.CONFIG}; expected a run directory written by python -m sfjax.train")
+        raise PoseError(f"{run_dir}: no {cli.CONFIG}; expected a run directory written by python -m sfjax.train")
     saved = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
-    cfg = {k: saved[k] for k in train.TRAIN_KEYS if saved.get(k) is not None}
+    cfg = {k: saved[k] for k in cli.TRAIN_KEYS if saved.get(k) is not None}
     try:
-        return train.build(cfg)
-    except train.ConfigError as e:
+        return cli.build(cfg)
+    except cli.ConfigError as e:
         raise PoseError(f"{path}: {e}") from None
 
 
@@ -146,8 +146,9 @@ def load_run(run_dir: str, stage: int | None = None, seed_index: int = 0, restor
     """
     import jax
 
-    from sfjax import train
     from sfjax.checkpoints import Checkpoints
+    from sfjax.cli.compose import import_trainer
+    from sfjax.cli.loop import Loop
 
     run_dir = os.path.abspath(os.path.expanduser(run_dir))
     if not os.path.isdir(run_dir):
@@ -181,8 +182,7 @@ def load_run(run_dir: str, stage: int | None = None, seed_index: int = 0, restor
                 " (checkpoint.keep limits how many are kept)"
             )
         position, meta = have[k]
-        make_stage = train._import(setup.trainer)
-        loop = train._Loop(setup, make_stage, run_dir)
+        loop = Loop(setup, import_trainer(setup.trainer), run_dir)
         st = loop.stage(k)
         for attr in ("model", "learner", "abstract_state", "restore_checkpoint"):
             if not hasattr(st, attr):
@@ -193,7 +193,7 @@ def load_run(run_dir: str, stage: int | None = None, seed_index: int = 0, restor
         if restore == "full":
             from sfjax.agent.trainer import checkpoint_tree
 
-            ts = loop._restore(ckpts, position, st, k)
+            ts = loop.restore(ckpts, position, st, k)
             params = st.restore_checkpoint(checkpoint_tree(ts)).params
             del ts
         else:
@@ -622,7 +622,7 @@ def analyse(
     """The whole analysis of one loaded stage; writes pose.json and pose.png into ``out``."""
     import jax
 
-    from sfjax import train
+    from sfjax.cli.loop import make_env
 
     t_start = time.perf_counter()
     s, k, st = loaded.setup, loaded.k, loaded.stage
@@ -646,7 +646,7 @@ def analyse(
         except (OSError, ValueError) as e:
             raise PoseError(f"--map {map_name}: {e} (registered maps: {', '.join(layout_lib.registered())})") from None
         source = map_name if map_name.lower() in layout_lib.registered() else os.path.abspath(map_name)
-        env = train.make_env(source, s.env_overrides[k])
+        env = make_env(source, s.env_overrides[k])
         if tuple(env.observation_shape) != tuple(st.env.observation_shape) or env.obs_dtype != st.env.obs_dtype:
             raise PoseError(
                 f"--map {map_name}: observations {env.observation_shape} {env.obs_dtype}, the network "

@@ -25,6 +25,7 @@ import pytest
 import yaml
 
 from sfjax import report, runlog, train
+from sfjax.cli import compose as cli, loop as cli_loop, memory, resume
 from sfjax.agent import config as C
 from sfjax.mazes import env as env_lib
 
@@ -144,13 +145,13 @@ def _stub_astar(env, test_seed, episodes):
 
 
 if os.environ.get("SFJAX_TEST_STUB_ENV"):  # a subprocess (multirun test) that imports this as its trainer
-    train.make_env, train.astar_test = _stub_env, _stub_astar
+    cli_loop.make_env, cli_loop.astar_test = _stub_env, _stub_astar
 
 
 @pytest.fixture
 def stub_env(monkeypatch):
-    monkeypatch.setattr(train, "make_env", _stub_env)
-    monkeypatch.setattr(train, "astar_test", _stub_astar)
+    monkeypatch.setattr(cli_loop, "make_env", _stub_env)
+    monkeypatch.setattr(cli_loop, "astar_test", _stub_astar)
     CRASH.update(after=None, calls=0, signal_at=None)
     yield
     CRASH.update(after=None, calls=0, signal_at=None)
@@ -158,38 +159,36 @@ def stub_env(monkeypatch):
 
 def fake_run(run_dir, overrides, crash_after=None, signal_at=None, **kw):
     CRASH.update(after=crash_after, calls=0, signal_at=signal_at)
-    cfg = train.compose(overrides)
+    cfg = cli.compose(overrides)
     return train.run(cfg, make_stage=kw.get("make_stage", make_fake_stage), run_dir=run_dir)
 
 
 # ---- configs ----------------------------------------------------------------------------------
 
 
-def test_yaml_mirrors_the_dataclasses():
-    cfg = train.compose([])
-    for section, cls in (
-        ("agent", C.AgentConfig),
-        ("network", C.NetworkConfig),
-        ("run", C.RunConfig),
-        ("checkpoint", train.CheckpointConfig),
-        ("log", train.LogConfig),
-    ):
-        node = train._plain(cfg[section])
-        fields = {f.name: f.default for f in dataclasses.fields(cls)}
-        assert list(node) == list(fields), section  # same keys, same order
-        for k, default in fields.items():
-            value = tuple(node[k]) if isinstance(node[k], list) else node[k]
-            assert value == default, f"configs/config.yaml {section}.{k}={node[k]!r}, {cls.__name__} says {default!r}"
-    task = train._plain(cfg.task)
-    assert list(task) == [f.name for f in dataclasses.fields(C.TaskConfig)] + list(train.TASK_EXTRA)
-    with open(os.path.join(train.CONFIG_DIR, "env", "default.yaml")) as f:
+def test_defaults_come_from_the_dataclasses_and_env_lists_config_keys():
+    cfg = cli.compose(["task=map1"])
+    for section, cls in list(cli.SECTIONS.items()):
+        node = cli._plain(cfg[section])
+        assert list(node) == [f.name for f in dataclasses.fields(cls)] + (
+            list(cli.TASK_EXTRA) if section == "task" else []
+        )
+        made = cls(
+            **{
+                k: tuple(v) if isinstance(v, list) else v
+                for k, v in node.items()
+                if k in {f.name for f in dataclasses.fields(cls)}
+            }
+        )
+        assert made == cls(), section  # configs/config.yaml and task/map1 repeat no default differently
+    with open(os.path.join(cli.CONFIG_DIR, "env", "default.yaml")) as f:
         env = yaml.safe_load(f)
     assert list(env) == env_lib.config_keys(), "regenerate configs/env/default.yaml from config_keys()"
     assert all(v is None for v in env.values())
 
 
 def test_every_task_and_agent_composes_and_validates():
-    tasks, agents = train.group_options("task"), train.group_options("agent")
+    tasks, agents = cli.group_options("task"), cli.group_options("agent")
     assert {
         "map1",
         "map2",
@@ -216,24 +215,24 @@ def test_every_task_and_agent_composes_and_validates():
     }
     for task in tasks:
         for agent in agents:
-            s = train.build(train.compose([f"task={task}", f"agent={agent}"]))
+            s = cli.build(cli.compose([f"task={task}", f"agent={agent}"]))
             assert s.method in report.METHODS or agent in ("sf_rl_omega", "sf_rl_omega_psi"), (task, agent)
             assert len(s.maps) == len(s.env_overrides) >= 1
-        train.build(train.compose([f"task={task}", "preset=cpu"]))
-    s = train.build(train.compose(["task=map5_to_map6", "agent=sf_rl_transfer", "seed=3"]))
+        cli.build(cli.compose([f"task={task}", "preset=cpu"]))
+    s = cli.build(cli.compose(["task=map5_to_map6", "agent=sf_rl_transfer", "seed=3"]))
     assert s.maps == ("map5", "map6") and s.run.seed == 3 and s.agent.transfer == "sf_transfer"
     assert s.env_overrides == ({"obs": "depth"}, {"obs": "depth", "depth_noise": "kinect", "image_bank": 100})
     assert s.agent.lr == 5e-5 and s.agent.learning_starts == 10000
-    assert train.build(train.compose(["task=map5", "agent=supervised"])).agent.lr == 2.5e-4
-    assert train.build(train.compose(["agent=supervised"])).agent.lr == 2.5e-4
+    assert cli.build(cli.compose(["task=map5", "agent=supervised"])).agent.lr == 2.5e-4
+    assert cli.build(cli.compose(["agent=supervised"])).agent.lr == 2.5e-4
     # one conv_impl per encoder layer, a tuple as the NetworkConfig's other lists are
-    assert train.build(train.compose(["network.encoder_impl=[chain,chain,matmul]"])).net.encoder_impl == (
+    assert cli.build(cli.compose(["network.encoder_impl=[chain,chain,matmul]"])).net.encoder_impl == (
         "chain",
         "chain",
         "matmul",
     )
     # preset=gpu_fast: the update's fast form (configs/preset/gpu_fast.yaml), the paper network kept
-    s = train.build(train.compose(["task=map3_to_map4", "agent=sf_rl_transfer", "preset=gpu_fast"]))
+    s = cli.build(cli.compose(["task=map3_to_map4", "agent=sf_rl_transfer", "preset=gpu_fast"]))
     assert (s.net.conv_impl, s.net.kernel_layout, s.agent.adam_mu_dtype, s.agent.adam_mu_rounding) == (
         "chain",
         "gemm",
@@ -241,9 +240,9 @@ def test_every_task_and_agent_composes_and_validates():
         "stochastic",
     )
     assert s.net == dataclasses.replace(
-        train.build(train.compose(["task=map3_to_map4"])).net, conv_impl="chain", kernel_layout="gemm"
+        cli.build(cli.compose(["task=map3_to_map4"])).net, conv_impl="chain", kernel_layout="gemm"
     )
-    s = train.build(train.compose(["preset=cpu", "env.obs=rgb", "run.steps_per_stage=1e4"]))
+    s = cli.build(cli.compose(["preset=cpu", "env.obs=rgb", "run.steps_per_stage=1e4"]))
     assert s.env_overrides[0] == {"image_size": 32, "obs": "rgb"} and s.net.dtype == "float32"
     assert s.run.steps_per_stage == 10000 and isinstance(s.run.steps_per_stage, int)
 
@@ -260,6 +259,10 @@ def test_every_task_and_agent_composes_and_validates():
         (["agent.kind=foo"], ["agent.kind='foo' is not one of sf_rl, dqn, supervised"]),
         (["agent=dqn", "agent.transfer=sf_transfer"], ["not valid for agent 'dqn'", "finetune, fix_features"]),
         (["agent.lr=fast"], ["agent.lr='fast': expected a number"]),
+        (["agent.nope=1"], ["unknown key 'agent.nope'; valid keys of agent: kind,"]),
+        (["run.steps_per_stage=2.5"], ["run.steps_per_stage=2.5: expected an integer"]),
+        (["network.conv_features=[a,2,3]"], ["network.conv_features[0]='a': expected an integer"]),
+        (["log.plots=maybe"], ["log.plots='maybe': expected true or false"]),
         (["run.num_envs=0"], ["run.num_envs must be >= 1"]),
         (["env.obss=rgb"], ["unknown env key 'env.obss'", "image_size, obs,"]),
         (["env.obs=sonar"], ["obs='sonar' is not one of gray, rgb, depth"]),
@@ -304,16 +307,16 @@ def test_every_task_and_agent_composes_and_validates():
     ],
 )
 def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):
-    with pytest.raises(train.ConfigError) as e:
-        train.check_overrides(overrides)
+    with pytest.raises(cli.ConfigError) as e:
+        cli.check_overrides(overrides)
     for s in says:
         assert s in str(e.value)
 
 
 def test_a_bad_sweep_value_fails_before_the_first_job():
-    with pytest.raises(train.ConfigError, match="unknown layout 'map9'"):
-        train.check_overrides(["task.stages=[map1],[map9]", "seed=0,1"], multirun=True)
-    train.check_overrides(["agent=sf_rl,dqn", "seed=range(0,3)"], multirun=True)
+    with pytest.raises(cli.ConfigError, match="unknown layout 'map9'"):
+        cli.check_overrides(["task.stages=[map1],[map9]", "seed=0,1"], multirun=True)
+    cli.check_overrides(["agent=sf_rl,dqn", "seed=range(0,3)"], multirun=True)
 
 
 def test_cli_error_is_one_paragraph_and_exit_code_2():
@@ -336,9 +339,9 @@ def test_stage_steps_runs_each_stage_to_its_own_length(tmp_path, stub_env):
     assert [r["env_steps"] for r in train_rows if r["stage"] == 0] == list(range(250, 1001, 250))
     assert [r["env_steps"] for r in train_rows if r["stage"] == 1] == list(range(250, 1501, 250))
     assert train_rows[-1]["total_env_steps"] == 2500
-    s = train.build(train.compose(["task=map1_to_map2", "run.stage_steps=[1e3,2000]"] + TINY))
+    s = cli.build(cli.compose(["task=map1_to_map2", "run.stage_steps=[1e3,2000]"] + TINY))
     assert s.run.stage_steps == (1000, 2000) and [C.steps_of_stage(s.run, k) for k in (0, 1)] == [1000, 2000]
-    assert C.steps_of_stage(train.build(train.compose(TINY)).run, 0) == 2000  # null: steps_per_stage
+    assert C.steps_of_stage(cli.build(cli.compose(TINY)).run, 0) == 2000  # null: steps_per_stage
 
 
 @pytest.mark.parametrize(
@@ -351,8 +354,8 @@ def test_stage_steps_runs_each_stage_to_its_own_length(tmp_path, stub_env):
     ],
 )
 def test_stage_steps_refused_before_any_compile(value, message):
-    with pytest.raises(train.ConfigError, match=re.escape(message)):
-        train.build(train.compose(["task=map1_to_map2", f"run.stage_steps={value}"] + TINY))
+    with pytest.raises(cli.ConfigError, match=re.escape(message)):
+        cli.build(cli.compose(["task=map1_to_map2", f"run.stage_steps={value}"] + TINY))
 
 
 # ---- the run directory ------------------------------------------------------------------------
@@ -621,8 +624,8 @@ def test_vmapped_seeds_give_one_row_per_seed(tmp_path, stub_env):
     ev = [r for r in runlog.read_rows(tmp_path / "metrics.jsonl") if r["event"] == "eval"]
     assert all(isinstance(r["reward_mean"], list) and len(r["reward_mean"]) == 3 for r in ev)
     assert os.path.exists(tmp_path / "curves_stage0_map1.png")
-    with pytest.raises(train.ConfigError, match="includes run.test_seed"):
-        train.build(train.compose(["seed=12343", "run.num_seeds=3"]))
+    with pytest.raises(cli.ConfigError, match="includes run.test_seed"):
+        cli.build(cli.compose(["seed=12343", "run.num_seeds=3"]))
 
 
 def test_a_vmapped_seed_gets_the_keys_of_its_one_seed_run():
@@ -630,7 +633,7 @@ def test_a_vmapped_seed_gets_the_keys_of_its_one_seed_run():
     ``seed=s run.num_seeds=1``, so overlapping sweeps share runs and disjoint ones share none."""
 
     def keys(*overrides):
-        loop = train._Loop(train.build(train.compose(["task=map1_to_map2", *overrides])), None, "/nonexistent")
+        loop = cli_loop.Loop(cli.build(cli.compose(["task=map1_to_map2", *overrides])), None, "/nonexistent")
         return [np.asarray(loop.key(*path)) for path in ((0, 0), (0, 1), (1, 1, 20000, 0))]
 
     sweep = keys("seed=2", "run.num_seeds=3")
@@ -665,7 +668,7 @@ def test_resume_gives_the_rows_of_an_uninterrupted_run(tmp_path, stub_env, agent
         fake_run(tmp_path / "b", overrides, crash_after=crash_after)
     before = runlog.read_rows(tmp_path / "b" / "metrics.jsonl")
     assert not os.path.exists(tmp_path / "b" / "results.json")
-    with pytest.raises(train.ConfigError, match="already holds a run: pass resume=true"):
+    with pytest.raises(cli.ConfigError, match="already holds a run: pass resume=true"):
         fake_run(tmp_path / "b", overrides)
     resumed = fake_run(tmp_path / "b", overrides + ["resume=true"])
     a = runlog.read_rows(tmp_path / "a" / "metrics.jsonl")
@@ -687,9 +690,9 @@ def test_resume_gives_the_rows_of_an_uninterrupted_run(tmp_path, stub_env, agent
 def test_sigterm_stops_with_a_checkpoint_and_resumes(tmp_path, stub_env, signal_at):
     overrides = ["task=map1_to_map2", "agent=sf_rl_transfer", "seed=1"] + TINY
     straight = fake_run(tmp_path / "a", overrides)
-    with pytest.raises(train.Stopped) as stopped:
+    with pytest.raises(resume.Stopped) as stopped:
         fake_run(tmp_path / "b", overrides, signal_at=signal_at)
-    assert stopped.value.code == train.STOPPED_RC and "resume=true" in stopped.value.msg
+    assert stopped.value.code == resume.STOPPED_RC and "resume=true" in stopped.value.msg
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone with the run
     rows = runlog.read_rows(tmp_path / "b" / "metrics.jsonl")
     assert [r["chunk"] for r in rows if r["event"] == "train"][-1] == (signal_at - 1) % 8 + 1
@@ -702,11 +705,11 @@ def test_sigterm_stops_with_a_checkpoint_and_resumes(tmp_path, stub_env, signal_
 
 def test_resume_refusals(tmp_path, stub_env):
     overrides = ["task=map1", "agent=sf_rl"] + TINY
-    with pytest.raises(train.ConfigError, match="holds no run to continue"):
+    with pytest.raises(cli.ConfigError, match="holds no run to continue"):
         fake_run(tmp_path / "none", overrides + ["resume=true"])
     with pytest.raises(Crash):
         fake_run(tmp_path / "r", overrides, crash_after=3)
-    with pytest.raises(train.ConfigError, match=r"differs from the run's .*agent.lr \(run: 2.5e-05, now: 0.001\)"):
+    with pytest.raises(cli.ConfigError, match=r"differs from the run's .*agent.lr \(run: 2.5e-05, now: 0.001\)"):
         fake_run(tmp_path / "r", overrides + ["resume=true", "agent.lr=1e-3"])
     # resume=<path> continues that run; log / checkpoint settings may change
     rows = fake_run(None, overrides + [f"resume={tmp_path / 'r'}", "log.plots=false"])
@@ -818,7 +821,7 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
     # the A* row is the planner over the final test's starts
     from sfjax.mazes import rollout
 
-    env = train.make_env("map1", {"image_size": 16, "step_limit": 20})
+    env = cli_loop.make_env("map1", {"image_size": 16, "step_limit": 20})
     want = rollout.evaluate(env, rollout.astar_policy(env), jax.random.PRNGKey(12345), 3).summary()
     assert {k: straight[0][k] for k in want if k in straight[0]} == pytest.approx(
         {k: v for k, v in want.items() if k in straight[0]}
@@ -894,10 +897,10 @@ def test_a_state_too_big_for_the_device_is_refused_before_training(tmp_path, stu
         st.abstract_state = lambda: State(replay=frames, next_frames=None)
         return st
 
-    monkeypatch.setattr(train, "device_memory_limit", lambda: 10_000_000)  # 10 MB
+    monkeypatch.setattr(memory, "device_memory_limit", lambda: 10_000_000)  # 10 MB
     overrides = ["task=map1", "agent=sf_rl", "run.num_seeds=3", "log.progress=false", "log.tensorboard=false"]
     with pytest.raises(
-        train.ConfigError, match=r"needs 0\.012 GB \(0\.012 GB of replay.* allows 0\.01 GB; lower run\.num_seeds=3"
+        cli.ConfigError, match=r"needs 0\.012 GB \(0\.012 GB of replay.* allows 0\.01 GB; lower run\.num_seeds=3"
     ):
         fake_run(tmp_path / "big", overrides, make_stage=big_stage)
     # two seeds fit: the run goes on (and trains)

@@ -22,7 +22,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from sfjax import pose as P
-from sfjax import train
+from sfjax.cli import compose as cli, loop as cli_loop
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -121,13 +121,13 @@ def _make_run(run_dir, overrides, chunks=(1,)):
     from sfjax.agent import trainer
     from sfjax.checkpoints import Checkpoints
 
-    cfg = train.compose(overrides)
-    setup = train.build(cfg)
+    cfg = cli.compose(overrides)
+    setup = cli.build(cfg)
     os.makedirs(run_dir, exist_ok=True)
-    saved = train.train_config(cfg)
+    saved = cli.train_config(cfg)
     saved["method"], saved["maps"] = setup.method, list(setup.maps)
-    OmegaConf.save(OmegaConf.create(saved), os.path.join(run_dir, train.CONFIG))
-    env = train.make_env(setup.sources[0], setup.env_overrides[0])
+    OmegaConf.save(OmegaConf.create(saved), os.path.join(run_dir, cli.CONFIG))
+    env = cli_loop.make_env(setup.sources[0], setup.env_overrides[0])
     stage = trainer.make_stage(setup.agent, setup.net, setup.run, env, 0, [])
     ts = stage.init(jax.random.PRNGKey(setup.run.seed))
     ckpts = Checkpoints(os.path.join(run_dir, "checkpoints"), keep=setup.checkpoint.keep)

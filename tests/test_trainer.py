@@ -194,8 +194,8 @@ def test_checkpoint_without_weight_copy_resumes_a_stage_that_keeps_one(env, sf0_
     copy existed) resumes a bf16 stage that keeps one: the loop's restore makes the copy from the
     saved weights and casts ψ⁻, as the updates would have written them, and compiles nothing."""
     from types import SimpleNamespace
-    from sfjax import train
     from sfjax.checkpoints import Checkpoints
+    from sfjax.cli.loop import Loop
 
     net = dataclasses.replace(NET, dtype="bfloat16")
     off = trainer.make_stage(dataclasses.replace(UNIT, weight_copy=False), net, UNIT_RUN, env, 0)
@@ -204,8 +204,8 @@ def test_checkpoint_without_weight_copy_resumes_a_stage_that_keeps_one(env, sf0_
     assert jax.tree_util.tree_structure(saved) == jax.tree_util.tree_structure(off.abstract_state())
     ckpts = Checkpoints(tmp_path / "ckpt")
     ckpts.save(3, _dev(saved), dict(stage=0))
-    loop = SimpleNamespace(dir=str(tmp_path), template=lambda st, k, how: train._Loop.template(None, st, k, how))
-    ts = train._Loop._restore(loop, ckpts, 3, on, 0)
+    loop = SimpleNamespace(dir=str(tmp_path), template=lambda st, k, how: Loop.template(None, st, k, how))
+    ts = Loop.restore(loop, ckpts, 3, on, 0)
     ckpts.close()
     want = on.abstract_state()
     assert jax.tree_util.tree_structure(ts) == jax.tree_util.tree_structure(want)
@@ -752,7 +752,7 @@ def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
 
 
 def test_per_seed_keys_give_each_vmapped_seed_its_one_seed_stage(env, sf0):
-    """[S] keys (the CLI's, sfjax.train._Loop.key) make vmapped seed i the one-seed stage of key i:
+    """[S] keys (the CLI's, sfjax.cli.loop.Loop.key) make vmapped seed i the one-seed stage of key i:
     the same init, the same chunks up to vmap's rounding, the same periodic test."""
     stage2 = trainer.make_stage(UNIT, NET, dataclasses.replace(UNIT_RUN, num_seeds=2), env, 0)
     keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(8)]

@@ -1,8 +1,8 @@
 """Training configuration: one flat dataclass per concern, shared by the trainer and the CLI.
 
 Paper values are marked (paper); where the paper is silent the choice and reason are given.
-Hydra's ``configs/`` mirror these dataclasses field for field (`sfjax/train.py` checks that), so
-``python -m sfjax.train agent.lr=1e-4`` and ``AgentConfig(lr=1e-4)`` mean the same thing.
+The CLI's config schema is made from these dataclasses (sfjax/cli/compose.py; the defaults live only
+here), so ``python -m sfjax.train agent.lr=1e-4`` and ``AgentConfig(lr=1e-4)`` mean the same thing.
 """
 
 from __future__ import annotations
@@ -42,11 +42,11 @@ VALID_TRANSFERS = {
 
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
-    conv_features: tuple = (32, 64, 64)  # (paper) Fig. 3
-    conv_kernels: tuple = (8, 4, 3)  # (paper)
-    conv_strides: tuple = (4, 2, 1)  # (paper)
+    conv_features: Tuple[int, ...] = (32, 64, 64)  # (paper) Fig. 3
+    conv_kernels: Tuple[int, ...] = (8, 4, 3)  # (paper)
+    conv_strides: Tuple[int, ...] = (4, 2, 1)  # (paper)
     feature_dim: int = 512  # (paper) |φ|
-    decoder_features: tuple = (512, 256, 128, 64)  # (paper) + the observation's channels last
+    decoder_features: Tuple[int, ...] = (512, 256, 128, 64)  # (paper) + the observation's channels last
     decoder_upsample: str = "deconv"  # (paper) deconvolutions; "resize_conv" is ~10x faster on CPU
     psi_hidden: int = 512  # ψ: two FC layers (paper); hidden width not given, = |φ|
     dtype: str = "bfloat16"  # compute dtype on GPU (params and losses fp32); "float32" on CPU
@@ -240,7 +240,7 @@ class RunConfig:
 @dataclasses.dataclass(frozen=True)
 class TaskConfig:
     name: str = "map1"
-    stages: tuple = ("map1",)  # a task is a sequence of stages, one map (or layout path) each
+    stages: Tuple[str, ...] = ("map1",)  # a task is a sequence of stages, one map (or layout path) each
     env_overrides: Optional[dict] = None  # make_env keyword overrides for every stage
 
 

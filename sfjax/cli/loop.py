@@ -1,0 +1,380 @@
+"""The stage / chunk loop of one run: its rows (metrics.jsonl, TensorBoard), checkpoints and results.
+
+    for k, map in enumerate(task.stages):
+        stage = make_stage(agent, net, run, env_k, k, envs_before_k)
+        ts = stage.init(key(0, k), ts_of_stage_k-1)
+        A* test of map k; a test on every task i <= k at env step 0
+        while stage.env_steps(ts) < steps_of_stage(run, k):
+            ts, m = stage.run_chunk(ts)            # a row of metrics.jsonl per chunk
+            every run.eval_every steps: the tests of tasks 0..k, by stage.eval_groups
+            every checkpoint.every_chunks chunks: an orbax checkpoint
+        stage.final_test(ts, i) for i <= k;  a checkpoint
+    results.json (Table 1 rows)
+
+Every row written goes to ``progress_fn(total_env_steps, row)`` too, and so do the markers
+``{"event": "start", "total": ..., "total_env_steps": ...}``, ``{"event": "stage_end", "stage": k}``
+and ``{"event": "end", "results": path}``: what is shown (bar, log lines, plots) is the caller's.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from typing import Callable
+
+from sfjax import report, runlog
+from sfjax.agent import config as C
+from sfjax.agent.stage import AbstractState, EvalGroups, OldTaskEqs, WeightCopy
+from sfjax.cli.compile_ahead import BackgroundCompiler
+from sfjax.cli.compose import Setup
+from sfjax.cli.memory import check_state_memory
+from sfjax.cli.resume import StopRequest
+
+log = logging.getLogger("sfjax.train")
+
+_ENVS: dict = {}
+_ASTAR: dict = {}
+
+
+def make_env(source: str, overrides: dict):
+    """``sfjax.make_env(source, **overrides)``, one per process for the same arguments (a sweep's
+    jobs in one process share envs and their compiled programs)."""
+    key = (source, tuple(sorted((k, repr(v)) for k, v in overrides.items())))
+    if key not in _ENVS:
+        from sfjax.mazes import make_env as make
+
+        _ENVS[key] = make(source, **overrides)
+    return _ENVS[key]
+
+
+def astar_test(env, test_seed: int, episodes: int) -> dict:
+    """The A* row: ``rollout.evaluate(env, astar_policy(env), PRNGKey(test_seed), episodes)``,
+    the same starts as ``Stage.final_test``."""
+    key = (id(env), test_seed, episodes)
+    if key not in _ASTAR:
+        import jax
+
+        from sfjax.mazes import rollout
+
+        policy = rollout.astar_policy(env)
+        fn = jax.jit(lambda r: rollout.evaluate(env, policy, r, episodes))
+        _ASTAR[key] = (env, fn(jax.random.PRNGKey(test_seed)).summary())
+    return dict(_ASTAR[key][1])
+
+
+def _meta() -> dict:
+    """The loop's position, saved with every checkpoint."""
+    return dict(
+        position=0,
+        stage=0,
+        chunk=0,
+        stage_done=False,
+        steps_before=0,
+        env_steps=0,
+        next_eval=0,
+        updates=0,
+        metrics_bytes=0,
+        wall_time=0.0,
+        finished=False,
+    )
+
+
+class Loop:
+    """The stage / chunk loop of one run, with its log, checkpoints and results."""
+
+    def __init__(self, setup: Setup, make_stage: Callable, run_dir: str, progress_fn: Callable | None = None):
+        self.s, self.make_stage, self.dir = setup, make_stage, run_dir
+        self.progress = progress_fn or (lambda step, row: None)
+        self.K = len(setup.maps)
+        self._envs: dict = {}
+
+    # -- pieces
+    def env(self, k: int):
+        if k not in self._envs:
+            self._envs[k] = make_env(self.s.sources[k], self.s.env_overrides[k])
+        return self._envs[k]
+
+    def stage(self, k: int):
+        s = self.s
+        stage = self.make_stage(s.agent, s.net, s.run, self.env(k), k, [self.env(i) for i in range(k)])
+        check_state_memory(stage, k, s)
+        return stage
+
+    def key(self, *path: int):
+        """The key of ``path`` (0, k: stage k's init; 1, k, env_steps, task: a periodic test).
+
+        With ``run.num_seeds = S > 1`` it is [S] keys, one per vmapped seed, and seed i's is the
+        key a ``seed=run.seed+i run.num_seeds=1`` run makes: a seed's label in ``results.json``
+        names one run, whichever sweep it was vmapped in (seed=0 with 3 seeds and seed=1 with 3
+        share seeds 1 and 2; seed 4 of seed=3 with 3 is ``seed=4`` alone, up to vmap's rounding).
+        Runs before 2026-12-24 split one key into the seeds', so their labels did not: a seed's
+        run there is reproduced by its sweep's own command at its commit. The supervised learner's
+        labelled set is one for all vmapped seeds (made from run.seed).
+        """
+        import jax
+        import jax.numpy as jnp
+
+        def one(seed):
+            key = jax.random.PRNGKey(seed)
+            for p in path:
+                key = jax.random.fold_in(key, p)
+            return key
+
+        if self.s.run.num_seeds == 1:
+            return one(self.s.run.seed)
+        return jnp.stack([one(seed) for seed in self.seeds()])
+
+    def tasks(self, k: int) -> list[int]:
+        """Tasks tested in stage k: all i <= k, or only k for agents that restart every stage."""
+        return list(range(k + 1)) if self.s.agent.transfer != "none" else [k]
+
+    def where(self, k: int) -> tuple[str, str | None]:
+        """(pretrain_map, transfer_map) of the Table 1 rows written at the end of stage k."""
+        m = self.s.maps
+        if self.s.agent.transfer == "none":
+            return m[k], None
+        return m[0], (m[k] if k > 0 else None)
+
+    def seeds(self) -> list[int]:
+        return [self.s.run.seed + i for i in range(self.s.run.num_seeds)]
+
+    def per_seed(self, row) -> list[dict]:
+        """A final_test result as one dict per vmapped seed."""
+        if isinstance(row, (list, tuple)):
+            return [runlog.to_jsonable(r) for r in row]
+        row = runlog.to_jsonable(dict(row))
+        n = self.s.run.num_seeds
+        if n == 1:
+            return [{k: (v[0] if isinstance(v, list) and len(v) == 1 else v) for k, v in row.items()}]
+        return [{k: (v[i] if isinstance(v, list) else v) for k, v in row.items()} for i in range(n)]
+
+    def template(self, stage, k: int, how: str):
+        """A TrainState of stage k's structure to restore into: the Stage's ``abstract_state()``
+        ('abstract'), else ``init(key, None)`` ('init'), else (a transfer stage that needs
+        ``prev``) the states of stages 0..k built in turn ('chain')."""
+        if how == "abstract":
+            return stage.abstract_state()
+        if how == "init":
+            return stage.init(self.key(0, k), None)
+        prev = None
+        for j in range(k + 1):
+            prev = (stage if j == k else self.stage(j)).init(self.key(0, j), prev)
+        return prev
+
+    def restore(self, ckpts, pos, stage, k):
+        """Checkpoint ``pos`` as stage k's TrainState, into the first template that fits."""
+        errors = []
+        ways = ["abstract"] if isinstance(stage, AbstractState) else []
+        if isinstance(stage, WeightCopy) and stage.learner.copy_dtype is not None:
+            ways.append("without_copy")  # saved before agent.weight_copy existed: the copy is rebuilt
+        for how in ways + ["init"] + (["chain"] if k > 0 else []):
+            try:
+                if how == "without_copy":
+                    ts = stage.learner.kept(ckpts.restore(pos, stage.abstract_state_without_copy()))
+                    log.info("resume: checkpoint %d holds no working copy of the weights; made from them", pos)
+                    return ts
+                return ckpts.restore(pos, self.template(stage, k, how))
+            except Exception as e:  # a template of another structure: try the next
+                errors.append(f"{how}: {type(e).__name__}: {e}")
+        raise RuntimeError(
+            f"cannot restore checkpoint {pos} of {self.dir} into stage {k}'s TrainState: " + " | ".join(errors)
+        )
+
+    # -- the loop
+    def _resume(self, ckpts, meta) -> tuple:
+        """(k, ts, prev, stage) to go on from the run's latest checkpoint; cuts metrics.jsonl back
+        to that checkpoint's rows (the rows after it are moved aside: they are written again)."""
+        s, K = self.s, self.K
+        pos = ckpts.latest()
+        if pos is not None:
+            meta.update(ckpts.meta(pos))
+            log.info(
+                "resuming %s from checkpoint %d: stage %d (%s), env step %d%s",
+                self.dir,
+                pos,
+                meta["stage"],
+                s.maps[meta["stage"]],
+                meta["env_steps"],
+                " (run finished)" if meta["finished"] else " (stage finished)" if meta["stage_done"] else "",
+            )
+            if meta["stage_done"]:
+                meta["steps_before"] += meta["env_steps"]
+                meta["env_steps"] = 0
+        metrics = os.path.join(self.dir, runlog.METRICS)
+        if os.path.exists(metrics):
+            orphan = runlog.truncate(metrics, meta["metrics_bytes"])
+            if orphan:
+                log.info("resume: rows after the checkpoint moved to %s (they are written again)", orphan)
+        if pos is None:
+            log.info("resume: %s has no checkpoint yet; starting from the beginning", self.dir)
+            return 0, None, None, None, None
+        if meta["finished"]:
+            return K, None, None, None, pos  # nothing to train: rewrite the results
+        k = meta["stage"]
+        stage = self.stage(k)
+        ts = self.restore(ckpts, pos, stage, k)
+        if meta["stage_done"]:
+            return k + 1, None, ts, None, pos
+        return k, ts, None, stage, pos
+
+    def run(self, resume: bool) -> list[dict]:
+        from sfjax.checkpoints import Checkpoints
+
+        s, K, run = self.s, self.K, self.s.run
+        ckpts = Checkpoints(os.path.join(self.dir, "checkpoints"), keep=s.checkpoint.keep)
+        meta = _meta()
+        k, ts, prev, stage, pos = self._resume(ckpts, meta) if resume else (0, None, None, None, None)
+        total_done = meta["steps_before"] + meta["env_steps"]
+        self._rows = runlog.read_rows(os.path.join(self.dir, runlog.METRICS))
+        self._clock = runlog.Clock(meta["wall_time"])
+        self._rlog = runlog.RunLog(
+            self.dir, tensorboard=s.log.tensorboard, purge_step=total_done + 1 if pos is not None else None
+        )
+        total = sum(C.steps_of_stage(run, i) for i in range(K))
+        self.progress(total_done, dict(event="start", total=total, total_env_steps=total_done))
+        stop = StopRequest()
+        compiler = BackgroundCompiler(run.background_compile)
+        prefetched: dict = {}  # stage k -> its Stage, made and queued for compiling while k - 1 trains
+        try:
+            stop.install()
+            while k < K:
+                stop.check(self.dir, f"before stage {k + 1}/{K} ({s.maps[k]})")
+                if stage is None:
+                    stage = prefetched.pop(k, None) or self.stage(k)
+                new_stage = ts is None  # else a stage restored from a checkpoint
+                if new_stage:
+                    ts = stage.init(self.key(0, k), prev)
+                    prev = None
+                    meta.update(stage=k, chunk=0, stage_done=False, env_steps=0, updates=0, next_eval=run.eval_every)
+                compiler.submit(stage, ts, self.tasks(k), k)
+                if compiler.enabled and k + 1 < K and k + 1 not in prefetched:
+                    prefetched[k + 1] = self.prefetch(compiler, k + 1)
+                if new_stage:
+                    compiler.wait(k, "astar", cancel_pending=True)  # prefetched, or computed here
+                    self._astar(k, meta)
+                    compiler.wait(k, "eval")
+                    self._evaluate(stage, ts, k, meta)
+                compiler.wait(k, "chunk")
+                ts = self._train(stage, ts, k, meta, ckpts, compiler, stop)
+                compiler.wait(k)  # the final tests' (and any part a restored stage did not run)
+                for i in self.tasks(k):
+                    self._final_test(stage, ts, k, i, meta)
+                meta["position"] += 1
+                meta["stage_done"] = True
+                meta["finished"] = k == K - 1
+                self._save(ckpts, ts, meta)
+                self.progress(meta["steps_before"] + meta["env_steps"], dict(event="stage_end", stage=k))
+                meta["steps_before"] += meta["env_steps"]
+                meta["env_steps"] = 0
+                prev, ts, stage, k = ts, None, None, k + 1
+        finally:
+            compiler.close()
+            stop.restore()
+            self._rlog.close()
+            ckpts.close()
+        path = report.write_results(self.dir, self._rows)
+        self.progress(meta["steps_before"], dict(event="end", results=path))
+        return report.results(self._rows)
+
+    def _train(self, stage, ts, k, meta, ckpts, compiler, stop):
+        """Stage k's chunks up to its env steps, with the periodic tests and checkpoints."""
+        s, run = self.s, self.s.run
+        steps, n_k = int(stage.env_steps(ts)), C.steps_of_stage(run, k)
+        while steps < n_k:
+            t0 = time.monotonic()
+            ts, m = stage.run_chunk(ts)
+            m = runlog.to_jsonable(dict(m))
+            new = int(stage.env_steps(ts))
+            dt = time.monotonic() - t0
+            meta["chunk"] += 1
+            meta["position"] += 1
+            meta["env_steps"] = new
+            if "updates" in m:
+                meta["updates"] = m.pop("updates")
+            rate = (new - steps) / dt if dt > 0 else None
+            row = dict(event="train", stage=k, map=s.maps[k], chunk=meta["chunk"], **self._at(meta))
+            self._write(dict(**row, steps_per_sec=rate), m)
+            steps = new
+            if steps >= meta["next_eval"]:
+                compiler.wait(k, "eval")
+                self._evaluate(stage, ts, k, meta)
+                meta["next_eval"] = (steps // run.eval_every + 1) * run.eval_every
+            if steps < n_k:  # (the stage's end has its own checkpoint)
+                if meta["chunk"] % s.checkpoint.every_chunks == 0 or stop.signum is not None:
+                    self._save(ckpts, ts, meta)
+                stop.check(self.dir, f"stage {k + 1}/{self.K} ({s.maps[k]}) at env step {steps}")
+        return ts
+
+    def _at(self, meta) -> dict:
+        return dict(
+            env_steps=meta["env_steps"],
+            total_env_steps=meta["steps_before"] + meta["env_steps"],
+            updates=meta["updates"],
+            wall_time=self._clock(),
+            time=time.time(),
+        )
+
+    def _write(self, row: dict, extra: dict | None = None) -> dict:
+        """Log ``row`` plus the keys of ``extra`` (the trainer's numbers) that it does not have."""
+        for key, value in (extra or {}).items():
+            row.setdefault(key, value)
+        row = self._rlog.write(row)
+        self._rows.append(row)
+        self.progress(row.get("total_env_steps"), row)
+        return row
+
+    def _save(self, ckpts, ts, meta):
+        self._rlog.sync()
+        meta["metrics_bytes"] = self._rlog.tell()
+        meta["wall_time"] = self._clock()
+        ckpts.save(meta["position"], ts, dict(meta))
+
+    def _evaluate(self, stage, ts, k, meta):
+        """The periodic tests of tasks 0..k, by the stage's groups (``EvalGroups``: all in one
+        program, or one each). A row's ``seconds`` is its group's wall time split evenly over the
+        group (their sum is the time the tests took); ``eval_group`` lists the tasks that shared
+        its program when there were several."""
+        tasks = self.tasks(k)
+        for group in stage.eval_groups(tasks) if isinstance(stage, EvalGroups) else [(i,) for i in tasks]:
+            keys = [self.key(1, k, meta["env_steps"], i) for i in group]
+            t0 = time.monotonic()
+            evs = stage.evaluate_tasks(ts, keys, group) if len(group) > 1 else [stage.evaluate(ts, keys[0], group[0])]
+            seconds = (time.monotonic() - t0) / len(group)  # (host values: the tests have run)
+            extra = dict(eval_group=list(group)) if len(group) > 1 else {}
+            for i, ev in zip(group, evs):
+                row = dict(event="eval", stage=k, map=self.s.maps[k], task=i, task_map=self.s.maps[i])
+                self._write(dict(**row, **self._at(meta), seconds=seconds, **extra), runlog.to_jsonable(dict(ev)))
+
+    def _final_test(self, stage, ts, k, i, meta):
+        """The Table 1 test of task i after stage k. An SF-RL old task (i < k with task slots) is
+        also tested with the other test-time equation (Eq. 8 live heads / Eq. 9 preserved heads),
+        as event 'final_test_other_eq' rows: the table uses agent.old_task_eq, the other shows
+        whether the old task's solution survives in the preserved head."""
+        pre, tr = self.where(k)
+        eqs = tuple(stage.old_task_eqs(i)) if isinstance(stage, OldTaskEqs) else ()  # the configured one first
+        for n, eq in enumerate(eqs or (None,)):
+            out = stage.final_test(ts, i) if n == 0 else stage.final_test(ts, i, eq=eq)
+            event = "final_test" if n == 0 else "final_test_other_eq"
+            extra = {} if eq is None else {"old_task_eq": eq}
+            for seed, r in zip(self.seeds(), self.per_seed(out)):
+                row = dict(event=event, stage=k, map=self.s.maps[k], task=i, **self._at(meta), test_map=self.s.maps[i])
+                self._write(dict(**row, pretrain_map=pre, transfer_map=tr, method=self.s.method, seed=seed, **extra), r)
+
+    def prefetch(self, compiler, k: int):
+        """Stage k, made now, its programs (for ``abstract_state()``, the shapes its TrainState
+        will have) and its A* test queued behind the current stage's compiles: the worker threads
+        compile them while the current stage trains, so stage k starts without waiting for XLA."""
+        stage = self.stage(k)
+        run = self.s.run
+        env = self.env(k)
+        compiler.submit_call(k, "astar", lambda: astar_test(env, run.test_seed, run.final_test_episodes))
+        if isinstance(stage, AbstractState):
+            compiler.submit(stage, stage.abstract_state(), self.tasks(k), k)
+        return stage
+
+    def _astar(self, k, meta):
+        run = self.s.run
+        stats = astar_test(self.env(k), run.test_seed, run.final_test_episodes)
+        row = dict(event="astar", stage=k, map=self.s.maps[k], **self._at(meta), test_map=self.s.maps[k])
+        self._write(dict(**row, pretrain_map=None, transfer_map=None, method="astar", seed=run.seed), stats)
