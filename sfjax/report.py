@@ -403,7 +403,7 @@ def _first_at_least(curve: dict, threshold: float):
 
 def _per_seed_steps(seeds, threshold) -> dict:
     """{"task/seed": first step at the threshold} of ``curves_by_map`` entries. Two runs with one
-    label (sweeps made before a seed's label named its keys: ``sfjax.train._Loop.key``) are both
+    label (sweeps made before a seed's label named its keys: ``sfjax.cli.loop.Loop.key``) are both
     kept, the second as "task/seed#2"."""
     out = {}
     for t, sd, c in seeds:

@@ -47,7 +47,7 @@ eps_end, eps_decay_steps, eps_eval, recon_weight, b_weight, huber_delta; ``stage
 hparams={'lr': [1e-4, 3e-4]})`` sweeps them inside one program. Structural ones (batch size,
 learning_starts, update_every, target_update_every, replay capacity) are static. ``init`` and
 ``evaluate`` take one key (split into the seeds') or [S] keys, seed i's own: the CLI gives each
-seed the keys a one-seed run of that seed makes (``sfjax.train._Loop.key``).
+seed the keys a one-seed run of that seed makes (``sfjax.cli.loop.Loop.key``).
 
 Stages. Stage k > 0 starts from ``prev`` according to ``agent.transfer``:
   none          ``prev`` is ignored: the stage is a fresh stage 0 on this map (task slot 0).
@@ -363,7 +363,7 @@ class Stage:
         if self.num_seeds == 1:
             return self._init_one(rng, prev, hp)
         if rng.ndim == 2:
-            # [S] keys (the CLI's, sfjax.train._Loop.key), seed i's own: lax.map, not vmap, since the
+            # [S] keys (the CLI's, sfjax.cli.loop.Loop.key), seed i's own: lax.map, not vmap, since the
             # params' 'rbg' init key (update.init_key) draws other bits when batched and seed i must be
             # the one-seed init of its key. Once a stage, so the loop costs nothing that matters.
             return jax.lax.map(lambda x: self._init_one(*x), (rng, prev, hp))
@@ -692,7 +692,7 @@ class Stage:
             fn = lambda p, m, h, keys: self._eval_loops(p, m, h, keys, tasks)
             if self.num_seeds > 1:
                 inner = jax.vmap(fn)
-                # keys [T, S, 2]: each seed's own (_Loop.key); [T, 2]: each task's key split into one
+                # keys [T, S, 2]: each seed's own (Loop.key); [T, 2]: each task's key split into one
                 # per seed, as a test of its own splits it
                 fn = lambda p, m, h, keys: inner(
                     p,

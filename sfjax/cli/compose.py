@@ -20,6 +20,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 
 from hydra import compose as hydra_compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.override_parser.types import ChoiceSweep
 from hydra.errors import HydraException
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException, ValidationError
@@ -234,8 +236,6 @@ for _name, _fn in RESOLVERS.items():
 
 
 def _parse(overrides: Sequence[str]) -> list:
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     try:
         return OverridesParser.create().parse_overrides(list(overrides))
     except HydraException as e:
@@ -254,7 +254,7 @@ def integer_literals(overrides: Sequence[str]) -> list[str]:
         tp = _schema_type(o.key_or_group)
         ints = tp is int or typing.get_args(tp)[:1] == (int,) or List[int] in typing.get_args(tp)
         v = o.value() if ints and o.value_type is not None else None
-        values = v.list if type(v).__name__ == "ChoiceSweep" and v.simple_form else [v]
+        values = v.list if isinstance(v, ChoiceSweep) and v.simple_form else [v]
         number = lambda x: isinstance(x, (int, float))
         if ints and all(number(x) or isinstance(x, list) and all(map(number, x)) for x in values):
             render = lambda x: (

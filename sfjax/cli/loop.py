@@ -183,7 +183,7 @@ class Loop:
 
     # -- the loop
     def _resume(self, ckpts, meta) -> tuple:
-        """(k, ts, prev, stage) to go on from the run's latest checkpoint; cuts metrics.jsonl back
+        """(k, ts, prev, stage, checkpoint) to go on from the run's latest one; cuts metrics.jsonl back
         to that checkpoint's rows (the rows after it are moved aside: they are written again)."""
         s, K = self.s, self.K
         pos = ckpts.latest()
