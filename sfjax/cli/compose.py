@@ -11,9 +11,11 @@ the key and what it takes; ``build`` makes the checked dataclasses (``Setup``) o
 from __future__ import annotations
 
 import dataclasses
+import enum
 import importlib
 import itertools
 import os
+import types
 import typing
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence
@@ -75,9 +77,13 @@ class Setup:
 # ---- the schema: OmegaConf structured configs made from the dataclasses ----------------------
 
 
+def _is_union(tp) -> bool:
+    return typing.get_origin(tp) in (typing.Union, types.UnionType)
+
+
 def _node_type(tp):
-    """``tp`` as a type OmegaConf checks: tuples become typed lists, a Union other than
-    Optional[X] becomes Any (OmegaConf has no unions of containers)."""
+    """``tp`` as a type OmegaConf checks: tuples become typed lists, Literal its values' type; a
+    Union other than Optional[X], and any type OmegaConf does not know, become Any."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if tp in (tuple, list):
         return List[Any]
@@ -85,12 +91,17 @@ def _node_type(tp):
         return Dict[str, Any]
     if origin in (tuple, list):
         return List[_node_type(args[0]) if args and args[-1] is ... or len(set(args)) == 1 else Any]
-    if origin is typing.Union:
+    if origin is dict:
+        return Dict[str, _node_type(args[1]) if args else Any]
+    if origin is typing.Literal:
+        return _node_type(type(args[0])) if len({type(a) for a in args}) == 1 else Any
+    if _is_union(tp):
         rest = [_node_type(a) for a in args if a is not type(None)]
         if len(rest) != 1 or typing.get_origin(rest[0]) is dict:  # OmegaConf cannot merge into a None mapping
             return Any
         return Optional[rest[0]]
-    return tp
+    known = tp in (int, float, bool, str) or isinstance(tp, type) and issubclass(tp, enum.Enum)
+    return tp if known or dataclasses.is_dataclass(tp) else Any
 
 
 def schema(cls, extra: Sequence[tuple] = ()) -> type:
@@ -137,7 +148,7 @@ def _schema_type(full_key: str):
     """The schema's type of ``full_key`` (``run.stage_steps[0]``), None where it has none."""
     tp = TrainSchema
     for part in full_key.replace("[", ".[").split("."):
-        while typing.get_origin(tp) is typing.Union:  # Optional[X]
+        while _is_union(tp):  # Optional[X]
             tp = next(a for a in typing.get_args(tp) if a is not type(None))
         if part.startswith("["):
             tp = typing.get_args(tp)[0] if typing.get_origin(tp) is list else None
@@ -154,7 +165,7 @@ def _describe(tp) -> str:
     names = {int: ("an integer", "integers"), float: ("a number", "numbers"), bool: ("true or false", "booleans")}
     names[str] = ("a string", "strings")
     args = typing.get_args(tp)
-    if typing.get_origin(tp) is typing.Union:
+    if _is_union(tp):
         return _describe(next(a for a in args if a is not type(None))) + ", or null"
     if typing.get_origin(tp) is list:
         return f"a list of {names[args[0]][1]}" if args and args[0] in names else "a list"
