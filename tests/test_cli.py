@@ -250,7 +250,7 @@ def test_every_task_and_agent_composes_and_validates():
 @pytest.mark.parametrize(
     "overrides, says",
     [
-        (["task=mapx"], ["unknown task 'mapx'", "valid tasks: map1, map1_new_goal, map1_to_map2"]),
+        (["task=mapx"], ["unknown task 'mapx'", "valid tasks: heldout1, map1, map1_new_goal, map1_to_map2"]),
         (["agent=dqn_fancy"], ["unknown agent 'dqn_fancy'", "sf_rl_transfer"]),
         (["agent.lrr=1e-4"], ["unknown key 'agent.lrr'", "valid keys of agent: kind, transfer, lr,"]),
         (["+agent.lrr=1e-4"], ["unknown key 'agent.lrr'"]),
@@ -329,7 +329,9 @@ def test_cli_error_is_one_paragraph_and_exit_code_2():
     )
     assert p.returncode == 2
     err = [line for line in p.stderr.splitlines() if "warp" not in line]  # mujoco's import notice
-    assert err == [e for e in err if e.startswith("sfjax.train: error: unknown task 'mapx'; valid tasks: map1,")]
+    assert err == [
+        e for e in err if e.startswith("sfjax.train: error: unknown task 'mapx'; valid tasks: heldout1, map1,")
+    ]
     assert len(err) == 1 and "Traceback" not in p.stderr
 
 
