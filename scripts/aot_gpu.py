@@ -270,7 +270,7 @@ def main(argv=None):
     from jax.experimental import topologies
     from jax.sharding import NamedSharding, PartitionSpec
 
-    from sfjax.agent import implicit_gemm, layers
+    from sfjax.kernels import conv, implicit_gemm
 
     cfg = open(args.target_config, encoding="utf-8").read() if args.target_config else H100
     topo = topologies.get_topology_desc(platform="cuda", target_config=cfg, topology="1x1x1")
@@ -289,7 +289,7 @@ def main(argv=None):
     report["layers"] = []
     measured_tiles, implicit_gemm.LAYER_TILES = implicit_gemm.LAYER_TILES, {}  # each layer at every tile
     for name, size, cin, cout, k, s, pad, transposed in implicit_gemm.PAPER_LAYERS:
-        op = layers.conv_transpose2d_implicit if transposed else layers.conv2d_implicit
+        op = conv.conv_transpose2d_implicit if transposed else conv.conv2d_implicit
         x, w = sds((K, B, size, size, cin), jnp.bfloat16), sds((K, k, k, cin, cout), jnp.bfloat16)
         loss = lambda x, w: jnp.sum(op(x, w, (s, s), pad, "pallas").astype(jnp.float32))
         for bm, bn in tiles:  # the module's tile sizes are read when a kernel is traced
@@ -320,7 +320,7 @@ def main(argv=None):
         import sfjax
         from sfjax.agent import trainer
         from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
-        from sfjax.agent.train_bench import split_variant  # the bench's suffixes (+cast, +mu16)
+        from sfjax.bench.train_bench import split_variant  # the bench's suffixes (+cast, +mu16)
 
         report["update"] = {}
         for variant in args.update_variants.split(","):

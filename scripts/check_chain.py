@@ -24,7 +24,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from sfjax.agent import implicit_chain, implicit_gemm, layers
+from sfjax.kernels import conv, implicit_chain, implicit_gemm
 
 WIDTHS = (256, 128, 64, 4)  # up_2's input, then up_2 / up_3 / up_4's outputs (Fig. 3)
 SIZE = 8
@@ -44,7 +44,7 @@ def per_layer(x, ks, bs, impl):
     """conv_impl=implicit's decoder from up_1's ReLU on: one shift_matmul (and its VJP) a layer."""
     x = jax.nn.relu(x)  # the decoder's ReLU after up_1 (the chain takes it: relu_input)
     for i, (k, b) in enumerate(zip(ks, bs)):
-        x = layers.conv_transpose2d_implicit(x, k, (2, 2), "SAME", impl=impl, layout="gemm", bias=b)
+        x = conv.conv_transpose2d_implicit(x, k, (2, 2), "SAME", impl=impl, layout="gemm", bias=b)
         x = jax.nn.relu(x) if i < len(ks) - 1 else x
     return x
 

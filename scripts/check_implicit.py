@@ -6,7 +6,7 @@ at the paper network's shapes with K vmapped seeds, on the GPU: agreement and ti
 For every encoder conv and every decoder deconv from 8x8 up (the layers conv_impl=implicit changes),
 the bf16 layer's output (with a bias, added in the kernels as the trainer's layers do) and the
 gradients of its input, kernel and bias of a weighted sum of it in the
-Pallas form and in the matmul form (``layers.conv2d`` / ``conv_transpose2d``, conv_impl=matmul):
+Pallas form and in the matmul form (``conv.conv2d`` / ``conv_transpose2d``, conv_impl=matmul):
 each form's largest difference from the exact values (the same bf16 inputs in float32 at full
 precision) relative to the largest exact value, and the median time of one forward + backward (10
 per timed call; the implicit form's best over --blocks tiles). Exits 1 where the implicit form's
@@ -24,7 +24,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from sfjax.agent import implicit_gemm, layers
+from sfjax.kernels import conv, implicit_gemm
 
 LAYERS = implicit_gemm.PAPER_LAYERS
 CHECKED = ("out", "dx", "dw", "db")  # the implicit form's, against the exact values; --tol applies
@@ -73,8 +73,8 @@ def _check(args, tiles, chosen, argv):
         x = jax.random.normal(kx, (args.seeds, args.batch, size, size, cin), jnp.bfloat16)
         w = (jax.random.normal(kw, (args.seeds, k, k, cin, cout)) / (k * (cin**0.5))).astype(jnp.bfloat16)
         b = (0.1 * jax.random.normal(kb, (args.seeds, cout))).astype(jnp.bfloat16)
-        ref_op = layers.conv_transpose2d if transposed else layers.conv2d
-        new_op = layers.conv_transpose2d_implicit if transposed else layers.conv2d_implicit
+        ref_op = conv.conv_transpose2d if transposed else conv.conv2d
+        new_op = conv.conv_transpose2d_implicit if transposed else conv.conv2d_implicit
         # with a bias, as the trainer's layers: added after the matmul form, in the implicit kernels
         ref_fn = lambda x, w, b: ref_op(x, w, (s, s), pad) + b
         new_fn = lambda x, w, b, **kw_: new_op(x, w, (s, s), pad, bias=b, **kw_)

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sfjax.agent import implicit_gemm as ig
+from sfjax.kernels import implicit_gemm as ig
 
 # name -> (module attributes set while the variant is traced, col_sums, vmapped). "default" is
 # what the VJP runs (no sums, the loads pipelined NUM_STAGES deep); "sums*" take the bias's

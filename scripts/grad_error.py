@@ -34,7 +34,8 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from sfjax.agent import implicit_gemm, networks as nets
+from sfjax.agent import networks as nets
+from sfjax.kernels import implicit_gemm
 
 FORMS = {"xla": "hwio", "matmul": "hwio", "implicit": "gemm", "chain": "gemm"}
 

@@ -36,7 +36,8 @@ import numpy as np
 
 import sfjax
 from sfjax import bench
-from sfjax.agent import implicit_gemm, layers, train_bench, trainer, update as U
+from sfjax.agent import train_bench, trainer, update as U
+from sfjax.kernels import conv, implicit_gemm
 from sfjax.agent.config import CONV_IMPLS, GEMM_LAYOUT_IMPLS, AgentConfig, NetworkConfig, RunConfig
 
 REFERENCE = "float32-xla"
@@ -90,7 +91,7 @@ def trajectory(name, base_agent, base_net, env, ts0, obs, at, like=None, seed=0)
     learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
     ts = train_bench._with_own_params(learner, ts0, obs, jax.random.PRNGKey(seed))
     like = ts.params if like is None else like
-    hwio = lambda p: layers.tree_to_hwio(jax.tree_util.tree_map(lambda k: jnp.asarray(k, jnp.float32), p), like)
+    hwio = lambda p: conv.tree_to_hwio(jax.tree_util.tree_map(lambda k: jnp.asarray(k, jnp.float32), p), like)
     start = hwio(ts.params)
     step = jax.jit(learner.update)
     deltas, losses = {}, []

@@ -245,7 +245,7 @@ KERNEL_KNOBS = (
 
 def _kernel_knobs(items) -> dict:
     """--kernel NAME=INT pairs, checked, and set on implicit_gemm (before any trace)."""
-    from sfjax.agent import implicit_gemm
+    from sfjax.kernels import implicit_gemm
 
     out = {}
     for kv in items:

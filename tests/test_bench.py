@@ -189,7 +189,7 @@ def test_bench_train_refuses_a_bad_kernel_constant():
 
 def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeypatch):
     """... and --kernel sets implicit_gemm's launch constants before any trace, recorded."""
-    from sfjax.agent import implicit_gemm as ig
+    from sfjax.kernels import implicit_gemm as ig
 
     monkeypatch.setattr(ig, "DW_SHIFTS_TOGETHER", ig.DW_SHIFTS_TOGETHER)  # put back after
     _small_fill(monkeypatch)

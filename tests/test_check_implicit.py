@@ -18,7 +18,7 @@ SMALL = ["--seeds", "1", "--batch", "2", "--reps", "1", "--impl", "interpret", "
 
 
 def test_both_forms_are_measured_against_the_exact_values(tmp_path):
-    from sfjax.agent import implicit_gemm
+    from sfjax.kernels import implicit_gemm
 
     out, tiles = tmp_path / "c.json", dict(implicit_gemm.LAYER_TILES)
     assert check.main(SMALL + ["--out", str(out)]) == 0

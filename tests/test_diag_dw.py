@@ -19,7 +19,7 @@ SMALL = ["--interpret", "--seeds", "2", "--batch", "1", "--layers", "up_3"]
 
 
 def test_every_variant_is_exact_in_the_interpreter(tmp_path):
-    from sfjax.agent import implicit_gemm as ig
+    from sfjax.kernels import implicit_gemm as ig
 
     saved = {k: getattr(ig, k) for k in ("DW_NUM_STAGES", "BLOCK_N", "BLOCK_K", "DW_MIN_PROGRAMS")}
     out = tmp_path / "d.json"

@@ -1,14 +1,12 @@
-"""The decoder's deconvolutions as one chain of kernels (sfjax/agent/implicit_chain.py), run in
-Pallas' interpreter on the CPU against the same layers one at a time (layers.conv_transpose2d_implicit)."""
-
-import functools
+"""The decoder's deconvolutions as one chain of kernels (sfjax/kernels/implicit_chain.py), run in
+Pallas' interpreter on the CPU against the same layers one at a time (conv.conv_transpose2d_implicit)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfjax.agent import implicit_chain as ic
+from sfjax.kernels import implicit_chain as ic
 from sfjax.agent import networks
 
 

@@ -1,4 +1,4 @@
-"""The implicit-GEMM kernels (sfjax/agent/implicit_gemm.py), run in Pallas' interpreter on the CPU,
+"""The implicit-GEMM kernels (sfjax/kernels/implicit_gemm.py), run in Pallas' interpreter on the CPU,
 equal the XLA reference and the Flax layers they stand for: values, both gradients, under vmap."""
 
 import jax
@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfjax.agent import implicit_gemm as ig
+from sfjax.kernels import conv, implicit_gemm as ig
 from sfjax.agent import layers
 
 from test_layers import CONVS, DECONVS
@@ -154,12 +154,12 @@ def _same_layer(ref_op, new_op, size, cin, cout, k, s, pad):
 
 @pytest.mark.parametrize("size,cin,cout,k,s,pad", CONVS)
 def test_implicit_conv_is_the_patch_conv(size, cin, cout, k, s, pad):
-    _same_layer(layers.conv2d, layers.conv2d_implicit, size, cin, cout, k, s, pad)
+    _same_layer(conv.conv2d, conv.conv2d_implicit, size, cin, cout, k, s, pad)
 
 
 @pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
 def test_implicit_conv_transpose_is_the_tap_form(size, cin, cout, k, s, pad):
-    _same_layer(layers.conv_transpose2d, layers.conv_transpose2d_implicit, size, cin, cout, k, s, pad)
+    _same_layer(conv.conv_transpose2d, conv.conv_transpose2d_implicit, size, cin, cout, k, s, pad)
 
 
 def test_implicit_layer_keeps_the_tap_form_below_the_minimum_size():
@@ -195,7 +195,7 @@ def test_kernels_lower_to_triton_at_the_paper_shapes(name, size, cin, cout, k, s
     power-of-two tile rules included. What is left to the GPU: Triton's compile and the speed."""
     from jax import export
 
-    op = layers.conv_transpose2d_implicit if transposed else layers.conv2d_implicit
+    op = conv.conv_transpose2d_implicit if transposed else conv.conv2d_implicit
     loss = lambda x, w: jnp.sum(op(x, w, (s, s), pad, "pallas").astype(jnp.float32))
     f = jax.jit(jax.vmap(jax.value_and_grad(loss, argnums=(0, 1))))
     x = jax.ShapeDtypeStruct((2, 4, size, size, cin), jnp.bfloat16)
@@ -269,8 +269,8 @@ def test_paper_layers_get_their_measured_tile(monkeypatch):
         ig, "shift_matmul", lambda *a, **k: seen.append(a[6] if len(a) > 6 else k.get("tile")) or real(*a, **k)
     )
     x = jnp.zeros((1, 8, 8, 256), jnp.bfloat16)
-    layers.conv_transpose2d_implicit(x, jnp.zeros((4, 4, 256, 128), jnp.bfloat16), (2, 2), "SAME", "xla")
-    layers.conv2d_implicit(jnp.zeros((1, 15, 15, 32)), jnp.zeros((4, 4, 32, 64)), (2, 2), "VALID", "xla")
+    conv.conv_transpose2d_implicit(x, jnp.zeros((4, 4, 256, 128), jnp.bfloat16), (2, 2), "SAME", "xla")
+    conv.conv2d_implicit(jnp.zeros((1, 15, 15, 32)), jnp.zeros((4, 4, 32, 64)), (2, 2), "VALID", "xla")
     assert seen == [ig.LAYER_TILES["up_2"], ig.layer_tile((15, 15), 32, 64, (4, 4), (2, 2), False)]
     monkeypatch.setattr(ig, "LAYER_TILES", {})
     assert ig.layer_tile((8, 8), 256, 128, (4, 4), (2, 2), True) is None

@@ -1,4 +1,4 @@
-"""The GEMM convolutions of sfjax/agent/layers.py are the Flax layers they replace."""
+"""The GEMM convolutions (sfjax/kernels/conv.py, sfjax/agent/layers.py) are the Flax layers they replace."""
 
 import flax.linen as nn
 import jax
@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from sfjax.agent import layers
+from sfjax.kernels import conv
 from sfjax.agent.networks import DQNNetwork, SFNetwork
 
 CONVS = [  # (size, cin, cout, kernel, stride, padding): the paper's encoder, then odd cases
@@ -65,10 +66,10 @@ def test_strided_conv_folded_to_depth_is_the_patch_form(size, cin, cout, k, s):
         3,
     )
     direct = jnp.einsum("bhwyxc,yxco->bhwo", patches, kern)
-    folded = layers.conv2d(x, kern, (s, s), "VALID")
+    folded = conv.conv2d(x, kern, (s, s), "VALID")
     assert folded.shape == direct.shape == (2, ho, ho, cout)
     np.testing.assert_allclose(folded, direct, atol=1e-4, rtol=1e-5)
-    jaxpr = str(jax.make_jaxpr(lambda x: layers.conv2d(x, kern, (s, s), "VALID"))(x))
+    jaxpr = str(jax.make_jaxpr(lambda x: conv.conv2d(x, kern, (s, s), "VALID"))(x))
     hc = ((ho - 1) * s + k) // s
     assert f"f32[2,{hc},{hc},{s * s * cin}]" in jaxpr  # the folded input: the space-to-depth path ran
 
@@ -92,13 +93,13 @@ def test_block_form_is_the_tap_form_at_every_size(size, cin, cout, k, s, pad):
     w = jax.random.normal(jax.random.PRNGKey(1), (k, k, cin, cout))
     f = lambda op: lambda x, w: jnp.sum(op(x, w, (s, s), pad) ** 2)
     np.testing.assert_allclose(
-        layers.conv_transpose2d_blocks(x, w, (s, s), pad),
-        layers.conv_transpose2d(x, w, (s, s), pad),
+        conv.conv_transpose2d_blocks(x, w, (s, s), pad),
+        conv.conv_transpose2d(x, w, (s, s), pad),
         atol=1e-4,
         rtol=1e-5,
     )
-    ga = jax.grad(f(layers.conv_transpose2d), argnums=(0, 1))(x, w)
-    gb = jax.grad(f(layers.conv_transpose2d_blocks), argnums=(0, 1))(x, w)
+    ga = jax.grad(f(conv.conv_transpose2d), argnums=(0, 1))(x, w)
+    gb = jax.grad(f(conv.conv_transpose2d_blocks), argnums=(0, 1))(x, w)
     for u, v in zip(ga, gb):
         np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
 
@@ -123,9 +124,9 @@ def test_blocks_take_the_block_form_only_where_it_pays():
 def test_bad_shapes_are_refused():
     x = jnp.zeros((1, 8, 8, 2))
     with pytest.raises(ValueError, match="kernel % stride"):
-        layers.conv_transpose2d(x, jnp.zeros((3, 3, 2, 2)), (2, 2), "SAME")
+        conv.conv_transpose2d(x, jnp.zeros((3, 3, 2, 2)), (2, 2), "SAME")
     with pytest.raises(ValueError, match="smaller than the kernel"):
-        layers.conv2d(jnp.zeros((1, 3, 3, 2)), jnp.zeros((4, 4, 2, 2)), (1, 1), "VALID")
+        conv.conv2d(jnp.zeros((1, 3, 3, 2)), jnp.zeros((4, 4, 2, 2)), (1, 1), "VALID")
     with pytest.raises(ValueError, match="conv_impl"):
         layers.conv_layer("cudnn")
 
@@ -182,17 +183,17 @@ def test_gemm_orders_are_permutations_with_inverses(shape, s):
     taps_to_hwio / blocks_to_hwio undo them."""
     k = jnp.arange(np.prod(shape), dtype=jnp.float32).reshape(shape)
     for order, back in (
-        (layers.taps_order, layers.taps_to_hwio),
-        (layers.blocks_order, lambda w: layers.blocks_to_hwio(w, (s, s))),
+        (conv.taps_order, conv.taps_to_hwio),
+        (conv.blocks_order, lambda w: conv.blocks_to_hwio(w, (s, s))),
     ):
         w = order(k, (s, s))
         assert sorted(np.asarray(w).ravel().tolist()) == list(range(int(np.prod(shape))))
         np.testing.assert_array_equal(back(w), k)
         if s > 1:  # kernel_to_hwio tells the layout by the shapes (a stride-1 block order keeps them)
-            np.testing.assert_array_equal(layers.kernel_to_hwio(w, k.shape), k)
-    assert layers.kernel_to_hwio(k, k.shape) is k
+            np.testing.assert_array_equal(conv.kernel_to_hwio(w, k.shape), k)
+    assert conv.kernel_to_hwio(k, k.shape) is k
     with pytest.raises(ValueError, match="no GEMM layout"):
-        layers.kernel_to_hwio(k.reshape(-1), k.shape)
+        conv.kernel_to_hwio(k.reshape(-1), k.shape)
 
 
 def test_encoder_impl_sets_the_encoders_layers_alone(monkeypatch):
@@ -200,7 +201,7 @@ def test_encoder_impl_sets_the_encoders_layers_alone(monkeypatch):
     The implicit-GEMM calls of (conv_impl=implicit, encoder_impl=matmul) and (matmul, implicit) add
     up to those of implicit throughout, and those of the encoder's layers apart to the encoder's;
     the same parameters and, in float32, the same outputs."""
-    from sfjax.agent import implicit_gemm
+    from sfjax.kernels import implicit_gemm
 
     calls = []
     real = implicit_gemm.shift_matmul
@@ -252,7 +253,7 @@ def test_gemm_kernel_layout_is_the_same_network(impl):
         assert dec_g["up_2"]["kernel"].ndim == 4 and dec_g["up_1"]["kernel"].ndim == 6
     for n in changed:
         np.testing.assert_array_equal(
-            layers.kernel_to_hwio(dec_g[n]["kernel"], dec_h[n]["kernel"].shape), dec_h[n]["kernel"]
+            conv.kernel_to_hwio(dec_g[n]["kernel"], dec_h[n]["kernel"].shape), dec_h[n]["kernel"]
         )
     a, b = hwio.apply(ph, obs), gemm.apply(pg, obs)
     for key in a:
@@ -263,5 +264,5 @@ def test_gemm_kernel_layout_is_the_same_network(impl):
     for n in gh:
         for leaf in gh[n]:
             ref = gh[n][leaf]
-            got = layers.kernel_to_hwio(gg[n][leaf], ref.shape) if leaf == "kernel" and n in changed else gg[n][leaf]
+            got = conv.kernel_to_hwio(gg[n][leaf], ref.shape) if leaf == "kernel" and n in changed else gg[n][leaf]
             np.testing.assert_allclose(got, ref, atol=1e-4, rtol=1e-4, err_msg=f"{n}/{leaf}")

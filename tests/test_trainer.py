@@ -598,7 +598,7 @@ def test_gemm_kernel_layout_trains_the_same_network(env):
     re-ordered, so from the same key the stage acts, learns and tests the same. Three chunks
     (updates included) give the same losses, and the same parameters and Adam moments once the
     kernels are put back in [kh, kw, cin, cout]."""
-    from sfjax.agent import layers
+    from sfjax.kernels import conv
 
     net_h = dataclasses.replace(NET, decoder_upsample="deconv", conv_impl="matmul")
     net_g = dataclasses.replace(net_h, kernel_layout="gemm")
@@ -614,8 +614,8 @@ def test_gemm_kernel_layout_trains_the_same_network(env):
     assert int(th.updates) > 0
     assert any(k.ndim == 6 for k in jax.tree_util.tree_leaves(tg.params["decoder"]))
     close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-    jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.params, th.params), th.params)
-    jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.opt_state, th.opt_state), th.opt_state)
+    jax.tree_util.tree_map(close, conv.tree_to_hwio(tg.params, th.params), th.params)
+    jax.tree_util.tree_map(close, conv.tree_to_hwio(tg.opt_state, th.opt_state), th.opt_state)
     jax.tree_util.tree_map(close, mg, mh)
 
 
@@ -626,7 +626,7 @@ def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
     the same losses, parameters and Adam moments in float32, with the kernels' XLA reference
     (``impl='auto'`` on a CPU) and with the Pallas kernels themselves in the interpreter. A 32x32
     frame, so that the decoder's last two layers (from 8x8 up) do run as one chain."""
-    from sfjax.agent import implicit_chain, implicit_gemm
+    from sfjax.kernels import conv, implicit_chain, implicit_gemm
 
     env32 = sfjax.make_env(parse(TINY, name="tiny4x5"), image_size=32, obs="rgb", step_limit=20)
     monkeypatch.setattr(implicit_gemm, "AUTO_IMPL", impl)  # what the layers' impl='auto' calls take
@@ -644,16 +644,14 @@ def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
             ms.append(_host(m))
         runs[form] = (_host(ts), ms)
     assert chained and set(chained) == {2}  # the chain ran, over up_2 and up_3
-    from sfjax.agent import layers
-
     (tm, mm) = runs["matmul"]  # each form's GEMM layout of the decoder's kernels, back in hwio
     assert int(tm.updates) >= 4  # past learning_starts and a ψ⁻ copy (every 3 updates)
-    hw_p, hw_o = layers.tree_to_hwio(tm.params), layers.tree_to_hwio(tm.opt_state)  # matmul's: taps order
+    hw_p, hw_o = conv.tree_to_hwio(tm.params), conv.tree_to_hwio(tm.opt_state)  # matmul's: taps order
     close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
     for form in ("implicit", "chain"):
         t, m = runs[form]
-        jax.tree_util.tree_map(close, layers.tree_to_hwio(t.params, hw_p), hw_p)
-        jax.tree_util.tree_map(close, layers.tree_to_hwio(t.opt_state, hw_o), hw_o)
+        jax.tree_util.tree_map(close, conv.tree_to_hwio(t.params, hw_p), hw_p)
+        jax.tree_util.tree_map(close, conv.tree_to_hwio(t.opt_state, hw_o), hw_o)
         jax.tree_util.tree_map(close, m, mm)
 
 

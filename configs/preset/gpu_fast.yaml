@@ -10,7 +10,7 @@
 # moment compute:
 # - network.conv_impl=chain: φ's convolutions and the decoder's deconvolutions as implicit GEMMs
 #   (Pallas kernels; on a CPU the same math as XLA's reference form, no faster), the decoder's
-#   block-form layers as one chain of kernels (agent/implicit_chain.py);
+#   block-form layers as one chain of kernels (kernels/implicit_chain.py);
 # - network.kernel_layout=gemm: the deconvolution kernels kept in the order those GEMMs read them;
 # - agent.adam_mu_dtype=bfloat16 with agent.adam_mu_rounding=stochastic: Adam's μ stored in bf16,
 #   rounded up or down at random without bias. Rounded to nearest, a slowly moving μ rounds back

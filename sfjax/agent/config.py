@@ -62,8 +62,8 @@ class NetworkConfig:
     # tap tensor to overlap-add): slower on an H100, 930 / 1,429 updates/s (1 / 16 seeds) against
     # matmul's 1,103 / 2,012 in the same run (docs/results/gpu_2026-12-14b/), so not the default.
     # "implicit": every conv and the deconvs from 8x8 up as implicit GEMMs (Pallas kernels on the
-    # GPU, agent/implicit_gemm.py). "chain": the same, with the decoder's block-form deconvs as
-    # one chain whose kernels write the next layer's input layout themselves (agent/
+    # GPU, kernels/implicit_gemm.py). "chain": the same, with the decoder's block-form deconvs as
+    # one chain whose kernels write the next layer's input layout themselves (kernels/
     # implicit_chain.py: 2.33 GB of layout moves fewer by count). Same parameters as "implicit".
     conv_impl: str = "matmul"
     # The encoder φ's conv_impl where it should differ from the decoder's (None: conv_impl's),

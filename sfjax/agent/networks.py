@@ -35,7 +35,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sfjax.agent import implicit_chain, layers
+from sfjax.agent import layers
+from sfjax.kernels import implicit_chain
 
 Dtype = Any
 IntOrPair = Union[int, Tuple[int, int]]

@@ -1,7 +1,7 @@
 """The decoder's block-form deconvolutions as one chain whose kernels write each other's layouts.
 
 Why. Under ``network.conv_impl=implicit`` every 4x4 / stride-2 deconvolution from 8x8 up is a
-``shift_matmul`` over its input padded by one pixel and flattened (``layers.conv_transpose2d_implicit``):
+``shift_matmul`` over its input padded by one pixel and flattened (``conv.conv_transpose2d_implicit``):
 it writes s*s*cout-wide *blocks*, rows (b, m, n) on the padded input's grid, and XLA then moves
 them into the next layer's input (crop, depth-to-space, ReLU, pad) and, backward, moves the next
 layer's dx back into block form (the same moves the other way, the ReLU's mask, the front rows
@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from sfjax.agent import implicit_gemm, layers
+from sfjax.kernels import conv, implicit_gemm
 
 K, S = 4, 2  # the only deconvolution the chain takes: 4x4, stride 2, 'SAME' (the paper's)
 
@@ -60,7 +60,7 @@ def out_width(cout: int) -> int:
 def fits(widths: Sequence[int], kernel, strides, padding) -> bool:
     """Whether a run of deconvolutions (channels ``widths`` = cin, then each layer's cout) can be
     one chain: 4x4 / stride 2 / 'SAME' and every width but the last output's a power of two >= 16.
-    (Which layers to chain, those from ``layers.BLOCKS_MIN_SIZE`` up, is the caller's rule.)"""
+    (Which layers to chain, those from ``sfjax.agent.layers.BLOCKS_MIN_SIZE`` up, is the caller's rule.)"""
     return (
         tuple(kernel) == (K, K)
         and tuple(strides) == (S, S)
@@ -310,9 +310,9 @@ def deconv_chain(
     relu_input: bool = False,
 ) -> jax.Array:
     """relu(...relu(x ⋆ w_0 + b_0)...) ⋆ w_n + b_n: the 4x4 / stride-2 'SAME' deconvolutions of
-    ``kernels`` (block-order operands, ``layers.blocks_order``: [2, 2, cin, 4*cout]) with ReLU
+    ``kernels`` (block-order operands, ``conv.blocks_order``: [2, 2, cin, 4*cout]) with ReLU
     between them and none after the last, on x [b, h, w, cin] -> [b, h*2^n, w*2^n, cout_last].
-    ``impl``: as ``implicit_gemm.shift_matmul`` ('xla': ``layers.conv_transpose2d_implicit`` a layer
+    ``impl``: as ``implicit_gemm.shift_matmul`` ('xla': ``conv.conv_transpose2d_implicit`` a layer
     at a time, the reference). The last layer's cout is padded to ``out_width`` inside.
     ``relu_input``: x is a pre-activation and the chain starts with relu(x); backward, the first
     dx kernel then applies its mask and crops in its epilogue (``ToInputImage``), so XLA neither
@@ -337,7 +337,7 @@ def deconv_chain(
     def xla(x, kernels, biases):
         x = jax.nn.relu(x) if relu_input else x
         for i, (k, b) in enumerate(zip(kernels, biases)):
-            x = layers.conv_transpose2d_implicit(x, k, (S, S), "SAME", impl="xla", layout="gemm", bias=b)
+            x = conv.conv_transpose2d_implicit(x, k, (S, S), "SAME", impl="xla", layout="gemm", bias=b)
             x = jax.nn.relu(x) if i < len(kernels) - 1 else x
         return x
 

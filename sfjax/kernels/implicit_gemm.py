@@ -1,6 +1,6 @@
 """Implicit-GEMM convolution: a sum of row-shifted matrix products, as Pallas (Triton) kernels.
 
-Why. ``layers.conv_transpose2d`` writes every input pixel's k x k output taps to memory and
+Why. ``conv.conv_transpose2d`` writes every input pixel's k x k output taps to memory and
 overlap-adds them; ``conv2d`` writes the k x k patch of every output pixel. On an H100 the 16-seed
 update spent 2.24 of its 8.07 ms moving the decoder's tap tensors and 0.86 ms on the first conv's
 patches (docs/RESULTS.md, the profile). Every layer of the paper network is, on its input
@@ -9,7 +9,7 @@ flattened row-major with row stride S (one row per pixel), the same primitive
     out[r] = sum_{jy < qy, jx < qx}  x[r + jy*S + jx] @ w[jy, jx]              (``shift_matmul``)
 
 a stride-1 qy x qx correlation (a strided conv after space-to-depth, a transposed conv in block
-form: ``layers``); the outputs whose window wraps past a row's end are junk the caller crops.
+form: ``conv``); the outputs whose window wraps past a row's end are junk the caller crops.
 Here each output tile loads its qy*qx shifted input tiles straight from x, so no patch or tap
 tensor ever exists. The VJP is two kernels of the same kind:
 
@@ -91,7 +91,7 @@ LAYER_TILES = {"conv_0": (128, 128), "up_2": (128, 128)}
 
 # The layers of Fig. 3 (64x64x4 frames) that network.conv_impl=implicit computes here:
 # (name, input size, cin, cout, kernel, stride, padding, transposed). The decoder's 2x2 and 4x4
-# layers keep the tap form (layers.ImplicitConvTranspose).
+# layers keep the tap form (sfjax.agent.layers.ImplicitConvTranspose).
 PAPER_LAYERS = (
     ("conv_0", 64, 4, 32, 8, 4, "VALID", False),
     ("conv_1", 15, 32, 64, 4, 2, "VALID", False),
