@@ -36,7 +36,8 @@ import numpy as np
 
 import sfjax
 from sfjax import bench
-from sfjax.agent import train_bench, trainer, update as U
+from sfjax.agent import trainer, update as U
+from sfjax.bench import train_bench
 from sfjax.kernels import conv, implicit_gemm
 from sfjax.agent.config import CONV_IMPLS, GEMM_LAYOUT_IMPLS, AgentConfig, NetworkConfig, RunConfig
 

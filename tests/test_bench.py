@@ -5,7 +5,7 @@ import json
 import pytest
 
 from sfjax import bench
-from sfjax.agent import train_bench
+from sfjax.bench import train_bench
 
 FIELDS = {"value", "unit", "device", "jax", "n", "maze", "command", "date"}
 # A paper-shaped network at toy widths, so that XLA:CPU compiles the update in seconds.
@@ -148,13 +148,13 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
 
 
 def test_variant_suffixes_are_agent_changes_in_any_order():
-    from sfjax.agent.train_bench import split_variant
+    from sfjax.bench.train_bench import split_variant
 
     want = ("bfloat16-implicit-gemm", {"weight_copy": False, "adam_mu_dtype": "bfloat16"})
     assert split_variant("bfloat16-implicit-gemm+cast+mu16") == want
     assert split_variant("bfloat16-implicit-gemm+mu16+cast") == want
     assert split_variant("bfloat16-matmul") == ("bfloat16-matmul", {})
-    from sfjax.agent.train_bench import split_variant_all  # +encmm: a NetworkConfig change
+    from sfjax.bench.train_bench import split_variant_all  # +encmm: a NetworkConfig change
 
     assert split_variant_all("bfloat16-chain-gemm+encmm+mu16") == (
         "bfloat16-chain-gemm",

@@ -6,7 +6,7 @@
 of the device's processes per event name: on a GPU those are the kernels XLA launched (fusions,
 GEMMs, copies), so the top of the list says which ops of an update to work on.
 
-    from sfjax import profiling
+    from sfjax.bench import profiling
     with profiling.trace(out_dir):
         run_the_program()
     rows = profiling.summarise(out_dir)        # [{name, total_ms, calls, share}], largest first

@@ -19,7 +19,7 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
 * with ``--hlo DIR``: the compiled HLO of the default K-seed update (``DIR/update_k<K>.hlo.txt.gz``;
   its fusion names are the profile's kernel names).
 * with ``--profile DIR``: a JAX profiler trace of ``--updates`` K-seed updates in DIR and its
-  per-kernel summary (``DIR/kernels.json``, the top 30 printed; ``sfjax.profiling``).
+  per-kernel summary (``DIR/kernels.json``, the top 30 printed; ``sfjax.bench.profiling``).
 * ``train.sf.env_steps_per_s`` (1 seed) and ``...{K}seeds`` (total): whole training chunks at the
   paper's ratio (``--num-envs`` per seed, default 16; one update every 4 env steps): acting, env step with render, replay
   writes and the updates due, with the default network (skipped with ``--no-chunks``).
@@ -285,7 +285,7 @@ def _run(args, command, record, timeit, failed):
         print(f"compiled HLO of the {K}-seed update: {path}", flush=True)
 
     if getattr(args, "profile", None):  # a trace of the default variant's K-seed updates
-        from sfjax import profiling
+        from sfjax.bench import profiling
 
         learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
         fn, tk_state = updates(learner, True), _tree_broadcast(ts, K)
@@ -341,7 +341,8 @@ def _run(args, command, record, timeit, failed):
     )
     chunk = stage.iterations * args.num_envs  # env steps per seed of one chunk
     yield (record("train.sf.env_steps_per_s", chunk / sec, "env-steps/s", 1, maze, command, **extra))
-    del ts
+    # free the one-seed state before the K-seed stage; rebound, not deleted: ``variant`` closes over ts
+    ts = None
     runk = dataclasses.replace(run1, num_seeds=K)
     stage_k = trainer.make_stage(agent, default, runk, env, 0)
     tsk, _ = stage_k.run_chunk(stage_k.init(jax.random.PRNGKey(0)))
