@@ -1,4 +1,4 @@
-"""The pose-regression analysis (sfjax/pose.py, the paper's Fig. 7).
+"""The pose-regression analysis (sfjax/analysis/pose.py, the paper's Fig. 7).
 
 The MLP and the error measures on a known function; the φ module it reads against the networks'
 own; and the whole command on a tiny run directory built the way ``sfjax.train`` builds one
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from sfjax import pose as P
+from sfjax.analysis import pose as P
 from sfjax import train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
