@@ -19,12 +19,12 @@ stack: ``info['steps'] == 0``), then the updates that are due.
 
 SF-RL reward pairing (``agent.sf_reward_pairing``, default 'arrival'). The env pays r_t on the
 step into the goal (or the collision) and its auto-reset renders the next episode's first frame
-in place of the terminal one, so the replay never sees the goal frame. The brief's literal Eq. 6
+in place of the terminal one, so the replay never sees the goal frame. The paper's literal Eq. 6
 (cumulant φ(s_t), D_R = (s_t, r_t)) then cannot learn the goal: all actions in s share R(s), and
 facing the goal "stand" (V(s) > 0 forever) beats "forward" (terminal). Measured with the learning
 test's settings: its greedy policy reaches the goal from 0-19 of 50 starts at every chunk up to
 5120 env steps, 'arrival' from 48-50 by 3584 (seeds 0, 3). So SF-RL steps the
-envs without auto-reset, resets the done ones itself (``_step_keeping_next_frame``, one extra
+envs with the same-step reset of ``wrappers.AutoReset.step_keeping_final_frame`` (one extra
 render per env and step) and keeps the goal frame of every terminal step in ``TrainState.next_frames``
 (``replay.GoalFrames``); the update rebuilds s_{t+1} from it, pairs r_t with s_{t+1} and uses the
 cumulant φ(s_{t+1}) (losses' default ``cumulant="phi_t"``). DQN and supervised are unaffected.
@@ -461,34 +461,6 @@ class Stage:
         return jax.tree_util.tree_unflatten(treedef, leaves)
 
     # ---- the chunk ----------------------------------------------------------------------------
-    def _step_keeping_next_frame(self, states, actions, rng):
-        """``batched(env).step`` (auto-reset) that also returns the newest frame of the true s_{t+1}.
-
-        The env steps without auto-reset (so its obs ends with the real next frame, the goal frame at
-        a terminal step), then the envs that are done are replaced by ``env.reset`` exactly as
-        ``AutoReset`` does: data, obs and pose of the new episode, steps 0; reward, done, metrics and
-        the success / truncated / collided flags still describe the step that ended the episode.
-        Costs one extra frame render per env and step (the reset's, computed for every env under vmap).
-        """
-        env = self.env
-        nxt = jax.vmap(env.step)(states, actions)
-        final_frame = nxt.obs[..., -self.channels :]
-        fresh = jax.vmap(env.reset)(jax.random.split(rng, self.num_envs))
-        done = nxt.done
-
-        def sel(a, b):
-            return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
-
-        info = dict(
-            nxt.info,
-            pose=sel(fresh.info["pose"], nxt.info["pose"]),
-            steps=jnp.where(done, 0, nxt.info["steps"]).astype(nxt.info["steps"].dtype),
-        )
-        out = nxt.replace(
-            data=jax.tree_util.tree_map(sel, fresh.data, nxt.data), obs=sel(fresh.obs, nxt.obs), info=info
-        )
-        return out, final_frame
-
     def _act_one(self, ts: TrainState):
         agent = self.agent
         rng, k_act, k_reset = jax.random.split(ts.rng, 3)
@@ -499,7 +471,9 @@ class Stage:
         first = ts.env_state.info["steps"] == 0
         next_frames = ts.next_frames
         if self.keep_next_frames:
-            nxt, final_frame = self._step_keeping_next_frame(ts.env_state, action, k_reset)
+            nxt, final_frame = self.venv.step_keeping_final_frame(
+                ts.env_state, action, jax.random.split(k_reset, self.num_envs)
+            )
             # only goal arrivals: elsewhere the replay's next frame is the true one
             next_frames = replay_lib.goal_add(next_frames, ts.replay, final_frame, nxt.info["success"])
         else:

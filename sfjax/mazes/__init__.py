@@ -1,6 +1,7 @@
 """Maze worlds on MuJoCo MJX: layouts, robot physics, ray-cast camera, env, A* planner."""
 
-from sfjax.mazes.env import EnvConfig, MazeEnv, State, config_keys, make_config, make_env
+from sfjax.mazes.env import EnvConfig, MazeEnv, State, config_keys, make_config
+from sfjax.mazes.make import make_env
 from sfjax.mazes.layout import Layout, LayoutError, load, parse, registered
 from sfjax.mazes.wrappers import AutoReset, VmapEnv, batched
 

@@ -20,11 +20,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from flax import struct
 from mujoco import mjx
 
 from sfjax.mazes import camera, camera_columns, layout as layout_lib, robot as robot_lib, world as world_lib
 from sfjax.mazes import depth_noise as noise_lib
+from sfjax.mazes.state import Moved, ObservationSpec, State, finish_step, first_state
 
 OBS_KINDS = ("gray", "rgb", "depth")
 RENDERERS = ("fused", "columns", "mjx_ray")
@@ -135,39 +135,6 @@ def make_config(lay: layout_lib.Layout | None = None, **overrides) -> EnvConfig:
     base = EnvConfig()
     cfg = dataclasses.replace(base, **top, **{k: dataclasses.replace(getattr(base, k), **v) for k, v in sub.items()})
     return cfg.validate()
-
-
-@struct.dataclass
-class State:
-    """One environment's state. ``info``: pose, collided, success, truncated, steps, reset, rng.
-    ``metrics``: episode_return, episode_steps (of the episode that a done step ended)."""
-
-    data: mjx.Data
-    obs: jax.Array
-    reward: jax.Array
-    done: jax.Array
-    info: dict
-    metrics: dict
-
-
-class ObservationSpec:
-    """Shapes and dtypes every env derives from ``self.config`` and ``self.channels``."""
-
-    @property
-    def frame_shape(self):
-        return (self.config.image_size, self.config.image_size, self.channels)
-
-    @property
-    def observation_shape(self):
-        return (self.config.image_size, self.config.image_size, self.channels * self.config.frame_stack)
-
-    @property
-    def obs_dtype(self):
-        return jnp.float32 if self.config.obs == "depth" else jnp.uint8
-
-    @property
-    def step_limit(self) -> int:
-        return self.config.step_limit
 
 
 class MazeEnv(ObservationSpec):
@@ -297,82 +264,18 @@ class MazeEnv(ObservationSpec):
         return first_state(self, data, pose, rng, k_frame)
 
     def step(self, state: State, action) -> State:
-        """One action. Without auto-reset a done state keeps stepping (wrap it for training)."""
-        return self._step(state, action, auto_reset=False)
+        """One action. A done state keeps stepping: ``wrappers.AutoReset`` starts the next episode."""
+        return finish_step(self, state, self.move(state, action))
 
-    def _step(self, state: State, action, auto_reset: bool) -> State:
+    def move(self, state: State, action) -> Moved:
+        """The action's physics, before the step's rules (``state.finish_step``)."""
         rng, k_act, k_frame, k_reset = jax.random.split(state.info["rng"], 4)
         data, collided = robot_lib.execute(
             self.mjx_model, state.data, jnp.asarray(action, jnp.int32), k_act, self.config.robot, self.robot_geom
         )
-        return finish_step(self, state, data, robot_lib.pose_of(data), collided, rng, k_frame, k_reset, auto_reset)
+        return Moved(data, robot_lib.pose_of(data), collided, rng, k_frame, k_reset)
 
     def fresh_start(self, rng):
         """(data, pose) of a new episode's random start."""
         pose = self.sample_pose(rng)
         return self._place(pose), pose
-
-
-def first_state(env, data, pose, rng, k_frame) -> State:
-    """The State of an episode's start at ``data`` / ``pose``: the first frame stacked
-    ``frame_stack`` times, counters and flags zero; shared by every env (see finish_step)."""
-    frame = env.frame(data, k_frame)
-    obs = jnp.concatenate([frame] * env.config.frame_stack, axis=-1)
-    zero_i, false = jnp.zeros((), jnp.int32), jnp.zeros((), bool)
-    info = dict(pose=pose, collided=false, success=false, truncated=false, steps=zero_i, reset=false, rng=rng)
-    metrics = dict(episode_return=jnp.zeros(()), episode_steps=zero_i)
-    return State(data=data, obs=obs, reward=jnp.zeros(()), done=false, info=info, metrics=metrics)
-
-
-def finish_step(env, state: State, data, pose, collided, rng, k_frame, k_reset, auto_reset: bool) -> State:
-    """Reward, termination, next-step auto-reset and the frame stack after the robot moved to
-    ``data`` / ``pose``; shared by every env with MazeEnv's rules (``env.config``, ``env.frame``,
-    ``env.fresh_start``, ``env.channels``, ``env._goal_xy``)."""
-    cfg = env.config
-    success = jnp.linalg.norm(pose[:2] - env._goal_xy) < cfg.goal_radius
-    reward = jnp.where(success, cfg.goal_reward, cfg.step_reward) + jnp.where(collided, cfg.collision_reward, 0.0)
-    steps = state.info["steps"] + 1
-    truncated = (steps >= cfg.step_limit) & ~success
-    if auto_reset:
-        # Next-step reset: the step after a done one starts the new episode (its action is
-        # ignored), so the terminal frame is rendered and observed like any other, and a
-        # step still renders exactly one frame.
-        resetting = state.done
-        new_data, new_pose = env.fresh_start(k_reset)
-        data = jax.tree.map(lambda a, b: jnp.where(resetting, a, b), new_data, data)
-        pose = jnp.where(resetting, new_pose, pose)
-        keep = ~resetting
-        collided, success, truncated = collided & keep, success & keep, truncated & keep
-        reward = jnp.where(resetting, 0.0, reward)
-        steps = jnp.where(resetting, 0, steps)
-    else:
-        resetting = jnp.zeros((), bool)
-    done = success | truncated
-    reward = reward.astype(jnp.float32)
-    ep_return = jnp.where(state.done, 0.0, state.metrics["episode_return"]) + reward
-    ep_steps = jnp.where(state.done, 0, state.metrics["episode_steps"]) + (~resetting).astype(jnp.int32)
-    frame = env.frame(data, k_frame)
-    stacked = jnp.concatenate([state.obs[..., env.channels :], frame], axis=-1)
-    stacked = jnp.where(resetting, jnp.concatenate([frame] * cfg.frame_stack, axis=-1), stacked)
-    info = dict(
-        pose=pose, collided=collided, success=success, truncated=truncated, steps=steps, reset=resetting, rng=rng
-    )
-    metrics = dict(episode_return=ep_return, episode_steps=ep_steps.astype(jnp.int32))
-    return State(data=data, obs=stacked, reward=reward, done=done, info=info, metrics=metrics)
-
-
-def make_env(name_or_path, **overrides) -> MazeEnv:
-    """``make_env("map3", obs="rgb", renderer="mjx_ray", substeps=5, ...)``.
-
-    ``name_or_path``: a registered layout (``sfjax.mazes.registered()``), a layout file, or a Layout.
-    Bad keys or values raise ValueError naming the key and the valid choices, before any compile.
-    With ``image_bank=M > 0`` the result is an ``image_bank.ImageBankEnv`` (same interface) whose
-    bank of M frames per (cell, heading) is recorded here, from this config's live env.
-    """
-    lay = layout_lib.load(name_or_path)
-    cfg = make_config(lay, **overrides)
-    if cfg.image_bank > 0:
-        from sfjax.mazes.image_bank import ImageBankEnv  # imports this module
-
-        return ImageBankEnv(lay, cfg)
-    return MazeEnv(lay, cfg)

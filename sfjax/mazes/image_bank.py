@@ -35,8 +35,8 @@ instead.
 **Dynamics** (``ImageBankEnv``): the true lattice model of ``astar.transition``. A state is (cell,
 heading); 0 stand still, 1 turn left (h+1), 2 turn right (h-1), 3 forward one cell; forward into a
 wall, an object or off the grid is a collision: the robot stays and pays the collision penalty.
-Rewards, the goal test (``|cell centre - goal centre| < goal_radius``), the step limit and the
-next-step auto-reset (through ``wrappers.batched``) mirror ``MazeEnv._step`` line by line. The
+Rewards, the goal test (``|cell centre - goal centre| < goal_radius``), the step limit
+(``state.finish_step``) and the next-step auto-reset (``wrappers.AutoReset``) are MazeEnv's. The
 observation frame of (cell, h) is ``bank.frames[cell, h, j]`` with ``j`` uniform per step (a fresh
 draw also when standing still); frames stack as in MazeEnv. ``info['pose']`` is the lattice pose
 (cell centre, h * 90 deg), so ``rollout.astar_policy`` replans as usual. ``state.data`` is a
@@ -55,16 +55,9 @@ import numpy as np
 from flax import struct
 
 from sfjax.mazes import astar, robot as robot_lib
-from sfjax.mazes.env import (
-    BANK_DTYPES,
-    EnvConfig,
-    MazeEnv,
-    ObservationSpec,
-    State,
-    finish_step,
-    first_state,
-)  # BANK_DTYPES: storage of depth banks
+from sfjax.mazes.env import BANK_DTYPES, EnvConfig, MazeEnv  # BANK_DTYPES: storage of depth banks
 from sfjax.mazes.layout import Layout
+from sfjax.mazes.state import Moved, ObservationSpec, State, finish_step, first_state
 
 RECORD_BATCH = 256  # frames rendered per vmapped chunk while recording
 
@@ -298,10 +291,11 @@ class ImageBankEnv(ObservationSpec):
             raise ValueError(f"pose {tuple(p)} is in cell ({row}, {col}), not a reachable free cell of the image bank")
 
     def step(self, state: State, action) -> State:
-        """One action. Without auto-reset a done state keeps stepping (wrap it for training)."""
-        return self._step(state, action, auto_reset=False)
+        """One action. A done state keeps stepping: ``wrappers.AutoReset`` starts the next episode."""
+        return finish_step(self, state, self.move(state, action))
 
-    def _step(self, state: State, action, auto_reset: bool) -> State:
+    def move(self, state: State, action) -> Moved:
+        """The action on the lattice, before the step's rules (``state.finish_step``)."""
         rng, _k_act, k_frame, k_reset = jax.random.split(state.info["rng"], 4)  # MazeEnv's split
         action = jnp.asarray(action, jnp.int32)
         cell, h = state.data.cell, state.data.heading
@@ -310,7 +304,7 @@ class ImageBankEnv(ObservationSpec):
         cell = jnp.where(forward, jnp.asarray(self._next)[cell, h], cell)
         h = jnp.where(action == robot_lib.LEFT, h + 1, jnp.where(action == robot_lib.RIGHT, h - 1, h)) % 4
         data = BankPose(cell=cell.astype(jnp.int32), heading=h.astype(jnp.int32))
-        return finish_step(self, state, data, self.lattice_pose(data), collided, rng, k_frame, k_reset, auto_reset)
+        return Moved(data, self.lattice_pose(data), collided, rng, k_frame, k_reset)
 
     def fresh_start(self, rng):
         """(data, pose) of a new episode's random start."""

@@ -104,7 +104,7 @@ def labelled_samples(env: MazeEnv, rng, num_samples: int, num_envs: int = 256):
 
 def astar_rows(maps, test_seed: int = 12345, episodes: int = 50, **env_overrides) -> list[dict]:
     """Table 1 rows of the A* planner on each map (the paper's protocol: 50 random starts)."""
-    from sfjax.mazes.env import make_env
+    from sfjax.mazes.make import make_env
 
     rows = []
     for name in maps:
