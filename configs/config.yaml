@@ -63,7 +63,7 @@ network:                  # sfjax.agent.config.NetworkConfig
   psi_hidden: 512
   dtype: bfloat16             # float32 | bfloat16 | float16
   depth_scale: 0.2
-  conv_impl: matmul           # matmul | implicit | chain | blocks | phase | subpixel | xla: the same layers, as GEMMs, Pallas kernels or lax convs (config.py)
+  conv_impl: matmul           # matmul | implicit | chain | xla: the same layers, as GEMMs, Pallas kernels or lax convs (config.py)
   encoder_impl: null          # the encoder φ's conv_impl where it differs (null: conv_impl's), or a list, one per conv layer (config.py)
   kernel_layout: hwio         # hwio | gemm: deconv kernels stored as nn.ConvTranspose's or in their GEMM's order (matmul, implicit; config.py)
 

@@ -129,7 +129,7 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     assert g["conv_impl"] == "matmul" and g["kernel_layout"] == "gemm" and g["value"] > 0
     assert recs["train.sf.updates_per_s.bfloat16-matmul-gemm"]["seeds"] == 2
     assert "kernel_layout" not in recs["train.sf.updates_per_s.bfloat16-matmul"]
-    assert "train.sf.updates_per_s.bfloat16-phase" not in recs
+    assert "train.sf.updates_per_s.bfloat16-implicit" not in recs
     u = recs["train.sf.updates_per_s.unfused"]  # --unfused: the two-pass reference and the ratio
     assert u["fused_update"] is False and u["seeds"] == 2 and recs["train.sf.updates_per_s.1seed.unfused"]["value"] > 0
     ratio = recs["train.sf.fused_over_unfused"]["value"]

@@ -74,7 +74,7 @@ def test_strided_conv_folded_to_depth_is_the_patch_form(size, cin, cout, k, s):
     assert f"f32[2,{hc},{hc},{s * s * cin}]" in jaxpr  # the folded input: the space-to-depth path ran
 
 
-@pytest.mark.parametrize("impl", ["matmul", "phase", "subpixel", "blocks", "implicit"])
+@pytest.mark.parametrize("impl", ["matmul", "implicit"])
 @pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
 def test_gemm_conv_transposes_are_nn_conv_transpose(size, cin, cout, k, s, pad, impl):
     x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
@@ -83,42 +83,6 @@ def test_gemm_conv_transposes_are_nn_conv_transpose(size, cin, cout, k, s, pad, 
         layers.conv_transpose_layer(impl)(cout, (k, k), (s, s), pad),
         x,
     )
-
-
-@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
-def test_block_form_is_the_tap_form_at_every_size(size, cin, cout, k, s, pad):
-    # BlocksConvTranspose uses the block form only from BLOCKS_MIN_SIZE up; the form itself must
-    # hold at every size (values and both gradients).
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
-    w = jax.random.normal(jax.random.PRNGKey(1), (k, k, cin, cout))
-    f = lambda op: lambda x, w: jnp.sum(op(x, w, (s, s), pad) ** 2)
-    np.testing.assert_allclose(
-        conv.conv_transpose2d_blocks(x, w, (s, s), pad),
-        conv.conv_transpose2d(x, w, (s, s), pad),
-        atol=1e-4,
-        rtol=1e-5,
-    )
-    ga = jax.grad(f(conv.conv_transpose2d), argnums=(0, 1))(x, w)
-    gb = jax.grad(f(conv.conv_transpose2d_blocks), argnums=(0, 1))(x, w)
-    for u, v in zip(ga, gb):
-        np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
-
-
-def test_blocks_take_the_block_form_only_where_it_pays():
-    # the paper decoder (2x2x512 -> 64x64x4): block form on the 8x8 and 16x16 layers alone
-    chosen = [
-        layers.blocks_pay(h, h, cin, cout, 4, 2)
-        for h, cin, cout in [(2, 512, 512), (4, 512, 256), (8, 256, 128), (16, 128, 64), (32, 64, 4)]
-    ]
-    assert chosen == [False, False, True, True, False]
-    jaxpr = lambda cin: str(
-        jax.make_jaxpr(lambda x: layers._blocks_or_taps(x, jnp.zeros((4, 4, cin, 1)), (2, 2), "SAME"))(
-            jnp.zeros((1, 8, 8, cin))
-        )
-    )
-    assert "f32[1,9,9,2,2,2]" in jaxpr(2)  # windows 81*4*2 <= taps 64*16*1: the block form
-    assert "f32[1,9,9,2,2,8]" not in jaxpr(8)  # 81*4*8 > 64*16: the tap form
-    assert "f32[1,8,8,2,2,4]" in jaxpr(8)
 
 
 def test_bad_shapes_are_refused():
@@ -144,7 +108,7 @@ SMALL = dict(
 )
 
 
-@pytest.mark.parametrize("impl", ["matmul", "phase", "blocks", "implicit"])
+@pytest.mark.parametrize("impl", ["matmul", "implicit"])
 @pytest.mark.parametrize("upsample", ["deconv", "resize_conv"])
 def test_networks_same_params_same_values(upsample, impl):
     """Switching network.conv_impl keeps the parameter tree and every output."""

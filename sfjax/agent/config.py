@@ -14,15 +14,7 @@ AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
 MU_DTYPES = ("float32", "bfloat16")  # agent.adam_mu_dtype (agent/adam.py)
 MU_ROUNDINGS = ("nearest", "stochastic")  # agent.adam_mu_rounding (agent/adam.py)
-CONV_IMPLS = (
-    "xla",
-    "matmul",
-    "phase",
-    "subpixel",
-    "blocks",
-    "implicit",
-    "chain",
-)  # network.conv_impl (agent/layers.py)
+CONV_IMPLS = ("xla", "matmul", "implicit", "chain")  # network.conv_impl (agent/layers.py)
 KERNEL_LAYOUTS = ("hwio", "gemm")  # network.kernel_layout (agent/layers.py)
 GEMM_LAYOUT_IMPLS = ("matmul", "implicit", "chain")  # the conv_impls whose deconvs have a GEMM-order kernel
 # How stage k > 1 starts from stage k-1:
@@ -51,16 +43,11 @@ class NetworkConfig:
     psi_hidden: int = 512  # ψ: two FC layers (paper); hidden width not given, = |φ|
     dtype: str = "bfloat16"  # compute dtype on GPU (params and losses fp32); "float32" on CPU
     depth_scale: float = 0.2  # depth metres -> network input (1/5 m: Kinect range ~ [0, 5] m)
-    # How conv layers are computed: "matmul" (the layers as batched GEMMs, sfjax/agent/layers.py),
-    # "phase" / "subpixel" (the same, transposed convs split by output phase) or "xla" (lax
-    # convs). Same parameters, same math (tests/test_layers.py); only speed differs. `python -m sfjax.bench train --seeds 8` on one H200, bf16, paper network:
+    # How conv layers are computed: "matmul" (the layers as batched GEMMs, sfjax/agent/layers.py)
+    # or "xla" (lax convs, the reference). Same parameters, same math (tests/test_layers.py); only
+    # speed differs. `python -m sfjax.bench train --seeds 8` on one H200, bf16, paper network:
     # matmul 731 updates/s for 1 seed and 1432 in total for 8 vmapped seeds; xla 630 and 469
-    # (vmap turns per-seed conv weights into slow grouped convolutions). "phase" / "subpixel"
-    # compute the transposed convs per output phase (same params): slower on an H100 (439 / 531
-    # for 1 seed, 731 / 977 for 16, matmul 735 / 1392). docs/results/bench.json. "blocks": one
-    # exact GEMM per input window + depth-to-space for the decoder's larger layers (no over-sized
-    # tap tensor to overlap-add): slower on an H100, 930 / 1,429 updates/s (1 / 16 seeds) against
-    # matmul's 1,103 / 2,012 in the same run (docs/results/gpu_2026-12-14b/), so not the default.
+    # (vmap turns per-seed conv weights into slow grouped convolutions). docs/results/bench.json.
     # "implicit": every conv and the deconvs from 8x8 up as implicit GEMMs (Pallas kernels on the
     # GPU, kernels/implicit_gemm.py). "chain": the same, with the decoder's block-form deconvs as
     # one chain whose kernels write the next layer's input layout themselves (kernels/

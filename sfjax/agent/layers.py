@@ -21,9 +21,7 @@ from sfjax.kernels.conv import (
     conv2d,
     conv2d_implicit,
     conv_transpose2d,
-    conv_transpose2d_blocks,
     conv_transpose2d_implicit,
-    conv_transpose2d_phase,
     taps_order,
 )
 
@@ -109,48 +107,7 @@ class MatmulConvTranspose(_MatmulLayer):
         return "taps"
 
 
-class PhaseConvTranspose(_MatmulLayer):
-    """``nn.ConvTranspose`` as s x s phase GEMMs (``conv_transpose2d_phase``)."""
-
-    op = staticmethod(conv_transpose2d_phase)
-
-
-class SubpixelConvTranspose(_MatmulLayer):
-    """``nn.ConvTranspose`` as one shared-window GEMM + depth-to-space."""
-
-    op = staticmethod(lambda x, k, s, p: conv_transpose2d_phase(x, k, s, p, shared_window=True))
-
-
-BLOCKS_MIN_SIZE = 8  # inputs smaller than this use conv_transpose2d (see BlocksConvTranspose)
-
-
-def blocks_pay(h: int, w: int, cin: int, cout: int, k: int, s: int) -> bool:
-    """Whether ``BlocksConvTranspose`` takes the block form for an [h, w, cin] input: at least
-    ``BLOCKS_MIN_SIZE`` a side, and its window tensor [(h+q-1)(w+q-1), q*q*cin] no larger than the
-    tap tensor [h*w, k*k*cout] of ``conv_transpose2d`` that it replaces (q = k/s)."""
-    q = k // s
-    return min(h, w) >= BLOCKS_MIN_SIZE and (h + q - 1) * (w + q - 1) * q * q * cin <= h * w * k * k * cout
-
-
-def _blocks_or_taps(x, kernel, strides, padding):
-    _, h, w, cin = x.shape
-    kh, _, _, cout = kernel.shape
-    use = blocks_pay(h, w, cin, cout, kh, strides[0])
-    return (conv_transpose2d_blocks if use else conv_transpose2d)(x, kernel, strides, padding)
-
-
-class BlocksConvTranspose(_MatmulLayer):
-    """``nn.ConvTranspose`` as one GEMM per input window + depth-to-space
-    (``conv_transpose2d_blocks``) where ``blocks_pay``, else the tap-GEMM form. Two costs decide:
-    the (H+q-1) x (W+q-1) blocks waste (1 + (q-1)/H)^2 of the FLOPs on cropped border outputs
-    (2.25x for the paper decoder's 2x2 input, 1.27x at 8x8), hence the minimum size; and the block
-    form's window tensor holds q*q*cin channels per pixel where the tap form holds
-    k*k*cout = s*s*q*q*cout, so it pays only where cin is below about s*s*cout: in the paper
-    decoder the 8x8 and 16x16 layers (256 -> 128, 128 -> 64), not the last (64 -> 4 at 32x32: a
-    window tensor 4.3x the tap tensor). Before this test (blocks from 8x8 up, the last layer too)
-    the 16-seed update ran at 1,429 updates/s on an H100 against the tap form's 2,012."""
-
-    op = staticmethod(_blocks_or_taps)
+BLOCKS_MIN_SIZE = 8  # deconv inputs smaller than this keep the tap form (see ImplicitConvTranspose)
 
 
 class ImplicitConv(_MatmulLayer):
@@ -199,9 +156,6 @@ def conv_transpose_layer(impl: str):
     return dict(
         xla=nn.ConvTranspose,
         matmul=MatmulConvTranspose,
-        phase=PhaseConvTranspose,
-        subpixel=SubpixelConvTranspose,
-        blocks=BlocksConvTranspose,
         implicit=ImplicitConvTranspose,
         chain=ImplicitConvTranspose,
     )[impl]

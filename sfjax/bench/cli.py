@@ -172,8 +172,8 @@ def main(argv=None):
         "--variants",
         default="all",
         help="train: comma list of DTYPE-IMPL[-gemm] update variants "
-        "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-phase, bfloat16-subpixel, bfloat16-blocks, "
-        "bfloat16-implicit; -gemm: network.kernel_layout=gemm, matmul and implicit; suffixes +cast: "
+        "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-implicit; -gemm: network.kernel_layout=gemm, "
+        "matmul and implicit, and bfloat16-chain-gemm; suffixes +cast: "
         "agent.weight_copy=false, the weights cast inside the update, +mu16: "
         "agent.adam_mu_dtype=bfloat16, +sr (with +mu16): agent.adam_mu_rounding=stochastic, "
         "+encmm: network.encoder_impl=matmul, and +conv2mm: "

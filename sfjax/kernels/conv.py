@@ -93,12 +93,6 @@ def _check_divisible(kernel_shape, strides):
         raise ValueError(f"conv_transpose2d needs kernel % stride == 0, got {kh}x{kw} / {sh}x{sw}")
 
 
-def _transpose_args(x, kernel, strides):
-    """Shapes of a transposed conv and its flipped kernel; k % s == 0 is required."""
-    _check_divisible(kernel.shape, strides)
-    return kernel.shape, tuple(strides), x.shape, kernel[::-1, ::-1]
-
-
 def taps_order(kernel: jax.Array, strides: Tuple[int, int]) -> jax.Array:
     """An [kh, kw, cin, cout] kernel as the operand of ``conv_transpose2d``'s GEMM: flipped, in
     [cin, qh, qw, sh, sw, cout] (q = k/s). Taps ordered (q_y, q_x, r_y, r_x, cout): every shift
@@ -210,98 +204,6 @@ def conv_transpose2d(
     return _crop_full(full, h, w, (kh, kw), (sh, sw), padding, "conv_transpose2d")
 
 
-def _phase_taps(size: int, k: int, s: int, padding: str):
-    """One axis of a transposed conv split by output phase (sub-pixel form).
-
-    With the convention of ``conv_transpose2d``, out[o] = sum over (i, t') with s*i + t' =
-    o + k - 1 - pa of x[i] * flipped[t']. Writing o = s*m + r and c = r + k - 1 - pa, the pairs are
-    t' = s*j + c % s and i = m + c // s - j for j < k / s: each phase r is a plain k/s-tap
-    correlation of x at offsets c // s - j. Returns (M, out, [(offset, tap) lists per phase]).
-    """
-    pa, pb = _transpose_pads(k, s, padding)
-    out = (size - 1) * s + 1 + pa + pb - k + 1
-    m = -(-out // s)
-    taps = []
-    for r in range(s):
-        c = r + k - 1 - pa
-        taps.append([(c // s - j, s * j + c % s) for j in range(k // s)])
-    return m, out, taps
-
-
-def conv_transpose2d_phase(
-    x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: str, shared_window: bool = False
-) -> jax.Array:
-    """The same transposed conv as ``conv_transpose2d``, computed per output phase.
-
-    ``shared_window=False`` ("phase"): for each of the s x s output phases, a (k/s)^2-tap
-    correlation of the input as one GEMM, then the phases are interleaved (a transpose, no adds):
-    exactly the direct form's FLOPs and no k/s x k/s over-sized intermediate to overlap-add.
-    ``shared_window=True`` ("subpixel"): one window covering every phase's taps (3x3 for 4x4 / 2)
-    and one GEMM to s*s*cout channels, then depth-to-space; (3/2)^2 = 2.25x the FLOPs (zero taps)
-    for one larger GEMM.
-    """
-    (kh, kw, cin, cout), (sh, sw), (b, h, w, _), flipped = _transpose_args(x, kernel, strides)
-    mh, oh, th = _phase_taps(h, kh, sh, padding)
-    mw, ow, tw = _phase_taps(w, kw, sw, padding)
-    offs_h = sorted({o for t in th for o, _ in t})
-    offs_w = sorted({o for t in tw for o, _ in t})
-    # Pad so that x_p[lo + m + off] exists for every m < M and every offset (zeros outside x).
-    lo_h, lo_w = max(0, -offs_h[0]), max(0, -offs_w[0])
-    hi_h, hi_w = max(0, mh + offs_h[-1] - h), max(0, mw + offs_w[-1] - w)
-    xp = jnp.pad(x, ((0, 0), (lo_h, hi_h), (lo_w, hi_w), (0, 0)))
-
-    def window(dy, dx):  # [b, M, N, cin]: x[m + dy, n + dx]
-        return xp[:, lo_h + dy : lo_h + dy + mh, lo_w + dx : lo_w + dx + mw]
-
-    if shared_window:
-        patches = jnp.stack([jnp.stack([window(dy, dx) for dx in offs_w], 3) for dy in offs_h], 3)
-        wk = jnp.zeros((len(offs_h), len(offs_w), cin, sh, sw, cout), kernel.dtype)
-        for ry, tap_y in enumerate(th):
-            for rx, tap_x in enumerate(tw):
-                for dy, ty in tap_y:
-                    for dx, tx in tap_x:
-                        wk = wk.at[offs_h.index(dy), offs_w.index(dx), :, ry, rx].set(flipped[ty, tx])
-        y = jnp.einsum("bhwyxc,yxcpqo->bhpwqo", patches, wk)
-    else:
-        rows = []
-        for tap_y in th:
-            cols = []
-            for tap_x in tw:
-                patches = jnp.stack([jnp.stack([window(dy, dx) for dx, _ in tap_x], 3) for dy, _ in tap_y], 3)
-                sub = jnp.stack([jnp.stack([flipped[ty, tx] for _, tx in tap_x]) for _, ty in tap_y])
-                cols.append(jnp.einsum("bhwyxc,yxco->bhwo", patches, sub))
-            rows.append(jnp.stack(cols, 3))  # [b, M, N, sw, cout]
-        y = jnp.stack(rows, 2)  # [b, M, sh, N, sw, cout]
-    y = y.reshape(b, mh * sh, mw * sw, cout)
-    return y[:, :oh, :ow]
-
-
-def conv_transpose2d_blocks(x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: str) -> jax.Array:
-    """The same transposed conv as ``conv_transpose2d``, as ONE exact GEMM per q x q input window.
-
-    In the 'full' output of ``conv_transpose2d`` (u = s*i + t', t' the flipped tap), cut into
-    s x s blocks u = s*m + r, block m receives input i = m - d with tap t' = r + s*d for d < q = k/s:
-    every block reads the same q x q window of the input, and every (window pixel, block pixel)
-    pair is a real tap. So patches [b, H+q-1, W+q-1, q*q*cin] @ [q*q*cin, s*s*cout] gives all the
-    blocks, then depth-to-space and the usual crop: the direct form's FLOPs, no over-sized
-    [b, h, w, k, k, cout] tap tensor to overlap-add, and a GEMM with q*q x the reduction and s*s x
-    the width of ``conv_transpose2d``'s. (``subpixel`` anchors its window at the output phase
-    instead of the block, which needs a (q+1) x (q+1) window with zero taps.)
-    """
-    (kh, kw, cin, cout), (sh, sw), (b, h, w, _), _ = _transpose_args(x, kernel, strides)
-    qh, qw = kh // sh, kw // sw
-    xp = jnp.pad(x, ((0, 0), (qh - 1, qh - 1), (qw - 1, qw - 1), (0, 0)))
-    hb, wb = h + qh - 1, w + qw - 1  # blocks per axis: s * hb = s*(h-1) + k, the full length
-    # window[.., jy, jx, c] = xp[m + jy, n + jx] = x[m - d], d = q - 1 - j
-    patches = jnp.stack(
-        [jnp.stack([xp[:, jy : jy + hb, jx : jx + wb] for jx in range(qw)], 3) for jy in range(qh)], 3
-    )  # [b, hb, wb, qh, qw, cin]
-    wk = blocks_order(kernel, strides).reshape(qh, qw, cin, sh, sw, cout)
-    y = jnp.einsum("bhwyxc,yxcpqo->bhpwqo", patches, wk)  # [b, hb, sh, wb, sw, cout]
-    full = y.reshape(b, hb * sh, wb * sw, cout)
-    return _crop_full(full, h, w, (kh, kw), (sh, sw), padding, "conv_transpose2d_blocks")
-
-
 def conv2d_implicit(
     x: jax.Array, kernel: jax.Array, strides: Tuple[int, int], padding: str, impl: str = "auto", bias=None
 ) -> jax.Array:
@@ -335,8 +237,11 @@ def conv_transpose2d_implicit(
     layout: str = "hwio",
     bias=None,
 ) -> jax.Array:
-    """The block form of ``conv_transpose2d_blocks`` as an implicit GEMM: no window tensor and no
-    tap tensor. The input padded by q - 1 a side, [b, Hp, Wp, cin], flattened with row stride Wp:
+    """The same transposed conv as ``conv_transpose2d``, in block form, as an implicit GEMM: no
+    window tensor and no tap tensor. The block form: in the 'full' output of ``conv_transpose2d``
+    (u = s*i + t', t' the flipped tap), cut into s x s blocks u = s*m + r, block m receives input
+    i = m - d with tap t' = r + s*d for d < q = k/s, so every block reads the same q x q window of
+    the input and every (window pixel, block pixel) pair is a real tap. The input padded by q - 1 a side, [b, Hp, Wp, cin], flattened with row stride Wp:
     block (m, n) = sum_{jy, jx} xp[m + jy, n + jx] @ wk[jy, jx] is ``shift_matmul`` row m*Wp + n,
     to s*s*cout channels; blocks n >= W + q - 1 (and m >= H + q - 1) are junk and cropped, then
     depth-to-space and the crop of the 'full' output as in ``conv_transpose2d``. The products
