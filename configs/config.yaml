@@ -64,7 +64,6 @@ network:                  # sfjax.agent.config.NetworkConfig
   dtype: bfloat16             # float32 | bfloat16 | float16
   depth_scale: 0.2
   conv_impl: matmul           # matmul | implicit | chain | xla: the same layers, as GEMMs, Pallas kernels or lax convs (config.py)
-  encoder_impl: null          # the encoder φ's conv_impl where it differs (null: conv_impl's), or a list, one per conv layer (config.py)
   kernel_layout: hwio         # hwio | gemm: deconv kernels stored as nn.ConvTranspose's or in their GEMM's order (matmul, implicit; config.py)
 
 run:                      # sfjax.agent.config.RunConfig

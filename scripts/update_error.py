@@ -7,7 +7,7 @@
 From one TrainState -- a replay filled by the trainer's own env steps on the maze (``--fill``
 steps, ``python -m sfjax.bench train``'s state), the network's initial weights from one key (every
 kernel layout draws the same values; ``--seed`` picks the state and the weights), one RNG, so that every form samples the same batches --
-each form (``bench train``'s variant names, any dtype with any impl: dtype-impl[-gemm][+mu16[+sr]][+cast][+encmm|+conv2mm]) runs ``SFLearner.update``
+each form (``bench train``'s variant names, any dtype with any impl: dtype-impl[-gemm][+mu16[+sr]][+cast]) runs ``SFLearner.update``
 n times, and so does the reference, ``float32-xla`` at full matmul precision. Printed and written,
 per form and per n of ``--at``: ``||Δθ - Δθ_ref|| / ||Δθ_ref||``, Δθ the parameters' change since
 the start, per group (φ, the decoder, ω, ψ, B; the gemm layouts' kernels put back in
@@ -72,22 +72,21 @@ def leaf_errors(delta, ref) -> dict:
 
 
 def parse_form(name):
-    """'bfloat16-chain-gemm+mu16' -> (dtype, conv_impl, kernel_layout, {AgentConfig changes},
-    {NetworkConfig changes}); None if it names no dtype, conv_impl or valid layout (any dtype with
-    any impl, unlike bench's list)."""
-    net_name, changes, net_changes = train_bench.split_variant_all(name)
+    """'bfloat16-chain-gemm+mu16' -> (dtype, conv_impl, kernel_layout, {AgentConfig changes});
+    None if it names no dtype, conv_impl or valid layout (any dtype with any impl, unlike bench's list)."""
+    net_name, changes = train_bench.split_variant(name)
     dtype, _, impl = net_name.partition("-")
     layout = "gemm" if impl.endswith("-gemm") else "hwio"
     impl = impl[: -len("-gemm")] if layout == "gemm" else impl
     ok = dtype in ("float32", "bfloat16") and impl in CONV_IMPLS and (layout == "hwio" or impl in GEMM_LAYOUT_IMPLS)
-    return (dtype, impl, layout, changes, net_changes) if ok else None
+    return (dtype, impl, layout, changes) if ok else None
 
 
 def trajectory(name, base_agent, base_net, env, ts0, obs, at, like=None, seed=0):
     """Form ``name``'s parameter changes at every n of ``at`` (hwio, float32: ``like``, the hwio
     parameters' shapes; None for a form of that layout) and its losses per update."""
-    dtype, impl, layout, changes, net_changes = parse_form(name)
-    net = dataclasses.replace(base_net, dtype=dtype, conv_impl=impl, kernel_layout=layout, **net_changes)
+    dtype, impl, layout, changes = parse_form(name)
+    net = dataclasses.replace(base_net, dtype=dtype, conv_impl=impl, kernel_layout=layout)
     agent = dataclasses.replace(base_agent, **changes)
     learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
     ts = train_bench._with_own_params(learner, ts0, obs, jax.random.PRNGKey(seed))
@@ -129,7 +128,7 @@ def main(argv=None) -> int:
     bad = [f for f in forms if parse_form(f) is None]
     if bad:
         p.error(
-            f"--forms: unknown {', '.join(bad)}; a form is DTYPE-IMPL[-gemm][+mu16[+sr]][+cast][+encmm|+conv2mm], DTYPE float32 "
+            f"--forms: unknown {', '.join(bad)}; a form is DTYPE-IMPL[-gemm][+mu16[+sr]][+cast], DTYPE float32 "
             f"or bfloat16, IMPL one of {', '.join(CONV_IMPLS)}, -gemm with {', '.join(GEMM_LAYOUT_IMPLS)}"
         )
     try:

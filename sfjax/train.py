@@ -48,6 +48,11 @@ TRAIN_KEYS = ("seed", "agent", "network", "run", "task", "env", "trainer")  # a 
 RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra")
 TASK_EXTRA = ("stage_env_overrides",)  # YAML task keys TaskConfig does not have: handled here
 CONFIG = "config.yaml"
+# Options removed from the config, each with the one behaviour kept: a run's saved config.yaml
+# that still names one (resume, sfjax.pose) is read where it holds that value, refused otherwise.
+RETIRED = {
+    "network": {"encoder_impl": None},
+}
 
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
@@ -254,6 +259,7 @@ def _section(cls, name: str, node, extra: Sequence[str] = ()) -> tuple[Any, dict
     if not isinstance(d, dict):
         raise ConfigError(f"{name}: expected a mapping of {cls.__name__} fields, got {d!r}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    d = _drop_retired(name, d)
     for key in d:
         if key not in fields and key not in extra:
             raise ConfigError(
@@ -261,6 +267,21 @@ def _section(cls, name: str, node, extra: Sequence[str] = ()) -> tuple[Any, dict
             )
     kwargs = {k: _coerce(f"{name}.{k}", v, fields[k].default, fields[k].type) for k, v in d.items() if k in fields}
     return cls(**kwargs), {k: d[k] for k in extra if k in d}
+
+
+def _drop_retired(name: str, d):
+    """Section ``name`` without the ``RETIRED`` keys that hold the behaviour kept; ConfigError for
+    one that asks for another."""
+    retired = RETIRED.get(name, {})
+    if not isinstance(d, dict) or not retired.keys() & d.keys():
+        return d
+    for key in retired.keys() & d.keys():
+        if d[key] != retired[key]:
+            raise ConfigError(
+                f"{name}.{key}={d[key]!r}: this option was removed; a config may name it only with "
+                f"{retired[key]!r}, the behaviour that was kept"
+            )
+    return {k: v for k, v in d.items() if k not in retired}
 
 
 def _env_keys() -> list[str]:
@@ -642,7 +663,7 @@ def _resume_setup(cfg, run_dir: str) -> DictConfig:
     if not os.path.exists(path):
         return cfg
     saved = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
-    saved = {k: saved.get(k) for k in TRAIN_KEYS}
+    saved = {k: _drop_retired(k, saved.get(k)) for k in TRAIN_KEYS}
     now = train_config(cfg)
     if saved.get("trainer") is None:
         saved["trainer"] = now["trainer"]

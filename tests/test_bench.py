@@ -154,15 +154,6 @@ def test_variant_suffixes_are_agent_changes_in_any_order():
     assert split_variant("bfloat16-implicit-gemm+cast+mu16") == want
     assert split_variant("bfloat16-implicit-gemm+mu16+cast") == want
     assert split_variant("bfloat16-matmul") == ("bfloat16-matmul", {})
-    from sfjax.bench.train_bench import split_variant_all  # +encmm: a NetworkConfig change
-
-    assert split_variant_all("bfloat16-chain-gemm+encmm+mu16") == (
-        "bfloat16-chain-gemm",
-        {"adam_mu_dtype": "bfloat16"},
-        {"encoder_impl": "matmul"},
-    )
-    assert split_variant("bfloat16-chain-gemm+mu16+encmm") == ("bfloat16-chain-gemm", {"adam_mu_dtype": "bfloat16"})
-    assert split_variant_all("bfloat16-chain-gemm+mu16+conv2mm")[2] == {"encoder_impl": ("chain", "chain", "matmul")}
     assert split_variant("bfloat16-matmul+mu16+sr") == (
         "bfloat16-matmul",
         {"adam_mu_dtype": "bfloat16", "adam_mu_rounding": "stochastic"},

@@ -226,12 +226,6 @@ def test_every_task_and_agent_composes_and_validates():
     assert s.agent.lr == 5e-5 and s.agent.learning_starts == 10000
     assert train.build(train.compose(["task=map5", "agent=supervised"])).agent.lr == 2.5e-4
     assert train.build(train.compose(["agent=supervised"])).agent.lr == 2.5e-4
-    # one conv_impl per encoder layer, a tuple as the NetworkConfig's other lists are
-    assert train.build(train.compose(["network.encoder_impl=[chain,chain,matmul]"])).net.encoder_impl == (
-        "chain",
-        "chain",
-        "matmul",
-    )
     # preset=gpu_fast: the update's fast form (configs/preset/gpu_fast.yaml), the paper network kept
     s = train.build(train.compose(["task=map3_to_map4", "agent=sf_rl_transfer", "preset=gpu_fast"]))
     assert (s.net.conv_impl, s.net.kernel_layout, s.agent.adam_mu_dtype, s.agent.adam_mu_rounding) == (
@@ -277,12 +271,6 @@ def test_every_task_and_agent_composes_and_validates():
             ["agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16"],
         ),
         (["agent.adam_mu_rounding=up"], ["agent.adam_mu_rounding='up' is not one of nearest, stochastic"]),
-        (["network.encoder_impl=fast"], ["network.encoder_impl='fast' is not one of xla, matmul", "null"]),
-        (
-            ["network.encoder_impl=[chain,matmul]"],
-            ["network.encoder_impl=['chain', 'matmul'] names 2 layers", "network.conv_features has 3"],
-        ),
-        (["network.encoder_impl=[chain,chain,fast]"], ["network.encoder_impl[2]='fast' is not one of xla, matmul"]),
         (
             ["network.kernel_layout=gemm", "network.conv_impl=xla"],
             ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"],
@@ -308,6 +296,18 @@ def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):
         train.check_overrides(overrides)
     for s in says:
         assert s in str(e.value)
+
+
+def test_a_saved_config_may_name_a_removed_option_with_the_kept_behaviour():
+    """train.RETIRED: a run's config.yaml written before an option was removed still builds
+    (resume, sfjax.pose) where it names the behaviour kept, and is refused where it asks for another."""
+    saved = train.train_config(train.compose([]))
+    for section, keys in train.RETIRED.items():
+        for key, kept in keys.items():
+            old = {**saved, section: {**saved[section], key: kept}}
+            assert train.build(old) == train.build(saved)
+            with pytest.raises(train.ConfigError, match=f"{section}.{key}=.*this option was removed"):
+                train.build({**saved, section: {**saved[section], key: "something else"}})
 
 
 def test_a_bad_sweep_value_fails_before_the_first_job():

@@ -160,47 +160,6 @@ def test_gemm_orders_are_permutations_with_inverses(shape, s):
         conv.kernel_to_hwio(k.reshape(-1), k.shape)
 
 
-def test_encoder_impl_sets_the_encoders_layers_alone(monkeypatch):
-    """network.encoder_impl: φ's convs in one conv_impl (or one per layer), the decoder's in another.
-    The implicit-GEMM calls of (conv_impl=implicit, encoder_impl=matmul) and (matmul, implicit) add
-    up to those of implicit throughout, and those of the encoder's layers apart to the encoder's;
-    the same parameters and, in float32, the same outputs."""
-    from sfjax.kernels import implicit_gemm
-
-    calls = []
-    real = implicit_gemm.shift_matmul
-    monkeypatch.setattr(
-        implicit_gemm, "shift_matmul", lambda x, w, *a, **k: calls.append(w.shape) or real(x, w, *a, **k)
-    )
-    obs = jax.random.randint(jax.random.PRNGKey(0), (2, 32, 32, 4), 0, 256).astype(jnp.uint8)
-    small = dict(SMALL, obs_shape=(32, 32, 4), conv_strides=(2, 1, 1), decoder_widths=(16, 8, 8))
-    ref = SFNetwork(conv_impl="matmul", **small)
-    p = ref.init(jax.random.PRNGKey(1), obs)
-    want = ref.apply(p, obs)
-    counts = {}
-    per_layer = ("implicit", "implicit", "matmul"), ("matmul", "matmul", "implicit")
-    for impl, enc in (
-        ("implicit", None),
-        ("implicit", "matmul"),
-        ("matmul", "implicit"),
-        *(("matmul", e) for e in per_layer),
-    ):
-        net = SFNetwork(conv_impl=impl, encoder_impl=enc, **small)
-        assert jax.tree_util.tree_structure(net.init(jax.random.PRNGKey(1), obs)) == jax.tree_util.tree_structure(p)
-        calls.clear()
-        got = net.apply(p, obs)
-        counts[impl, enc] = len(calls)
-        for key in want:
-            np.testing.assert_allclose(got[key], want[key], atol=1e-5, rtol=1e-5, err_msg=f"{impl}/{enc}: {key}")
-    dec, enc = counts["implicit", "matmul"], counts["matmul", "implicit"]
-    assert dec > 0 and enc > 0 and dec + enc == counts["implicit", None], counts
-    # per layer: conv_0 and conv_1 as implicit GEMMs, or conv_2 alone, make up the encoder's calls
-    first, last = (counts["matmul", e] for e in per_layer)
-    assert first > 0 and last > 0 and first + last == enc, counts
-    with pytest.raises(ValueError, match="names 2 layers; the encoder has 3"):
-        SFNetwork(conv_impl="matmul", encoder_impl=("implicit", "matmul"), **small).init(jax.random.PRNGKey(1), obs)
-
-
 @pytest.mark.parametrize("impl", ["matmul", "implicit"])
 def test_gemm_kernel_layout_is_the_same_network(impl):
     """network.kernel_layout=gemm: every deconv kernel is its hwio draw in GEMM order, so the

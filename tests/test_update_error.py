@@ -70,16 +70,15 @@ def test_float32_kernels_follow_the_reference_and_bf16_does_not(tmp_path, capsys
 
 
 def test_a_form_names_its_network_and_agent_changes():
-    assert update_error.parse_form("bfloat16-chain-gemm+mu16+encmm") == (
+    assert update_error.parse_form("bfloat16-chain-gemm+mu16") == (
         "bfloat16",
         "chain",
         "gemm",
         {"adam_mu_dtype": "bfloat16"},
-        {"encoder_impl": "matmul"},
     )
-    assert update_error.parse_form("bfloat16-chain-gemm+conv2mm")[4] == {"encoder_impl": ("chain", "chain", "matmul")}
-    assert update_error.parse_form("float32-xla") == ("float32", "xla", "hwio", {}, {})
+    assert update_error.parse_form("float32-xla") == ("float32", "xla", "hwio", {})
     assert update_error.parse_form("bfloat16-xla-gemm") is None
+    assert update_error.parse_form("bfloat16-chain-gemm+encmm") is None  # network.encoder_impl was removed
 
 
 def test_bad_input_is_refused(capsys):

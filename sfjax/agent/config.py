@@ -8,7 +8,7 @@ Hydra's ``configs/`` mirror these dataclasses field for field (`sfjax/train.py` 
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional, Tuple, Union
+from typing import Optional, Tuple
 
 AGENTS = ("sf_rl", "dqn", "supervised")
 ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
@@ -53,15 +53,6 @@ class NetworkConfig:
     # one chain whose kernels write the next layer's input layout themselves (kernels/
     # implicit_chain.py: 2.33 GB of layout moves fewer by count). Same parameters as "implicit".
     conv_impl: str = "matmul"
-    # The encoder φ's conv_impl where it should differ from the decoder's (None: conv_impl's),
-    # e.g. encoder_impl=matmul with conv_impl=chain: the decoder's chain of kernels, the encoder
-    # as XLA's GEMMs (2,834 updates/s at 32 seeds on an H100 against the chain's 3,034). Or one
-    # name per conv layer, e.g. [chain, chain, matmul] (on the command line
-    # network.encoder_impl=[chain,chain,matmul]): φ's conv_2 alone as XLA's GEMM, which keeps the
-    # chain's rate (3,041). Built to split by layer a learning gap that 24 reference seeds later
-    # showed was the reference's draw (docs/RESULTS.md, "The chain with μ rounded stochastically,
-    # twenty-four seeds a side"); preset=gpu_fast is the form to use.
-    encoder_impl: Union[None, str, tuple] = None
     # How the decoder's deconvolution kernels are stored: "hwio" ([kh, kw, cin, cout], as
     # nn.ConvTranspose) or "gemm" (in the order their GEMM reads them, layers.taps_order /
     # blocks_order: the same initial values, re-ordered, so the same network and the same
@@ -262,20 +253,6 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
     if net.conv_impl not in CONV_IMPLS:
         raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of {', '.join(CONV_IMPLS)}")
-    if isinstance(net.encoder_impl, (tuple, list)):
-        if len(net.encoder_impl) != len(net.conv_features):
-            raise ValueError(
-                f"network.encoder_impl={list(net.encoder_impl)} names {len(net.encoder_impl)} layers; "
-                f"network.conv_features has {len(net.conv_features)}: give one name, or one per layer"
-            )
-        for i, impl in enumerate(net.encoder_impl):
-            if impl not in CONV_IMPLS:
-                raise ValueError(f"network.encoder_impl[{i}]={impl!r} is not one of {', '.join(CONV_IMPLS)}")
-    elif net.encoder_impl is not None and net.encoder_impl not in CONV_IMPLS:
-        raise ValueError(
-            f"network.encoder_impl={net.encoder_impl!r} is not one of {', '.join(CONV_IMPLS)} "
-            f"(or null: network.conv_impl's; or a list, one per conv layer)"
-        )
     if net.kernel_layout not in KERNEL_LAYOUTS:
         raise ValueError(f"network.kernel_layout={net.kernel_layout!r} is not one of {', '.join(KERNEL_LAYOUTS)}")
     if net.kernel_layout == "gemm" and net.conv_impl not in GEMM_LAYOUT_IMPLS:

@@ -187,7 +187,6 @@ def build_model(agent: AgentConfig, net: NetworkConfig, env):
         dtype=jnp.dtype(net.dtype),
         conv_impl=getattr(net, "conv_impl", "xla"),
     )
-    encoder_impl = getattr(net, "encoder_impl", None) or common["conv_impl"]
     if agent.kind == "sf_rl":
         return nets.SFNetwork(
             obs_shape=tuple(env.observation_shape),
@@ -196,10 +195,8 @@ def build_model(agent: AgentConfig, net: NetworkConfig, env):
             sf_hidden=net.psi_hidden,
             num_tasks=agent.max_tasks,
             kernel_layout=getattr(net, "kernel_layout", "hwio"),
-            encoder_impl=encoder_impl,
             **common,
         )
-    common["conv_impl"] = encoder_impl  # DQN's and Supervised's network is the encoder and a head
     if agent.kind == "dqn":
         return nets.DQNNetwork(**common)
     if agent.kind == "supervised":

@@ -175,9 +175,7 @@ def main(argv=None):
         "(float32-xla, bfloat16-xla, bfloat16-matmul, bfloat16-implicit; -gemm: network.kernel_layout=gemm, "
         "matmul and implicit, and bfloat16-chain-gemm; suffixes +cast: "
         "agent.weight_copy=false, the weights cast inside the update, +mu16: "
-        "agent.adam_mu_dtype=bfloat16, +sr (with +mu16): agent.adam_mu_rounding=stochastic, "
-        "+encmm: network.encoder_impl=matmul, and +conv2mm: "
-        "network.encoder_impl=[chain,chain,matmul], phi's conv_2 alone as XLA's GEMM) or 'all'",
+        "agent.adam_mu_dtype=bfloat16, and +sr (with +mu16): agent.adam_mu_rounding=stochastic) or 'all'",
     )
     p.add_argument(
         "--net",

@@ -61,30 +61,18 @@ CAST = "+cast"  # agent.weight_copy=False (the weights cast inside the update)
 MU16 = "+mu16"  # agent.adam_mu_dtype=bfloat16 (Adam's μ stored in bf16)
 SR = "+sr"  # agent.adam_mu_rounding=stochastic (with +mu16: μ in bf16, rounded stochastically)
 SUFFIXES = {CAST: ("weight_copy", False), MU16: ("adam_mu_dtype", "bfloat16"), SR: ("adam_mu_rounding", "stochastic")}
-# ... and those that are NetworkConfig changes
-ENC_MATMUL = "+encmm"  # network.encoder_impl=matmul: φ as XLA's GEMMs, the decoder as the variant says
-CONV2_MATMUL = "+conv2mm"  # network.encoder_impl=[chain,chain,matmul]: φ's conv_2 alone as XLA's GEMM
-NET_SUFFIXES = {ENC_MATMUL: ("encoder_impl", "matmul"), CONV2_MATMUL: ("encoder_impl", ("chain", "chain", "matmul"))}
-
-
-def split_variant_all(name: str):
-    """``name`` -> (the network variant's name, {AgentConfig field: value}, {NetworkConfig field:
-    value}) of its suffixes, in any order."""
-    agent, net = {}, {}
-    while True:
-        suffix = next((x for x in (*SUFFIXES, *NET_SUFFIXES) if name.endswith(x)), None)
-        if suffix is None:
-            return name, agent, net
-        name = name[: -len(suffix)]
-        key, value = SUFFIXES.get(suffix) or NET_SUFFIXES[suffix]
-        (agent if suffix in SUFFIXES else net)[key] = value
 
 
 def split_variant(name: str):
-    """``name`` -> (the network variant's name, {AgentConfig field: value} of its suffixes); the
-    network suffixes are stripped from the name (``split_variant_all`` returns them)."""
-    name, agent, _ = split_variant_all(name)
-    return name, agent
+    """``name`` -> (the network variant's name, {AgentConfig field: value} of its suffixes, in any order)."""
+    agent = {}
+    while True:
+        suffix = next((x for x in SUFFIXES if name.endswith(x)), None)
+        if suffix is None:
+            return name, agent
+        name = name[: -len(suffix)]
+        key, value = SUFFIXES[suffix]
+        agent[key] = value
 
 
 def variant_name(dtype: str, impl: str, layout: str) -> str:
@@ -158,12 +146,7 @@ def _run(args, command, record, timeit, failed):
     if bad:
         raise SystemExit(
             f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all "
-            "(each may end in "
-            + ", ".join(
-                [f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items()]
-                + [f"{x}: network.{k}={v}" for x, (k, v) in NET_SUFFIXES.items()]
-            )
-            + ")"
+            "(each may end in " + ", ".join(f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items()) + ")"
         )
     from sfjax.agent.config import ADAM_IMPLS
 
@@ -193,9 +176,9 @@ def _run(args, command, record, timeit, failed):
     def variant(name):
         """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
         where it is the default network, else None."""
-        net_name, changes, net_changes = split_variant_all(name)
+        net_name, changes = split_variant(name)
         dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == net_name)
-        net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout, **net_changes)
+        net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
         agent_v = dataclasses.replace(agent, **changes)
         learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
         is_base = (dtype, impl, layout) == base and agent_v == agent and net == default
@@ -204,7 +187,6 @@ def _run(args, command, record, timeit, failed):
         if layout != "hwio":
             extra["kernel_layout"] = layout
         extra.update({k: v for k, v in changes.items() if getattr(agent, k) != v})
-        extra.update({k: v for k, v in net_changes.items() if getattr(default, k) != v})
         vts = learner.kept(ts) if layout == default.kernel_layout else _with_own_params(learner, ts, stage._dummy_obs)
         if one_seed:
             t1 = timeit(updates(learner, False), vts, reps=reps)
