@@ -48,7 +48,6 @@ agent:                    # sfjax.agent.config.AgentConfig
   old_head_data: current      # current | own (Eq. 10 data of the old heads)
   old_task_eq: 0              # 0 (auto) | 8 | 9 (old-task Q at test time)
   fused_update: true          # SF-RL: Eq. 6 and Eq. 7 steps from one pass on one shared batch (config.py)
-  adam_impl: optax            # optax | fused | pallas: how the clipped Adam step runs (agent/adam.py)
   adam_mu_dtype: float32      # float32 | bfloat16: the dtype Adam's μ is stored in (agent/config.py)
   adam_mu_rounding: nearest   # nearest | stochastic: how a bf16 μ is rounded when stored (agent/config.py)
   weight_copy: true          # bf16 copy of the weights (and ψ⁻) kept for the forward passes (agent/update.py)

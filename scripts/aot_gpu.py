@@ -2,7 +2,7 @@
 (Triton -> PTX -> cubin) and the whole K-seed SF update, with the kernels XLA would launch.
 
   python scripts/aot_gpu.py [--seeds 16] [--batch 64] [--blocks 64x128,128x128]
-      [--update-variants matmul,implicit,matmul:fused] [--top 8] [--out FILE.json]
+      [--update-variants matmul,implicit] [--top 8] [--out FILE.json]
 
 Deviceless ahead-of-time compilation (jax.experimental.topologies with an XLA GPU target config):
 XLA runs its whole GPU pipeline, Triton's compile of every ``pallas_call`` and ptxas included, for
@@ -254,9 +254,9 @@ def main(argv=None):
     p.add_argument(
         "--update-variants",
         default="matmul,implicit",
-        help="comma list of CONV_IMPL[-KERNEL_LAYOUT][:ADAM_IMPL][+cast][+mu16] for the update "
+        help="comma list of CONV_IMPL[-KERNEL_LAYOUT][+cast][+mu16] for the update "
         "(+cast: agent.weight_copy=false, +mu16: agent.adam_mu_dtype=bfloat16), "
-        "e.g. matmul,implicit,matmul:fused,implicit-gemm+cast,implicit-gemm+mu16",
+        "e.g. matmul,implicit,implicit-gemm+cast,implicit-gemm+mu16",
     )
     p.add_argument("--top", type=int, default=8, help="the update's largest ops listed")
     p.add_argument("--out", default=None)
@@ -325,12 +325,9 @@ def main(argv=None):
         report["update"] = {}
         for variant in args.update_variants.split(","):
             base, changes = split_variant(variant)
-            impl, _, adam = base.partition(":")
-            impl, _, layout = impl.partition("-")  # implicit-gemm: network.kernel_layout=gemm
+            impl, _, layout = base.partition("-")  # implicit-gemm: network.kernel_layout=gemm
             # as `python -m sfjax.bench train`: two task slots, the update in a loop (its carry in place)
-            agent = dataclasses.replace(
-                AgentConfig(), replay_capacity=4096, max_tasks=2, adam_impl=adam or "optax", **changes
-            )
+            agent = dataclasses.replace(AgentConfig(), replay_capacity=4096, max_tasks=2, **changes)
             net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl=impl, kernel_layout=layout or "hwio")
             stage = trainer.make_stage(agent, net, RunConfig(num_envs=80), sfjax.make_env("map3"), 0)
             state = jax.tree_util.tree_map(lambda a: sds((K,) + a.shape, a.dtype), stage.abstract_state())

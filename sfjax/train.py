@@ -51,6 +51,7 @@ CONFIG = "config.yaml"
 # Options removed from the config, each with the one behaviour kept: a run's saved config.yaml
 # that still names one (resume, sfjax.pose) is read where it holds that value, refused otherwise.
 RETIRED = {
+    "agent": {"adam_impl": "optax"},
     "network": {"encoder_impl": None},
 }
 

@@ -1,8 +1,9 @@
-"""The optimiser step's three implementations (agent.adam_impl) against optax's chain."""
+"""The optimiser step (sfjax/agent/adam.py): optax's clip + Adam, the masked update, μ in bf16."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from sfjax.agent import adam as A
@@ -17,113 +18,57 @@ def _tree(key, scale):
 
 
 @pytest.mark.parametrize("clip", [0.0, 1.0, 1e6])
-def test_fused_and_pallas_steps_equal_optax(monkeypatch, clip):
-    """Three steps of every implementation agree with optax's clip + Adam + apply_updates, slot
-    mask included (slot 1 of psi frozen: its parameters keep their values, its moments move);
-    the optax state structure is the same, so checkpoints do not depend on agent.adam_impl.
-    clip=1.0 clips every step (the gradients' norm is ~100), 1e6 never, 0 has no clip."""
-    monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 1024)  # the test-sized leaves take the kernel path
-    monkeypatch.setattr(A, "PALLAS_BLOCK", 512)
+def test_step_is_optax_clip_adam_and_the_masked_update(clip):
+    """Three steps are optax's clip + Adam, then params - lr * update * mask: slot 1 of psi frozen
+    keeps its values while its moments move. clip=1.0 clips every step (the gradients' norm is
+    ~100), 1e6 never, 0 has no clip."""
     params = _tree(jax.random.PRNGKey(0), 0.1)
     mask = {"psi": {"w": jnp.array([1.0, 0.0]).reshape(2, 1, 1)}, "fc": {"kernel": jnp.ones(()), "bias": jnp.ones(())}}
-    opts = {impl: A.Adam(clip, impl, use_pallas_off_gpu=True) for impl in A.ADAM_IMPLS}
-    state = {impl: (params, o.init(params)) for impl, o in opts.items()}
+    opt = A.Adam(clip)
+    tx = optax.chain(*([optax.clip_by_global_norm(clip)] if clip > 0 else []), optax.scale_by_adam())
+    p, s, ref_p, ref_s = params, opt.init(params), params, tx.init(params)
     for t in range(3):
         g = _tree(jax.random.PRNGKey(10 + t), 3.0)
-        for impl, o in opts.items():
-            p, s = state[impl]
-            state[impl] = jax.jit(o.step)(g, s, p, 1e-2, mask)
-    ref_p, ref_s = state["optax"]
-    for impl in ("fused", "pallas"):
-        p, s = state[impl]
-        assert jax.tree_util.tree_structure(s) == jax.tree_util.tree_structure(ref_s)
-        for a, b in zip(jax.tree_util.tree_leaves((p, s)), jax.tree_util.tree_leaves((ref_p, ref_s))):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-6, atol=1e-7)
-    np.testing.assert_array_equal(np.asarray(ref_p["psi"]["w"][1]), np.asarray(params["psi"]["w"][1]))
-    assert not np.allclose(np.asarray(ref_p["psi"]["w"][0]), np.asarray(params["psi"]["w"][0]))
-    assert not np.allclose(np.asarray(ref_s[-1].mu["psi"]["w"][1]), 0.0)
-
-
-def test_pallas_step_vmaps_over_seeds(monkeypatch):
-    """The trainer vmaps the update over seeds: the kernel's batching gives each seed its own
-    step (equal to optax seed by seed), with per-seed learning rates."""
-    monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 1024)
-    monkeypatch.setattr(A, "PALLAS_BLOCK", 512)
-    keys = jax.random.split(jax.random.PRNGKey(1), 2)
-    params = jax.vmap(lambda k: _tree(k, 0.1))(keys)
-    grads = jax.vmap(lambda k: _tree(k, 3.0))(jax.random.split(jax.random.PRNGKey(2), 2))
-    lr = jnp.array([1e-2, 1e-3])
-    opt, ref = A.Adam(1.0, "pallas", use_pallas_off_gpu=True), A.Adam(1.0, "optax")
-    out = jax.jit(jax.vmap(lambda g, p, r: opt.step(g, opt.init(p), p, r)))(grads, params, lr)
-    want = jax.jit(jax.vmap(lambda g, p, r: ref.step(g, ref.init(p), p, r)))(grads, params, lr)
-    for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(want)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-6, atol=1e-7)
-
-
-def test_unknown_adam_impl_is_refused():
-    with pytest.raises(ValueError, match="optax, fused, pallas"):
-        A.Adam(1.0, "sgd")
-
-
-@pytest.mark.parametrize("impl", ["fused", "pallas"])
-def test_live_rows_skip_changes_no_value(monkeypatch, impl):
-    """Skipping the rows of task slots not yet begun (zero gradients, zero moments, masked
-    updates) gives bitwise the step over whole leaves; a leaf with no live row is left as it is."""
-    monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 1024)
-    monkeypatch.setattr(A, "PALLAS_BLOCK", 512)
-    params = {
-        "psi": {"w": jax.random.normal(jax.random.PRNGKey(0), (3, 64, 64))},
-        "B": {"w": jax.random.normal(jax.random.PRNGKey(1), (3, 8, 8))},
-        "fc": {"kernel": jax.random.normal(jax.random.PRNGKey(2), (128, 64))},
-    }
-    live = {"psi": {"w": 2}, "B": {"w": 0}, "fc": {"kernel": -1}}
-    mask = {
-        "psi": {"w": jnp.array([1.0, 1.0, 0.0]).reshape(3, 1, 1)},
-        "B": {"w": jnp.zeros((3, 1, 1))},
-        "fc": {"kernel": jnp.ones(())},
-    }
-    rows = jnp.arange(3).reshape(3, 1, 1)
-    opt = A.Adam(1.0, impl, use_pallas_off_gpu=True)
-    p, s, p2, s2 = params, opt.init(params), params, opt.init(params)
-    for t in range(3):
-        g = jax.tree_util.tree_map(lambda x: 3.0 * jax.random.normal(jax.random.PRNGKey(10 + t), x.shape), params)
-        g = {
-            "psi": {"w": jnp.where(rows < 2, g["psi"]["w"], 0.0)},
-            "B": {"w": jnp.zeros_like(g["B"]["w"])},
-            "fc": g["fc"],
-        }
         p, s = jax.jit(opt.step)(g, s, p, 1e-2, mask)
-        p2, s2 = jax.jit(lambda g, s, p: opt.step(g, s, p, 1e-2, mask, live))(g, s2, p2)  # rows static
-    for a, b in zip(jax.tree_util.tree_leaves((p, s)), jax.tree_util.tree_leaves((p2, s2))):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_array_equal(np.asarray(p2["psi"]["w"][2]), np.asarray(params["psi"]["w"][2]))
-    assert not np.array_equal(np.asarray(p2["psi"]["w"][1]), np.asarray(params["psi"]["w"][1]))
+        u, ref_s = tx.update(g, ref_s, ref_p)
+        ref_p = jax.tree_util.tree_map(lambda x, u, m: x - 1e-2 * u * m, ref_p, u, mask)
+    assert jax.tree_util.tree_structure(s) == jax.tree_util.tree_structure(ref_s)
+    for a, b in zip(jax.tree_util.tree_leaves((p, s)), jax.tree_util.tree_leaves((ref_p, ref_s))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-6, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(p["psi"]["w"][1]), np.asarray(params["psi"]["w"][1]))
+    assert not np.allclose(np.asarray(p["psi"]["w"][0]), np.asarray(params["psi"]["w"][0]))
+    assert not np.allclose(np.asarray(s[-1].mu["psi"]["w"][1]), 0.0)
 
 
-def test_bf16_mu_is_stored_rounded_and_every_impl_agrees(monkeypatch):
-    """agent.adam_mu_dtype=bfloat16: μ is stored in bf16 (ν, parameters fp32) under every impl,
-    and fused / pallas give optax's ``mu_dtype`` step (μ computed in fp32 from the stored bf16 μ,
-    rounded when stored). Three steps stay within bf16's rounding of the fp32-μ run."""
-    monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 1024)
-    monkeypatch.setattr(A, "PALLAS_BLOCK", 512)
+def test_live_rows_change_no_value():
+    """``live_rows`` (the task slots a stage can move) is accepted and changes nothing: the step
+    with it is bitwise the step without it."""
     params = _tree(jax.random.PRNGKey(0), 0.1)
-    opts = {impl: A.Adam(1.0, impl, use_pallas_off_gpu=True, mu_dtype="bfloat16") for impl in A.ADAM_IMPLS}
-    opts["fp32"] = A.Adam(1.0, "optax")
-    state = {impl: (params, o.init(params)) for impl, o in opts.items()}
+    live = jax.tree_util.tree_map(lambda x: -1, params)
+    live["psi"]["w"] = 1
+    opt = A.Adam(1.0)
+    g = _tree(jax.random.PRNGKey(1), 3.0)
+    a = jax.jit(opt.step)(g, opt.init(params), params, 1e-2)
+    b = jax.jit(lambda g, s, p: opt.step(g, s, p, 1e-2, None, live))(g, opt.init(params), params)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_bf16_mu_is_stored_rounded():
+    """agent.adam_mu_dtype=bfloat16: μ is stored in bf16 (ν, parameters fp32), optax's ``mu_dtype``
+    step (μ computed in fp32 from the stored bf16 μ, rounded when stored). Three steps stay within
+    bf16's rounding of the fp32-μ run."""
+    params = _tree(jax.random.PRNGKey(0), 0.1)
+    opts = {"bf16": A.Adam(1.0, mu_dtype="bfloat16"), "fp32": A.Adam(1.0)}
+    state = {name: (params, o.init(params)) for name, o in opts.items()}
     for t in range(3):
         g = _tree(jax.random.PRNGKey(10 + t), 3.0)
-        for impl, o in opts.items():
-            p, s = state[impl]
-            state[impl] = jax.jit(o.step)(g, s, p, 1e-2)
-    ref_p, ref_s = state["optax"]
+        for name, o in opts.items():
+            p, s = state[name]
+            state[name] = jax.jit(o.step)(g, s, p, 1e-2)
+    ref_p, ref_s = state["bf16"]
     assert {x.dtype for x in jax.tree_util.tree_leaves(ref_s[-1].mu)} == {jnp.dtype(jnp.bfloat16)}
     assert {x.dtype for x in jax.tree_util.tree_leaves((ref_p, ref_s[-1].nu))} == {jnp.dtype(jnp.float32)}
-    for impl in ("fused", "pallas"):
-        p, s = state[impl]
-        assert jax.tree_util.tree_structure(s) == jax.tree_util.tree_structure(ref_s)
-        for a, b in zip(jax.tree_util.tree_leaves((p, s)), jax.tree_util.tree_leaves((ref_p, ref_s))):
-            assert a.dtype == b.dtype
-            np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32), rtol=1e-2, atol=1e-6)
     fp_p, fp_s = state["fp32"]
     for a, b in zip(jax.tree_util.tree_leaves(ref_s[-1].mu), jax.tree_util.tree_leaves(fp_s[-1].mu)):
         # each stored μ is off by half a bf16 ulp of its size; later steps carry that error on
@@ -140,7 +85,7 @@ def test_bf16_mu_is_stored_rounded_and_every_impl_agrees(monkeypatch):
 
 def test_unknown_mu_dtype_is_refused():
     with pytest.raises(ValueError, match="float32, bfloat16"):
-        A.Adam(1.0, "optax", mu_dtype="float16")
+        A.Adam(1.0, mu_dtype="float16")
 
 
 def test_stochastic_rounding_is_unbiased_and_picks_a_neighbour():
@@ -173,7 +118,7 @@ def test_stochastic_mu_follows_a_slow_mean_that_nearest_loses():
         ("nearest", dict(mu_dtype="bfloat16")),
         ("stochastic", dict(mu_dtype="bfloat16", mu_rounding="stochastic")),
     ):
-        o = A.Adam(0.0, "optax", **kw)
+        o = A.Adam(0.0, **kw)
         s = o.init(params)
         s = s[:-1] + (s[-1]._replace(mu={"w": jnp.ones((4096,), s[-1].mu["w"].dtype)}),)  # μ starts at 1
         step = jax.jit(o.step)
@@ -187,14 +132,13 @@ def test_stochastic_mu_follows_a_slow_mean_that_nearest_loses():
     assert abs(runs["stochastic"].mean() - want) < 2e-4 < abs(1.0 - want)
 
 
-def test_stochastic_mu_keeps_the_state_and_every_impl_agrees(monkeypatch):
+def test_stochastic_mu_keeps_the_state():
     """The same optax state as μ in bf16 to nearest (checkpoints do not depend on the rounding);
-    the step's direction is optax's (the first step's update is fp32 μ's, exactly); fused draws
-    the same bits as optax for the same leaf and step, live rows or not; bad settings refused."""
+    the step's direction is optax's (the first step's update is fp32 μ's, exactly); bad settings
+    refused."""
     params = _tree(jax.random.PRNGKey(0), 0.1)
-    sr = A.Adam(1.0, "optax", mu_dtype="bfloat16", mu_rounding="stochastic")
-    near = A.Adam(1.0, "optax", mu_dtype="bfloat16")
-    fused = A.Adam(1.0, "fused", mu_dtype="bfloat16", mu_rounding="stochastic")
+    sr = A.Adam(1.0, mu_dtype="bfloat16", mu_rounding="stochastic")
+    near = A.Adam(1.0, mu_dtype="bfloat16")
     s0 = sr.init(params)
     assert jax.tree_util.tree_structure(s0) == jax.tree_util.tree_structure(near.init(params))
     assert [x.dtype for x in jax.tree_util.tree_leaves(s0)] == [
@@ -209,26 +153,9 @@ def test_stochastic_mu_keeps_the_state_and_every_impl_agrees(monkeypatch):
         not np.array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
         for a, b in zip(jax.tree_util.tree_leaves(s_sr[-1].mu), jax.tree_util.tree_leaves(s_near[-1].mu))
     )
-    # three steps: fused as optax; and with live rows (slot 1 of ψ never moves: zero gradient,
-    # zero moments) the same again, its first rows drawing the same bits as the whole leaf's
-    state = {"optax": (params, s0), "fused": (params, fused.init(params)), "live": (params, fused.init(params))}
-    rows = jax.tree_util.tree_map(lambda x: -1, params)
-    rows["psi"]["w"] = 1
-    for t in range(3):
-        g = _tree(jax.random.PRNGKey(10 + t), 3.0)
-        g["psi"]["w"] = g["psi"]["w"].at[1].set(0.0)
-        for name, (o, live) in (("optax", (sr, None)), ("fused", (fused, None)), ("live", (fused, rows))):
-            p, s = state[name]
-            state[name] = jax.jit(lambda g, s, p, o=o, live=live: o.step(g, s, p, 1e-2, live_rows=live))(g, s, p)
-    for a, b in zip(jax.tree_util.tree_leaves(state["fused"]), jax.tree_util.tree_leaves(state["optax"])):
-        assert a.dtype == b.dtype
-        np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32), rtol=1e-2, atol=1e-6)
-    for a, b in zip(jax.tree_util.tree_leaves(state["live"]), jax.tree_util.tree_leaves(state["fused"])):
-        np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
     for bad, says in (
         (dict(mu_rounding="up"), "nearest, stochastic"),
         (dict(mu_rounding="stochastic"), "needs agent.adam_mu_dtype=bfloat16"),
-        (dict(mu_rounding="stochastic", mu_dtype="bfloat16", impl="pallas"), "optax or fused"),
     ):
         with pytest.raises(ValueError, match=says):
-            A.Adam(1.0, bad.pop("impl", "optax"), **bad)
+            A.Adam(1.0, **bad)

@@ -82,7 +82,7 @@ def _small_fill(monkeypatch):
 def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     _small_fill(monkeypatch)
     out = tmp_path / "bench.json"
-    # One variant besides the default and one --adam step keep every record kind covered; each
+    # One variant besides the default keeps every record kind covered; each
     # more costs XLA:CPU compiles (tests/test_layers.py and tests/test_adam.py check their math).
     bench.main(
         [
@@ -103,8 +103,6 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
             "--unfused",
             "--profile",
             str(tmp_path / "prof"),
-            "--adam",
-            "fused",
             "--hlo",
             str(tmp_path / "hlo"),
             "--env",
@@ -138,9 +136,6 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
         assert recs[f"train.sf.part.{part}"]["value"] > 0 and recs[f"train.sf.part.{part}.2seeds"]["n"] == 2
     assert recs["train.sf.part.decoder.2seeds.bfloat16-matmul-gemm"]["value"] > 0  # the other variant's decoder
     assert "train.sf.part.eq6.bfloat16-matmul-gemm" not in recs
-    r = recs["train.sf.updates_per_s.adam_fused"]  # --adam: the step against optax in the same run
-    assert r["adam_impl"] == "fused" and r["seeds"] == 2 and r["max_abs_diff_vs_optax"] < 1e-6
-    assert recs["train.sf.adam_fused_over_optax"]["value"] > 0 and "train.sf.updates_per_s.adam_pallas" not in recs
     assert (tmp_path / "hlo" / "update_k2.hlo.txt.gz").stat().st_size > 0  # --hlo
     prof = _load(tmp_path / "prof" / "kernels.json")  # --profile: the trace's per-event summary
     assert prof["seeds"] == 2 and prof["kernels"] and prof["kernels"][0]["total_ms"] > 0
@@ -160,11 +155,6 @@ def test_variant_suffixes_are_agent_changes_in_any_order():
     )
     with pytest.raises(SystemExit, match=r"unknown --variants bfloat16-matmul\+fast; valid: .*\+mu16"):
         bench.main(["train", "--maze", "map1", "--variants", "bfloat16-matmul+fast"])
-
-
-def test_bench_train_refuses_an_unknown_adam_impl():
-    with pytest.raises(SystemExit, match="unknown --adam sgd; valid: optax, fused, pallas"):
-        bench.main(["train", "--maze", "map1", "--adam", "fused,sgd"])
 
 
 def test_bench_train_refuses_a_bad_kernel_constant():

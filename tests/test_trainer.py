@@ -572,27 +572,6 @@ def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
         U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=1.0, fused_update=False), L0.model, L0.k)
 
 
-@pytest.mark.parametrize("impl", ["fused", "pallas"])
-def test_adam_impls_give_the_update_of_optax(request, monkeypatch, impl):
-    """agent.adam_impl changes how the clipped Adam step runs, not what it computes: one
-    SF-RL-Transfer update (both SGD steps, the slot masks, B) with each implementation equals the
-    optax one from the same state (the Pallas kernel interpreted on the CPU, on every leaf)."""
-    from sfjax.agent import adam as A, update as U
-
-    monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 256)
-    monkeypatch.setattr(A, "PALLAS_BLOCK", 128)
-    stage, _, states, _ = request.getfixturevalue("sf_transfer")
-    L = stage.learner
-    new = U.SFLearner(dataclasses.replace(L.agent, adam_impl=impl), L.model, L.k)
-    new.opt.pallas_off_gpu = True
-    want, want_l = jax.jit(L.update)(_dev(states[-1]))
-    got, got_l = jax.jit(new.update)(_dev(states[-1]))
-    assert jax.tree_util.tree_structure(got.opt_state) == jax.tree_util.tree_structure(want.opt_state)
-    close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    jax.tree_util.tree_map(close, (got.params, got.opt_state, got_l), (want.params, want.opt_state, want_l))
-    assert not _equal(_host(want.params), _host(states[-1].params))  # the update moved something
-
-
 def test_gemm_kernel_layout_trains_the_same_network(env):
     """network.kernel_layout=gemm stores the deconv kernels in their GEMM's order: the same draws
     re-ordered, so from the same key the stage acts, learns and tests the same. Three chunks

@@ -11,7 +11,6 @@ import dataclasses
 from typing import Optional, Tuple
 
 AGENTS = ("sf_rl", "dqn", "supervised")
-ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
 MU_DTYPES = ("float32", "bfloat16")  # agent.adam_mu_dtype (agent/adam.py)
 MU_ROUNDINGS = ("nearest", "stochastic")  # agent.adam_mu_rounding (agent/adam.py)
 CONV_IMPLS = ("xla", "matmul", "implicit", "chain")  # network.conv_impl (agent/layers.py)
@@ -149,15 +148,6 @@ class AgentConfig:
     # two passes, D_R sampled independently of D_T. The paper alternates the two steps and does
     # not say whether their batches are shared; both batches are uniform draws from the replay.
     fused_update: bool = True
-    # How the clipped Adam step runs (sfjax/agent/adam.py): "optax" (optax's chain: several
-    # passes over every parameter), "fused" (one elementwise expression per leaf) or "pallas"
-    # (one kernel per large leaf on the GPU, one read and one write of p, g, μ, ν; the fused
-    # expression elsewhere). Same optimiser state and maths (tests/test_adam.py); only speed and
-    # floating-point rounding order differ. One H100, 16 seeds: optax 2,006, fused 2,004, pallas
-    # 1,852 updates/s (XLA already fuses optax's step into multi-output loops near bandwidth),
-    # measured before fused / pallas skipped the task slots a stage cannot move (adam.py).
-    # The ψ⁻ copy skips those slots under every impl.
-    adam_impl: str = "optax"
     # The dtype Adam's first moment μ is stored in (optax's mu_dtype: each step computes μ in
     # fp32 and rounds it when storing it; ν and the master weights stay fp32 under every choice:
     # bf16's 8-bit mantissa would lose ν's (1 - β2) = 0.001 increments). The paper names ADAM
@@ -169,8 +159,7 @@ class AgentConfig:
     # up or down at random, E[stored] = μ; adam.py says why). With μ in bf16 rounded to nearest,
     # 50 SF-RL updates put ω 1.1-1.65x further from float32's than μ in fp32 did, on five states
     # (docs/RESULTS.md); stochastic rounding is the usual remedy for a drifting low-precision
-    # accumulator, and on an H100 it keeps ω as close as fp32 μ's. bfloat16 μ only, adam_impl
-    # optax or fused. With the chain (preset=gpu_fast): 3,033 updates/s at 32 seeds, 0.2% below
+    # accumulator, and on an H100 it keeps ω as close as fp32 μ's. bfloat16 μ only. With the chain (preset=gpu_fast): 3,033 updates/s at 32 seeds, 0.2% below
     # nearest's, and Map3 learned as the default over 24 seeds a side (docs/RESULTS.md).
     adam_mu_rounding: str = "nearest"
     # Keep the weights in the compute dtype beside the fp32 master weights (TrainState.
@@ -227,8 +216,8 @@ def steps_of_stage(run: RunConfig, k: int) -> int:
     return int(run.steps_per_stage if run.stage_steps is None else run.stage_steps[k])
 
 
-def check_mu_rounding(rounding: str, mu_dtype: str, impl: str) -> None:
-    """agent.adam_mu_rounding against the μ dtype and Adam impl it needs."""
+def check_mu_rounding(rounding: str, mu_dtype: str) -> None:
+    """agent.adam_mu_rounding against the μ dtype it needs."""
     if rounding not in MU_ROUNDINGS:
         raise ValueError(f"agent.adam_mu_rounding={rounding!r} is not one of {', '.join(MU_ROUNDINGS)}")
     if rounding == "stochastic" and mu_dtype != "bfloat16":
@@ -236,8 +225,6 @@ def check_mu_rounding(rounding: str, mu_dtype: str, impl: str) -> None:
             f"agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16, got {mu_dtype!r} "
             "(a float32 μ is stored exactly)"
         )
-    if rounding == "stochastic" and impl == "pallas":
-        raise ValueError("agent.adam_mu_rounding=stochastic needs agent.adam_impl optax or fused, got 'pallas'")
 
 
 def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskConfig) -> None:
@@ -320,10 +307,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"agent.replay_float_dtype={agent.replay_float_dtype!r} is not one of float16, float32")
     if agent.old_task_eq not in (0, 8, 9):
         raise ValueError(f"agent.old_task_eq={agent.old_task_eq!r} is not one of 0 (auto), 8, 9")
-    if agent.adam_impl not in ADAM_IMPLS:
-        raise ValueError(f"agent.adam_impl={agent.adam_impl!r} is not one of {', '.join(ADAM_IMPLS)}")
     if agent.adam_mu_dtype not in MU_DTYPES:
         raise ValueError(f"agent.adam_mu_dtype={agent.adam_mu_dtype!r} is not one of {', '.join(MU_DTYPES)}")
-    check_mu_rounding(agent.adam_mu_rounding, agent.adam_mu_dtype, agent.adam_impl)
+    check_mu_rounding(agent.adam_mu_rounding, agent.adam_mu_dtype)
     if agent.update_every < 1:
         raise ValueError(f"agent.update_every must be >= 1, got {agent.update_every}")

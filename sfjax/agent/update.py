@@ -17,9 +17,7 @@ learning rate is a traced float32 leaf of the TrainState, so seeds vmapped into 
 use different rates. This is what ``optax.inject_hyperparams(optax.adam)`` would give, without
 burying the value inside nested ``multi_transform`` / ``chain`` states (where DQN-FixFeature's
 frozen-layer mask puts it). Defaults of ``scale_by_adam`` (b1 0.9, b2 0.999, eps 1e-8): the paper
-only names ADAM. ``agent.adam_impl`` picks how the step runs (``sfjax.agent.adam``: optax's
-chain, one fused expression, or one Pallas kernel per large leaf on the GPU); same state, same
-maths.
+only names ADAM (``sfjax.agent.adam``).
 
 SF-RL (Sec. III, IV). One "update" is two SGD steps on two objectives with their own Adam states,
 in this order:
@@ -169,10 +167,9 @@ def _as_dtypes(grads: PyTree, like: PyTree) -> PyTree:
 
 
 def _adam_of(agent) -> Adam:
-    """The learner's optimiser step from ``agent.adam_impl``, ``adam_mu_dtype`` and ``adam_mu_rounding``."""
+    """The learner's optimiser step from ``agent.adam_mu_dtype`` and ``adam_mu_rounding``."""
     return Adam(
         agent.grad_clip,
-        getattr(agent, "adam_impl", "optax"),
         mu_dtype=getattr(agent, "adam_mu_dtype", "float32"),
         mu_rounding=getattr(agent, "adam_mu_rounding", "nearest"),
     )

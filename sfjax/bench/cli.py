@@ -138,12 +138,6 @@ def main(argv=None):
         "agent.fused_update=false (two passes) and record the fused / unfused ratio",
     )
     p.add_argument(
-        "--adam",
-        default=None,
-        help="train: comma list of agent.adam_impl values (optax, fused, "
-        "pallas) to time with the default network, each against optax in the same run",
-    )
-    p.add_argument(
         "--hlo", default=None, metavar="DIR", help="train: write the compiled HLO of the K-seed update to DIR"
     )
     p.add_argument("--no-chunks", action="store_true", help="train: skip the trainer-chunk env-steps/s records")

@@ -13,9 +13,6 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   ``agent.fused_update=False`` (Eq. 6 and Eq. 7 as two passes on two batches), and
   ``train.sf.fused_over_unfused``, the K-seed ratio.
 * with ``--breakdown``, ``train.sf.part.*``: the update's parts timed alone (see ``_breakdown``).
-* with ``--adam optax,fused,pallas``, ``train.sf.updates_per_s[.1seed].adam_<impl>``: the default
-  network's update with each ``agent.adam_impl`` (``sfjax.agent.adam``), and
-  ``train.sf.adam_<impl>_over_optax``, the K-seed ratio against optax's step in the same run.
 * with ``--hlo DIR``: the compiled HLO of the default K-seed update (``DIR/update_k<K>.hlo.txt.gz``;
   its fusion names are the profile's kernel names).
 * with ``--profile DIR``: a JAX profiler trace of ``--updates`` K-seed updates in DIR and its
@@ -148,11 +145,6 @@ def _run(args, command, record, timeit, failed):
             f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all "
             "(each may end in " + ", ".join(f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items()) + ")"
         )
-    from sfjax.agent.config import ADAM_IMPLS
-
-    bad = [a for a in (getattr(args, "adam", None) or "").split(",") if a and a not in ADAM_IMPLS]
-    if bad:
-        raise SystemExit(f"bench train: unknown --adam {', '.join(bad)}; valid: {', '.join(ADAM_IMPLS)}")
 
     # A replay filled by the trainer itself: one chunk of FILL env steps, no update due yet.
     stage = trainer.make_stage(agent, default, run1, env, 0)
@@ -174,8 +166,8 @@ def _run(args, command, record, timeit, failed):
     base = (default.dtype, default.conv_impl, default.kernel_layout)
 
     def variant(name):
-        """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
-        where it is the default network, else None."""
+        """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate where it
+        is the default network, else None."""
         net_name, changes = split_variant(name)
         dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == net_name)
         net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
@@ -196,8 +188,8 @@ def _run(args, command, record, timeit, failed):
         got = None
         for i, k in enumerate(seeds):
             tk = timeit(updates(learner, True), _tree_broadcast(vts, k), reps=reps)
-            if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default) and time
-                got = (k * n_upd / tk, tk)
+            if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default)
+                got = k * n_upd / tk
             for tag in tags:
                 yield (
                     record(
@@ -214,7 +206,7 @@ def _run(args, command, record, timeit, failed):
             print(f"  {name}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
         return got
 
-    fused_k = default_tk = None
+    fused_k = None
     # in the order asked for: where a device command may be cut short, the first ones come back
     for name in chosen:
         try:
@@ -227,7 +219,7 @@ def _run(args, command, record, timeit, failed):
             print(f"  {name}: FAILED, no record: {type(e).__name__}: {first}", flush=True)
             continue
         if got is not None:
-            fused_k, default_tk = got
+            fused_k = got
 
     if getattr(args, "unfused", False):  # the reference: the two SGD steps as two passes
         agent_u = dataclasses.replace(agent, fused_update=False)
@@ -245,11 +237,6 @@ def _run(args, command, record, timeit, failed):
             + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
             + f"{K} seeds {K * n_upd / tk:,.0f} updates/s",
             flush=True,
-        )
-
-    for impl in [a for a in (getattr(args, "adam", None) or "").split(",") if a]:
-        yield from _adam_variant(
-            impl, agent, default, env, ts, K, n_upd, reps, updates, timeit, record, maze, command, default_tk, one_seed
         )
 
     if getattr(args, "hlo", None):  # the K-seed update as XLA compiled it (fusion names = the profile's)
@@ -328,46 +315,6 @@ def _run(args, command, record, timeit, failed):
     sec, tsk = _chunks_per_s(stage_k, tsk, reps)
     yield (
         record(f"train.sf.env_steps_per_s.{K}seeds", K * chunk / sec, "env-steps/s", K, maze, command, seeds=K, **extra)
-    )
-
-
-def _adam_variant(
-    impl, agent, net, env, ts, K, n_upd, reps, updates, timeit, record, maze, command, ref_tk=None, one_seed=True
-):
-    """``--adam IMPL``: the default network's update with ``agent.adam_impl=IMPL``, 1 and K seeds,
-    ``train.sf.updates_per_s[.1seed].adam_IMPL``, and ``train.sf.adam_IMPL_over_optax`` (K seeds,
-    against ``adam_impl=optax`` timed in the same run: ``ref_tk``, the default variant's K-seed time,
-    or timed here). Each record carries
-    ``max_abs_diff_vs_optax``: the largest difference of any parameter after one update from the
-    same state, so a kernel that compiles but computes something else shows here."""
-    from sfjax.agent import trainer, update as U
-
-    def learner_of(a):
-        cfg = dataclasses.replace(agent, adam_impl=a)
-        return U.SFLearner(cfg, trainer.build_model(cfg, net, env), 0)
-
-    ref, new = learner_of("optax"), learner_of(impl)
-    one = lambda learner: jax.jit(lambda t: learner.update(t)[0].params)
-    diff = max(
-        float(jnp.max(jnp.abs(a - b)))
-        for a, b in zip(jax.tree_util.tree_leaves(one(new)(ts)), jax.tree_util.tree_leaves(one(ref)(ts)))
-    )
-    extra = dict(
-        batch=agent.batch_size, dtype=net.dtype, conv_impl=net.conv_impl, adam_impl=impl, max_abs_diff_vs_optax=diff
-    )
-    if one_seed:
-        t1 = timeit(updates(new, False), ts, reps=reps)
-        yield record(f"train.sf.updates_per_s.1seed.adam_{impl}", n_upd / t1, "updates/s", 1, maze, command, **extra)
-    tk = timeit(updates(new, True), _tree_broadcast(ts, K), reps=reps)
-    tr = ref_tk if ref_tk is not None else timeit(updates(ref, True), _tree_broadcast(ts, K), reps=reps)
-    yield record(f"train.sf.updates_per_s.adam_{impl}", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
-    yield record(f"train.sf.adam_{impl}_over_optax", tr / tk, "x", K, maze, command, seeds=K, adam_impl=impl)
-    print(
-        f"  adam_impl={impl}: "
-        + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
-        + f"{K} seeds {K * n_upd / tk:,.0f} updates/s (optax {K * n_upd / tr:,.0f}); "
-        f"max |param diff| vs optax after one update {diff:.2e}",
-        flush=True,
     )
 
 
