@@ -72,7 +72,6 @@ run:                      # sfjax.agent.config.RunConfig
   eval_every: 10000
   eval_steps: 5000
   eval_envs: 64           # lock-step test envs; same statistic, fewer latency-bound iterations (config.py)
-  eval_tasks_together: false  # true: a stage's tests of several maps as one program (same numbers; untimed on GPU)
   final_test_episodes: 50
   test_seed: 12345
   chunk_steps: 2000

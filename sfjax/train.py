@@ -10,7 +10,7 @@ then runs the stages of the task through the trainer contract (docs/DESIGN.md)::
         A* test of map k; a test on every task i <= k at env step 0
         while stage.env_steps(ts) < steps_of_stage(run, k):   # run.stage_steps[k], else run.steps_per_stage
             ts, m = stage.run_chunk(ts)            # a row of metrics.jsonl per chunk
-            every run.eval_every steps: the tests of tasks 0..k, by stage.eval_groups
+            every run.eval_every steps: the tests of tasks 0..k
             every checkpoint.every_chunks chunks: an orbax checkpoint
         stage.final_test(ts, i) for i <= k;  a checkpoint
     results.json (Table 1 rows) and the learning-curve PNGs
@@ -53,6 +53,7 @@ CONFIG = "config.yaml"
 RETIRED = {
     "agent": {"adam_impl": "optax"},
     "network": {"encoder_impl": None},
+    "run": {"eval_tasks_together": False},
 }
 
 
@@ -1142,34 +1143,26 @@ class _Loop:
         ckpts.save(meta["position"], ts, dict(meta))
 
     def _evaluate(self, stage, ts, k, meta):
-        """The periodic tests of tasks 0..k, by the stage's groups (``Stage.eval_groups``: all
-        in one program, or one each). A row's ``seconds`` is its group's wall time split evenly
-        over the group (their sum is the time the tests took); ``eval_group`` lists the tasks that
-        shared its program when there were several."""
+        """The periodic tests of tasks 0..k, one after another; a row's ``seconds`` is its test's
+        wall time."""
         said = []
-        tasks = self.tasks(k)
-        groups = stage.eval_groups(tasks) if callable(getattr(stage, "eval_groups", None)) else [(i,) for i in tasks]
-        for group in groups:
-            keys = [self.key(1, k, meta["env_steps"], i) for i in group]
+        for i in self.tasks(k):
             t0 = time.monotonic()
-            evs = stage.evaluate_tasks(ts, keys, group) if len(group) > 1 else [stage.evaluate(ts, keys[0], group[0])]
-            seconds = (time.monotonic() - t0) / len(group)  # (host values: the tests have run)
-            extra = dict(eval_group=list(group)) if len(group) > 1 else {}
-            for i, ev in zip(group, evs):
-                row = self._write(
-                    dict(
-                        event="eval",
-                        stage=k,
-                        map=self.s.maps[k],
-                        task=i,
-                        task_map=self.s.maps[i],
-                        **self._at(meta),
-                        seconds=seconds,
-                        **extra,
-                    ),
-                    runlog.to_jsonable(dict(ev)),
-                )
-                said.append(f"{self.s.maps[i]} reward {_fmt(row.get('reward_mean'))} ± {_fmt(row.get('reward_std'))}")
+            ev = stage.evaluate(ts, self.key(1, k, meta["env_steps"], i), i)
+            seconds = time.monotonic() - t0  # (host values: the test has run)
+            row = self._write(
+                dict(
+                    event="eval",
+                    stage=k,
+                    map=self.s.maps[k],
+                    task=i,
+                    task_map=self.s.maps[i],
+                    **self._at(meta),
+                    seconds=seconds,
+                ),
+                runlog.to_jsonable(dict(ev)),
+            )
+            said.append(f"{self.s.maps[i]} reward {_fmt(row.get('reward_mean'))} ± {_fmt(row.get('reward_std'))}")
         log.info("stage %d (%s) env step %d: test %s", k, self.s.maps[k], meta["env_steps"], "; ".join(said))
 
     def _final_test(self, stage, ts, k, i, meta):

@@ -436,39 +436,6 @@ def test_old_tasks_are_also_tested_with_the_other_equation(tmp_path, stub_env):
     assert "| map1 | sf_rl_transfer (Eq. 9) | map1 / map2 |" in table
 
 
-class FakeGroupedStage(FakeStage):
-    """As FakeStage, testing a stage's tasks in one program (the real Stage.eval_groups with
-    run.eval_tasks_together): evaluate_tasks counts its calls."""
-
-    calls: list = []
-
-    def eval_groups(self, tasks):
-        return [tuple(tasks)] if len(tasks) > 1 else [(t,) for t in tasks]
-
-    def evaluate_tasks(self, ts, rngs, tasks):
-        self.calls.append(tuple(tasks))
-        return [self.evaluate(ts, r, t) for r, t in zip(rngs, tasks)]
-
-
-def test_a_stage_s_tests_run_by_its_eval_groups(tmp_path, stub_env):
-    """A transfer stage's tests of both maps run as one call of evaluate_tasks per test point,
-    with the keys and numbers of one test after another; the rows say which tasks shared it."""
-    overrides = ["task=map1_to_map2", "agent=sf_rl_transfer"] + TINY
-    fake_run(tmp_path / "one", overrides)
-    FakeGroupedStage.calls.clear()
-    fake_run(tmp_path / "grouped", overrides, make_stage=lambda *a: FakeGroupedStage(*a))
-    assert FakeGroupedStage.calls == [(0, 1)] * 5  # stage 1's test points: 0, 500, ..., 2000
-    one, grouped = (
-        [r for r in runlog.read_rows(tmp_path / d / "metrics.jsonl") if r["event"] == "eval"]
-        for d in ("one", "grouped")
-    )
-    assert [r.get("eval_group") for r in grouped] == [None] * 5 + [[0, 1]] * 10
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in runlog.TIMING_KEYS + ("eval_group",)} for r in rows]
-    assert strip(grouped) == strip(one)
-    pairs = [r["seconds"] for r in grouped[5:]]
-    assert pairs[0::2] == pairs[1::2]  # the program's time, split evenly over its two tasks
-
-
 def test_report_table1_combines_roots_and_writes_nothing_else(tmp_path, stub_env):
     """`--table1 OUT ROOT...`: the rows of every ROOT in one file (one A* row per map), and no
     file under the ROOTs is written (they may be published runs of another day)."""

@@ -293,11 +293,10 @@ def _assert_same_tests(together, alone):
 
 
 def test_evaluate_tasks_together_gives_each_task_s_own_test(sf_transfer):
-    """The tests of tasks 0 and 1 in one loop (what sfjax.train runs at every test point of a
-    transfer stage) give each the numbers of its own test: a task whose test ended steps on
-    while the other's goes on, and counts nothing more."""
+    """The tests of tasks 0 and 1 in one loop (``python -m sfjax.bench eval`` times it against one
+    after another) give each the numbers of its own test: a task whose test ended steps on while
+    the other's goes on, and counts nothing more."""
     stage, _, states, _ = sf_transfer
-    assert stage.eval_groups([0, 1]) == [(0,), (1,)]  # run.eval_tasks_together=false, the default
     ts = _dev(states[-1])
     keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(4)]
     alone = [stage.evaluate(ts, keys[0], 0), stage.evaluate(ts, keys[1], 1)]
@@ -384,25 +383,23 @@ def test_compile_jobs_compile_the_programs_the_stage_then_runs(env):
 def test_next_stage_compiles_ahead_from_its_abstract_state(env):
     """sfjax.train queues stage k+1's compile jobs for ``abstract_state()`` while stage k trains;
     the TrainState stage k+1 then builds from stage k's has exactly those shapes: its periodic tests
-    (old task and new, as one program: run.eval_tasks_together), final test and chunk compile
-    nothing."""
+    (old task and new), final test and chunk compile nothing."""
     import concurrent.futures
 
     net = dataclasses.replace(NET, psi_hidden=56)  # a width no other test compiles
     agent = dataclasses.replace(UNIT, transfer="sf_transfer")
-    run = dataclasses.replace(UNIT_RUN, eval_tasks_together=True)
-    stage0 = trainer.make_stage(agent, net, run, env, 0)
-    stage1 = trainer.make_stage(agent, net, run, env, 1, old_envs=(env,))
+    stage0 = trainer.make_stage(agent, net, UNIT_RUN, env, 0)
+    stage1 = trainer.make_stage(agent, net, UNIT_RUN, env, 1, old_envs=(env,))
     jobs = stage1.compile_jobs(stage1.abstract_state(), [0, 1])
-    assert len(jobs["eval"]) == 1 and stage1.eval_groups([0, 1]) == [(0, 1)]
+    assert len(jobs["eval"]) == 2
     with concurrent.futures.ThreadPoolExecutor(3) as pool:
         for f in [pool.submit(job) for part_jobs in jobs.values() for job in part_jobs]:
             f.result()
     ts = stage1.init(jax.random.PRNGKey(1), stage0.init(jax.random.PRNGKey(0)))
     _COMPILES[:] = ["counting"]
     rng = jax.random.PRNGKey(5)
-    for group in stage1.eval_groups([0, 1]):  # what sfjax.train tests with
-        stage1.evaluate_tasks(ts, [rng] * len(group), group)
+    for task in (0, 1):  # what sfjax.train tests with
+        stage1.evaluate(ts, rng, task)
     stage1.final_test(ts, 1)
     jax.block_until_ready(stage1.run_chunk(ts))
     n = len(_COMPILES) - 1

@@ -185,13 +185,6 @@ class RunConfig:
     # total), but each test iteration is one latency-bound env step of the whole batch, so 64 envs
     # take ~79 iterations for the window where 16 took 313 (plus each counted episode's tail).
     eval_envs: int = 64
-    # true: a stage that tests several maps (a transfer stage tests tasks 0..k at every point)
-    # runs their tests as one program whose loop steps all their envs together
-    # (Stage.evaluate_tasks): the same numbers as one test after another (tests/test_trainer.py),
-    # with the latency-bound iterations shared, but every map steps until the longest test ends.
-    # Off until timed on a GPU (`python -m sfjax.bench eval`, docs/RESULTS.md, "A stage's tests
-    # together"); on the 2-core CPU it was 1.18x faster, for tests of equal length (untrained).
-    eval_tasks_together: bool = False
     final_test_episodes: int = 50  # (paper) 50 random starts
     test_seed: int = 12345  # the final test's starts come from this seed, never seen in training
     chunk_steps: int = 2000  # env steps per jitted chunk (a thin Python loop logs between chunks)

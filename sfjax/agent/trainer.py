@@ -5,7 +5,7 @@
     ts, m = stage.run_chunk(ts)         # one jitted lax.scan over run.chunk_steps env steps
     ev = stage.evaluate(ts, rng, task)  # the paper's periodic test on task i <= k
     row = stage.final_test(ts, task)    # 50 starts from run.test_seed: Table 1 columns
-    evs = stage.evaluate_tasks(ts, rngs, tasks)  # several tasks' tests, one program
+    evs = stage.evaluate_tasks(ts, rngs, tasks)  # several tasks' tests, one program (bench eval)
     stage.env_steps(ts) -> int
     tree = checkpoint_tree(ts); ts = stage.restore_checkpoint(tree)   # orbax-safe flat dict
 
@@ -716,14 +716,6 @@ class Stage:
             self._test_fns[(task, eq)] = jax.jit(jax.vmap(fn) if self.num_seeds > 1 else fn)
         return self._test_fns[(task, eq)]
 
-    def eval_groups(self, tasks: Sequence[int]) -> list[tuple]:
-        """How ``tasks``' periodic tests run: one program for all of them (run.eval_tasks_together,
-        ``evaluate_tasks``), else one per task. sfjax.train tests by these groups."""
-        tasks = tuple(int(t) for t in tasks)
-        if self.run.eval_tasks_together and len(tasks) > 1:
-            return [tasks]
-        return [(t,) for t in tasks]
-
     def compile_jobs(self, ts: TrainState, tasks: Optional[Sequence[int]] = None) -> dict:
         """{part: [job, ...]}: zero-argument callables that each compile one of this stage's programs
         for states shaped like ``ts`` (only shapes are read; ``ts`` may be abstract), in the order a
@@ -739,9 +731,8 @@ class Stage:
         key = shapes_of(_raw_key(jax.random.PRNGKey(0)))
         keys = lambda n: jax.ShapeDtypeStruct((n,) + key.shape, key.dtype)
         compile_ = lambda fn, *args: lambda: fn.lower(*args).compile()
-        groups = self.eval_groups(tasks)
         jobs = dict(
-            eval=[compile_(self._eval_fn(g), *spec, keys(len(g))) for g in groups],
+            eval=[compile_(self._eval_fn((t,)), *spec, keys(1)) for t in tasks],
             chunk=[],
             final=[
                 compile_(self._final_test_fn(task, eq), *spec)

@@ -9,9 +9,9 @@ unless ``--net``; ``--num-envs`` acting envs, the periodic test's ``--eval-envs`
 untrained state tests every task:
 
 * ``eval.alone``: seconds of ``Stage.evaluate(ts, key_i, i)`` for i = 0..k, one program per task
-  run one after another (``run.eval_tasks_together=false``);
+  run one after another (what the trainer runs);
 * ``eval.together``: seconds of ``Stage.evaluate_tasks(ts, keys, 0..k)``, one program whose loop
-  steps every task's envs (``run.eval_tasks_together=true``);
+  steps every task's envs;
 * ``eval.alone_over_together``: the ratio (> 1: together is faster), from the same run.
 
 Both give the same numbers (tests/test_trainer.py); the bench also checks that before it times.
