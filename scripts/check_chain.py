@@ -1,4 +1,4 @@
-"""The decoder's chain of kernels (network.conv_impl=chain, sfjax/agent/implicit_chain.py) against the
+"""The decoder's chain of kernels (network.conv_impl=chain, sfjax/kernels/implicit_chain.py) against the
 same layers one kernel call at a time (conv_impl=implicit), at the paper decoder's shapes
 (8x8x256 -> 64x64x4) with K vmapped seeds, on the GPU: agreement and time.
 

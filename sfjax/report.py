@@ -713,12 +713,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[0] == "--compare":
         return _compare_main(argv[1:])
     table1_out = fig4_out = None
-    if argv[0] == "--table1":  # one Table 1 from several sweeps (e.g. runs of different sessions)
+    if argv[0] == "--table1":  # one Table 1 from several sweeps (e.g. runs made on different days)
         if len(argv) < 3 or not argv[1].endswith(".json"):
             print("sfjax.report: error: --table1 needs an output PATH.json and at least one ROOT", file=sys.stderr)
             return 2
         table1_out, argv = argv[1], argv[2:]
-    elif argv[0] == "--fig4":  # one Fig. 4 from several sweeps: curves of one map from other sessions
+    elif argv[0] == "--fig4":  # one Fig. 4 from several sweeps: curves of one map from other sweeps
         if len(argv) < 3 or argv[1].endswith(".json"):
             print("sfjax.report: error: --fig4 needs an output directory and at least one ROOT", file=sys.stderr)
             return 2

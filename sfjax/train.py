@@ -875,7 +875,7 @@ class _Loop:
         key a ``seed=run.seed+i run.num_seeds=1`` run makes: a seed's label in ``results.json``
         names one run, whichever sweep it was vmapped in (seed=0 with 3 seeds and seed=1 with 3
         share seeds 1 and 2; seed 4 of seed=3 with 3 is ``seed=4`` alone, up to vmap's rounding).
-        Runs before 2026-12-24 (43rd session) split one key into the seeds', so their labels did
+        Runs before 2026-12-24 split one key into the seeds', so their labels did
         not: a seed's run there is reproduced by its sweep's own command at its commit. The
         supervised learner's labelled set is one for all vmapped seeds (made from run.seed).
         """

@@ -16,7 +16,7 @@ import numpy as np
 
 from sfjax.mazes import astar
 from sfjax.mazes.world import OBJECT_COLORS, WorldConfig
-from sfjax.mazes.layout import OBJECTS, Layout, load, registered
+from sfjax.mazes.layout import Layout, load, registered
 
 
 WALL_COLOR = (0.25, 0.25, 0.27)
