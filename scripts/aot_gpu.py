@@ -2,7 +2,7 @@
 (Triton -> PTX -> cubin) and the whole K-seed SF update, with the kernels XLA would launch.
 
   python scripts/aot_gpu.py [--seeds 16] [--batch 64] [--blocks 64x128,128x128]
-      [--update-variants matmul,implicit,matmul:fused] [--top 8] [--out FILE.json]
+      [--update-variants matmul,implicit] [--top 8] [--out FILE.json]
 
 Deviceless ahead-of-time compilation (jax.experimental.topologies with an XLA GPU target config):
 XLA runs its whole GPU pipeline, Triton's compile of every ``pallas_call`` and ptxas included, for
@@ -254,9 +254,9 @@ def main(argv=None):
     p.add_argument(
         "--update-variants",
         default="matmul,implicit",
-        help="comma list of CONV_IMPL[-KERNEL_LAYOUT][:ADAM_IMPL][+cast][+mu16] for the update "
+        help="comma list of CONV_IMPL[-KERNEL_LAYOUT][+cast][+mu16] for the update "
         "(+cast: agent.weight_copy=false, +mu16: agent.adam_mu_dtype=bfloat16), "
-        "e.g. matmul,implicit,matmul:fused,implicit-gemm+cast,implicit-gemm+mu16",
+        "e.g. matmul,implicit,implicit-gemm+cast,implicit-gemm+mu16",
     )
     p.add_argument("--top", type=int, default=8, help="the update's largest ops listed")
     p.add_argument("--out", default=None)
@@ -270,7 +270,7 @@ def main(argv=None):
     from jax.experimental import topologies
     from jax.sharding import NamedSharding, PartitionSpec
 
-    from sfjax.agent import implicit_gemm, layers
+    from sfjax.kernels import conv, implicit_gemm
 
     cfg = open(args.target_config, encoding="utf-8").read() if args.target_config else H100
     topo = topologies.get_topology_desc(platform="cuda", target_config=cfg, topology="1x1x1")
@@ -289,7 +289,7 @@ def main(argv=None):
     report["layers"] = []
     measured_tiles, implicit_gemm.LAYER_TILES = implicit_gemm.LAYER_TILES, {}  # each layer at every tile
     for name, size, cin, cout, k, s, pad, transposed in implicit_gemm.PAPER_LAYERS:
-        op = layers.conv_transpose2d_implicit if transposed else layers.conv2d_implicit
+        op = conv.conv_transpose2d_implicit if transposed else conv.conv2d_implicit
         x, w = sds((K, B, size, size, cin), jnp.bfloat16), sds((K, k, k, cin, cout), jnp.bfloat16)
         loss = lambda x, w: jnp.sum(op(x, w, (s, s), pad, "pallas").astype(jnp.float32))
         for bm, bn in tiles:  # the module's tile sizes are read when a kernel is traced
@@ -320,17 +320,14 @@ def main(argv=None):
         import sfjax
         from sfjax.agent import trainer
         from sfjax.agent.config import AgentConfig, NetworkConfig, RunConfig
-        from sfjax.agent.train_bench import split_variant  # the bench's suffixes (+cast, +mu16)
+        from sfjax.bench.train_bench import split_variant  # the bench's suffixes (+cast, +mu16)
 
         report["update"] = {}
         for variant in args.update_variants.split(","):
             base, changes = split_variant(variant)
-            impl, _, adam = base.partition(":")
-            impl, _, layout = impl.partition("-")  # implicit-gemm: network.kernel_layout=gemm
+            impl, _, layout = base.partition("-")  # implicit-gemm: network.kernel_layout=gemm
             # as `python -m sfjax.bench train`: two task slots, the update in a loop (its carry in place)
-            agent = dataclasses.replace(
-                AgentConfig(), replay_capacity=4096, max_tasks=2, adam_impl=adam or "optax", **changes
-            )
+            agent = dataclasses.replace(AgentConfig(), replay_capacity=4096, max_tasks=2, **changes)
             net = dataclasses.replace(NetworkConfig(), dtype="bfloat16", conv_impl=impl, kernel_layout=layout or "hwio")
             stage = trainer.make_stage(agent, net, RunConfig(num_envs=80), sfjax.make_env("map3"), 0)
             state = jax.tree_util.tree_map(lambda a: sds((K,) + a.shape, a.dtype), stage.abstract_state())

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from sfjax import bench
-from sfjax.agent import train_bench
+from sfjax.bench import train_bench
 
 FIELDS = {"value", "unit", "device", "jax", "n", "maze", "command", "date"}
 # A paper-shaped network at toy widths, so that XLA:CPU compiles the update in seconds.
@@ -82,7 +82,7 @@ def _small_fill(monkeypatch):
 def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     _small_fill(monkeypatch)
     out = tmp_path / "bench.json"
-    # One variant besides the default and one --adam step keep every record kind covered; each
+    # One variant besides the default keeps every record kind covered; each
     # more costs XLA:CPU compiles (tests/test_layers.py and tests/test_adam.py check their math).
     bench.main(
         [
@@ -103,8 +103,6 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
             "--unfused",
             "--profile",
             str(tmp_path / "prof"),
-            "--adam",
-            "fused",
             "--hlo",
             str(tmp_path / "hlo"),
             "--env",
@@ -129,7 +127,7 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     assert g["conv_impl"] == "matmul" and g["kernel_layout"] == "gemm" and g["value"] > 0
     assert recs["train.sf.updates_per_s.bfloat16-matmul-gemm"]["seeds"] == 2
     assert "kernel_layout" not in recs["train.sf.updates_per_s.bfloat16-matmul"]
-    assert "train.sf.updates_per_s.bfloat16-phase" not in recs
+    assert "train.sf.updates_per_s.bfloat16-implicit" not in recs
     u = recs["train.sf.updates_per_s.unfused"]  # --unfused: the two-pass reference and the ratio
     assert u["fused_update"] is False and u["seeds"] == 2 and recs["train.sf.updates_per_s.1seed.unfused"]["value"] > 0
     ratio = recs["train.sf.fused_over_unfused"]["value"]
@@ -138,9 +136,6 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
         assert recs[f"train.sf.part.{part}"]["value"] > 0 and recs[f"train.sf.part.{part}.2seeds"]["n"] == 2
     assert recs["train.sf.part.decoder.2seeds.bfloat16-matmul-gemm"]["value"] > 0  # the other variant's decoder
     assert "train.sf.part.eq6.bfloat16-matmul-gemm" not in recs
-    r = recs["train.sf.updates_per_s.adam_fused"]  # --adam: the step against optax in the same run
-    assert r["adam_impl"] == "fused" and r["seeds"] == 2 and r["max_abs_diff_vs_optax"] < 1e-6
-    assert recs["train.sf.adam_fused_over_optax"]["value"] > 0 and "train.sf.updates_per_s.adam_pallas" not in recs
     assert (tmp_path / "hlo" / "update_k2.hlo.txt.gz").stat().st_size > 0  # --hlo
     prof = _load(tmp_path / "prof" / "kernels.json")  # --profile: the trace's per-event summary
     assert prof["seeds"] == 2 and prof["kernels"] and prof["kernels"][0]["total_ms"] > 0
@@ -148,32 +143,18 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
 
 
 def test_variant_suffixes_are_agent_changes_in_any_order():
-    from sfjax.agent.train_bench import split_variant
+    from sfjax.bench.train_bench import split_variant
 
     want = ("bfloat16-implicit-gemm", {"weight_copy": False, "adam_mu_dtype": "bfloat16"})
     assert split_variant("bfloat16-implicit-gemm+cast+mu16") == want
     assert split_variant("bfloat16-implicit-gemm+mu16+cast") == want
     assert split_variant("bfloat16-matmul") == ("bfloat16-matmul", {})
-    from sfjax.agent.train_bench import split_variant_all  # +encmm: a NetworkConfig change
-
-    assert split_variant_all("bfloat16-chain-gemm+encmm+mu16") == (
-        "bfloat16-chain-gemm",
-        {"adam_mu_dtype": "bfloat16"},
-        {"encoder_impl": "matmul"},
-    )
-    assert split_variant("bfloat16-chain-gemm+mu16+encmm") == ("bfloat16-chain-gemm", {"adam_mu_dtype": "bfloat16"})
-    assert split_variant_all("bfloat16-chain-gemm+mu16+conv2mm")[2] == {"encoder_impl": ("chain", "chain", "matmul")}
     assert split_variant("bfloat16-matmul+mu16+sr") == (
         "bfloat16-matmul",
         {"adam_mu_dtype": "bfloat16", "adam_mu_rounding": "stochastic"},
     )
     with pytest.raises(SystemExit, match=r"unknown --variants bfloat16-matmul\+fast; valid: .*\+mu16"):
         bench.main(["train", "--maze", "map1", "--variants", "bfloat16-matmul+fast"])
-
-
-def test_bench_train_refuses_an_unknown_adam_impl():
-    with pytest.raises(SystemExit, match="unknown --adam sgd; valid: optax, fused, pallas"):
-        bench.main(["train", "--maze", "map1", "--adam", "fused,sgd"])
 
 
 def test_bench_train_refuses_a_bad_kernel_constant():
@@ -189,7 +170,7 @@ def test_bench_train_refuses_a_bad_kernel_constant():
 
 def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeypatch):
     """... and --kernel sets implicit_gemm's launch constants before any trace, recorded."""
-    from sfjax.agent import implicit_gemm as ig
+    from sfjax.kernels import implicit_gemm as ig
 
     monkeypatch.setattr(ig, "DW_SHIFTS_TOGETHER", ig.DW_SHIFTS_TOGETHER)  # put back after
     _small_fill(monkeypatch)

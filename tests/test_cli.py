@@ -225,12 +225,6 @@ def test_every_task_and_agent_composes_and_validates():
     assert s.agent.lr == 5e-5 and s.agent.learning_starts == 10000
     assert cli.build(cli.compose(["task=map5", "agent=supervised"])).agent.lr == 2.5e-4
     assert cli.build(cli.compose(["agent=supervised"])).agent.lr == 2.5e-4
-    # one conv_impl per encoder layer, a tuple as the NetworkConfig's other lists are
-    assert cli.build(cli.compose(["network.encoder_impl=[chain,chain,matmul]"])).net.encoder_impl == (
-        "chain",
-        "chain",
-        "matmul",
-    )
     # preset=gpu_fast: the update's fast form (configs/preset/gpu_fast.yaml), the paper network kept
     s = cli.build(cli.compose(["task=map3_to_map4", "agent=sf_rl_transfer", "preset=gpu_fast"]))
     assert (s.net.conv_impl, s.net.kernel_layout, s.agent.adam_mu_dtype, s.agent.adam_mu_rounding) == (
@@ -280,12 +274,6 @@ def test_every_task_and_agent_composes_and_validates():
             ["agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16"],
         ),
         (["agent.adam_mu_rounding=up"], ["agent.adam_mu_rounding='up' is not one of nearest, stochastic"]),
-        (["network.encoder_impl=fast"], ["network.encoder_impl='fast' is not one of xla, matmul", "null"]),
-        (
-            ["network.encoder_impl=[chain,matmul]"],
-            ["network.encoder_impl=['chain', 'matmul'] names 2 layers", "network.conv_features has 3"],
-        ),
-        (["network.encoder_impl=[chain,chain,fast]"], ["network.encoder_impl[2]='fast' is not one of xla, matmul"]),
         (
             ["network.kernel_layout=gemm", "network.conv_impl=xla"],
             ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"],
@@ -311,6 +299,18 @@ def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):
         cli.check_overrides(overrides)
     for s in says:
         assert s in str(e.value)
+
+
+def test_a_saved_config_may_name_a_removed_option_with_the_kept_behaviour():
+    """cli.compose.RETIRED: a run's config.yaml written before an option was removed still builds
+    (resume, sfjax.pose) where it names the behaviour kept, and is refused where it asks for another."""
+    saved = cli.train_config(cli.compose([]))
+    for section, keys in cli.RETIRED.items():
+        for key, kept in keys.items():
+            old = {**saved, section: {**saved[section], key: kept}}
+            assert cli.build(cli.drop_retired(old)) == cli.build(saved)
+            with pytest.raises(cli.ConfigError, match=f"{section}.{key}=.*this option was removed"):
+                cli.drop_retired({**saved, section: {**saved[section], key: "something else"}})
 
 
 def test_a_bad_sweep_value_fails_before_the_first_job():
@@ -439,39 +439,6 @@ def test_old_tasks_are_also_tested_with_the_other_equation(tmp_path, stub_env):
     assert report.main([str(tmp_path / "sweep")]) == 0
     table = open(tmp_path / "sweep" / "table1.md").read()
     assert "| map1 | sf_rl_transfer (Eq. 9) | map1 / map2 |" in table
-
-
-class FakeGroupedStage(FakeStage):
-    """As FakeStage, testing a stage's tasks in one program (the real Stage.eval_groups with
-    run.eval_tasks_together): evaluate_tasks counts its calls."""
-
-    calls: list = []
-
-    def eval_groups(self, tasks):
-        return [tuple(tasks)] if len(tasks) > 1 else [(t,) for t in tasks]
-
-    def evaluate_tasks(self, ts, rngs, tasks):
-        self.calls.append(tuple(tasks))
-        return [self.evaluate(ts, r, t) for r, t in zip(rngs, tasks)]
-
-
-def test_a_stage_s_tests_run_by_its_eval_groups(tmp_path, stub_env):
-    """A transfer stage's tests of both maps run as one call of evaluate_tasks per test point,
-    with the keys and numbers of one test after another; the rows say which tasks shared it."""
-    overrides = ["task=map1_to_map2", "agent=sf_rl_transfer"] + TINY
-    fake_run(tmp_path / "one", overrides)
-    FakeGroupedStage.calls.clear()
-    fake_run(tmp_path / "grouped", overrides, make_stage=lambda *a: FakeGroupedStage(*a))
-    assert FakeGroupedStage.calls == [(0, 1)] * 5  # stage 1's test points: 0, 500, ..., 2000
-    one, grouped = (
-        [r for r in runlog.read_rows(tmp_path / d / "metrics.jsonl") if r["event"] == "eval"]
-        for d in ("one", "grouped")
-    )
-    assert [r.get("eval_group") for r in grouped] == [None] * 5 + [[0, 1]] * 10
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in runlog.TIMING_KEYS + ("eval_group",)} for r in rows]
-    assert strip(grouped) == strip(one)
-    pairs = [r["seconds"] for r in grouped[5:]]
-    assert pairs[0::2] == pairs[1::2]  # the program's time, split evenly over its two tasks
 
 
 def test_report_table1_combines_roots_and_writes_nothing_else(tmp_path, stub_env):

@@ -300,11 +300,10 @@ def _assert_same_tests(together, alone):
 
 
 def test_evaluate_tasks_together_gives_each_task_s_own_test(sf_transfer):
-    """The tests of tasks 0 and 1 in one loop (what sfjax.train runs at every test point of a
-    transfer stage) give each the numbers of its own test: a task whose test ended steps on
-    while the other's goes on, and counts nothing more."""
+    """The tests of tasks 0 and 1 in one loop (``python -m sfjax.bench eval`` times it against one
+    after another) give each the numbers of its own test: a task whose test ended steps on while
+    the other's goes on, and counts nothing more."""
     stage, _, states, _ = sf_transfer
-    assert stage.eval_groups([0, 1]) == [(0,), (1,)]  # run.eval_tasks_together=false, the default
     ts = _dev(states[-1])
     keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(4)]
     alone = [stage.evaluate(ts, keys[0], 0), stage.evaluate(ts, keys[1], 1)]
@@ -391,25 +390,23 @@ def test_compile_jobs_compile_the_programs_the_stage_then_runs(env):
 def test_next_stage_compiles_ahead_from_its_abstract_state(env):
     """sfjax.train queues stage k+1's compile jobs for ``abstract_state()`` while stage k trains;
     the TrainState stage k+1 then builds from stage k's has exactly those shapes: its periodic tests
-    (old task and new, as one program: run.eval_tasks_together), final test and chunk compile
-    nothing."""
+    (old task and new), final test and chunk compile nothing."""
     import concurrent.futures
 
     net = dataclasses.replace(NET, psi_hidden=56)  # a width no other test compiles
     agent = dataclasses.replace(UNIT, transfer="sf_transfer")
-    run = dataclasses.replace(UNIT_RUN, eval_tasks_together=True)
-    stage0 = trainer.make_stage(agent, net, run, env, 0)
-    stage1 = trainer.make_stage(agent, net, run, env, 1, old_envs=(env,))
+    stage0 = trainer.make_stage(agent, net, UNIT_RUN, env, 0)
+    stage1 = trainer.make_stage(agent, net, UNIT_RUN, env, 1, old_envs=(env,))
     jobs = stage1.compile_jobs(stage1.abstract_state(), [0, 1])
-    assert len(jobs["eval"]) == 1 and stage1.eval_groups([0, 1]) == [(0, 1)]
+    assert len(jobs["eval"]) == 2
     with concurrent.futures.ThreadPoolExecutor(3) as pool:
         for f in [pool.submit(job) for part_jobs in jobs.values() for job in part_jobs]:
             f.result()
     ts = stage1.init(jax.random.PRNGKey(1), stage0.init(jax.random.PRNGKey(0)))
     _COMPILES[:] = ["counting"]
     rng = jax.random.PRNGKey(5)
-    for group in stage1.eval_groups([0, 1]):  # what sfjax.train tests with
-        stage1.evaluate_tasks(ts, [rng] * len(group), group)
+    for task in (0, 1):  # what sfjax.train tests with
+        stage1.evaluate(ts, rng, task)
     stage1.final_test(ts, 1)
     jax.block_until_ready(stage1.run_chunk(ts))
     n = len(_COMPILES) - 1
@@ -632,33 +629,12 @@ def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
         U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=1.0, fused_update=False), L0.model, L0.k)
 
 
-@pytest.mark.parametrize("impl", ["fused", "pallas"])
-def test_adam_impls_give_the_update_of_optax(request, monkeypatch, impl):
-    """agent.adam_impl changes how the clipped Adam step runs, not what it computes: one
-    SF-RL-Transfer update (both SGD steps, the slot masks, B) with each implementation equals the
-    optax one from the same state (the Pallas kernel interpreted on the CPU, on every leaf)."""
-    from sfjax.agent import adam as A, update as U
-
-    monkeypatch.setattr(A, "PALLAS_MIN_SIZE", 256)
-    monkeypatch.setattr(A, "PALLAS_BLOCK", 128)
-    stage, _, states, _ = request.getfixturevalue("sf_transfer")
-    L = stage.learner
-    new = U.SFLearner(dataclasses.replace(L.agent, adam_impl=impl), L.model, L.k)
-    new.opt.pallas_off_gpu = True
-    want, want_l = jax.jit(L.update)(_dev(states[-1]))
-    got, got_l = jax.jit(new.update)(_dev(states[-1]))
-    assert jax.tree_util.tree_structure(got.opt_state) == jax.tree_util.tree_structure(want.opt_state)
-    close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    jax.tree_util.tree_map(close, (got.params, got.opt_state, got_l), (want.params, want.opt_state, want_l))
-    assert not _equal(_host(want.params), _host(states[-1].params))  # the update moved something
-
-
 def test_gemm_kernel_layout_trains_the_same_network(env):
     """network.kernel_layout=gemm stores the deconv kernels in their GEMM's order: the same draws
     re-ordered, so from the same key the stage acts, learns and tests the same. Three chunks
     (updates included) give the same losses, and the same parameters and Adam moments once the
     kernels are put back in [kh, kw, cin, cout]."""
-    from sfjax.agent import layers
+    from sfjax.kernels import conv
 
     net_h = dataclasses.replace(NET, decoder_upsample="deconv", conv_impl="matmul")
     net_g = dataclasses.replace(net_h, kernel_layout="gemm")
@@ -674,8 +650,8 @@ def test_gemm_kernel_layout_trains_the_same_network(env):
     assert int(th.updates) > 0
     assert any(k.ndim == 6 for k in jax.tree_util.tree_leaves(tg.params["decoder"]))
     close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-    jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.params, th.params), th.params)
-    jax.tree_util.tree_map(close, layers.tree_to_hwio(tg.opt_state, th.opt_state), th.opt_state)
+    jax.tree_util.tree_map(close, conv.tree_to_hwio(tg.params, th.params), th.params)
+    jax.tree_util.tree_map(close, conv.tree_to_hwio(tg.opt_state, th.opt_state), th.opt_state)
     jax.tree_util.tree_map(close, mg, mh)
 
 
@@ -686,7 +662,7 @@ def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
     the same losses, parameters and Adam moments in float32, with the kernels' XLA reference
     (``impl='auto'`` on a CPU) and with the Pallas kernels themselves in the interpreter. A 32x32
     frame, so that the decoder's last two layers (from 8x8 up) do run as one chain."""
-    from sfjax.agent import implicit_chain, implicit_gemm
+    from sfjax.kernels import conv, implicit_chain, implicit_gemm
 
     env32 = sfjax.make_env(parse(TINY, name="tiny4x5"), image_size=32, obs="rgb", step_limit=20)
     monkeypatch.setattr(implicit_gemm, "AUTO_IMPL", impl)  # what the layers' impl='auto' calls take
@@ -704,16 +680,14 @@ def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
             ms.append(_host(m))
         runs[form] = (_host(ts), ms)
     assert chained and set(chained) == {2}  # the chain ran, over up_2 and up_3
-    from sfjax.agent import layers
-
     (tm, mm) = runs["matmul"]  # each form's GEMM layout of the decoder's kernels, back in hwio
     assert int(tm.updates) >= 4  # past learning_starts and a ψ⁻ copy (every 3 updates)
-    hw_p, hw_o = layers.tree_to_hwio(tm.params), layers.tree_to_hwio(tm.opt_state)  # matmul's: taps order
+    hw_p, hw_o = conv.tree_to_hwio(tm.params), conv.tree_to_hwio(tm.opt_state)  # matmul's: taps order
     close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
     for form in ("implicit", "chain"):
         t, m = runs[form]
-        jax.tree_util.tree_map(close, layers.tree_to_hwio(t.params, hw_p), hw_p)
-        jax.tree_util.tree_map(close, layers.tree_to_hwio(t.opt_state, hw_o), hw_o)
+        jax.tree_util.tree_map(close, conv.tree_to_hwio(t.params, hw_p), hw_p)
+        jax.tree_util.tree_map(close, conv.tree_to_hwio(t.opt_state, hw_o), hw_o)
         jax.tree_util.tree_map(close, m, mm)
 
 

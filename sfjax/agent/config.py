@@ -8,21 +8,12 @@ here), so ``python -m sfjax.train agent.lr=1e-4`` and ``AgentConfig(lr=1e-4)`` m
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional, Tuple, Union
+from typing import Optional, Tuple
 
 AGENTS = ("sf_rl", "dqn", "supervised")
-ADAM_IMPLS = ("optax", "fused", "pallas")  # agent.adam_impl (agent/adam.py)
 MU_DTYPES = ("float32", "bfloat16")  # agent.adam_mu_dtype (agent/adam.py)
 MU_ROUNDINGS = ("nearest", "stochastic")  # agent.adam_mu_rounding (agent/adam.py)
-CONV_IMPLS = (
-    "xla",
-    "matmul",
-    "phase",
-    "subpixel",
-    "blocks",
-    "implicit",
-    "chain",
-)  # network.conv_impl (agent/layers.py)
+CONV_IMPLS = ("xla", "matmul", "implicit", "chain")  # network.conv_impl (agent/layers.py)
 KERNEL_LAYOUTS = ("hwio", "gemm")  # network.kernel_layout (agent/layers.py)
 GEMM_LAYOUT_IMPLS = ("matmul", "implicit", "chain")  # the conv_impls whose deconvs have a GEMM-order kernel
 # How stage k > 1 starts from stage k-1:
@@ -63,30 +54,16 @@ class NetworkConfig:
     psi_hidden: int = 512  # ψ: two FC layers (paper); hidden width not given, = |φ|
     dtype: str = "bfloat16"  # compute dtype on GPU (params and losses fp32); "float32" on CPU
     depth_scale: float = 0.2  # depth metres -> network input (1/5 m: Kinect range ~ [0, 5] m)
-    # How conv layers are computed: "matmul" (the layers as batched GEMMs, sfjax/agent/layers.py),
-    # "phase" / "subpixel" (the same, transposed convs split by output phase) or "xla" (lax
-    # convs). Same parameters, same math (tests/test_layers.py); only speed differs. `python -m sfjax.bench train --seeds 8` on one H200, bf16, paper network:
+    # How conv layers are computed: "matmul" (the layers as batched GEMMs, sfjax/agent/layers.py)
+    # or "xla" (lax convs, the reference). Same parameters, same math (tests/test_layers.py); only
+    # speed differs. `python -m sfjax.bench train --seeds 8` on one H200, bf16, paper network:
     # matmul 731 updates/s for 1 seed and 1432 in total for 8 vmapped seeds; xla 630 and 469
-    # (vmap turns per-seed conv weights into slow grouped convolutions). "phase" / "subpixel"
-    # compute the transposed convs per output phase (same params): slower on an H100 (439 / 531
-    # for 1 seed, 731 / 977 for 16, matmul 735 / 1392). docs/results/bench.json. "blocks": one
-    # exact GEMM per input window + depth-to-space for the decoder's larger layers (no over-sized
-    # tap tensor to overlap-add): slower on an H100, 930 / 1,429 updates/s (1 / 16 seeds) against
-    # matmul's 1,103 / 2,012 in the same run (docs/results/gpu_2026-12-14b/), so not the default.
+    # (vmap turns per-seed conv weights into slow grouped convolutions). docs/results/bench.json.
     # "implicit": every conv and the deconvs from 8x8 up as implicit GEMMs (Pallas kernels on the
-    # GPU, agent/implicit_gemm.py). "chain": the same, with the decoder's block-form deconvs as
-    # one chain whose kernels write the next layer's input layout themselves (agent/
+    # GPU, kernels/implicit_gemm.py). "chain": the same, with the decoder's block-form deconvs as
+    # one chain whose kernels write the next layer's input layout themselves (kernels/
     # implicit_chain.py: 2.33 GB of layout moves fewer by count). Same parameters as "implicit".
     conv_impl: str = "matmul"
-    # The encoder φ's conv_impl where it should differ from the decoder's (None: conv_impl's),
-    # e.g. encoder_impl=matmul with conv_impl=chain: the decoder's chain of kernels, the encoder
-    # as XLA's GEMMs (2,834 updates/s at 32 seeds on an H100 against the chain's 3,034). Or one
-    # name per conv layer, e.g. [chain, chain, matmul] (on the command line
-    # network.encoder_impl=[chain,chain,matmul]): φ's conv_2 alone as XLA's GEMM, which keeps the
-    # chain's rate (3,041). Built to split by layer a learning gap that 24 reference seeds later
-    # showed was the reference's draw (docs/RESULTS.md, "The chain with μ rounded stochastically,
-    # twenty-four seeds a side"); preset=gpu_fast is the form to use.
-    encoder_impl: Union[None, str, tuple] = None
     # How the decoder's deconvolution kernels are stored: "hwio" ([kh, kw, cin, cout], as
     # nn.ConvTranspose) or "gemm" (in the order their GEMM reads them, layers.taps_order /
     # blocks_order: the same initial values, re-ordered, so the same network and the same
@@ -193,15 +170,6 @@ class AgentConfig:
     # two passes, D_R sampled independently of D_T. The paper alternates the two steps and does
     # not say whether their batches are shared; both batches are uniform draws from the replay.
     fused_update: bool = True
-    # How the clipped Adam step runs (sfjax/agent/adam.py): "optax" (optax's chain: several
-    # passes over every parameter), "fused" (one elementwise expression per leaf) or "pallas"
-    # (one kernel per large leaf on the GPU, one read and one write of p, g, μ, ν; the fused
-    # expression elsewhere). Same optimiser state and maths (tests/test_adam.py); only speed and
-    # floating-point rounding order differ. One H100, 16 seeds: optax 2,006, fused 2,004, pallas
-    # 1,852 updates/s (XLA already fuses optax's step into multi-output loops near bandwidth),
-    # measured before fused / pallas skipped the task slots a stage cannot move (adam.py).
-    # The ψ⁻ copy skips those slots under every impl.
-    adam_impl: str = "optax"
     # The dtype Adam's first moment μ is stored in (optax's mu_dtype: each step computes μ in
     # fp32 and rounds it when storing it; ν and the master weights stay fp32 under every choice:
     # bf16's 8-bit mantissa would lose ν's (1 - β2) = 0.001 increments). The paper names ADAM
@@ -213,8 +181,7 @@ class AgentConfig:
     # up or down at random, E[stored] = μ; adam.py says why). With μ in bf16 rounded to nearest,
     # 50 SF-RL updates put ω 1.1-1.65x further from float32's than μ in fp32 did, on five states
     # (docs/RESULTS.md); stochastic rounding is the usual remedy for a drifting low-precision
-    # accumulator, and on an H100 it keeps ω as close as fp32 μ's. bfloat16 μ only, adam_impl
-    # optax or fused. With the chain (preset=gpu_fast): 3,033 updates/s at 32 seeds, 0.2% below
+    # accumulator, and on an H100 it keeps ω as close as fp32 μ's. bfloat16 μ only. With the chain (preset=gpu_fast): 3,033 updates/s at 32 seeds, 0.2% below
     # nearest's, and Map3 learned as the default over 24 seeds a side (docs/RESULTS.md).
     adam_mu_rounding: str = "nearest"
     # Keep the weights in the compute dtype beside the fp32 master weights (TrainState.
@@ -240,13 +207,6 @@ class RunConfig:
     # total), but each test iteration is one latency-bound env step of the whole batch, so 64 envs
     # take ~79 iterations for the window where 16 took 313 (plus each counted episode's tail).
     eval_envs: int = 64
-    # true: a stage that tests several maps (a transfer stage tests tasks 0..k at every point)
-    # runs their tests as one program whose loop steps all their envs together
-    # (Stage.evaluate_tasks): the same numbers as one test after another (tests/test_trainer.py),
-    # with the latency-bound iterations shared, but every map steps until the longest test ends.
-    # Off until timed on a GPU (`python -m sfjax.bench eval`, docs/RESULTS.md, "A stage's tests
-    # together"); on the 2-core CPU it was 1.18x faster, for tests of equal length (untrained).
-    eval_tasks_together: bool = False
     final_test_episodes: int = 50  # (paper) 50 random starts
     test_seed: int = 12345  # the final test's starts come from this seed, never seen in training
     chunk_steps: int = 2000  # env steps per jitted chunk (a thin Python loop logs between chunks)
@@ -271,8 +231,8 @@ def steps_of_stage(run: RunConfig, k: int) -> int:
     return int(run.steps_per_stage if run.stage_steps is None else run.stage_steps[k])
 
 
-def check_mu_rounding(rounding: str, mu_dtype: str, impl: str) -> None:
-    """agent.adam_mu_rounding against the μ dtype and Adam impl it needs."""
+def check_mu_rounding(rounding: str, mu_dtype: str) -> None:
+    """agent.adam_mu_rounding against the μ dtype it needs."""
     if rounding not in MU_ROUNDINGS:
         raise ValueError(f"agent.adam_mu_rounding={rounding!r} is not one of {', '.join(MU_ROUNDINGS)}")
     if rounding == "stochastic" and mu_dtype != "bfloat16":
@@ -280,8 +240,6 @@ def check_mu_rounding(rounding: str, mu_dtype: str, impl: str) -> None:
             f"agent.adam_mu_rounding=stochastic needs agent.adam_mu_dtype=bfloat16, got {mu_dtype!r} "
             "(a float32 μ is stored exactly)"
         )
-    if rounding == "stochastic" and impl == "pallas":
-        raise ValueError("agent.adam_mu_rounding=stochastic needs agent.adam_impl optax or fused, got 'pallas'")
 
 
 def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskConfig) -> None:
@@ -297,20 +255,6 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"network.decoder_upsample={net.decoder_upsample!r} is not one of deconv, resize_conv")
     if net.conv_impl not in CONV_IMPLS:
         raise ValueError(f"network.conv_impl={net.conv_impl!r} is not one of {', '.join(CONV_IMPLS)}")
-    if isinstance(net.encoder_impl, (tuple, list)):
-        if len(net.encoder_impl) != len(net.conv_features):
-            raise ValueError(
-                f"network.encoder_impl={list(net.encoder_impl)} names {len(net.encoder_impl)} layers; "
-                f"network.conv_features has {len(net.conv_features)}: give one name, or one per layer"
-            )
-        for i, impl in enumerate(net.encoder_impl):
-            if impl not in CONV_IMPLS:
-                raise ValueError(f"network.encoder_impl[{i}]={impl!r} is not one of {', '.join(CONV_IMPLS)}")
-    elif net.encoder_impl is not None and net.encoder_impl not in CONV_IMPLS:
-        raise ValueError(
-            f"network.encoder_impl={net.encoder_impl!r} is not one of {', '.join(CONV_IMPLS)} "
-            f"(or null: network.conv_impl's; or a list, one per conv layer)"
-        )
     if net.kernel_layout not in KERNEL_LAYOUTS:
         raise ValueError(f"network.kernel_layout={net.kernel_layout!r} is not one of {', '.join(KERNEL_LAYOUTS)}")
     if net.kernel_layout == "gemm" and net.conv_impl not in GEMM_LAYOUT_IMPLS:
@@ -384,10 +328,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         raise ValueError(f"agent.replay_float_dtype={agent.replay_float_dtype!r} is not one of float16, float32")
     if agent.old_task_eq not in (0, 8, 9):
         raise ValueError(f"agent.old_task_eq={agent.old_task_eq!r} is not one of 0 (auto), 8, 9")
-    if agent.adam_impl not in ADAM_IMPLS:
-        raise ValueError(f"agent.adam_impl={agent.adam_impl!r} is not one of {', '.join(ADAM_IMPLS)}")
     if agent.adam_mu_dtype not in MU_DTYPES:
         raise ValueError(f"agent.adam_mu_dtype={agent.adam_mu_dtype!r} is not one of {', '.join(MU_DTYPES)}")
-    check_mu_rounding(agent.adam_mu_rounding, agent.adam_mu_dtype, agent.adam_impl)
+    check_mu_rounding(agent.adam_mu_rounding, agent.adam_mu_dtype)
     if agent.update_every < 1:
         raise ValueError(f"agent.update_every must be >= 1, got {agent.update_every}")

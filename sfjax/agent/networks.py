@@ -35,7 +35,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sfjax.agent import implicit_chain, layers
+from sfjax.agent import layers
+from sfjax.kernels import implicit_chain
 
 Dtype = Any
 IntOrPair = Union[int, Tuple[int, int]]
@@ -336,8 +337,6 @@ class SFNetwork(nn.Module):
     param_dtype: Dtype = jnp.float32
     conv_impl: str = "xla"
     kernel_layout: str = "hwio"
-    # φ's conv_impl where it differs from the decoder's (None: conv_impl): one name, or one per conv layer
-    encoder_impl: Optional[Union[str, Tuple[str, ...]]] = None
 
     def setup(self):
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
@@ -351,7 +350,7 @@ class SFNetwork(nn.Module):
             self.depth_scale,
             normalize=self.phi_norm,
             name="phi",
-            conv_impl=self.encoder_impl or self.conv_impl,
+            conv_impl=self.conv_impl,
             **kw,
         )
         self.decoder = Decoder(

@@ -40,15 +40,6 @@ class CompileJobs(Protocol):
 
 
 @runtime_checkable
-class EvalGroups(Protocol):
-    def eval_groups(self, tasks: Sequence[int]) -> list[tuple]:
-        """How the periodic tests of ``tasks`` run: one tuple of tasks per program."""
-
-    def evaluate_tasks(self, ts, rngs: Sequence, tasks: Sequence[int]) -> list[Mapping]:
-        """The periodic tests of a group of tasks in one program."""
-
-
-@runtime_checkable
 class OldTaskEqs(Protocol):
     def old_task_eqs(self, task: int) -> tuple:
         """The test-time equations of an old task, the configured one first (() for none);

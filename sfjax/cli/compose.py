@@ -509,6 +509,33 @@ def _stages(task: C.TaskConfig, per_stage, env: dict) -> tuple[list, list, list,
     return maps, sources, overrides, shapes
 
 
+# Options removed from the config, each with the one behaviour kept: a run's saved config.yaml
+# that still names one (resume, sfjax.pose) is read where it holds that value, refused otherwise.
+RETIRED = {
+    "agent": {"adam_impl": "optax"},
+    "network": {"encoder_impl": None},
+    "run": {"eval_tasks_together": False},
+}
+
+
+def drop_retired(sections: dict) -> dict:
+    """A saved run config's sections without the ``RETIRED`` keys that hold the behaviour kept;
+    ConfigError for one that asks for another."""
+    out = dict(sections)
+    for name, retired in RETIRED.items():
+        d = out.get(name)
+        if not isinstance(d, dict) or not retired.keys() & d.keys():
+            continue
+        for key in sorted(retired.keys() & d.keys()):
+            if d[key] != retired[key]:
+                raise ConfigError(
+                    f"{name}.{key}={d[key]!r}: this option was removed; a config may name it only with "
+                    f"{retired[key]!r}, the behaviour that was kept"
+                )
+        out[name] = {k: v for k, v in d.items() if k not in retired}
+    return out
+
+
 def train_config(cfg) -> dict:
     """The resolved sections that define a run (written to <run dir>/config.yaml)."""
     d = _plain(cfg) if isinstance(cfg, DictConfig) else dict(cfg)

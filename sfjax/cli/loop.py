@@ -6,7 +6,7 @@
         A* test of map k; a test on every task i <= k at env step 0
         while stage.env_steps(ts) < steps_of_stage(run, k):
             ts, m = stage.run_chunk(ts)            # a row of metrics.jsonl per chunk
-            every run.eval_every steps: the tests of tasks 0..k, by stage.eval_groups
+            every run.eval_every steps: the tests of tasks 0..k
             every checkpoint.every_chunks chunks: an orbax checkpoint
         stage.final_test(ts, i) for i <= k;  a checkpoint
     results.json (Table 1 rows)
@@ -25,7 +25,7 @@ from typing import Callable
 
 from sfjax import report, runlog
 from sfjax.agent import config as C
-from sfjax.agent.stage import AbstractState, EvalGroups, OldTaskEqs, WeightCopy
+from sfjax.agent.stage import AbstractState, OldTaskEqs, WeightCopy
 from sfjax.cli.compile_ahead import BackgroundCompiler
 from sfjax.cli.compose import Setup
 from sfjax.cli.memory import check_state_memory
@@ -331,20 +331,14 @@ class Loop:
         ckpts.save(meta["position"], ts, dict(meta))
 
     def _evaluate(self, stage, ts, k, meta):
-        """The periodic tests of tasks 0..k, by the stage's groups (``EvalGroups``: all in one
-        program, or one each). A row's ``seconds`` is its group's wall time split evenly over the
-        group (their sum is the time the tests took); ``eval_group`` lists the tasks that shared
-        its program when there were several."""
-        tasks = self.tasks(k)
-        for group in stage.eval_groups(tasks) if isinstance(stage, EvalGroups) else [(i,) for i in tasks]:
-            keys = [self.key(1, k, meta["env_steps"], i) for i in group]
+        """The periodic tests of tasks 0..k, one after another; a row's ``seconds`` is its test's
+        wall time."""
+        for i in self.tasks(k):
             t0 = time.monotonic()
-            evs = stage.evaluate_tasks(ts, keys, group) if len(group) > 1 else [stage.evaluate(ts, keys[0], group[0])]
-            seconds = (time.monotonic() - t0) / len(group)  # (host values: the tests have run)
-            extra = dict(eval_group=list(group)) if len(group) > 1 else {}
-            for i, ev in zip(group, evs):
-                row = dict(event="eval", stage=k, map=self.s.maps[k], task=i, task_map=self.s.maps[i])
-                self._write(dict(**row, **self._at(meta), seconds=seconds, **extra), runlog.to_jsonable(dict(ev)))
+            ev = stage.evaluate(ts, self.key(1, k, meta["env_steps"], i), i)
+            seconds = time.monotonic() - t0  # (host values: the test has run)
+            row = dict(event="eval", stage=k, map=self.s.maps[k], task=i, task_map=self.s.maps[i])
+            self._write(dict(**row, **self._at(meta), seconds=seconds), runlog.to_jsonable(dict(ev)))
 
     def _final_test(self, stage, ts, k, i, meta):
         """The Table 1 test of task i after stage k. An SF-RL old task (i < k with task slots) is

@@ -11,7 +11,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from sfjax import runlog
-from sfjax.cli.compose import CONFIG, TRAIN_KEYS, ConfigError, Setup, _plain, build, train_config
+from sfjax.cli.compose import CONFIG, TRAIN_KEYS, ConfigError, Setup, _plain, build, drop_retired, train_config
 
 RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra")  # may differ on resume: change nothing computed
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
@@ -91,7 +91,7 @@ def _saved_config(cfg, run_dir: str):
     if not os.path.exists(path):
         return cfg
     saved = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
-    saved = {k: saved.get(k) for k in TRAIN_KEYS}
+    saved = drop_retired({k: saved.get(k) for k in TRAIN_KEYS})
     now = train_config(cfg)
     if saved.get("trainer") is None:
         saved["trainer"] = now["trainer"]

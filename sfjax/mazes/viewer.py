@@ -16,7 +16,7 @@ import numpy as np
 
 from sfjax.mazes import astar
 from sfjax.mazes.world import OBJECT_COLORS, WorldConfig
-from sfjax.mazes.layout import OBJECTS, Layout, load, registered
+from sfjax.mazes.layout import Layout, load, registered
 
 
 WALL_COLOR = (0.25, 0.25, 0.27)
@@ -186,7 +186,7 @@ def maps_table(names: Sequence[str] | None = None) -> str:
         st = astar.mean_optimal_steps(lay)
         paper = PAPER_ASTAR.get(name)
         ps, pr = (f"{paper[0]:.2f} ± {paper[1]:.2f}", f"{paper[2]:.3f} ± {paper[3]:.3f}") if paper else ("–", "–")
-        letters = "".join(sorted(l for *_, l in lay.objects))
+        letters = "".join(sorted(obj for *_, obj in lay.objects))
         lines.append(
             f"| {name} | {lay.shape[0]} x {lay.shape[1]} | {int(lay.free.sum())} | {len(lay.objects)} ({letters}) "
             f"| {lay.meta.get('step_limit', '–')} | {lay.meta.get('obs', 'default')} "

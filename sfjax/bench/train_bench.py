@@ -13,13 +13,10 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   ``agent.fused_update=False`` (Eq. 6 and Eq. 7 as two passes on two batches), and
   ``train.sf.fused_over_unfused``, the K-seed ratio.
 * with ``--breakdown``, ``train.sf.part.*``: the update's parts timed alone (see ``_breakdown``).
-* with ``--adam optax,fused,pallas``, ``train.sf.updates_per_s[.1seed].adam_<impl>``: the default
-  network's update with each ``agent.adam_impl`` (``sfjax.agent.adam``), and
-  ``train.sf.adam_<impl>_over_optax``, the K-seed ratio against optax's step in the same run.
 * with ``--hlo DIR``: the compiled HLO of the default K-seed update (``DIR/update_k<K>.hlo.txt.gz``;
   its fusion names are the profile's kernel names).
 * with ``--profile DIR``: a JAX profiler trace of ``--updates`` K-seed updates in DIR and its
-  per-kernel summary (``DIR/kernels.json``, the top 30 printed; ``sfjax.profiling``).
+  per-kernel summary (``DIR/kernels.json``, the top 30 printed; ``sfjax.bench.profiling``).
 * ``train.sf.env_steps_per_s`` (1 seed) and ``...{K}seeds`` (total): whole training chunks at the
   paper's ratio (``--num-envs`` per seed, default 16; one update every 4 env steps): acting, env step with render, replay
   writes and the updates due, with the default network (skipped with ``--no-chunks``).
@@ -49,9 +46,6 @@ VARIANTS = (
     ("float32", "xla", "hwio"),
     ("bfloat16", "xla", "hwio"),
     ("bfloat16", "matmul", "hwio"),
-    ("bfloat16", "phase", "hwio"),
-    ("bfloat16", "subpixel", "hwio"),
-    ("bfloat16", "blocks", "hwio"),
     ("bfloat16", "implicit", "hwio"),
     ("bfloat16", "matmul", "gemm"),
     ("bfloat16", "implicit", "gemm"),
@@ -64,30 +58,18 @@ CAST = "+cast"  # agent.weight_copy=False (the weights cast inside the update)
 MU16 = "+mu16"  # agent.adam_mu_dtype=bfloat16 (Adam's μ stored in bf16)
 SR = "+sr"  # agent.adam_mu_rounding=stochastic (with +mu16: μ in bf16, rounded stochastically)
 SUFFIXES = {CAST: ("weight_copy", False), MU16: ("adam_mu_dtype", "bfloat16"), SR: ("adam_mu_rounding", "stochastic")}
-# ... and those that are NetworkConfig changes
-ENC_MATMUL = "+encmm"  # network.encoder_impl=matmul: φ as XLA's GEMMs, the decoder as the variant says
-CONV2_MATMUL = "+conv2mm"  # network.encoder_impl=[chain,chain,matmul]: φ's conv_2 alone as XLA's GEMM
-NET_SUFFIXES = {ENC_MATMUL: ("encoder_impl", "matmul"), CONV2_MATMUL: ("encoder_impl", ("chain", "chain", "matmul"))}
-
-
-def split_variant_all(name: str):
-    """``name`` -> (the network variant's name, {AgentConfig field: value}, {NetworkConfig field:
-    value}) of its suffixes, in any order."""
-    agent, net = {}, {}
-    while True:
-        suffix = next((x for x in (*SUFFIXES, *NET_SUFFIXES) if name.endswith(x)), None)
-        if suffix is None:
-            return name, agent, net
-        name = name[: -len(suffix)]
-        key, value = SUFFIXES.get(suffix) or NET_SUFFIXES[suffix]
-        (agent if suffix in SUFFIXES else net)[key] = value
 
 
 def split_variant(name: str):
-    """``name`` -> (the network variant's name, {AgentConfig field: value} of its suffixes); the
-    network suffixes are stripped from the name (``split_variant_all`` returns them)."""
-    name, agent, _ = split_variant_all(name)
-    return name, agent
+    """``name`` -> (the network variant's name, {AgentConfig field: value} of its suffixes, in any order)."""
+    agent = {}
+    while True:
+        suffix = next((x for x in SUFFIXES if name.endswith(x)), None)
+        if suffix is None:
+            return name, agent
+        name = name[: -len(suffix)]
+        key, value = SUFFIXES[suffix]
+        agent[key] = value
 
 
 def variant_name(dtype: str, impl: str, layout: str) -> str:
@@ -161,18 +143,8 @@ def _run(args, command, record, timeit, failed):
     if bad:
         raise SystemExit(
             f"bench train: unknown --variants {', '.join(bad)}; valid: {', '.join(names)}, all "
-            "(each may end in "
-            + ", ".join(
-                [f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items()]
-                + [f"{x}: network.{k}={v}" for x, (k, v) in NET_SUFFIXES.items()]
-            )
-            + ")"
+            "(each may end in " + ", ".join(f"{x}: agent.{k}={str(v).lower()}" for x, (k, v) in SUFFIXES.items()) + ")"
         )
-    from sfjax.agent.config import ADAM_IMPLS
-
-    bad = [a for a in (getattr(args, "adam", None) or "").split(",") if a and a not in ADAM_IMPLS]
-    if bad:
-        raise SystemExit(f"bench train: unknown --adam {', '.join(bad)}; valid: {', '.join(ADAM_IMPLS)}")
 
     # A replay filled by the trainer itself: one chunk of FILL env steps, no update due yet.
     stage = trainer.make_stage(agent, default, run1, env, 0)
@@ -194,11 +166,11 @@ def _run(args, command, record, timeit, failed):
     base = (default.dtype, default.conv_impl, default.kernel_layout)
 
     def variant(name):
-        """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate and time
-        where it is the default network, else None."""
-        net_name, changes, net_changes = split_variant_all(name)
+        """One ``--variants`` entry's records (1 seed, then each K); returns the K-seed rate where it
+        is the default network, else None."""
+        net_name, changes = split_variant(name)
         dtype, impl, layout = next(v for v in VARIANTS if variant_name(*v) == net_name)
-        net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout, **net_changes)
+        net = dataclasses.replace(default, dtype=dtype, conv_impl=impl, kernel_layout=layout)
         agent_v = dataclasses.replace(agent, **changes)
         learner = U.SFLearner(agent_v, trainer.build_model(agent_v, net, env), 0)
         is_base = (dtype, impl, layout) == base and agent_v == agent and net == default
@@ -207,7 +179,6 @@ def _run(args, command, record, timeit, failed):
         if layout != "hwio":
             extra["kernel_layout"] = layout
         extra.update({k: v for k, v in changes.items() if getattr(agent, k) != v})
-        extra.update({k: v for k, v in net_changes.items() if getattr(default, k) != v})
         vts = learner.kept(ts) if layout == default.kernel_layout else _with_own_params(learner, ts, stage._dummy_obs)
         if one_seed:
             t1 = timeit(updates(learner, False), vts, reps=reps)
@@ -217,8 +188,8 @@ def _run(args, command, record, timeit, failed):
         got = None
         for i, k in enumerate(seeds):
             tk = timeit(updates(learner, True), _tree_broadcast(vts, k), reps=reps)
-            if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default) and time
-                got = (k * n_upd / tk, tk)
+            if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default)
+                got = k * n_upd / tk
             for tag in tags:
                 yield (
                     record(
@@ -235,7 +206,7 @@ def _run(args, command, record, timeit, failed):
             print(f"  {name}: {k} seeds {k * n_upd / tk:,.0f} updates/s in total", flush=True)
         return got
 
-    fused_k = default_tk = None
+    fused_k = None
     # in the order asked for: where a device command may be cut short, the first ones come back
     for name in chosen:
         try:
@@ -248,7 +219,7 @@ def _run(args, command, record, timeit, failed):
             print(f"  {name}: FAILED, no record: {type(e).__name__}: {first}", flush=True)
             continue
         if got is not None:
-            fused_k, default_tk = got
+            fused_k = got
 
     if getattr(args, "unfused", False):  # the reference: the two SGD steps as two passes
         agent_u = dataclasses.replace(agent, fused_update=False)
@@ -268,11 +239,6 @@ def _run(args, command, record, timeit, failed):
             flush=True,
         )
 
-    for impl in [a for a in (getattr(args, "adam", None) or "").split(",") if a]:
-        yield from _adam_variant(
-            impl, agent, default, env, ts, K, n_upd, reps, updates, timeit, record, maze, command, default_tk, one_seed
-        )
-
     if getattr(args, "hlo", None):  # the K-seed update as XLA compiled it (fusion names = the profile's)
         import gzip
 
@@ -285,7 +251,7 @@ def _run(args, command, record, timeit, failed):
         print(f"compiled HLO of the {K}-seed update: {path}", flush=True)
 
     if getattr(args, "profile", None):  # a trace of the default variant's K-seed updates
-        from sfjax import profiling
+        from sfjax.bench import profiling
 
         learner = U.SFLearner(agent, trainer.build_model(agent, default, env), 0)
         fn, tk_state = updates(learner, True), _tree_broadcast(ts, K)
@@ -341,53 +307,14 @@ def _run(args, command, record, timeit, failed):
     )
     chunk = stage.iterations * args.num_envs  # env steps per seed of one chunk
     yield (record("train.sf.env_steps_per_s", chunk / sec, "env-steps/s", 1, maze, command, **extra))
-    del ts
+    # free the one-seed state before the K-seed stage; rebound, not deleted: ``variant`` closes over ts
+    ts = None
     runk = dataclasses.replace(run1, num_seeds=K)
     stage_k = trainer.make_stage(agent, default, runk, env, 0)
     tsk, _ = stage_k.run_chunk(stage_k.init(jax.random.PRNGKey(0)))
     sec, tsk = _chunks_per_s(stage_k, tsk, reps)
     yield (
         record(f"train.sf.env_steps_per_s.{K}seeds", K * chunk / sec, "env-steps/s", K, maze, command, seeds=K, **extra)
-    )
-
-
-def _adam_variant(
-    impl, agent, net, env, ts, K, n_upd, reps, updates, timeit, record, maze, command, ref_tk=None, one_seed=True
-):
-    """``--adam IMPL``: the default network's update with ``agent.adam_impl=IMPL``, 1 and K seeds,
-    ``train.sf.updates_per_s[.1seed].adam_IMPL``, and ``train.sf.adam_IMPL_over_optax`` (K seeds,
-    against ``adam_impl=optax`` timed in the same run: ``ref_tk``, the default variant's K-seed time,
-    or timed here). Each record carries
-    ``max_abs_diff_vs_optax``: the largest difference of any parameter after one update from the
-    same state, so a kernel that compiles but computes something else shows here."""
-    from sfjax.agent import trainer, update as U
-
-    def learner_of(a):
-        cfg = dataclasses.replace(agent, adam_impl=a)
-        return U.SFLearner(cfg, trainer.build_model(cfg, net, env), 0)
-
-    ref, new = learner_of("optax"), learner_of(impl)
-    one = lambda learner: jax.jit(lambda t: learner.update(t)[0].params)
-    diff = max(
-        float(jnp.max(jnp.abs(a - b)))
-        for a, b in zip(jax.tree_util.tree_leaves(one(new)(ts)), jax.tree_util.tree_leaves(one(ref)(ts)))
-    )
-    extra = dict(
-        batch=agent.batch_size, dtype=net.dtype, conv_impl=net.conv_impl, adam_impl=impl, max_abs_diff_vs_optax=diff
-    )
-    if one_seed:
-        t1 = timeit(updates(new, False), ts, reps=reps)
-        yield record(f"train.sf.updates_per_s.1seed.adam_{impl}", n_upd / t1, "updates/s", 1, maze, command, **extra)
-    tk = timeit(updates(new, True), _tree_broadcast(ts, K), reps=reps)
-    tr = ref_tk if ref_tk is not None else timeit(updates(ref, True), _tree_broadcast(ts, K), reps=reps)
-    yield record(f"train.sf.updates_per_s.adam_{impl}", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
-    yield record(f"train.sf.adam_{impl}_over_optax", tr / tk, "x", K, maze, command, seeds=K, adam_impl=impl)
-    print(
-        f"  adam_impl={impl}: "
-        + (f"1 seed {n_upd / t1:,.0f}, " if one_seed else "")
-        + f"{K} seeds {K * n_upd / tk:,.0f} updates/s (optax {K * n_upd / tr:,.0f}); "
-        f"max |param diff| vs optax after one update {diff:.2e}",
-        flush=True,
     )
 
 
