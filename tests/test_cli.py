@@ -206,6 +206,8 @@ def test_every_task_and_agent_composes_and_validates():
     assert set(agents) == {
         "sf_rl",
         "sf_rl_transfer",
+        "sf_rl_paper",
+        "sf_rl_transfer_paper",
         "sf_rl_omega",
         "sf_rl_omega_psi",
         "dqn",
