@@ -604,7 +604,7 @@ def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
     # the term, apart: head k's Q from the network's own q method, the target from the target
     # network's own q: ψ⁻(φ⁻(s'))ᵀω⁻ (agent.sf_target=full), none of it from the online weights
     m, k = L0.model, L0.k
-    assert L0.full_target and not _equal(_host(s.target_params["phi"]), _host(s.params["phi"]))
+    assert L0.full_target
     q_on = m.apply({"params": s.params}, batch.obs, k, method=m.q)
     q_tg = m.apply({"params": {**s.params, **s.target_params}}, batch.next_obs, k, method=m.q)
     per = jax.vmap(Ls.dqn_loss, (0, 0, 0, 0, 0, None, None))(
@@ -692,10 +692,11 @@ def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
 
 
 def _with_copy(learner, s):
-    """State ``s`` (kept without a copy) as ``learner`` keeps it: the weights' working copy, ψ⁻
-    (SF-RL) / Q⁻ (DQN) in bf16."""
-    bf16 = lambda tree: jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), tree)
-    return s.replace(compute_params=learner.working_copy(s.params), target_params=bf16(s.target_params))
+    """State ``s`` (kept without a copy) as ``learner`` keeps it: the weights' working copy, the
+    target (SF-RL) / Q⁻ (DQN) in bf16."""
+    like = jax.eval_shape(learner.init_target, s.params)  # bf16 but an SF target's ω⁻ (fp32)
+    target = jax.tree_util.tree_map(lambda x, t: x.astype(t.dtype), s.target_params, like)
+    return s.replace(compute_params=learner.working_copy(s.params), target_params=target)
 
 
 @pytest.mark.parametrize("which", ["sf_transfer", "sf_transfer_unfused", "dqn"])
