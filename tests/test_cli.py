@@ -880,14 +880,13 @@ def test_a_state_too_big_for_the_device_is_refused_before_training(tmp_path, stu
 
 
 def _gpu_script_env(out):
-    """The environment scripts/gpu_*.sh run under in the tests: the stub env, the CPU, $OUT."""
+    """The environment scripts/gpu_*.sh run under in the tests: the stub env, the CPU."""
     return {
         **os.environ,
         "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]),
         "SFJAX_TEST_STUB_ENV": "1",
         "JAX_PLATFORMS": "cpu",
         "PYTHON": sys.executable,
-        "OUT": str(out),
     }
 
 
@@ -904,6 +903,8 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
         [
             "bash",
             os.path.join(ROOT, "scripts", "gpu_runs.sh"),
+            "--out",
+            str(out),
             "map1",
             "300",
             "sf_rl,map2:dqn@0.3",
@@ -932,6 +933,8 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
         [
             "bash",
             os.path.join(ROOT, "scripts", "gpu_runs.sh"),
+            "--out",
+            str(out),
             "map2",
             "300",
             "dqn@0.3",
@@ -957,7 +960,7 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
 
 def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
     """gpu_runs.sh --detach returns at once with its runs going in a new session; gpu_wait.sh
-    reports them running (exit 1) until they end, then exits 0 and packs $OUT/NAME.tgz."""
+    reports them running (exit 1) until they end, then exits 0 and packs --out DIR/NAME.tgz."""
     import tarfile
 
     out = tmp_path / "out"
@@ -984,11 +987,21 @@ def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
     )
     assert p.returncode == 0 and "detached" in p.stdout, p.stdout + p.stderr
     now = subprocess.run(
-        ["bash", script("gpu_wait.sh"), "0", "early"], cwd=tmp_path, capture_output=True, text=True, timeout=60, env=e
+        ["bash", script("gpu_wait.sh"), "--out", str(out), "0", "early"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=e,
     )
     assert now.returncode == 1 and "1 runner(s) still going" in now.stdout, now.stdout + now.stderr
     done = subprocess.run(
-        ["bash", script("gpu_wait.sh"), "500", "late"], cwd=tmp_path, capture_output=True, text=True, timeout=600, env=e
+        ["bash", script("gpu_wait.sh"), "--out", str(out), "500", "late"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=e,
     )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "0 runner(s) still going" in done.stdout and "map1/sf_rl: exit status 0" in done.stdout, done.stdout
@@ -1000,6 +1013,11 @@ def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
     fresh = tmp_path / "fresh"
     fresh.mkdir()
     lost = subprocess.run(
-        ["bash", script("gpu_wait.sh"), "5"], cwd=fresh, capture_output=True, text=True, timeout=60, env=e
+        ["bash", script("gpu_wait.sh"), "--out", str(out), "5"],
+        cwd=fresh,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=e,
     )
     assert lost.returncode == 2 and "no multirun/gpu" in lost.stderr, lost.stdout + lost.stderr
