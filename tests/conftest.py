@@ -34,3 +34,11 @@ def pytest_sessionfinish(session):
     """The controller (not an xdist worker) removes the run's own cache directory at the end."""
     if _OWN_CACHE and "PYTEST_XDIST_WORKER" not in os.environ:
         shutil.rmtree(_CACHE, ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The learning tests (the run's longest single tests) first, the rest in their order (a stable
+    sort): --dist loadgroup hands tests out in this order, keeping two queued on each worker, after
+    the xdist_groups (largest first), so the long ones start at once and no worker is left to end
+    the run alone with one of them."""
+    items.sort(key=lambda item: 0 if item.get_closest_marker("learning") else 1)

@@ -7,6 +7,8 @@ import pytest
 
 from sfjax.agent import adam as A
 
+pytestmark = pytest.mark.kernels
+
 
 def _tree(key, scale):
     k = jax.random.split(key, 3)

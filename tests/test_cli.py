@@ -764,6 +764,7 @@ def test_multirun_sweep_with_shards(tmp_path):
 # ---- the real trainer ---------------------------------------------------------------------------
 
 
+@pytest.mark.learning
 @pytest.mark.skipif(
     bool(os.environ.get("SFJAX_SKIP_SLOW")), reason="SFJAX_SKIP_SLOW: compiles the real trainer (minutes)"
 )

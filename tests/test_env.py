@@ -1,6 +1,8 @@
 """The env: reward and termination rules, contact-based collisions, auto-reset, determinism,
 shapes, and no retracing. A tiny maze and 16x16 frames keep CPU compiles short."""
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -10,6 +12,7 @@ import pytest
 
 import sfjax
 from sfjax.mazes import env as env_lib, layout, rollout, wrappers
+from sfjax.mazes.world import WorldConfig
 
 TINY = """#######
 #..#.G#
@@ -18,6 +21,8 @@ TINY = """#######
 #######"""
 # cells: (r, c) -> world (c + .5, 5 - r - .5). Heading 0 east, 1 north.
 EAST, NORTH, WEST, SOUTH = 0.0, np.pi / 2, np.pi, -np.pi / 2
+# The tests of the compiled fns / venv_fns run on one xdist worker (--dist loadgroup): one compile each.
+ENV_FNS = pytest.mark.xdist_group("env_fns")
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +36,13 @@ def fns(env):
     return jax.jit(env.reset), jax.jit(env.step)
 
 
+@pytest.fixture(scope="module")
+def venv_fns(env):
+    """The batched env's reset and step, jitted once for the module's batched tests."""
+    venv = wrappers.batched(env)
+    return jax.jit(venv.reset), jax.jit(venv.step)
+
+
 def run(fns, pose, actions, key=0):
     reset, step = fns
     s = reset(jax.random.PRNGKey(key), jnp.array(pose, jnp.float32))
@@ -41,6 +53,7 @@ def run(fns, pose, actions, key=0):
     return out
 
 
+@ENV_FNS
 def test_goal_step_reward_and_terminal(fns):
     # (2, 5) is just south of the goal (1, 5): face north, go.
     (s,) = run(fns, (5.5, 2.5, NORTH), [3])
@@ -48,6 +61,7 @@ def test_goal_step_reward_and_terminal(fns):
     assert float(s.reward) == pytest.approx(1.0)
 
 
+@ENV_FNS
 def test_collision_with_wall_costs_minus_one(fns):
     # (3, 3) facing east into the wall at (3, 4).
     s1, s2 = run(fns, (3.5, 1.5, EAST), [3, 0])
@@ -58,6 +72,7 @@ def test_collision_with_wall_costs_minus_one(fns):
     assert not bool(s2.info["collided"]) and float(s2.reward) == pytest.approx(-0.04)
 
 
+@ENV_FNS
 def test_collision_with_object_and_turning_next_to_walls(fns):
     # (2, 1) facing east into cube 'a' at (2, 2); then turning on the spot next to walls is free.
     s = run(fns, (1.5, 2.5, EAST), [3, 1, 1, 1, 2])
@@ -85,6 +100,7 @@ def test_no_collision_episode_scores_paper_formula(env):
     np.testing.assert_allclose(stats.reward, 1 - 0.04 * (stats.steps - 1), atol=1e-5)
 
 
+@ENV_FNS
 def test_step_limit_truncates(fns):
     s = run(fns, (1.5, 1.5, EAST), [0] * 30)
     assert not any(bool(x.done) for x in s[:-1])
@@ -92,9 +108,9 @@ def test_step_limit_truncates(fns):
     assert float(s[-1].metrics["episode_return"]) == pytest.approx(-0.04 * 30, abs=1e-5)
 
 
-def test_auto_reset_on_the_next_step(env):
-    venv = wrappers.batched(env)
-    reset, step = jax.jit(venv.reset), jax.jit(venv.step)
+@ENV_FNS
+def test_auto_reset_on_the_next_step(env, venv_fns):
+    reset, step = venv_fns
     s = reset(jax.random.split(jax.random.PRNGKey(0), 2), jnp.array([[5.5, 2.5, NORTH], [1.5, 1.5, EAST]]))
     s = step(s, jnp.array([3, 0]))
     # the done step shows the terminal observation: the robot is in the goal cell
@@ -115,6 +131,7 @@ def test_auto_reset_on_the_next_step(env):
     assert int(s.metrics["episode_steps"][0]) == 1 and float(s.metrics["episode_return"][0]) == pytest.approx(-0.04)
 
 
+@ENV_FNS
 def test_frame_stack_rolls(fns):
     s0 = fns[0](jax.random.PRNGKey(0), jnp.array([1.5, 1.5, EAST]))
     s1 = fns[1](s0, 1)
@@ -122,16 +139,20 @@ def test_frame_stack_rolls(fns):
     assert not bool(jnp.all(s1.obs[..., 3] == s0.obs[..., 3]))  # turned: a new view
 
 
-def test_determinism_per_seed(env):
-    def episode(seed):
-        venv = wrappers.batched(env)
-        s = venv.reset(jax.random.split(jax.random.PRNGKey(seed), 4))
-        for a in ([3, 1, 2, 3], [3, 3, 3, 3], [2, 2, 0, 3]):
-            s = venv.step(s, jnp.array(a))
-        return s
+@ENV_FNS
+def test_determinism_per_seed(venv_fns):
+    """Two envs from random starts (the seed draws the starts and the control noise): the same
+    seed gives the same frames and poses, another seed other poses. The module's compiled batched
+    reset and step serve every episode."""
+    reset, step = venv_fns
 
-    f = jax.jit(episode, static_argnums=0)
-    a, b, c = f(7), f(7), f(8)
+    def episode(seed):
+        s = reset(jax.random.split(jax.random.PRNGKey(seed), 2))
+        for a in ([3, 1], [3, 3], [2, 0]):
+            s = step(s, jnp.array(a))
+        return jax.device_get(s)
+
+    a, b, c = episode(7), episode(7), episode(8)
     chex.assert_trees_all_equal(a.obs, b.obs)
     chex.assert_trees_all_equal(a.info["pose"], b.info["pose"])
     assert not np.array_equal(np.asarray(a.info["pose"]), np.asarray(c.info["pose"]))
@@ -187,8 +208,10 @@ def test_layout_header_sets_step_limit_and_override_wins():
     assert env.config.world.wall_height == 2.0 and env.config.robot.substeps == 5
 
 
+@functools.lru_cache
 def _random_walk(**overrides):
-    """(poses, collided, rewards) of 8 envs on Map1 for 40 random actions from one key."""
+    """(poses, collided, rewards) of 8 envs on Map1 for 40 random actions from one key (the
+    defaults' walk, which both tests below compare against, is computed once a process)."""
     venv = wrappers.batched(sfjax.make_env("map1", image_size=8, **overrides))
 
     @jax.jit
@@ -211,6 +234,7 @@ def _same_dynamics(a, b, pose_atol):
     np.testing.assert_allclose(a[2], b[2], atol=1e-6)
 
 
+@pytest.mark.xdist_group("env_random_walk")  # one worker computes the default walk once
 def test_four_line_search_steps_keep_the_dynamics():
     """The default line search (4 steps, env.EnvConfig.solver_ls_iterations) moves the robot as
     8 steps do: same poses, collisions and rewards on a random walk that bumps into walls."""
@@ -218,7 +242,9 @@ def test_four_line_search_steps_keep_the_dynamics():
     _same_dynamics(_random_walk(), _random_walk(solver_ls_iterations=8), pose_atol=1e-5)
 
 
+@pytest.mark.xdist_group("env_random_walk")  # one worker computes the default walk once
 def test_max_contacts_keeps_the_dynamics():
     """Solving only the nearest contacts (world.max_contacts, MJX's max_contact_points) changes
     nothing: same poses, collisions and rewards as solving every robot-box pair."""
-    _same_dynamics(_random_walk(max_contacts=4), _random_walk(max_contacts=0), pose_atol=1e-4)
+    assert WorldConfig().max_contacts == 4  # the default: the walk of the test above
+    _same_dynamics(_random_walk(), _random_walk(max_contacts=0), pose_atol=1e-4)

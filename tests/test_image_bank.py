@@ -12,6 +12,9 @@ import pytest
 import sfjax
 from sfjax.mazes import astar, env as env_lib, image_bank, rollout, wrappers
 
+# One worker records the module's banks and compiles its env (--dist loadgroup): the tests share them.
+pytestmark = pytest.mark.xdist_group("image_bank")
+
 # map6 (row 0 at the top; cell (r, c) is at x = c + .5, y = 9 - r - .5):
 #   #########
 #   #...#d.G#     goal (1, 7)

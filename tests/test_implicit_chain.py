@@ -11,6 +11,8 @@ import pytest
 from sfjax.agent import implicit_chain as ic
 from sfjax.agent import networks
 
+pytestmark = pytest.mark.kernels
+
 
 def _layers(key, b, h, widths, dtype=jnp.float32):
     ks = jax.random.split(key, 2 * len(widths))

@@ -9,7 +9,10 @@ import pytest
 from sfjax.agent import implicit_gemm as ig
 from sfjax.agent import layers
 
-from test_layers import CONVS, DECONVS
+from test_layers import CONVS, DECONVS_DEFAULT
+from tiers import slow_except
+
+pytestmark = pytest.mark.kernels
 
 
 def _xw(rows, cin, n, qy, qx, stride, seed=0):
@@ -152,12 +155,13 @@ def _same_layer(ref_op, new_op, size, cin, cout, k, s, pad):
             np.testing.assert_allclose(v, u, atol=1e-3, rtol=1e-4)
 
 
-@pytest.mark.parametrize("size,cin,cout,k,s,pad", CONVS)
+# by default the paper's layer, an even-kernel SAME one and a stride > kernel one (the rest: -m slow)
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", slow_except(CONVS, keep=(0, 4, 6)))
 def test_implicit_conv_is_the_patch_conv(size, cin, cout, k, s, pad):
     _same_layer(layers.conv2d, layers.conv2d_implicit, size, cin, cout, k, s, pad)
 
 
-@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS_DEFAULT)
 def test_implicit_conv_transpose_is_the_tap_form(size, cin, cout, k, s, pad):
     _same_layer(layers.conv_transpose2d, layers.conv_transpose2d_implicit, size, cin, cout, k, s, pad)
 
@@ -205,7 +209,8 @@ def test_kernels_lower_to_triton_at_the_paper_shapes(name, size, cin, cout, k, s
     assert exp.mlir_module().count(f"custom_call @{target}(") == 3, name  # forward, dx, dw
 
 
-@pytest.mark.parametrize("conv_impl", ["implicit", "chain"])
+# chain's update holds implicit's kernels and the chain: implicit alone runs under -m slow
+@pytest.mark.parametrize("conv_impl", [pytest.param("implicit", marks=pytest.mark.slow), "chain"])
 def test_the_trainers_update_lowers_with_the_kernels(conv_impl):
     """The whole SF-RL update of the paper network (bf16, conv_impl=implicit or chain, 2 vmapped
     seeds), exported for CUDA: ``impl='auto'`` picks the kernels by the platform lowered for, and

@@ -8,6 +8,9 @@ import pytest
 
 from sfjax.agent import layers
 from sfjax.agent.networks import DQNNetwork, SFNetwork
+from tiers import slow_except
+
+pytestmark = pytest.mark.kernels
 
 CONVS = [  # (size, cin, cout, kernel, stride, padding): the paper's encoder, then odd cases
     (64, 4, 8, 8, 4, "VALID"),
@@ -26,6 +29,10 @@ DECONVS = [  # the paper's decoder layer (4x4 / 2, SAME), and the other shapes t
     (4, 3, 2, 6, 2, "SAME"),
     (4, 3, 2, 3, 1, "SAME"),
 ]
+# The default run's shapes for the slower checks: the paper's layer, a VALID one and an odd SAME one
+# (the rest under -m slow).
+DECONVS_ALL = DECONVS + [(7, 3, 2, 4, 2, "SAME")]
+DECONVS_DEFAULT = slow_except(DECONVS_ALL, keep=(0, 2, 6))
 
 
 def _check(ref, new, x):
@@ -74,7 +81,7 @@ def test_strided_conv_folded_to_depth_is_the_patch_form(size, cin, cout, k, s):
 
 
 @pytest.mark.parametrize("impl", ["matmul", "phase", "subpixel", "blocks", "implicit"])
-@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS_DEFAULT)
 def test_gemm_conv_transposes_are_nn_conv_transpose(size, cin, cout, k, s, pad, impl):
     x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
     _check(
@@ -84,7 +91,7 @@ def test_gemm_conv_transposes_are_nn_conv_transpose(size, cin, cout, k, s, pad, 
     )
 
 
-@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS + [(7, 3, 2, 4, 2, "SAME")])
+@pytest.mark.parametrize("size,cin,cout,k,s,pad", DECONVS_DEFAULT)
 def test_block_form_is_the_tap_form_at_every_size(size, cin, cout, k, s, pad):
     # BlocksConvTranspose uses the block form only from BLOCKS_MIN_SIZE up; the form itself must
     # hold at every size (values and both gradients).

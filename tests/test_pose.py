@@ -166,6 +166,7 @@ def _leaves_equal(a, b):
     return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
 
 
+@pytest.mark.xdist_group("pose_tiny_run")  # one tiny_run a test run
 def test_load_run_restores_the_latest_checkpoint_exactly(tiny_run):
     d, setup, states = tiny_run
     full = P.load_run(d)
@@ -190,6 +191,7 @@ def test_seed_index_of_a_vmapped_run(tmp_path):
         assert _leaves_equal(got, jax.tree_util.tree_map(lambda x: x[i], states[0].params))
 
 
+@pytest.mark.xdist_group("pose_tiny_run")  # one tiny_run a test run
 def test_cli_end_to_end(tiny_run, tmp_path):
     d, setup, _ = tiny_run
     out = tmp_path / "out"

@@ -51,6 +51,9 @@ UNIT = AgentConfig(
     max_tasks=3,
 )
 UNIT_RUN = RunConfig(num_envs=4, chunk_steps=4, eval_steps=96, eval_envs=4)
+# The tests that read the SF-RL stage fixtures (sf0, sf0_history, sf_transfer) run on one xdist
+# worker (--dist loadgroup), so those stages compile and run once a test run.
+SF_STAGES = pytest.mark.xdist_group("trainer_sf_stages")
 
 
 def _host(tree):
@@ -98,6 +101,7 @@ def sf0_history(sf0):
     return hist
 
 
+@SF_STAGES
 def test_counters_and_learning_starts_gate(sf0_history):
     init = sf0_history[0][0]
     for i, (s, m) in enumerate(sf0_history[1:], start=1):
@@ -118,6 +122,7 @@ def test_counters_and_learning_starts_gate(sf0_history):
     assert float(sf0_history[-1][1]["epsilon"]) < UNIT.eps_start
 
 
+@SF_STAGES
 def test_target_copied_exactly_every_n_updates(sf0_history):
     n = UNIT.target_update_every
     s0 = sf0_history[0][0]
@@ -136,11 +141,14 @@ def test_target_copied_exactly_every_n_updates(sf0_history):
     assert copies == [3, 6]
 
 
+@SF_STAGES
 def test_run_chunk_is_traced_once(sf0, sf0_history):
     # chex.assert_max_traces(n=1) (make_stage's max_traces) would have raised on a retrace.
     assert sf0._chunk_fn._cache_size() == 1
 
 
+@pytest.mark.learning
+@SF_STAGES
 def test_resume_from_checkpoint_is_bit_identical(sf0, sf0_history, tmp_path):
     import orbax.checkpoint as ocp
 
@@ -164,6 +172,8 @@ def test_resume_from_checkpoint_is_bit_identical(sf0, sf0_history, tmp_path):
     assert sf0._chunk_fn._cache_size() == 1  # a restored state has the same avals
 
 
+@pytest.mark.learning
+@SF_STAGES
 def test_loop_checkpoints_restore_runs_the_same_executable(sf0, sf0_history, tmp_path):
     """The training loop's own path (``sfjax.checkpoints.Checkpoints``, restore into
     ``abstract_state()``): the state comes back exact and uncommitted, so ``run_chunk`` reuses its
@@ -189,6 +199,7 @@ def test_loop_checkpoints_restore_runs_the_same_executable(sf0, sf0_history, tmp
         np.testing.assert_array_equal(m_straight[key], m_resumed[key], err_msg=key)
 
 
+@SF_STAGES
 def test_checkpoint_without_weight_copy_resumes_a_stage_that_keeps_one(env, sf0_history, tmp_path):
     """A checkpoint saved without the weights' working copy (agent.weight_copy=false, or before the
     copy existed) resumes a bf16 stage that keeps one: the loop's restore makes the copy from the
@@ -238,6 +249,8 @@ def sf_transfer(env, sf0_history):
     return stage, prev, states, metrics
 
 
+@pytest.mark.learning
+@SF_STAGES
 def test_sf_transfer_init_and_preserved_old_task(sf_transfer):
     stage, prev, states, metrics = sf_transfer
     init, last = states[0], states[-1]
@@ -272,6 +285,7 @@ def test_sf_transfer_init_and_preserved_old_task(sf_transfer):
         assert np.isfinite(metrics[-1][key]), key
 
 
+@SF_STAGES
 def test_evaluate_old_task_with_its_head(sf_transfer):
     stage, _, states, _ = sf_transfer
     ev = stage.evaluate(_dev(states[-1]), jax.random.PRNGKey(3), 0)  # Eq. 8 on task 0's map
@@ -292,6 +306,7 @@ def _assert_same_tests(together, alone):
             np.testing.assert_allclose(a[key], b[key], rtol=1e-6, err_msg=key)
 
 
+@SF_STAGES
 def test_evaluate_tasks_together_gives_each_task_s_own_test(sf_transfer):
     """The tests of tasks 0 and 1 in one loop (what sfjax.train runs at every test point of a
     transfer stage) give each the numbers of its own test: a task whose test ended steps on
@@ -306,6 +321,7 @@ def test_evaluate_tasks_together_gives_each_task_s_own_test(sf_transfer):
         stage.evaluate_tasks(ts, keys[:1], [0, 1])
 
 
+@SF_STAGES
 def test_evaluate_runs_the_window_s_episodes_to_their_end(env, sf0_history):
     """A window of one step per env counts exactly each env's first episode, however long."""
     run = dataclasses.replace(UNIT_RUN, eval_steps=UNIT_RUN.eval_envs)
@@ -317,6 +333,7 @@ def test_evaluate_runs_the_window_s_episodes_to_their_end(env, sf0_history):
     assert ev["steps_mean"] > 1.5
 
 
+@SF_STAGES
 def test_old_task_final_test_with_either_equation(sf_transfer):
     """An old task can be tested with Eq. 8 (live heads) and Eq. 9 (preserved heads); with the
     stage's initial state (B = I, live head 0 = preserved head 0) both give the same episodes."""
@@ -331,6 +348,7 @@ def test_old_task_final_test_with_either_equation(sf_transfer):
         stage.final_test(last, 1, eq=9)
 
 
+@SF_STAGES
 def test_precompiled_final_tests_are_the_programs_final_test_runs(env, sf_transfer):
     """Stage.precompile_tests (what sfjax.train runs in a background thread) compiles every
     (task, equation) program from shapes alone; final_test then neither traces nor compiles again
@@ -420,6 +438,8 @@ jax.monitoring.register_event_duration_secs_listener(
 )
 
 
+@pytest.mark.learning
+@SF_STAGES
 def test_omega_transfer_trains_only_omega(env, sf0_history):
     agent = dataclasses.replace(UNIT, transfer="omega")
     stage = trainer.make_stage(agent, NET, UNIT_RUN, env, 1, old_envs=(env,))
@@ -470,6 +490,7 @@ def _sf_stage_and_last_state(request, which):
     return stage, _dev(states[-1])
 
 
+@SF_STAGES
 @pytest.mark.parametrize("which,goal_samples", [("stage0", 0), ("sf_transfer", 0), ("stage0", 8)])
 def test_fused_update_equals_two_passes(request, which, goal_samples):
     """agent.fused_update (the default): one pass gives exactly the gradients and losses of the
@@ -520,6 +541,7 @@ def test_fused_update_equals_two_passes(request, which, goal_samples):
         assert float(jnp.abs(g_feat["B"]["w"][0]).max()) > 0  # Eq. 11's B^0 term is in the pass
 
 
+@SF_STAGES
 @pytest.mark.parametrize("which", ["stage0", "sf_transfer"])
 def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
     """agent.sf_q_weight: the fused pass adds λ·DQN's loss on Q = ψ(φ_s, a)ᵀω (true r_t, target
@@ -572,6 +594,8 @@ def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
         U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=1.0, fused_update=False), L0.model, L0.k)
 
 
+@pytest.mark.kernels
+@SF_STAGES
 @pytest.mark.parametrize("impl", ["fused", "pallas"])
 def test_adam_impls_give_the_update_of_optax(request, monkeypatch, impl):
     """agent.adam_impl changes how the clipped Adam step runs, not what it computes: one
@@ -593,6 +617,7 @@ def test_adam_impls_give_the_update_of_optax(request, monkeypatch, impl):
     assert not _equal(_host(want.params), _host(states[-1].params))  # the update moved something
 
 
+@pytest.mark.kernels
 def test_gemm_kernel_layout_trains_the_same_network(env):
     """network.kernel_layout=gemm stores the deconv kernels in their GEMM's order: the same draws
     re-ordered, so from the same key the stage acts, learns and tests the same. Three chunks
@@ -619,7 +644,9 @@ def test_gemm_kernel_layout_trains_the_same_network(env):
     jax.tree_util.tree_map(close, mg, mh)
 
 
-@pytest.mark.parametrize("impl", ["xla", "interpret"])
+@pytest.mark.kernels
+# the kernels interpreted inside six chunks: -m slow (tests/test_implicit_*.py interpret them alone)
+@pytest.mark.parametrize("impl", ["xla", pytest.param("interpret", marks=pytest.mark.slow)])
 def test_the_kernel_forms_train_the_same_network(monkeypatch, impl):
     """network.conv_impl=implicit and =chain (kernel_layout=gemm) are the matmul form's network
     computed by other kernels: from the same key, six chunks (acting, updates, the ψ⁻ copy) give
@@ -664,6 +691,7 @@ def _with_copy(learner, s):
     return s.replace(compute_params=learner.working_copy(s.params), target_params=bf16(s.target_params))
 
 
+@SF_STAGES
 @pytest.mark.parametrize("which", ["sf_transfer", "sf_transfer_unfused", "dqn"])
 def test_weight_copy_updates_as_the_casts_inside(request, env, which):
     """agent.weight_copy (bf16 network): the update reads a bf16 copy of the weights kept in the
@@ -713,6 +741,7 @@ def test_stage_argument_errors(env):
 
 
 # --------------------------------------------------------------------- DQN, seeds, fix_features
+@pytest.mark.learning
 def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
     # 3 envs, an update every 2 env steps: 1.5 updates per iteration, alternating 1 and 2.
     agent = AgentConfig(
@@ -751,6 +780,7 @@ def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
     _assert_same_tests(stage.evaluate_tasks(_dev(last), keys, [0, 1]), alone)
 
 
+@SF_STAGES
 def test_per_seed_keys_give_each_vmapped_seed_its_one_seed_stage(env, sf0):
     """[S] keys (the CLI's, sfjax.train._Loop.key) make vmapped seed i the one-seed stage of key i:
     the same init, the same chunks up to vmap's rounding, the same periodic test."""
@@ -833,14 +863,16 @@ LEARN_RUN = RunConfig(num_envs=16, chunk_steps=512)
 NET_FAST = dataclasses.replace(NET, dtype="bfloat16", conv_impl="matmul", decoder_upsample="deconv")
 
 
+@pytest.mark.learning
 @pytest.mark.parametrize(
     "kind,net,mu",
     [
         ("sf_rl", NET, "float32"),
         ("dqn", NET, "float32"),
-        ("sf_rl", NET_FAST, "float32"),
-        ("sf_rl", NET_FAST, "bfloat16"),
-        ("sf_rl", NET_FAST, "bfloat16-sr"),
+        # the reduced-precision runs: -m slow
+        pytest.param("sf_rl", NET_FAST, "float32", marks=pytest.mark.slow),
+        pytest.param("sf_rl", NET_FAST, "bfloat16", marks=pytest.mark.slow),
+        pytest.param("sf_rl", NET_FAST, "bfloat16-sr", marks=pytest.mark.slow),
     ],
     ids=["sf_rl", "dqn", "sf_rl-bf16-matmul", "sf_rl-bf16-matmul-mu16", "sf_rl-bf16-matmul-mu16-sr"],
 )
