@@ -1,6 +1,5 @@
 """scripts/bank_map.py's refit of SF-RL's heads on a DQN run's frozen features (CPU, a tiny maze)."""
 
-import dataclasses
 import importlib.util
 import pathlib
 import sys
