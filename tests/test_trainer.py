@@ -742,9 +742,8 @@ def test_weight_copy_updates_as_the_casts_inside(request, env, which):
         make = lambda a: U.DQNLearner(a, model, 0, None)
         params = make(agent).init_params(jax.random.PRNGKey(3), s.env_state.obs)
         s = s.replace(params=params, target_params=params, opt_state=make(agent).init_opt(params), memory=None)
-    else:  # the Q loss is a term of the fused pass alone: the two-pass update goes without it
-        agent = dataclasses.replace(stage.agent, fused_update=which == "sf_transfer")
-        agent = agent if agent.fused_update else dataclasses.replace(agent, sf_q_weight=0.0)
+    else:  # the paper's form: every weight is read once by the differentiated pass (see below)
+        agent = dataclasses.replace(stage.agent, fused_update=which == "sf_transfer", **SF_RL_PAPER)
         make = lambda a: U.SFLearner(a, bf16, stage.k)
     off, on = make(dataclasses.replace(agent, weight_copy=False)), make(agent)
     assert agent.weight_copy and off.working_copy(s.params) is None
@@ -752,6 +751,19 @@ def test_weight_copy_updates_as_the_casts_inside(request, env, which):
     got, got_l = jax.jit(on.update)(_with_copy(on, s))
     close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-8)
     jax.tree_util.tree_map(close, (got.params, got.opt_state, got_l), (want.params, want.opt_state, want_l))
+    if which == "sf_transfer":
+        # The learning form (the default): the copy sums some gradients in bf16 where the casts
+        # inside sum them in fp32 (θ_φ and θ_ψ are read twice, by Eq. 6 / 7 and by the Q loss), so
+        # Adam's moments agree to bf16's rounding of those sums, the weights and losses as before.
+        form = {k: getattr(AgentConfig(), k) for k in SF_RL_PAPER}
+        q_off, q_on = (make(dataclasses.replace(a, **form)) for a in (off.agent, on.agent))
+        want_q, want_ql = jax.jit(q_off.update)(s)
+        got_q, got_ql = jax.jit(q_on.update)(_with_copy(q_on, s))
+        moments = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-2, atol=1e-6)
+        near = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+        jax.tree_util.tree_map(near, (got_q.params, got_ql), (want_q.params, want_ql))
+        jax.tree_util.tree_map(moments, got_q.opt_state, want_q.opt_state)
+        assert not _equal(_host(got_q.params), _host(got.params))  # the two forms' updates differ
     assert not _equal(_host(want.params), _host(s.params))  # the update moved something
     copy = got.compute_params
     assert set(copy) == set(s.params) - set(on.fp32_keys)

@@ -67,7 +67,10 @@ own loop right after the fp32 step (``_finish``); the forward and backward passe
 and the gradients w.r.t. it are cast back to fp32 before clipping and Adam. ψ⁻ (θ⁻_ψ, DQN's Q⁻) is
 kept in the compute dtype too: it is only ever read by forward passes. Values are those of the
 cast-inside update: a bf16 copy is exactly what the cast gave, and a weight's gradient is its bf16
-cotangent cast to fp32 either way (tests/test_trainer.py). Cost: 2 bytes of memory per weight.
+cotangent cast to fp32 either way (tests/test_trainer.py, SF-RL in the paper's form). In SF-RL's
+learning form some gradients are sums the copy takes in bf16 and the casts inside in fp32 (θ_φ and
+θ_ψ are read twice, by Eq. 6 / 7 and by the Q loss); Adam's moments then agree to that rounding
+(about 2e-4 relative on the tests' network), the weights to 1e-5. Cost: 2 bytes of memory per weight.
 """
 
 from __future__ import annotations
