@@ -4,7 +4,7 @@
 # --variants bfloat16-matmul+cast,bfloat16-chain-gemm+mu16+sr`, docs/results/bench.json), and it
 # learns as the default: Map3 SF-RL over 24 seeds a side, 613 against 625 of 1,200 final successes
 # (Welch's t -0.2), the same mean test success rate at 150,000 steps (0.49)
-# (docs/RESULTS.md, "The chain with μ rounded stochastically, twenty-four seeds a side").
+# (docs/notes/chain_kernels_learning.md).
 # The same network and parameters as the default (the decoder's kernels stored in their GEMM's
 # order, layers.taps_to_hwio / blocks_to_hwio map them back); only how the layers and Adam's first
 # moment compute:
@@ -15,7 +15,7 @@
 # - agent.adam_mu_dtype=bfloat16 with agent.adam_mu_rounding=stochastic: Adam's μ stored in bf16,
 #   rounded up or down at random without bias. Rounded to nearest, a slowly moving μ rounds back
 #   to itself and ω's updates drift from float32's (1.7x further after 50 updates on an H100);
-#   stochastically they stay as close as the default's (scripts/update_error.py).
+#   stochastically they stay as close as the default's (scripts/update_error.py of commit df03f4a).
 # Measured for SF-RL; DQN and the supervised learner get the same kernels in φ, untimed there.
 network:
   conv_impl: chain

@@ -41,7 +41,7 @@ def make_adam(
 # half a bf16 ulp of μ (8 bits: 0.4% of |μ|), so where the gradient's mean moves slowly μ sticks
 # and the rounding errors of successive steps add up with one sign. Measured: 50 SF-RL updates
 # with μ in bf16 put ω 1.1-1.65x further from float32's than μ in fp32 on five states, the gap
-# growing with the updates (docs/RESULTS.md, "φ's conv_2 alone, and what the chain forms share").
+# growing with the updates (docs/notes/adam_mu_rounding.md).
 # Stochastic rounding (round up with probability the remainder / ulp) is unbiased: E[stored] = μ,
 # so the errors are zero-mean and independent between steps, and add up as a random walk. On the
 # CPU it brings ω's error after 50 updates back to fp32 μ's (docs/results/update_error/cpu_mu_s*).

@@ -68,7 +68,7 @@ class NetworkConfig:
     # nn.ConvTranspose) or "gemm" (in the order their GEMM reads them, layers.taps_order /
     # blocks_order: the same initial values, re-ordered, so the same network and the same
     # training; conv_impl matmul, implicit or chain). "gemm" removes the kernels' re-layouts from
-    # every forward and backward pass (scripts/aot_gpu.py counts about 1 GB a 16-seed update); on
+    # every forward and backward pass (scripts/aot_gpu.py of commit df03f4a counts about 1 GB a 16-seed update); on
     # in preset=gpu_fast, off by default. A checkpoint holds the layout it was trained with.
     kernel_layout: str = "hwio"
 
@@ -148,7 +148,7 @@ class AgentConfig:
     # experience data for rewards". Why one would: on Map4 a random walk reaches the goal about
     # once per 2,000 env steps, so a uniform 64-state D_R holds a goal state once per ~30
     # updates, and SF-RL's greedy policy there stood still from 40,000 steps to 600,000
-    # (docs/RESULTS.md, "Map4 from scratch at 600,000 steps"). Measured on a sparse CPU maze
+    # (docs/RESULTS.md, "Map4 at 600,000 steps"; docs/notes/sf_rl_map4.md). Measured on a sparse CPU maze
     # (scripts/goal_samples.py): 8 goal states a batch make φᵀω fit the goal (+1.0 on every seed,
     # against -0.06 to 1.09 with uniform D_R) but do not make SF-RL learn the maze (61 against
     # 48 of 400 final successes, 8 seeds a side): the goal's value does not reach ψ.
@@ -188,7 +188,7 @@ class AgentConfig:
     # compute_params, written by the optimiser step) and ψ⁻ in that dtype, so no update re-casts
     # them; only where network.dtype is not float32 (update.py, "Working copy"). Same values
     # as casting inside the update; the 16-seed update moves 0.7 GB less (13.30 -> 12.59 GB,
-    # scripts/aot_gpu.py, implicit-gemm). False: cast inside every forward pass.
+    # scripts/aot_gpu.py of commit df03f4a, implicit-gemm). False: cast inside every forward pass.
     weight_copy: bool = True
 
 

@@ -38,7 +38,7 @@ class _MatmulLayer(nn.Module):
     kernel in that form instead of [kh, kw, cin, cout] (``taps_order`` / ``blocks_order`` of the
     same lecun-normal draw, so the network is the same function at init; ``taps_to_hwio`` /
     ``blocks_to_hwio`` map a kernel back). Why: the operand is otherwise re-laid out from the f32 kernel on every pass,
-    forward and backward, and the kernel's gradient laid back (scripts/aot_gpu.py: 1.6 GB of the
+    forward and backward, and the kernel's gradient laid back (scripts/aot_gpu.py of commit df03f4a: 1.6 GB of the
     16-seed update for the paper decoder's 2x2 and 4x4 layers); stored in operand order, the f32 ->
     bf16 cast is the only copy and the gradient comes out of the GEMM in the parameter's order."""
 

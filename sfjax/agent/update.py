@@ -112,7 +112,7 @@ def copy_every(updates, period: int, target: PyTree, online: PyTree, live_rows: 
 
     # The barrier keeps the in-place row update out of the optimiser step's fusion: XLA fused the
     # two, and a multi-output fusion with a dynamic-update-slice gets fresh buffers for its other
-    # outputs (θ_ψ, μ, ν), copied back every update (1.0 GB at 16 seeds; scripts/aot_gpu.py).
+    # outputs (θ_ψ, μ, ν), copied back every update (1.0 GB at 16 seeds; scripts/aot_gpu.py of commit df03f4a).
     online = jax.lax.optimization_barrier(online)
 
     def one(t, o, n):

@@ -6,7 +6,7 @@ it writes s*s*cout-wide *blocks*, rows (b, m, n) on the padded input's grid, and
 them into the next layer's input (crop, depth-to-space, ReLU, pad) and, backward, moves the next
 layer's dx back into block form (the same moves the other way, the ReLU's mask, the front rows
 of dx's shift). On an H100 those moves were 2.33 GB of the 12.12 a 16-seed update moves
-(docs/RESULTS.md, "The bytes between the decoder's kernels"). Here the kernels write the other
+(docs/RESULTS.md, "The SF-RL update"). Here the kernels write the other
 layout themselves (``implicit_gemm._forward_call``'s ``epilogue``):
 
   forward, layer i -> i+1   block (m, n), phase (ry, rx) is pixel (Y, X) = (2m+ry, 2n+rx) of the

@@ -26,7 +26,7 @@ so a jax.export for CUDA from a CPU host gets them too) and elsewhere the XLA fo
 as qy*qx GEMMs of row slices. For the kernels, channel counts that do not suit Triton's tiles
 (powers of two, at least 16) are zero-padded; rows are not: a tile that runs past an operand's end
 loads it masked (zeros there), so x, dout and the residual x of dw are read where they lie instead
-of copied into longer buffers first (0.67 GB a 16-seed update, scripts/aot_gpu.py); only dx's front
+of copied into longer buffers first (0.67 GB a 16-seed update, scripts/aot_gpu.py of commit df03f4a); only dx's front
 pad of dout is still a copy, and dw reads dout inside it, so that dout is written once, not once
 plain and once padded (0.70 GB more). ``impl='interpret'`` runs the kernels in Pallas'
 interpreter on any backend, which is how tests/test_implicit_gemm.py checks them on the CPU; it
@@ -46,7 +46,7 @@ IMPLS = ("auto", "pallas", "interpret", "xla")
 # What impl='auto' calls (``shift_matmul``, ``implicit_chain.deconv_chain``) take, read when they
 # are traced. None: by the platform lowered for (the Pallas kernels on a GPU, XLA's reference form
 # elsewhere). "interpret" runs the kernels' own arithmetic through a whole network on the CPU
-# (scripts/grad_error.py, scripts/update_error.py, tests); any other of IMPLS likewise everywhere.
+# (scripts/grad_error.py of commit df03f4a, scripts/update_error.py of commit df03f4a, tests); any other of IMPLS likewise everywhere.
 AUTO_IMPL = None
 BLOCK_M = 64  # output rows per program (forward, dx)
 BLOCK_N = 128  # output columns per program
@@ -59,15 +59,15 @@ NUM_WARPS, NUM_STAGES = 4, 3  # Triton launch: 128 threads a program, loads pipe
 # The bias's gradient is XLA's column sum of dout, not dw's kernel's: with the sums taken from the
 # same pipelined dout tile as the dot, Triton's code on an H200 (jax 0.11.2) gave dw off by up to
 # 4-7% of its largest value at up_2 / up_3 (64% at BLOCK_N = 256), while no sums, 1 stage,
-# BLOCK_N = 64 or BLOCK_K = 32 each gave float32 rounding (scripts/diag_dw.py,
-# docs/results/gpu_2026-12-21_h200/diag_dw*.log): a miscompile, not rounding. Without the sums the
+# BLOCK_N = 64 or BLOCK_K = 32 each gave float32 rounding (scripts/diag_dw.py of commit df03f4a,
+# its logs at that commit): a miscompile, not rounding. Without the sums the
 # kernel also ran 0.53 / 0.39 ms at up_2 / up_3 (16 seeds) against 0.90 / 0.81 with them unpipelined.
 DW_COL_SUMS = False
 DW_NUM_STAGES = NUM_STAGES
 # dw's own reduction chunk (its rows, and its cin block), column block and warps; 0: BLOCK_K /
 # BLOCK_N / NUM_WARPS. Set
 # apart because the best launch for dw is not the forward's and dx's: on an H100 (2026-12-22,
-# docs/results/gpu_2026-12-22/diag_dw.log) dw alone ran fastest at BLOCK_K = 128, NUM_WARPS = 8
+# its log at commit df03f4a) dw alone ran fastest at BLOCK_K = 128, NUM_WARPS = 8
 # (up_2 0.414 -> 0.396 ms, up_3 0.406 -> 0.359, 16 seeds), while the same constants for every
 # kernel slowed the whole update from 2,911 to 2,679 updates/s (knobs/). Untimed in the update.
 DW_BLOCK_K = 0
@@ -77,11 +77,11 @@ DW_NUM_WARPS = 0
 # many (0: never): each dout tile is loaded once for the qy*qx shifts' products instead of once
 # per shift (4x fewer dout reads at the decoder's 2x2 block windows), at qy*qx float32
 # accumulators a program (so not the 3x3 encoder window's 9). Off until timed on a GPU
-# (scripts/diag_dw.py, its "shifts" variants); the same sums in the interpreter (tests).
+# (scripts/diag_dw.py of commit df03f4a, its "shifts" variants); the same sums in the interpreter (tests).
 DW_SHIFTS_TOGETHER = 0
 
 # The tile of a paper layer's forward and dx kernels where it is not (BLOCK_M, BLOCK_N): the best
-# of `python scripts/check_implicit.py --blocks 64x128,128x128` on an H100 (2026-12-21,
+# of `python scripts/check_implicit.py of commit df03f4a --blocks 64x128,128x128` on an H100 (2026-12-21,
 # docs/results/gpu_2026-12-21/check.log): up_2's forward + backward ran 1.154 ms at 128x128
 # against 1.457 at 64x128 (16 seeds x 64 frames), conv_0's 0.241 against 0.248; the other four
 # were fastest at 64x128. Any tile gives the same sums (to float32 rounding: a dot's width may
@@ -235,7 +235,7 @@ def _bwd(stride, rows, interpret, tile, res, g):
         return dx.astype(x.dtype), dw.astype(w.dtype), None
     # db from gpad (its front rows are zeros): the buffer the kernels read anyway, so XLA reduces a
     # bf16 array instead of recomputing g's producer (12.12 GB a 16-seed update against 12.46 from
-    # g, scripts/aot_gpu.py)
+    # g, scripts/aot_gpu.py of commit df03f4a)
     dw, db = dw if sums else (dw, jnp.sum(gpad, axis=0, dtype=jnp.float32))
     return dx.astype(x.dtype), dw.astype(w.dtype), db.astype(b.dtype)
 
@@ -362,7 +362,7 @@ def dw_splits(rows: int, tiles: int) -> int:
     n block) output tiles: about DW_ROWS_PER_SPLIT rows each, and at least DW_MIN_PROGRAMS programs
     in all. Why the floor: the encoder's small layers have only 8 or 9 tiles a seed, so one split
     is 128-144 programs for 16 seeds, one 128-thread program per SM of an H100, each reducing all
-    2,304-3,136 rows alone (scripts/aot_gpu.py lists the launches). Never below dw's BLOCK_K rows
+    2,304-3,136 rows alone (scripts/aot_gpu.py of commit df03f4a lists the launches). Never below dw's BLOCK_K rows
     a split (``DW_BLOCK_K``)."""
     splits = max(rows // DW_ROWS_PER_SPLIT, _cdiv(DW_MIN_PROGRAMS, tiles))
     return max(1, min(DW_MAX_SPLITS, splits, rows // _dw_block_k()))
@@ -384,7 +384,7 @@ def _dw_call(x, g, qy, qx, stride, rows, interpret, g_off=0, col_sums=False, g_o
     (shift, cin block, n block, split of the rows); the splits keep enough programs in flight and
     are summed here. ``col_sums``: also g's column sums over those rows (a bias's gradient), each
     program summing the g tiles it loads; returns (dw, sums). Off in the VJP (``DW_COL_SUMS``): kept
-    as the miscompile's reproduction for scripts/diag_dw.py, and tested in the interpreter."""
+    as the miscompile's reproduction for scripts/diag_dw.py of commit df03f4a, and tested in the interpreter."""
     from jax.experimental import pallas as pl
 
     cin, n, (bc, bn, bk) = x.shape[1], g.shape[1], _dw_tiles(x, g, rows, g_off)
