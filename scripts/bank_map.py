@@ -200,8 +200,14 @@ def sf_on_dqn_phi(stage, ts, updates: int, net, goal: int = 16):
     Adam. Returns (the SF model, its params, {'sf_td', 'reward'}: each loss's mean over the first
     and the last 1,000 steps). Eq. 6's loss may grow while ψ grows towards its scale, 1 / (1 - γ)
     times φ's; the reward term is a regression on fixed features and falls."""
-    agent = dataclasses.replace(
-        stage.agent, kind="sf_rl", goal_samples=goal, goal_transitions=goal, transfer="none", fused_update=True
+    agent = dataclasses.replace(  # the paper's heads: a target copy of ψ alone (the published refits)
+        stage.agent,
+        kind="sf_rl",
+        goal_samples=goal,
+        goal_transitions=goal,
+        transfer="none",
+        fused_update=True,
+        **SF_RL_PAPER,
     )
     model = trainer.build_model(agent, net, stage.env).clone(phi_relu=True)
     learner = U.SFLearner(agent, model, 0)
