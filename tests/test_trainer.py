@@ -460,16 +460,19 @@ def test_omega_transfer_trains_only_omega(env, sf0_history):
 @pytest.mark.parametrize(
     "overrides",
     [
-        dict(sf_reward_pairing="leaving"),
-        dict(old_head_data="own"),
-        dict(sf_reward_pairing="leaving", old_head_data="own", train_old_heads=False, double_dqn=True),
+        # the paper's form where the learning form refuses the setting (two passes, literal Eq. 10,
+        # reward on leaving: the Q loss is a term of the fused pass, the full target needs arrival)
+        dict(sf_reward_pairing="leaving", **SF_RL_PAPER),
+        dict(old_head_data="own", **SF_RL_PAPER),
+        dict(old_head_data="own", sf_q_weight=0.0),  # the full target with literal Eq. 10
+        dict(sf_reward_pairing="leaving", old_head_data="own", train_old_heads=False, double_dqn=True, **SF_RL_PAPER),
         dict(transfer="omega_psi"),
         dict(goal_samples=4),
-        dict(goal_samples=4, fused_update=False),
+        dict(goal_samples=4, fused_update=False, **SF_RL_PAPER),
         dict(goal_samples=4, transfer="omega"),
         dict(goal_samples=4, goal_transitions=4),
-        dict(goal_transitions=4, fused_update=False),
-        dict(sf_omega_weight=32.0, old_head_data="own"),
+        dict(goal_transitions=4, fused_update=False, **SF_RL_PAPER),
+        dict(sf_omega_weight=32.0, old_head_data="own", **SF_RL_PAPER),
         dict(sf_q_weight=1.0, double_dqn=True, goal_transitions=4),
     ],
 )
@@ -745,6 +748,7 @@ def test_weight_copy_updates_as_the_casts_inside(request, env, which):
     else:  # the paper's form: every weight is read once by the differentiated pass (see below)
         agent = dataclasses.replace(stage.agent, fused_update=which == "sf_transfer", **SF_RL_PAPER)
         make = lambda a: U.SFLearner(a, bf16, stage.k)
+        s_full, s = s, s.replace(target_params=s.target_params["psi"])  # its target: a copy of ψ alone
     off, on = make(dataclasses.replace(agent, weight_copy=False)), make(agent)
     assert agent.weight_copy and off.working_copy(s.params) is None
     want, want_l = jax.jit(off.update)(s)
@@ -757,8 +761,8 @@ def test_weight_copy_updates_as_the_casts_inside(request, env, which):
         # Adam's moments agree to bf16's rounding of those sums, the weights and losses as before.
         form = {k: getattr(AgentConfig(), k) for k in SF_RL_PAPER}
         q_off, q_on = (make(dataclasses.replace(a, **form)) for a in (off.agent, on.agent))
-        want_q, want_ql = jax.jit(q_off.update)(s)
-        got_q, got_ql = jax.jit(q_on.update)(_with_copy(q_on, s))
+        want_q, want_ql = jax.jit(q_off.update)(s_full)
+        got_q, got_ql = jax.jit(q_on.update)(_with_copy(q_on, s_full))
         moments = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-2, atol=1e-6)
         near = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
         jax.tree_util.tree_map(near, (got_q.params, got_ql), (want_q.params, want_ql))
@@ -769,9 +773,12 @@ def test_weight_copy_updates_as_the_casts_inside(request, env, which):
     assert set(copy) == set(s.params) - set(on.fp32_keys)
     assert which == "dqn" or {"omega", "B"} <= set(s.params) - set(copy)
     _assert_equal(copy, jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), {k: got.params[k] for k in copy}))
-    target = got.target_params if which == "dqn" else {k: got.target_params[k] for k in ("phi", "psi")}
-    assert {x.dtype for x in jax.tree_util.tree_leaves(target)} == {jnp.dtype(jnp.bfloat16)}
-    assert which == "dqn" or got.target_params["omega"]["w"].dtype == jnp.float32  # ω⁻ scores a* in fp32
+    # ψ⁻ (the paper's form) / Q⁻ in bf16; the learning form's target: θ_φ⁻, θ_ψ⁻ in bf16, ω⁻ in fp32
+    assert {x.dtype for x in jax.tree_util.tree_leaves(got.target_params)} == {jnp.dtype(jnp.bfloat16)}
+    if which == "sf_transfer":
+        t = got_q.target_params
+        assert {x.dtype for x in jax.tree_util.tree_leaves((t["phi"], t["psi"]))} == {jnp.dtype(jnp.bfloat16)}
+        assert t["omega"]["w"].dtype == jnp.float32  # ω⁻ scores a* in fp32
 
 
 def test_stage_argument_errors(env):

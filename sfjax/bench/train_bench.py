@@ -40,6 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sfjax.agent.config import SF_RL_PAPER
+
 FILL = 2048  # env steps of random play that fill the replay before updates are timed
 # (dtype, conv_impl, kernel_layout): named dtype-impl, with -gemm for network.kernel_layout=gemm
 VARIANTS = (
@@ -222,8 +224,11 @@ def _run(args, command, record, timeit, failed):
             fused_k = got
 
     if getattr(args, "unfused", False):  # the reference: the two SGD steps as two passes
-        agent_u = dataclasses.replace(agent, fused_update=False)
+        # the two passes are the paper's update: its form (a target copy of ψ alone, no Q loss)
+        agent_u = dataclasses.replace(agent, fused_update=False, **SF_RL_PAPER)
         learner = U.SFLearner(agent_u, trainer.build_model(agent_u, default, env), 0)
+        full = isinstance(ts.target_params, dict) and "phi" in ts.target_params
+        ts = ts.replace(target_params=ts.target_params["psi"]) if full else ts
         extra = dict(batch=agent.batch_size, dtype=default.dtype, conv_impl=default.conv_impl, fused_update=False)
         if one_seed:
             t1 = timeit(updates(learner, False), ts, reps=reps)
