@@ -228,12 +228,12 @@ def _run(args, command, record, timeit, failed):
         agent_u = dataclasses.replace(agent, fused_update=False, **SF_RL_PAPER)
         learner = U.SFLearner(agent_u, trainer.build_model(agent_u, default, env), 0)
         full = isinstance(ts.target_params, dict) and "phi" in ts.target_params
-        ts = ts.replace(target_params=ts.target_params["psi"]) if full else ts
+        ts_u = ts.replace(target_params=ts.target_params["psi"]) if full else ts
         extra = dict(batch=agent.batch_size, dtype=default.dtype, conv_impl=default.conv_impl, fused_update=False)
         if one_seed:
-            t1 = timeit(updates(learner, False), ts, reps=reps)
+            t1 = timeit(updates(learner, False), ts_u, reps=reps)
             yield record("train.sf.updates_per_s.1seed.unfused", n_upd / t1, "updates/s", 1, maze, command, **extra)
-        tk = timeit(updates(learner, True), _tree_broadcast(ts, K), reps=reps)
+        tk = timeit(updates(learner, True), _tree_broadcast(ts_u, K), reps=reps)
         yield record("train.sf.updates_per_s.unfused", K * n_upd / tk, "updates/s", K, maze, command, seeds=K, **extra)
         if fused_k is not None:
             yield record("train.sf.fused_over_unfused", fused_k / (K * n_upd / tk), "x", K, maze, command, seeds=K)
