@@ -764,8 +764,8 @@ def test_weight_copy_updates_as_the_casts_inside(request, env, which):
         want_q, want_ql = jax.jit(q_off.update)(s_full)
         got_q, got_ql = jax.jit(q_on.update)(_with_copy(q_on, s_full))
         moments = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-2, atol=1e-6)
-        # (a weight that started at 0 is one Adam step, lr 1e-3: the moments' rounding shows in full)
-        near = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+        # to 1% of the one Adam step (lr 1e-3) the update takes: the moments' rounding shows in it
+        near = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
         jax.tree_util.tree_map(near, (got_q.params, got_ql), (want_q.params, want_ql))
         jax.tree_util.tree_map(moments, got_q.opt_state, want_q.opt_state)
         assert not _equal(_host(got_q.params), _host(got.params))  # the two forms' updates differ
