@@ -70,7 +70,7 @@ cast-inside update: a bf16 copy is exactly what the cast gave, and a weight's gr
 cotangent cast to fp32 either way (tests/test_trainer.py, SF-RL in the paper's form). In SF-RL's
 learning form some gradients are sums the copy takes in bf16 and the casts inside in fp32 (θ_φ and
 θ_ψ are read twice, by Eq. 6 / 7 and by the Q loss); Adam's moments then agree to that rounding
-(about 6e-4 relative on the tests' network), the weights to 1% of an update's step. Cost: 2 bytes of memory per weight.
+(up to about 1% of an element on the tests' network), the weights to 1% of an update's step. Cost: 2 bytes of memory per weight.
 """
 
 from __future__ import annotations
