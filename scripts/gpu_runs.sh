@@ -22,7 +22,7 @@
 #   --out DIR      (first argument) at the end, pack each task's run dirs without checkpoints/
 #                  and tb/ into DIR/TASK.tgz
 #   --detach       (first argument, after --out) return at once and leave the runs going in a new
-#                  process session (setsid); scripts/gpu_wait.sh waits for them and packs them.
+#                  process group of its own (setsid); scripts/gpu_wait.sh waits for them and packs them.
 set -u
 out=
 if [ "${1:-}" = "--out" ]; then out=$(realpath -m "$2"); shift 2; fi

@@ -21,7 +21,7 @@ class BackgroundCompiler:
     it waits for that part's jobs of that stage (``wait``), so no program is compiled twice.
     A failed job only costs the compile it was meant to save: it is logged and the program
     compiles inline. On the GPU a background compile autotunes its kernels while the first tests
-    run: brief, small kernels beside it."""
+    run: short, small kernels beside it."""
 
     WORKERS = 3  # one program each of eval, chunk, final at a time; at most cpu_count - 1
 
