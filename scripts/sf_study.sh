@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # SF-RL's learning form at paper size on one GPU: the runs behind docs/RESULTS.md, "SF-RL that
 # learns" (2026-12-25). Every run: 3 vmapped seeds (seed=0), 80 envs, preset=gpu_fast, the
-# published protocol otherwise (target_update_every 5000, 50-start final tests from run.test_seed).
+# published protocol otherwise (the target copied every 5,000 updates, the config default then; 50-start final tests from run.test_seed).
 #   scripts/sf_study.sh BUDGET_S     start them all detached (scripts/gpu_runs.sh --detach)
 # then scripts/gpu_wait.sh waits for them; the run dirs are under multirun/gpu/.
 set -eu
 b=${1:?usage: scripts/sf_study.sh BUDGET_S}
-C="preset=gpu_fast log.tensorboard=false run.num_envs=80 run.num_seeds=3 seed=0"
+C="preset=gpu_fast log.tensorboard=false run.num_envs=80 run.num_seeds=3 seed=0 agent.target_update_every=5000"
 R=scripts/gpu_runs.sh
 # transfer in the learning form (the old task's test by Eq. 8 and Eq. 9 both)
 GPU_RUNS_TAG=sf $R --detach map1_to_map2 "$b" sf_rl_transfer@0.12 $C 'run.stage_steps=[300000,300000]'

@@ -34,6 +34,10 @@ def test_default_agent_files_are_the_learning_form(name):
     agent = AgentConfig(**cfg)
     assert not is_sf_rl_paper(agent)
     assert (agent.sf_target, agent.phi_norm, agent.sf_q_weight) == ("full", "l2", 10.0)
+    # the protocol's reading of the paper, every method: 5,000 env steps between target copies at
+    # one update per 4 of them; old tasks tested by Eq. 9 (the paper's form file sets Eq. 8)
+    assert (agent.target_update_every, agent.old_task_eq) == (1250, 9)
+    assert _agent_yaml("sf_rl_transfer_paper")["old_task_eq"] == 8
 
 
 def test_method_names_tell_the_forms_apart():

@@ -344,7 +344,7 @@ def test_old_task_final_test_with_either_equation(sf_transfer):
     """An old task can be tested with Eq. 8 (live heads) and Eq. 9 (preserved heads); with the
     stage's initial state (B = I, live head 0 = preserved head 0) both give the same episodes."""
     stage, _, states, _ = sf_transfer
-    assert stage.old_task_eqs(0) == (8, 9) and stage.old_task_eqs(1) == ()
+    assert stage.old_task_eqs(0) == (9, 8) and stage.old_task_eqs(1) == ()  # the default, Eq. 9, first
     init = _dev(states[0])
     r8, r9 = stage.final_test(init, 0, eq=8), stage.final_test(init, 0, eq=9)
     assert r8 == r9 and r8["episodes"] == UNIT_RUN.final_test_episodes
@@ -376,6 +376,7 @@ def test_precompiled_final_tests_are_the_programs_final_test_runs(env, sf_transf
     assert len(traces) == 3  # no retrace (and so no recompile) at test time
 
 
+@pytest.mark.slow  # two stages' programs compiled twice over; the precompiled-tests check stays
 def test_compile_jobs_compile_the_programs_the_stage_then_runs(env):
     """Stage.compile_jobs (what sfjax.train runs in worker threads from a stage's start): after its
     jobs ran, in threads, from shapes alone, evaluate, run_chunk and final_test compile nothing;
@@ -405,6 +406,7 @@ def test_compile_jobs_compile_the_programs_the_stage_then_runs(env):
     assert calls(inline, inline.init(jax.random.PRNGKey(0))) >= 3
 
 
+@pytest.mark.slow  # two stages' programs compiled twice over; the precompiled-tests check stays
 def test_next_stage_compiles_ahead_from_its_abstract_state(env):
     """sfjax.train queues stage k+1's compile jobs for ``abstract_state()`` while stage k trains;
     the TrainState stage k+1 then builds from stage k's has exactly those shapes: its periodic tests

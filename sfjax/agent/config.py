@@ -80,7 +80,11 @@ class AgentConfig:
     lr: float = 2.5e-5  # (paper) visual RL; 5e-5 depth; 2.5e-4 supervised
     batch_size: int = 64  # (paper)
     gamma: float = 0.99  # (silent) the usual DQN value; episodes are <= 500 steps
-    target_update_every: int = 5000  # (paper) training steps between ψ⁻ (or Q⁻) copies
+    # Updates between target-network copies. The paper: "every 5000 training steps", read as env
+    # steps (the paper's "steps" elsewhere), at one update per 4 of them: 1,250 updates. Read as
+    # updates (5,000), SF-RL learned Map2 half as well: 51 against 111 of 150 final successes, DQN
+    # 42 against 47 (one H100, 3 seeds, docs/RESULTS.md, "SF-RL that learns").
+    target_update_every: int = 1250
     update_every: int = 4  # (paper) one batch per 4 env steps, per learner
     learning_starts: int = 30000  # (paper) 3e4 env steps; 1e4 on the "real" maps
     replay_capacity: int = 100000  # (silent) transitions per task; frames are stored once
@@ -149,7 +153,7 @@ class AgentConfig:
     # once per 2,000 env steps, so a uniform 64-state D_R holds a goal state once per ~30
     # updates, and SF-RL's greedy policy there stood still from 40,000 steps to 600,000
     # (docs/RESULTS.md, "Map4 at 600,000 steps"; docs/notes/sf_rl_map4.md). Measured on a sparse CPU maze
-    # (scripts/goal_samples.py): 8 goal states a batch make φᵀω fit the goal (+1.0 on every seed,
+    # (sfjax.analysis.goal_options): 8 goal states a batch make φᵀω fit the goal (+1.0 on every seed,
     # against -0.06 to 1.09 with uniform D_R) but do not make SF-RL learn the maze (61 against
     # 48 of 400 final successes, 8 seeds a side): the goal's value does not reach ψ.
     goal_samples: int = 0
@@ -162,8 +166,11 @@ class AgentConfig:
     # head (what the paper did, its footnote); "own" = head i on its own task's D^i_T (literal).
     old_head_data: str = "current"
     # Old-task Q at test time: 8 = (B^i ψ^i(φ^k))ᵀω^i with the live head (Eq. 8), 9 = the preserved
-    # head ψ^i(B^i φ^k)ᵀω^i (Eq. 9), 0 = Eq. 8 if train_old_heads else Eq. 9.
-    old_task_eq: int = 0
+    # head ψ^i(B^i φ^k)ᵀω^i (Eq. 9), 0 = Eq. 8 if train_old_heads else Eq. 9. The paper offers
+    # both and found them alike; here Eq. 9 keeps Map1 after Map1 -> Map2 (146 against 71 of 150,
+    # the learning form; 118 against 71 in the paper's form), so it is the default. Every run
+    # reports the other equation beside it (event final_test_other_eq).
+    old_task_eq: int = 9
     # SF-RL: the Eq. 6 / 10 step and the Eq. 7 / 11 step from one pass on one shared batch (D_R =
     # its arrival states), each still with its own clipped Adam step: the same gradients as two
     # passes on that batch, φ(s_{t+1}) computed once (update.py, SFLearner.fused_grads). False:
