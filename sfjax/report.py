@@ -539,8 +539,12 @@ def code_defaults() -> dict:
 def config_diff(cfg: dict, ref: dict) -> dict:
     """{key: value} of ``cfg``'s training keys whose values differ from (or are missing in) ``ref``.
     A key that one config lacks and the code has a default for (a setting added after that run,
-    e.g. agent.adam_mu_rounding) counts as that default: the run ran with what the default does."""
-    a, b = _flat(cfg), _flat(ref)
+    e.g. agent.adam_mu_rounding) counts as that default: the run ran with what the default does;
+    a removed option that holds the behaviour kept (``cli.compose.RETIRED``) counts as absent."""
+    from sfjax.cli.compose import RETIRED
+
+    kept = {f"{name}.{k}": v for name, keys in RETIRED.items() for k, v in keys.items()}
+    a, b = ({k: v for k, v in _flat(c).items() if k not in kept or v != kept[k]} for c in (cfg, ref))
     keys, defaults = set(a) | set(b), code_defaults()
     for d in (a, b):
         d.update({k: defaults[k] for k in keys - set(d) if k in defaults})

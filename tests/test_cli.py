@@ -565,6 +565,11 @@ def test_report_config_diff_takes_a_missing_key_as_the_code_default():
     assert report.config_diff(sr, old) == {"agent.adam_mu_rounding": "stochastic"}
     assert report.config_diff(old, sr) == {"agent.adam_mu_rounding": "nearest"}
     assert report.config_diff({"x": 1}, {}) == {"x": 1}  # no code default: missing stays a difference
+    # a removed option that holds the behaviour kept is no difference; another value is one
+    assert report.config_diff({**old, "agent": {**old["agent"], "adam_impl": "optax"}}, old) == {}
+    assert report.config_diff({**old, "agent": {**old["agent"], "adam_impl": "fused"}}, old) == {
+        "agent.adam_impl": "fused"
+    }
 
 
 def test_reward_axis_leaves_out_only_early_outliers():
