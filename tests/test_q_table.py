@@ -1,10 +1,7 @@
-"""scripts/q_diagnose.py: the true model's V* and Q* obey Bellman's equation and the episode
+"""sfjax.analysis.q_table: the true model's V* and Q* obey Bellman's equation and the episode
 reward; the per-pose table of a network with known values (a fake SF model: constant R̂, a
 constant Q) gives exactly the shares, the false goals, the stand fixed point and the split of
 Q's error along greedy rollouts that the definitions give; a bad run dir is refused."""
-
-import importlib.util
-import pathlib
 
 import jax.numpy as jnp
 import numpy as np
@@ -13,11 +10,7 @@ import pytest
 import sfjax
 from sfjax.mazes import astar, parse
 
-_spec = importlib.util.spec_from_file_location(
-    "q_diagnose", pathlib.Path(__file__).resolve().parents[1] / "scripts" / "q_diagnose.py"
-)
-qd = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(qd)
+from sfjax.analysis import q_table as qd
 
 LAYOUT = """#######
 #SS...#

@@ -1,8 +1,4 @@
-"""scripts/bank_map.py's refit of SF-RL's heads on a DQN run's frozen features (CPU, a tiny maze)."""
-
-import importlib.util
-import pathlib
-import sys
+"""sfjax.analysis.surrogate: the refit of SF-RL heads on a DQN run's frozen features (CPU, a tiny maze)."""
 
 import jax
 import jax.numpy as jnp
@@ -14,11 +10,7 @@ from sfjax.agent import trainer
 from sfjax.agent.config import AgentConfig, RunConfig
 from sfjax.mazes import parse
 
-SCRIPTS = pathlib.Path(__file__).resolve().parents[1] / "scripts"
-sys.path.insert(0, str(SCRIPTS))  # bank_map imports goal_samples and q_diagnose beside it
-_spec = importlib.util.spec_from_file_location("bank_map", SCRIPTS / "bank_map.py")
-bm = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bm)
+from sfjax.analysis import surrogate as bm
 
 TINY = """#####
 #...#

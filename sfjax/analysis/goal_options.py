@@ -1,7 +1,7 @@
 """SF-RL's goal options (agent.goal_samples, agent.goal_transitions) against uniform draws, and
 DQN, on a small sparse maze, CPU.
 
-    PYTHONPATH=. JAX_PLATFORMS=cpu python scripts/goal_samples.py --steps 40000 --seeds 4 \
+    JAX_PLATFORMS=cpu python -m sfjax.analysis.goal_options --steps 40000 --seeds 4 \
         --variants uniform,goal_samples=8 --window 8000 --seed 0 --out docs/results/cpu_2026-12-24/goal_samples_s0.json
 
 The maze (LAYOUT below: 3 x 5 cells, episodes start in the left column, the goal behind a
@@ -11,7 +11,7 @@ training episodes, docs/results/gpu_2026-12-24/goal_arrivals.txt): sparse, at a 
 CPU trains in minutes. The network is the tests' tiny one (16 x 16 RGB frames). Per setting, seeds vmapped in
 one program; prints and writes, per setting and seed, the training episodes that ended at the
 goal per window of env steps and the final greedy test (50 starts from run.test_seed), and
-(``poses``) scripts/q_diagnose.py's table at every lattice pose: greedy actions and Q against
+(``poses``) sfjax.analysis.q_table's table at every lattice pose: greedy actions and Q against
 the true model, and for SF-RL R̂'s false goals and Q's error split into ψ's part and R̂'s.
 """
 
@@ -29,7 +29,7 @@ from sfjax.agent import trainer
 from sfjax.agent.config import SF_RL_PAPER, AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar, parse
 
-from q_diagnose import PoseDiagnosis  # scripts/, beside this file
+from sfjax.analysis.q_table import PoseDiagnosis
 
 LAYOUT = """#######
 #SS...#
@@ -113,7 +113,9 @@ def main():
         rows = stage.final_test(ts, 0)
         rows = rows if isinstance(rows, list) else [rows]
         succ, rew = [r["successes"] for r in rows], [r["reward_mean"] for r in rows]
-        table = PoseDiagnosis(env, stage.learner.model, stage.agent.gamma)  # q_diagnose.py's, every lattice pose
+        table = PoseDiagnosis(
+            env, stage.learner.model, stage.agent.gamma
+        )  # sfjax.analysis.q_table's, every lattice pose
         poses = [
             table(ts.params if a.seeds == 1 else jax.tree_util.tree_map(lambda x: x[i], ts.params))
             for i in range(a.seeds)

@@ -1,6 +1,6 @@
 """A trained run's values against the true model's, at every lattice pose of its map.
 
-    python scripts/q_diagnose.py RUN_DIR [--stage K] [--out FILE.json]
+    python -m sfjax.analysis.q_table RUN_DIR [--stage K] [--out FILE.json]
 
 This script asks why a greedy policy stands still where the goal is worth going to.
 
@@ -43,7 +43,7 @@ sample of the expectation Q stands for, so the means say more than the RMS.
 DQN runs get the same table without R̂. Loading uses `sfjax.pose.load_run` (params alone), and
 the env is the run's own map and settings.
 
-    python scripts/q_diagnose.py RUN_DIR --horizon 0        # the stationary states only (fast on a CPU)
+    python -m sfjax.analysis.q_table RUN_DIR --horizon 0        # the stationary states only (fast on a CPU)
 """
 
 from __future__ import annotations
@@ -290,7 +290,7 @@ def main(argv=None):
     try:
         res = diagnose(a.run_dir, a.stage, a.horizon)
     except PoseError as e:  # a bad run dir or stage: the message names it and the choices
-        print(f"q_diagnose: {e}", file=sys.stderr)
+        print(f"sfjax.analysis.q_table: {e}", file=sys.stderr)
         return 2
     text = json.dumps(res, indent=1)
     print(text)

@@ -1,6 +1,6 @@
 """SF-RL against DQN on a paper map with lattice dynamics and small frames, on the CPU.
 
-    PYTHONPATH=. JAX_PLATFORMS=cpu python scripts/bank_map.py --map map4 --steps 150000 --seeds 4 \
+    JAX_PLATFORMS=cpu python -m sfjax.analysis.surrogate --map map4 --steps 150000 --seeds 4 \
         --variants kind=dqn,kind=sf_rl --out docs/results/cpu_2026-12-24b/map4_bank.json
 
 Why: on the GPU, SF-RL never learns Map4 while DQN does (RESULTS, "Map4 from scratch at 600,000
@@ -27,8 +27,8 @@ map, the same schedule and the same agents' losses at a size a 2-core CPU trains
 Per variant (AgentConfig overrides joined by '+'), seeds vmapped in one program, it prints and
 writes: the training episodes that ended at the goal per window of env steps, the periodic greedy
 test's success rate (``--eval-every``), the final test (50 starts from run.test_seed),
-scripts/q_diagnose.py's table at every lattice pose (``poses``), and for SF-RL its reward model
-on the goal arrivals it retains (``diagnosis``, as scripts/goal_samples.py's).
+sfjax.analysis.q_table's table at every lattice pose (``poses``), and for SF-RL its reward model
+on the goal arrivals it retains (``diagnosis``, as sfjax.analysis.goal_options's).
 
 ``--refit-psi N`` (SF-RL) then asks whether ψ or φ is what fails: it freezes the trained θ_φ
 and ω, trains ψ alone for N more Eq. 6 updates on the final replay (the run's batch, goal
@@ -68,9 +68,9 @@ from sfjax.agent import losses as L, replay as replay_lib, trainer, update as U
 from sfjax.agent.config import SF_RL_PAPER, AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar, rollout
 
-from goal_samples import NET  # scripts/, beside this file: the tests' tiny network
-from goal_samples import diagnose as reward_model_at_goal
-from q_diagnose import PoseDiagnosis
+from sfjax.analysis.goal_options import NET  # the tests' tiny network
+from sfjax.analysis.goal_options import diagnose as reward_model_at_goal
+from sfjax.analysis.q_table import PoseDiagnosis
 
 AGENT = dict(
     lr=2.5e-4,

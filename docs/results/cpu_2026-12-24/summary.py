@@ -1,4 +1,4 @@
-"""The sparse-maze runs of scripts/goal_samples.py, per setting over all its seed batches (--seed 0-3).
+"""The sparse-maze runs of sfjax.analysis.goal_options, per setting over all its seed batches (--seed 0-3).
 
     python docs/results/cpu_2026-12-24/summary.py > docs/results/cpu_2026-12-24/summary.md
 
@@ -55,7 +55,7 @@ for name, r in rows.items():
         f"| {fmt(r['r_goal'])} | {fmt(r['q'])} |"
     )
 
-# The same runs' tables at every lattice pose (scripts/q_diagnose.py's PoseDiagnosis, in the
+# The same runs' tables at every lattice pose (sfjax.analysis.q_table's PoseDiagnosis, in the
 # poses_s*.json of goal_samples.py runs that wrote them): per setting, each value's mean over
 # seeds, and its range.
 POSE_FILES = sorted(HERE.glob("poses_s*.json"))

@@ -1,4 +1,4 @@
-"""summary.md from this folder's scripts/bank_map.py JSON files: one row per (env, setting), the
+"""summary.md from this folder's sfjax.analysis.surrogate JSON files: one row per (env, setting), the
 runs of one setting from several --seed values merged.
 
     python docs/results/cpu_2026-12-24b/summary.py
@@ -88,8 +88,8 @@ def main():
             + " |"
         )
     text = (
-        "Map4 at 16 x 16 RGB with the tiny network, the GPU runs' schedule (scripts/bank_map.py). "
-        "Pose columns: means over seeds of scripts/q_diagnose.py's table at every lattice pose "
+        "Map4 at 16 x 16 RGB with the tiny network, the GPU runs' schedule (sfjax.analysis.surrogate). "
+        "Pose columns: means over seeds of sfjax.analysis.q_table's table at every lattice pose "
         "(the live runs skip its rollouts: --pose-horizon 0). Arrivals: training episodes that "
         "ended at the goal, per seed.\n\n" + "\n".join(rows) + "\n"
     )

@@ -2,7 +2,7 @@
 
 Per run, setting and seed (this directory's CPU runs, then gpu_2026-12-24c's on one H100): the final
 test (successes of 50), the share of lattice poses whose greedy action is optimal, and max Q by optimal steps to the goal
-(the mean over the poses of each band, scripts/q_diagnose.py's by_steps_to_goal) against V*; for
+(the mean over the poses of each band, sfjax.analysis.q_table's by_steps_to_goal) against V*; for
 a run with --refit-psi, the same after ψ was refitted on the frozen φ and ω (refit: Eq. 6; refit_q:
 DQN's loss on ψᵀω, into θ_ψ alone).
 """
@@ -24,13 +24,11 @@ def row(name, seed, res, i):
 def random_share(map_name="map4", gamma=0.99):
     """The share of poses a uniformly random action is optimal at: the mean over the lattice poses of
     (Q*'s best actions) / (all actions), for comparison with ``greedy_optimal``."""
-    import sys
 
     import numpy as np
 
-    sys.path.insert(0, str(HERE.parents[2] / "scripts"))
     import sfjax
-    from q_diagnose import true_values
+    from sfjax.analysis.q_table import true_values
     from sfjax.mazes import image_bank
 
     env = sfjax.make_env(map_name, image_size=16, obs="rgb")

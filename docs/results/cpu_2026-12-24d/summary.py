@@ -1,6 +1,6 @@
 """Tables of this directory's runs (python docs/results/cpu_2026-12-24d/summary.py -> summary.md beside it).
 
-DQN on Map4 (CPU, scripts/bank_map.py), then two heads fitted on its frozen φ: SF-RL's own ω and ψ
+DQN on Map4 (CPU, sfjax.analysis.surrogate), then two heads fitted on its frozen φ: SF-RL's own ω and ψ
 (Eq. 7's reward term and Eq. 6, new, `refit`) and a new linear Q head by DQN's loss (`refit_q`).
 Per seed: the final test (successes of 50), the share of lattice poses whose greedy action is
 optimal, max Q by optimal steps to the goal against V*, and the fall (max Q at 2-3 steps less max Q
