@@ -25,6 +25,7 @@ def _load(path):
         return json.load(f)
 
 
+@pytest.mark.slow  # whole benchmark runs: minutes of XLA:CPU compiles each
 def test_bench_env_writes_the_contract_records(tmp_path):
     out = tmp_path / "bench.json"
     bench.main(
@@ -79,6 +80,7 @@ def _small_fill(monkeypatch):
     monkeypatch.setattr(train_bench, "FILL", 256)
 
 
+@pytest.mark.slow  # whole benchmark runs: minutes of XLA:CPU compiles each
 def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     _small_fill(monkeypatch)
     out = tmp_path / "bench.json"
@@ -168,6 +170,7 @@ def test_bench_train_refuses_a_bad_kernel_constant():
         bench.main(["train", "--maze", "map1", "--kernel", "WARPS=8", "--kernel", "DW_NUM_WARPS=8"])
 
 
+@pytest.mark.slow  # whole benchmark runs: minutes of XLA:CPU compiles each
 def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeypatch):
     """... and --kernel sets implicit_gemm's launch constants before any trace, recorded."""
     from sfjax.kernels import implicit_gemm as ig
@@ -216,6 +219,7 @@ def test_bench_train_no_chunks_and_no_1seed_skip_their_records(tmp_path, monkeyp
     assert not [name for name in recs if "1seed" in name]  # --no-1seed
 
 
+@pytest.mark.slow  # whole benchmark runs: minutes of XLA:CPU compiles each
 def test_bench_eval_times_a_transfer_stage_s_tests_both_ways(tmp_path):
     out = tmp_path / "bench.json"
     bench.main(
