@@ -313,6 +313,9 @@ def test_a_saved_config_may_name_a_removed_option_with_the_kept_behaviour():
             assert cli.build(cli.drop_retired(old)) == cli.build(saved)
             with pytest.raises(cli.ConfigError, match=f"{section}.{key}=.*this option was removed"):
                 cli.drop_retired({**saved, section: {**saved[section], key: "something else"}})
+    # a run of the removed reward-on-leaving pairing is refused, naming the pairing kept
+    with pytest.raises(cli.ConfigError, match="agent.sf_reward_pairing='leaving'.*only with 'arrival'"):
+        cli.drop_retired({**saved, "agent": {**saved["agent"], "sf_reward_pairing": "leaving"}})
 
 
 def test_a_bad_sweep_value_fails_before_the_first_job():

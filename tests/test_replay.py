@@ -78,21 +78,14 @@ def ref_valid_transitions(s, count):
     return out
 
 
-def ref_valid_reward_states(count):
-    lo = count - CAP + 3 if count > CAP else 0
-    return {(t, n) for t in range(lo, count) for n in range(N)}
-
-
 def jitted():
     """Fresh jitted API, each wrapped to fail if it is traced more than once."""
     mt = chex.assert_max_traces
     return dict(
         add=jax.jit(mt(replay.add, n=1), donate_argnums=0),
         sample=jax.jit(mt(replay.sample, n=1), static_argnums=2),
-        reward=jax.jit(mt(replay.sample_reward_data, n=1), static_argnums=2),
         start=jax.jit(mt(replay.start_task, n=1)),
         all=jax.jit(mt(replay.sample_all_tasks, n=1), static_argnums=2),
-        all_r=jax.jit(mt(replay.sample_reward_data_all_tasks, n=1), static_argnums=2),
     )
 
 
@@ -185,32 +178,6 @@ def test_episode_start_repeats_first_frame(fns):
     assert ref_stack_times(s, 2, 0) == [0, 0, 1, 2]
 
 
-def test_reward_data_pairs_state_with_reward_after_it(fns):
-    s = make_stream()
-    buf = replay.init(CAP, N, (H, W, C), num_tasks=K)
-    rng = jax.random.PRNGKey(2)
-    prev = 0
-    for count in [0, 1, 4, 20, 21, 23, 45, 70]:
-        buf = feed(fns, buf, s, prev, count)
-        prev = count
-        rng, k = jax.random.split(rng)
-        b = jax.tree_util.tree_map(np.asarray, fns["reward"](buf, k, B, buf.task))
-        expected = ref_valid_reward_states(count)
-        assert int(replay.num_reward_states(buf)) == len(expected)
-        if not expected:
-            assert not b.valid.any()
-            continue
-        assert b.valid.all()
-        t, n = b.time.astype(int), b.env.astype(int)
-        got = set(zip(t.tolist(), n.tolist()))
-        ref = {tn: ref_stack(s, *tn) for tn in got}
-        np.testing.assert_array_equal(b.obs, np.stack([ref[tn] for tn in zip(t, n)]))
-        # R(s_t) := r_t, the reward received after acting in s_t (encoded 1000 n + t).
-        np.testing.assert_array_equal(b.reward, 1000.0 * n + t)
-        assert got == expected  # includes truncated steps and the newest step count - 1
-        assert (count - 1, 0) in got
-
-
 def test_per_task_buffers_are_separate_and_frozen(fns):
     s0, s1 = make_stream(30, task_id=0), make_stream(47, task_id=1)
     buf = replay.init(CAP, N, (H, W, C), num_tasks=K)
@@ -223,14 +190,12 @@ def test_per_task_buffers_are_separate_and_frozen(fns):
     after = jax.tree_util.tree_map(np.asarray, buf)
     np.testing.assert_array_equal(after.frames[0], before.frames[0])
     np.testing.assert_array_equal(after.rewards[0], before.rewards[0])
-    k0, k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(3), 5)
+    k0, k1, k2, _, k4 = jax.random.split(jax.random.PRNGKey(3), 5)
     check_transitions(fns["sample"](buf, k0, B, jnp.int32(0)), s0, 30, task_id=0)
     check_transitions(fns["sample"](buf, k1, B, jnp.int32(1)), s1, 47, task_id=1)
     default = jax.jit(replay.sample, static_argnums=2)(buf, k1, B)  # task=None: current slot
     check_transitions(default, s1, 47, task_id=1)
     assert not np.asarray(fns["sample"](buf, k2, B, jnp.int32(2)).valid).any()  # empty slot
-    r0 = fns["reward"](buf, k3, B, jnp.int32(0))
-    assert (np.asarray(r0.reward) < 10000).all() and (np.asarray(r0.obs)[:, 0, 3] == 0).all()
 
     allb = jax.tree_util.tree_map(np.asarray, fns["all"](buf, k4, 64))
     assert allb.obs.shape == (3, 64, H, W, 4 * C)
@@ -240,9 +205,6 @@ def test_per_task_buffers_are_separate_and_frozen(fns):
     for i in range(64):
         t, n = int(allb.time[0, i]), int(allb.env[0, i])
         np.testing.assert_array_equal(allb.obs[0, i], ref_stack(s0, t, n))
-    allr = jax.tree_util.tree_map(np.asarray, fns["all_r"](buf, k4, 64))
-    np.testing.assert_array_equal(allr.valid.all(axis=1), [True, True, False])
-    assert (allr.reward[1] >= 10000).all() and (allr.reward[0] < 10000).all()
 
     # Restarting task slot 0 empties it (its old data is dropped), task 1 stays intact.
     buf = fns["start"](buf, jnp.int32(0))
@@ -258,7 +220,6 @@ def test_no_retrace_across_many_calls(fns):
         buf = feed(fns, buf, s, count - 1, count)
         rng, k = jax.random.split(rng)
         fns["sample"](buf, k, B, jnp.int32(count % 2))
-        fns["reward"](buf, k, B, jnp.int32(count % 2))
         if count == 25:
             buf = fns["start"](buf, jnp.int32(1))
     # chex raises inside the wrapped functions on a second trace; reaching here is the test.

@@ -72,7 +72,6 @@ def test_a_run_from_before_the_learning_form_reports_as_the_paper_form(tmp_path)
     [
         (dict(sf_target="both"), "agent.sf_target='both' is not one of psi, full"),
         (dict(phi_norm="l1"), "agent.phi_norm='l1' is not one of none, l2"),
-        (dict(sf_reward_pairing="leaving", sf_q_weight=0.0), "agent.sf_target=full takes Eq. 6's cumulant"),
         (dict(sf_target="psi", sf_q_weight=0.0, fused_update=False, old_head_data="own"), None),
         (dict(fused_update=False), "agent.sf_q_weight=10.0 is a term of SF-RL's fused update"),
     ],
@@ -88,4 +87,5 @@ def test_the_form_s_keys_are_validated(over, msg):
 
 
 def test_dqn_ignores_the_sf_form_keys():
-    validate(AgentConfig(kind="dqn", sf_reward_pairing="leaving"), NetworkConfig(), RunConfig(), TaskConfig())
+    # SF-RL refuses the Q loss without the fused update (above); DQN has neither
+    validate(AgentConfig(kind="dqn", fused_update=False), NetworkConfig(), RunConfig(), TaskConfig())

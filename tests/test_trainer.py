@@ -462,12 +462,11 @@ def test_omega_transfer_trains_only_omega(env, sf0_history):
 @pytest.mark.parametrize(
     "overrides",
     [
-        # the paper's form where the learning form refuses the setting (two passes, literal Eq. 10,
-        # reward on leaving: the Q loss is a term of the fused pass, the full target needs arrival)
-        dict(sf_reward_pairing="leaving", **SF_RL_PAPER),
+        # the paper's form where the learning form refuses the setting (two passes, literal Eq. 10:
+        # the Q loss is a term of the fused pass)
         dict(old_head_data="own", **SF_RL_PAPER),
         dict(old_head_data="own", sf_q_weight=0.0),  # the full target with literal Eq. 10
-        dict(sf_reward_pairing="leaving", old_head_data="own", train_old_heads=False, double_dqn=True, **SF_RL_PAPER),
+        dict(old_head_data="own", train_old_heads=False, double_dqn=True, **SF_RL_PAPER),
         dict(transfer="omega_psi"),
         dict(goal_samples=4),
         dict(goal_samples=4, fused_update=False, **SF_RL_PAPER),
@@ -488,7 +487,7 @@ def test_sf_update_variants_trace(env, overrides):
     for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(abstract)):
         assert (a.shape, a.dtype) == (b.shape, b.dtype)
     assert set(losses) == set(stage.learner.loss_keys)
-    assert (abstract.next_frames is None) == (agent.sf_reward_pairing == "leaving")
+    assert abstract.next_frames is not None  # the goal steps' arrival frames D_R is built from
 
 
 def _sf_stage_and_last_state(request, which):

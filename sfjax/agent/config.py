@@ -134,17 +134,6 @@ class AgentConfig:
     max_tasks: int = 4  # K_max: fixed so that shapes never change between stages (the CLI
     #   lowers it to the task's number of stages: an unused slot costs a replay slot and a ψ head)
     # --- added by the trainer (sfjax/agent/trainer.py, update.py); the paper is silent on these.
-    # Which state a reward belongs to in SF-RL (Eq. 6 cumulant and D_R of Eq. 7 / 11):
-    #   arrival  - r_t is R(s_{t+1}), the state it was received in, cumulant φ(s_{t+1})
-    #              (losses cumulant="phi_t"); the trainer keeps the goal steps' arrival frames
-    #              (the auto-reset discards them) in TrainState.next_frames (replay.GoalFrames).
-    #   leaving  - r_t is R(s_t) (replay.sample_reward_data), cumulant φ(s_t) ("phi_tm1"). Because
-    #              the env's +1 / -0.96 depend on a_t, Q(s, a) = R(s) + γE[V(s')] then gives every
-    #              action in s the same immediate reward: facing the goal, "stand" (V > 0 forever)
-    #              beats "forward" (terminal). Measured (tests/test_trainer.py's learning settings,
-    #              seeds 0 and 3, greedy test after every chunk up to 5120 env steps): 0-19 of 50
-    #              starts reach the goal, vs 48-50 of 50 by 3584 steps with arrival.
-    sf_reward_pairing: str = "arrival"
     # Goal arrivals added to every D_R batch of Eq. 7 / 11 (SF-RL, reward-on-arrival): this many
     # states drawn uniformly from the current task's retained goal arrivals (replay.
     # sample_goal_arrivals, the frames GoalFrames keeps), beside the batch's own. 0 = D_R a uniform
@@ -286,17 +275,13 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
         for i, n in enumerate(run.stage_steps):
             if n < 1:
                 raise ValueError(f"run.stage_steps[{i}] must be >= 1, got {n}")
-    if agent.sf_reward_pairing not in ("arrival", "leaving"):
-        raise ValueError(f"agent.sf_reward_pairing={agent.sf_reward_pairing!r} is not one of arrival, leaving")
     for key, what in (("goal_samples", "SF-RL's reward data D_R"), ("goal_transitions", "SF-RL's transitions D_T")):
         n = getattr(agent, key)
         if n < 0:
             raise ValueError(f"agent.{key} must be >= 0, got {n}")
-        if n and (agent.kind != "sf_rl" or agent.sf_reward_pairing != "arrival"):
+        if n and agent.kind != "sf_rl":
             raise ValueError(
-                f"agent.{key}={n} adds goal arrivals to {what}: it needs agent.kind=sf_rl and "
-                f"agent.sf_reward_pairing=arrival (got kind={agent.kind!r}, "
-                f"sf_reward_pairing={agent.sf_reward_pairing!r})"
+                f"agent.{key}={n} adds goal arrivals to {what}: it needs agent.kind=sf_rl (got kind={agent.kind!r})"
             )
     if agent.goal_transitions and agent.old_head_data == "own":
         raise ValueError(
@@ -307,26 +292,17 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
     for key in ("sf_omega_weight", "sf_q_weight"):
         if getattr(agent, key) < 0:
             raise ValueError(f"agent.{key} must be >= 0, got {getattr(agent, key)}")
-    if (
-        agent.kind == "sf_rl"
-        and agent.sf_q_weight
-        and not (agent.fused_update and agent.sf_reward_pairing == "arrival" and agent.old_head_data == "current")
-    ):
+    if agent.kind == "sf_rl" and agent.sf_q_weight and not (agent.fused_update and agent.old_head_data == "current"):
         raise ValueError(
             f"agent.sf_q_weight={agent.sf_q_weight} is a term of SF-RL's fused update: it needs "
-            f"agent.fused_update=true, agent.sf_reward_pairing=arrival and agent.old_head_data=current "
-            f"(got fused_update={agent.fused_update}, sf_reward_pairing={agent.sf_reward_pairing!r}, "
-            f"old_head_data={agent.old_head_data!r}); or set agent.sf_q_weight=0"
+            f"agent.fused_update=true and agent.old_head_data=current "
+            f"(got fused_update={agent.fused_update}, old_head_data={agent.old_head_data!r}); "
+            "or set agent.sf_q_weight=0"
         )
     if agent.sf_target not in ("psi", "full"):
         raise ValueError(f"agent.sf_target={agent.sf_target!r} is not one of psi, full")
     if agent.phi_norm not in ("none", "l2"):
         raise ValueError(f"agent.phi_norm={agent.phi_norm!r} is not one of none, l2")
-    if agent.kind == "sf_rl" and agent.sf_target == "full" and agent.sf_reward_pairing != "arrival":
-        raise ValueError(
-            "agent.sf_target=full takes Eq. 6's cumulant φ⁻(s') from the target network: it needs "
-            f"agent.sf_reward_pairing=arrival (got {agent.sf_reward_pairing!r})"
-        )
     if agent.old_head_data not in ("current", "own"):
         raise ValueError(f"agent.old_head_data={agent.old_head_data!r} is not one of current, own")
     if not 0.0 < agent.goal_ring_fraction <= 1.0:

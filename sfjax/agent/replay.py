@@ -1,7 +1,7 @@
 """Device-resident replay for N lock-step environments, storing each frame once, per task.
 
 Pure functions over a :class:`ReplayBuffer` pytree (``flax.struct.dataclass``), in the style of
-PureJaxRL / dejax: ``add`` / ``sample`` / ``sample_reward_data`` / ``start_task`` contain no
+PureJaxRL / dejax: ``add`` / ``sample`` / ``start_task`` contain no
 Python control flow on data, so they can be jitted, vmapped (e.g. over seeds) and put inside
 ``lax.scan``. Shapes are all static, so a jitted ``add`` or ``sample`` is traced once.
 
@@ -75,39 +75,20 @@ capacity (an exact cumulative-sum draw read the whole [capacity, N] mask on ever
 
 Reward data D_R (Eq. 7 / Eq. 11): which reward goes with which state
 ---------------------------------------------------------------------
-``sample_reward_data`` returns pairs (s_t, r_t): the stack at t with the reward received *after
-acting in s_t*. Reasons:
-
-1. It is the paper's own formalism (Sec. 3.1): the agent in s_t "selects a_t and transits to
-   s_{t+1} ..., receiving reward R(s_t)"; Q(s_t, a_t) = R(s_t) + gamma E[Q(s_{t+1}, a_{t+1})].
-   Eq. 6 mirrors it: the target for psi(phi_s, a) is phi_s + gamma psi(phi_s', a*), i.e. the
-   features of the state being *left* play the role of the immediate reward. For
-   Q = psi^T omega to hold, phi_{s_t}^T omega must be the reward collected on leaving s_t: r_t.
-2. The alternative (r_{t-1} paired with s_t, "reward on arriving") cannot see the goal: the +1
-   is paid on arriving in the terminal state, whose frame is never stored (auto-reset replaces
-   it), so D_R would contain no goal reward at all, and the terminal SF target (discount 0)
-   would drop it as well. With (s_t, r_t) every reward -- goal, collision, truncated steps --
-   appears in D_R, and terminal transitions keep their +1 in the target via phi_{s_t}.
-   (sfjax.mazes.wrappers.AutoReset renders exactly one frame per step, the new episode's, so
-   the terminal frame does not exist anywhere.) Consequence for the losses: with this buffer use
-   the literal Eq. 6 cumulant phi(s_t) of the state being left (``cumulant="phi_tm1"`` in
-   sfjax.agent.losses); a cumulant phi(s_{t+1}) would read the next episode's first stack at
-   every terminal transition and credit the +1 to random start states.
-3. Caveat (inherent to the paper's action-free R(s) = phi_s^T omega, not to this buffer): r_t
-   also depends on a_t (reaching the goal, colliding), so Eq. 7 regresses E[r_t | s_t] under the
-   behaviour policy; the paper notes "the reward is defined on the pose of the agent" (Sec. 5).
-
-Every written step has its reward, so reward data may use any retained t <= count - 1,
-including truncated and terminal steps and the newest step; only the overwrite rule applies.
+SF-RL pairs r_t with the state it was received in, s_{t+1} (reward on arrival; sfjax.agent.
+trainer says why): the +1 of a goal step belongs to the goal state, whose frame the auto-reset
+never writes here (sfjax.mazes.wrappers.AutoReset renders one frame per step, the new episode's).
+``GoalFrames`` keeps those frames, and ``update.with_arrival`` rebuilds s_{t+1} of a ``sample``
+batch from them, so D_R is a transition batch's arrival states (truncated steps excluded, as in
+D_T); ``sample_goal_arrivals`` draws the retained goal arrivals alone.
 
 Per-task data for sequential transfer (Eq. 10 / 11)
 ----------------------------------------------------
 The task axis holds K_max = ``num_tasks`` slots. ``start_task(buffer, k)`` points ``add`` at slot
-k and empties it (count = 0); the other slots are frozen and stay sampleable. ``sample`` /
-``sample_reward_data`` take a (traced or Python) ``task`` index -- switching tasks does not
-retrace -- and ``sample_all_tasks`` / ``sample_reward_data_all_tasks`` vmap over all K slots,
-returning [K, B, ...] batches with a ``valid`` mask (False for slots holding no valid data), for
-the sums over i <= k (D^i_T) and i < k (D^i_R). Memory grows as K_max x capacity; size
+k and empties it (count = 0); the other slots are frozen and stay sampleable. ``sample`` takes
+a (traced or Python) ``task`` index -- switching tasks does not retrace -- and
+``sample_all_tasks`` vmaps over all K slots, returning [K, B, ...] batches with a ``valid`` mask
+(False for slots holding no valid data), for the sums over i <= k (D^i_T) and i < k (D^i_R). Memory grows as K_max x capacity; size
 ``capacity`` with :func:`memory_bytes` / ``budget_bytes``.
 """
 
@@ -177,8 +158,8 @@ class Transition:
 
 @struct.dataclass
 class RewardBatch:
-    obs: jax.Array  # [B, H, W, 4C] s_t
-    reward: jax.Array  # [B] float32, R(s_t) := r_t (see module docstring)
+    obs: jax.Array  # [B, H, W, 4C] the state the reward was received in, s_{t+1} (see module docstring)
+    reward: jax.Array  # [B] float32, r_t
     valid: jax.Array  # [B] bool
     task: jax.Array  # [B] int32
     time: jax.Array  # [B] int32
@@ -494,14 +475,6 @@ def num_transitions(buffer: ReplayBuffer, task=None) -> jax.Array:
     return _transition_mask(buffer, _task_index(buffer, task)).sum()
 
 
-def num_reward_states(buffer: ReplayBuffer, task=None) -> jax.Array:
-    """Number of valid (t, env) reward-data states in a task slot (default: current)."""
-    task = _task_index(buffer, task)
-    count = buffer.counts[task]
-    m = jnp.maximum(count - _lowest_time(count, buffer.capacity), 0)
-    return m * buffer.num_envs
-
-
 # ----------------------------------------------------------------------------- sampling
 
 
@@ -554,30 +527,6 @@ def transitions_at(buffer: ReplayBuffer, task, t: jax.Array, env: jax.Array, val
         next_obs=next_obs,
         terminal=terminal,
         valid=valid,
-        task=jnp.broadcast_to(task, (batch_size,)),
-        time=t,
-        env=env,
-    )
-
-
-def sample_reward_data(buffer: ReplayBuffer, rng: jax.Array, batch_size: int, task=None) -> RewardBatch:
-    """Uniform batch of (s_t, R(s_t) := r_t) pairs of one task slot (default: current).
-
-    Any retained step with an intact stack qualifies (truncated / terminal / newest included).
-    """
-    task = _task_index(buffer, task)
-    cap = buffer.capacity
-    count = buffer.counts[task]
-    lo = _lowest_time(count, cap)
-    span = count - lo  # valid t in [lo, count - 1]
-    n_envs = buffer.num_envs
-    idx = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(span * n_envs, 1))
-    t, env = lo + idx // n_envs, idx % n_envs
-    times = _stack_times(buffer.firsts[task], t, env, cap)
-    return RewardBatch(
-        obs=_gather_stacks(buffer.frames, task, times, env, cap),
-        reward=buffer.rewards[task, jnp.mod(t, cap), env],
-        valid=jnp.broadcast_to(span > 0, (batch_size,)),
         task=jnp.broadcast_to(task, (batch_size,)),
         time=t,
         env=env,
@@ -638,13 +587,6 @@ def sample_all_tasks(buffer: ReplayBuffer, rng: jax.Array, batch_size: int) -> T
     return jax.vmap(lambda key, i: sample(buffer, key, batch_size, i))(keys, ids)
 
 
-def sample_reward_data_all_tasks(buffer: ReplayBuffer, rng: jax.Array, batch_size: int) -> RewardBatch:
-    """``sample_reward_data`` from every task slot: fields [K, B, ...] with ``valid``."""
-    keys = jax.random.split(rng, buffer.num_tasks)
-    ids = jnp.arange(buffer.num_tasks, dtype=jnp.int32)
-    return jax.vmap(lambda key, i: sample_reward_data(buffer, key, batch_size, i))(keys, ids)
-
-
 __all__ = [
     "STACK",
     "ReplayBuffer",
@@ -659,14 +601,11 @@ __all__ = [
     "init",
     "max_capacity",
     "memory_bytes",
-    "num_reward_states",
     "num_transitions",
     "sample",
     "sample_all_tasks",
     "sample_goal_arrivals",
     "sample_goal_transitions",
-    "sample_reward_data",
-    "sample_reward_data_all_tasks",
     "start_task",
     "transitions_at",
 ]

@@ -17,13 +17,11 @@ auto-resetting envs, ``replay.add`` of the newest frame of each env's obs_t with
 terminal (goal) and truncated (step-limit) flags and ``first_t`` (obs_t is an episode's first
 stack: ``info['steps'] == 0``), then the updates that are due.
 
-SF-RL reward pairing (``agent.sf_reward_pairing``, default 'arrival'). The env pays r_t on the
-step into the goal (or the collision) and its auto-reset renders the next episode's first frame
-in place of the terminal one, so the replay never sees the goal frame. The paper's literal Eq. 6
-(cumulant φ(s_t), D_R = (s_t, r_t)) then cannot learn the goal: all actions in s share R(s), and
-facing the goal "stand" (V(s) > 0 forever) beats "forward" (terminal). Measured with the learning
-test's settings: its greedy policy reaches the goal from 0-19 of 50 starts at every chunk up to
-5120 env steps, 'arrival' from 48-50 by 3584 (seeds 0, 3). So SF-RL steps the
+SF-RL pays the reward on arrival. The env pays r_t on the step into the goal (or the collision)
+and its auto-reset renders the next episode's first frame in place of the terminal one, so the
+replay never sees the goal frame. The paper's literal Eq. 6 (cumulant φ(s_t), D_R = (s_t, r_t))
+then cannot learn the goal: all actions in s share R(s), and facing the goal "stand" (V(s) > 0
+forever) beats "forward" (terminal); docs/DESIGN.md has the measurement. So SF-RL steps the
 envs with the same-step reset of ``wrappers.AutoReset.step_keeping_final_frame`` (one extra
 render per env and step) and keeps the goal frame of every terminal step in ``TrainState.next_frames``
 (``replay.GoalFrames``); the update rebuilds s_{t+1} from it, pairs r_t with s_{t+1} and uses the
@@ -141,7 +139,7 @@ class TrainState:
     opt_state       dict of optax states: SF-RL {'sf', 'feat'} ('sf' absent in 'omega' stages),
                     DQN {'q'}, supervised {'ce'}
     replay          ``replay.ReplayBuffer`` (None for supervised)
-    next_frames     SF-RL with reward-on-arrival: ``replay.GoalFrames``, the arrival frame of every
+    next_frames     SF-RL: ``replay.GoalFrames``, the arrival frame of every
                     goal step (which the auto-reset never shows; elsewhere the replay's next frame
                     is the true one), a ring of ceil(cap * agent.goal_ring_fraction) per env and
                     task; else None.
@@ -268,7 +266,7 @@ class Stage:
         else:
             self.learner = update_lib.SupervisedLearner(agent, self.model, k)
         self.venv = batched(env)
-        self.keep_next_frames = agent.kind == "sf_rl" and self.learner.arrival
+        self.keep_next_frames = agent.kind == "sf_rl"
         self._dataset = None
         smap = jax.vmap if self.num_seeds > 1 else (lambda f, **kw: f)
         self._smap = smap
@@ -401,11 +399,6 @@ class Stage:
                 f"stage {self.k} with transfer={self.transfer!r} needs prev, the final TrainState of the previous stage"
             )
         elif self.kind == "sf_rl":
-            if self.keep_next_frames and prev.next_frames is None:
-                raise ValueError(
-                    "prev was trained with sf_reward_pairing='leaving' (no next_frames); all "
-                    "stages of a task must use the same sf_reward_pairing"
-                )
             ks = np.unique(np.asarray(prev.memory.k))
             if ks.tolist() != [self.k - 1]:
                 raise ValueError(

@@ -27,16 +27,11 @@ in this order:
   2. Eq. 7 / Eq. 11 w.r.t. θ_φ, θ_d, ω^k (and B^i, i < k, under sf_transfer) on a batch of reward
      data D_R of the current task and, for the B^i term, one batch from each old task's replay
      slot (D^i_R). The Eq. 6 step's new θ_ψ is used, which does not matter: Eq. 7 does not read θ_ψ.
-  Reward pairing (``agent.sf_reward_pairing``, see config.py):
-    'arrival' (default): D_R = (s_{t+1}, r_t) and the cumulant is φ(s_{t+1}) (``cumulant=
-       "phi_t"``), so ψ(s, a)ᵀω = E[r_t + γ Q(s_{t+1}, a*)], the usual Q. s_{t+1} is rebuilt as
-       s_t's last three frames + the goal frame from ``ts.next_frames`` (``replay.GoalFrames``; the trainer writes
-       it there; at a terminal step it is the goal frame that the auto-reset never stores), so
-       D_R comes from ``replay.sample`` (transitions, truncated steps excluded), not from
-       ``replay.sample_reward_data``.
-    'leaving': D_R = (s_t, r_t) (``replay.sample_reward_data``) and the cumulant φ(s_t)
-       (``"phi_tm1"``, the literal Eq. 6). Kept for reference: with this env's action-dependent
-       rewards its greedy policy does not learn to enter the goal (config.py says why).
+  Reward on arrival (trainer.py says why): D_R = (s_{t+1}, r_t) and the cumulant is φ(s_{t+1})
+  (losses' ``cumulant="phi_t"``), so ψ(s, a)ᵀω = E[r_t + γ Q(s_{t+1}, a*)], the usual Q. s_{t+1} is
+  rebuilt as s_t's last three frames + the goal frame from ``ts.next_frames`` (``replay.GoalFrames``;
+  the trainer writes it there; at a terminal step it is the goal frame that the auto-reset never
+  stores), so D_R comes from ``replay.sample`` (transitions, truncated steps excluded).
   Fused (``agent.fused_update``, the default): steps 1 and 2 share one transition batch (D_R is
   its arrival states) and one forward / backward pass (``SFLearner.fused_grads``), then each
   objective takes its own clipped Adam step as above; the gradients equal the two separate
@@ -235,20 +230,13 @@ class SFLearner(_WeightCopy):
         eq = getattr(agent, "old_task_eq", 0)
         self.eq = eq if eq in (8, 9) else (8 if agent.train_old_heads else 9)
         self.old_head_data = getattr(agent, "old_head_data", "current")
-        self.arrival = getattr(agent, "sf_reward_pairing", "arrival") == "arrival"
-        self.cumulant = "phi_t" if self.arrival else "phi_tm1"
-        # goal arrivals added to every D_R batch (agent.goal_samples; only reward-on-arrival keeps them)
-        self.goal_samples = getattr(agent, "goal_samples", 0) if self.arrival else 0
+        # goal arrivals added to every D_R batch (agent.goal_samples)
+        self.goal_samples = getattr(agent, "goal_samples", 0)
         # ... and to every D_T batch of Eq. 6 / 10 (agent.goal_transitions; current-task batches only)
-        self.goal_transitions = getattr(agent, "goal_transitions", 0) if self.arrival else 0
+        self.goal_transitions = getattr(agent, "goal_transitions", 0)
         # One pass for both objectives (see fused_grads); the literal-Eq. 10 data ("own": old heads
-        # on their own tasks' batches), reward-on-leaving and ω-only transfer keep two passes.
-        self.fused = (
-            agent.fused_update
-            and self.arrival
-            and self.train_psi
-            and not (self.multihead and self.old_head_data == "own")
-        )
+        # on their own tasks' batches) and ω-only transfer keep two passes.
+        self.fused = agent.fused_update and self.train_psi and not (self.multihead and self.old_head_data == "own")
         # agent.sf_target=full: θ_φ, θ_ψ and ω have one target copy (ts.target_params {'phi', 'psi',
         # 'omega'}); "psi": θ_ψ alone (ts.target_params is params['psi']'s layout)
         self.full_target = getattr(agent, "sf_target", "psi") == "full"
@@ -258,7 +246,7 @@ class SFLearner(_WeightCopy):
         if self.q_weight and not self.fused:
             raise ValueError(
                 "agent.sf_q_weight is a term of the fused update: set agent.fused_update=true, "
-                "sf_reward_pairing=arrival, old_head_data=current, and a transfer that trains ψ"
+                "old_head_data=current, and a transfer that trains ψ"
             )
         keys = (["sf_td"] if self.train_psi else []) + ["reward_loss"]
         keys += (["recon"] if self.recon else []) + (["b_reg"] if self.b_term else [])
@@ -323,7 +311,7 @@ class SFLearner(_WeightCopy):
         computed) and the current head's a* is scored by ω⁻."""
         target_psi = self._target_psi(target)
         agent = self.agent
-        td = dict(cumulant=self.cumulant, omega_weight=float(agent.sf_omega_weight))
+        td = dict(omega_weight=float(agent.sf_omega_weight))  # the cumulant: losses' default φ(s_t)
         if self.multihead and self.old_head_data == "own":
             # Literal Eq. 10: head i on its own task's transitions D^i_T. batch fields [K, B, ...].
             K, B = batch.action.shape
@@ -433,27 +421,20 @@ class SFLearner(_WeightCopy):
                 batch = replay_lib.sample_all_tasks(ts.replay, k_t, agent.batch_size)
             else:
                 batch = replay_lib.sample(ts.replay, k_t, agent.batch_size)
-            if self.arrival:
-                batch = self.with_goal_transitions(ts, with_arrival(batch, ts.next_frames), k_t)
+            batch = self.with_goal_transitions(ts, with_arrival(batch, ts.next_frames), k_t)
             loss, g = jax.value_and_grad(self._sf_loss)(fwd["psi"], fwd, ts.target_params, memory, batch, hp["gamma"])
             g = _as_dtypes(g, params["psi"])
             new_psi, opt["sf"] = self.opt.step(g, opt["sf"], params["psi"], hp["lr"], slot_mask["psi"], live["psi"])
             params = {**params, "psi": new_psi}
             losses["sf_td"] = loss
         B = agent.batch_size
-        if self.arrival:
-            rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames)
-            goal = self.goal_batch(ts, k_r)
-            if goal is not None:
-                rb = concat_batches(rb, goal)
-            ob = (
-                arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames)
-                if self.b_term
-                else None
-            )
-        else:
-            rb = replay_lib.sample_reward_data(ts.replay, k_r, B)
-            ob = replay_lib.sample_reward_data_all_tasks(ts.replay, k_o, B) if self.b_term else None
+        rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames)
+        goal = self.goal_batch(ts, k_r)
+        if goal is not None:
+            rb = concat_batches(rb, goal)
+        ob = (
+            arrival_reward_data(replay_lib.sample_all_tasks(ts.replay, k_o, B), ts.next_frames) if self.b_term else None
+        )
         train_p = {key: params[key] for key in self.feat_keys}
         # Eq. 7 / 11 does not read θ_ψ: the copy from before the Eq. 6 step serves
         (_, terms), g = jax.value_and_grad(self._feat_loss, has_aux=True)(

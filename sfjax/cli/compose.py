@@ -510,9 +510,10 @@ def _stages(task: C.TaskConfig, per_stage, env: dict) -> tuple[list, list, list,
 
 
 # Options removed from the config, each with the one behaviour kept: a run's saved config.yaml
-# that still names one (resume, sfjax.pose) is read where it holds that value, refused otherwise.
+# that still names one (resume, sfjax.pose, report --compare) is read where it holds that value,
+# refused otherwise. agent.sf_reward_pairing: SF-RL's reward on arrival (docs/DESIGN.md).
 RETIRED = {
-    "agent": {"adam_impl": "optax"},
+    "agent": {"adam_impl": "optax", "sf_reward_pairing": "arrival"},
     "network": {"encoder_impl": None},
     "run": {"eval_tasks_together": False},
 }
