@@ -281,7 +281,6 @@ def test_every_task_and_agent_composes_and_validates():
             ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"],
         ),
         (["agent.goal_samples=-1"], ["agent.goal_samples must be >= 0, got -1"]),
-        (["agent.sf_omega_weight=-1"], ["agent.sf_omega_weight must be >= 0, got -1"]),
         (
             ["agent.sf_q_weight=1", "agent.fused_update=false"],
             ["agent.sf_q_weight=1.0 is a term of SF-RL's fused update", "fused_update=False"],

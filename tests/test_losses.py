@@ -92,40 +92,6 @@ def test_sf_td_loss_through_network_trains_psi_only():
     assert float(jnp.abs(g["psi"]["w1"]).max()) > 0.0
 
 
-def test_sf_td_loss_omega_weight_counts_q_error_once_more():
-    # td = [-0.5, 1.9] (above); ω = [1, 2], |ω| = √5; tdᵀω / |ω| = 3.3 / √5; squared 2.178.
-    loss = functools.partial(L.sf_td_loss, PHI_TM1, A_TM1, G, PHI_T, PSI_TM1, PSI_TARGET_T, OMEGA)
-    along = 3.3**2 / 5
-    assert float(loss(omega_weight=2.0)) == pytest.approx(3.86 + 2 * along, rel=1e-6)
-    assert float(loss(omega_weight=2.0, reduction="mean")) == pytest.approx((3.86 + 2 * along) / 2, rel=1e-6)
-    assert float(loss(omega_weight=0.0)) == pytest.approx(3.86, rel=1e-6)
-    # the scale of ω does not matter (its direction does), and ω gets no gradient
-    assert float(
-        L.sf_td_loss(PHI_TM1, A_TM1, G, PHI_T, PSI_TM1, PSI_TARGET_T, 10 * OMEGA, omega_weight=2.0)
-    ) == pytest.approx(3.86 + 2 * along, rel=1e-6)
-    g_psi, g_omega = jax.grad(L.sf_td_loss, argnums=(4, 6))(
-        PHI_TM1, A_TM1, G, PHI_T, PSI_TM1, PSI_TARGET_T, OMEGA, omega_weight=2.0
-    )
-    np.testing.assert_array_equal(g_omega, 0.0)
-    # d/dψ(s, a): -2 td - 2 λ (tdᵀω̂) ω̂ on the taken row
-    w_hat = np.array([1.0, 2.0]) / np.sqrt(5)
-    want = -2 * np.array([-0.5, 1.9]) - 2 * 2.0 * (3.3 / np.sqrt(5)) * w_hat
-    np.testing.assert_allclose(g_psi, [[0.0, 0.0], want], rtol=1e-5)
-    # it reaches every head of Eq. 10
-    two = L.sf_transfer_td_loss(
-        PHI_TM1,
-        A_TM1,
-        G,
-        PHI_T,
-        jnp.stack([PSI_TM1] * 2),
-        jnp.stack([PSI_TARGET_T] * 2),
-        jnp.stack([OMEGA] * 2),
-        f32([1.0, 1.0]),
-        omega_weight=2.0,
-    )
-    assert float(two) == pytest.approx(2 * (3.86 + 2 * along), rel=1e-6)
-
-
 def test_sf_transfer_td_loss():
     # Two heads; head 1 has its own ω^1 that prefers action 0 at s_t.
     psi_tm1 = jnp.stack([PSI_TM1, PSI_TM1 * 2])

@@ -473,7 +473,6 @@ def test_omega_transfer_trains_only_omega(env, sf0_history):
         dict(goal_samples=4, transfer="omega"),
         dict(goal_samples=4, goal_transitions=4),
         dict(goal_transitions=4, fused_update=False, **SF_RL_PAPER),
-        dict(sf_omega_weight=32.0, old_head_data="own", **SF_RL_PAPER),
         dict(sf_q_weight=1.0, double_dqn=True, goal_transitions=4),
     ],
 )

@@ -100,10 +100,6 @@ class AgentConfig:
     train_old_heads: bool = True  # Eq. 10 over all ψ^i (True) or only ψ^k (paper's footnote)
     huber_delta: float = 1.0  # DQN loss
     double_dqn: bool = False  # (silent) plain DQN as in Mnih et al. 2015; SF-RL: a* from the online ψ
-    # (not in the paper) λ of losses.sf_td_loss: Eq. 6's TD error counted once more along ω, the
-    # one direction of ψ that Q = ψᵀω sees (λ = |φ| weights Q's error as all of ψ's dimensions
-    # together). 0 = the paper's Eq. 6, where Q's error is 1 of |φ| directions of the loss.
-    sf_omega_weight: float = 0.0
     # --- SF-RL's learning form. The paper's text is agent=sf_rl_paper: sf_target=psi, phi_norm=none,
     # sf_q_weight=0, recon_weight=1. The paper is silent on all four; the choices and their ablation
     # are in docs/RESULTS.md ("SF-RL that learns").
@@ -289,9 +285,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
             "every head has its own task's batch: set one of them back (goal_transitions=0 or "
             "old_head_data=current)"
         )
-    for key in ("sf_omega_weight", "sf_q_weight"):
-        if getattr(agent, key) < 0:
-            raise ValueError(f"agent.{key} must be >= 0, got {getattr(agent, key)}")
+    if agent.sf_q_weight < 0:
+        raise ValueError(f"agent.sf_q_weight must be >= 0, got {agent.sf_q_weight}")
     if agent.kind == "sf_rl" and agent.sf_q_weight and not (agent.fused_update and agent.old_head_data == "current"):
         raise ValueError(
             f"agent.sf_q_weight={agent.sf_q_weight} is a term of SF-RL's fused update: it needs "

@@ -14,7 +14,8 @@ reaches the goal, -0.96 on a collision -- and the goal step is terminal. With th
 discount_t = 0), and a collision penalty is not a function of s_tm1 at all (it depends on a_tm1).
 So by default the cumulant is φ_{s_t} (the state the reward was received in, whose 4 frames show
 the collision or the goal) and D_R pairs (s_t, r_t): ψ(s_tm1, a)ᵀω = E[r_t + γ Q(s_t, a*)], the
-usual Q. ``cumulant="phi_tm1"`` gives the literal Eq. 6; it then needs D_R = (s_tm1, r_t).
+usual Q. ``cumulant="phi_tm1"`` gives the literal Eq. 6; it then needs D_R = (s_tm1, r_t). The
+trainer uses the default only (docs/DESIGN.md has the measurement against the literal pairing).
 """
 
 from __future__ import annotations
@@ -73,20 +74,10 @@ def sf_td_loss(
     *,
     cumulant: str = "phi_t",
     reduction: str = "sum",
-    omega_weight: float = 0.0,
 ) -> Array:
     """Eq. 6, the successor-feature TD loss for one transition (optimises θ_ψ only).
 
         L(θ_ψ) = E[(φ_s + γ ψ(φ_s', a*; θ⁻_ψ) − ψ(φ_s, a; θ_ψ))²],  a* = argmax_a' ψ(φ_s', a')ᵀω
-
-    With ``omega_weight`` λ > 0 (not in the paper; default 0) the TD error δ (the vector inside
-    the square) also counts along ω's direction, the one part of ψ that Q = ψᵀω sees:
-
-        ||δ||² + λ (δᵀω / ||ω||)²         (each term / d under reduction="mean")
-
-    δᵀω is Q's own TD error on the reward model R̂ = φᵀω, so λ = d weights Q's error as much as
-    all of ψ's d dimensions together; ω only scores (stop_gradient), so the loss still moves θ_ψ
-    alone, and its minimum, δ = 0, is Eq. 6's.
 
     Args:
       phi_tm1: φ(s_tm1) [d].  phi_t: φ(s_t) [d].  (One of them is the cumulant, see module doc.)
@@ -103,7 +94,6 @@ def sf_td_loss(
       reduction: "sum" (default: the squared norm over the d features, as the paper's (·)² of a
         vector) or "mean" (1/d of it). Eq. 6 is minimised by its own optimiser step, and Adam is
         invariant to a constant loss scale, so this mainly matters for plain SGD.
-      omega_weight: λ above, >= 0.
 
     Returns: scalar loss. The target (cumulant and ψ⁻ term) is under stop_gradient.
     """
@@ -123,12 +113,7 @@ def sf_td_loss(
     target = _f32(c) + _f32(discount_t) * _f32(psi_target_t)[a_star]
     target = jax.lax.stop_gradient(target)
     td = target - _f32(psi_tm1)[a_tm1]
-    loss = _reduce(jnp.square(td), reduction)
-    if omega_weight:
-        w = jax.lax.stop_gradient(_f32(omega))
-        along = td @ w / jnp.maximum(jnp.linalg.norm(w), 1e-8)
-        loss = loss + omega_weight * jnp.square(along) / (td.shape[-1] if reduction == "mean" else 1)
-    return loss
+    return _reduce(jnp.square(td), reduction)
 
 
 def sf_transfer_td_loss(
@@ -144,7 +129,6 @@ def sf_transfer_td_loss(
     *,
     cumulant: str = "phi_t",
     reduction: str = "sum",
-    omega_weight: float = 0.0,
 ) -> Array:
     """Eq. 10, the SF TD loss of stage k over the heads ψ^1..ψ^k, all on the current features φ^k.
 
@@ -175,7 +159,6 @@ def sf_transfer_td_loss(
         ps,
         cumulant=cumulant,
         reduction=reduction,
-        omega_weight=omega_weight,
     )
     if psi_select_t is None:
         per_head = jax.vmap(lambda p, pt, w: one(p, pt, w, None))(psi_tm1, psi_target_t, omegas)

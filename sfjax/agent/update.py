@@ -311,7 +311,6 @@ class SFLearner(_WeightCopy):
         computed) and the current head's a* is scored by ω⁻."""
         target_psi = self._target_psi(target)
         agent = self.agent
-        td = dict(omega_weight=float(agent.sf_omega_weight))  # the cumulant: losses' default φ(s_t)
         if self.multihead and self.old_head_data == "own":
             # Literal Eq. 10: head i on its own task's transitions D^i_T. batch fields [K, B, ...].
             K, B = batch.action.shape
@@ -331,7 +330,7 @@ class SFLearner(_WeightCopy):
             disc = (gamma * batch.discount).T  # [B, K]
 
             def one(p_s, a, d, p_s2, on, tg, w, s):
-                return L.sf_td_loss(p_s, a, d, p_s2, on, tg, w, s, **td)
+                return L.sf_td_loss(p_s, a, d, p_s2, on, tg, w, s)
 
             per_head = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, 0 if sel is not None else None))
             per = jax.vmap(per_head, in_axes=(0, 0, 0, 0, 0, 0, None, 0 if sel is not None else None))(
@@ -356,7 +355,7 @@ class SFLearner(_WeightCopy):
             mask = tasks.sf_head_mask(memory, only_current=not agent.train_old_heads)
 
             def one(p_s, a, d, p_s2, on, tg, s):
-                return L.sf_transfer_td_loss(p_s, a, d, p_s2, on, tg, omegas, mask, s, **td)
+                return L.sf_transfer_td_loss(p_s, a, d, p_s2, on, tg, omegas, mask, s)
         else:  # Eq. 6 on head k
             # the stage's own slot, static (memory.k == self.k): θ_ψ^k is then a slice and its gradient
             # a pad, where a traced index made it a scatter into every slot (0.8 GB at 16 seeds)
@@ -366,7 +365,7 @@ class SFLearner(_WeightCopy):
             sel = jax.lax.stop_gradient(self._psi(params, psi_p, phi_s2, head)) if agent.double_dqn else None
 
             def one(p_s, a, d, p_s2, on, tg, s):
-                return L.sf_td_loss(p_s, a, d, p_s2, on, tg, omega_sel, s, **td)
+                return L.sf_td_loss(p_s, a, d, p_s2, on, tg, omega_sel, s)
 
         # the cumulant (cumulant="phi_t") is the target's φ(s'): pass φ⁻(s') as losses' phi_t
         per = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0 if sel is not None else None))(

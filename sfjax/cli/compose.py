@@ -511,9 +511,10 @@ def _stages(task: C.TaskConfig, per_stage, env: dict) -> tuple[list, list, list,
 
 # Options removed from the config, each with the one behaviour kept: a run's saved config.yaml
 # that still names one (resume, sfjax.pose, report --compare) is read where it holds that value,
-# refused otherwise. agent.sf_reward_pairing: SF-RL's reward on arrival (docs/DESIGN.md).
+# refused otherwise. agent.sf_reward_pairing: SF-RL's reward on arrival (docs/DESIGN.md);
+# agent.sf_omega_weight: Eq. 6 as the paper writes it (docs/notes/map4_cpu_surrogate.md).
 RETIRED = {
-    "agent": {"adam_impl": "optax", "sf_reward_pairing": "arrival"},
+    "agent": {"adam_impl": "optax", "sf_reward_pairing": "arrival", "sf_omega_weight": 0.0},
     "network": {"encoder_impl": None},
     "run": {"eval_tasks_together": False},
 }
