@@ -146,18 +146,106 @@ def _num(v):
     return v if v is not None else float("nan")
 
 
-def _curves(rows: Sequence[dict], stage: int) -> dict:
-    """{task_map: (steps, mean, std)} of the eval rows of one stage, in step order."""
+# ---- statistics over seeds ------------------------------------------------------------------
+
+CONFIDENCE = 0.95
+BOOTSTRAP_RESAMPLES = 9999
+BOOTSTRAP_SEED = 0
+
+
+def mean_ci(values, confidence: float = CONFIDENCE, seed: int = BOOTSTRAP_SEED) -> tuple[float, float, float]:
+    """(mean, low, high) of ``values``, one per seed (None and NaN left out): the mean over seeds
+    and its percentile bootstrap interval over seeds (``scipy.stats.bootstrap``, 9999 resamples
+    drawn from ``numpy.random.default_rng(seed)``, so the same values give the same interval).
+    With fewer than two values, no interval: low and high are NaN (and the mean too with none)."""
+    v = np.asarray([x for x in values if x is not None], float)
+    v = v[np.isfinite(v)]
+    nan = float("nan")
+    if len(v) < 2:
+        return (float(v[0]) if len(v) else nan), nan, nan
+    from scipy import stats
+
+    ci = stats.bootstrap(
+        (v,),
+        np.mean,
+        n_resamples=BOOTSTRAP_RESAMPLES,
+        confidence_level=confidence,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    ).confidence_interval
+    return float(v.mean()), float(ci.low), float(ci.high)
+
+
+def seed_band(per_step, bounds: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, low, high) arrays of a learning curve from ``per_step``, one sequence of per-seed
+    values per test step: ``mean_ci`` at every step, the interval clipped to ``bounds`` (the
+    reachable (lowest, highest) test reward, ``reward_bounds``) where given."""
+    stats = [mean_ci(v) for v in per_step]
+    m, lo, hi = (np.array([x[i] for x in stats], float) for i in range(3))
+    if bounds is not None:
+        lo, hi = np.clip(lo, *bounds), np.clip(hi, *bounds)
+    return m, lo, hi
+
+
+def reward_bounds(env_config) -> tuple[float, float]:
+    """(lowest, highest) return one episode can have under ``env_config`` (an ``EnvConfig``), so
+    the lowest and highest average test reward: an episode ends at the goal or after
+    ``step_limit`` steps; a step earns ``step_reward`` (``goal_reward`` on reaching the goal) plus
+    ``collision_reward`` where the robot collides. The return is linear in the episode's length,
+    so its extremes are at one step or at the limit. The defaults: (-200 = 200 x (-0.04 - 0.96), +1)."""
+    n, step, goal = env_config.step_limit, env_config.step_reward, env_config.goal_reward
+    hits = (min(env_config.collision_reward, 0.0), max(env_config.collision_reward, 0.0))
+    ends = [(n * (step + c), goal + c, (n - 1) * (step + c) + goal + c) for c in hits]
+    return min(ends[0]), max(ends[1])
+
+
+def stage_env_configs(cfg: dict) -> dict:
+    """{map: EnvConfig} of every stage of a run from its config.yaml (``load_run``): the map's
+    layout header, then task.env_overrides, task.stage_env_overrides[k] and the env group's set
+    keys, as ``sfjax.cli.compose`` builds them; {} for a config this cannot read (an old run's)."""
+    from sfjax.mazes import env as env_lib, layout as layout_lib
+
+    task, env = cfg.get("task") or {}, cfg.get("env") or {}
+    stages = task.get("stages") or []
+    per_stage = task.get("stage_env_overrides") or [None] * len(stages)
+    top = {k: v for k, v in env.items() if v is not None}
+    out = {}
+    try:
+        for k, s in enumerate(stages):
+            lay = layout_lib.load(s)
+            out[lay.name] = env_lib.make_config(
+                lay, **{**(task.get("env_overrides") or {}), **(per_stage[k] or {}), **top}
+            )
+    except (OSError, ValueError, TypeError, IndexError):
+        return {}
+    return out
+
+
+def reward_bounds_by_map(cfgs: Iterable[dict]) -> dict:
+    """{map: (lowest, highest)} test reward over the stages of these runs' configs (the widest
+    where runs set other step limits or rewards on one map)."""
+    out = {}
+    for cfg in cfgs:
+        for m, ec in stage_env_configs(cfg).items():
+            lo, hi = reward_bounds(ec)
+            out[m] = (min(lo, out[m][0]), max(hi, out[m][1])) if m in out else (lo, hi)
+    return out
+
+
+def _curves(rows: Sequence[dict], stage: int, bounds: dict | None = None) -> dict:
+    """{task_map: (steps, mean, low, high)} of the eval rows of one stage, in step order: the mean
+    test reward over the run's seeds and its 95% bootstrap interval over them (``seed_band``; NaN
+    with one seed), clipped to ``bounds[task_map]`` (``reward_bounds_by_map``) where given."""
     by = defaultdict(list)
     for r in rows:
         if r.get("event") == "eval" and r.get("stage") == stage:
-            rm, rs = r.get("reward_mean"), r.get("reward_std")
-            if isinstance(rm, list):
-                mu, sd = pooled([_num(x) for x in rm], None if rs is None else [_num(x) for x in rs])
-            else:
-                mu, sd = _num(rm), _num(rs) if rs is not None else 0.0
-            by[r["task_map"]].append((r["env_steps"], mu, sd))
-    return {k: tuple(np.asarray(c) for c in zip(*sorted(v))) for k, v in by.items()}
+            rm = r.get("reward_mean")
+            by[r["task_map"]].append((r["env_steps"], [_num(x) for x in (rm if isinstance(rm, list) else [rm])]))
+    out = {}
+    for m, v in by.items():
+        v = sorted(v, key=lambda x: x[0])
+        out[m] = (np.array([st for st, _ in v]), *seed_band([x for _, x in v], (bounds or {}).get(m)))
+    return out
 
 
 def astar_rewards(rows: Iterable[dict]) -> dict:
@@ -174,27 +262,30 @@ def _pyplot():
 
 
 def plot_run(run_dir: str | os.PathLike, rows: Sequence[dict], title: str = "") -> list[str]:
-    """``curves_stage<k>_<map>.png`` per stage: test reward ± std vs the stage's env steps, one
-    line per task tested, the A* reward of each map dashed (the paper's Fig. 4)."""
+    """``curves_stage<k>_<map>.png`` per stage: the test reward against the stage's env steps, one
+    line per task tested (the mean over the run's seeds, the band its 95% bootstrap interval over
+    seeds clipped to the map's reachable reward, ``reward_bounds``, from the run's config.yaml;
+    no band with one seed), the A* reward of each map dashed (the paper's Fig. 4)."""
     stages = sorted({r["stage"] for r in rows if r.get("event") == "eval"})
     if not stages:
         return []
     plt = _pyplot()
+    bounds = reward_bounds_by_map([read_config(run_dir)])
     astar = astar_rewards(rows)
     maps = {r["stage"]: r["map"] for r in rows if "stage" in r and "map" in r}
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     order = []
     paths = []
     for k in stages:
-        curves = _curves(rows, k)
+        curves = _curves(rows, k, bounds)
         fig, ax = plt.subplots(figsize=(5.5, 3.6))
         for m in curves:
             if m not in order:
                 order.append(m)
-        for m, (x, y, s) in curves.items():
+        for m, (x, y, lo, hi) in curves.items():
             c = colors[order.index(m) % len(colors)]
             ax.plot(x, y, color=c, label=f"test on {m}")
-            ax.fill_between(x, y - s, y + s, color=c, alpha=0.2, linewidth=0)
+            ax.fill_between(x, lo, hi, color=c, alpha=0.2, linewidth=0)
             if m in astar:
                 ax.axhline(astar[m], color=c, linestyle="--", linewidth=1, label=f"A* on {m}")
         ax.set_xlabel(f"env steps (stage {k}: {maps.get(k, '?')})")
@@ -215,19 +306,24 @@ def plot_run(run_dir: str | os.PathLike, rows: Sequence[dict], title: str = "") 
 
 def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
     """(the run's resolved config.yaml as a dict, its metrics rows)."""
-    import yaml
-
-    cfg = {}
-    p = os.path.join(run_dir, "config.yaml")
-    if os.path.exists(p):
-        with open(p, encoding="utf-8") as f:
-            cfg = yaml.safe_load(f) or {}
+    cfg = read_config(run_dir)
     rows = runlog.read_rows(os.path.join(run_dir, runlog.METRICS))
     agent = cfg.get("agent") or {}
     if agent.get("kind") == "sf_rl" and is_sf_rl_paper(agent):  # e.g. a run from before the learning form
         cfg = {**cfg, "method": _paper_name(cfg.get("method"))}
         rows = [{**r, "method": _paper_name(r["method"])} if "method" in r else r for r in rows]
     return cfg, rows
+
+
+def read_config(run_dir: str | os.PathLike) -> dict:
+    """A run's resolved config.yaml as a dict ({} where it has none)."""
+    import yaml
+
+    p = os.path.join(run_dir, "config.yaml")
+    if not os.path.exists(p):
+        return {}
+    with open(p, encoding="utf-8") as f:
+        return yaml.safe_load(f) or {}
 
 
 def _paper_name(method):
@@ -359,13 +455,16 @@ def _reward_ylim(late_lows, lows, highs):
 
 
 def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]]]) -> list[str]:
-    """``fig4_<map>.png`` per map: the periodic test reward on that map of every method (mean over
-    seeds ± pooled std), A* dashed -- the paper's Fig. 4, a panel per map; transfer stages and
-    from-scratch runs of other tasks on the same map are drawn together (``curves_by_map``)."""
+    """``fig4_<map>.png`` per map: the periodic test reward on that map of every method (the mean
+    over seeds, the band its 95% bootstrap interval over seeds, ``seed_band``, clipped to the map's
+    reachable reward, ``reward_bounds``), A* dashed -- the paper's Fig. 4, a panel per map;
+    transfer stages and from-scratch runs of other tasks on the same map are drawn together
+    (``curves_by_map``)."""
     groups = curves_by_map(runs)
     if not groups:
         return []
     plt = _pyplot()
+    bounds = reward_bounds_by_map(cfg for cfg, _ in runs)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     rank = {m: i for i, m in enumerate(METHODS)}
     astar = _astar_all(runs)
@@ -376,15 +475,11 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
         for method in sorted((m for mk, m in groups if mk == map_k), key=lambda m: (rank.get(m, 99), m)):
             seeds = groups[(map_k, method)]
             steps = sorted(set().union(*(c.keys() for _, _, c in seeds)))
-            ms = [
-                pooled([c[st][0] for _, _, c in seeds if st in c], [c[st][1] for _, _, c in seeds if st in c])
-                for st in steps
-            ]
             x = np.array(steps)
-            y, sd = np.array([a for a, _ in ms]), np.array([b for _, b in ms])
+            y, lo, hi = seed_band([[c[st][0] for _, _, c in seeds if st in c] for st in steps], bounds.get(map_k))
             c = colors[rank.get(method, len(rank)) % len(colors)]
             ax.plot(x, y, color=c, label=f"{method} ({len(seeds)} seeds)")
-            ax.fill_between(x, y - sd, y + sd, color=c, alpha=0.15, linewidth=0)
+            ax.fill_between(x, lo, hi, color=c, alpha=0.15, linewidth=0)
             late_lows.append(float(np.nanmin(y[len(y) // 2 :])))
             lows.append(float(np.nanmin(y)))
             highs.append(float(np.nanmax(y)))
@@ -403,7 +498,7 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
                 fontsize=7,
                 color="0.4",
             )
-        ax.set_title(f"test reward on {map_k} (mean ± std)", fontsize=9)
+        ax.set_title(f"test reward on {map_k} (mean over seeds, 95% bootstrap CI)", fontsize=9)
         ax_s.set_title(f"test success rate on {map_k} (mean over seeds)", fontsize=9)
         ax_s.set_ylim(-0.02, 1.02)
         for a in (ax, ax_s):
@@ -551,13 +646,28 @@ def config_diff(cfg: dict, ref: dict) -> dict:
     return {k: a.get(k) for k in sorted(keys) if a.get(k) != b.get(k) and not k.startswith(_COMPARE_IGNORE)}
 
 
-def welch_t(x, y) -> float | None:
-    """Welch's t of mean(x) - mean(y) (None with fewer than two values a side or no spread)."""
+def welch(x, y) -> tuple[float, float] | None:
+    """(Welch's t of mean(x) - mean(y), its two-sided p) (None with fewer than two values a side or
+    no spread): p from the t distribution with the Welch-Satterthwaite degrees of freedom, as
+    ``scipy.stats.ttest_ind(x, y, equal_var=False)`` gives it."""
+    from scipy import stats
+
     x, y = np.asarray(x, float), np.asarray(y, float)
     if len(x) < 2 or len(y) < 2:
         return None
-    se = math.sqrt(x.var(ddof=1) / len(x) + y.var(ddof=1) / len(y))
-    return None if se == 0 else float((x.mean() - y.mean()) / se)
+    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    se = math.sqrt(vx + vy)
+    if se == 0:
+        return None
+    t = float((x.mean() - y.mean()) / se)
+    df = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
+    return t, float(2 * stats.t.sf(abs(t), df))
+
+
+def welch_t(x, y) -> float | None:
+    """Welch's t of mean(x) - mean(y) (``welch``'s first value)."""
+    w = welch(x, y)
+    return None if w is None else w[0]
 
 
 def stage_summary(rows: Sequence[dict], stage: int = 0) -> dict | None:
@@ -615,8 +725,10 @@ def compare_markdown(
 ) -> str:
     """A table of runs that differ in their config (e.g. a conv_impl or a dtype against the
     default), the first row the reference: each row's config keys that differ from it, the final
-    test's successes (total and per seed), Welch's t of the per-seed final success rates against
-    the first row's, the mean test success rate at the env steps ``at`` (default: about five of
+    test's successes (total and per seed), the mean over seeds of the final success rate with its
+    95% bootstrap interval over seeds (``mean_ci``; none with one seed), Welch's t of the per-seed
+    final success rates against the first row's and its two-sided p (``welch``), the mean test
+    success rate at the env steps ``at`` (default: about five of
     the first row's test steps), and the run's clock at the stage's end (compile included; runs
     sharing a GPU run slower). A row is (name, [(config, metrics rows), ...]): several runs of one
     config on other seeds pool into one row (their configs may differ only in the seed keys, which
@@ -638,22 +750,27 @@ def compare_markdown(
         at = [steps[i] for i in sorted(set(np.linspace(0, len(steps) - 1, min(5, len(steps))).round().astype(int)))]
     rate = lambda s: [n / e for n, e in zip(s["successes"], s["episodes"]) if e]
     head = (
-        "| run | config (against the first) | final | t vs first | "
+        "| run | config (against the first) | final | final rate [95% CI] | t vs first | p | "
         + " | ".join(f"{a // 1000}k" if a % 1000 == 0 else str(a) for a in at)
         + " | wall at end |"
     )
     lines = [
-        f"Stage {stage} ({ref['map']}): final test successes (per seed), mean test success rate by env step.",
+        f"Stage {stage} ({ref['map']}): final test successes (per seed); the final success rate's mean over seeds "
+        "[95% bootstrap interval over seeds]; Welch's t and its two-sided p against the first row; "
+        "mean test success rate by env step.",
         "",
         head,
-        "|" + "---|" * (5 + len(at)),
+        "|" + "---|" * (7 + len(at)),
     ]
     for i, (name, pooled, s) in enumerate(sums):
         d = config_diff(cfgs[i], cfgs[0])
         if pooled or sums[0][1]:  # pools hold other seeds by design
             d = {k: v for k, v in d.items() if k not in _SEED_KEYS}
         diff = "(reference)" if i == 0 else ", ".join(f"{k}={v}" for k, v in d.items()) or "(same config)"
-        t = None if i == 0 else welch_t(rate(s), rate(ref))
+        w = None if i == 0 else welch(rate(s), rate(ref))
+        tp = "- | -" if w is None else f"{w[0]:+.1f} | {w[1]:.2g}"
+        mu, lo, hi = mean_ci(rate(s))
+        ci = "-" if not np.isfinite(mu) else f"{mu:.3f}" + (f" [{lo:.3f}, {hi:.3f}]" if np.isfinite(lo) else "")
         fin = (
             f"{sum(s['successes'])}/{sum(s['episodes'])} ({', '.join(map(str, s['successes']))})"
             if s["successes"]
@@ -661,9 +778,7 @@ def compare_markdown(
         )
         cells = [f"{s['curve'][a]:.2f}" if a in s["curve"] else "-" for a in at]
         wall = f"{s['wall_time']:.0f} s" if s["wall_time"] is not None else "-"
-        lines.append(
-            f"| {name} | {diff} | {fin} | {'-' if t is None else f'{t:+.1f}'} | " + " | ".join(cells) + f" | {wall} |"
-        )
+        lines.append(f"| {name} | {diff} | {fin} | {ci} | {tp} | " + " | ".join(cells) + f" | {wall} |")
     return "\n".join(lines) + "\n"
 
 

@@ -502,13 +502,20 @@ def test_report_compare_tables_runs_against_the_first(tmp_path, stub_env, capsys
     assert report.main(["--compare", str(a), str(b), "--at", "500,2000"]) == 0
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()} == before
     lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| ")]
-    assert lines[0].split(" | ")[4:6] == ["500", "2k"]
+    assert lines[0].split(" | ")[2:7] == ["final", "final rate [95% CI]", "t vs first", "p", "500"]
     row_a, row_b = lines[1], lines[2]
     assert "(reference)" in row_a and "| network.conv_impl=implicit, run.seed=7, seed=7 |" in row_b
+    rates = []
     for row, res in ((row_a, ra), (row_b, rb)):
         tests = [r for r in res if r["method"] == "sf_rl"]
         succ = f"{sum(r['successes'] for r in tests)}/{sum(r['episodes'] for r in tests)}"
         assert succ + " (" + ", ".join(str(r["successes"]) for r in tests) + ")" in row
+        rates.append([r["successes"] / r["episodes"] for r in tests])
+        mu, lo, hi = report.mean_ci(rates[-1])
+        assert f"| {mu:.3f} [{lo:.3f}, {hi:.3f}] |" in row
+    w = report.welch(rates[1], rates[0])
+    assert (f"| {w[0]:+.1f} | {w[1]:.2g} |" if w is not None else "| - | - |") in row_b
+    assert row_a.split(" | ")[4:6] == ["-", "-"]  # the reference has no t against itself
     ev = [r for r in runlog.read_rows(b / "metrics.jsonl") if r["event"] == "eval" and r["env_steps"] == 2000]
     assert f"| {np.mean(ev[0]['success_rate']):.2f} |" in row_b
     assert report.main(["--compare", str(a), str(b), "--stage", "1"]) == 2  # map1 has one stage
