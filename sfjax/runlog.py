@@ -190,14 +190,18 @@ class RunLog:
 
 
 class Progress:
-    """A tqdm bar over the env steps of all stages (steps/s and ETA), or nothing when disabled."""
+    """A tqdm bar over the env steps of all stages (steps/s and ETA), or nothing when disabled.
+    While the bar is shown, the root logger's console handlers write through ``tqdm.write``
+    (``tqdm.contrib.logging.logging_redirect_tqdm``), so a log line goes above the bar instead of
+    through it; ``close`` gives the handlers back."""
 
     def __init__(self, total: int, initial: int = 0, enabled: bool = True):
-        self._bar = None
+        self._bar = self._redirect = None
         if not enabled:
             return
         try:
             from tqdm.auto import tqdm
+            from tqdm.contrib.logging import logging_redirect_tqdm
         except ImportError:
             print("sfjax: tqdm is not installed; no progress bar", file=sys.stderr)
             return
@@ -210,6 +214,8 @@ class Progress:
             smoothing=0.1,
             file=sys.stderr,
         )
+        self._redirect = logging_redirect_tqdm(tqdm_class=tqdm)
+        self._redirect.__enter__()
 
     def update(self, n: int, desc: str | None = None, **postfix) -> None:
         if self._bar is None:
@@ -227,6 +233,9 @@ class Progress:
             self._bar.write(msg, file=sys.stderr)
 
     def close(self) -> None:
+        if self._redirect is not None:
+            self._redirect.__exit__(None, None, None)
+            self._redirect = None
         if self._bar is not None:
             self._bar.close()
             self._bar = None
