@@ -248,3 +248,92 @@ def test_max_contacts_keeps_the_dynamics():
     nothing: same poses, collisions and rewards as solving every robot-box pair."""
     assert WorldConfig().max_contacts == 4  # the default: the walk of the test above
     _same_dynamics(_random_walk(), _random_walk(max_contacts=0), pose_atol=1e-4)
+
+
+# ---- bad input: refused with one line before any compile (sfjax.mazes.checks) ----------------
+
+ACTIONS_VALID = "valid: integers 0-3"
+
+
+@pytest.mark.parametrize(
+    "action, says",
+    [
+        (7, "action: 7 is out of range"),
+        (-1, "action: -1 is out of range"),
+        (4, "action: 4 is out of range"),
+        (100, "action: 100 is out of range"),
+        (2**31 - 1, "action: 2147483647 is out of range"),
+        (2.7, "action: 2.7 (float64) is not an integer"),
+        (True, "action: True (bool) is not an integer"),
+        (np.array([3, 0, 5]), "action[2]: 5 is out of range"),
+    ],
+)
+def test_bad_action_is_refused_before_tracing(env, action, says):
+    """The check comes first in ``move``: no state is read, nothing is traced."""
+    for step in (env.step, wrappers.batched(env).step):
+        with pytest.raises(ValueError) as e:
+            step(None, action)
+        assert says in str(e.value) and ACTIONS_VALID in str(e.value) and "\n" not in str(e.value)
+
+
+def test_traced_action_outside_0_to_3_stands_still():
+    from sfjax.mazes import checks
+
+    got = jax.jit(checks.action_index)(jnp.array([-1, 0, 1, 2, 3, 4, 7, 2**31 - 1]))
+    np.testing.assert_array_equal(np.asarray(got), [0, 0, 1, 2, 3, 0, 0, 0])
+    with pytest.raises(ValueError, match="action: dtype float32 is not an integer dtype"):
+        jax.jit(checks.action_index)(jnp.float32(2.7))
+
+
+@ENV_FNS
+def test_traced_invalid_action_in_the_env_is_stand_still(fns):
+    reset, step = fns
+    s0 = reset(jax.random.PRNGKey(0), jnp.array([1.5, 1.5, EAST]))
+    stand, bad = step(s0, 0), step(s0, 7)  # inside jit the 7 is traced: no check by value
+    chex.assert_trees_all_equal(bad.info["pose"], stand.info["pose"])
+    chex.assert_trees_all_equal(bad.obs, stand.obs)
+
+
+@pytest.mark.parametrize(
+    "pose, says",
+    [
+        ((np.nan, 2.5, 0.0), "pose: (nan, 2.5, 0) is not finite"),
+        ((1.5, 2.5, np.inf), "pose: (1.5, 2.5, inf) is not finite"),
+        ((1, 2), "pose: shape (2,) is not (3,)"),
+        ((100.0, 2.5, 0.0), "pose: (100, 2.5, 0) is outside the 7 x 5 m map"),
+        ((-0.5, 2.5, 0.0), "is outside the 7 x 5 m map"),
+        ((0.5, 0.5, 0.0), "pose: (0.5, 0.5, 0) is in cell (4, 0), a wall or object"),
+        ((2.5, 2.5, 0.0), "is in cell (2, 2), a wall or object"),  # cube 'a'
+        (("x", 1, 2), "pose: dtype <U"),
+    ],
+)
+def test_bad_pose_is_refused_before_tracing(env, pose, says):
+    with pytest.raises(ValueError) as e:
+        env.reset(jax.random.PRNGKey(0), pose=pose)
+    msg = str(e.value)
+    assert says in msg and "valid: 3 finite numbers (x, y, yaw) with 0 <= x < 7, 0 < y <= 5" in msg, msg
+    with pytest.raises(ValueError, match=r"pose\[1\]: .* is not finite"):
+        wrappers.batched(env).reset(jax.random.split(jax.random.PRNGKey(0), 2), [[1.5, 1.5, 0], [np.nan, 0, 0]])
+
+
+@pytest.mark.parametrize(
+    "overrides, says",
+    [
+        (dict(image_size="abc"), "image_size: 'abc' is not an integer (valid: an integer >= 1)"),
+        (dict(image_size=0), "image_size: 0 is out of range (valid: an integer >= 1)"),
+        (dict(step_limit=2.5), "step_limit: 2.5 is not an integer (valid: an integer >= 1)"),
+        (dict(frame_stack=True), "frame_stack: True is not an integer"),
+        (dict(goal_radius=0), "goal_radius: 0 is out of range (valid: a finite number > 0)"),
+        (dict(goal_radius=-1.0), "goal_radius: -1.0 is out of range"),
+        (dict(wall_height=-3), "wall_height: -3 is out of range (valid: a finite number > 0)"),
+        (dict(wall_height=float("nan")), "wall_height: nan is not finite"),
+        (dict(object_size=1.5), "object_size: 1.5 is out of range (valid: a finite number in (0, 1])"),
+        (dict(substeps=0), "substeps: 0 is out of range (valid: an integer >= 1)"),
+        (dict(timestep=0.0), "timestep: 0.0 is out of range"),
+    ],
+)
+def test_bad_config_values_are_refused_naming_key_and_range(overrides, says):
+    lay = layout.parse(TINY, name="tiny")  # make_config only: no world is built
+    with pytest.raises(ValueError) as e:
+        env_lib.make_config(lay, **overrides)
+    assert str(e.value).startswith("env config: ") and says in str(e.value), str(e.value)

@@ -23,10 +23,10 @@ import numpy as np
 from mujoco import mjx
 
 from sfjax.mazes import camera, camera_columns, layout as layout_lib, robot as robot_lib, world as world_lib
-from sfjax.mazes import depth_noise as noise_lib
+from sfjax.mazes import checks, depth_noise as noise_lib
 from sfjax.mazes.state import Moved, ObservationSpec, State, finish_step, first_state
 
-OBS_KINDS = ("gray", "rgb", "depth")
+OBS_KINDS = checks.OBS_KINDS
 RENDERERS = ("fused", "columns", "mjx_ray")
 DEPTH_NOISE = ("none", "kinect")
 BANK_DTYPES = ("float16", "float32")
@@ -80,11 +80,11 @@ class EnvConfig:
                 raise ValueError(f"env config: {key}={value!r} is not one of {', '.join(valid)}")
         if self.depth_noise != "none" and self.obs != "depth":
             raise ValueError(f"env config: depth_noise={self.depth_noise!r} needs obs='depth', got obs={self.obs!r}")
-        for key in ("image_size", "frame_stack", "step_limit"):
-            if getattr(self, key) < 1:
-                raise ValueError(f"env config: {key} must be >= 1, got {getattr(self, key)}")
-        if self.robot.substeps < 1:
-            raise ValueError("env config: substeps must be >= 1")
+        for part in (self, self.world, self.robot):  # numbers: checks.RULES (the layout header's too)
+            for f in dataclasses.fields(part):
+                bad = checks.problem(f.name, getattr(part, f.name)) if f.name != "obs" else None
+                if bad:
+                    raise ValueError(f"env config: {bad}")
         for key in ("image_bank", "bank_seed"):
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -257,21 +257,28 @@ class MazeEnv(ObservationSpec):
         return d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel))
 
     def reset(self, rng, pose=None) -> State:
-        """A new episode at a random start, or at an explicit (x, y, yaw)."""
+        """A new episode at a random start, or at an explicit (x, y, yaw): 3 finite numbers in a
+        free cell, else ValueError (checked where the pose is concrete, not under jit / vmap)."""
+        if pose is not None:
+            checks.check_pose(self.layout, pose)
         rng, k_pose, k_frame = jax.random.split(rng, 3)
         pose = self.sample_pose(k_pose) if pose is None else jnp.asarray(pose, jnp.float32)
         data = self._place(pose)
         return first_state(self, data, pose, rng, k_frame)
 
     def step(self, state: State, action) -> State:
-        """One action. A done state keeps stepping: ``wrappers.AutoReset`` starts the next episode."""
+        """One action, an integer 0-3 (0 stand still, 1 turn left, 2 turn right, 3 forward). A
+        concrete action outside 0-3, or not an integer, raises ValueError before any tracing; a
+        traced one must have an integer dtype, and outside 0-3 it stands still (``checks.action_index``).
+        A done state keeps stepping: ``wrappers.AutoReset`` starts the next episode."""
         return finish_step(self, state, self.move(state, action))
 
     def move(self, state: State, action) -> Moved:
         """The action's physics, before the step's rules (``state.finish_step``)."""
+        action = checks.action_index(action)
         rng, k_act, k_frame, k_reset = jax.random.split(state.info["rng"], 4)
         data, collided = robot_lib.execute(
-            self.mjx_model, state.data, jnp.asarray(action, jnp.int32), k_act, self.config.robot, self.robot_geom
+            self.mjx_model, state.data, action, k_act, self.config.robot, self.robot_geom
         )
         return Moved(data, robot_lib.pose_of(data), collided, rng, k_frame, k_reset)
 

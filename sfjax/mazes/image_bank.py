@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from sfjax.mazes import astar, robot as robot_lib
+from sfjax.mazes import astar, checks, robot as robot_lib
 from sfjax.mazes.env import BANK_DTYPES, EnvConfig, MazeEnv  # BANK_DTYPES: storage of depth banks
 from sfjax.mazes.layout import Layout
 from sfjax.mazes.state import Moved, ObservationSpec, State, finish_step, first_state
@@ -270,7 +270,7 @@ class ImageBankEnv(ObservationSpec):
     # ---- dynamics ------------------------------------------------------------------------
     def reset(self, rng, pose=None) -> State:
         """A new episode at a random start, or at the lattice pose of an explicit (x, y, yaw)
-        (it must lie in a bank cell: checked when the pose is concrete, not under jit/vmap)."""
+        (3 finite numbers in a bank cell: checked when the pose is concrete, not under jit/vmap)."""
         rng, k_pose, k_frame = jax.random.split(rng, 3)
         if pose is None:
             data = self.sample_start(k_pose)
@@ -281,6 +281,7 @@ class ImageBankEnv(ObservationSpec):
         return first_state(self, data, pose, rng, k_frame)
 
     def _check_pose(self, pose):
+        checks.check_pose(self.layout, pose)
         try:
             p = np.asarray(pose, np.float64)
         except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
@@ -291,13 +292,14 @@ class ImageBankEnv(ObservationSpec):
             raise ValueError(f"pose {tuple(p)} is in cell ({row}, {col}), not a reachable free cell of the image bank")
 
     def step(self, state: State, action) -> State:
-        """One action. A done state keeps stepping: ``wrappers.AutoReset`` starts the next episode."""
+        """One action, checked as ``MazeEnv.step``'s (a traced one outside 0-3 stands still). A
+        done state keeps stepping: ``wrappers.AutoReset`` starts the next episode."""
         return finish_step(self, state, self.move(state, action))
 
     def move(self, state: State, action) -> Moved:
         """The action on the lattice, before the step's rules (``state.finish_step``)."""
+        action = checks.action_index(action)
         rng, _k_act, k_frame, k_reset = jax.random.split(state.info["rng"], 4)  # MazeEnv's split
-        action = jnp.asarray(action, jnp.int32)
         cell, h = state.data.cell, state.data.heading
         forward = action == robot_lib.FORWARD
         collided = forward & jnp.asarray(self._collides)[cell, h]

@@ -22,6 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from sfjax.mazes import checks
 from sfjax.mazes.state import State, finish_step
 
 
@@ -100,18 +101,22 @@ class AutoReset(Wrapper):
 
 
 class VmapEnv(Wrapper):
-    """reset(rngs [N, 2]) and step(states, actions [N]) over N environments."""
+    """reset(rngs [N, 2]) and step(states, actions [N]) over N environments. Concrete poses and
+    actions are checked here as the env checks one (``sfjax.mazes.checks``): under vmap it cannot."""
 
     def reset(self, rng, pose=None) -> State:
         if pose is None:
             return jax.vmap(self.env.reset)(rng)
+        checks.check_pose(self.base.layout, pose, batched=True)
         return jax.vmap(self.env.reset)(rng, pose)
 
     def step(self, state: State, action) -> State:
+        checks.check_action(action)
         return jax.vmap(self.env.step)(state, action)
 
     def step_keeping_final_frame(self, state: State, action, rng):
         """``AutoReset.step_keeping_final_frame`` of every env; ``rng`` [N, 2], one key an env."""
+        checks.check_action(action)
         return jax.vmap(self.env.step_keeping_final_frame)(state, action, rng)
 
     def render(self, state: State):
