@@ -30,11 +30,15 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from sfjax.mazes import checks
+
 WALL, FREE, GOAL, START = "#", ".", "G", "S"
 OBJECTS = "abcdefghijklmnopqrstuvwxyz"
 VALID = WALL + FREE + GOAL + START + OBJECTS
 
 # Header keys and their types; defaults live with the env config, so a layout only overrides.
+# Values must keep the env config's rules (``checks.RULES``): step_limit an integer >= 1, the
+# sizes finite numbers > 0 (object_size at most 1), obs one of gray, rgb, depth.
 HEADER_KEYS: Mapping[str, type] = {
     "name": str,
     "step_limit": int,
@@ -99,8 +103,23 @@ def _err(source: str, line: int, col: int, msg: str) -> LayoutError:
     return LayoutError(f"{source}:{line}:{col}: {msg}")
 
 
+def header_value(key: str, text: str, source: str = "<string>", lineno: int = 1):
+    """The value of header line ``;@ key: text``, checked by ``checks.RULES`` (the env config's
+    rules); LayoutError ``file:line:col: key: problem (valid: ...)``."""
+    try:
+        value = HEADER_KEYS[key](text)
+    except ValueError:
+        value = text  # not a number: the rule names the problem
+    bad = checks.problem(key, value)
+    if bad:
+        raise _err(source, lineno, 3, bad)
+    return value
+
+
 def parse(text: str, source: str = "<string>", name: str | None = None) -> Layout:
-    """Parse layout text; raises LayoutError naming file, line and column of the first problem."""
+    """Parse layout text; raises LayoutError naming file, line and column of the first problem.
+    A leading UTF-8 byte-order mark is dropped."""
+    text = text.removeprefix("\ufeff")
     meta: dict[str, Any] = {}
     grid: list[tuple[int, str]] = []  # (1-based file line, row text)
     for lineno, raw in enumerate(text.splitlines(), start=1):
@@ -114,12 +133,7 @@ def parse(text: str, source: str = "<string>", name: str | None = None) -> Layou
             key, value = (s.strip() for s in body.split(":", 1))
             if key not in HEADER_KEYS:
                 raise _err(source, lineno, 3, f"unknown header key {key!r}; valid keys: {', '.join(HEADER_KEYS)}")
-            try:
-                meta[key] = HEADER_KEYS[key](value)
-            except ValueError:
-                raise _err(
-                    source, lineno, 3, f"header {key!r} expects {HEADER_KEYS[key].__name__}, got {value!r}"
-                ) from None
+            meta[key] = header_value(key, value, source, lineno)
             continue
         if line.startswith(";"):
             continue
@@ -238,5 +252,10 @@ def load(name_or_path: str | os.PathLike | Layout) -> Layout:
         raise LayoutError(
             f"unknown layout {s!r}: not a registered name ({', '.join(registered())}) nor an existing file"
         )
-    with open(path, encoding="utf-8") as f:
-        return parse(f.read(), source=path)
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise LayoutError(f"{path}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start})") from None
+    return parse(text, source=path)
