@@ -281,6 +281,20 @@ def test_every_task_and_agent_composes_and_validates():
             ["kernel_layout=gemm needs network.conv_impl in matmul, implicit"],
         ),
         (["agent.goal_samples=-1"], ["agent.goal_samples must be >= 0, got -1"]),
+        (["agent.lr=-1"], ["agent.lr: -1.0 is out of range (valid: a finite number > 0)"]),
+        (["agent.lr=nan"], ["agent.lr: nan is not finite (valid: a finite number > 0)"]),
+        (["agent.gamma=0"], ["agent.gamma: 0.0 is out of range (valid: a finite number in (0, 1])"]),
+        (["agent.gamma=1.5"], ["agent.gamma: 1.5 is out of range (valid: a finite number in (0, 1])"]),
+        (["agent.batch_size=0"], ["agent.batch_size: 0 is out of range (valid: an integer >= 1)"]),
+        (["agent.grad_clip=-1"], ["agent.grad_clip: -1.0 is out of range (valid: a finite number >= 0)"]),
+        (["agent.eps_start=1.5"], ["agent.eps_start: 1.5 is out of range (valid: a finite number in [0, 1])"]),
+        (["agent.eps_eval=-0.1"], ["agent.eps_eval: -0.1 is out of range (valid: a finite number in [0, 1])"]),
+        (["agent.target_update_every=0"], ["agent.target_update_every: 0 is out of range (valid: an integer >= 1)"]),
+        (["env.step_limit=2.5"], ["env config: step_limit: 2.5 is not an integer (valid: an integer >= 1)"]),
+        (
+            ["env.wall_height=-3"],
+            ["stage 0 (map1): env config: wall_height: -3 is out of range (valid: a finite number > 0)"],
+        ),
         (["agent.sf_omega_weight=-1"], ["agent.sf_omega_weight must be >= 0, got -1"]),
         (
             ["agent.sf_q_weight=1", "agent.fused_update=false"],
@@ -301,6 +315,14 @@ def test_bad_overrides_are_refused_with_the_valid_choices(overrides, says):
         cli.check_overrides(overrides)
     for s in says:
         assert s in str(e.value)
+
+
+def test_resume_of_a_missing_directory_is_refused_creating_nothing(tmp_path):
+    typo = tmp_path / "typo" / "path"
+    with pytest.raises(cli.ConfigError) as e:
+        cli.check_overrides([f"resume={typo}"])  # what the command line checks before Hydra's app
+    assert str(e.value).startswith(f"resume='{typo}': no such run directory (valid: false, true, auto or the path")
+    assert not (tmp_path / "typo").exists()
 
 
 def test_a_saved_config_may_name_a_removed_option_with_the_kept_behaviour():

@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional, Tuple
 
+from sfjax import rules
+
 AGENTS = ("sf_rl", "dqn", "supervised")
 MU_DTYPES = ("float32", "bfloat16")  # agent.adam_mu_dtype (agent/adam.py)
 MU_ROUNDINGS = ("nearest", "stochastic")  # agent.adam_mu_rounding (agent/adam.py)
@@ -249,8 +251,30 @@ def check_mu_rounding(rounding: str, mu_dtype: str) -> None:
         )
 
 
+# The agent's numbers that have an obvious range (``agent.<key>: problem (valid: ...)``).
+AGENT_RULES = {
+    "lr": rules.POSITIVE,
+    "gamma": rules.Range(low=0, high=1, open_low=True),
+    "batch_size": rules.COUNT,
+    "grad_clip": rules.NON_NEGATIVE,  # 0: no clipping (adam.make_adam)
+    "eps_start": rules.Range(low=0, high=1),
+    "eps_end": rules.Range(low=0, high=1),
+    "eps_eval": rules.Range(low=0, high=1),
+    "eps_decay_steps": rules.Range(integer=True, low=0),
+    "learning_starts": rules.Range(integer=True, low=0),
+    "target_update_every": rules.COUNT,
+    "replay_capacity": rules.COUNT,
+    "recon_weight": rules.NON_NEGATIVE,
+    "b_weight": rules.NON_NEGATIVE,
+}
+
+
 def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskConfig) -> None:
     """Fail fast, before any compile, with the valid choices."""
+    for key in AGENT_RULES:
+        bad = rules.problem(AGENT_RULES, key, getattr(agent, key))
+        if bad:
+            raise ValueError(f"agent.{bad}")
     if agent.kind not in AGENTS:
         raise ValueError(f"agent.kind={agent.kind!r} is not one of {', '.join(AGENTS)}")
     if agent.transfer not in VALID_TRANSFERS[agent.kind]:

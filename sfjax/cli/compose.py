@@ -455,6 +455,13 @@ def build(cfg) -> Setup:
     resume = False if d.get("resume") is None else node.resume
     if not isinstance(resume, (bool, str)):
         raise ConfigError(f"resume={resume!r}: expected false, true, auto or the path of a run directory")
+    if isinstance(resume, str) and resume not in ("auto", "true", "false"):
+        # Refused here, before Hydra's app would create hydra.run.dir (= this path, _run_dir).
+        if not os.path.isdir(os.path.expanduser(resume)):
+            raise ConfigError(
+                f"resume={resume!r}: no such run directory (valid: false, true, auto or the path of an existing "
+                "run directory)"
+            )
     return Setup(
         agent=agent,
         net=net,

@@ -110,9 +110,7 @@ def prepare(cfg, run_dir) -> tuple[Setup, dict, str, bool]:
     decides between a new run and a continued one, and refuses what resume does not allow."""
     setup = build(cfg)
     if isinstance(setup.resume, str) and setup.resume != "auto":
-        run_dir = os.path.abspath(os.path.expanduser(setup.resume))
-        if not os.path.isdir(run_dir):
-            raise ConfigError(f"resume={setup.resume!r}: no such run directory")
+        run_dir = os.path.abspath(os.path.expanduser(setup.resume))  # an existing directory (build checks)
     if run_dir is None and HydraConfig.initialized():
         run_dir = HydraConfig.get().runtime.output_dir
     if run_dir is None:
