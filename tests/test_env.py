@@ -302,8 +302,8 @@ def test_traced_invalid_action_in_the_env_is_stand_still(fns):
         ((1, 2), "pose: shape (2,) is not (3,)"),
         ((100.0, 2.5, 0.0), "pose: (100, 2.5, 0) is outside the 7 x 5 m map"),
         ((-0.5, 2.5, 0.0), "is outside the 7 x 5 m map"),
-        ((0.5, 0.5, 0.0), "pose: (0.5, 0.5, 0) is in cell (4, 0), a wall or object"),
-        ((2.5, 2.5, 0.0), "is in cell (2, 2), a wall or object"),  # cube 'a'
+        ((0.5, 0.5, 0.0), "pose: (0.5, 0.5, 0) is in cell (4, 0), not a reachable free cell but a wall"),
+        ((2.5, 2.5, 0.0), "is in cell (2, 2), not a reachable free cell but a wall or object"),  # cube 'a'
         (("x", 1, 2), "pose: dtype <U"),
     ],
 )

@@ -129,5 +129,5 @@ def check_pose(layout, pose, batched: bool = False) -> None:
             raise ValueError(f"{where}: {shown} is outside the {w} x {h} m map ({valid})")
         if blocked[row, col]:
             raise ValueError(
-                f"{where}: {shown} is in cell ({row}, {col}), a wall or object, not a reachable free cell ({valid})"
+                f"{where}: {shown} is in cell ({row}, {col}), not a reachable free cell but a wall or object ({valid})"
             )
