@@ -234,6 +234,7 @@ def _same_dynamics(a, b, pose_atol):
     np.testing.assert_allclose(a[2], b[2], atol=1e-6)
 
 
+@pytest.mark.slow  # 1,000-step random walks under a cheaper MJX setting
 @pytest.mark.xdist_group("env_random_walk")  # one worker computes the default walk once
 def test_four_line_search_steps_keep_the_dynamics():
     """The default line search (4 steps, env.EnvConfig.solver_ls_iterations) moves the robot as
@@ -242,6 +243,7 @@ def test_four_line_search_steps_keep_the_dynamics():
     _same_dynamics(_random_walk(), _random_walk(solver_ls_iterations=8), pose_atol=1e-5)
 
 
+@pytest.mark.slow  # 1,000-step random walks under a cheaper MJX setting
 @pytest.mark.xdist_group("env_random_walk")  # one worker computes the default walk once
 def test_max_contacts_keeps_the_dynamics():
     """Solving only the nearest contacts (world.max_contacts, MJX's max_contact_points) changes

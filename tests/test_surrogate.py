@@ -9,8 +9,9 @@ import sfjax
 from sfjax.agent import trainer
 from sfjax.agent.config import AgentConfig, RunConfig
 from sfjax.mazes import parse
-
 from sfjax.analysis import surrogate as bm
+
+pytestmark = pytest.mark.slow  # trains DQN and refits SF heads: a diagnostic tool's check
 
 TINY = """#####
 #...#

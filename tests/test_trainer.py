@@ -19,6 +19,7 @@ import sfjax
 from sfjax.agent import trainer
 from sfjax.agent.config import SF_RL_PAPER, AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar, parse
+from tiers import slow_except
 
 # 4 x 5 cells: a 2 x 3 room, goal in the bottom-right corner; 5 start cells x 4 headings.
 TINY = """#####
@@ -313,6 +314,7 @@ def _assert_same_tests(together, alone):
             np.testing.assert_allclose(a[key], b[key], rtol=1e-6, err_msg=key)
 
 
+@pytest.mark.slow  # the tests of two tasks in one loop: python -m sfjax.bench eval's form only
 @SF_STAGES
 def test_evaluate_tasks_together_gives_each_task_s_own_test(sf_transfer):
     """The tests of tasks 0 and 1 in one loop (``python -m sfjax.bench eval`` times it against one
@@ -498,7 +500,9 @@ def _sf_stage_and_last_state(request, which):
 
 
 @SF_STAGES
-@pytest.mark.parametrize("which,goal_samples", [("stage0", 0), ("sf_transfer", 0), ("stage0", 8)])
+@pytest.mark.parametrize(
+    "which,goal_samples", slow_except([("stage0", 0), ("sf_transfer", 0), ("stage0", 8)], keep={0, 1})
+)
 def test_fused_update_equals_two_passes(request, which, goal_samples):
     """agent.fused_update (the default): one pass gives exactly the gradients and losses of the
     Eq. 6 / 10 step and the Eq. 7 / 11 step computed apart on the same batch; with goal arrivals
@@ -605,7 +609,7 @@ def test_full_target_network_gives_eq6_its_cumulant_bootstrap_and_action(request
     assert abs(got - paper) > 1e-4
 
 
-@pytest.mark.parametrize("which", ["stage0", "sf_transfer"])
+@pytest.mark.parametrize("which", slow_except([("stage0",), ("sf_transfer",)], keep={0}))
 def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
     """agent.sf_q_weight: the fused pass adds λ·DQN's loss on Q = ψ(φ_s, a)ᵀω (true r_t, target
     ψ⁻ᵀω) of head k. Its value is DQN's loss computed apart on the network's own Q; its gradient
@@ -728,7 +732,7 @@ def _with_copy(learner, s):
 
 
 @SF_STAGES
-@pytest.mark.parametrize("which", ["sf_transfer", "sf_transfer_unfused", "dqn"])
+@pytest.mark.parametrize("which", slow_except([("sf_transfer",), ("sf_transfer_unfused",), ("dqn",)], keep={0}))
 def test_weight_copy_updates_as_the_casts_inside(request, env, which):
     """agent.weight_copy (bf16 network): the update reads a bf16 copy of the weights kept in the
     state instead of casting the fp32 weights inside; one update from the same state gives the same
@@ -796,9 +800,10 @@ def test_stage_argument_errors(env):
 
 
 # --------------------------------------------------------------------- DQN, seeds, fix_features
-@pytest.mark.learning
-def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
-    # 3 envs, an update every 2 env steps: 1.5 updates per iteration, alternating 1 and 2.
+@pytest.fixture(scope="module")
+def dqn_fix(env):
+    """DQN-FixFeature's stage 1 at 2 vmapped seeds (per-seed lr), 3 envs and an update every 2 env
+    steps: 1.5 updates per iteration, alternating 1 and 2. (agent, stage, prev, states, metrics)."""
     agent = AgentConfig(
         kind="dqn",
         lr=1e-3,
@@ -813,6 +818,12 @@ def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
     prev = trainer.make_stage(agent, NET, run, env, 0).init(jax.random.PRNGKey(4))
     stage = trainer.make_stage(dataclasses.replace(agent, transfer="fix_features"), NET, run, env, 1, old_envs=(env,))
     states, metrics = _run_stage(stage, _host(prev), 5, chunks=5, hparams={"lr": [1e-3, 3e-3]})
+    return agent, stage, prev, states, metrics
+
+
+@pytest.mark.learning
+def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(dqn_fix):
+    agent, stage, prev, states, metrics = dqn_fix
     init, last = states[0], states[-1]
     assert all(x.shape[0] == 2 for x in jax.tree_util.tree_leaves(last))
     np.testing.assert_allclose(last.hp["lr"], [1e-3, 3e-3])
@@ -828,13 +839,20 @@ def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(env):
     assert not _equal(last.params["q"], init.params["q"])
     assert not _equal(_slot(last.params, 0), _slot(last.params, 1))  # seeds are independent
     assert last.memory is None and last.next_frames is None
-    # vmapped seeds: both tasks' tests in one program give each seed each task's own numbers
+
+
+@pytest.mark.slow  # three more test programs (each task alone, both together)
+def test_dqn_vmapped_seeds_test_both_tasks_in_one_program(dqn_fix):
+    """Both tasks' tests in one program give each vmapped seed each task's own numbers."""
+    _, stage, _, states, _ = dqn_fix
+    last = states[-1]
     keys = [jax.random.PRNGKey(6), jax.random.PRNGKey(7)]
     alone = [stage.evaluate(_dev(last), keys[i], i) for i in (0, 1)]
     assert alone[0]["episodes"].shape == (2,)
     _assert_same_tests(stage.evaluate_tasks(_dev(last), keys, [0, 1]), alone)
 
 
+@pytest.mark.slow  # two more stage programs at 2 seeds; the DQN test below has vmapped seeds by default
 @SF_STAGES
 def test_per_seed_keys_give_each_vmapped_seed_its_one_seed_stage(env, sf0):
     """[S] keys (the CLI's, sfjax.cli.loop.Loop.key) make vmapped seed i the one-seed stage of key i:
