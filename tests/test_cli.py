@@ -996,7 +996,7 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
 
 
 def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
-    """gpu_runs.sh --detach returns at once with its runs going in a new session; gpu_wait.sh
+    """gpu_runs.sh --detach returns at once with its runs going in a process group of their own; gpu_wait.sh
     reports them running (exit 1) until they end, then exits 0 and packs --out DIR/NAME.tgz."""
     import tarfile
 
