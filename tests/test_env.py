@@ -337,3 +337,15 @@ def test_bad_config_values_are_refused_naming_key_and_range(overrides, says):
     with pytest.raises(ValueError) as e:
         env_lib.make_config(lay, **overrides)
     assert str(e.value).startswith("env config: ") and says in str(e.value), str(e.value)
+
+
+def test_env_interface_sizes_through_wrappers(env):
+    """The Brax / Playground interface (``sfjax.mazes.base``): sizes on the env and through every
+    wrapper, ``unwrapped`` the innermost env; the older names stay the same numbers."""
+    assert isinstance(env, sfjax.mazes.Env)
+    assert env.observation_size == env.observation_shape == (16, 16, 4) and env.action_size == env.num_actions == 4
+    assert env.unwrapped is env
+    for w in (wrappers.AutoReset(env), wrappers.batched(env), wrappers.batched(env, auto_reset=False)):
+        assert isinstance(w, sfjax.mazes.Wrapper) and w.unwrapped is env and w.base is env
+        assert (w.observation_size, w.action_size, w.num_actions) == ((16, 16, 4), 4, 4)
+        assert (w.obs_dtype, w.step_limit, w.layout) == (jnp.uint8, 30, env.layout)

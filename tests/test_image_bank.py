@@ -75,6 +75,15 @@ def test_bank_shape_index_arrays_and_memory(env):
     assert np.all(np.abs(d) < 0.3) and 0.02 < d[..., :2].std() < 0.09 and 0.02 < d[..., 2].std() < 0.09
 
 
+def test_env_interface_sizes(env):
+    """The image-bank env has the live env's interface (``sfjax.mazes.base``), through wrappers too."""
+    assert isinstance(env, sfjax.mazes.Env) and env.unwrapped is env
+    assert env.observation_size == env.observation_shape == (16, 16, 4) and env.action_size == 4
+    venv = wrappers.batched(env)
+    assert venv.unwrapped is env and venv.observation_size == (16, 16, 4) and venv.action_size == 4
+    assert venv.obs_dtype == env.obs_dtype == jnp.float32
+
+
 def test_kinect_bank_frames_are_the_live_frames_at_the_recorded_poses(env):
     """Re-render with the live env and each frame's documented key: the same frame (the Kinect
     noise included), up to float16 storage."""

@@ -23,8 +23,8 @@ import numpy as np
 from mujoco import mjx
 
 from sfjax.mazes import camera, camera_columns, layout as layout_lib, robot as robot_lib, world as world_lib
-from sfjax.mazes import checks, depth_noise as noise_lib
-from sfjax.mazes.state import Moved, ObservationSpec, State, finish_step, first_state
+from sfjax.mazes import base, checks, depth_noise as noise_lib
+from sfjax.mazes.state import Moved, State, finish_step, first_state
 
 OBS_KINDS = checks.OBS_KINDS
 RENDERERS = ("fused", "columns", "mjx_ray")
@@ -137,7 +137,7 @@ def make_config(lay: layout_lib.Layout | None = None, **overrides) -> EnvConfig:
     return cfg.validate()
 
 
-class MazeEnv(ObservationSpec):
+class MazeEnv(base.Env):
     """A maze task; pure ``reset``/``step``. Static data (layout, model) lives on the instance."""
 
     def __init__(self, lay: layout_lib.Layout, cfg: EnvConfig):

@@ -54,10 +54,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from sfjax.mazes import astar, checks, robot as robot_lib
+from sfjax.mazes import astar, base, checks, robot as robot_lib
 from sfjax.mazes.env import BANK_DTYPES, EnvConfig, MazeEnv  # BANK_DTYPES: storage of depth banks
 from sfjax.mazes.layout import Layout
-from sfjax.mazes.state import Moved, ObservationSpec, State, finish_step, first_state
+from sfjax.mazes.state import Moved, State, finish_step, first_state
 
 RECORD_BATCH = 256  # frames rendered per vmapped chunk while recording
 
@@ -174,7 +174,7 @@ def record_bank(
     )
 
 
-class ImageBankEnv(ObservationSpec):
+class ImageBankEnv(base.Env):
     """A maze on the (cell, heading) lattice that observes recorded frames; ``MazeEnv``'s interface.
 
     Public: ``reset(rng, pose=None)``, ``step(state, action)``, ``render(state)`` (noise-free live

@@ -23,23 +23,8 @@ import jax
 import jax.numpy as jnp
 
 from sfjax.mazes import checks
+from sfjax.mazes.base import Wrapper  # the wrappers' base (attributes delegate to the wrapped env)
 from sfjax.mazes.state import State, finish_step
-
-
-class Wrapper:
-    def __init__(self, env):
-        self.env = env
-
-    def __getattr__(self, name):
-        return getattr(self.env, name)
-
-    @property
-    def base(self):
-        """The env under every wrapper."""
-        inner = self.env
-        while isinstance(inner, Wrapper):
-            inner = inner.env
-        return inner
 
 
 class AutoReset(Wrapper):
