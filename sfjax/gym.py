@@ -101,6 +101,8 @@ class GymEnv(gymnasium.Env):
     """One maze env as a ``gymnasium.Env`` (see the module doc). ``self.env``: the sfjax env;
     ``self.state``: its current ``State`` (None before the first ``reset``)."""
 
+    metadata = {"render_modes": list(RENDER_MODES)}  # the class's, read by gymnasium.make; render_fps per env
+
     def __init__(self, map_or_env="map1", render_mode: str | None = None, **make_env_kwargs):
         _check_render_mode(render_mode)
         self.env = sfjax_env(map_or_env, make_env_kwargs)
@@ -124,7 +126,7 @@ class GymEnv(gymnasium.Env):
         if pose is None:
             self.state = self._reset_fn(key)
         else:
-            checks.check_pose(self.env.unwrapped.layout, pose)
+            self.env.check_pose(pose)
             self.state = self._reset_fn(key, np.asarray(pose, np.float32))
         obs, info = jax.device_get((self.state.obs, self.state.info))
         return np.array(obs), _info(info)
@@ -151,6 +153,8 @@ class GymVectorEnv(VectorEnv):
     """``num_envs`` maze envs as a ``gymnasium.vector.VectorEnv`` over ``wrappers.batched(env)``,
     next-step autoreset (see the module doc). Infos hold one array a key (pose, collided, success,
     truncated, steps, reset) with Gymnasium's ``_key`` masks (every env reports every key)."""
+
+    metadata = {"render_modes": list(RENDER_MODES), "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, map_or_env="map1", num_envs: int = 1, render_mode: str | None = None, **make_env_kwargs):
         _check_render_mode(render_mode)

@@ -113,6 +113,8 @@ def test_map_ids_are_registered():
         spec = gymnasium.spec(sfjax.gym.gym_id(name))
         assert spec.kwargs == {"map_or_env": name} and spec.entry_point == "sfjax.gym:GymEnv"
     assert sfjax.gym.gym_id("map1") == "sfjax/Map1-v0" and sfjax.gym.gym_id("map1_goal2") == "sfjax/Map1Goal2-v0"
+    # gymnasium.make checks render_mode against the class's metadata, before building the env
+    assert sfjax.gym.GymEnv.metadata["render_modes"] == sfjax.gym.GymVectorEnv.metadata["render_modes"] == ["rgb_array"]
 
 
 def test_only_sfjax_gym_imports_gymnasium():

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import abc
 
-from sfjax.mazes import robot as robot_lib
+from sfjax.mazes import checks, robot as robot_lib
 from sfjax.mazes.state import ObservationSpec, State
 
 
@@ -31,6 +31,11 @@ class Env(ObservationSpec, abc.ABC):
     @abc.abstractmethod
     def step(self, state: State, action) -> State:
         """One action, an integer 0-3."""
+
+    def check_pose(self, pose) -> None:
+        """Refuse (ValueError) a concrete start pose that ``reset(rng, pose)`` would not take, as
+        ``reset`` does where the pose is concrete (under jit it cannot)."""
+        checks.check_pose(self.layout, pose)
 
     @property
     def observation_size(self) -> tuple[int, ...]:
@@ -63,6 +68,9 @@ class Wrapper(Env):
 
     def step(self, state: State, action) -> State:
         return self.env.step(state, action)
+
+    def check_pose(self, pose) -> None:
+        self.env.check_pose(pose)
 
     # The wrapped env's, not ObservationSpec's (a wrapper has no config of its own).
     frame_shape = property(lambda self: self.env.frame_shape)

@@ -260,7 +260,7 @@ class MazeEnv(base.Env):
         """A new episode at a random start, or at an explicit (x, y, yaw): 3 finite numbers in a
         free cell, else ValueError (checked where the pose is concrete, not under jit / vmap)."""
         if pose is not None:
-            checks.check_pose(self.layout, pose)
+            self.check_pose(pose)
         rng, k_pose, k_frame = jax.random.split(rng, 3)
         pose = self.sample_pose(k_pose) if pose is None else jnp.asarray(pose, jnp.float32)
         data = self._place(pose)

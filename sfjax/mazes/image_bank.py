@@ -275,13 +275,14 @@ class ImageBankEnv(base.Env):
         if pose is None:
             data = self.sample_start(k_pose)
         else:
-            self._check_pose(pose)
+            self.check_pose(pose)
             data = self.snap(jnp.asarray(pose, jnp.float32))
         pose = self.lattice_pose(data)
         return first_state(self, data, pose, rng, k_frame)
 
-    def _check_pose(self, pose):
-        checks.check_pose(self.layout, pose)
+    def check_pose(self, pose) -> None:
+        """``base.Env.check_pose``, and the pose's cell must be in the bank."""
+        super().check_pose(pose)
         try:
             p = np.asarray(pose, np.float64)
         except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
