@@ -23,8 +23,8 @@ import numpy as np
 from mujoco import mjx
 
 from sfjax.mazes import camera, camera_columns, layout as layout_lib, robot as robot_lib, world as world_lib
-from sfjax.mazes import checks, depth_noise as noise_lib
-from sfjax.mazes.state import Moved, ObservationSpec, State, finish_step, first_state
+from sfjax.mazes import base, checks, depth_noise as noise_lib
+from sfjax.mazes.state import Moved, State, finish_step, first_state
 
 OBS_KINDS = checks.OBS_KINDS
 RENDERERS = ("fused", "columns", "mjx_ray")
@@ -137,7 +137,7 @@ def make_config(lay: layout_lib.Layout | None = None, **overrides) -> EnvConfig:
     return cfg.validate()
 
 
-class MazeEnv(ObservationSpec):
+class MazeEnv(base.Env):
     """A maze task; pure ``reset``/``step``. Static data (layout, model) lives on the instance."""
 
     def __init__(self, lay: layout_lib.Layout, cfg: EnvConfig):
@@ -260,7 +260,7 @@ class MazeEnv(ObservationSpec):
         """A new episode at a random start, or at an explicit (x, y, yaw): 3 finite numbers in a
         free cell, else ValueError (checked where the pose is concrete, not under jit / vmap)."""
         if pose is not None:
-            checks.check_pose(self.layout, pose)
+            self.check_pose(pose)
         rng, k_pose, k_frame = jax.random.split(rng, 3)
         pose = self.sample_pose(k_pose) if pose is None else jnp.asarray(pose, jnp.float32)
         data = self._place(pose)
