@@ -203,6 +203,25 @@ def build_model(agent: AgentConfig, net: NetworkConfig, env):
     raise ValueError(f"unknown agent.kind {agent.kind!r}")
 
 
+def make_learner(agent: AgentConfig, model, k: int, dummy_obs):
+    """The learner (update.py) of ``agent.kind`` for stage k of ``model``; ``dummy_obs`` [1, ...]
+    gives DQN's parameter shapes (its frozen-layer mask)."""
+    if agent.kind == "sf_rl":
+        return update_lib.SFLearner(agent, model, k)
+    if agent.kind == "dqn":
+        abstract = jax.eval_shape(model.init, jax.random.PRNGKey(0), dummy_obs)["params"]
+        return update_lib.DQNLearner(agent, model, k, abstract)
+    return update_lib.SupervisedLearner(agent, model, k)
+
+
+def old_task_eqs(learner, task: int, k: int) -> tuple:
+    """``Stage.old_task_eqs`` of stage k's ``learner``: (8, 9) or (9, 8), the configured one
+    (agent.old_task_eq) first, for an SF-RL old task (task < k) with task slots, else ()."""
+    if isinstance(learner, update_lib.SFLearner) and learner.uses_slots and task < k:
+        return (learner.eq, 9 if learner.eq == 8 else 8)
+    return ()
+
+
 def _raw_key(rng) -> jax.Array:
     rng = jnp.asarray(rng) if not isinstance(rng, jax.Array) else rng
     if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
@@ -258,13 +277,7 @@ class Stage:
         )
         self.channels = env.frame_shape[-1]
         self._dummy_obs = jnp.zeros((1,) + self.obs_shape, self.obs_dtype)
-        if agent.kind == "sf_rl":
-            self.learner = update_lib.SFLearner(agent, self.model, k)
-        elif agent.kind == "dqn":
-            abstract = jax.eval_shape(self.model.init, jax.random.PRNGKey(0), self._dummy_obs)["params"]
-            self.learner = update_lib.DQNLearner(agent, self.model, k, abstract)
-        else:
-            self.learner = update_lib.SupervisedLearner(agent, self.model, k)
+        self.learner = make_learner(agent, self.model, k, self._dummy_obs)
         self.venv = batched(env)
         self.keep_next_frames = agent.kind == "sf_rl"
         self._dataset = None
@@ -683,9 +696,7 @@ class Stage:
         """The test-time equations an old task can be tested with, the configured one
         (agent.old_task_eq) first: (8, 9) or (9, 8) for an SF-RL stage with task slots and task < k,
         else ()."""
-        if self.kind == "sf_rl" and self.learner.uses_slots and task < self.k:
-            return (self.learner.eq, 9 if self.learner.eq == 8 else 8)
-        return ()
+        return old_task_eqs(self.learner, task, self.k)
 
     def final_test(self, ts: TrainState, task: int, eq: Optional[int] = None):
         """Table 1: run.final_test_episodes episodes from starts drawn with run.test_seed; ``eq``
