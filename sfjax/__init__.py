@@ -1,9 +1,11 @@
 """sfjax: successor-feature RL for navigation across similar environments, in JAX on MuJoCo MJX.
 
 env = sfjax.make_env("map3")        # see sfjax.mazes
+pol = sfjax.load_policy(run_dir)    # a trained policy, see sfjax.policy
 """
 
 from sfjax.mazes import load, make_env, registered
+from sfjax.policy import load_policy
 
-__all__ = ["load", "make_env", "registered"]
+__all__ = ["load", "load_policy", "make_env", "registered"]
 __version__ = "0.1.0"

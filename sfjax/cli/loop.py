@@ -8,7 +8,7 @@
             ts, m = stage.run_chunk(ts)            # a row of metrics.jsonl per chunk
             every run.eval_every steps: the tests of tasks 0..k
             every checkpoint.every_chunks chunks: an orbax checkpoint
-        stage.final_test(ts, i) for i <= k;  a checkpoint
+        stage.final_test(ts, i) for i <= k;  the policy export (RUN_DIR/policy/stage<k>);  a checkpoint
     results.json (Table 1 rows)
 
 Every row written goes to ``progress_fn(total_env_steps, row)`` too, and so do the markers
@@ -260,6 +260,7 @@ class Loop:
                 compiler.wait(k)  # the final tests' (and any part a restored stage did not run)
                 for i in self.tasks(k):
                     self._final_test(stage, ts, k, i, meta)
+                self._export(ts, k)  # before the checkpoint: a run resumed after it has the export
                 meta["position"] += 1
                 meta["stage_done"] = True
                 meta["finished"] = k == K - 1
@@ -329,6 +330,16 @@ class Loop:
         meta["metrics_bytes"] = self._rlog.tell()
         meta["wall_time"] = self._clock()
         ckpts.save(meta["position"], ts, dict(meta))
+
+    def _export(self, ts, k):
+        """Stage k's policy export (sfjax.policy): the parameters alone, no replay. Only a
+        trainer's TrainState (params, memory, hp) has one; a test's fake state is skipped."""
+        if not all(hasattr(ts, name) for name in ("params", "memory", "hp")):
+            return
+        from sfjax import policy
+
+        path = policy.export_stage(self.dir, k, self.s, ts, self.env(k), self.tasks(k))
+        log.info("stage %d's policy: %s", k, path)
 
     def _evaluate(self, stage, ts, k, meta):
         """The periodic tests of tasks 0..k, one after another; a row's ``seconds`` is its test's
