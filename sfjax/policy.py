@@ -4,9 +4,10 @@
     RUN_DIR/policy/stage<k>/params.msgpack   flax.serialization bytes: {'params', 'memory'}
 
 ``sfjax.train`` writes stage k's export at the end of the stage, after its final tests and before
-its checkpoint (so a resumed run never skips one): ``TrainState.params`` (SF-RL: φ, the decoder,
-ψ heads of every task slot, ω, B) and ``TrainState.memory`` (SF-RL: the old tasks' preserved θ_φ,
-ψ and ω heads that Eq. 9 reads; None for DQN / supervised), with the seed axis of vmapped seeds.
+its checkpoint (so a resumed run never skips one): ``TrainState.params`` (SF-RL: φ, the
+ψ heads of every task slot, ω, B; DQN / supervised: the Q network) and ``TrainState.memory``
+(SF-RL: the old tasks' preserved ψ and ω heads that Eq. 9 reads), with the seed axis of vmapped
+seeds; what only training reads is left out (``TRAINING_ONLY_PARAMS``, ``TRAINING_ONLY_MEMORY``).
 The directory is written under a temporary name and renamed into place: a crash leaves the old
 export or none, never half of one.
 
@@ -39,6 +40,12 @@ CONFIG_FILE = "policy.json"
 ARRAYS_FILE = "params.msgpack"
 
 
+# What no test-time value reads (``learner.q_task``), left out of an export: the SF-RL decoder
+# (reconstruction, Eq. 7) and the old tasks' θ_φ snapshots (the targets of Eq. 11).
+TRAINING_ONLY_PARAMS = ("decoder",)
+TRAINING_ONLY_MEMORY = ("phi",)
+
+
 class PolicyExportError(ValueError):
     """A policy export that cannot be read: missing, partial or damaged (the message names the file)."""
 
@@ -69,9 +76,10 @@ def export_stage(run_dir, k: int, setup, ts, env, tasks) -> str:
 
     from sfjax import runlog
 
-    tree = {"params": ts.params}
+    tree = {"params": {key: v for key, v in ts.params.items() if key not in TRAINING_ONLY_PARAMS}}
     if ts.memory is not None:
-        tree["memory"] = flax.serialization.to_state_dict(ts.memory)
+        memory = flax.serialization.to_state_dict(ts.memory)
+        tree["memory"] = {key: v for key, v in memory.items() if key not in TRAINING_ONLY_MEMORY}
     data = flax.serialization.msgpack_serialize(jax.device_get(tree))
     run = setup.run
     meta = dict(
@@ -281,7 +289,8 @@ def load_policy(
     params = jax.tree_util.tree_map(pick, tree["params"])
     memory = None
     if "memory" in tree:
-        memory = tasks_lib.TaskMemory(**jax.tree_util.tree_map(pick, tree["memory"]))
+        kept = jax.tree_util.tree_map(pick, tree["memory"])
+        memory = tasks_lib.TaskMemory(**{key: None for key in TRAINING_ONLY_MEMORY}, **kept)
 
     def q_values(obs):
         return learner.q_task(params, memory, obs, i, k, eq=eq)

@@ -84,6 +84,7 @@ def test_sf_export_acts_as_the_learners_test_values_for_current_and_old_tasks(tm
     ts = types.SimpleNamespace(params=params, memory=memory, hp={"eps_eval": jnp.float32(0.0)})
     path = policy_lib.export_stage(tmp_path, 1, _setup(agent), ts, ENV, [0, 1])
     assert path == os.path.join(tmp_path, "policy", "stage1")
+    assert policy_lib.export_stage(tmp_path, 1, _setup(agent), ts, ENV, [0, 1]) == path  # a resumed run's rewrite
     assert sorted(os.listdir(tmp_path / "policy")) == ["stage1"]  # no temporary left
     obs, rng = _obs(), jax.random.PRNGKey(1)
     want = {
@@ -93,6 +94,7 @@ def test_sf_export_acts_as_the_learners_test_values_for_current_and_old_tasks(tm
     assert not np.array_equal(want[(0, 9)], want[(1, None)]) or not np.array_equal(want[(0, 8)], want[(1, None)])
     cur = sfjax.load_policy(tmp_path)  # the last stage's current task
     assert (cur.task, cur.task_map, cur.stage, cur.eq, cur.seed) == (1, "map2", 1, None, 3)
+    assert "decoder" not in cur.params and cur.memory.phi is None  # what only training reads
     np.testing.assert_array_equal(jax.jit(cur.policy)(obs, rng), want[(1, None)])
     assert int(jax.jit(cur.policy)(obs[2], rng)) == want[(1, None)][2]  # one observation -> one action
     old = sfjax.load_policy(tmp_path, task="map1")  # the configured equation, Eq. 9
