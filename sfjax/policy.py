@@ -106,6 +106,7 @@ def export_stage(run_dir, k: int, setup, ts, env, tasks) -> str:
     os.makedirs(root, exist_ok=True)
     tmp = tempfile.mkdtemp(dir=root, prefix=f".stage{k}.tmp-")
     try:
+        os.chmod(tmp, 0o755)  # mkdtemp's 0700 would keep the export from others who read the run
         _fsync_write(os.path.join(tmp, ARRAYS_FILE), data)
         _fsync_write(os.path.join(tmp, CONFIG_FILE), (json.dumps(meta, indent=1) + "\n").encode())
         old = None

@@ -86,6 +86,7 @@ def test_sf_export_acts_as_the_learners_test_values_for_current_and_old_tasks(tm
     assert path == os.path.join(tmp_path, "policy", "stage1")
     assert policy_lib.export_stage(tmp_path, 1, _setup(agent), ts, ENV, [0, 1]) == path  # a resumed run's rewrite
     assert sorted(os.listdir(tmp_path / "policy")) == ["stage1"]  # no temporary left
+    assert os.stat(path).st_mode & 0o777 == 0o755
     obs, rng = _obs(), jax.random.PRNGKey(1)
     want = {
         (task, eq): np.argmax(jax.jit(lambda o: learner.q_task(params, memory, o, task, 1, eq=eq))(obs), -1)
