@@ -835,6 +835,31 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
         {k: v for k, v in want.items() if k in straight[0]}
     )
     assert straight[0]["successes"] == 3
+    # the stage's policy export: far smaller than a checkpoint, the same greedy actions as the
+    # restored TrainState's test values, and the same bytes from the resumed run
+    import sfjax
+    from sfjax.checkpoints import Checkpoints
+
+    def size(path):
+        return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+    ckpts = Checkpoints(tmp_path / "a" / "checkpoints")
+    pos = ckpts.latest()
+    ts = ckpts.restore(pos, stages[0].abstract_state())
+    ckpts.close()
+    export = tmp_path / "a" / "policy" / "stage0"
+    assert size(export) * 4 < size(tmp_path / "a" / "checkpoints" / str(pos))
+    pol = sfjax.load_policy(tmp_path / "a")
+    assert (pol.task, pol.task_map, pol.stage, pol.env_config["source"]) == (0, "map1", 0, "map1")
+    top = 255 if pol.obs_dtype == "uint8" else 5.0
+    obs = jax.random.uniform(jax.random.PRNGKey(3), (8,) + pol.observation_shape, maxval=top).astype(pol.obs_dtype)
+    q = jax.jit(lambda o: stages[0].learner.q_task(ts.params, ts.memory, o, 0, 0))(obs)
+    np.testing.assert_array_equal(jax.jit(pol.policy)(obs, jax.random.PRNGKey(0)), np.argmax(q, -1))
+    arrays = [
+        json.loads((d / "policy" / "stage0" / "policy.json").read_text())["arrays"]
+        for d in (tmp_path / "a", tmp_path / "b")
+    ]
+    assert arrays[0] == arrays[1]
 
 
 def test_steps_to_astar_reads_the_first_crossing_of_90_percent():
