@@ -864,7 +864,7 @@ def test_per_seed_keys_give_each_vmapped_seed_its_one_seed_stage(env, sf0):
     for i in (0, 1):
         _assert_equal(_slot(_host(ts2.params), i), _host(ts1[i].params))  # the init draws: bit for bit
         for a, b in zip(jax.tree_util.tree_leaves(_slot(_host(ts2), i)), jax.tree_util.tree_leaves(_host(ts1[i]))):
-            np.testing.assert_allclose(a, b, rtol=1e-6)  # the env's reset: two programs, 1-ulp apart
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)  # the env's reset: two programs (3e-8 apart at -O0)
     for _ in range(4):  # learning starts at 8 env steps: two chunks with updates
         ts2, _ = stage2.run_chunk(ts2)
         ts1 = [sf0.run_chunk(t)[0] for t in ts1]
