@@ -253,6 +253,7 @@ def test_bench_eval_times_a_transfer_stage_s_tests_both_ways(tmp_path):
         bench.main(["eval", "--maze", "map1"])
 
 
+@pytest.mark.slow  # two variants' updates compiled
 def test_bench_train_goes_on_past_a_variant_that_fails(tmp_path, monkeypatch, capsys):
     # On a GPU a variant's kernels may fail at their first compile or run: the variants after it
     # must still be timed and written, and the bench must end with an error that names it.

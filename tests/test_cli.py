@@ -746,6 +746,7 @@ def _cli(args, cwd, **env):
     )
 
 
+@pytest.mark.slow  # a Hydra multirun of training subprocesses
 def test_multirun_sweep_with_shards(tmp_path):
     sweep = tmp_path / "sweep"
     args = ["-m", "task=map1", "agent=sf_rl", "seed=0,1,2", "agent.lr=1e-4", *TINY, f"hydra.sweep.dir={sweep}"]
@@ -952,6 +953,7 @@ def _gpu_script_env(out):
     }
 
 
+@pytest.mark.slow  # the GPU launcher's training subprocesses, here on the CPU
 def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
     """scripts/gpu_runs.sh TASK BUDGET AGENT,TASK2:AGENT@F: one process per entry, run dirs
     multirun/gpu/<task>/<agent>, a status line each, and one tgz per task without checkpoints;
@@ -1020,6 +1022,7 @@ def test_gpu_runs_script_runs_entries_of_several_tasks_and_packs_each(tmp_path):
     assert "agent.gamma=0.9" not in open(tmp_path / "multirun" / "gpu" / "map2" / "dqn.log").read()
 
 
+@pytest.mark.slow  # the GPU launcher's training subprocesses, here on the CPU
 def test_gpu_runs_detached_and_gpu_wait_pack_what_finished(tmp_path):
     """gpu_runs.sh --detach returns at once with its runs going in a process group of their own; gpu_wait.sh
     reports them running (exit 1) until they end, then exits 0 and packs --out DIR/NAME.tgz."""

@@ -57,6 +57,7 @@ class _FakeSF:
         return jnp.broadcast_to(params["q"], (obs.shape[0], 4))
 
 
+@pytest.mark.slow  # greedy rollouts from every lattice pose: a diagnostic tool's check
 def test_a_network_of_known_values_gives_the_defined_table(lay):
     env = sfjax.make_env(lay, image_size=8, obs="gray", step_limit=50)
     horizon = 3

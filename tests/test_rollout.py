@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+import pytest
 
 from sfjax.mazes import astar, env as env_lib, layout, rollout
 
@@ -12,6 +13,7 @@ TINY = """######
 ######"""
 
 
+@pytest.mark.slow  # A* labels at real states of three maps
 def test_labelled_samples_are_astar_decisions_at_real_states():
     lay = layout.parse(TINY, name="tiny")
     env = env_lib.MazeEnv(lay, env_lib.make_config(lay, image_size=16))

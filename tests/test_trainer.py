@@ -356,6 +356,7 @@ def test_old_task_final_test_with_either_equation(sf_transfer):
         stage.final_test(last, 1, eq=9)
 
 
+@pytest.mark.slow  # the compile-ahead family (the stage's tests from shapes alone)
 @SF_STAGES
 def test_precompiled_final_tests_are_the_programs_final_test_runs(env, sf_transfer):
     """Stage.precompile_tests (what sfjax.train runs in a background thread) compiles every
@@ -501,7 +502,7 @@ def _sf_stage_and_last_state(request, which):
 
 @SF_STAGES
 @pytest.mark.parametrize(
-    "which,goal_samples", slow_except([("stage0", 0), ("sf_transfer", 0), ("stage0", 8)], keep={0, 1})
+    "which,goal_samples", slow_except([("stage0", 0), ("sf_transfer", 0), ("stage0", 8)], keep={0})
 )
 def test_fused_update_equals_two_passes(request, which, goal_samples):
     """agent.fused_update (the default): one pass gives exactly the gradients and losses of the
@@ -941,7 +942,8 @@ NET_FAST = dataclasses.replace(NET, dtype="bfloat16", conv_impl="matmul", decode
     "kind,net,mu",
     [
         ("sf_rl", NET, "float32"),
-        ("sf_rl_paper", NET, "float32"),
+        # the paper's form learns the maze too; its run is the longest: -m slow
+        pytest.param("sf_rl_paper", NET, "float32", marks=pytest.mark.slow),
         ("dqn", NET, "float32"),
         # the reduced-precision runs: -m slow
         pytest.param("sf_rl", NET_FAST, "float32", marks=pytest.mark.slow),
