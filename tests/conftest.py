@@ -20,8 +20,11 @@ if _CACHE != "off":
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 # XLA:CPU at LLVM's -O0, without its expensive passes: the suite's programs are tiny, so compiling
-# them dominates and running them does not. Measured on the 2-core CPU (two trainer tests, no
-# cache): 212 s at the default level, 110 s with these flags; XLA_FLAGS given by the caller are kept.
+# them dominates and running them does not. On the 2-core CPU (2026-12-25), `SFJAX_TEST_JAXCACHE=off
+# python -m pytest -n 0 tests/test_trainer.py::test_evaluate_old_task_with_its_head
+# "tests/test_trainer.py::test_learns_tiny_maze_close_to_astar[dqn]"` took 212 s at the default level,
+# 110 s with these flags (set XLA_FLAGS=--xla_backend_optimization_level=2 to compare). XLA_FLAGS
+# given by the caller are kept.
 _FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
