@@ -610,7 +610,7 @@ def test_full_target_network_gives_eq6_its_cumulant_bootstrap_and_action(request
     assert abs(got - paper) > 1e-4
 
 
-@pytest.mark.parametrize("which", slow_except([("stage0",), ("sf_transfer",)], keep={0}))
+@pytest.mark.parametrize("which", slow_except([("stage0",), ("sf_transfer",)], keep={0}), ids=["stage0", "sf_transfer"])
 def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
     """agent.sf_q_weight: the fused pass adds λ·DQN's loss on Q = ψ(φ_s, a)ᵀω (true r_t, target
     ψ⁻ᵀω) of head k. Its value is DQN's loss computed apart on the network's own Q; its gradient
@@ -733,7 +733,11 @@ def _with_copy(learner, s):
 
 
 @SF_STAGES
-@pytest.mark.parametrize("which", slow_except([("sf_transfer",), ("sf_transfer_unfused",), ("dqn",)], keep={0}))
+@pytest.mark.parametrize(
+    "which",
+    slow_except([("sf_transfer",), ("sf_transfer_unfused",), ("dqn",)], keep={0}),
+    ids=["sf_transfer", "sf_transfer_unfused", "dqn"],
+)
 def test_weight_copy_updates_as_the_casts_inside(request, env, which):
     """agent.weight_copy (bf16 network): the update reads a bf16 copy of the weights kept in the
     state instead of casting the fp32 weights inside; one update from the same state gives the same
