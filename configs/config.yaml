@@ -2,7 +2,7 @@
 #
 # Every default lives in the dataclasses: sfjax/agent/config.py (agent: AgentConfig, network:
 # NetworkConfig, run: RunConfig, task: TaskConfig) and sfjax/cli/compose.py (the top-level keys
-# seed / resume / shard / trainer, checkpoint: CheckpointConfig, log: LogConfig). sfjax_schema is
+# seed / resume / trainer, checkpoint: CheckpointConfig, log: LogConfig, sweep: the members). sfjax_schema is
 # made from them (TrainSchema) and type-checks every value. `env` holds make_env overrides (keys
 # of sfjax.mazes.env.config_keys(); null = not overridden, the layout header / EnvConfig default
 # applies). Precedence, lowest first: the dataclasses, this file, agent/, task/, env/, preset/,
@@ -23,8 +23,8 @@ hydra:
     dir: ${sfjax_run_dir:${resume},runs/${task.name}/${hydra:runtime.choices.agent}/seed${seed}${sfjax_suffix:${hydra:job.override_dirname}}}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}   # git-ignored
-    subdir: ${sfjax_job_subdir:${shard},${hydra:job.num},${task.name}/${hydra:runtime.choices.agent}/seed${seed}${sfjax_suffix:${hydra:job.override_dirname}}}
-  output_subdir: ${sfjax_output_subdir:${resume},${shard},${hydra:job.num},${hydra:mode}}
+    subdir: ${task.name}/${hydra:runtime.choices.agent}/seed${seed}${sfjax_suffix:${hydra:job.override_dirname}}
+  output_subdir: ${sfjax_output_subdir:${resume}}
   job_logging:                    # the run's log lines; orbax / absl / JAX chatter only from WARNING
     root:
       level: WARNING
@@ -37,4 +37,4 @@ hydra:
       override_dirname:
         kv_sep: "="
         item_sep: ","
-        exclude_keys: [task, agent, seed, resume, shard, trainer, log.progress, log.tensorboard, log.plots, checkpoint.every_chunks, checkpoint.keep]
+        exclude_keys: [task, agent, seed, resume, trainer, log.progress, log.tensorboard, log.plots, checkpoint.every_chunks, checkpoint.keep]

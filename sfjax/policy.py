@@ -90,8 +90,9 @@ def export_stage(run_dir, k: int, setup, ts, env, tasks) -> str:
         sources=list(setup.sources[: k + 1]),
         env_overrides=[runlog.to_jsonable(dict(o)) for o in setup.env_overrides[: k + 1]],
         method=setup.method,
-        num_seeds=run.num_seeds,
-        seeds=[run.seed + i for i in range(run.num_seeds)],
+        # the leading axis: every member (a sweep's points x seeds, sfjax.members), the seed of each
+        num_seeds=len(getattr(setup, "members", ())) or run.num_seeds,
+        seeds=[m.seed for m in getattr(setup, "members", ())] or [run.seed + i for i in range(run.num_seeds)],
         observation_shape=[int(n) for n in env.observation_shape],
         obs_dtype=np.dtype(env.obs_dtype).name,
         num_actions=int(env.num_actions),
@@ -101,6 +102,8 @@ def export_stage(run_dir, k: int, setup, ts, env, tasks) -> str:
         run=runlog.to_jsonable(dataclasses.asdict(run)),
         arrays=dict(file=ARRAYS_FILE, bytes=len(data), sha256=_sha256(data)),
     )
+    if any(m.hparams for m in getattr(setup, "members", ())):
+        meta["hparams"] = [dict(m.hparams) for m in setup.members]  # each member's point
     final = stage_dir(run_dir, k)
     root = os.path.dirname(final)
     os.makedirs(root, exist_ok=True)

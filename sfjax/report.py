@@ -42,7 +42,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from sfjax import runlog
+from sfjax import members as member_lib, runlog
 from sfjax.agent.config import is_sf_rl_paper
 
 TABLE1_KEYS = (
@@ -92,9 +92,33 @@ def method_name(kind: str, transfer: str, agent: dict | None = None) -> str:
     return name
 
 
+# A sweep's members (sfjax.members): the member's index and its point, {"agent.lr": 1e-05}; only a
+# sweep's rows have them.
+MEMBER_KEYS = ("member", "hparams")
+
+
 def table1(row: dict) -> dict:
-    """A final_test / astar metrics row reduced to exactly ``TABLE1_KEYS``."""
-    return {k: row.get(k) for k in TABLE1_KEYS}
+    """A final_test / astar metrics row reduced to exactly ``TABLE1_KEYS`` (and a sweep member's
+    ``MEMBER_KEYS``)."""
+    return {**{k: row.get(k) for k in TABLE1_KEYS}, **{k: row[k] for k in MEMBER_KEYS if k in row}}
+
+
+def method_of(row: dict) -> str:
+    """A row's method, with a sweep member's point: ``sf_rl [agent.lr=1e-05]``."""
+    point = member_lib.label(row.get("hparams"))
+    return f"{row['method']} [{point}]" if point else row["method"]
+
+
+def member_labels(cfg: dict) -> list[tuple[int, str]]:
+    """(seed, point label) of every member of a run's config (``sweep``); [] for a run without one."""
+    sweep = ((cfg.get("sweep") or {}).get("agent")) or {}
+    if not any(v is not None for v in sweep.values()):
+        return []
+    run = cfg.get("run") or {}
+    return [
+        (m.seed, member_lib.label(m.hparams))
+        for m in member_lib.expand(sweep, int(run.get("seed", 0)), int(run.get("num_seeds", 1)))
+    ]
 
 
 def results(rows: Iterable[dict]) -> list[dict]:
@@ -348,7 +372,7 @@ def table1_markdown(rows: Sequence[dict]) -> str:
     the seeds' reward means)."""
     groups = defaultdict(list)
     for r in rows:
-        key = (r["test_map"], r["method"], r["pretrain_map"], r["transfer_map"])
+        key = (r["test_map"], method_of(r), r["pretrain_map"], r["transfer_map"])
         if r["method"] == "astar" and groups[key]:
             continue  # the same starts in every run: one A* row per map
         groups[key].append(r)
@@ -400,6 +424,7 @@ def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
     for cfg, rows in runs:
         task = (cfg.get("task") or {}).get("name")
         seed0 = int(cfg.get("seed", 0) or 0)
+        labels = member_labels(cfg)  # a sweep: each member's curve goes to its point's method
         per_stage = defaultdict(dict)  # k -> step -> [(mean, std, success) per seed]
         map_of = {}
         for r in rows:
@@ -421,7 +446,12 @@ def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
             curve = dict(sorted(curve.items()))
             n = len(next(iter(curve.values())))
             for i in range(n):
-                out[(map_of[k], stage_method(cfg, k))].append((task, seed0 + i, {st: v[i] for st, v in curve.items()}))
+                seed, method = (
+                    (labels[i][0], f"{stage_method(cfg, k)} [{labels[i][1]}]")
+                    if labels
+                    else (seed0 + i, stage_method(cfg, k))
+                )
+                out[(map_of[k], method)].append((task, seed, {st: v[i] for st, v in curve.items()}))
     return dict(out)
 
 

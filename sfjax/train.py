@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sfjax import report, runlog
 from sfjax.cli.compose import CONFIG, CONFIG_DIR, ConfigError, check_overrides, import_trainer, integer_literals
-from sfjax.cli.compose import Setup, parse_shard
+from sfjax.cli.compose import Setup
 from sfjax.cli.loop import Loop
 from sfjax.cli.resume import Stopped, prepare
 
@@ -112,24 +112,53 @@ def _task_function(cfg: DictConfig):
 
     hc = HydraConfig.get()
     try:
-        shard = parse_shard(cfg.shard)
-        if shard is not None:
-            if hc.mode != RunMode.MULTIRUN:
-                raise ConfigError(f"shard={cfg.shard}: shards split a sweep; add -m")
-            if hc.job.num % shard[1] != shard[0]:
-                log.info("job %d: not in shard %d/%d, skipped", hc.job.num, *shard)
-                return None
         if hc.mode == RunMode.MULTIRUN and isinstance(cfg.resume, str) and cfg.resume != "auto":
             raise ConfigError(
                 "resume=<path> continues one run; in a sweep use resume=auto (each job continues its own)"
             )
-        return run(cfg)
+        rows = run(cfg)
+        if "optuna" in str(hc.sweeper.get("_target_", "")).lower():  # hydra/sweeper=lr_search: a number
+            return objective(rows)
+        return rows
     except ConfigError as e:
         _fail(str(e))
     except Stopped as e:
         log.warning("%s", e.msg)
         print(f"sfjax.train: {e.msg}", file=sys.stderr)
+        _requeue(hc, cfg)
         raise
+
+
+def objective(rows: list[dict]) -> float:
+    """A run's number for a hyperparameter search (configs/hydra/sweeper/lr_search.yaml): the mean
+    ``reward_mean`` of its last final tests (the last stage's on its own map, every member)."""
+    last = [r for r in rows if r.get("method") != "astar"][-1]
+    same = lambda r: all(r.get(k) == last.get(k) for k in ("test_map", "pretrain_map", "transfer_map"))
+    vals = [r["reward_mean"] for r in rows if r.get("method") != "astar" and same(r)]
+    return float(sum(vals) / len(vals))
+
+
+def _requeue(hc, cfg) -> bool:
+    """Under hydra/launcher=submitit_slurm (configs/hydra/launcher/): a run stopped by SIGTERM
+    (preemption, or Slurm's --signal before the time limit) has written its checkpoint; queue the
+    job again (``scontrol requeue``, as submitit does for its own signal) so that it goes on from it
+    with resume=auto. Elsewhere, or past the launcher's max_num_timeout requeues, nothing."""
+    import subprocess
+
+    launcher = hc.launcher if "launcher" in hc else {}
+    job = os.environ.get("SLURM_JOB_ID")
+    if not str(launcher.get("_target_", "")).endswith("SlurmLauncher") or not job:
+        return False
+    if cfg.resume != "auto":
+        log.warning("not requeued: the requeued job continues its run only with resume=auto")
+        return False
+    if int(os.environ.get("SLURM_RESTART_COUNT", 0)) >= int(launcher.get("max_num_timeout", 0)):
+        log.warning("not requeued: hydra.launcher.max_num_timeout=%s requeues done", launcher.get("max_num_timeout"))
+        return False
+    if os.environ.get("SLURM_ARRAY_JOB_ID"):  # submitit submits job arrays
+        job = f"{os.environ['SLURM_ARRAY_JOB_ID']}_{os.environ['SLURM_ARRAY_TASK_ID']}"
+    log.warning("requeueing Slurm job %s (resume=auto continues it from its checkpoint)", job)
+    return subprocess.run(["scontrol", "requeue", job], check=False).returncode == 0
 
 
 _VALUE_FLAGS = ("--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--cfg", "-c", "--package", "-p")

@@ -267,7 +267,7 @@ def test_every_task_and_agent_composes_and_validates():
         (["seed=12345"], ["run.test_seed=12345"]),
         (["run.chunk_steps=3000"], ["multiple of run.chunk_steps"]),
         (["seed=0,1"], ["is a sweep: add -m"]),
-        (["shard=3/2"], ["shard='3/2'"]),
+        (["shard=0/2"], ["shard= was removed", "hydra/launcher=submitit_slurm"]),
         (["preset=gpu"], ["unknown preset 'gpu'; valid presets: cpu, gpu_fast"]),
         (["env.image_size=48"], ["not divisible by 2^5"]),
         (["network.kernel_layout=ohwi"], ["network.kernel_layout='ohwi' is not one of hwio, gemm"]),
@@ -744,32 +744,6 @@ def _cli(args, cwd, **env):
         timeout=600,
         env=e,
     )
-
-
-@pytest.mark.slow  # a Hydra multirun of training subprocesses
-def test_multirun_sweep_with_shards(tmp_path):
-    sweep = tmp_path / "sweep"
-    args = ["-m", "task=map1", "agent=sf_rl", "seed=0,1,2", "agent.lr=1e-4", *TINY, f"hydra.sweep.dir={sweep}"]
-    p = _cli(args + ["shard=1/2"], cwd=tmp_path)
-    assert p.returncode == 0, p.stderr[-3000:]
-    runs = report.find_runs(sweep)
-    names = [os.path.relpath(r, sweep) for r in runs]
-    assert len(names) == 1 and names[0].startswith("map1/sf_rl/seed1,agent.lr=0.0001,preset=cpu,"), (
-        names
-    )  # job 1 of seeds 0, 1, 2
-    assert not [f for f in os.listdir(sweep) if f.startswith("seed")]
-    assert os.path.exists(os.path.join(runs[0], ".hydra", "config.yaml"))
-    assert json.load(open(os.path.join(runs[0], "results.json")))[1]["seed"] == 1
-    p = _cli(args + ["shard=0/2", "resume=auto"], cwd=tmp_path)  # the other machine's half
-    assert p.returncode == 0, p.stderr[-3000:]
-    assert [os.path.relpath(r, sweep) for r in report.find_runs(sweep)] == [
-        names[0].replace("seed1", f"seed{i}") for i in range(3)
-    ]
-    assert report.main([str(sweep)]) == 0
-    assert os.path.exists(sweep / "table1.md") and os.path.exists(sweep / "fig4_map1.png")
-    table = open(sweep / "table1.md").read()
-    assert "| map1 | astar |" in table
-    assert re.search(r"\| map1 \| sf_rl \| map1 / - \| \d+/150 \| .* \| 3 \|", table), table
 
 
 # ---- the real trainer ---------------------------------------------------------------------------

@@ -45,7 +45,13 @@ eps_end, eps_decay_steps, eps_eval, recon_weight, b_weight, huber_delta; ``stage
 hparams={'lr': [1e-4, 3e-4]})`` sweeps them inside one program. Structural ones (batch size,
 learning_starts, update_every, target_update_every, replay capacity) are static. ``init`` and
 ``evaluate`` take one key (split into the seeds') or [S] keys, seed i's own: the CLI gives each
-seed the keys a one-seed run of that seed makes (``sfjax.cli.loop.Loop.key``).
+seed the keys a one-seed run of that seed makes (``sfjax.cli.loop.Loop.key``). The CLI's sweeps
+(``sweep.agent.lr=[...]``, sfjax/members.py) are this axis too: run.num_seeds is then the member
+count (points x seeds) and each member's point comes in ``hparams``. ``make_stage(...,
+devices=D)`` shards the axis over D local devices (``member_mesh``: a Mesh with a ``members``
+axis): every program runs under ``shard_map`` on each device's members (no collective), its
+arguments and outputs ``NamedSharding``-split on the leading axis; the sharded init is lax.map's
+(one key is split into the members' first).
 
 Stages. Stage k > 0 starts from ``prev`` according to ``agent.transfer``:
   none          ``prev`` is ignored: the stage is a fresh stage 0 on this map (task slot 0).
@@ -112,21 +118,13 @@ from sfjax.agent import update as update_lib
 from sfjax.agent.config import VALID_TRANSFERS, AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import rollout
 from sfjax.mazes.wrappers import batched
+from sfjax.members import MEMBER_KEYS
 
 PyTree = Any
 f32, i32 = jnp.float32, jnp.int32
 
-HP_KEYS = (
-    "lr",
-    "gamma",
-    "eps_start",
-    "eps_end",
-    "eps_decay_steps",
-    "eps_eval",
-    "recon_weight",
-    "b_weight",
-    "huber_delta",
-)
+# the numbers of TrainState.hp, float32 per member: sfjax.members' explicit list of member-wise keys
+HP_KEYS = MEMBER_KEYS
 
 
 @struct.dataclass
@@ -245,6 +243,7 @@ class Stage:
         k: int,
         old_envs: Sequence = (),
         max_traces: Optional[int] = None,
+        devices: Optional[int] = None,
     ):
         if agent.transfer not in VALID_TRANSFERS.get(agent.kind, ()):
             raise ValueError(
@@ -283,11 +282,13 @@ class Stage:
         self._dataset = None
         smap = jax.vmap if self.num_seeds > 1 else (lambda f, **kw: f)
         self._smap = smap
-        self._init_fn = jax.jit(self._init_all)
+        self.mesh = member_mesh(self.num_seeds, devices)
+        self._init_fn = self._members_jit(self._init_all, n_args=3)
         chunk = self._chunk_supervised if self.kind == "supervised" else self._chunk_rl
         if max_traces is not None:
             chunk = chex.assert_max_traces(chunk, n=max_traces)
-        self._chunk_fn = jax.jit(chunk, donate_argnums=0)
+        shared = (1,) if self.kind == "supervised" else ()  # the labelled set: one copy on every device
+        self._chunk_fn = self._members_jit(chunk, n_args=2 if shared else 1, shared=shared, donate_argnums=0)
         self._eval_fns, self._test_fns = {}, {}
 
     # ---- helpers ----------------------------------------------------------------------------
@@ -295,8 +296,23 @@ class Stage:
         """Seed 0's copy of a counter (all seeds' counters are equal)."""
         return x[0] if self.num_seeds > 1 else x
 
-    def _per_seed(self, x):
-        return jnp.broadcast_to(x, (self.num_seeds,)) if self.num_seeds > 1 else x
+    def _per_seed(self, x, like):
+        """``x`` once per member of ``like`` (a per-member counter: the device's own members)."""
+        return jnp.broadcast_to(x, like.shape) if self.num_seeds > 1 else x
+
+    def _members_jit(self, fn, n_args: int, shared: tuple = (), **jit_kw):
+        """``jax.jit(fn)``; with a mesh (``devices`` > 1) ``fn`` runs under ``shard_map`` on each
+        device's own members (the leading axis of every argument but those in ``shared``, which
+        every device gets whole, and of every output): no collective, and each device's program is
+        the vmapped one of members / devices members."""
+        if self.mesh is None:
+            return jax.jit(fn, **jit_kw)
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        specs = tuple(P() if i in shared else P(MEMBERS) for i in range(n_args))
+        body = jax.shard_map(fn, mesh=self.mesh, in_specs=specs, out_specs=P(MEMBERS), check_vma=False)
+        shard = lambda spec: NamedSharding(self.mesh, spec)
+        return jax.jit(body, in_shardings=tuple(map(shard, specs)), out_shardings=shard(P(MEMBERS)), **jit_kw)
 
     def task_env(self, task: int):
         if not 0 <= task <= self.k:
@@ -405,6 +421,9 @@ class Stage:
         """
         rng = _raw_key(rng)
         self._check_seed_keys(rng, "init")
+        if self.mesh is not None and rng.ndim == 1:
+            # the sharded init is each member's own (lax.map): one key becomes the members' keys first
+            rng = jax.random.split(rng, self.num_seeds)
         if not self.from_prev:
             prev = None
         elif prev is None:
@@ -454,7 +473,7 @@ class Stage:
                 x = tree[_path_name(p)]
                 if isinstance(x, jax.Array) and x.committed:
                     x = np.asarray(x)
-                x = jnp.asarray(x)
+                x = jnp.asarray(x) if self.mesh is None else jax.device_put(x, member_sharding(self.mesh))
                 if x.shape != a.shape or x.dtype != a.dtype:
                     raise ValueError(
                         f"checkpoint leaf {_path_name(p)}: {x.shape} {x.dtype}, this stage needs {a.shape} {a.dtype}"
@@ -509,8 +528,7 @@ class Stage:
         upd = self._smap(lambda t: self.learner.update(t, data))
         due = jnp.maximum(self._scalar(ts.env_steps) - agent.learning_starts, 0) // agent.update_every
         n = (due - self._scalar(ts.updates)).astype(i32)
-        shape = (self.num_seeds,) if self.num_seeds > 1 else ()
-        zeros = {key: jnp.zeros(shape, f32) for key in self.learner.loss_keys}
+        zeros = {key: jnp.zeros(ts.env_steps.shape, f32) for key in self.learner.loss_keys}
 
         def body(_, carry):
             t, sums = carry
@@ -539,7 +557,7 @@ class Stage:
             epsilon=info["eps"][-1],
             env_steps=ts.env_steps,
             updates=ts.updates,
-            chunk_updates=self._per_seed(n_upd),
+            chunk_updates=self._per_seed(n_upd, ts.env_steps),
         )
         return ts, metrics
 
@@ -552,7 +570,7 @@ class Stage:
         ts, (sums, n) = jax.lax.scan(iteration, ts, None, length=self.iterations)
         n_upd = jnp.sum(n)
         metrics = {key: _nan_div(jnp.sum(v, 0), n_upd) for key, v in sums.items()}
-        metrics.update(env_steps=ts.env_steps, updates=ts.updates, chunk_updates=self._per_seed(n_upd))
+        metrics.update(env_steps=ts.env_steps, updates=ts.updates, chunk_updates=self._per_seed(n_upd, ts.env_steps))
         return ts, metrics
 
     def run_chunk(self, ts: TrainState):
@@ -669,7 +687,7 @@ class Stage:
         if tasks not in self._eval_fns:
             fn = lambda p, m, h, keys: self._eval_loops(p, m, h, keys, tasks)
             if self.num_seeds > 1:
-                inner = jax.vmap(fn)
+                inner = self._members_jit(jax.vmap(fn), n_args=4)
                 # keys [T, S, 2]: each seed's own (Loop.key); [T, 2]: each task's key split into one
                 # per seed, as a test of its own splits it
                 fn = lambda p, m, h, keys: inner(
@@ -718,7 +736,9 @@ class Stage:
             eq = None  # the configured equation: the same program as no eq
         if (task, eq) not in self._test_fns:
             fn = lambda p, m, h: self._test_one(p, m, h, task, eq)
-            self._test_fns[(task, eq)] = jax.jit(jax.vmap(fn) if self.num_seeds > 1 else fn)
+            self._test_fns[(task, eq)] = (
+                self._members_jit(jax.vmap(fn), n_args=3) if self.num_seeds > 1 else jax.jit(fn)
+            )
         return self._test_fns[(task, eq)]
 
     def compile_jobs(self, ts: TrainState, tasks: Optional[Sequence[int]] = None) -> dict:
@@ -733,6 +753,9 @@ class Stage:
         lowering) instead of compiling it in the loop's critical path."""
         tasks = tuple(range(self.k + 1) if tasks is None else tasks)
         spec = shapes_of((ts.params, ts.memory, ts.hp))
+        if self.mesh is not None:  # the shardings the calls will have (else the calls compile again)
+            on_mesh = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=member_sharding(self.mesh))
+            spec = jax.tree_util.tree_map(on_mesh, spec)
         key = shapes_of(_raw_key(jax.random.PRNGKey(0)))
         keys = lambda n: jax.ShapeDtypeStruct((n,) + key.shape, key.dtype)
         compile_ = lambda fn, *args: lambda: fn.lower(*args).compile()
@@ -756,6 +779,30 @@ class Stage:
         for job in jobs:
             job()
         return len(jobs)
+
+
+MEMBERS = "members"  # the mesh axis of the members (vmapped seeds and sweep points)
+
+
+def member_mesh(num_members: int, devices: Optional[int]):
+    """The ``members`` Mesh of the first ``devices`` local devices, None for one device. The members
+    must split evenly (each device runs members / devices of them)."""
+    if devices is None or devices == 1:
+        return None
+    local = jax.local_devices()
+    if not 1 <= devices <= len(local):
+        raise ValueError(f"devices={devices}: this process has {len(local)} local device(s)")
+    if num_members % devices:
+        raise ValueError(
+            f"{num_members} member(s) do not split over {devices} devices: use a member count divisible by "
+            f"the device count (run.num_seeds x sweep points), or fewer devices"
+        )
+    return jax.sharding.Mesh(np.array(local[:devices]), (MEMBERS,))
+
+
+def member_sharding(mesh):
+    """The leading (member) axis split over ``mesh``'s devices."""
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(MEMBERS))
 
 
 def shapes_of(tree: PyTree) -> PyTree:
@@ -797,9 +844,11 @@ def make_stage(
     old_envs: Sequence = (),
     *,
     max_traces: Optional[int] = None,
+    devices: Optional[int] = None,
 ) -> Stage:
     """The programs of stage ``k`` (0-based) on ``env``; ``old_envs[i]`` is task i's env (i < k).
 
     max_traces: if set, ``run_chunk``'s function is wrapped in ``chex.assert_max_traces`` (tests).
+    devices: shard the run.num_seeds members over this many local devices (``member_mesh``).
     """
-    return Stage(agent, net, run, env, k, old_envs, max_traces)
+    return Stage(agent, net, run, env, k, old_envs, max_traces, devices)

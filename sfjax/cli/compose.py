@@ -28,13 +28,14 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException, ValidationError
 
-from sfjax import report
+from sfjax import members as M, report
 from sfjax.agent import config as C
 
 CONFIG_DIR = os.environ.get("SFJAX_CONFIG_DIR", str(Path(__file__).resolve().parents[2] / "configs"))
 CONFIG = "config.yaml"  # the resolved config in a run directory
 GROUPS = ("agent", "task", "env", "preset")
-TRAIN_KEYS = ("seed", "agent", "network", "run", "task", "env", "trainer")  # a run's identity (checked on resume)
+# a run's identity (checked on resume)
+TRAIN_KEYS = ("seed", "agent", "network", "run", "task", "env", "trainer", "sweep")
 TASK_EXTRA = ("stage_env_overrides",)  # task keys TaskConfig does not have: handled here
 
 
@@ -71,7 +72,12 @@ class Setup:
     method: str
     trainer: str
     resume: Any  # False | True | "auto" | a path
-    shard: tuple | None  # (i, n)
+    members: tuple = ()  # sfjax.members.Member of every member of the program (points x seeds)
+    devices: Any = 1  # local devices the members are sharded over (an integer, or "all")
+
+    def stage_run(self) -> C.RunConfig:
+        """``run`` as the trainer sees it: run.num_seeds is the program's member count."""
+        return dataclasses.replace(self.run, num_seeds=len(self.members) or self.run.num_seeds)
 
 
 # ---- the schema: OmegaConf structured configs made from the dataclasses ----------------------
@@ -127,17 +133,27 @@ SECTIONS = {
 }
 _SCHEMAS = {name: schema(cls) for name, cls in SECTIONS.items()}
 _SCHEMAS["task"] = schema(C.TaskConfig, extra=[("stage_env_overrides", Optional[List[Any]], None)])  # TASK_EXTRA
+# sweep: the members of one program (sfjax.members): sweep.agent.<key>=[v1,v2,...] for the keys of
+# members.MEMBER_KEYS, every point times run.num_seeds seeds; sweep.devices: local devices they
+# are sharded over (an integer, or "all").
+SweepAgentSchema = dataclasses.make_dataclass(
+    "SweepAgentSchema", [(k, Optional[List[float]], None) for k in M.MEMBER_KEYS]
+)
+SweepSchema = dataclasses.make_dataclass(
+    "SweepSchema",
+    [("agent", SweepAgentSchema, dataclasses.field(default_factory=SweepAgentSchema)), ("devices", Any, 1)],
+)
 _section = lambda name: (name, _SCHEMAS[name], dataclasses.field(default_factory=_SCHEMAS[name]))
 TrainSchema = dataclasses.make_dataclass(
     "TrainSchema",
     [
         ("seed", int, 0),  # training seed (run.seed follows it); must differ from run.test_seed
         ("resume", Any, False),  # false | true (continue the run dir's run) | auto (continue or start) | a run dir
-        ("shard", Optional[str], None),  # "i/n" in a -m sweep: only the jobs with job.num % n == i
         ("trainer", str, "sfjax.agent.trainer:make_stage"),  # import path of make_stage (tests inject a fake one)
         *map(_section, ("agent", "network", "run", "task")),
         ("env", Dict[str, Any], dataclasses.field(default_factory=dict)),  # make_env overrides (configs/env/)
         *map(_section, ("checkpoint", "log")),
+        ("sweep", SweepSchema, dataclasses.field(default_factory=SweepSchema)),
     ],
 )
 TOP_KEYS = tuple(f.name for f in dataclasses.fields(TrainSchema))
@@ -176,6 +192,10 @@ def _describe(tp) -> str:
 
 def _unknown_key(full_key: str) -> str:
     head, _, rest = full_key.partition(".")
+    if full_key in RETIRED_TOP:
+        return RETIRED_TOP[full_key]
+    if head == "sweep" and rest not in ("agent", "devices"):
+        return _not_member_wise(rest)
     if not rest:
         groups = f"(config groups: {', '.join(GROUPS)})"
         return f"unknown key {full_key!r}; valid top-level keys: {', '.join(TOP_KEYS)} {groups}"
@@ -200,6 +220,20 @@ def explain(e: BaseException) -> str:
     return " ".join(msg.split())
 
 
+def _not_member_wise(key: str) -> str:
+    """The refusal of a ``sweep.<key>`` that cannot differ between the members of one program."""
+    section = key.split(".")[0]
+    if section in (*SECTIONS, "env", "seed", "trainer") and section != "agent":
+        key = f"{key}.*" if key == section else key
+    else:
+        key = key if key.startswith("agent.") else f"agent.{key}"
+    return (
+        f"sweep.{key}: {key} cannot differ between the members of one program (it sets array shapes or "
+        f"is a static number of the compiled program; sweep it with -m, one program per job); member-wise "
+        f"keys: {', '.join('sweep.agent.' + k for k in M.MEMBER_KEYS)}"
+    )
+
+
 # ---- resolvers of configs/config.yaml's hydra: section and of the depth tasks ---------------
 
 
@@ -210,18 +244,8 @@ def _run_dir(resume, default):
     return default
 
 
-def _skipped(shard, job_num) -> bool:
-    try:
-        s = parse_shard(shard)
-    except ConfigError:
-        return False  # the task function reports it
-    return s is not None and int(job_num) % s[1] != s[0]
-
-
-def _output_subdir(output_dir, shard, job_num, mode):
-    """hydra.output_subdir: no .hydra/ for jobs of other shards; never overwrite a run's .hydra/."""
-    if "MULTIRUN" in str(mode) and _skipped(shard, job_num):
-        return None
+def _output_subdir(output_dir):
+    """hydra.output_subdir: never overwrite a run's .hydra/ (``output_dir``: the resumed run's)."""
     if not os.path.exists(os.path.join(str(output_dir), ".hydra", "config.yaml")):
         return ".hydra"
     n = 1
@@ -233,8 +257,6 @@ def _output_subdir(output_dir, shard, job_num, mode):
 RESOLVERS = {
     "sfjax_run_dir": _run_dir,
     "sfjax_suffix": lambda override_dirname: f",{override_dirname}" if override_dirname else "",
-    # hydra.sweep.subdir: jobs of other shards get no directory of their own
-    "sfjax_job_subdir": lambda shard, job_num, default: "" if _skipped(shard, job_num) else default,
     "sfjax_output_subdir": _output_subdir,
     # depth tasks: 5e-5 for the RL agents (paper, Sec. V-B), the supervised learner keeps 2.5e-4
     "sfjax_depth_lr": lambda kind: 2.5e-4 if kind == "supervised" else 5.0e-5,
@@ -312,8 +334,15 @@ def check_overrides(overrides: Sequence[str], multirun: bool = False) -> None:
     parsed = [o for o in _parse(overrides) if o.key_or_group.split(".")[0].split("/")[0] != "hydra"]
     for o in parsed:
         key = o.key_or_group
+        if key.lstrip("+~") in RETIRED_TOP:
+            raise ConfigError(RETIRED_TOP[key.lstrip("+~")])
         if o.is_sweep_override() and not multirun:
-            raise ConfigError(f"{o.input_line!r} is a sweep: add -m (multirun) to run one job per value")
+            hint = (
+                " (the members of one program are a list: sweep.agent.lr=[1e-5,2e-5])"
+                if key.startswith("sweep.")
+                else ""
+            )
+            raise ConfigError(f"{o.input_line!r} is a sweep: add -m (multirun) to run one job per value{hint}")
         if key in GROUPS:
             valid = group_options(key)
             for v in list(o.sweep_string_iterator()) if o.is_sweep_override() else [o.get_value_element_as_str()]:
@@ -377,16 +406,46 @@ def import_trainer(path: str) -> Callable:
         raise ConfigError(f"trainer={path!r}: {mod} has no {attr!r}") from None
 
 
-def parse_shard(shard):
-    if shard in (None, "", "null"):
-        return None
-    try:
-        i, n = (int(x) for x in str(shard).split("/"))
-    except ValueError:
-        i, n = 0, 0
-    if not 0 <= i < n:
-        raise ConfigError(f"shard={shard!r}: expected 'i/n' with 0 <= i < n, e.g. shard=0/4")
-    return i, n
+def _members(agent: C.AgentConfig, net, run, task, sweep: dict) -> tuple:
+    """The program's members (``sfjax.members.expand``), every point's agent checked; the sweep's
+    keys must be ones agent.kind's learner reads per member."""
+    lists = {k: v for k, v in (sweep.get("agent") or {}).items() if v is not None}
+    valid = M.member_keys(agent.kind)
+    for key, values in lists.items():
+        if key not in valid:
+            raise ConfigError(
+                f"sweep.agent.{key}: agent {agent.kind!r} does not read agent.{key} per member; member-wise keys "
+                f"of agent {agent.kind!r}: {', '.join('sweep.agent.' + k for k in valid)}"
+            )
+        if not values:
+            raise ConfigError(
+                f"sweep.agent.{key}=[]: give at least one value, e.g. sweep.agent.{key}=[{getattr(agent, key)}]"
+            )
+    members = M.expand(lists, run.seed, run.num_seeds)
+    hints = typing.get_type_hints(C.AgentConfig)
+    for point in M.points(lists):
+        vals = {k.split(".", 1)[1]: v for k, v in point.items()}
+        vals = {k: int(v) if hints[k] is int and float(v).is_integer() else v for k, v in vals.items()}
+        try:
+            C.validate(dataclasses.replace(agent, **vals), net, run, task)
+        except ValueError as e:
+            raise ConfigError(f"sweep.{e}" if str(e).startswith("agent.") else str(e)) from None
+    return members
+
+
+def _devices(devices, n_members: int):
+    """sweep.devices: a positive integer dividing the member count, or "all" (checked where the
+    program runs, against that host's devices)."""
+    if devices == "all":
+        return devices
+    if isinstance(devices, bool) or not isinstance(devices, int) or devices < 1:
+        raise ConfigError(f"sweep.devices={devices!r}: expected a positive integer or all (every local device)")
+    if n_members % devices:
+        raise ConfigError(
+            f"sweep.devices={devices}: {n_members} member(s) (sweep points x run.num_seeds) do not split evenly "
+            f"over {devices} devices; use a member count divisible by the device count"
+        )
+    return devices
 
 
 def _maps() -> list[str]:
@@ -398,14 +457,14 @@ def _maps() -> list[str]:
 def build(cfg) -> Setup:
     """The composed config (or a saved run's, a plain mapping) as checked dataclasses; raises
     ConfigError with the valid choices."""
-    d = _plain(cfg) if isinstance(cfg, DictConfig) else dict(cfg)
+    d = drop_retired(_plain(cfg) if isinstance(cfg, DictConfig) else dict(cfg))
     try:
         node = OmegaConf.merge(OmegaConf.structured(TrainSchema), {k: v for k, v in d.items() if k != "hydra"})
         if node.run.seed != node.seed:
             raise ConfigError(
                 f"run.seed={node.run.seed} differs from seed={node.seed}: set the seed with seed=N (run.seed follows it)"
             )
-        values = {name: OmegaConf.to_container(node[name], resolve=True) for name in (*SECTIONS, "env")}
+        values = {name: OmegaConf.to_container(node[name], resolve=True) for name in (*SECTIONS, "env", "sweep")}
     except OmegaConfBaseException as e:
         raise ConfigError(explain(e)) from None
     made = {}
@@ -452,6 +511,8 @@ def build(cfg) -> Setup:
             f"up-sampling layers (network.decoder_features={list(net.decoder_features)}); use fewer widths "
             "or another image size"
         )
+    members = _members(agent, net, run, task, values["sweep"])
+    devices = _devices(values["sweep"]["devices"], len(members))
     resume = False if d.get("resume") is None else node.resume
     if not isinstance(resume, (bool, str)):
         raise ConfigError(f"resume={resume!r}: expected false, true, auto or the path of a run directory")
@@ -475,7 +536,8 @@ def build(cfg) -> Setup:
         method=report.method_name(agent.kind, agent.transfer, dataclasses.asdict(agent)),
         trainer=node.trainer,
         resume=resume,
-        shard=parse_shard(node.shard),
+        members=members,
+        devices=devices,
     )
 
 
@@ -520,18 +582,37 @@ def _stages(task: C.TaskConfig, per_stage, env: dict) -> tuple[list, list, list,
 # that still names one (resume, sfjax.pose, report --compare) is read where it holds that value,
 # refused otherwise. agent.sf_reward_pairing: SF-RL's reward on arrival (docs/DESIGN.md);
 # agent.sf_omega_weight: Eq. 6 as the paper writes it (docs/notes/map4_cpu_surrogate.md).
+# shard: the top-level "i/n" that split a -m sweep between machines; kept: null (no split).
 RETIRED = {
     "agent": {"adam_impl": "optax", "sf_reward_pairing": "arrival", "sf_omega_weight": 0.0},
     "network": {"encoder_impl": None},
     "run": {"eval_tasks_together": False},
+    "shard": None,
+}
+# The line that refuses a top-level retired key on the command line.
+RETIRED_TOP = {
+    "shard": "shard= was removed: run a -m sweep's jobs on several machines with a Hydra launcher "
+    "(hydra/launcher=submitit_slurm, or hydra/launcher=joblib for several processes on one machine) "
+    "and resume=auto; see docs/TRAINING.md, Sweeps",
 }
 
 
 def drop_retired(sections: dict) -> dict:
     """A saved run config's sections without the ``RETIRED`` keys that hold the behaviour kept;
-    ConfigError for one that asks for another."""
+    ConfigError for one that asks for another. A config from before ``sweep`` existed (its
+    ``sweep`` None) gets the default: one point."""
     out = dict(sections)
+    if "sweep" in out and out["sweep"] is None:
+        out["sweep"] = OmegaConf.to_container(OmegaConf.structured(SweepSchema))
     for name, retired in RETIRED.items():
+        if not isinstance(retired, dict):  # a top-level key
+            if name in out and out[name] != retired:
+                raise ConfigError(
+                    f"{name}={out[name]!r}: this option was removed; a config may name it only with "
+                    f"{retired!r}, the behaviour that was kept"
+                )
+            out.pop(name, None)
+            continue
         d = out.get(name)
         if not isinstance(d, dict) or not retired.keys() & d.keys():
             continue

@@ -23,11 +23,11 @@ import os
 import time
 from typing import Callable
 
-from sfjax import report, runlog
+from sfjax import members as M, report, runlog
 from sfjax.agent import config as C
 from sfjax.agent.stage import AbstractState, OldTaskEqs, WeightCopy
 from sfjax.cli.compile_ahead import BackgroundCompiler
-from sfjax.cli.compose import Setup
+from sfjax.cli.compose import ConfigError, Setup
 from sfjax.cli.memory import check_state_memory
 from sfjax.cli.resume import StopRequest
 
@@ -97,9 +97,39 @@ class Loop:
 
     def stage(self, k: int):
         s = self.s
-        stage = self.make_stage(s.agent, s.net, s.run, self.env(k), k, [self.env(i) for i in range(k)])
+        kw = {"devices": self.devices()} if self.devices() > 1 else {}  # sharded members (sweep.devices)
+        stage = self.make_stage(s.agent, s.net, s.stage_run(), self.env(k), k, [self.env(i) for i in range(k)], **kw)
         check_state_memory(stage, k, s)
         return stage
+
+    def devices(self) -> int:
+        """sweep.devices as a count: "all" is every local device (the member count must divide)."""
+        n = self.s.devices
+        if n == "all":
+            import jax
+
+            n = jax.local_device_count()
+            if len(self.members()) % n:
+                raise ConfigError(
+                    f"sweep.devices=all: {len(self.members())} member(s) do not split evenly over this host's "
+                    f"{n} devices; use a member count divisible by {n} or sweep.devices=<a divisor>"
+                )
+        return n
+
+    def members(self):
+        """The program's members (sfjax.members.Member): sweep points x seeds."""
+        return self.s.members or M.expand({}, self.s.run.seed, self.s.run.num_seeds)
+
+    def init(self, stage, k: int, prev):
+        """Stage k's TrainState; a sweep's members get their points' values (``Stage.init`` hparams)."""
+        members = self.members()
+        if not any(m.hparams for m in members):
+            return stage.init(self.key(0, k), prev)
+        keys = sorted({key for m in members for key in m.hparams})
+        hp = {key.split(".", 1)[1]: [m.hparams[key] for m in members] for key in keys}
+        if len(members) == 1:  # one point, one seed: scalars (a one-member state has no member axis)
+            hp = {key: v[0] for key, v in hp.items()}
+        return stage.init(self.key(0, k), prev, hparams=hp)
 
     def key(self, *path: int):
         """The key of ``path`` (0, k: stage k's init; 1, k, env_steps, task: a periodic test).
@@ -121,7 +151,7 @@ class Loop:
                 key = jax.random.fold_in(key, p)
             return key
 
-        if self.s.run.num_seeds == 1:
+        if len(self.members()) == 1:
             return one(self.s.run.seed)
         return jnp.stack([one(seed) for seed in self.seeds()])
 
@@ -137,14 +167,15 @@ class Loop:
         return m[0], (m[k] if k > 0 else None)
 
     def seeds(self) -> list[int]:
-        return [self.s.run.seed + i for i in range(self.s.run.num_seeds)]
+        """Each member's seed (a sweep's points repeat the seeds)."""
+        return [m.seed for m in self.members()]
 
     def per_seed(self, row) -> list[dict]:
         """A final_test result as one dict per vmapped seed."""
         if isinstance(row, (list, tuple)):
             return [runlog.to_jsonable(r) for r in row]
         row = runlog.to_jsonable(dict(row))
-        n = self.s.run.num_seeds
+        n = len(self.members())
         if n == 1:
             return [{k: (v[0] if isinstance(v, list) and len(v) == 1 else v) for k, v in row.items()}]
         return [{k: (v[i] if isinstance(v, list) else v) for k, v in row.items()} for i in range(n)]
@@ -244,7 +275,7 @@ class Loop:
                     stage = prefetched.pop(k, None) or self.stage(k)
                 new_stage = ts is None  # else a stage restored from a checkpoint
                 if new_stage:
-                    ts = stage.init(self.key(0, k), prev)
+                    ts = self.init(stage, k, prev)
                     prev = None
                     meta.update(stage=k, chunk=0, stage_done=False, env_steps=0, updates=0, next_eval=run.eval_every)
                 compiler.submit(stage, ts, self.tasks(k), k)
@@ -362,9 +393,13 @@ class Loop:
             out = stage.final_test(ts, i) if n == 0 else stage.final_test(ts, i, eq=eq)
             event = "final_test" if n == 0 else "final_test_other_eq"
             extra = {} if eq is None else {"old_task_eq": eq}
-            for seed, r in zip(self.seeds(), self.per_seed(out)):
+            for m, r in zip(self.members(), self.per_seed(out)):
                 row = dict(event=event, stage=k, map=self.s.maps[k], task=i, **self._at(meta), test_map=self.s.maps[i])
-                self._write(dict(**row, pretrain_map=pre, transfer_map=tr, method=self.s.method, seed=seed, **extra), r)
+                if self.s.members and any(x.hparams for x in self.s.members):  # a sweep: the member's label
+                    extra = {**extra, "member": m.index, "hparams": dict(m.hparams)}
+                self._write(
+                    dict(**row, pretrain_map=pre, transfer_map=tr, method=self.s.method, seed=m.seed, **extra), r
+                )
 
     def prefetch(self, compiler, k: int):
         """Stage k, made now, its programs (for ``abstract_state()``, the shapes its TrainState

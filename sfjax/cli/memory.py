@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 
+import numpy as np
+
 from sfjax.agent.stage import AbstractState
 from sfjax.cli.compose import ConfigError
 
@@ -42,15 +44,17 @@ def check_state_memory(stage, k: int, setup) -> None:
     except Exception as e:  # a stage that cannot describe its state: nothing to check
         log.debug("stage %d: no abstract state (%s)", k, e)
         return
-    total = _nbytes(tree)
-    frames = _nbytes([getattr(tree, "replay", None), getattr(tree, "next_frames", None)])
+    # members sharded over sweep.devices devices (the trainer's mesh): each holds its share
+    share = max(1, len(getattr(getattr(stage, "mesh", None), "devices", np.zeros(1)).flat))
+    total = _nbytes(tree) // share
+    frames = _nbytes([getattr(tree, "replay", None), getattr(tree, "next_frames", None)]) // share
     limit = device_memory_limit()
     gb = lambda b: f"{b / 1e9:.3g} GB"
     log.info(
-        "stage %d: TrainState %s for %d seed(s), of which replay and next frames %s%s",
+        "stage %d: TrainState %s for %d member(s) per device, of which replay and next frames %s%s",
         k,
         gb(total),
-        setup.run.num_seeds,
+        len(setup.members or range(setup.run.num_seeds)) // share,
         gb(frames),
         f"; the device allows {gb(limit)}" if limit else "",
     )
