@@ -94,17 +94,12 @@ def test_what_cannot_be_member_wise_is_refused_with_the_valid_keys(overrides, sa
         assert msg.endswith(", ".join("sweep.agent." + k for k in members.member_keys(kind)))
 
 
-def test_shard_on_the_command_line_exits_with_one_line(tmp_path):
-    p = subprocess.run(
-        [sys.executable, "-m", "sfjax.train", "-m", "seed=0,1", "shard=0/2"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env={**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"},
-    )
-    assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
-    assert p.stderr.startswith("sfjax.train: error: shard= was removed") and "hydra/launcher=" in p.stderr
+def test_shard_on_the_command_line_exits_with_one_line(capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main(["-m", "seed=0,1", "shard=0/2"])  # refused before Hydra's app starts
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1, err
+    assert err.startswith("sfjax.train: error: shard= was removed") and "hydra/launcher=" in err
 
 
 def test_a_saved_config_with_shard_reads_only_with_the_kept_value():
