@@ -668,9 +668,12 @@ def config_diff(cfg: dict, ref: dict) -> dict:
     a removed option that holds the behaviour kept (``cli.compose.RETIRED``) counts as absent."""
     from sfjax.cli.compose import RETIRED
 
-    kept = {f"{name}.{k}": v for name, keys in RETIRED.items() for k, v in keys.items()}
+    kept = {f"{name}.{k}": v for name, keys in RETIRED.items() if isinstance(keys, dict) for k, v in keys.items()}
+    kept.update({name: v for name, v in RETIRED.items() if not isinstance(v, dict)})  # top-level keys (shard)
     a, b = ({k: v for k, v in _flat(c).items() if k not in kept or v != kept[k]} for c in (cfg, ref))
-    keys, defaults = set(a) | set(b), code_defaults()
+    # a run from before sweep existed: one point on one device
+    sweep = {**{f"sweep.agent.{k}": None for k in member_lib.MEMBER_KEYS}, "sweep.devices": 1}
+    keys, defaults = set(a) | set(b), {**code_defaults(), **sweep}
     for d in (a, b):
         d.update({k: defaults[k] for k in keys - set(d) if k in defaults})
     return {k: a.get(k) for k in sorted(keys) if a.get(k) != b.get(k) and not k.startswith(_COMPARE_IGNORE)}

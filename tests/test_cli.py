@@ -329,6 +329,8 @@ def test_a_saved_config_may_name_a_removed_option_with_the_kept_behaviour():
     (resume, sfjax.pose) where it names the behaviour kept, and is refused where it asks for another."""
     saved = cli.train_config(cli.compose([]))
     for section, keys in cli.RETIRED.items():
+        if not isinstance(keys, dict):  # a top-level key (shard: tests/test_sweep.py)
+            continue
         for key, kept in keys.items():
             old = {**saved, section: {**saved[section], key: kept}}
             assert cli.build(cli.drop_retired(old)) == cli.build(saved)

@@ -110,6 +110,7 @@ def test_a_saved_config_with_shard_reads_only_with_the_kept_value():
         cli.drop_retired({**cfg, "shard": "0/2"})
     # a run saved before sweep existed (no sweep key): one point, its seeds
     old = {k: v for k, v in cfg.items() if k != "sweep"}
+    assert report.config_diff({**old, "shard": None}, cfg) == {} == report.config_diff(cfg, old)  # --compare
     old = cli.drop_retired({**old, "sweep": None})
     assert old["sweep"] == cfg["sweep"] and len(cli.build(old).members) == 1
 

@@ -423,7 +423,7 @@ def _members(agent: C.AgentConfig, net, run, task, sweep: dict) -> tuple:
             )
     members = M.expand(lists, run.seed, run.num_seeds)
     hints = typing.get_type_hints(C.AgentConfig)
-    for point in M.points(lists):
+    for point in M.points(lists) if lists else ():
         vals = {k.split(".", 1)[1]: v for k, v in point.items()}
         vals = {k: int(v) if hints[k] is int and float(v).is_integer() else v for k, v in vals.items()}
         try:
