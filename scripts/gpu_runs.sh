@@ -19,8 +19,8 @@
 # by side. With SFJAX_POSE=1 every finished run also gets `python -m sfjax.pose RUN_DIR
 # $SFJAX_POSE_ARGS` (Fig. 7). $PYTHON (default: python, else python3) runs them.
 #
-#   --out DIR      (first argument) at the end, pack each task's run dirs without checkpoints/
-#                  and tb/ into DIR/TASK.tgz
+#   --out DIR      (first argument) at the end, pack each task's run dirs without checkpoints/,
+#                  tb/ and policy/ (the policy exports: tens of MB a seed) into DIR/TASK.tgz
 #   --detach       (first argument, after --out) return at once and leave the runs going in a new
 #                  process group of its own (setsid); scripts/gpu_wait.sh waits for them and packs them.
 set -u
@@ -78,6 +78,6 @@ fi
 if [ -n "$out" ]; then
   mkdir -p "$out"
   for task in "${tasks[@]}"; do
-    tar czf "$out/$task.tgz" --exclude=checkpoints --exclude=tb -C multirun/gpu "$task"
+    tar czf "$out/$task.tgz" --exclude=checkpoints --exclude=tb --exclude=policy -C multirun/gpu "$task"
   done
 fi

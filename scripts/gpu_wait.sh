@@ -6,8 +6,8 @@
 # Returns when no detached runner is left (exit status 0) or after SECONDS (exit status 1, runs
 # still going: call it again later); exit status 2 where no multirun/gpu exists (nothing was
 # started on this machine). In the first two cases it prints every task's status.txt and the last
-# line of every run's log, and with --out packs multirun/gpu without checkpoints/ and tb/ into
-# DIR/NAME.tgz (default NAME: runs).
+# line of every run's log, and with --out packs multirun/gpu without checkpoints/, tb/ and
+# policy/ (the policy exports: tens of MB a seed) into DIR/NAME.tgz (default NAME: runs).
 # A runner is a marker multirun/gpu/running.<token> holding its pid (gpu_runs.sh writes it,
 # removes it at its end); a marker whose process is gone, or still empty after 60 s, is stale.
 set -u
@@ -39,6 +39,6 @@ cat multirun/gpu/*/status.txt 2>/dev/null
 for f in multirun/gpu/*/*.log; do [ -e "$f" ] && echo "$f: $(tail -n 1 "$f")"; done
 if [ -n "$out" ]; then
   mkdir -p "$out"
-  tar czf "$out/$name.tgz" --exclude=checkpoints --exclude=tb --exclude='running.*' -C multirun/gpu .
+  tar czf "$out/$name.tgz" --exclude=checkpoints --exclude=tb --exclude=policy --exclude='running.*' -C multirun/gpu .
 fi
 [ "$left" -eq 0 ]
