@@ -867,9 +867,11 @@ def test_per_seed_keys_give_each_vmapped_seed_its_one_seed_stage(env, sf0):
     ts2 = stage2.init(jnp.stack(keys))
     ts1 = [sf0.init(k) for k in keys]
     for i in (0, 1):
-        _assert_equal(_slot(_host(ts2.params), i), _host(ts1[i].params))  # the init draws: bit for bit
+        # The init draws and the env's reset: the same values from two programs. At XLA's -O0 (the
+        # suite's flags) the initialisers' scaling rounds differently in the vmapped program, 3e-8
+        # apart (one ulp); a wrong key would draw other numbers altogether, O(0.1) apart.
         for a, b in zip(jax.tree_util.tree_leaves(_slot(_host(ts2), i)), jax.tree_util.tree_leaves(_host(ts1[i]))):
-            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)  # the env's reset: two programs (3e-8 apart at -O0)
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
     for _ in range(4):  # learning starts at 8 env steps: two chunks with updates
         ts2, _ = stage2.run_chunk(ts2)
         ts1 = [sf0.run_chunk(t)[0] for t in ts1]
