@@ -37,4 +37,4 @@ hydra:
       override_dirname:
         kv_sep: "="
         item_sep: ","
-        exclude_keys: [task, agent, seed, resume, shard, trainer, log.progress, log.tensorboard, log.plots, checkpoint.every_chunks, checkpoint.keep]
+        exclude_keys: [task, agent, seed, resume, shard, trainer, log.progress, log.tensorboard, log.plots, log.media, log.wandb, log.wandb_project, log.wandb_entity, log.wandb_mode, checkpoint.every_chunks, checkpoint.keep]

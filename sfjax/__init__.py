@@ -2,10 +2,12 @@
 
 env = sfjax.make_env("map3")        # see sfjax.mazes
 pol = sfjax.load_policy(run_dir)    # a trained policy, see sfjax.policy
+res = sfjax.evaluate(run_dir)       # its 50-start test, video and trajectory plot, see sfjax.eval
 """
 
 from sfjax.mazes import load, make_env, registered
 from sfjax.policy import load_policy
+from sfjax.eval import evaluate
 
-__all__ = ["load", "load_policy", "make_env", "registered"]
+__all__ = ["evaluate", "load", "load_policy", "make_env", "registered"]
 __version__ = "0.1.0"

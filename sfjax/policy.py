@@ -226,6 +226,9 @@ class Policy:
     obs_dtype: str
     num_actions: int
     path: str
+    # q_values with the parameters as arguments: apply(params, memory, obs [N, ...]) -> [N, A], for
+    # a jitted program that takes them instead of baking them in as constants (sfjax.eval)
+    apply: Optional[Callable] = None
 
     @property
     def env_config(self) -> dict:
@@ -293,8 +296,11 @@ def load_policy(
         kept = jax.tree_util.tree_map(pick, tree["memory"])
         memory = tasks_lib.TaskMemory(**{key: None for key in TRAINING_ONLY_MEMORY}, **kept)
 
-    def q_values(obs):
+    def apply(params, memory, obs):
         return learner.q_task(params, memory, obs, i, k, eq=eq)
+
+    def q_values(obs):
+        return apply(params, memory, obs)
 
     def policy(obs, rng):
         obs = jnp.asarray(obs)
@@ -321,4 +327,5 @@ def load_policy(
         obs_dtype=meta["obs_dtype"],
         num_actions=meta["num_actions"],
         path=path,
+        apply=apply,
     )

@@ -1,4 +1,5 @@
-"""The log of one run: ``metrics.jsonl`` (the source of truth), TensorBoard events, a progress bar.
+"""The log of one run: ``metrics.jsonl`` (the source of truth), TensorBoard events, optional Weights &
+Biases logging, a progress bar.
 
 Every log event is one JSON object on one line of ``<run dir>/metrics.jsonl``::
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import secrets
 import sys
 import time
 from typing import Any, Iterable, Mapping
@@ -126,12 +128,21 @@ def truncate(path: str | os.PathLike, nbytes: int) -> str | None:
 
 
 class RunLog:
-    """Appends rows to metrics.jsonl and mirrors their numbers to TensorBoard."""
+    """Appends rows to metrics.jsonl and mirrors their numbers to TensorBoard and, where asked, to
+    Weights & Biases (``wandb``: the keyword arguments of ``start_wandb``); ``media`` logs a
+    stage's trajectory plot and rollout video to both."""
 
-    def __init__(self, run_dir: str | os.PathLike, tensorboard: bool = True, purge_step: int | None = None):
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        tensorboard: bool = True,
+        purge_step: int | None = None,
+        wandb: Mapping[str, Any] | None = None,
+    ):
         self.path = os.path.join(run_dir, METRICS)
         self._f = open(self.path, "a", encoding="utf-8")
         self._tb = None
+        self._wandb = None
         if tensorboard:
             try:
                 from tensorboardX import SummaryWriter
@@ -139,35 +150,59 @@ class RunLog:
                 print("sfjax: tensorboardX is not installed; no TensorBoard events", file=sys.stderr)
             else:
                 self._tb = SummaryWriter(os.path.join(run_dir, "tb"), purge_step=purge_step, flush_secs=30)
+        if wandb is not None:
+            self._wandb = start_wandb(run_dir, **wandb)
 
     def write(self, row: Mapping[str, Any]) -> dict:
         row = to_jsonable(dict(row))
         self._f.write(json.dumps(row, allow_nan=False) + "\n")
         self._f.flush()
-        if self._tb is not None:
-            self._scalars(row)
+        if self._tb is not None or self._wandb is not None:
+            values = scalars(row)
+            step = int(row.get("total_env_steps") or 0)
+            if self._tb is not None:
+                for tag, v in values.items():
+                    self._tb.add_scalar(tag, v, step)
+            if self._wandb is not None and values:
+                self._wandb.log(values, step=step)
         return row
 
-    def _scalars(self, row: dict) -> None:
-        event, step = row.get("event"), int(row.get("total_env_steps") or 0)
-        where = {
-            "train": "train",
-            "eval": f"eval/{row.get('task_map')}",
-            "final_test": f"test/{row.get('test_map')}",
-            "astar": f"astar/{row.get('test_map')}",
-        }.get(event)
-        if where is None:
-            return
-        for k, v in row.items():
-            if k in ROW_KEYS:
-                continue
-            if isinstance(v, list):  # one value per vmapped seed: log the mean
-                v = [x for x in v if isinstance(x, (int, float)) and not isinstance(x, bool)]
-                v = float(np.mean(v)) if v else None
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
-                self._tb.add_scalar(f"{where}/{k}", v, step)
-        if event == "train" and row.get("steps_per_sec") is not None:
-            self._tb.add_scalar("train/steps_per_sec", row["steps_per_sec"], step)
+    def media(self, tag: str, step: int, plot: str | None = None, video: str | None = None, frames=None) -> None:
+        """A trajectory plot (a PNG path) and a rollout video (its path; ``frames``, uint8 [N, h, w, 3],
+        for TensorBoard) under ``tag``. TensorBoard: the plot as an image, the video as an animated
+        GIF image (what tensorboardX's add_video writes, encoded here with imageio: add_video itself
+        needs moviepy) and the video's path as text; W&B: ``wandb.Image`` and ``wandb.Video`` of
+        the files."""
+        if self._tb is not None:
+            if plot is not None:
+                import imageio.v3 as iio
+
+                self._tb.add_image(f"{tag}/trajectories", iio.imread(plot)[..., :3], step, dataformats="HWC")
+            if video is not None:
+                self._tb.add_text(f"{tag}/video_path", video, step)
+            if frames is not None:
+                self._tb_gif(f"{tag}/rollout", frames, step)
+        if self._wandb is not None:
+            import wandb
+
+            logged = {}
+            if plot is not None:
+                logged[f"{tag}/trajectories"] = wandb.Image(plot)
+            if video is not None:
+                logged[f"{tag}/rollout"] = wandb.Video(video, format=os.path.splitext(video)[1][1:])
+            if logged:
+                self._wandb.log(logged, step=step)
+
+    def _tb_gif(self, tag: str, frames, step: int) -> None:
+        from tensorboardX.proto.summary_pb2 import Summary
+
+        from sfjax import media
+
+        frames = np.asarray(frames)
+        image = Summary.Image(
+            height=frames.shape[1], width=frames.shape[2], colorspace=3, encoded_image_string=media.gif_bytes(frames)
+        )
+        self._tb._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
 
     def tell(self) -> int:
         """Bytes written so far (the resume offset a checkpoint records)."""
@@ -185,8 +220,72 @@ class RunLog:
         if self._tb is not None:
             self._tb.close()
             self._tb = None
+        if self._wandb is not None:
+            self._wandb.finish()
+            self._wandb = None
         if not self._f.closed:
             self._f.close()
+
+
+def scalars(row: Mapping[str, Any]) -> dict:
+    """{tag: number} of a row as TensorBoard and W&B get it: ``train/<key>``, ``eval/<map>/<key>``,
+    ``test/<map>/<key>``, ``astar/<map>/<key>``; the mean where a value is one per vmapped seed;
+    rows of other events give {}."""
+    event = row.get("event")
+    where = {
+        "train": "train",
+        "eval": f"eval/{row.get('task_map')}",
+        "final_test": f"test/{row.get('test_map')}",
+        "astar": f"astar/{row.get('test_map')}",
+    }.get(event)
+    out = {}
+    if where is None:
+        return out
+    for k, v in row.items():
+        if k in ROW_KEYS:
+            continue
+        if isinstance(v, list):  # one value per vmapped seed: log the mean
+            v = [x for x in v if isinstance(x, (int, float)) and not isinstance(x, bool)]
+            v = float(np.mean(v)) if v else None
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[f"{where}/{k}"] = v
+    if event == "train" and row.get("steps_per_sec") is not None:
+        out["train/steps_per_sec"] = row["steps_per_sec"]
+    return out
+
+
+WANDB_ID = "wandb_id.txt"
+
+
+def start_wandb(
+    run_dir, project: str = "sfjax", entity: str | None = None, mode: str = "online", name=None, config=None
+):
+    """``wandb.init`` of a run directory: its files under RUN_DIR/wandb, the run's id kept in
+    RUN_DIR/wandb_id.txt so that a resumed run logs into the same W&B run (``resume="allow"``).
+    ``mode``: online, offline (``wandb sync RUN_DIR/wandb/offline-run-*`` uploads it later) or
+    disabled; the WANDB_MODE environment variable, where set, wins."""
+    try:
+        import wandb
+    except ImportError:
+        raise RuntimeError("log.wandb=true needs the wandb package: pip install 'sfjax[wandb]'") from None
+    id_path = os.path.join(run_dir, WANDB_ID)
+    if os.path.exists(id_path):
+        with open(id_path, encoding="utf-8") as f:
+            run_id = f.read().strip()
+    else:
+        run_id = secrets.token_hex(4)  # W&B ids: lower-case letters and digits
+        with open(id_path, "w", encoding="utf-8") as f:
+            f.write(run_id + "\n")
+    return wandb.init(
+        project=project,
+        entity=entity,
+        mode=os.environ.get("WANDB_MODE", mode),
+        dir=os.fspath(run_dir),
+        id=run_id,
+        name=name,
+        config=config,
+        resume="allow",
+    )
 
 
 class Progress:

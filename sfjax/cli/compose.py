@@ -48,11 +48,22 @@ class CheckpointConfig:
     keep: int = 2  # the last N are kept
 
 
+MEDIA = ("off", "plot", "video")
+WANDB_MODES = ("online", "offline", "disabled")
+
+
 @dataclasses.dataclass(frozen=True)
 class LogConfig:
     progress: bool = True  # tqdm bar with steps/s and ETA (stderr)
     tensorboard: bool = True  # tensorboardX events under <run dir>/tb
     plots: bool = True  # learning-curve PNGs at the end of every stage
+    # at every stage end, the final test's starts again with sfjax.eval (RUN_DIR/media/stage<k>_<map>):
+    # off | plot (the trajectory PNG) | video (the PNG and an mp4 of episode 0); also to TensorBoard / W&B
+    media: str = "plot"
+    wandb: bool = False  # Weights & Biases: the TensorBoard scalars and the media (pip install 'sfjax[wandb]')
+    wandb_project: str = "sfjax"
+    wandb_entity: Optional[str] = None
+    wandb_mode: str = "online"  # online | offline | disabled (the WANDB_MODE environment variable wins)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -414,6 +425,12 @@ def build(cfg) -> Setup:
         made[name] = cls(**{k: _frozen(v) for k, v in values[name].items() if k in own})
     agent, net, run, task = made["agent"], made["network"], made["run"], made["task"]
     ckpt = made["checkpoint"]
+    for key, value, valid in (
+        ("media", made["log"].media, MEDIA),
+        ("wandb_mode", made["log"].wandb_mode, WANDB_MODES),
+    ):
+        if value not in valid:
+            raise ConfigError(f"log.{key}={value!r}: expected one of {', '.join(valid)}")
     if not task.stages:
         raise ConfigError(
             f"task {task.name!r} has no stages; task.stages is a list of maps ({', '.join(_maps())}) or layout files"

@@ -229,7 +229,10 @@ class Loop:
         self._rows = runlog.read_rows(os.path.join(self.dir, runlog.METRICS))
         self._clock = runlog.Clock(meta["wall_time"])
         self._rlog = runlog.RunLog(
-            self.dir, tensorboard=s.log.tensorboard, purge_step=total_done + 1 if pos is not None else None
+            self.dir,
+            tensorboard=s.log.tensorboard,
+            purge_step=total_done + 1 if pos is not None else None,
+            wandb=self._wandb_args() if s.log.wandb else None,
         )
         total = sum(C.steps_of_stage(run, i) for i in range(K))
         self.progress(total_done, dict(event="start", total=total, total_env_steps=total_done))
@@ -261,6 +264,7 @@ class Loop:
                 for i in self.tasks(k):
                     self._final_test(stage, ts, k, i, meta)
                 self._export(ts, k)  # before the checkpoint: a run resumed after it has the export
+                self._media(ts, k, meta)
                 meta["position"] += 1
                 meta["stage_done"] = True
                 meta["finished"] = k == K - 1
@@ -340,6 +344,42 @@ class Loop:
 
         path = policy.export_stage(self.dir, k, self.s, ts, self.env(k), self.tasks(k))
         log.info("stage %d's policy: %s", k, path)
+
+    def _wandb_args(self) -> dict:
+        s = self.s
+        return dict(
+            project=s.log.wandb_project,
+            entity=s.log.wandb_entity,
+            mode=s.log.wandb_mode,
+            name=f"{s.task.name}/{s.method}/seed{s.run.seed}",
+            config=report.read_config(self.dir),
+        )
+
+    def _media(self, ts, k, meta):
+        """log.media: stage k's trajectory plot (and, with 'video', an mp4 of episode 0) of its
+        policy export on the final test's starts (``sfjax.eval.evaluate``), in
+        RUN_DIR/media/stage<k>_<map>, and to TensorBoard / W&B. A failure here is logged, not raised:
+        the run goes on."""
+        if self.s.log.media == "off" or not all(hasattr(ts, name) for name in ("params", "memory", "hp")):
+            return
+        from sfjax import eval as eval_lib, policy
+
+        name = f"stage{k}_{self.s.maps[k]}"
+        try:
+            res = eval_lib.evaluate(
+                policy.stage_dir(self.dir, k),
+                task=k,
+                env=self.env(k),
+                video="mp4" if self.s.log.media == "video" else "none",
+                out_dir=os.path.join(self.dir, "media", name),
+            )
+            files = res.data["media"]
+            self._rlog.media(
+                f"media/{name}", meta["steps_before"] + meta["env_steps"], files["plots"][0], files["video"], res.frames
+            )
+            log.info("stage %d's media: %s", k, res.out_dir)
+        except Exception as e:  # a picture must not end a run
+            log.warning("stage %d's media failed (%s: %s); training goes on", k, type(e).__name__, e)
 
     def _evaluate(self, stage, ts, k, meta):
         """The periodic tests of tasks 0..k, one after another; a row's ``seconds`` is its test's

@@ -42,12 +42,36 @@ class EpisodeStats(NamedTuple):
         )
 
 
-def evaluate(env: MazeEnv, policy: Policy, rng, num_episodes: int = 50, max_steps: int | None = None) -> EpisodeStats:
+class Trace(NamedTuple):
+    """What ``evaluate(..., trace=True)`` records besides the stats. ``pose`` [T + 1, N, 3]: every
+    episode's (x, y, yaw) at its start and after each of the T = max_steps steps (episode n's own
+    are the first ``steps[n] + 1``; later ones are the env stepped on past its end and mean
+    nothing); ``frames`` [T + 1, *obs_shape] the observations of episode ``frames_of`` at the same
+    times (None without)."""
+
+    pose: jax.Array
+    frames: jax.Array | None
+
+
+def evaluate(
+    env: MazeEnv,
+    policy: Policy,
+    rng,
+    num_episodes: int = 50,
+    max_steps: int | None = None,
+    trace: bool = False,
+    frames_of: int | None = None,
+):
     """Run ``num_episodes`` episodes from random starts in parallel, each to the goal or the step
-    limit (one lax.scan, no auto-reset). Pure: jit it with ``env``/``policy`` closed over."""
+    limit (one lax.scan, no auto-reset). Pure: jit it with ``env``/``policy`` closed over.
+
+    Returns EpisodeStats; with ``trace``, (EpisodeStats, Trace): the poses of every episode and,
+    where ``frames_of`` names an episode, its observations (the same starts, actions and numbers
+    as without)."""
     max_steps = env.step_limit if max_steps is None else max_steps
     k_reset, k_act = jax.random.split(rng)
     states = jax.vmap(env.reset)(jax.random.split(k_reset, num_episodes))
+    record = lambda s: (s.info["pose"], None if frames_of is None else s.obs[frames_of])
 
     def body(carry, key):
         s, alive, ret, steps, coll = carry
@@ -58,7 +82,7 @@ def evaluate(env: MazeEnv, policy: Policy, rng, num_episodes: int = 50, max_step
         coll = coll + (alive & s2.info["collided"]).astype(jnp.int32)
         success = jnp.where(alive, s2.info["success"], False)
         alive = alive & ~s2.done
-        return (s2, alive, ret, steps, coll), success
+        return (s2, alive, ret, steps, coll), ((success, record(s2)) if trace else success)
 
     init = (
         states,
@@ -67,8 +91,15 @@ def evaluate(env: MazeEnv, policy: Policy, rng, num_episodes: int = 50, max_step
         jnp.zeros(num_episodes, jnp.int32),
         jnp.zeros(num_episodes, jnp.int32),
     )
-    (_, _, ret, steps, coll), succ = jax.lax.scan(body, init, jax.random.split(k_act, max_steps))
-    return EpisodeStats(success=jnp.any(succ, 0), reward=ret, steps=steps, collisions=coll)
+    (_, _, ret, steps, coll), out = jax.lax.scan(body, init, jax.random.split(k_act, max_steps))
+    succ = out[0] if trace else out
+    stats = EpisodeStats(success=jnp.any(succ, 0), reward=ret, steps=steps, collisions=coll)
+    if not trace:
+        return stats
+    (pose0, frame0), (poses, frames) = record(states), out[1]
+    pose = jnp.concatenate([pose0[None], poses])
+    frames = None if frames_of is None else jnp.concatenate([frame0[None], frames])
+    return stats, Trace(pose=pose, frames=frames)
 
 
 def astar_policy(env: MazeEnv) -> Policy:
