@@ -232,19 +232,57 @@ def reward_bounds_by_map(cfgs: Iterable[dict]) -> dict:
     return out
 
 
+EVAL_COLUMNS = (
+    "stage",
+    "map",
+    "task",
+    "task_map",
+    "env_steps",
+    "seed_index",
+    "reward_mean",
+    "reward_std",
+    "success_rate",
+)
+
+
+def eval_frame(rows: Iterable[dict]):
+    """The periodic tests (event 'eval') of a run's rows as a pandas DataFrame in long form: one
+    row per test and vmapped seed (``seed_index`` 0 .. S - 1, S the length of the row's
+    reward_mean; a value logged once for all seeds repeats), columns ``EVAL_COLUMNS``, a missing
+    value NaN."""
+    import pandas as pd
+
+    values = ("reward_mean", "reward_std", "success_rate")
+    records = []
+    for r in rows:
+        if r.get("event") != "eval":
+            continue
+        v = {k: r.get(k) for k in values}
+        rm = v["reward_mean"]
+        n = len(rm) if isinstance(rm, list) else max(len(x) if isinstance(x, list) else 1 for x in v.values())
+        where = (r.get("stage"), r.get("map"), r.get("task"), r.get("task_map"), r.get("env_steps"))
+        for i in range(n):
+            at = [(x[i] if i < len(x) else None) if isinstance(x, list) else x for x in v.values()]
+            records.append((*where, i, *map(_num, at)))
+    return pd.DataFrame.from_records(records, columns=list(EVAL_COLUMNS))
+
+
+def _per_step_seeds(df, column: str):
+    """(steps, [per-seed values of ``column`` at each step]) of one curve's rows, in step order."""
+    g = df.groupby("env_steps", sort=True)[column].agg(list)
+    return g.index.to_numpy(), g.tolist()
+
+
 def _curves(rows: Sequence[dict], stage: int, bounds: dict | None = None) -> dict:
     """{task_map: (steps, mean, low, high)} of the eval rows of one stage, in step order: the mean
     test reward over the run's seeds and its 95% bootstrap interval over them (``seed_band``; NaN
     with one seed), clipped to ``bounds[task_map]`` (``reward_bounds_by_map``) where given."""
-    by = defaultdict(list)
-    for r in rows:
-        if r.get("event") == "eval" and r.get("stage") == stage:
-            rm = r.get("reward_mean")
-            by[r["task_map"]].append((r["env_steps"], [_num(x) for x in (rm if isinstance(rm, list) else [rm])]))
+    df = eval_frame(rows)
+    df = df[df["stage"] == stage]
     out = {}
-    for m, v in by.items():
-        v = sorted(v, key=lambda x: x[0])
-        out[m] = (np.array([st for st, _ in v]), *seed_band([x for _, x in v], (bounds or {}).get(m)))
+    for m, g in df.groupby("task_map", sort=False):
+        steps, per_step = _per_step_seeds(g, "reward_mean")
+        out[m] = (steps, *seed_band(per_step, (bounds or {}).get(m)))
     return out
 
 
@@ -346,34 +384,40 @@ def table1_markdown(rows: Sequence[dict]) -> str:
     pair; seeds pooled (success = total successes / total episodes; reward and steps mean ± std
     over all episodes), then the spread across seeds (each seed's successes; the mean ± std of
     the seeds' reward means)."""
-    groups = defaultdict(list)
-    for r in rows:
-        key = (r["test_map"], r["method"], r["pretrain_map"], r["transfer_map"])
-        if r["method"] == "astar" and groups[key]:
-            continue  # the same starts in every run: one A* row per map
-        groups[key].append(r)
+    import pandas as pd
+
+    keys = ["test_map", "method", "pretrain_map", "transfer_map"]
+    df = pd.DataFrame([table1(r) for r in rows], columns=list(TABLE1_KEYS))
+    astar = df["method"] == "astar"
+    df = df[~astar | ~df[keys].astype(str).duplicated()]  # the same starts in every run: one A* row per map
     rank = {m: i for i, m in enumerate(METHODS)}
-    keys = sorted(groups, key=lambda k: (k[0], rank.get(k[1], len(rank)), k[1], str(k[2]), str(k[3])))
+    groups = dict(list(df.groupby(keys, sort=False, dropna=False)))
+    order = sorted(groups, key=lambda k: (k[0], rank.get(k[1], len(rank)), k[1], str(_none(k[2])), str(_none(k[3]))))
     lines = [
         "| test on | method | pre-train on / transfer to | success | per seed | reward | reward over seeds "
         "| steps | seeds |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for key in keys:
+    for key in order:
         g = groups[key]
-        test_map, method, pre, tr = key
-        rm, rs = pooled([x["reward_mean"] for x in g], [x["reward_std"] for x in g])
-        sm, ss = pooled([x["steps_mean"] for x in g], [x["steps_std"] for x in g])
-        succ = f"{sum(x['successes'] for x in g)}/{sum(x['episodes'] for x in g)}"
+        test_map, method, pre, tr = (_none(k) for k in key)
+        rm, rs = pooled(g["reward_mean"].to_numpy(float), g["reward_std"].to_numpy(float))
+        sm, ss = pooled(g["steps_mean"].to_numpy(float), g["steps_std"].to_numpy(float))
+        succ = f"{int(g['successes'].sum())}/{int(g['episodes'].sum())}"
         where = "" if method == "astar" else f"{pre} / {tr or '-'}"
-        per_seed = ", ".join(str(x["successes"]) for x in sorted(g, key=lambda x: x["seed"]))
-        seed_means = np.array([x["reward_mean"] for x in g], float)
+        per_seed = ", ".join(str(int(x)) for x in g.sort_values("seed", kind="stable")["successes"])
+        seed_means = g["reward_mean"].to_numpy(float)
         spread = f"{seed_means.mean():.3f} ± {seed_means.std():.3f}" if len(g) > 1 else ""
         lines.append(
             f"| {test_map} | {method} | {where} | {succ} | {per_seed} | {rm:.3f} ± {rs:.3f} | {spread} "
             f"| {sm:.2f} ± {ss:.2f} | {len(g)} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _none(v):
+    """None for pandas' missing values (a None key comes back from a groupby as NaN)."""
+    return None if v is None or (isinstance(v, float) and math.isnan(v)) else v
 
 
 def stage_method(cfg: dict, k: int) -> str:
@@ -400,39 +444,33 @@ def curves_by_map(runs: Sequence[tuple[dict, list[dict]]]) -> dict:
     for cfg, rows in runs:
         task = (cfg.get("task") or {}).get("name")
         seed0 = int(cfg.get("seed", 0) or 0)
-        per_stage = defaultdict(dict)  # k -> step -> [(mean, std, success) per seed]
-        map_of = {}
-        for r in rows:
-            if r.get("event") == "eval" and r.get("stage") == r.get("task") and r.get("stage") is not None:
-                k = r["stage"]
-                rm, rs, sr = r.get("reward_mean"), r.get("reward_std"), r.get("success_rate")
-                rm = rm if isinstance(rm, list) else [rm]
-                rs = rs if isinstance(rs, list) else [rs if rs is not None else 0.0] * len(rm)
-                sr = sr if isinstance(sr, list) else [sr] * len(rm)
-                per_stage[k][r["env_steps"]] = [tuple(map(_num, v)) for v in zip(rm, rs, sr)]
-                map_of[k] = r["task_map"]
-        for k, curve in sorted(per_stage.items()):
+        df = eval_frame(rows)
+        df = df[df["stage"].notna() & (df["stage"] == df["task"])].fillna({"reward_std": 0.0})
+        for k, stage_df in df.groupby("stage", sort=True):
+            k = int(k)
             if k == 0 and stage_method(cfg, 0) != cfg.get("method"):  # a relabelled stage 0
                 same = {**cfg, "method": None, "agent": {**(cfg.get("agent") or {}), "transfer": None}}
                 sig = json.dumps(same, sort_keys=True, default=str)
                 if sig in seen_stage0:
                     continue
                 seen_stage0.add(sig)
-            curve = dict(sorted(curve.items()))
-            n = len(next(iter(curve.values())))
-            for i in range(n):
-                out[(map_of[k], stage_method(cfg, k))].append((task, seed0 + i, {st: v[i] for st, v in curve.items()}))
+            # a test logged twice at one step (never in one run): the last one's values
+            stage_df = stage_df.drop_duplicates(["env_steps", "seed_index"], keep="last").sort_values("env_steps")
+            key = (stage_df["task_map"].iloc[-1], stage_method(cfg, k))
+            for i, seed_df in stage_df.groupby("seed_index", sort=True):
+                vals = seed_df[["reward_mean", "reward_std", "success_rate"]].itertuples(index=False, name=None)
+                out[key].append((task, seed0 + int(i), dict(zip(seed_df["env_steps"].tolist(), vals))))
     return dict(out)
 
 
 def _mean_over_seeds(seeds, steps, j: int) -> dict:
     """{step: mean over the seeds' finite values of field j} (0 reward_mean, 2 success_rate) of
     ``curves_by_map`` entries; NaN where no seed has one."""
-    out = {}
-    for st in steps:
-        vals = [c[st][j] for _, _, c in seeds if st in c and np.isfinite(c[st][j])]
-        out[st] = float(np.mean(vals)) if vals else float("nan")
-    return out
+    import pandas as pd
+
+    table = pd.DataFrame([{st: v[j] for st, v in c.items()} for _, _, c in seeds], columns=list(steps), dtype=float)
+    means = table.replace([np.inf, -np.inf], np.nan).mean(axis=0, skipna=True)
+    return {st: float(means[st]) for st in steps}
 
 
 def _astar_all(runs) -> dict:
@@ -678,12 +716,9 @@ def stage_summary(rows: Sequence[dict], stage: int = 0) -> dict | None:
     if not ev:
         return None
     map_k = ev[0]["map"]
-    curve = {}
-    for r in ev:
-        if r.get("task_map", map_k) == map_k:
-            sr = r.get("success_rate")
-            vals = [v for v in (sr if isinstance(sr, list) else [sr]) if v is not None]
-            curve[r["env_steps"]] = float(np.mean(vals)) if vals else float("nan")
+    df = eval_frame({**r, "task_map": r.get("task_map", map_k)} for r in ev)
+    df = df[df["task_map"] == map_k].drop_duplicates(["env_steps", "seed_index"], keep="last")
+    curve = df.groupby("env_steps", sort=False)["success_rate"].mean().astype(float).to_dict()  # over seeds
     fin = [r for r in rows if r.get("event") == "final_test" and r.get("stage") == stage and r.get("test_map") == map_k]
     train = [r for r in rows if r.get("event") == "train" and r.get("stage") == stage]
     return dict(
