@@ -48,7 +48,7 @@ class Console:
             postfix = {losses[0]: row[losses[0]]} if losses else {}
             if self.last_eval is not None:
                 postfix["test_reward"] = self.last_eval
-            self.bar.update(step - self.step, desc=f"{k + 1}/{len(s.maps)} {s.maps[k]}", **postfix)
+            self.bar.update(step - self.step, desc=f"stage {k} {s.maps[k]}", **postfix)
             self.step = step
         elif event == "eval":
             reward = _mean(row.get("reward_mean"))
@@ -62,7 +62,7 @@ class Console:
             self.finals.append(f"{row['test_map']} {score}")
         elif event == "stage_end":
             k = row["stage"]
-            log.info("stage %d/%d (%s) done: %s", k + 1, len(s.maps), s.maps[k], "; ".join(self.finals))
+            log.info("stage %d (%s; stages 0..%d) done: %s", k, s.maps[k], len(s.maps) - 1, "; ".join(self.finals))
             self.finals, self.last_eval = [], None
             if s.log.plots and k < len(s.maps) - 1:  # the last stage's come with the results
                 report.plot_run(self.dir, runlog.read_rows(os.path.join(self.dir, runlog.METRICS)), title=title)

@@ -242,7 +242,7 @@ class Loop:
         try:
             stop.install()
             while k < K:
-                stop.check(self.dir, f"before stage {k + 1}/{K} ({s.maps[k]})")
+                stop.check(self.dir, f"before stage {k} ({s.maps[k]}; stages 0..{K - 1})")
                 if stage is None:
                     stage = prefetched.pop(k, None) or self.stage(k)
                 new_stage = ts is None  # else a stage restored from a checkpoint
@@ -308,7 +308,7 @@ class Loop:
             if steps < n_k:  # (the stage's end has its own checkpoint)
                 if meta["chunk"] % s.checkpoint.every_chunks == 0 or stop.signum is not None:
                     self._save(ckpts, ts, meta)
-                stop.check(self.dir, f"stage {k + 1}/{self.K} ({s.maps[k]}) at env step {steps}")
+                stop.check(self.dir, f"in stage {k} ({s.maps[k]}; stages 0..{self.K - 1}) at env step {steps}")
         return ts
 
     def _at(self, meta) -> dict:
