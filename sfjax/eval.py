@@ -233,15 +233,18 @@ def _test_fn(env, pol, episodes: int):
     return lambda rng, e: fn(pol.params, pol.memory, np.float32(pol.epsilon), rng, e)
 
 
-def _default_out(run_dir: Optional[str], pol, test_map: str) -> Optional[str]:
-    if run_dir is None or pol is None:
+def _default_out(root: Optional[str], pol, test_map: str) -> Optional[str]:
+    """``root/eval/stage<k>_<task map>_on_<map>[_eps<ε>][_eq<n>]`` (A*: ``root/eval/astar_on_<map>``)."""
+    if root is None:
         return None
+    if pol is None:
+        return os.path.join(root, EVAL_DIR, f"astar_on_{test_map}")
     name = f"stage{pol.stage}_{pol.task_map}_on_{test_map}"
     if pol.epsilon:
         name += f"_eps{pol.epsilon:g}"
     if pol.eq is not None:
         name += f"_eq{pol.eq}"
-    return os.path.join(run_dir, EVAL_DIR, name)
+    return os.path.join(root, EVAL_DIR, name)
 
 
 def _device() -> str:
@@ -267,6 +270,7 @@ def evaluate(
     video_episode: int = 0,
     plot: bool = True,
     out_dir: Union[str, os.PathLike, None] = None,
+    out_root: Optional[str] = None,
     write: bool = True,
     env=None,
     command: Optional[str] = None,
@@ -275,8 +279,9 @@ def evaluate(
     or ``"astar"``: the A* planner with the true model) on ``map`` / ``layout`` (default: the
     task's); see the module's docstring. ``seed``: seed indices ('all' / None: every seed of the
     run). ``video``: mp4, gif or none (of episode ``video_episode`` of the first seed); ``plot``:
-    the trajectory PNGs; ``write``: eval.json and the media into ``out_dir`` (a Policy's or A*'s
-    default: nothing written). ``env``: an env already made for this test (the training loop's)."""
+    the trajectory PNGs; ``write``: eval.json and the media into ``out_dir`` (default
+    ``RUN_DIR/eval/<stage, task, map>``; without a run directory, an export alone or A*, under
+    ``out_root`` where given, else nothing is written). ``env``: an env already made for this test (the training loop's)."""
     import jax
 
     from sfjax import media
@@ -292,8 +297,10 @@ def evaluate(
         run_dir = _run_dir_of(pols[0].path)
     source, overrides = test_env_spec(pols[0], map, layout)
     run_cfg = {}
-    if run_dir is not None and pols[0] is not None:
-        with open(os.path.join(pols[0].path, "policy.json"), encoding="utf-8") as f:
+    if pols[0] is not None:  # the export's run config: the final test's episodes and seed
+        from sfjax import policy as policy_lib
+
+        with open(os.path.join(pols[0].path, policy_lib.CONFIG_FILE), encoding="utf-8") as f:
             run_cfg = json.load(f).get("run", {})
     episodes = int(episodes or run_cfg.get("final_test_episodes") or C.RunConfig.final_test_episodes)
     test_seed = int(run_cfg.get("test_seed", C.RunConfig.test_seed) if test_seed is None else test_seed)
@@ -303,7 +310,7 @@ def evaluate(
         raise EvalError(f"video episode {video_episode} out of range (episodes 0..{episodes - 1})")
     lay = layout_lib.load(source)
     if out_dir is None:
-        out_dir = _default_out(run_dir, pols[0], lay.name)
+        out_dir = _default_out(run_dir or out_root, pols[0], lay.name)
     if env is None:
         from sfjax.cli.loop import make_env
 
@@ -426,7 +433,11 @@ def _parser():
     p.add_argument("--video", default="mp4", choices=("mp4", "gif", "none"))
     p.add_argument("--video-episode", type=int, default=0, help="the episode the video shows")
     p.add_argument("--no-plot", action="store_true", help="no trajectory plot")
-    p.add_argument("--out", default=None, help="output directory (default: RUN_DIR/eval/<stage, task, map>)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="output directory (default: RUN_DIR/eval/<stage, task, map>; A*: ./eval/astar_on_<map>)",
+    )
     return p
 
 
@@ -436,8 +447,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     task = a.task
     if task is not None and task.lstrip("-").isdigit():
         task = int(task)
-    if a.run == ASTAR and a.out is None and not os.path.exists(a.run):
-        a.out = os.path.join(EVAL_DIR, f"astar_on_{(a.map or os.path.splitext(os.path.basename(a.layout or 'x'))[0])}")
     try:
         res = evaluate(
             a.run,
@@ -454,6 +463,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             video_episode=a.video_episode,
             plot=not a.no_plot,
             out_dir=a.out,
+            out_root=os.curdir,  # an export outside a run, or A*: ./eval/...
             command="python -m sfjax.eval " + " ".join(argv),
         )
     except EvalError as e:

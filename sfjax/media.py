@@ -25,7 +25,8 @@ import numpy as np
 FRAME_HEIGHT = 256  # px of a video frame (both halves)
 GAP = 8  # px between the camera image and the map
 TRAIL_COLOR = (30, 100, 230)
-ROBOT_COLOR = (220, 40, 40)
+ROBOT_COLOR = (10, 10, 10)  # black, outlined white: every colour is some cube's
+ROBOT_EDGE = (255, 255, 255)
 SUCCESS_COLOR = "tab:blue"
 FAILURE_COLOR = "tab:red"
 PLOT_DPI = 100
@@ -103,6 +104,7 @@ class TopDown:
                 trail |= self.segment_mask(pose[t - 1, :2], pose[t, :2], 0.08)
             img = self.base.copy()
             img[trail] = TRAIL_COLOR
+            img[self.robot_mask(pose[t], 0.36)] = ROBOT_EDGE
             img[self.robot_mask(pose[t])] = ROBOT_COLOR
             yield img
 

@@ -817,6 +817,7 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
         "agent.replay_capacity=64",
         "checkpoint.every_chunks=1",
         "log.progress=false",
+        "log.media=off",  # the stage-end media's own test: tests/test_eval.py
     ]
     straight = fake_run(tmp_path / "a", overrides, make_stage=cached_stage)
     assert [r["method"] for r in straight] == ["astar", "sf_rl"]

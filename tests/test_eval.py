@@ -13,6 +13,7 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
 import struct
 
 import jax
@@ -49,9 +50,14 @@ OVERRIDES = [
     f"run.final_test_episodes={EPISODES}",
     "log.progress=false",
     "log.media=video",
-    "log.wandb=true",
-    "log.wandb_mode=offline",
 ]
+try:
+    import wandb  # noqa: F401  (the `wandb` extra)
+
+    OVERRIDES += ["log.wandb=true", "log.wandb_mode=offline"]
+    HAVE_WANDB = True
+except ImportError:
+    HAVE_WANDB = False
 
 
 @flax_struct.dataclass
@@ -165,7 +171,7 @@ def _tb_tags(run_dir):
     return tags
 
 
-def test_stage_end_media_tensorboard_and_offline_wandb(tiny_run):
+def test_stage_end_media_and_tensorboard(tiny_run):
     run_dir, lay_path = tiny_run
     lay = layout_lib.load(lay_path)
     out = run_dir / "media" / "stage0_tiny"
@@ -191,7 +197,12 @@ def test_stage_end_media_tensorboard_and_offline_wandb(tiny_run):
     assert tags["media/stage0_tiny/trajectories"] == {"image"} and tags["media/stage0_tiny/rollout"] == {"image"}
     assert tags["media/stage0_tiny/video_path/text_summary"] == {"tensor"}
     assert tags["train/loss"] == {"simple_value"}
-    # W&B offline: the run's files, its id kept for a resume
+
+
+@pytest.mark.skipif(not HAVE_WANDB, reason="the wandb extra is not installed")
+def test_offline_wandb_run_has_the_scalars_and_the_media(tiny_run):
+    """log.wandb=true with WANDB_MODE=offline: the run's W&B files hold the scalars and the media."""
+    run_dir, _ = tiny_run
     run_id = (run_dir / "wandb_id.txt").read_text().strip()
     (offline,) = glob.glob(str(run_dir / "wandb" / f"offline-run-*-{run_id}"))
     assert os.path.getsize(os.path.join(offline, f"run-{run_id}.wandb")) > 1000
@@ -264,6 +275,12 @@ def test_bad_input_is_refused_in_one_line_before_any_compile(tiny_run, tmp_path,
         assert eval_lib.main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("sfjax.eval: error: ") and says in err[0], (argv, err)
+    for bad, says in (
+        ("log.media=movie", "log.media='movie': expected one of off, plot, video"),
+        ("log.wandb_mode=cloud", "log.wandb_mode='cloud': expected one of online, offline, disabled"),
+    ):
+        with pytest.raises(cli.ConfigError, match=re.escape(says)):
+            cli.build(cli.compose(["task=map1", bad]))
     # another map of the paper takes the run's env overrides (the network's input)
     source, overrides = eval_lib.test_env_spec(sfjax.load_policy(run_dir), map="map2")
     assert source == "map2" and overrides["image_size"] == 16
