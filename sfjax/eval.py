@@ -100,9 +100,10 @@ class EvalResult:
         if len(d["seeds"]) > 1:
             eps = [e for s in d["seeds"] for e in s["episodes"]]
             r, n = np.array([e["return"] for e in eps]), np.array([e["steps"] for e in eps])
-            succ = sum(e["success"] for e in eps)
+            succ, coll = sum(e["success"] for e in eps), np.mean([e["collisions"] for e in eps])
             lines.append(
                 f"{'all':>6} {succ:>4d}/{len(eps):<4d} {r.mean():8.3f} ± {r.std():<6.3f} {n.mean():8.2f} ± {n.std():<6.2f}"
+                f" {coll:10.2f}"
             )
         return "\n".join(lines)
 
@@ -281,7 +282,8 @@ def evaluate(
     run). ``video``: mp4, gif or none (of episode ``video_episode`` of the first seed); ``plot``:
     the trajectory PNGs; ``write``: eval.json and the media into ``out_dir`` (default
     ``RUN_DIR/eval/<stage, task, map>``; without a run directory, an export alone or A*, under
-    ``out_root`` where given, else nothing is written). ``env``: an env already made for this test (the training loop's)."""
+    ``out_root`` where given, else nothing is written). ``env``: an env already made for this
+    test (the training loop's)."""
     import jax
 
     from sfjax import media
@@ -302,7 +304,9 @@ def evaluate(
 
         with open(os.path.join(pols[0].path, policy_lib.CONFIG_FILE), encoding="utf-8") as f:
             run_cfg = json.load(f).get("run", {})
-    episodes = int(episodes or run_cfg.get("final_test_episodes") or C.RunConfig.final_test_episodes)
+    if episodes is None:
+        episodes = run_cfg.get("final_test_episodes") or C.RunConfig.final_test_episodes
+    episodes = int(episodes)
     test_seed = int(run_cfg.get("test_seed", C.RunConfig.test_seed) if test_seed is None else test_seed)
     if episodes < 1:
         raise EvalError(f"episodes must be >= 1, got {episodes}")

@@ -19,6 +19,7 @@ Coordinates are the world frame of docs/DESIGN.md (x = col + 0.5 at cell centres
 from __future__ import annotations
 
 import os
+import warnings
 
 import numpy as np
 
@@ -152,9 +153,11 @@ def write_video(path: str, frames: np.ndarray, fps: int = FPS) -> str:
         raise ValueError(f"{path}: a video is .mp4 or .gif")
     tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".tmp-{os.path.basename(path)}")
     if fmt == "mp4":
-        with iio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=16) as w:
-            for f in frames:
-                w.append_data(f)
+        with warnings.catch_warnings():  # JAX warns of any fork; the ffmpeg child execs at once
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+            with iio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=16) as w:
+                for f in frames:
+                    w.append_data(f)
     else:
         import imageio.v3 as iio3
 

@@ -270,6 +270,7 @@ def test_bad_input_is_refused_in_one_line_before_any_compile(tiny_run, tmp_path,
         ([str(run_dir), "--layout", str(tmp_path / "x.txt")], "x.txt: no such layout file"),
         (["astar"], "the A* test needs a map"),
         ([str(run_dir), "--video-episode", "50"], "video episode 50 out of range"),
+        ([str(run_dir), "--episodes", "0"], "episodes must be >= 1, got 0"),
     ]
     for argv, says in cases:
         assert eval_lib.main(argv) == 2, argv
@@ -298,3 +299,40 @@ def test_video_frames_and_plot_from_poses():
     # the trail grows: more trail-coloured pixels every frame
     trail = [(f == media.TRAIL_COLOR).all(-1).sum() for f in frames]
     assert all(b > a for a, b in zip(trail[1:], trail[2:])) and trail[0] == 0
+
+
+@pytest.mark.slow  # a real training run (minutes on a CPU)
+def test_eval_gives_the_final_test_rows_of_a_real_run(tmp_path):
+    """On the stage's own map, with the defaults, sfjax.eval runs the trainer's final test again:
+    the same starts and greedy actions, so the same numbers, for every vmapped seed."""
+    from sfjax import runlog
+
+    overrides = [
+        "task=map1",
+        "agent=sf_rl",
+        "preset=cpu",
+        "env.image_size=16",
+        "env.step_limit=20",
+        "run.num_envs=2",
+        "run.num_seeds=2",
+        "run.chunk_steps=20",
+        "run.steps_per_stage=60",
+        "run.eval_every=60",
+        "run.eval_steps=20",
+        "run.eval_envs=2",
+        "agent.learning_starts=20",
+        "agent.update_every=4",
+        "agent.batch_size=8",
+        "agent.replay_capacity=64",
+        "log.progress=false",
+        "log.media=plot",
+    ]
+    train.run(cli.compose(overrides), run_dir=tmp_path)
+    finals = [r for r in runlog.read_rows(tmp_path / "metrics.jsonl") if r["event"] == "final_test"]
+    res = sfjax.evaluate(tmp_path, video="none", plot=False, write=False)
+    stage_end = json.loads((tmp_path / "media" / "stage0_map1" / "eval.json").read_text())
+    assert [r["seed"] for r in finals] == res.seeds == [0, 1]
+    for row, got, media_seed in zip(finals, res.data["seeds"], stage_end["seeds"]):
+        assert got["summary"]["episodes"] == EPISODES and got == media_seed
+        for key in ("successes", "episodes", "reward_mean", "reward_std", "steps_mean", "steps_std", "collisions_mean"):
+            assert got["summary"][key] == pytest.approx(row[key], abs=1e-5), key
