@@ -307,26 +307,10 @@ def test_eval_gives_the_final_test_rows_of_a_real_run(tmp_path):
     the same starts and greedy actions, so the same numbers, for every vmapped seed."""
     from sfjax import runlog
 
-    overrides = [
-        "task=map1",
-        "agent=sf_rl",
-        "preset=cpu",
-        "env.image_size=16",
-        "env.step_limit=20",
-        "run.num_envs=2",
-        "run.num_seeds=2",
-        "run.chunk_steps=20",
-        "run.steps_per_stage=60",
-        "run.eval_every=60",
-        "run.eval_steps=20",
-        "run.eval_envs=2",
-        "agent.learning_starts=20",
-        "agent.update_every=4",
-        "agent.batch_size=8",
-        "agent.replay_capacity=64",
-        "log.progress=false",
-        "log.media=plot",
-    ]
+    from test_pose import TINY as REAL_TINY  # the tiny real run of the other CLI tests
+
+    keep = [o for o in REAL_TINY if not o.startswith("run.final_test_episodes=")]
+    overrides = keep + ["run.num_seeds=2", "agent.update_every=4", "log.media=plot"]
     train.run(cli.compose(overrides), run_dir=tmp_path)
     finals = [r for r in runlog.read_rows(tmp_path / "metrics.jsonl") if r["event"] == "final_test"]
     res = sfjax.evaluate(tmp_path, video="none", plot=False, write=False)
