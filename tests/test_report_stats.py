@@ -119,3 +119,27 @@ def test_run_curves_are_the_mean_and_interval_over_seeds_clipped():
         assert y[i] == pytest.approx(np.mean(v))
         assert (lo[i], hi[i]) == pytest.approx(report.mean_ci(v)[1:])
         assert -50.0 <= lo[i] <= y[i] <= hi[i] <= 1.0
+
+
+def test_eval_frame_has_a_row_per_test_and_seed():
+    rows = [
+        dict(event="train", stage=0, env_steps=10),
+        dict(
+            event="eval",
+            stage=0,
+            map="map1",
+            task=0,
+            task_map="map1",
+            env_steps=0,
+            reward_mean=[-1.0, -0.5],
+            reward_std=0.2,
+            success_rate=[0.0, None],
+        ),
+        dict(event="eval", stage=1, map="map2", task=0, task_map="map1", env_steps=5, reward_mean=0.3),
+    ]
+    df = report.eval_frame(rows)
+    assert list(df.columns) == list(report.EVAL_COLUMNS) and len(df) == 3
+    assert df["seed_index"].tolist() == [0, 1, 0] and df["reward_mean"].tolist() == [-1.0, -0.5, 0.3]
+    assert df["reward_std"].tolist()[:2] == [0.2, 0.2]  # one value for all seeds repeats
+    assert df["success_rate"].isna().tolist() == [False, True, True]
+    assert df["stage"].tolist() == [0, 0, 1] and df["map"].tolist() == ["map1", "map1", "map2"]
