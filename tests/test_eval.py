@@ -301,6 +301,16 @@ def test_video_frames_and_plot_from_poses():
     assert all(b > a for a, b in zip(trail[1:], trail[2:])) and trail[0] == 0
 
 
+def test_cli_prints_no_runtime_warning():
+    """`python -m sfjax.eval` runs a module that `import sfjax` must not have imported already."""
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "sfjax.eval", "--help"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and "usage: python -m sfjax.eval" in p.stdout, p.stderr
+    assert "Warning" not in p.stderr, p.stderr
+
+
 @pytest.mark.slow  # a real training run (minutes on a CPU)
 def test_eval_gives_the_final_test_rows_of_a_real_run(tmp_path):
     """On the stage's own map, with the defaults, sfjax.eval runs the trainer's final test again:
