@@ -1,60 +1,18 @@
-"""Continuing a run directory (resume=true | auto | <path>), and stopping on SIGTERM / SIGINT with a
-checkpoint so that the run can be continued."""
+"""Continuing a run directory (resume=true | auto | <path>); stopping on SIGTERM / SIGINT is
+``sfjax.cli.stop``'s."""
 
 from __future__ import annotations
 
 import os
-import signal
-import threading
 
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from sfjax import runlog
 from sfjax.cli.compose import CONFIG, TRAIN_KEYS, ConfigError, Setup, _plain, build, drop_retired, train_config
+from sfjax.cli.stop import STOP_SIGNALS, STOPPED_RC, Stopped, StopRequest  # noqa: F401 - their old home
 
 RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra")  # may differ on resume: change nothing computed
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
-STOPPED_RC = 3  # exit status of a run stopped by a signal after writing its checkpoint (resumable)
-
-
-class Stopped(SystemExit):
-    """SIGTERM / SIGINT arrived: the run saved a checkpoint at the end of its current chunk and
-    stops (a SystemExit, so a -m sweep stops too instead of starting its next job)."""
-
-    def __init__(self, msg: str):
-        super().__init__(STOPPED_RC)
-        self.msg = msg
-
-
-class StopRequest:
-    """While installed, the first SIGTERM / SIGINT sets ``signum`` (the loop checks it between
-    chunks); a second one of the same kind acts as usual (kills the process)."""
-
-    def __init__(self):
-        self.signum = None
-        self._old = {}
-
-    def install(self):
-        if threading.current_thread() is threading.main_thread():  # signal.signal's rule
-            for sig in STOP_SIGNALS:
-                self._old[sig] = signal.signal(sig, self._handle)
-
-    def _handle(self, signum, frame):
-        self.signum = signum
-        signal.signal(signum, self._old.get(signum, signal.SIG_DFL))
-
-    def restore(self):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-    def check(self, run_dir: str, where: str) -> None:
-        """Raise Stopped if a signal came (the caller has saved what there was to save)."""
-        if self.signum is not None:
-            raise Stopped(
-                f"{signal.Signals(self.signum).name}: {run_dir} stopped {where} with its checkpoint "
-                "written; continue it with resume=true (resume=auto in a -m sweep)"
-            )
 
 
 def has_run(run_dir: str) -> bool:
