@@ -106,8 +106,8 @@ def results(rows: Iterable[dict]) -> list[dict]:
                 continue
             seen_astar.add(r["test_map"])
             out.append(table1(r))
-        elif r.get("event") == "final_test":
-            out.append(table1(r))
+        elif r.get("event") == "final_test":  # a failed member's (non-finite, masked) says so
+            out.append({**table1(r), **({"status": r["status"]} if "status" in r else {})})
     return out
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import traceback
 from typing import Callable, Sequence
 
 from omegaconf import DictConfig, OmegaConf
@@ -22,7 +23,8 @@ from sfjax import report, runlog
 from sfjax.cli.compose import CONFIG, CONFIG_DIR, ConfigError, check_overrides, import_trainer, integer_literals
 from sfjax.cli.compose import Setup, parse_shard
 from sfjax.cli.loop import Loop
-from sfjax.cli.resume import Stopped, prepare
+from sfjax.cli.resume import prepare
+from sfjax.cli.stop import Stopped, StopRequest, stopped_line
 
 log = logging.getLogger("sfjax.train")
 
@@ -101,9 +103,13 @@ def run(cfg, make_stage: Callable | None = None, run_dir: str | os.PathLike | No
             console.bar.close()
 
 
-def _fail(msg: str) -> None:
+def _fail(msg: str, rc: int = 2) -> None:
     print(f"sfjax.train: error: {msg}", file=sys.stderr)
-    sys.exit(2)
+    sys.exit(rc)
+
+
+FAILED_JOBS_RC = 1  # a -m sweep in which some job failed (the others ran)
+_FAILED: list[str] = []  # the failed jobs of this process's sweep
 
 
 def _task_function(cfg: DictConfig):
@@ -111,25 +117,50 @@ def _task_function(cfg: DictConfig):
     from hydra.types import RunMode
 
     hc = HydraConfig.get()
-    try:
+    multirun = hc.mode == RunMode.MULTIRUN
+    try:  # what holds for every job of a sweep stops it at once
         shard = parse_shard(cfg.shard)
-        if shard is not None:
-            if hc.mode != RunMode.MULTIRUN:
-                raise ConfigError(f"shard={cfg.shard}: shards split a sweep; add -m")
-            if hc.job.num % shard[1] != shard[0]:
-                log.info("job %d: not in shard %d/%d, skipped", hc.job.num, *shard)
-                return None
-        if hc.mode == RunMode.MULTIRUN and isinstance(cfg.resume, str) and cfg.resume != "auto":
+        if shard is not None and not multirun:
+            raise ConfigError(f"shard={cfg.shard}: shards split a sweep; add -m")
+        if multirun and isinstance(cfg.resume, str) and cfg.resume != "auto":
             raise ConfigError(
                 "resume=<path> continues one run; in a sweep use resume=auto (each job continues its own)"
             )
-        return run(cfg)
     except ConfigError as e:
         _fail(str(e))
+    if shard is not None and hc.job.num % shard[1] != shard[0]:
+        log.info("job %d: not in shard %d/%d, skipped", hc.job.num, *shard)
+        return None
+    try:
+        return run(cfg)
+    except ConfigError as e:
+        if not multirun:
+            _fail(str(e))
+        _job_failed(hc, f"error: {e}")
     except Stopped as e:
-        log.warning("%s", e.msg)
-        print(f"sfjax.train: {e.msg}", file=sys.stderr)
+        stopped_line(e)
         raise
+    except Exception as e:
+        from sfjax.checkpoints import WRITE_FAILED_RC, WriteFailed, disk_full
+
+        if isinstance(e, WriteFailed) or disk_full(e):  # the sweep stops too: its disk is full
+            _fail(str(e) if isinstance(e, WriteFailed) else f"no space left on device: {e}", WRITE_FAILED_RC)
+        if not multirun:
+            raise
+        _job_failed(hc, f"{type(e).__name__}: {e}", traceback.format_exc())
+
+
+def _job_failed(hc, what: str, trace: str | None = None) -> None:
+    """A failed job of a -m sweep: one line, its traceback in its directory; the next jobs run."""
+    out = hc.runtime.output_dir
+    line = f"job {hc.job.num} ({out}) failed: {(what.splitlines() or [''])[0]}"
+    if trace:
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, "traceback.txt"), "w", encoding="utf-8") as f:
+            f.write(trace)
+        line += f" (traceback: {os.path.join(out, 'traceback.txt')})"
+    log.error("%s", line)
+    _FAILED.append(out)
 
 
 _VALUE_FLAGS = ("--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--cfg", "-c", "--package", "-p")
@@ -153,7 +184,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         except ConfigError as e:
             _fail(str(e))
     sys.argv = [sys.argv[0]] + argv
-    hydra.main(version_base=None, config_path=CONFIG_DIR, config_name="config")(_task_function)()
+    stop = StopRequest(watch=True).install()  # from here a signal stops the process within seconds
+    try:
+        hydra.main(version_base=None, config_path=CONFIG_DIR, config_name="config")(_task_function)()
+    finally:
+        stop.restore()
+    if _FAILED:
+        print(f"sfjax.train: error: {len(_FAILED)} job(s) of the sweep failed: {', '.join(_FAILED)}", file=sys.stderr)
+        sys.exit(FAILED_JOBS_RC)
 
 
 if __name__ == "__main__":

@@ -23,13 +23,15 @@ import os
 import time
 from typing import Callable
 
+import numpy as np
+
 from sfjax import report, runlog
 from sfjax.agent import config as C
 from sfjax.agent.stage import AbstractState, OldTaskEqs, WeightCopy
 from sfjax.cli.compile_ahead import BackgroundCompiler
 from sfjax.cli.compose import Setup
 from sfjax.cli.memory import check_state_memory
-from sfjax.cli.resume import StopRequest
+from sfjax.cli.stop import StopRequest
 
 log = logging.getLogger("sfjax.train")
 
@@ -77,7 +79,24 @@ def _meta() -> dict:
         metrics_bytes=0,
         wall_time=0.0,
         finished=False,
+        failed={},  # seed (str) -> what went non-finite where: a failed member of the vmapped seeds
     )
+
+
+LOSS_KEYS = ("sf_td", "reward_loss", "dqn", "ce", "loss")  # the trainers' losses (SF-RL, DQN, supervised)
+
+
+def nonfinite_members(m: dict, num_seeds: int) -> dict[int, str]:
+    """{member index: the loss} of the members whose chunk losses are NaN or inf although they
+    made updates in the chunk (a chunk without updates has NaN losses by design)."""
+    updates = np.broadcast_to(np.asarray(m.get("chunk_updates", 1)).reshape(-1), (num_seeds,))
+    out: dict[int, str] = {}
+    for key in LOSS_KEYS:
+        if key in m:
+            v = np.broadcast_to(np.asarray(m[key], np.float64).reshape(-1), (num_seeds,))
+            for i in np.flatnonzero(~np.isfinite(v) & (updates > 0)):
+                out.setdefault(int(i), f"{key} {v[i]}")
+    return out
 
 
 class Loop:
@@ -88,6 +107,8 @@ class Loop:
         self.progress = progress_fn or (lambda step, row: None)
         self.K = len(setup.maps)
         self._envs: dict = {}
+        self._finite_fn = None
+        self._meta_ref = None  # the loop's meta (its failed members)
 
     # -- pieces
     def env(self, k: int):
@@ -222,8 +243,10 @@ class Loop:
         from sfjax.checkpoints import Checkpoints
 
         s, K, run = self.s, self.K, self.s.run
-        ckpts = Checkpoints(os.path.join(self.dir, "checkpoints"), keep=s.checkpoint.keep)
-        meta = _meta()
+        ckpts = Checkpoints(os.path.join(self.dir, "checkpoints"), keep=s.checkpoint.keep, verify=resume)
+        for pos, why, dest in ckpts.set_aside:
+            log.warning("resume: checkpoint %d of %s is damaged (%s); set aside as %s", pos, self.dir, why, dest)
+        meta = self._meta_ref = _meta()
         k, ts, prev, stage, pos = self._resume(ckpts, meta) if resume else (0, None, None, None, None)
         total_done = meta["steps_before"] + meta["env_steps"]
         self._rows = runlog.read_rows(os.path.join(self.dir, runlog.METRICS))
@@ -233,13 +256,17 @@ class Loop:
         )
         total = sum(C.steps_of_stage(run, i) for i in range(K))
         self.progress(total_done, dict(event="start", total=total, total_env_steps=total_done))
-        stop = StopRequest()
+        own_stop = StopRequest.active() is None  # else the command line's, for the whole process
+        stop = self._stop = StopRequest.active() or StopRequest()
+        stop.run_dir, stop.unsaved = self.dir, False
         compiler = BackgroundCompiler(run.background_compile)
         prefetched: dict = {}  # stage k -> its Stage, made and queued for compiling while k - 1 trains
         try:
-            stop.install()
+            if own_stop:
+                stop.install()
             while k < K:
                 stop.check(self.dir, f"before stage {k + 1}/{K} ({s.maps[k]})")
+                stop.where = f"at the start of stage {k + 1}/{K} ({s.maps[k]})"
                 if stage is None:
                     stage = prefetched.pop(k, None) or self.stage(k)
                 new_stage = ts is None  # else a stage restored from a checkpoint
@@ -257,6 +284,7 @@ class Loop:
                     self._evaluate(stage, ts, k, meta)
                 compiler.wait(k, "chunk")
                 ts = self._train(stage, ts, k, meta, ckpts, compiler, stop)
+                stop.where = f"in the final tests of stage {k + 1}/{K} ({s.maps[k]})"
                 compiler.wait(k)  # the final tests' (and any part a restored stage did not run)
                 for i in self.tasks(k):
                     self._final_test(stage, ts, k, i, meta)
@@ -271,7 +299,9 @@ class Loop:
                 prev, ts, stage, k = ts, None, None, k + 1
         finally:
             compiler.close()
-            stop.restore()
+            if own_stop:
+                stop.restore()
+            stop.run_dir, stop.where = None, "between runs"
             self._rlog.close()
             ckpts.close()
         path = report.write_results(self.dir, self._rows)
@@ -282,12 +312,19 @@ class Loop:
         """Stage k's chunks up to its env steps, with the periodic tests and checkpoints."""
         s, run = self.s, self.s.run
         steps, n_k = int(stage.env_steps(ts)), C.steps_of_stage(run, k)
+        if 0 < steps and steps >= meta["next_eval"]:  # a checkpoint written before its test (a signal)
+            compiler.wait(k, "eval")
+            self._evaluate(stage, ts, k, meta)
+            meta["next_eval"] = (steps // run.eval_every + 1) * run.eval_every
         while steps < n_k:
+            stop.where = f"in stage {k + 1}/{self.K} ({s.maps[k]}) at env step {steps}"
             t0 = time.monotonic()
             ts, m = stage.run_chunk(ts)
-            m = runlog.to_jsonable(dict(m))
+            stop.unsaved = True
             new = int(stage.env_steps(ts))
             dt = time.monotonic() - t0
+            self._check_members(ts, dict(m), k, new, meta)
+            m = runlog.to_jsonable(dict(m))
             meta["chunk"] += 1
             meta["position"] += 1
             meta["env_steps"] = new
@@ -297,15 +334,83 @@ class Loop:
             row = dict(event="train", stage=k, map=s.maps[k], chunk=meta["chunk"], **self._at(meta))
             self._write(dict(**row, steps_per_sec=rate), m)
             steps = new
+            where = f"stage {k + 1}/{self.K} ({s.maps[k]}) at env step {steps}"
+            if stop.signum is not None:  # at once, before the test due (the resume runs it first)
+                self._save(ckpts, ts, meta)
+                stop.check(self.dir, where)
             if steps >= meta["next_eval"]:
                 compiler.wait(k, "eval")
                 self._evaluate(stage, ts, k, meta)
                 meta["next_eval"] = (steps // run.eval_every + 1) * run.eval_every
-            if steps < n_k:  # (the stage's end has its own checkpoint)
-                if meta["chunk"] % s.checkpoint.every_chunks == 0 or stop.signum is not None:
-                    self._save(ckpts, ts, meta)
-                stop.check(self.dir, f"stage {k + 1}/{self.K} ({s.maps[k]}) at env step {steps}")
+            # the stage's last chunk too: its final tests may then be abandoned on a signal
+            if meta["chunk"] % s.checkpoint.every_chunks == 0 or steps >= n_k or stop.signum is not None:
+                self._save(ckpts, ts, meta)
+            stop.check(self.dir, where)
         return ts
+
+    def _check_members(self, ts, m, k, steps, meta) -> None:
+        """Mark the members (vmapped seeds) whose losses or parameters went non-finite in this
+        chunk as failed: one line each; their later metrics are masked and their results rows
+        say ``status`` (the other members train on, untouched: vmap keeps them apart)."""
+        bad = nonfinite_members(m, self.s.run.num_seeds)
+        finite = self._params_finite(ts)
+        if finite is not None:
+            for i in np.flatnonzero(~finite):
+                bad.setdefault(int(i), "parameters")
+        for i, what in sorted(bad.items()):
+            seed = self.seeds()[i]
+            if str(seed) in meta["failed"]:
+                continue
+            where = f"stage {k + 1}/{self.K} ({self.s.maps[k]}) at env step {steps}"
+            meta["failed"][str(seed)] = f"failed: non-finite {what} in {where}"
+            log.warning(
+                "seed %d: non-finite %s in %s: marked failed (results.json status); its later metrics are masked, "
+                "the other seeds train on",
+                seed,
+                what,
+                where,
+            )
+
+    def _params_finite(self, ts):
+        """bool [num_seeds]: whether every floating parameter of each member is finite (None for
+        a state without ``params``)."""
+        params = getattr(ts, "params", None)
+        if params is None:
+            return None
+        if self._finite_fn is None:
+            import jax
+            import jax.numpy as jnp
+
+            S = self.s.run.num_seeds
+
+            def finite(p):
+                ok = jnp.ones((S,), bool)
+                for x in jax.tree.leaves(p):
+                    if jnp.issubdtype(x.dtype, jnp.inexact) and x.size:
+                        ok &= jnp.all(jnp.isfinite(x.reshape((S, -1))), axis=1)
+                return ok
+
+            self._finite_fn = jax.jit(finite)
+        return np.asarray(self._finite_fn(params))
+
+    def _masked(self, extra: dict) -> dict:
+        """The trainer's numbers of a row with the failed members' entries None."""
+        failed = self._failed_members()
+        if not failed:
+            return extra
+        S = self.s.run.num_seeds
+        out = {}
+        for key, v in extra.items():
+            if isinstance(v, list) and len(v) == S:
+                v = [None if i in failed else x for i, x in enumerate(v)]
+            elif S == 1 and isinstance(v, (int, float)) and not isinstance(v, bool):
+                v = None
+            out[key] = v
+        return out
+
+    def _failed_members(self) -> set[int]:
+        failed = self._meta_ref.get("failed", {}) if self._meta_ref is not None else {}
+        return {i for i, seed in enumerate(self.seeds()) if str(seed) in failed}
 
     def _at(self, meta) -> dict:
         return dict(
@@ -317,8 +422,9 @@ class Loop:
         )
 
     def _write(self, row: dict, extra: dict | None = None) -> dict:
-        """Log ``row`` plus the keys of ``extra`` (the trainer's numbers) that it does not have."""
-        for key, value in (extra or {}).items():
+        """Log ``row`` plus the keys of ``extra`` (the trainer's numbers) that it does not have
+        (a failed member's masked)."""
+        for key, value in self._masked(extra or {}).items():
             row.setdefault(key, value)
         row = self._rlog.write(row)
         self._rows.append(row)
@@ -329,7 +435,12 @@ class Loop:
         self._rlog.sync()
         meta["metrics_bytes"] = self._rlog.tell()
         meta["wall_time"] = self._clock()
-        ckpts.save(meta["position"], ts, dict(meta))
+        self._stop.saving = True
+        try:
+            ckpts.save(meta["position"], ts, dict(meta))
+            self._stop.unsaved = False
+        finally:
+            self._stop.saving = False
 
     def _export(self, ts, k):
         """Stage k's policy export (sfjax.policy): the parameters alone, no replay. Only a
@@ -364,7 +475,11 @@ class Loop:
             extra = {} if eq is None else {"old_task_eq": eq}
             for seed, r in zip(self.seeds(), self.per_seed(out)):
                 row = dict(event=event, stage=k, map=self.s.maps[k], task=i, **self._at(meta), test_map=self.s.maps[i])
-                self._write(dict(**row, pretrain_map=pre, transfer_map=tr, method=self.s.method, seed=seed, **extra), r)
+                status = {}
+                if str(seed) in meta["failed"]:  # its numbers are a NaN model's: masked
+                    r, status = {key: None for key in r}, {"status": meta["failed"][str(seed)]}
+                row.update(pretrain_map=pre, transfer_map=tr, method=self.s.method, seed=seed, **extra, **status)
+                self._write(row, r)
 
     def prefetch(self, compiler, k: int):
         """Stage k, made now, its programs (for ``abstract_state()``, the shapes its TrainState
