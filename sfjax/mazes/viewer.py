@@ -1,6 +1,7 @@
 """Top-down pictures of layouts, optionally with an A* path; ``OBJECT_COLORS`` for every renderer.
 
-    python -m sfjax.mazes.viewer OUTDIR [--table]   # OUTDIR/<map>.png for every registered map
+    python -m sfjax.mazes.viewer OUTDIR [--table]          # OUTDIR/<map>.png for every registered map
+    python -m sfjax.mazes.viewer OUTDIR map3 my/maze.txt   # those maps only (OUTDIR/map3.png, OUTDIR/maze.png)
 
 The picture is drawn in the world frame of docs/DESIGN.md (x = col + 0.5 at cell centres,
 y = H - row - 0.5, north up), so what you see is what the robot's world looks like from above.
@@ -10,13 +11,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from typing import Sequence
 
 import numpy as np
 
 from sfjax.mazes import astar
 from sfjax.mazes.world import OBJECT_COLORS, WorldConfig
-from sfjax.mazes.layout import Layout, load, registered
+from sfjax.mazes.layout import Layout, LayoutError, load, registered
 
 
 WALL_COLOR = (0.25, 0.25, 0.27)
@@ -141,8 +143,16 @@ def example_start(layout: Layout) -> tuple[int, int, int]:
     return int(r), int(c), int(h)
 
 
+def _stem(name: str) -> str:
+    """The picture's name: a registered map's own, a layout file's without folder and extension."""
+    return name.lower() if name.lower() in registered() else os.path.splitext(os.path.basename(name))[0]
+
+
 def save_all(outdir: str, names: Sequence[str] | None = None, dpi: int = 120) -> list[str]:
-    """Write ``outdir/<name>.png`` for every registered map, each with one example A* path."""
+    """Write ``outdir/<name>.png`` for every registered map (or each of ``names``: registered
+    names or layout files), each with one example A* path. Every layout is read first: a bad one
+    raises LayoutError before anything is written."""
+    layouts = [(_stem(name), load(name)) for name in names or registered()]
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,8 +160,7 @@ def save_all(outdir: str, names: Sequence[str] | None = None, dpi: int = 120) ->
 
     os.makedirs(outdir, exist_ok=True)
     written = []
-    for name in names or registered():
-        layout = load(name)
+    for name, layout in layouts:
         start = example_start(layout)
         actions = astar.plan(layout, start)
         st = astar.mean_optimal_steps(layout)
@@ -196,15 +205,24 @@ def maps_table(names: Sequence[str] | None = None) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="python -m sfjax.mazes.viewer",
+        description="Top-down pictures of maze layouts, each with an example A* path: OUTDIR/<map>.png.",
+    )
     p.add_argument("outdir", help="folder for <map>.png")
-    p.add_argument("maps", nargs="*", help="registered map names (default: all)")
+    p.add_argument(
+        "maps", nargs="*", help="optional: registered map names or layout files (default: every registered map)"
+    )
     p.add_argument("--table", action="store_true", help="also print the markdown table of docs/MAPS.md")
     args = p.parse_args(argv)
-    for path in save_all(args.outdir, args.maps or None):
-        print(path)
-    if args.table:
-        print(maps_table(args.maps or None))
+    try:
+        for path in save_all(args.outdir, args.maps or None):
+            print(path)
+        if args.table:
+            print(maps_table(args.maps or None))
+    except LayoutError as e:
+        print(f"sfjax.mazes.viewer: error: {e}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":
