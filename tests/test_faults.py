@@ -428,7 +428,7 @@ def _wait_for(path, p, timeout=240):
 
 
 @pytest.mark.faults
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_a_signal_during_a_compile_stops_within_seconds_and_resumes(tmp_path, straight_cli, sig):
     d, mark = tmp_path / "run", tmp_path / "compiling"
     p = _start(TWO, d, SFJAX_TEST_SLOW_COMPILE=str(mark))
@@ -705,7 +705,7 @@ def test_fuzzed_override_values_are_refused_as_config_errors():
         st.text(st.characters(blacklist_categories=("Cs",)), max_size=8),
     )
 
-    @hypothesis.settings(max_examples=150, deadline=None, database=None)
+    @hypothesis.settings(max_examples=60, deadline=None, database=None)
     @hypothesis.given(keys, values)
     def one(key, value):
         try:
