@@ -441,7 +441,7 @@ def test_a_signal_during_a_compile_stops_within_seconds_and_resumes(tmp_path, st
     assert p.returncode == cli_stop.STOPPED_RC, err[-3000:]
     assert latency < cli_stop.StopRequest.WAIT + 3, latency
     assert (
-        f"{signal.Signals(sig).name}: {d} stopped in stage 1/2 (map1) at env step 0" in err and "resume=true" in err
+        f"{signal.Signals(sig).name}: {d} stopped in stage 0 (map1; stages 0..1) at env step 0" in err and "resume=true" in err
     ), err
     _clean(out + err)
     p = _cli(TWO + ["resume=true"], d)  # compiles again
@@ -526,7 +526,7 @@ def test_a_non_finite_member_is_marked_failed_and_the_others_are_untouched(tmp_p
     assert json.load(open(tmp_path / "b" / "results.json")) == hurt
     for a, b in zip(clean, hurt):
         if b["seed"] == 5 and b["method"] != "astar":
-            assert b["status"] == "failed: non-finite loss nan in stage 1/2 (map1) at env step 750"
+            assert b["status"] == "failed: non-finite loss nan in stage 0 (map1; stages 0..1) at env step 750"
             assert b["successes"] is None and b["reward_mean"] is None
         else:
             assert a == b and "status" not in b  # the other members: their own numbers
