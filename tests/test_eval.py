@@ -240,6 +240,7 @@ def test_evaluate_api_and_cli_give_the_stage_end_numbers(tiny_run, tmp_path, cap
     ]
 
 
+@pytest.mark.slow  # the planner's own program; the default run checks eval.json on the network's
 def test_astar_reaches_the_goal_from_every_start_in_the_optimal_steps(tiny_run, tmp_path):
     _, lay_path = tiny_run
     lay = layout_lib.load(lay_path)

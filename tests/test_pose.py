@@ -191,6 +191,7 @@ def test_seed_index_of_a_vmapped_run(tmp_path):
         assert _leaves_equal(got, jax.tree_util.tree_map(lambda x: x[i], states[0].params))
 
 
+@pytest.mark.slow  # the CLI over the library calls the default run checks one by one
 @pytest.mark.xdist_group("pose_tiny_run")  # one tiny_run a test run
 def test_cli_end_to_end(tiny_run, tmp_path):
     d, setup, _ = tiny_run

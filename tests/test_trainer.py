@@ -610,7 +610,8 @@ def test_full_target_network_gives_eq6_its_cumulant_bootstrap_and_action(request
     assert abs(got - paper) > 1e-4
 
 
-@pytest.mark.parametrize("which", slow_except([("stage0",), ("sf_transfer",)], keep={0}), ids=["stage0", "sf_transfer"])
+@pytest.mark.slow  # the default form trains with it: the learning test of the default run covers it
+@pytest.mark.parametrize("which", [("stage0",), ("sf_transfer",)], ids=["stage0", "sf_transfer"])
 def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
     """agent.sf_q_weight: the fused pass adds λ·DQN's loss on Q = ψ(φ_s, a)ᵀω (true r_t, target
     ψ⁻ᵀω) of head k. Its value is DQN's loss computed apart on the network's own Q; its gradient
