@@ -187,6 +187,18 @@ def test_defaults_come_from_the_dataclasses_and_env_lists_config_keys():
     assert all(v is None for v in env.values())
 
 
+def _compose_pairs(pairs):
+    for task, agent in pairs:
+        s = cli.build(cli.compose([f"task={task}", f"agent={agent}"]))
+        assert s.method in report.METHODS or agent in ("sf_rl_omega", "sf_rl_omega_psi"), (task, agent)
+        assert len(s.maps) == len(s.env_overrides) >= 1
+
+
+@pytest.mark.slow  # every task with every agent
+def test_every_task_composes_with_every_agent():
+    _compose_pairs([(t, a) for t in cli.group_options("task") for a in cli.group_options("agent")])
+
+
 def test_every_task_and_agent_composes_and_validates():
     tasks, agents = cli.group_options("task"), cli.group_options("agent")
     assert {
@@ -215,11 +227,13 @@ def test_every_task_and_agent_composes_and_validates():
         "dqn_fixfeature",
         "supervised",
     }
+    # a task sets the maps and env, an agent the agent: every task with a scratch and a transfer
+    # agent, every agent on a one-map and a transfer task (the full product: -m slow's twin below)
+    pairs = {(t, a) for t in tasks for a in ("dqn", "sf_rl_transfer")} | {
+        (t, a) for t in ("map1", "map5_to_map6") for a in agents
+    }
+    _compose_pairs(sorted(pairs))
     for task in tasks:
-        for agent in agents:
-            s = cli.build(cli.compose([f"task={task}", f"agent={agent}"]))
-            assert s.method in report.METHODS or agent in ("sf_rl_omega", "sf_rl_omega_psi"), (task, agent)
-            assert len(s.maps) == len(s.env_overrides) >= 1
         cli.build(cli.compose([f"task={task}", "preset=cpu"]))
     s = cli.build(cli.compose(["task=map5_to_map6", "agent=sf_rl_transfer", "seed=3"]))
     assert s.maps == ("map5", "map6") and s.run.seed == 3 and s.agent.transfer == "sf_transfer"

@@ -500,10 +500,8 @@ def _sf_stage_and_last_state(request, which):
     return stage, _dev(states[-1])
 
 
-@SF_STAGES
-@pytest.mark.parametrize(
-    "which,goal_samples", slow_except([("stage0", 0), ("sf_transfer", 0), ("stage0", 8)], keep={0})
-)
+@SF_STAGES  # every shape in the second tier: the default run's learning tests train the fused form
+@pytest.mark.parametrize("which,goal_samples", slow_except([("stage0", 0), ("sf_transfer", 0), ("stage0", 8)], keep=()))
 def test_fused_update_equals_two_passes(request, which, goal_samples):
     """agent.fused_update (the default): one pass gives exactly the gradients and losses of the
     Eq. 6 / 10 step and the Eq. 7 / 11 step computed apart on the same batch; with goal arrivals
@@ -736,7 +734,7 @@ def _with_copy(learner, s):
 @SF_STAGES
 @pytest.mark.parametrize(
     "which",
-    slow_except([("sf_transfer",), ("sf_transfer_unfused",), ("dqn",)], keep={0}),
+    slow_except([("sf_transfer",), ("sf_transfer_unfused",), ("dqn",)], keep=()),
     ids=["sf_transfer", "sf_transfer_unfused", "dqn"],
 )
 def test_weight_copy_updates_as_the_casts_inside(request, env, which):
