@@ -21,6 +21,7 @@ import pytest
 from omegaconf import OmegaConf
 
 import test_cli  # its fake trainer (and, in a job with SFJAX_TEST_STUB_ENV, its stub env)
+from test_pose import TINY as TINY_REAL
 from sfjax import members, report, runlog, train
 from sfjax.cli import compose as cli
 
@@ -31,26 +32,11 @@ TINY = """#####
 #...#
 #..G#
 #####"""
-# The tiny real run of tests/test_cli.py's end-to-end test on it: 3 chunks of 20 env steps, 10 updates.
-REAL = [
-    "task=map1",
+# The tiny real run of the other CLI tests (test_pose.TINY: 3 chunks of 20 env steps), updating every
+# 4 env steps, with no outputs beyond the rows and the compiles in line.
+REAL = TINY_REAL + [
     "task.name=tiny4x5",
-    "agent=sf_rl",
-    "preset=cpu",
-    "env.image_size=16",
-    "env.step_limit=20",
-    "run.num_envs=2",
-    "run.chunk_steps=20",
-    "run.steps_per_stage=60",
-    "run.eval_every=60",
-    "run.eval_steps=20",
-    "run.eval_envs=2",
-    "run.final_test_episodes=3",
-    "agent.learning_starts=20",
     "agent.update_every=4",
-    "agent.batch_size=8",
-    "agent.replay_capacity=64",
-    "log.progress=false",
     "log.tensorboard=false",
     "log.plots=false",
     "run.background_compile=false",
