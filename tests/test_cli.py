@@ -522,6 +522,10 @@ def test_report_fig4_combines_roots_into_one_map_panel(tmp_path, stub_env):
         "steps_to_astar.json",
         "steps_to_astar.md",
     ]
+    from PIL import Image
+
+    with Image.open(out / "fig4_map2.png") as im:  # media.save_png: a palette of at most 256 colours
+        assert im.mode == "P" and im.size[0] > 500 and len(im.getcolors(256)) > 8
     reach = json.load(open(out / "steps_to_astar.json"))
     assert sorted((r["map"], r["method"]) for r in reach) == [
         ("map1", "sf_rl"),
@@ -805,7 +809,7 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
         "agent.update_every=4",
         "agent.batch_size=8",
         "agent.replay_capacity=64",
-        "checkpoint.every_chunks=1",
+        "checkpoint.every_chunks=2",
         "log.progress=false",
         "log.media=off",  # the stage-end media's own test: tests/test_eval.py
     ]
@@ -822,7 +826,8 @@ def test_real_trainer_end_to_end_and_resume(tmp_path):
     from sfjax.mazes import rollout
 
     env = cli_loop.make_env("map1", {"image_size": 16, "step_limit": 20})
-    want = rollout.evaluate(env, rollout.astar_policy(env), jax.random.PRNGKey(12345), 3).summary()
+    policy = rollout.astar_policy(env)
+    want = jax.jit(lambda r: rollout.evaluate(env, policy, r, 3))(jax.random.PRNGKey(12345)).summary()
     assert {k: straight[0][k] for k in want if k in straight[0]} == pytest.approx(
         {k: v for k, v in want.items() if k in straight[0]}
     )

@@ -19,7 +19,7 @@ import sfjax
 from sfjax.agent import trainer
 from sfjax.agent.config import SF_RL_PAPER, AgentConfig, NetworkConfig, RunConfig
 from sfjax.mazes import astar, parse
-from tiers import slow_except
+from tiers import run_heavy, slow_except
 
 # 4 x 5 cells: a 2 x 3 room, goal in the bottom-right corner; 5 start cells x 4 headings.
 TINY = """#####
@@ -949,7 +949,9 @@ NET_FAST = dataclasses.replace(NET, dtype="bfloat16", conv_impl="matmul", decode
         ("sf_rl", NET, "float32"),
         # the paper's form learns the maze too; its run is the longest: -m slow
         pytest.param("sf_rl_paper", NET, "float32", marks=pytest.mark.slow),
-        ("dqn", NET, "float32"),
+        # DQN's own learning run: -m slow (the default run's SF-RL run trains the same env, replay,
+        # acting and target copies, and the Huber Q loss DQN minimises; test_losses checks DQN's loss)
+        pytest.param("dqn", NET, "float32", marks=pytest.mark.slow),
         # the reduced-precision runs: -m slow
         pytest.param("sf_rl", NET_FAST, "float32", marks=pytest.mark.slow),
         pytest.param("sf_rl", NET_FAST, "bfloat16", marks=pytest.mark.slow),
@@ -973,7 +975,8 @@ def test_learns_tiny_maze_close_to_astar(env, kind, net, mu):
     kind = kind.removesuffix("_paper")
     mu_rounding = "stochastic" if sr else "nearest"
     agent = AgentConfig(kind=kind, adam_mu_dtype=dtype, adam_mu_rounding=mu_rounding, **LEARN, **form)
-    stage = trainer.make_stage(agent, net, LEARN_RUN, env, 0)
+    with run_heavy():  # the chunk runs thousands of updates: -O1 (tiers.py)
+        stage = trainer.make_stage(agent, net, LEARN_RUN, env, 0)
     ts = stage.init(jax.random.PRNGKey(0))
     rows = []
     while stage.env_steps(ts) < 6000:
