@@ -41,6 +41,25 @@ def _agg():
     matplotlib.use("Agg", force=False)
 
 
+def save_png(fig, path: str, dpi: int) -> str:
+    """Write a matplotlib figure as a PNG of at most 256 colours, atomically. Line plots have few
+    colours, so the palette keeps them exact to the eye; a committed figure is about a third of the
+    size of the RGBA one savefig writes."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    buf.seek(0)
+    with Image.open(buf) as im:
+        pal = im.convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".tmp-{os.path.basename(path)}")
+    pal.save(tmp, format="PNG", optimize=True)
+    os.replace(tmp, path)
+    return path
+
+
 def _round16(n: int) -> int:
     return -(-n // 16) * 16
 
@@ -219,7 +238,4 @@ def plot_trajectories(path: str, layout, pose: np.ndarray, steps, success, title
         Line2D([], [], color="gold", marker="*", linestyle="", markersize=12, markeredgecolor="k", label="goal"),
     ]
     fig.legend(handles=handles, loc="center left", bbox_to_anchor=(0.66, 0.5), fontsize=8, frameon=False)
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".tmp-{os.path.basename(path)}")
-    fig.savefig(tmp, dpi=PLOT_DPI, format="png")
-    os.replace(tmp, path)
-    return path
+    return save_png(fig, path, PLOT_DPI)

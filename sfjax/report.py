@@ -42,7 +42,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from sfjax import members as member_lib, runlog
+from sfjax import media, members as member_lib, runlog
 from sfjax.agent.config import is_sf_rl_paper
 
 TABLE1_KEYS = (
@@ -357,7 +357,7 @@ def plot_run(run_dir: str | os.PathLike, rows: Sequence[dict], title: str = "") 
         ax.legend(fontsize=7)
         fig.tight_layout()
         path = os.path.join(run_dir, f"curves_stage{k}_{maps.get(k, k)}.png")
-        fig.savefig(path, dpi=110)
+        media.save_png(fig, path, dpi=110)
         plt.close(fig)
         paths.append(path)
     return paths
@@ -575,7 +575,7 @@ def plot_sweep(out_dir: str | os.PathLike, runs: Sequence[tuple[dict, list[dict]
         ax.legend(fontsize=7)
         fig.tight_layout()
         path = os.path.join(out_dir, f"fig4_{map_k}.png")
-        fig.savefig(path, dpi=110)
+        media.save_png(fig, path, dpi=110)
         plt.close(fig)
         paths.append(path)
     return paths

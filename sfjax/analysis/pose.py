@@ -53,6 +53,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from sfjax import media
+
 OUT_JSON, OUT_PNG = "pose.json", "pose.png"
 TARGETS = ("x", "y", "cos_yaw", "sin_yaw")
 
@@ -596,7 +598,7 @@ def plot(
     if suptitle:
         fig.suptitle(suptitle, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    media.save_png(fig, path, dpi=110)
     plt.close(fig)
     return path
 
