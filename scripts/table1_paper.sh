@@ -16,8 +16,8 @@ C="preset=gpu_fast log.tensorboard=false run.num_envs=80 run.num_seeds=3 seed=0"
 export GPU_RUNS_TAG=d300
 R="scripts/gpu_runs.sh ${out[*]} --detach"
 case $g in
-  m12) $R map1_to_map2 "$b" sf_rl_transfer@0.45,dqn_finetune@0.3 $C ;;
-  m34) $R map3_to_map4 "$b" sf_rl_transfer@0.45,dqn_finetune@0.3 $C ;;
+  m12) $R map1_to_map2 "$b" sf_rl_transfer@0.5,dqn_finetune@0.38 $C ;;
+  m34) $R map3_to_map4 "$b" sf_rl_transfer@0.5,dqn_finetune@0.38 $C ;;
   m12_fix) $R map1_to_map2 "$b" dqn_fixfeature@0.45 $C ;;
   m34_fix) $R map3_to_map4 "$b" dqn_fixfeature@0.45 $C ;;
   m2) $R map2 "$b" sf_rl@0.4,dqn@0.3 $C ;;  # from scratch, the transfer's new-stage budget
