@@ -1,0 +1,10 @@
+- task=heldout1
+- agent=sf_rl
+- resume=auto
+- log.progress=false
+- preset=gpu_fast
+- log.tensorboard=false
+- run.num_envs=80
+- run.num_seeds=3
+- seed=0
+- run.steps_per_stage=150000
