@@ -5,7 +5,29 @@
 # (seed keys 0-3, the pairs of the paper form's and DQN's published cells,
 # docs/results/cpu_2026-12-24b). One run after another (nice 19: it takes the CPU's idle time).
 #   scripts/sf_cpu_ablation.sh OUT_DIR [CELL...]      CELL: learn, t5000, no_q, psi_target, no_norm, recon1
+#   scripts/sf_cpu_ablation.sh --table OUT_DIR        each cell's final successes and greedy Q by steps to the goal
 set -u
+if [ "${1:-}" = "--table" ]; then
+  exec python - "${2:?usage: scripts/sf_cpu_ablation.sh --table OUT_DIR}" <<'PY'
+import glob, json, sys
+
+import numpy as np
+
+cells = {}
+for f in sorted(glob.glob(sys.argv[1] + "/map4_live_*_s*.json")):
+    cell = f.split("map4_live_")[1].rsplit("_s", 1)[0]
+    (res,) = json.load(open(f))["results"].values()
+    cells.setdefault(cell, []).append(res)
+bins = ("1-1", "2-3", "4-7", "8-1000000")
+print("| cell | seeds | final successes | greedy Q max by steps to the goal: 1, 2-3, 4-7, 8+ (mean [min, max] over seeds) |")
+print("|---|---|---|---|")
+for cell, rs in cells.items():
+    succ = sum((r["successes"] for r in rs), [])
+    q = [[p["by_steps_to_goal"][b]["q_max_mean"] for r in rs for p in r["poses"]] for b in bins]
+    qs = "; ".join(f"{np.mean(v):+.2f} [{min(v):+.2f}, {max(v):+.2f}]" for v in q)
+    print(f"| {cell} | {len(succ)} | {', '.join(map(str, succ))} | {qs} |")
+PY
+fi
 out=${1:?usage: scripts/sf_cpu_ablation.sh OUT_DIR [CELL...]}
 shift
 mkdir -p "$out"
