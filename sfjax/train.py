@@ -21,6 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sfjax import report, runlog
 from sfjax.cli.compose import CONFIG, CONFIG_DIR, ConfigError, check_overrides, import_trainer, integer_literals
+from sfjax.cli.compile_ahead import use_compile_cache
 from sfjax.cli.compose import Setup
 from sfjax.cli.loop import Loop
 from sfjax.cli.resume import prepare
@@ -91,6 +92,7 @@ def run(cfg, make_stage: Callable | None = None, run_dir: str | os.PathLike | No
     Table 1 rows written to results.json. ``make_stage``: the trainer's factory (default: the
     config's ``trainer`` import path)."""
     setup, saved, run_dir, existing = prepare(cfg, run_dir)
+    use_compile_cache(setup.run.compile_cache, run_dir)
     make_stage = make_stage or import_trainer(setup.trainer)
     if not existing:
         saved.update(method=setup.method, maps=list(setup.maps))

@@ -18,6 +18,8 @@ _CACHE = os.environ.get("SFJAX_TEST_JAXCACHE") or os.path.join(tempfile.gettempd
 if _CACHE != "off":
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+else:  # also keeps run.compile_cache=auto of the runs the tests make from opening one
+    os.environ["JAX_ENABLE_COMPILATION_CACHE"] = "false"
 
 # XLA:CPU at LLVM's -O0, without its expensive passes: the suite's programs are tiny, so compiling
 # them dominates and running them does not. On the 2-core CPU (2026-12-25), `SFJAX_TEST_JAXCACHE=off

@@ -745,6 +745,39 @@ def test_resume_refusals(tmp_path, stub_env):
     assert fake_run(tmp_path / "t", overrides + ["resume=auto"]) == rows
 
 
+def test_compile_cache_beside_the_run_dir_unless_one_is_named(tmp_path, stub_env):
+    """run.compile_cache=auto (the default) opens JAX's persistent cache in .jaxcache beside the run
+    directory, unless one is named already; off leaves it; a directory is used as given."""
+    from sfjax.cli.compile_ahead import use_compile_cache
+
+    named, enabled = jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache
+    beside = str(tmp_path / "runs" / ".jaxcache")
+    try:
+        jax.config.update("jax_enable_compilation_cache", True)
+        jax.config.update("jax_compilation_cache_dir", None)
+        fake_run(tmp_path / "runs" / "a", ["task=map1", "agent=dqn"] + TINY)
+        assert jax.config.jax_compilation_cache_dir == beside
+        assert use_compile_cache("auto", str(tmp_path / "elsewhere" / "b")) == beside  # a named one stays
+        assert use_compile_cache("off", str(tmp_path / "b")) is None
+        assert jax.config.jax_compilation_cache_dir == beside
+        mine = str(tmp_path / "mine")
+        assert use_compile_cache(mine, str(tmp_path / "b")) == mine == jax.config.jax_compilation_cache_dir
+        jax.config.update("jax_enable_compilation_cache", False)  # JAX_ENABLE_COMPILATION_CACHE=false
+        assert use_compile_cache("auto", str(tmp_path / "b")) is None
+        # a run saved before the key existed, or resumed with another cache, continues
+        cfg = tmp_path / "runs" / "a" / "config.yaml"
+        saved = yaml.safe_load(cfg.read_text())
+        del saved["run"]["compile_cache"]
+        cfg.write_text(yaml.safe_dump(saved))
+        over = ["task=map1", "agent=dqn", "resume=true"] + TINY
+        assert fake_run(tmp_path / "runs" / "a", over) == fake_run(
+            tmp_path / "runs" / "a", over + ["run.compile_cache=off"]
+        )
+    finally:
+        jax.config.update("jax_compilation_cache_dir", named)
+        jax.config.update("jax_enable_compilation_cache", enabled)
+
+
 # ---- Hydra app: runs and sweeps ---------------------------------------------------------------
 
 

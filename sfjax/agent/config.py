@@ -211,6 +211,10 @@ class RunConfig:
     # end does not wait for the final tests' compiles; the next stage's programs (for its
     # abstract_state()) and its A* test are queued behind them, done while this stage trains.
     background_compile: bool = True
+    # JAX's persistent compilation cache: "auto" (a directory .jaxcache beside the run directory,
+    # shared by the runs and sweep jobs there, unless JAX_COMPILATION_CACHE_DIR or JAX's config
+    # names one already), "off", or a directory. A second run of the same shapes loads its programs.
+    compile_cache: str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""Compiling a stage's programs in worker threads while the main thread runs (run.background_compile)."""
+"""Compiling a stage's programs in worker threads while the main thread runs (run.background_compile),
+and where compiled programs are kept between runs (run.compile_cache)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,28 @@ import os
 from sfjax.agent.stage import CompileJobs
 
 log = logging.getLogger("sfjax.train")
+
+
+CACHE_DIR = ".jaxcache"
+
+
+def use_compile_cache(setting: str, run_dir: str) -> str | None:
+    """Point JAX's persistent compilation cache where run.compile_cache says, before the run's first
+    compile; returns the directory in use (None: off). "auto" keeps a directory the caller named
+    (JAX_COMPILATION_CACHE_DIR, jax.config) and else uses CACHE_DIR beside the run directory, so the
+    runs and sweep jobs under one parent share their programs."""
+    import jax
+
+    if setting == "off" or not jax.config.jax_enable_compilation_cache:
+        return None
+    named = jax.config.jax_compilation_cache_dir
+    if setting == "auto":
+        if named:
+            return named
+        setting = os.path.join(os.path.dirname(os.path.abspath(run_dir)), CACHE_DIR)
+    if setting != named:
+        jax.config.update("jax_compilation_cache_dir", setting)
+    return setting
 
 
 class BackgroundCompiler:

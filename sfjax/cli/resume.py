@@ -13,6 +13,7 @@ from sfjax.cli.compose import CONFIG, TRAIN_KEYS, ConfigError, Setup, _plain, bu
 from sfjax.cli.stop import STOP_SIGNALS, STOPPED_RC, Stopped, StopRequest  # noqa: F401 - their old home
 
 RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra")  # may differ on resume: change nothing computed
+RUN_FREE = ("compile_cache",)  # run.* keys a resume takes from the command line, not from the run
 
 
 def has_run(run_dir: str) -> bool:
@@ -30,7 +31,7 @@ def _explicit_train_overrides() -> list[str] | None:
     if not HydraConfig.initialized():
         return None
     keys = [o.split("=", 1)[0].lstrip("+~") for o in HydraConfig.get().overrides.task]
-    return [k for k in keys if k.split(".")[0] not in RESUME_FREE]
+    return [k for k in keys if k.split(".")[0] not in RESUME_FREE and k not in [f"run.{r}" for r in RUN_FREE]]
 
 
 def _diff(a, b, prefix=""):
@@ -53,6 +54,8 @@ def _saved_config(cfg, run_dir: str):
     now = train_config(cfg)
     if saved.get("trainer") is None:
         saved["trainer"] = now["trainer"]
+    # where compiled programs are kept is the command line's to say, whatever the run saved
+    saved["run"] = {**(saved.get("run") or {}), **{k: now["run"][k] for k in RUN_FREE if k in now["run"]}}
     if now != saved and _explicit_train_overrides() != []:
         diffs = _diff(saved, now)
         raise ConfigError(
