@@ -949,9 +949,7 @@ NET_FAST = dataclasses.replace(NET, dtype="bfloat16", conv_impl="matmul", decode
         ("sf_rl", NET, "float32"),
         # the paper's form learns the maze too; its run is the longest: -m slow
         pytest.param("sf_rl_paper", NET, "float32", marks=pytest.mark.slow),
-        # DQN's own learning run: -m slow (the default run's SF-RL run trains the same env, replay,
-        # acting and target copies, and the Huber Q loss DQN minimises; test_losses checks DQN's loss)
-        pytest.param("dqn", NET, "float32", marks=pytest.mark.slow),
+        ("dqn", NET, "float32"),
         # the reduced-precision runs: -m slow
         pytest.param("sf_rl", NET_FAST, "float32", marks=pytest.mark.slow),
         pytest.param("sf_rl", NET_FAST, "bfloat16", marks=pytest.mark.slow),
