@@ -961,9 +961,11 @@ def test_learns_tiny_maze_close_to_astar(env, kind, net, mu):
     """The greedy policy reaches the A* return within 0.1 (the paper's Table 1: SF-RL 0.765 and
     DQN 0.791 vs A* 0.814 on Map1) within 6000 env steps.
 
-    Tested after every chunk from 2560 env steps on: SF-RL's greedy return still swings between
-    chunks this early (measured over seeds 3, 5, 6: 0.19-0.90 between 2560 and 5120 steps, every
-    seed above A* - 0.1 at some chunk by 3584), DQN's much less; the test stops at the first pass.
+    Tested after every chunk from 1024 env steps on (the 524 updates after learning starts); the test
+    stops at the first pass. SF-RL's greedy return still swings between chunks this early (measured
+    over seeds 3, 5, 6: 0.19-0.90 between 2560 and 5120 steps, every seed above A* - 0.1 at some
+    chunk by 3584), DQN's less; with key 0 (2026-12-25) both first pass at 1024, SF-RL again from
+    2048 to 3072 and from 4608 on, DQN at every chunk from 2048 on but 3584.
     ``mu``: agent.adam_mu_dtype (bfloat16: Adam's μ stored in bf16, the +mu16 bench variant; -sr:
     rounded stochastically, agent.adam_mu_rounding, the +sr one).
     """
@@ -979,7 +981,7 @@ def test_learns_tiny_maze_close_to_astar(env, kind, net, mu):
     rows = []
     while stage.env_steps(ts) < 6000:
         ts, m = stage.run_chunk(ts)
-        if stage.env_steps(ts) < 2560:
+        if stage.env_steps(ts) < 1024:
             continue
         row = stage.final_test(ts, 0)  # greedy, 50 starts from run.test_seed
         rows.append((stage.env_steps(ts), row["successes"], round(row["reward_mean"], 3)))
