@@ -16,7 +16,9 @@ def slow_except(cases, keep):
 # The suite compiles at LLVM's -O0 (conftest.py): right for programs run a few times, not for a
 # learning test's chunk, which runs thousands of updates. On the 2-core CPU (2026-12-25) one
 # update of the tiny-maze SF-RL learning test took 39 ms at -O0 and 10 ms at -O1; its chunk
-# compiled in about 26 s and 40 s.
+# compiled in about 26 s and 40 s; `SFJAX_TEST_JAXCACHE=off python -m pytest -n 0
+# "tests/test_trainer.py::test_learns_tiny_maze_close_to_astar[sf_rl]"` took 116 s without
+# run_heavy and 91 s with it (then checking from 2,560 env steps).
 RUN_HEAVY_OPTIONS = {"xla_backend_optimization_level": 1, "xla_llvm_disable_expensive_passes": True}
 
 
