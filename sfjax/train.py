@@ -23,7 +23,7 @@ from sfjax import report, runlog
 from sfjax.cli.compose import CONFIG, CONFIG_DIR, ConfigError, check_overrides, import_trainer, integer_literals
 from sfjax.cli.compile_ahead import use_compile_cache
 from sfjax.cli.compose import Setup
-from sfjax.cli.loop import Loop
+from sfjax.cli.loop import LOSS_KEYS, Loop
 from sfjax.cli.resume import prepare
 from sfjax.cli.stop import Stopped, StopRequest, stopped_line
 
@@ -45,9 +45,7 @@ class Console:
         elif event == "train":
             k = row["stage"]
             # SF-RL Eq. 6 (Eq. 7 in omega stages), DQN, supervised
-            losses = [
-                key for key in ("sf_td", "reward_loss", "dqn", "ce", "loss") if isinstance(row.get(key), (int, float))
-            ]
+            losses = [key for key in LOSS_KEYS if isinstance(row.get(key), (int, float))]
             postfix = {losses[0]: row[losses[0]]} if losses else {}
             if self.last_eval is not None:
                 postfix["test_reward"] = self.last_eval

@@ -12,8 +12,13 @@ from sfjax import runlog
 from sfjax.cli.compose import CONFIG, TRAIN_KEYS, ConfigError, Setup, _plain, build, drop_retired, train_config
 from sfjax.cli.stop import STOP_SIGNALS, STOPPED_RC, Stopped, StopRequest  # noqa: F401 - their old home
 
-RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra")  # may differ on resume: change nothing computed
-RUN_FREE = ("compile_cache",)  # run.* keys a resume takes from the command line, not from the run
+# may differ on resume, change nothing computed: sections, and keys of a run section (a resume takes
+# those from the command line, whatever the run saved: run.compile_cache, where programs are cached)
+RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra", "run.compile_cache")
+
+
+def _resume_free(key: str) -> bool:
+    return any(key == f or key.startswith(f + ".") for f in RESUME_FREE)
 
 
 def has_run(run_dir: str) -> bool:
@@ -31,7 +36,7 @@ def _explicit_train_overrides() -> list[str] | None:
     if not HydraConfig.initialized():
         return None
     keys = [o.split("=", 1)[0].lstrip("+~") for o in HydraConfig.get().overrides.task]
-    return [k for k in keys if k.split(".")[0] not in RESUME_FREE and k not in [f"run.{r}" for r in RUN_FREE]]
+    return [k for k in keys if not _resume_free(k)]
 
 
 def _diff(a, b, prefix=""):
@@ -54,8 +59,9 @@ def _saved_config(cfg, run_dir: str):
     now = train_config(cfg)
     if saved.get("trainer") is None:
         saved["trainer"] = now["trainer"]
-    # where compiled programs are kept is the command line's to say, whatever the run saved
-    saved["run"] = {**(saved.get("run") or {}), **{k: now["run"][k] for k in RUN_FREE if k in now["run"]}}
+    for section, key in (f.split(".", 1) for f in RESUME_FREE if "." in f):
+        if key in (now.get(section) or {}):
+            saved[section] = {**(saved.get(section) or {}), key: now[section][key]}
     if now != saved and _explicit_train_overrides() != []:
         diffs = _diff(saved, now)
         raise ConfigError(
