@@ -103,6 +103,7 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
             "bfloat16-matmul,bfloat16-matmul-gemm",
             "--breakdown",
             "--unfused",
+            "--cost",
             "--profile",
             str(tmp_path / "prof"),
             "--hlo",
@@ -134,6 +135,11 @@ def test_bench_train_writes_updates_per_s_for_each_k(tmp_path, monkeypatch):
     assert u["fused_update"] is False and u["seeds"] == 2 and recs["train.sf.updates_per_s.1seed.unfused"]["value"] > 0
     ratio = recs["train.sf.fused_over_unfused"]["value"]
     assert abs(ratio - recs["train.sf.updates_per_s"]["value"] / u["value"]) < 1e-9 * ratio
+    flops = recs["train.sf.flops_per_update"]["value"]  # --cost: XLA's count, a seed's share
+    assert flops > 0 and recs["train.sf.bytes_per_update"]["value"] > 0
+    for v in ("bfloat16-matmul", "bfloat16-matmul-gemm"):  # each variant's rate times the same FLOPs
+        want = recs[f"train.sf.updates_per_s.{v}"]["value"] * flops / 1e12
+        assert abs(recs[f"train.sf.tflop_per_s.{v}"]["value"] - want) < 1e-9 * want
     for part in ("sample", "eq6", "eq7", "fused", "decoder", "adam"):  # --breakdown: the default's parts, 1 and K seeds
         assert recs[f"train.sf.part.{part}"]["value"] > 0 and recs[f"train.sf.part.{part}.2seeds"]["n"] == 2
     assert recs["train.sf.part.decoder.2seeds.bfloat16-matmul-gemm"]["value"] > 0  # the other variant's decoder

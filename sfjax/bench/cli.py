@@ -140,6 +140,12 @@ def main(argv=None):
     p.add_argument(
         "--hlo", default=None, metavar="DIR", help="train: write the compiled HLO of the K-seed update to DIR"
     )
+    p.add_argument(
+        "--cost",
+        action="store_true",
+        help="train: also record the K-seed update's FLOPs and bytes as XLA counts them "
+        "(the default network), and each variant's TFLOP/s at its measured rate",
+    )
     p.add_argument("--no-chunks", action="store_true", help="train: skip the trainer-chunk env-steps/s records")
     p.add_argument(
         "--no-1seed",

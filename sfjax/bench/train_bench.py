@@ -13,6 +13,11 @@ What is timed is exactly what ``sfjax.agent.trainer`` runs, not a re-implementat
   ``agent.fused_update=False`` (Eq. 6 and Eq. 7 as two passes on two batches), and
   ``train.sf.fused_over_unfused``, the K-seed ratio.
 * with ``--breakdown``, ``train.sf.part.*``: the update's parts timed alone (see ``_breakdown``).
+* with ``--cost``, ``train.sf.flops_per_update`` and ``train.sf.bytes_per_update``: one seed's share
+  of the default network's K-seed update as XLA's cost analysis of the compiled program counts it on
+  this backend (a GEMM's 2mnk; every variant does the same arithmetic, while its bytes differ), and
+  ``train.sf.tflop_per_s[.VARIANT]``: each variant's K-seed rate times those FLOPs, the arithmetic
+  rate to set against the card's peak (``train.sf.gb_per_s`` likewise for the default's bytes).
 * with ``--hlo DIR``: the compiled HLO of the default K-seed update (``DIR/update_k<K>.hlo.txt.gz``;
   its fusion names are the profile's kernel names).
 * with ``--profile DIR``: a JAX profiler trace of ``--updates`` K-seed updates in DIR and its
@@ -190,6 +195,8 @@ def _run(args, command, record, timeit, failed):
         got = None
         for i, k in enumerate(seeds):
             tk = timeit(updates(learner, True), _tree_broadcast(vts, k), reps=reps)
+            if i == 0:
+                rates[name] = k * n_upd / tk
             if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default)
                 got = k * n_upd / tk
             for tag in tags:
@@ -209,6 +216,7 @@ def _run(args, command, record, timeit, failed):
         return got
 
     fused_k = None
+    rates = {}  # variant -> its K-seed updates/s (for --cost)
     # in the order asked for: where a device command may be cut short, the first ones come back
     for name in chosen:
         try:
@@ -222,6 +230,9 @@ def _run(args, command, record, timeit, failed):
             continue
         if got is not None:
             fused_k = got
+
+    if getattr(args, "cost", False):
+        yield from _cost(agent, default, env, ts, K, rates, fused_k, maze, command, record)
 
     if getattr(args, "unfused", False):  # the reference: the two SGD steps as two passes
         # the two passes are the paper's update: its form (a target copy of ψ alone, no Q loss)
@@ -321,6 +332,28 @@ def _run(args, command, record, timeit, failed):
     yield (
         record(f"train.sf.env_steps_per_s.{K}seeds", K * chunk / sec, "env-steps/s", K, maze, command, seeds=K, **extra)
     )
+
+
+def _cost(agent, net, env, ts, K, rates, base_rate, maze, command, record):
+    """``--cost``: the default network's K-seed update (one vmapped call) as XLA's cost analysis of
+    the compiled program counts it, per seed, and each timed variant's arithmetic rate."""
+    from sfjax.agent import trainer, update as U
+
+    learner = U.SFLearner(agent, trainer.build_model(agent, net, env), 0)
+    compiled = jax.jit(jax.vmap(learner.update)).lower(_tree_broadcast(learner.kept(ts), K)).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost  # a list of one dict on older jax
+    flops, nbytes = float(cost["flops"]) / K, float(cost["bytes accessed"]) / K
+    extra = dict(batch=agent.batch_size, dtype=net.dtype, conv_impl=net.conv_impl, seeds=K, counted_by="xla")
+    yield record("train.sf.flops_per_update", flops, "FLOP", K, maze, command, **extra)
+    yield record("train.sf.bytes_per_update", nbytes, "bytes", K, maze, command, **extra)
+    print(f"  cost: {flops / 1e9:.2f} GFLOP and {nbytes / 1e6:.1f} MB a seed's update (XLA's count)", flush=True)
+    for name, rate in rates.items():
+        yield record(f"train.sf.tflop_per_s.{name}", rate * flops / 1e12, "TFLOP/s", K, maze, command, seeds=K)
+        print(f"  {name}: {rate * flops / 1e12:.1f} TFLOP/s at {rate:,.0f} updates/s", flush=True)
+    if base_rate is not None:
+        yield record("train.sf.tflop_per_s", base_rate * flops / 1e12, "TFLOP/s", K, maze, command, seeds=K)
+        yield record("train.sf.gb_per_s", base_rate * nbytes / 1e9, "GB/s", K, maze, command, seeds=K)
 
 
 def _breakdown(args, command, record, timeit, agent, net, env, ts, K, only=None, tag=""):
