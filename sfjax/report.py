@@ -145,6 +145,36 @@ def other_eq_results(rows: Iterable[dict]) -> list[dict]:
     ]
 
 
+def eps_results(rows: Iterable[dict]) -> list[dict]:
+    """The final tests again at run.final_test_eps (event 'final_test_eps'): Table 1 rows with the
+    method named ``<method> (ε = <ε>)`` (and its old-task equation where it has one)."""
+    return [
+        {
+            **table1(r),
+            "method": f"{r['method']} (ε = {r['eps_eval']:g}"
+            + (f", Eq. {r['old_task_eq']})" if r.get("old_task_eq") and r["test_map"] != r["map"] else ")"),
+        }
+        for r in rows
+        if r.get("event") == "final_test_eps"
+    ]
+
+
+def _more_tests_markdown(other_eq: Sequence[dict], eps: Sequence[dict]) -> str:
+    """table1.md's tables under Table 1: the other test-time equation's rows, the ε rows."""
+    out = ""
+    if other_eq:
+        out += (
+            "\nSF-RL old tasks with the other test-time equation (the table above uses "
+            "agent.old_task_eq; Eq. 8: live heads, Eq. 9: preserved heads):\n\n" + table1_markdown(other_eq)
+        )
+    if eps:
+        out += (
+            "\nThe same final tests ε-greedy at run.final_test_eps (the table above: agent.eps_eval) where a "
+            "greedy policy that loops in place fails for the whole step limit:\n\n" + table1_markdown(eps)
+        )
+    return out
+
+
 def write_results(run_dir: str | os.PathLike, rows: Sequence[dict]) -> str:
     path = os.path.join(run_dir, RESULTS)
     tmp = path + ".tmp"
@@ -936,13 +966,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         fig4_out, argv = argv[1], argv[2:]
     combine = table1_out is not None or fig4_out is not None  # write only the combined files
     combined_runs = []
-    combined, combined_other = [], []
+    combined, combined_other, combined_eps = [], [], []
     for root in argv:
         runs = find_runs(root)
         if not runs:
             print(f"sfjax.report: error: no run (a directory with {runlog.METRICS}) under {root}", file=sys.stderr)
             return 2
-        loaded, all_rows, other_eq = [], [], []
+        loaded, all_rows, other_eq, eps = [], [], [], []
         for d in runs:
             cfg, rows = load_run(d)
             if not combine:
@@ -955,22 +985,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                 )
             loaded.append((cfg, rows))
             other_eq += other_eq_results(rows)
+            eps += eps_results(rows)
             rows_d = results(rows)
             all_rows += rows_d
             print(f"{d}: {len(rows_d)} result rows")
         all_rows = one_astar_per_map(all_rows)
         combined += all_rows
         combined_other += other_eq
+        combined_eps += eps
         combined_runs += loaded
         if not combine and (len(runs) > 1 or os.path.abspath(runs[0]) != os.path.abspath(root)):
             with open(os.path.join(root, "table1.md"), "w", encoding="utf-8") as f:
-                f.write(table1_markdown(all_rows))
-                if other_eq:
-                    f.write(
-                        "\nSF-RL old tasks with the other test-time equation (the table above uses "
-                        "agent.old_task_eq; Eq. 8: live heads, Eq. 9: preserved heads):\n\n"
-                    )
-                    f.write(table1_markdown(other_eq))
+                f.write(table1_markdown(all_rows) + _more_tests_markdown(other_eq, eps))
             with open(os.path.join(root, RESULTS), "w", encoding="utf-8") as f:
                 json.dump(all_rows, f, indent=1)
             _write_fig4(root, loaded)
@@ -983,13 +1009,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with open(table1_out, "w", encoding="utf-8") as f:
             json.dump(combined, f, indent=1)
         with open(table1_out[: -len(".json")] + ".md", "w", encoding="utf-8") as f:
-            f.write(table1_markdown(combined))
-            if combined_other:
-                f.write(
-                    "\nSF-RL old tasks with the other test-time equation (Eq. 8: live heads, "
-                    "Eq. 9: preserved heads):\n\n"
-                )
-                f.write(table1_markdown(combined_other))
+            f.write(table1_markdown(combined) + _more_tests_markdown(combined_other, combined_eps))
         print(table1_out)
     return 0
 

@@ -463,7 +463,11 @@ class FakeSFStage(FakeStage):
 
     def final_test(self, ts, task, eq=None):
         row = super().final_test(ts, task)
+        row = {**row, "successes": row["successes"] - 2 * ts.get("eps", 0)}  # at ε: two episodes fewer
         return {**row, "successes": row["successes"] - 1} if eq == 9 else row
+
+    def with_test_eps(self, ts, eps):
+        return {**ts, "eps": 1}
 
 
 def test_old_tasks_are_also_tested_with_the_other_equation(tmp_path, stub_env):
@@ -478,9 +482,19 @@ def test_old_tasks_are_also_tested_with_the_other_equation(tmp_path, stub_env):
     assert [(r["task"], r.get("old_task_eq")) for r in main] == [(0, 8), (1, None)]
     assert [(r["stage"], r["task"], r["old_task_eq"]) for r in other] == [(1, 0, 9)]
     assert other[0]["successes"] == main[0]["successes"] - 1
+    # run.final_test_eps (0.05 by default): every final test again at that ε, the configured equation
+    eps = [r for r in rows if r["event"] == "final_test_eps"]
+    assert [(r["stage"], r["task"], r["eps_eval"], r.get("old_task_eq")) for r in eps] == [
+        (0, 0, 0.05, None),
+        (1, 0, 0.05, 8),
+        (1, 1, 0.05, None),
+    ]
+    assert [r["successes"] for r in eps if r["stage"] == 1] == [r["successes"] - 2 for r in main]
     assert report.main([str(tmp_path / "sweep")]) == 0
     table = open(tmp_path / "sweep" / "table1.md").read()
     assert "| map1 | sf_rl_transfer (Eq. 9) | map1 / map2 |" in table
+    assert "| map1 | sf_rl_transfer (ε = 0.05, Eq. 8) | map1 / map2 |" in table
+    assert "| map2 | sf_rl_transfer (ε = 0.05) | map1 / map2 |" in table
 
 
 def test_report_table1_combines_roots_and_writes_nothing_else(tmp_path, stub_env):
@@ -764,10 +778,10 @@ def test_compile_cache_beside_the_run_dir_unless_one_is_named(tmp_path, stub_env
         assert use_compile_cache(mine, str(tmp_path / "b")) == mine == jax.config.jax_compilation_cache_dir
         jax.config.update("jax_enable_compilation_cache", False)  # JAX_ENABLE_COMPILATION_CACHE=false
         assert use_compile_cache("auto", str(tmp_path / "b")) is None
-        # a run saved before the key existed, or resumed with another cache, continues
+        # a run saved before the key existed (or run.final_test_eps), or resumed with another cache, continues
         cfg = tmp_path / "runs" / "a" / "config.yaml"
         saved = yaml.safe_load(cfg.read_text())
-        del saved["run"]["compile_cache"]
+        del saved["run"]["compile_cache"], saved["run"]["final_test_eps"]
         cfg.write_text(yaml.safe_dump(saved))
         over = ["task=map1", "agent=dqn", "resume=true"] + TINY
         assert fake_run(tmp_path / "runs" / "a", over) == fake_run(

@@ -203,6 +203,10 @@ class RunConfig:
     eval_envs: int = 64
     final_test_episodes: int = 50  # (paper) 50 random starts
     test_seed: int = 12345  # the final test's starts come from this seed, never seen in training
+    # Every final test again, ε-greedy at this ε (event final_test_eps; null: not run). The paper
+    # gives no test ε; at agent.eps_eval=0 a policy that loops in place fails for the map's whole
+    # step limit, and this second test shows how many failures are such loops.
+    final_test_eps: Optional[float] = 0.05
     chunk_steps: int = 2000  # env steps per jitted chunk (a thin Python loop logs between chunks)
     seed: int = 0
     num_seeds: int = 1  # seeds vmapped into one program
@@ -289,6 +293,8 @@ def validate(agent: AgentConfig, net: NetworkConfig, run: RunConfig, task: TaskC
     for key in ("num_envs", "steps_per_stage", "eval_every", "chunk_steps", "num_seeds"):
         if getattr(run, key) < 1:
             raise ValueError(f"run.{key} must be >= 1, got {getattr(run, key)}")
+    if run.final_test_eps is not None and not 0.0 <= run.final_test_eps <= 1.0:
+        raise ValueError(f"run.final_test_eps={run.final_test_eps} must be in [0, 1], or null (not run)")
     if run.stage_steps is not None:
         if len(run.stage_steps) != len(task.stages):
             raise ValueError(

@@ -47,6 +47,12 @@ class OldTaskEqs(Protocol):
 
 
 @runtime_checkable
+class TestEpsilon(Protocol):
+    def with_test_eps(self, ts, eps: float) -> Any:
+        """``ts`` whose tests act ε-greedy at ``eps`` (run.final_test_eps), the same programs."""
+
+
+@runtime_checkable
 class WeightCopy(Protocol):
     """A stage that keeps a working copy of the weights, and can restore a checkpoint without one."""
 

@@ -726,6 +726,11 @@ class Stage:
             return rollout.EpisodeStats(*stats).summary()
         return [rollout.EpisodeStats(*(x[s] for x in stats)).summary() for s in range(self.num_seeds)]
 
+    def with_test_eps(self, ts: TrainState, eps: float) -> TrainState:
+        """``ts`` whose tests act at ε = ``eps`` (hp['eps_eval'] is an argument of the test
+        programs, so nothing compiles again; the product keeps the value's sharding)."""
+        return ts.replace(hp={**ts.hp, "eps_eval": ts.hp["eps_eval"] * 0 + eps})
+
     def _final_test_fn(self, task: int, eq: Optional[int] = None):
         """The jitted final-test program of (task, eq), made once."""
         self.task_env(task)

@@ -27,7 +27,7 @@ import numpy as np
 
 from sfjax import members as M, report, runlog
 from sfjax.agent import config as C
-from sfjax.agent.stage import AbstractState, OldTaskEqs, WeightCopy
+from sfjax.agent.stage import AbstractState, OldTaskEqs, TestEpsilon, WeightCopy
 from sfjax.cli.compile_ahead import BackgroundCompiler
 from sfjax.cli.compose import ConfigError, Setup
 from sfjax.cli.memory import check_state_memory
@@ -542,13 +542,19 @@ class Loop:
         """The Table 1 test of task i after stage k. An SF-RL old task (i < k with task slots) is
         also tested with the other test-time equation (Eq. 8 live heads / Eq. 9 preserved heads),
         as event 'final_test_other_eq' rows: the table uses agent.old_task_eq, the other shows
-        whether the old task's solution survives in the preserved head."""
+        whether the old task's solution survives in the preserved head. With run.final_test_eps,
+        the test again at that ε (event 'final_test_eps')."""
         pre, tr = self.where(k)
         eqs = tuple(stage.old_task_eqs(i)) if isinstance(stage, OldTaskEqs) else ()  # the configured one first
-        for n, eq in enumerate(eqs or (None,)):
-            out = stage.final_test(ts, i) if n == 0 else stage.final_test(ts, i, eq=eq)
-            event = "final_test" if n == 0 else "final_test_other_eq"
-            extra = {} if eq is None else {"old_task_eq": eq}
+        tests = [("final_test", ts, None, {})]
+        tests += [("final_test_other_eq", ts, eq, {"old_task_eq": eq}) for eq in eqs[1:]]
+        eps = self.s.run.final_test_eps
+        if eps is not None and isinstance(stage, TestEpsilon):
+            tests.append(("final_test_eps", stage.with_test_eps(ts, eps), None, {"eps_eval": eps}))
+        for event, ts_i, eq, extra in tests:
+            out = stage.final_test(ts_i, i) if eq is None else stage.final_test(ts_i, i, eq=eq)
+            if eqs and event != "final_test_other_eq":
+                extra = {**extra, "old_task_eq": eqs[0]}
             for m, r in zip(self.members(), self.per_seed(out)):
                 row = dict(event=event, stage=k, map=self.s.maps[k], task=i, **self._at(meta), test_map=self.s.maps[i])
                 if self.s.members and any(x.hparams for x in self.s.members):  # a sweep: the member's label

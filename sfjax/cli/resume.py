@@ -13,8 +13,9 @@ from sfjax.cli.compose import CONFIG, TRAIN_KEYS, ConfigError, Setup, _plain, bu
 from sfjax.cli.stop import STOP_SIGNALS, STOPPED_RC, Stopped, StopRequest  # noqa: F401 - their old home
 
 # may differ on resume, change nothing computed: sections, and keys of a run section (a resume takes
-# those from the command line, whatever the run saved: run.compile_cache, where programs are cached)
-RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra", "run.compile_cache")
+# those from the command line, whatever the run saved: run.compile_cache, where programs are cached;
+# run.final_test_eps, a second final test beside the first)
+RESUME_FREE = ("resume", "shard", "log", "checkpoint", "hydra", "run.compile_cache", "run.final_test_eps")
 
 
 def _resume_free(key: str) -> bool:
