@@ -465,7 +465,7 @@ def test_omega_transfer_trains_only_omega(env, sf0_history):
         _assert_equal(last.params[key], init.params[key])
     assert not np.array_equal(last.params["omega"]["w"], init.params["omega"]["w"])
     _assert_equal(last.memory, init.memory)
-    assert set(stage.learner.loss_keys) == {"reward_loss"}  # no SF step, no decoder
+    assert set(stage.learner.loss_keys) == {"reward_loss", "feat_grad_norm", "feat_clipped"}  # no SF step, no decoder
 
 
 @pytest.mark.parametrize(
@@ -625,7 +625,7 @@ def test_sf_q_weight_adds_dqn_loss_on_psi_omega_into_phi(request, which):
     stage, s = _sf_stage_and_last_state(request, which)
     L0 = U.SFLearner(dataclasses.replace(stage.agent, sf_q_weight=0.0), stage.model, stage.k)
     L1 = U.SFLearner(dataclasses.replace(L0.agent, sf_q_weight=2.0), L0.model, L0.k)
-    assert L1.loss_keys == L0.loss_keys + ("sf_q",)
+    assert set(L1.loss_keys) == set(L0.loss_keys) | {"sf_q"}
     batch = U.with_arrival(replay_lib.sample(s.replay, jax.random.PRNGKey(7), UNIT.batch_size), s.next_frames)
     ob = (
         U.arrival_reward_data(
@@ -841,6 +841,8 @@ def test_dqn_fix_features_vmapped_seeds_fractional_update_ratio(dqn_fix):
         due = max(0, 3 * i - agent.learning_starts) // agent.update_every
         np.testing.assert_array_equal(m["updates"], [due, due])
         assert m["dqn"].shape == (2,)
+        if int(m["chunk_updates"][0]):  # the trained leaves' gradient norm (grad_stats), per seed
+            assert (np.asarray(m["q_grad_norm"]) > 0).all() and m["q_clipped"].shape == (2,)
     assert [int(m["chunk_updates"][0]) for m in metrics] == [0, 0, 1, 2, 1]
     _assert_equal(init.params, _host(prev.params))  # finetune / fix_features start from k-1
     for name, p in last.params["phi"].items():
@@ -995,3 +997,18 @@ def test_learns_tiny_maze_close_to_astar(env, kind, net, mu):
             break
     else:
         pytest.fail(f"{kind} did not reach A* {opt.reward_mean:.3f} - 0.1: (env steps, successes, return) = {rows}")
+
+
+@pytest.mark.parametrize("clip", [0.0, 1.0, 1e6])
+def test_grad_stats_say_when_the_clip_scales_the_step(clip):
+    """``{name}_grad_norm`` is optax's global norm of the gradient; ``{name}_clipped`` is 1 exactly
+    where optax's clip_by_global_norm changes the gradient (0 without a clip)."""
+    import optax
+
+    from sfjax.agent import update as U
+
+    g = {"a": jnp.full((3, 4), 0.25), "b": {"c": jnp.arange(5.0, dtype=jnp.bfloat16)}}  # norm 5.74
+    out = U.grad_stats("sf", g, clip)
+    np.testing.assert_allclose(float(out["sf_grad_norm"]), float(optax.tree.norm(g)), rtol=1e-6)
+    changed = clip > 0 and not np.allclose(optax.clip_by_global_norm(clip).update(g, None)[0]["a"], g["a"])
+    assert float(out["sf_clipped"]) == float(changed) and set(out) == {"sf_grad_norm", "sf_clipped"}

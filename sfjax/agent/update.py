@@ -163,6 +163,14 @@ def _as_dtypes(grads: PyTree, like: PyTree) -> PyTree:
     return jax.tree_util.tree_map(lambda g, p: g.astype(p.dtype), grads, like)
 
 
+def grad_stats(name: str, grads: PyTree, clip: float) -> dict:
+    """``{name}_grad_norm``: the global norm of one objective's gradient before its clip, and
+    ``{name}_clipped``: 1.0 where it exceeds ``agent.grad_clip`` (the clip then scales the step
+    down; a chunk's mean is the share of its updates clipped). 0 for no clip: never clipped."""
+    norm = jnp.sqrt(sum(jnp.sum(jnp.square(g.astype(f32))) for g in jax.tree_util.tree_leaves(grads)))
+    return {f"{name}_grad_norm": norm, f"{name}_clipped": (norm > clip).astype(f32) if clip else jnp.zeros((), f32)}
+
+
 def _adam_of(agent) -> Adam:
     """The learner's optimiser step from ``agent.adam_mu_dtype`` and ``adam_mu_rounding``."""
     return Adam(
@@ -251,6 +259,8 @@ class SFLearner(_WeightCopy):
         keys = (["sf_td"] if self.train_psi else []) + ["reward_loss"]
         keys += (["recon"] if self.recon else []) + (["b_reg"] if self.b_term else [])
         keys += ["sf_q"] if self.q_weight else []
+        grads = (["sf"] if self.train_psi else []) + ["feat"]  # the two clipped Adam steps (grad_stats)
+        keys += [f"{g}_{x}" for g in grads for x in ("grad_norm", "clipped")]
         self.loss_keys = tuple(keys)
 
     # ---- construction ---------------------------------------------------------------------
@@ -425,7 +435,7 @@ class SFLearner(_WeightCopy):
             g = _as_dtypes(g, params["psi"])
             new_psi, opt["sf"] = self.opt.step(g, opt["sf"], params["psi"], hp["lr"], slot_mask["psi"], live["psi"])
             params = {**params, "psi": new_psi}
-            losses["sf_td"] = loss
+            losses.update(sf_td=loss, **grad_stats("sf", g, agent.grad_clip))
         B = agent.batch_size
         rb = arrival_reward_data(replay_lib.sample(ts.replay, k_r, B), ts.next_frames)
         goal = self.goal_batch(ts, k_r)
@@ -449,7 +459,7 @@ class SFLearner(_WeightCopy):
             {key: live[key] for key in self.feat_keys},
         )
         params = {**params, **new_p}
-        losses.update(terms)
+        losses.update(terms, **grad_stats("feat", g, agent.grad_clip))
         return self._finish(ts, params, opt, rng, losses, live)
 
     def goal_batch(self, ts, key) -> Optional[replay_lib.RewardBatch]:
@@ -569,7 +579,9 @@ class SFLearner(_WeightCopy):
             {key: live[key] for key in self.feat_keys},
         )
         params = {**params, **new_p, "psi": new_psi}
-        return self._finish(ts, params, opt, rng, {"sf_td": l_sf, **terms}, live)
+        clip = self.agent.grad_clip
+        stats = {**grad_stats("sf", g_psi, clip), **grad_stats("feat", g_feat, clip)}
+        return self._finish(ts, params, opt, rng, {"sf_td": l_sf, **terms, **stats}, live)
 
 
 class DQNLearner(_WeightCopy):
@@ -586,7 +598,7 @@ class DQNLearner(_WeightCopy):
             if self.transfer == "fix_features"
             else self.opt.tx
         )
-        self.loss_keys = ("dqn", "q_mean")
+        self.loss_keys = ("dqn", "q_mean", "q_grad_norm", "q_clipped")
 
     def init_params(self, rng, obs):
         return self.model.init(init_key(rng), obs)["params"]
@@ -641,7 +653,14 @@ class DQNLearner(_WeightCopy):
         ts = ts.replace(
             params=params, target_params=target, opt_state={"q": opt_q}, rng=rng, updates=updates, compute_params=copy
         )
-        return ts, {"dqn": loss.astype(f32), "q_mean": q_mean.astype(f32)}
+        trained = g  # the leaves the clip sees: DQN-FixFeature's frozen layers are outside it
+        if self.transfer == "fix_features":
+            labels = tasks.trainable_labels(g, "fix_features")
+            trained = [
+                x for x, lab in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(labels)) if lab == "train"
+            ]
+        stats = grad_stats("q", trained, self.agent.grad_clip)
+        return ts, {"dqn": loss.astype(f32), "q_mean": q_mean.astype(f32), **stats}
 
 
 class SupervisedLearner(_WeightCopy):
