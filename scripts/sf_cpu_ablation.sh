@@ -13,19 +13,29 @@ import glob, json, sys
 
 import numpy as np
 
+from sfjax.report import mean_ci, welch
+
 cells = {}
 for f in sorted(glob.glob(sys.argv[1] + "/map4_live_*_s*.json")):
     cell = f.split("map4_live_")[1].rsplit("_s", 1)[0]
     (res,) = json.load(open(f))["results"].values()
     cells.setdefault(cell, []).append(res)
 bins = ("1-1", "2-3", "4-7", "8-1000000")
-print("| cell | seeds | final successes | greedy Q max by steps to the goal: 1, 2-3, 4-7, 8+ (mean [min, max] over seeds) |")
-print("|---|---|---|---|")
+# the fall of greedy Q from one step to 8+ steps from the goal, per seed (V*: 1.00 -> 0.36, a fall of 0.64)
+fall = lambda rs: [p["by_steps_to_goal"][bins[0]]["q_max_mean"] - p["by_steps_to_goal"][bins[-1]]["q_max_mean"] for r in rs for p in r["poses"]]
+ref = fall(cells["learn"]) if "learn" in cells else None
+print("| cell | seeds | final successes | greedy Q max by steps to the goal: 1, 2-3, 4-7, 8+ (mean [min, max] over seeds) "
+      "| Q's fall from 1 to 8+ steps, mean [95% CI] | t (p) vs learn |")
+print("|---|---|---|---|---|---|")
 for cell, rs in cells.items():
     succ = sum((r["successes"] for r in rs), [])
     q = [[p["by_steps_to_goal"][b]["q_max_mean"] for r in rs for p in r["poses"]] for b in bins]
     qs = "; ".join(f"{np.mean(v):+.2f} [{min(v):+.2f}, {max(v):+.2f}]" for v in q)
-    print(f"| {cell} | {len(succ)} | {', '.join(map(str, succ))} | {qs} |")
+    mu, lo, hi = mean_ci(fall(rs))
+    ci = f"{mu:+.2f}" + (f" [{lo:+.2f}, {hi:+.2f}]" if np.isfinite(lo) else "")
+    w = welch(fall(rs), ref) if ref is not None and cell != "learn" else None
+    tp = "-" if w is None else f"{w[0]:+.1f} ({w[1]:.2g})"
+    print(f"| {cell} | {len(succ)} | {', '.join(map(str, succ))} | {qs} | {ci} | {tp} |")
 PY
 fi
 out=${1:?usage: scripts/sf_cpu_ablation.sh OUT_DIR [CELL...]}

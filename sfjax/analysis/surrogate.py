@@ -288,7 +288,8 @@ def run_variant(
         if "sf" in kinds:
             stage.keep_next_frames = True  # the goal arrival frames D_R needs (read at trace time)
     ts = stage.init(jax.random.PRNGKey(seed))
-    arrivals, curve, next_eval = {}, [], eval_every
+    arrivals, curve, next_eval, grads = {}, [], eval_every, {}
+    grad_keys = [k for k in stage.learner.loss_keys if k.endswith(("_grad_norm", "_clipped"))]
     while stage.env_steps(ts) < steps:
         ts, met = stage.run_chunk(ts)
         now = stage.env_steps(ts)
@@ -296,6 +297,12 @@ def run_variant(
         n, sr = np.atleast_1d(met["episodes"]), np.atleast_1d(met["success_rate"])
         got = np.where(n > 0, np.round(n * np.nan_to_num(sr)), 0).astype(int)
         arrivals[w] = arrivals.get(w, 0) + got
+        u = np.atleast_1d(met["chunk_updates"]).astype(float)
+        if u.sum():  # each clipped step's gradient norm and clip share, update-weighted over the window
+            g = grads.setdefault(w, {"updates": 0.0})
+            g["updates"] += u
+            for k in grad_keys:
+                g[k] = g.get(k, 0.0) + u * np.nan_to_num(np.atleast_1d(met[k]))
         if now >= next_eval:
             ev = stage.evaluate(ts, jax.random.PRNGKey(10_000 + now), 0)
             curve.append(
@@ -349,6 +356,13 @@ def run_variant(
         diagnosis=diag,
         **out,
         arrivals={f"{w * window}-{(w + 1) * window}": [int(x) for x in v] for w, v in sorted(arrivals.items())},
+        # agent.grad_clip: per window, each step's mean gradient norm before the clip and the share clipped
+        grad_clip={
+            f"{w * window}-{(w + 1) * window}": {
+                k: [round(float(x), 4) for x in g[k] / np.maximum(g["updates"], 1)] for k in grad_keys
+            }
+            for w, g in sorted(grads.items())
+        },
         seconds=round(time.time() - t0, 1),
     )
 
@@ -463,6 +477,8 @@ def main():
         )
         for k, v in res["arrivals"].items():
             print(f"  training arrivals {k}: {v}", flush=True)
+        for k, v in res["grad_clip"].items():
+            print(f"  gradient before the clip {k}: " + ", ".join(f"{a} {b}" for a, b in v.items()), flush=True)
         for i, d in enumerate(res["diagnosis"]):
             print(f"  seed {i}: " + ", ".join(f"{k} {v}" for k, v in d.items()), flush=True)
         for i, d in enumerate(res["poses"]):
