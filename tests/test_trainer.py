@@ -351,14 +351,13 @@ def test_old_task_final_test_with_either_equation(sf_transfer):
     r8, r9 = stage.final_test(init, 0, eq=8), stage.final_test(init, 0, eq=9)
     assert r8 == r9 and r8["episodes"] == UNIT_RUN.final_test_episodes
     last = _dev(states[-1])
-    assert stage.final_test(last, 0) == stage.final_test(last, 0, eq=stage.learner.eq)
+    greedy = stage.final_test(last, 0)
+    assert greedy == stage.final_test(last, 0, eq=stage.learner.eq)
     with pytest.raises(ValueError, match="eq=9 is not one of"):
         stage.final_test(last, 1, eq=9)
     # run.final_test_eps: the same program at another ε (a value of hp, not traced into it)
-    greedy = stage.final_test(last, 1)
-    fn = stage._final_test_fn(1)
-    at_eps = stage.final_test(stage.with_test_eps(last, 1.0), 1)  # ε = 1: the uniform random walk
-    assert fn._cache_size() == 1 and float(last.hp["eps_eval"]) == 0.0
+    at_eps = stage.final_test(stage.with_test_eps(last, 1.0), 0)  # ε = 1: the uniform random walk
+    assert stage._final_test_fn(0)._cache_size() == 1 and float(last.hp["eps_eval"]) == 0.0
     assert at_eps != greedy and at_eps["episodes"] == UNIT_RUN.final_test_episodes
 
 
