@@ -674,7 +674,7 @@ class Stage:
             self._check_seed_keys(r, "evaluate_tasks")
         if len({r.ndim for r in keys}) > 1:
             raise ValueError("evaluate_tasks: give every task one key, or every task [num_seeds] keys, not a mix")
-        keys = jnp.stack(keys)
+        keys = np.stack([np.asarray(r) for r in keys])  # on the host: no one-op program to compile
         out = jax.device_get(self._eval_fn(tasks)(ts.params, ts.memory, ts.hp, keys))
         if self.num_seeds == 1:
             return [{key: (int(v) if key == "episodes" else float(v)) for key, v in o.items()} for o in out]
