@@ -74,6 +74,7 @@ from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from sfjax.agent import losses as L
 from sfjax.agent.adam import Adam, apply_updates, make_adam  # noqa: F401 (re-exported)
@@ -166,8 +167,9 @@ def _as_dtypes(grads: PyTree, like: PyTree) -> PyTree:
 def grad_stats(name: str, grads: PyTree, clip: float) -> dict:
     """``{name}_grad_norm``: the global norm of one objective's gradient before its clip, and
     ``{name}_clipped``: 1.0 where it exceeds ``agent.grad_clip`` (the clip then scales the step
-    down; a chunk's mean is the share of its updates clipped). 0 for no clip: never clipped."""
-    norm = jnp.sqrt(sum(jnp.sum(jnp.square(g.astype(f32))) for g in jax.tree_util.tree_leaves(grads)))
+    down; a chunk's mean is the share of its updates clipped). 0 for no clip: never clipped. The
+    norm is the clip's own expression (optax's clip_by_global_norm), so XLA computes it once."""
+    norm = jnp.sqrt(optax.tree.norm(grads, squared=True))
     return {f"{name}_grad_norm": norm, f"{name}_clipped": (norm > clip).astype(f32) if clip else jnp.zeros((), f32)}
 
 

@@ -195,10 +195,9 @@ def _run(args, command, record, timeit, failed):
         got = None
         for i, k in enumerate(seeds):
             tk = timeit(updates(learner, True), _tree_broadcast(vts, k), reps=reps)
-            if i == 0:
+            if i == 0:  # the K-seed rate; the default's is returned (agent.fused_update, the default)
                 rates[name] = k * n_upd / tk
-            if i == 0 and is_base:  # the default's K-seed rate (agent.fused_update, the default)
-                got = k * n_upd / tk
+                got = rates[name] if is_base else None
             for tag in tags:
                 yield (
                     record(

@@ -546,15 +546,14 @@ class Loop:
         the test again at that ε (event 'final_test_eps')."""
         pre, tr = self.where(k)
         eqs = tuple(stage.old_task_eqs(i)) if isinstance(stage, OldTaskEqs) else ()  # the configured one first
-        tests = [("final_test", ts, None, {})]
+        configured = {"old_task_eq": eqs[0]} if eqs else {}
+        tests = [("final_test", ts, None, configured)]
         tests += [("final_test_other_eq", ts, eq, {"old_task_eq": eq}) for eq in eqs[1:]]
         eps = self.s.run.final_test_eps
         if eps is not None and isinstance(stage, TestEpsilon):
-            tests.append(("final_test_eps", stage.with_test_eps(ts, eps), None, {"eps_eval": eps}))
+            tests.append(("final_test_eps", stage.with_test_eps(ts, eps), None, {**configured, "eps_eval": eps}))
         for event, ts_i, eq, extra in tests:
             out = stage.final_test(ts_i, i) if eq is None else stage.final_test(ts_i, i, eq=eq)
-            if eqs and event != "final_test_other_eq":
-                extra = {**extra, "old_task_eq": eqs[0]}
             for m, r in zip(self.members(), self.per_seed(out)):
                 row = dict(event=event, stage=k, map=self.s.maps[k], task=i, **self._at(meta), test_map=self.s.maps[i])
                 if self.s.members and any(x.hparams for x in self.s.members):  # a sweep: the member's label
